@@ -1,0 +1,113 @@
+//! Shared test helpers: deterministic random inputs, f64 comparisons with stated tolerances,
+//! and central finite differences of plain-Rust f64 references.
+#![allow(dead_code)]
+use ntr::Tensor;
+
+/// SplitMix64: tiny, deterministic, good enough for test inputs.
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Self {
+        Rng(seed ^ 0x9E37_79B9_7F4A_7C15)
+    }
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [-1, 1).
+    pub fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+    }
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.next_u64() % n as u64) as usize
+    }
+    /// `n` values uniform in [-scale, scale), rounded to f32 so GPU and reference agree on inputs.
+    pub fn vec(&mut self, n: usize, scale: f64) -> Vec<f64> {
+        (0..n)
+            .map(|_| (self.uniform() * scale) as f32 as f64)
+            .collect()
+    }
+}
+
+pub fn to_f32(x: &[f64]) -> Vec<f32> {
+    x.iter().map(|&v| v as f32).collect()
+}
+
+pub fn upload(x: &[f64], shape: &[usize]) -> Tensor {
+    Tensor::from_slice(&to_f32(x), shape).expect("upload")
+}
+
+pub fn download(t: &Tensor) -> Vec<f64> {
+    t.to_vec().into_iter().map(|v| v as f64).collect()
+}
+
+/// Assert |got - want| <= atol + rtol * |want| element-wise; the message names the worst element.
+#[track_caller]
+pub fn assert_close(what: &str, got: &[f64], want: &[f64], atol: f64, rtol: f64) {
+    assert_eq!(
+        got.len(),
+        want.len(),
+        "{what}: length {} vs {}",
+        got.len(),
+        want.len()
+    );
+    let mut worst = (0usize, 0.0f64);
+    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+        let excess = (g - w).abs() - (atol + rtol * w.abs());
+        if !(g.is_finite()) || excess > worst.1 {
+            worst = (i, if g.is_finite() { excess } else { f64::INFINITY });
+        }
+    }
+    assert!(
+        worst.1 <= 0.0,
+        "{what}: element {} is {} but should be {} (atol {atol}, rtol {rtol})",
+        worst.0,
+        got[worst.0],
+        want[worst.0]
+    );
+}
+
+/// Central finite differences of a scalar function at `x` (step `eps`), at every coordinate
+/// or, when `coords` is given, at those coordinates only (others are 0).
+pub fn finite_diff(
+    f: &dyn Fn(&[f64]) -> f64,
+    x: &[f64],
+    eps: f64,
+    coords: Option<&[usize]>,
+) -> Vec<f64> {
+    let mut g = vec![0.0; x.len()];
+    let mut xp = x.to_vec();
+    let all: Vec<usize> = (0..x.len()).collect();
+    for &i in coords.unwrap_or(&all) {
+        let v = xp[i];
+        xp[i] = v + eps;
+        let fp = f(&xp);
+        xp[i] = v - eps;
+        let fm = f(&xp);
+        xp[i] = v;
+        g[i] = (fp - fm) / (2.0 * eps);
+    }
+    g
+}
+
+/// Up to `k` distinct coordinates of `0..n` (all when n <= k).
+pub fn sample_coords(rng: &mut Rng, n: usize, k: usize) -> Vec<usize> {
+    if n <= k {
+        return (0..n).collect();
+    }
+    let mut v: Vec<usize> = (0..k).map(|_| rng.below(n)).collect();
+    v.sort();
+    v.dedup();
+    v
+}
+
+pub fn pick(v: &[f64], coords: &[usize]) -> Vec<f64> {
+    coords.iter().map(|&i| v[i]).collect()
+}
+
+pub fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}

@@ -1,0 +1,3 @@
+//! Driving data: the sample type, MCAP reading and writing, the synthetic world and the loader.
+pub mod sample;
+pub use sample::*;

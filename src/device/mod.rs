@@ -1,0 +1,159 @@
+//! The GPU: one shared device per process, a pipeline cache, a buffer pool and a command
+//! recorder that batches many dispatches into one submit.
+//!
+//! Ops record compute dispatches into the current command encoder; nothing runs until
+//! `flush` (or a download, which flushes). Dispatch parameters go into one uniform arena that
+//! is written once per submit, so a training step costs a handful of submits, not hundreds.
+mod adapter;
+mod pool;
+mod recorder;
+
+pub use adapter::{choose_adapter, parse_backends, DeviceOptions};
+pub use pool::PooledBuffer;
+pub use recorder::{split_groups, Access, Kernel, Params};
+
+use crate::error::{Error, Result};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
+
+/// Tile choices per adapter class: what is fastest on lavapipe is not what is fastest on a GPU.
+#[derive(Clone, Copy, Debug)]
+pub struct Tuning {
+    /// Outputs per invocation of the register-tiled matmul (rows, columns; columns % 4 == 0).
+    pub mm_tile: (u32, u32),
+    /// Matmul workgroup (x over columns, y over rows).
+    pub mm_workgroup: (u32, u32),
+}
+
+impl Tuning {
+    fn for_adapter(info: &wgpu::AdapterInfo) -> Self {
+        match info.device_type {
+            // llvmpipe: big per-invocation tiles, small workgroups, no shared memory.
+            wgpu::DeviceType::Cpu => Tuning {
+                mm_tile: (8, 16),
+                mm_workgroup: (8, 4),
+            },
+            _ => Tuning {
+                mm_tile: (4, 8),
+                mm_workgroup: (16, 16),
+            },
+        }
+    }
+}
+
+pub struct Gpu {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+    pub features: wgpu::Features,
+    pub tuning: Tuning,
+    pipelines: Mutex<HashMap<(&'static str, &'static str, String), Arc<recorder::Pipeline>>>,
+    pool: Mutex<pool::Pool>,
+    rec: Mutex<recorder::Recorder>,
+}
+
+static GPU: OnceLock<Gpu> = OnceLock::new();
+
+/// Create the process-wide device with `opts`. Errors if it already exists with other options
+/// is not checked: the first call wins, later calls return the existing device.
+pub fn init(opts: &DeviceOptions) -> Result<&'static Gpu> {
+    if let Some(g) = GPU.get() {
+        return Ok(g);
+    }
+    let gpu = Gpu::new(opts)?;
+    if !opts.quiet {
+        eprintln!("ntr: adapter {}", gpu.describe());
+    }
+    let _ = GPU.set(gpu);
+    Ok(GPU.get().expect("set above"))
+}
+
+/// The process-wide device, created from the environment on first use.
+pub fn gpu() -> &'static Gpu {
+    match GPU.get() {
+        Some(g) => g,
+        None => match init(&DeviceOptions::from_env()) {
+            Ok(g) => g,
+            Err(e) => {
+                eprintln!("ntr: {e}");
+                std::process::exit(2);
+            }
+        },
+    }
+}
+
+/// Like `gpu()` but returns the error instead of exiting (for the CLI and tests).
+pub fn try_gpu() -> Result<&'static Gpu> {
+    match GPU.get() {
+        Some(g) => Ok(g),
+        None => init(&DeviceOptions::from_env()),
+    }
+}
+
+impl Gpu {
+    fn new(opts: &DeviceOptions) -> Result<Gpu> {
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle());
+        let adapter = choose_adapter(&instance, opts)?;
+        let info = adapter.get_info();
+        // Everything the adapter offers: big storage bindings matter for 4 x 3957-token batches.
+        let limits = adapter.limits();
+        if limits.max_storage_buffers_per_shader_stage < 8 {
+            return Err(Error::Limits(format!(
+                "{} offers {} storage buffers per shader stage; ntr kernels need 8",
+                info.name, limits.max_storage_buffers_per_shader_stage
+            )));
+        }
+        let features = adapter.features() & wgpu::Features::TIMESTAMP_QUERY;
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("ntr"),
+            required_features: features,
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| Error::Gpu(format!("request_device on {}: {e}", info.name)))?;
+        let rec = recorder::Recorder::new(&device, &limits);
+        Ok(Gpu {
+            tuning: Tuning::for_adapter(&info),
+            device,
+            queue,
+            info,
+            limits,
+            features,
+            pipelines: Mutex::new(HashMap::new()),
+            pool: Mutex::new(pool::Pool::default()),
+            rec: Mutex::new(rec),
+        })
+    }
+
+    /// "name (backend, device type)", as printed once at start-up.
+    pub fn describe(&self) -> String {
+        format!(
+            "{} ({:?}, {:?})",
+            self.info.name, self.info.backend, self.info.device_type
+        )
+    }
+
+    pub fn is_software(&self) -> bool {
+        self.info.device_type == wgpu::DeviceType::Cpu
+    }
+
+    pub fn has_timestamps(&self) -> bool {
+        self.features.contains(wgpu::Features::TIMESTAMP_QUERY)
+    }
+
+    /// Check that one buffer of `bytes` fits the adapter's binding limit.
+    pub fn check_fits(&self, what: &str, bytes: u64) -> Result<()> {
+        let max = self.limits.max_storage_buffer_binding_size as u64;
+        if bytes > max || bytes > self.limits.max_buffer_size {
+            return Err(Error::Limits(format!(
+                "{what} needs a {bytes}-byte buffer; {} allows {max} bytes per binding \
+                 (use a smaller batch, image size or model)",
+                self.info.name
+            )));
+        }
+        Ok(())
+    }
+}

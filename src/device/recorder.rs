@@ -1,0 +1,328 @@
+//! Kernels, their compiled pipelines, and the command recorder.
+use super::Gpu;
+use std::sync::Arc;
+
+/// How a kernel's storage binding is used (binding 0 is always the uniform parameters).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Access {
+    Read,
+    ReadWrite,
+}
+
+/// One WGSL entry point with its bindings: `@binding(0)` uniform params, then one storage
+/// buffer per `bindings` entry at `@binding(1..)`, all in `@group(0)`.
+pub struct Kernel {
+    /// The op family (the WGSL file name), for errors and profiles.
+    pub family: &'static str,
+    pub source: &'static str,
+    pub entry: &'static str,
+    pub bindings: &'static [Access],
+}
+
+/// Declare a kernel of a WGSL file under `shaders/`:
+/// `kernel!(GELU_FWD, "elementwise", "gelu_forward", [Read, ReadWrite])`.
+#[macro_export]
+macro_rules! kernel {
+    ($name:ident, $family:literal, $entry:literal, [$($acc:ident),*]) => {
+        pub static $name: $crate::device::Kernel = $crate::device::Kernel {
+            family: $family,
+            source: include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/shaders/", $family, ".wgsl")),
+            entry: $entry,
+            bindings: &[$($crate::device::Access::$acc),*],
+        };
+    };
+}
+
+/// Dispatch parameters: up to 32 four-byte words, read in WGSL as a struct of u32/f32.
+#[derive(Clone, Default)]
+pub struct Params {
+    words: Vec<u32>,
+}
+
+pub const PARAM_BYTES: u64 = 128;
+
+impl Params {
+    pub fn new() -> Self {
+        Self::default()
+    }
+    pub fn u(mut self, v: usize) -> Self {
+        self.words
+            .push(u32::try_from(v).expect("kernel parameter exceeds u32"));
+        self
+    }
+    pub fn f(mut self, v: f32) -> Self {
+        self.words.push(v.to_bits());
+        self
+    }
+}
+
+pub(crate) struct Pipeline {
+    pipeline: wgpu::ComputePipeline,
+    layout: wgpu::BindGroupLayout,
+}
+
+pub(crate) struct Recorder {
+    encoder: Option<wgpu::CommandEncoder>,
+    /// Parameter blocks of the dispatches recorded since the last submit.
+    params: Vec<u8>,
+    arena: wgpu::Buffer,
+    stride: u64,
+    capacity: u64,
+    pending: usize,
+    pub(crate) dispatches: u64,
+    pub(crate) submits: u64,
+}
+
+const ARENA_BYTES: u64 = 4 << 20;
+
+impl Recorder {
+    pub(crate) fn new(device: &wgpu::Device, limits: &wgpu::Limits) -> Self {
+        let stride = PARAM_BYTES.max(limits.min_uniform_buffer_offset_alignment as u64);
+        let arena = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("ntr.params"),
+            size: ARENA_BYTES,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        Recorder {
+            encoder: None,
+            params: Vec::new(),
+            arena,
+            stride,
+            capacity: ARENA_BYTES / stride,
+            pending: 0,
+            dispatches: 0,
+            submits: 0,
+        }
+    }
+
+    fn encoder(&mut self, device: &wgpu::Device) -> &mut wgpu::CommandEncoder {
+        self.encoder.get_or_insert_with(|| {
+            device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("ntr") })
+        })
+    }
+
+    fn submit(&mut self, queue: &wgpu::Queue) {
+        if let Some(enc) = self.encoder.take() {
+            if !self.params.is_empty() {
+                queue.write_buffer(&self.arena, 0, &self.params);
+                self.params.clear();
+            }
+            queue.submit(Some(enc.finish()));
+            self.submits += 1;
+            self.pending = 0;
+        }
+    }
+}
+
+/// Split `n` workgroups over x and y so that neither exceeds the per-dimension limit.
+/// Kernels recover the linear index as `wg.x + wg.y * num_workgroups.x`.
+pub fn split_groups(n: u32) -> [u32; 3] {
+    const MAX: u32 = 65535;
+    if n <= MAX {
+        [n.max(1), 1, 1]
+    } else {
+        let y = n.div_ceil(MAX);
+        [n.div_ceil(y), y, 1]
+    }
+}
+
+impl Gpu {
+    fn pipeline(&self, k: &'static Kernel, defines: &[(&str, u32)]) -> Arc<Pipeline> {
+        let key_defs: String = defines.iter().map(|(n, v)| format!("{n}={v};")).collect();
+        let key = (k.family, k.entry, key_defs);
+        if let Some(p) = self.pipelines.lock().unwrap().get(&key) {
+            return p.clone();
+        }
+        let header: String = defines
+            .iter()
+            .map(|(n, v)| format!("const {n}: u32 = {v}u;\n"))
+            .collect();
+        let module = self
+            .device
+            .create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(k.family),
+                source: wgpu::ShaderSource::Wgsl(format!("{header}{}", k.source).into()),
+            });
+        let mut entries = vec![wgpu::BindGroupLayoutEntry {
+            binding: 0,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Uniform,
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        }];
+        for (i, a) in k.bindings.iter().enumerate() {
+            entries.push(wgpu::BindGroupLayoutEntry {
+                binding: i as u32 + 1,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Storage {
+                        read_only: *a == Access::Read,
+                    },
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            });
+        }
+        let layout = self
+            .device
+            .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                label: Some(k.entry),
+                entries: &entries,
+            });
+        let pl = self
+            .device
+            .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                label: Some(k.entry),
+                bind_group_layouts: &[Some(&layout)],
+                immediate_size: 0,
+            });
+        let pipeline = self
+            .device
+            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(k.entry),
+                layout: Some(&pl),
+                module: &module,
+                entry_point: Some(k.entry),
+                compilation_options: Default::default(),
+                cache: None,
+            });
+        let p = Arc::new(Pipeline { pipeline, layout });
+        self.pipelines.lock().unwrap().insert(key, p.clone());
+        p
+    }
+
+    /// Record one dispatch of `k` over `groups` workgroups. `buffers` match `k.bindings`.
+    pub fn dispatch(
+        &self,
+        k: &'static Kernel,
+        defines: &[(&str, u32)],
+        params: &Params,
+        buffers: &[&wgpu::Buffer],
+        groups: [u32; 3],
+    ) {
+        assert_eq!(
+            buffers.len(),
+            k.bindings.len(),
+            "{}.{}: {} buffers for {} bindings",
+            k.family,
+            k.entry,
+            buffers.len(),
+            k.bindings.len()
+        );
+        assert!(params.words.len() as u64 * 4 <= PARAM_BYTES);
+        if groups.contains(&0) {
+            return;
+        }
+        let p = self.pipeline(k, defines);
+        let mut rec = self.rec.lock().unwrap();
+        if rec.pending as u64 >= rec.capacity {
+            rec.submit(&self.queue);
+        }
+        let offset = rec.params.len() as u64;
+        let mut block = vec![0u8; rec.stride as usize];
+        for (i, w) in params.words.iter().enumerate() {
+            block[i * 4..i * 4 + 4].copy_from_slice(&w.to_le_bytes());
+        }
+        rec.params.extend_from_slice(&block);
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                buffer: &rec.arena,
+                offset,
+                size: wgpu::BufferSize::new(PARAM_BYTES),
+            }),
+        }];
+        for (i, b) in buffers.iter().enumerate() {
+            entries.push(wgpu::BindGroupEntry {
+                binding: i as u32 + 1,
+                resource: b.as_entire_binding(),
+            });
+        }
+        let bg = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: None,
+            layout: &p.layout,
+            entries: &entries,
+        });
+        let enc = rec.encoder(&self.device);
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some(k.entry),
+                timestamp_writes: None,
+            });
+            pass.set_pipeline(&p.pipeline);
+            pass.set_bind_group(0, &bg, &[]);
+            pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+        }
+        rec.pending += 1;
+        rec.dispatches += 1;
+    }
+
+    /// Record an arbitrary command (buffer copy, clear, timestamp pass) in order with dispatches.
+    pub fn record(&self, f: impl FnOnce(&mut wgpu::CommandEncoder)) {
+        let mut rec = self.rec.lock().unwrap();
+        f(rec.encoder(&self.device));
+        rec.pending += 1;
+    }
+
+    /// Submit everything recorded so far.
+    pub fn flush(&self) {
+        self.rec.lock().unwrap().submit(&self.queue);
+    }
+
+    /// Submit and wait until the GPU is idle.
+    pub fn sync(&self) {
+        self.flush();
+        let _ = self.device.poll(wgpu::PollType::wait_indefinitely());
+    }
+
+    /// Write bytes into a buffer, ordered after everything recorded so far.
+    pub fn write(&self, buffer: &wgpu::Buffer, offset: u64, data: &[u8]) {
+        let mut rec = self.rec.lock().unwrap();
+        // queue.write_buffer runs before the next submit's commands, so pending commands
+        // that still read the old contents must go first.
+        if rec.encoder.is_some() {
+            rec.submit(&self.queue);
+        }
+        self.queue.write_buffer(buffer, offset, data);
+    }
+
+    /// Read `bytes` bytes of a buffer back to the host (submits and waits).
+    pub fn read(&self, buffer: &wgpu::Buffer, bytes: u64) -> Vec<u8> {
+        let size = bytes.div_ceil(4) * 4;
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("ntr.readback"),
+            size: size.max(4),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        {
+            let mut rec = self.rec.lock().unwrap();
+            rec.encoder(&self.device)
+                .copy_buffer_to_buffer(buffer, 0, &staging, 0, size);
+            rec.submit(&self.queue);
+        }
+        let slice = staging.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        let _ = self.device.poll(wgpu::PollType::wait_indefinitely());
+        rx.recv()
+            .expect("map callback")
+            .expect("mapping a readback buffer");
+        let out = slice.get_mapped_range().expect("mapped")[..bytes as usize].to_vec();
+        staging.unmap();
+        out
+    }
+
+    /// (dispatches, submits) since start: a training step should add few submits.
+    pub fn counters(&self) -> (u64, u64) {
+        let r = self.rec.lock().unwrap();
+        (r.dispatches, r.submits)
+    }
+}

@@ -1,0 +1,92 @@
+//! GELU (tanh approximation), ReLU, sigmoid, add, scale and in-place axpy.
+use super::{launch_1d, same_shape};
+use crate::device::Params;
+use crate::kernel;
+use crate::tensor::Tensor;
+use crate::Result;
+
+kernel!(GELU_FWD, "elementwise", "gelu_forward", [Read, ReadWrite]);
+kernel!(RELU_FWD, "elementwise", "relu_forward", [Read, ReadWrite]);
+kernel!(
+    SIGMOID_FWD,
+    "elementwise",
+    "sigmoid_forward",
+    [Read, ReadWrite]
+);
+kernel!(SCALE_FWD, "elementwise", "scale_forward", [Read, ReadWrite]);
+kernel!(AXPY, "elementwise", "axpy_inplace", [Read, ReadWrite]);
+kernel!(
+    ADD_FWD,
+    "elementwise",
+    "add_forward",
+    [Read, Read, ReadWrite]
+);
+kernel!(
+    GELU_BWD,
+    "elementwise",
+    "gelu_backward",
+    [Read, Read, ReadWrite]
+);
+kernel!(
+    RELU_BWD,
+    "elementwise",
+    "relu_backward",
+    [Read, Read, ReadWrite]
+);
+kernel!(
+    SIGMOID_BWD,
+    "elementwise",
+    "sigmoid_backward",
+    [Read, Read, ReadWrite]
+);
+
+fn unary(k: &'static crate::device::Kernel, x: &Tensor, s: f32) -> Tensor {
+    let y = Tensor::empty(x.shape());
+    launch_1d(k, x.numel(), Params::new().u(x.numel()).f(s), &[x, &y]);
+    y
+}
+
+fn binary(
+    k: &'static crate::device::Kernel,
+    op: &'static str,
+    a: &Tensor,
+    b: &Tensor,
+) -> Result<Tensor> {
+    same_shape(op, a, b)?;
+    let y = Tensor::empty(a.shape());
+    launch_1d(k, a.numel(), Params::new().u(a.numel()), &[a, b, &y]);
+    Ok(y)
+}
+
+pub fn gelu(x: &Tensor) -> Tensor {
+    unary(&GELU_FWD, x, 0.0)
+}
+pub fn relu(x: &Tensor) -> Tensor {
+    unary(&RELU_FWD, x, 0.0)
+}
+pub fn sigmoid(x: &Tensor) -> Tensor {
+    unary(&SIGMOID_FWD, x, 0.0)
+}
+pub fn scale(x: &Tensor, s: f32) -> Tensor {
+    unary(&SCALE_FWD, x, s)
+}
+pub fn add(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    binary(&ADD_FWD, "add", a, b)
+}
+/// dx from the saved input `x` and upstream `dy`.
+pub fn gelu_backward(x: &Tensor, dy: &Tensor) -> Result<Tensor> {
+    binary(&GELU_BWD, "gelu_backward", x, dy)
+}
+pub fn relu_backward(x: &Tensor, dy: &Tensor) -> Result<Tensor> {
+    binary(&RELU_BWD, "relu_backward", x, dy)
+}
+/// dx from the saved *output* `y` and upstream `dy`.
+pub fn sigmoid_backward(y: &Tensor, dy: &Tensor) -> Result<Tensor> {
+    binary(&SIGMOID_BWD, "sigmoid_backward", y, dy)
+}
+/// `acc += s * x`, in place.
+pub fn axpy_inplace(acc: &Tensor, s: f32, x: &Tensor) -> Result<()> {
+    same_shape("axpy_inplace", acc, x)?;
+    launch_1d(&AXPY, x.numel(), Params::new().u(x.numel()).f(s), &[x, acc]);
+    Ok(())
+}

@@ -1,0 +1,13 @@
+//! ntr: a GPU compute engine on wgpu for end-to-end driving planners trained with
+//! Neural Token Reconstruction.
+//!
+//! Layers, bottom up: `device` (adapter, pool, recorder), `tensor`, `kernels` (host wrappers
+//! over `shaders/*.wgsl`), `autodiff`, `nn`, then the model, `data`, training and the CLI.
+pub mod data;
+pub mod device;
+pub mod error;
+pub mod kernels;
+pub mod tensor;
+
+pub use error::{Error, Result};
+pub use tensor::Tensor;

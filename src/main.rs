@@ -1,0 +1,74 @@
+//! The `ntr` command line.
+use clap::{Parser, Subcommand};
+use ntr::device::{self, DeviceOptions};
+
+#[derive(Parser)]
+#[command(
+    name = "ntr",
+    version,
+    about = "Train end-to-end driving planners with Neural Token Reconstruction on any GPU"
+)]
+struct Cli {
+    /// Backend: vulkan, metal, dx12, gl or all [env: NTR_BACKEND]
+    #[arg(long, global = true, env = "NTR_BACKEND")]
+    backend: Option<String>,
+    /// Use the first adapter whose name contains this [env: NTR_ADAPTER]
+    #[arg(long, global = true, env = "NTR_ADAPTER")]
+    adapter: Option<String>,
+    /// Only accept a software adapter (lavapipe) [env: NTR_SOFTWARE]
+    #[arg(long, global = true)]
+    software: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Print the adapter ntr picks, its limits and the adapters it can see.
+    Info,
+}
+
+fn device_options(cli: &Cli) -> DeviceOptions {
+    let env = DeviceOptions::from_env();
+    DeviceOptions {
+        backend: cli.backend.clone(),
+        adapter: cli.adapter.clone(),
+        force_software: cli.software || env.force_software,
+        quiet: env.quiet,
+    }
+}
+
+fn run(cli: Cli) -> ntr::Result<i32> {
+    let opts = device_options(&cli);
+    match cli.command {
+        Command::Info => {
+            let gpu = device::init(&DeviceOptions {
+                quiet: true,
+                ..opts
+            })?;
+            println!("adapter: {}", gpu.describe());
+            println!("driver: {} {}", gpu.info.driver, gpu.info.driver_info);
+            println!(
+                "limits: storage binding {} MiB, buffer {} MiB, workgroup storage {} KiB, {} invocations",
+                gpu.limits.max_storage_buffer_binding_size >> 20,
+                gpu.limits.max_buffer_size >> 20,
+                gpu.limits.max_compute_workgroup_storage_size >> 10,
+                gpu.limits.max_compute_invocations_per_workgroup
+            );
+            println!("timestamp queries: {}", gpu.has_timestamps());
+            println!("tuning: {:?}", gpu.tuning);
+            Ok(0)
+        }
+    }
+}
+
+fn main() {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(code) => std::process::exit(code),
+        Err(e) => {
+            eprintln!("ntr: {e}");
+            std::process::exit(2);
+        }
+    }
+}
