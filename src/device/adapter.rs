@@ -60,9 +60,23 @@ fn rank(info: &wgpu::AdapterInfo) -> u32 {
 }
 
 /// Enumerate adapters and choose one according to `opts`.
-pub fn choose_adapter(instance: &wgpu::Instance, opts: &DeviceOptions) -> Result<wgpu::Adapter> {
+pub fn choose_adapter(opts: &DeviceOptions) -> Result<wgpu::Adapter> {
     let backends = parse_backends(opts.backend.as_deref())?;
-    let adapters = pollster::block_on(instance.enumerate_adapters(backends));
+    let enumerate = |b: wgpu::Backends| {
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+        desc.backends = b;
+        let instance = wgpu::Instance::new(desc);
+        pollster::block_on(instance.enumerate_adapters(b))
+    };
+    // Native APIs first; GL only when asked for or when nothing else exists (it is slower to
+    // start and its EGL probing is noisy on headless machines).
+    let mut adapters = Vec::new();
+    if backends != wgpu::Backends::GL {
+        adapters = enumerate(backends - wgpu::Backends::GL);
+    }
+    if adapters.is_empty() && backends.contains(wgpu::Backends::GL) {
+        adapters = enumerate(wgpu::Backends::GL);
+    }
     let listing = adapters
         .iter()
         .map(|a| {

@@ -48,6 +48,8 @@ pub struct Gpu {
     pub limits: wgpu::Limits,
     pub features: wgpu::Features,
     pub tuning: Tuning,
+    /// A 16-byte storage buffer bound where a kernel's optional input is absent.
+    pub dummy: wgpu::Buffer,
     pipelines: Mutex<HashMap<(&'static str, &'static str, String), Arc<recorder::Pipeline>>>,
     pool: Mutex<pool::Pool>,
     rec: Mutex<recorder::Recorder>,
@@ -93,8 +95,7 @@ pub fn try_gpu() -> Result<&'static Gpu> {
 
 impl Gpu {
     fn new(opts: &DeviceOptions) -> Result<Gpu> {
-        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle());
-        let adapter = choose_adapter(&instance, opts)?;
+        let adapter = choose_adapter(opts)?;
         let info = adapter.get_info();
         // Everything the adapter offers: big storage bindings matter for 4 x 3957-token batches.
         let limits = adapter.limits();
@@ -115,7 +116,14 @@ impl Gpu {
         }))
         .map_err(|e| Error::Gpu(format!("request_device on {}: {e}", info.name)))?;
         let rec = recorder::Recorder::new(&device, &limits);
+        let dummy = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("ntr.dummy"),
+            size: 16,
+            usage: pool::STORAGE_USAGE,
+            mapped_at_creation: false,
+        });
         Ok(Gpu {
+            dummy,
             tuning: Tuning::for_adapter(&info),
             device,
             queue,

@@ -100,16 +100,9 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
     let b_contig = if spec.trans_b { k } else { n };
     let vec4 = a_contig % 4 == 0 && b_contig % 4 == 0;
     let g = gpu();
+    let defines = tile_defines(spec.trans_a, spec.trans_b);
     let (tm, tn) = g.tuning.mm_tile;
     let (wgx, wgy) = g.tuning.mm_workgroup;
-    let defines = [
-        ("TM", tm),
-        ("TN", tn),
-        ("WGX", wgx),
-        ("WGY", wgy),
-        ("TA", spec.trans_a as u32),
-        ("TB", spec.trans_b as u32),
-    ];
     let params = Params::new()
         .u(m)
         .u(n)
@@ -119,7 +112,7 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
         .u(m * n)
         .u(spec.bias.is_some() as usize)
         .u(spec.accumulate.is_some() as usize);
-    let bias_buf = spec.bias.unwrap_or(&c).buffer();
+    let bias_buf = spec.bias.map_or(&g.dummy, |b| b.buffer());
     let groups = [
         (n as u32).div_ceil(wgx * tn),
         (m as u32).div_ceil(wgy * tm),
@@ -134,6 +127,19 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
         groups,
     );
     Ok(c)
+}
+
+/// The shader's compile-time constants: per-adapter tiles and the operand layouts.
+fn tile_defines(trans_a: bool, trans_b: bool) -> [(&'static str, u32); 6] {
+    let t = gpu().tuning;
+    [
+        ("TM", t.mm_tile.0),
+        ("TN", t.mm_tile.1),
+        ("WGX", t.mm_workgroup.0),
+        ("WGY", t.mm_workgroup.1),
+        ("TA", trans_a as u32),
+        ("TB", trans_b as u32),
+    ]
 }
 
 /// C = op(A) op(B).
@@ -186,7 +192,7 @@ pub fn bias_backward(dc: &Tensor, acc: Option<&Tensor>) -> Result<Tensor> {
     };
     gpu().dispatch(
         &BIAS_BWD,
-        &[],
+        &tile_defines(false, false),
         &Params::new().u(dc.rows()).u(n).u(acc.is_some() as usize),
         &[dc.buffer(), out.buffer()],
         [(n as u32).div_ceil(64), 1, 1],

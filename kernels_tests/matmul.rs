@@ -1,0 +1,206 @@
+//! matmul.wgsl: batched matmul (both vec4 and scalar paths, all four transpose layouts, bias,
+//! accumulation, batch broadcast) against an f64 reference, and its backward (dA, dB, dbias)
+//! against central finite differences and the analytic gradient.
+//! Tolerances: forward atol 1e-4 + rtol 1e-4 for K <= 300 with inputs in [-1, 1] (f32 sums
+//! of K products); backward atol 2e-4 vs FD (eps 1e-3; the loss is bilinear, so central FD is
+//! exact up to f64 rounding).
+mod common;
+use common::*;
+use ntr::kernels::matmul::{bias_backward, matmul, matmul_backward, matmul_spec, MatmulSpec};
+
+/// C = op(A) op(B) in f64, A stored (ta ? K x M : M x K), B stored (tb ? N x K : K x N).
+fn mm_ref(a: &[f64], b: &[f64], m: usize, n: usize, k: usize, ta: bool, tb: bool) -> Vec<f64> {
+    let mut c = vec![0.0; m * n];
+    for i in 0..m {
+        for j in 0..n {
+            let mut s = 0.0;
+            for p in 0..k {
+                let av = if ta { a[p * m + i] } else { a[i * k + p] };
+                let bv = if tb { b[j * k + p] } else { b[p * n + j] };
+                s += av * bv;
+            }
+            c[i * n + j] = s;
+        }
+    }
+    c
+}
+
+fn stored(rows: usize, cols: usize, trans: bool) -> [usize; 2] {
+    if trans {
+        [cols, rows]
+    } else {
+        [rows, cols]
+    }
+}
+
+// (m, n, k): vec4-eligible and not, smaller and larger than one tile, edge sizes.
+const SHAPES: [(usize, usize, usize); 9] = [
+    (1, 1, 1),
+    (1, 4, 4),
+    (4, 1, 8),
+    (5, 3, 7),
+    (8, 16, 4),
+    (33, 20, 12),
+    (67, 130, 33),
+    (40, 64, 256),
+    (129, 36, 300),
+];
+
+#[test]
+fn forward_all_layouts_and_shapes() {
+    let mut rng = Rng::new(1);
+    for &(m, n, k) in &SHAPES {
+        for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+            let a = rng.vec(m * k, 1.0);
+            let b = rng.vec(k * n, 1.0);
+            let ga = upload(&a, &stored(m, k, ta));
+            let gb = upload(&b, &stored(k, n, tb));
+            let c = matmul(&ga, &gb, ta, tb).unwrap();
+            assert_eq!(c.shape(), &[m, n]);
+            let want = mm_ref(&a, &b, m, n, k, ta, tb);
+            let what = format!("matmul m={m} n={n} k={k} ta={ta} tb={tb}");
+            assert_close(&what, &download(&c), &want, 1e-4, 1e-4);
+        }
+    }
+}
+
+#[test]
+fn bias_accumulate_and_batch_broadcast() {
+    let mut rng = Rng::new(2);
+    let (bsz, m, n, k) = (3, 19, 24, 16);
+    let a = rng.vec(bsz * m * k, 1.0);
+    let w = rng.vec(n * k, 1.0); // (out, in), shared over the batch
+    let bias = rng.vec(n, 1.0);
+    let c0 = rng.vec(bsz * m * n, 1.0);
+    let acc = upload(&c0, &[bsz, m, n]);
+    let out = matmul_spec(
+        &upload(&a, &[bsz, m, k]),
+        &upload(&w, &[n, k]),
+        MatmulSpec {
+            trans_b: true,
+            bias: Some(&upload(&bias, &[n])),
+            accumulate: Some(&acc),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert!(out.same_storage(&acc));
+    let mut want = Vec::new();
+    for b in 0..bsz {
+        let c = mm_ref(&a[b * m * k..(b + 1) * m * k], &w, m, n, k, false, true);
+        for i in 0..m {
+            for j in 0..n {
+                want.push(c[i * n + j] + bias[j] + c0[(b * m + i) * n + j]);
+            }
+        }
+    }
+    assert_close(
+        "batched matmul + bias + accumulate",
+        &download(&out),
+        &want,
+        1e-4,
+        1e-4,
+    );
+
+    // batch of B against batch of B (no broadcast), scalar path (k odd)
+    let (m, n, k) = (5, 6, 7);
+    let a = rng.vec(2 * m * k, 1.0);
+    let b = rng.vec(2 * k * n, 1.0);
+    let c = matmul(
+        &upload(&a, &[2, m, k]),
+        &upload(&b, &[2, k, n]),
+        false,
+        false,
+    )
+    .unwrap();
+    let mut want = mm_ref(&a[..m * k], &b[..k * n], m, n, k, false, false);
+    want.extend(mm_ref(&a[m * k..], &b[k * n..], m, n, k, false, false));
+    assert_close("batched matmul", &download(&c), &want, 1e-5, 1e-5);
+}
+
+#[test]
+fn backward_matches_finite_differences() {
+    let mut rng = Rng::new(3);
+    for &(m, n, k) in &[(3, 5, 4), (6, 8, 12), (7, 9, 5)] {
+        for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+            let a = rng.vec(m * k, 1.0);
+            let b = rng.vec(k * n, 1.0);
+            let g = rng.vec(m * n, 1.0);
+            let (da, db) = matmul_backward(
+                &upload(&a, &stored(m, k, ta)),
+                &upload(&b, &stored(k, n, tb)),
+                ta,
+                tb,
+                &upload(&g, &[m, n]),
+            )
+            .unwrap();
+            let what = format!("m={m} n={n} k={k} ta={ta} tb={tb}");
+            let la = |x: &[f64]| dot(&mm_ref(x, &b, m, n, k, ta, tb), &g);
+            let lb = |x: &[f64]| dot(&mm_ref(&a, x, m, n, k, ta, tb), &g);
+            let fa = finite_diff(&la, &a, 1e-3, None);
+            let fb = finite_diff(&lb, &b, 1e-3, None);
+            assert_close(&format!("dA vs FD {what}"), &download(&da), &fa, 2e-4, 1e-4);
+            assert_close(&format!("dB vs FD {what}"), &download(&db), &fb, 2e-4, 1e-4);
+            // analytic: dA = G op(B)^T (in A's stored layout)
+            let mut want = vec![0.0; m * k];
+            for i in 0..m {
+                for p in 0..k {
+                    let s: f64 = (0..n)
+                        .map(|j| g[i * n + j] * if tb { b[j * k + p] } else { b[p * n + j] })
+                        .sum();
+                    want[if ta { p * m + i } else { i * k + p }] = s;
+                }
+            }
+            assert_close(
+                &format!("dA analytic {what}"),
+                &download(&da),
+                &want,
+                1e-5,
+                1e-5,
+            );
+        }
+    }
+}
+
+#[test]
+fn bias_gradient_is_column_sum() {
+    let mut rng = Rng::new(4);
+    for &(rows, cols) in &[(1, 1), (7, 3), (130, 65)] {
+        let g = rng.vec(rows * cols, 1.0);
+        let db = bias_backward(&upload(&g, &[rows, cols]), None).unwrap();
+        let want: Vec<f64> = (0..cols)
+            .map(|j| (0..rows).map(|i| g[i * cols + j]).sum())
+            .collect();
+        // FD of sum_ij g_ij * (x_ij + b_j) w.r.t. b equals the same column sum
+        let fd = finite_diff(
+            &|b: &[f64]| (0..rows * cols).map(|i| g[i] * b[i % cols]).sum(),
+            &vec![0.0; cols],
+            1e-3,
+            None,
+        );
+        assert_close("db analytic", &download(&db), &want, 1e-5, 1e-5);
+        assert_close("db FD", &download(&db), &fd, 1e-4, 1e-5);
+    }
+}
+
+#[test]
+fn shape_errors_name_op_and_shapes() {
+    let a = upload(&[0.0; 6], &[2, 3]);
+    let b = upload(&[0.0; 8], &[4, 2]);
+    let e = matmul(&a, &b, false, false).unwrap_err().to_string();
+    assert!(
+        e.contains("matmul") && e.contains("[2, 3]") && e.contains("[4, 2]"),
+        "{e}"
+    );
+    let e = matmul_spec(
+        &a,
+        &upload(&[0.0; 6], &[3, 2]),
+        MatmulSpec {
+            bias: Some(&upload(&[0.0; 3], &[3])),
+            ..Default::default()
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("bias") && e.contains("[3]"), "{e}");
+}
