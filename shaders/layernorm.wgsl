@@ -1,0 +1,130 @@
+// LayerNorm over the last axis: y = (x - mean) * rstd * gamma + beta, rows x D.
+// Forward saves mean and rstd per row; backward recomputes xhat from them.
+// One invocation per row (on lavapipe each invocation is a SIMD lane, so a row per lane
+// beats a workgroup reduction); parameter gradients are column sums done in two fixed-order
+// stages (chunks of CHUNK rows, then over chunks) so they are deterministic.
+
+struct Params {
+    rows: u32,
+    d: u32,
+    eps: f32,
+    chunks: u32,
+    accumulate: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+
+const WG: u32 = 64u;
+const CHUNK: u32 = 256u;
+
+fn row_index(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return (wg.x + wg.y * nwg.x) * WG + lid.x;
+}
+
+// ---- forward: x, gamma, beta -> y, mean, rstd ----
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> gamma: array<f32>;
+@group(0) @binding(3) var<storage, read> beta: array<f32>;
+@group(0) @binding(4) var<storage, read_write> y: array<f32>;
+@group(0) @binding(5) var<storage, read_write> mean_out: array<f32>;
+@group(0) @binding(6) var<storage, read_write> rstd_out: array<f32>;
+
+@compute @workgroup_size(WG)
+fn layernorm_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let r = row_index(wg, lid, nwg);
+    if (r >= p.rows) { return; }
+    let base = r * p.d;
+    var s = 0.0;
+    for (var i = 0u; i < p.d; i++) { s += x[base + i]; }
+    let mean = s / f32(p.d);
+    var v = 0.0;
+    for (var i = 0u; i < p.d; i++) { let c = x[base + i] - mean; v += c * c; }
+    let rstd = inverseSqrt(v / f32(p.d) + p.eps);
+    for (var i = 0u; i < p.d; i++) {
+        y[base + i] = (x[base + i] - mean) * rstd * gamma[i] + beta[i];
+    }
+    mean_out[r] = mean;
+    rstd_out[r] = rstd;
+}
+
+// ---- backward, input gradient: x, gamma, mean, rstd, dy -> dx ----
+// dx = rstd * (dy*g - mean(dy*g) - xhat * mean(dy*g*xhat))
+@group(0) @binding(2) var<storage, read> gamma_b: array<f32>;
+@group(0) @binding(3) var<storage, read> mean_in: array<f32>;
+@group(0) @binding(4) var<storage, read> rstd_in: array<f32>;
+@group(0) @binding(5) var<storage, read> dy: array<f32>;
+@group(0) @binding(6) var<storage, read_write> dx: array<f32>;
+
+@compute @workgroup_size(WG)
+fn layernorm_backward_input(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let r = row_index(wg, lid, nwg);
+    if (r >= p.rows) { return; }
+    let base = r * p.d;
+    let mean = mean_in[r];
+    let rstd = rstd_in[r];
+    var s1 = 0.0;
+    var s2 = 0.0;
+    for (var i = 0u; i < p.d; i++) {
+        let g = dy[base + i] * gamma_b[i];
+        s1 += g;
+        s2 += g * (x[base + i] - mean) * rstd;
+    }
+    s1 = s1 / f32(p.d);
+    s2 = s2 / f32(p.d);
+    for (var i = 0u; i < p.d; i++) {
+        let xhat = (x[base + i] - mean) * rstd;
+        let v = rstd * (dy[base + i] * gamma_b[i] - s1 - xhat * s2);
+        if (p.accumulate != 0u) {
+            dx[base + i] += v;
+        } else {
+            dx[base + i] = v;
+        }
+    }
+}
+
+// ---- backward, parameter gradients stage 1: per chunk of rows, partial [chunks, 2, D] ----
+@group(0) @binding(2) var<storage, read> mean_p: array<f32>;
+@group(0) @binding(3) var<storage, read> rstd_p: array<f32>;
+@group(0) @binding(4) var<storage, read> dy_p: array<f32>;
+@group(0) @binding(5) var<storage, read_write> partial: array<f32>;
+
+@compute @workgroup_size(WG)
+fn layernorm_backward_params_partial(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let col = gid.x;
+    let chunk = gid.y;
+    if (col >= p.d) { return; }
+    let r0 = chunk * CHUNK;
+    let r1 = min(r0 + CHUNK, p.rows);
+    var dg = 0.0;
+    var db = 0.0;
+    for (var r = r0; r < r1; r++) {
+        let g = dy_p[r * p.d + col];
+        dg += g * (x[r * p.d + col] - mean_p[r]) * rstd_p[r];
+        db += g;
+    }
+    partial[(chunk * 2u) * p.d + col] = dg;
+    partial[(chunk * 2u + 1u) * p.d + col] = db;
+}
+
+// ---- stage 2: sum partials over chunks into dgamma, dbeta ----
+@group(0) @binding(1) var<storage, read> partial_in: array<f32>;
+@group(0) @binding(2) var<storage, read_write> dgamma: array<f32>;
+@group(0) @binding(3) var<storage, read_write> dbeta: array<f32>;
+
+@compute @workgroup_size(WG)
+fn layernorm_backward_params_final(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let col = gid.x;
+    if (col >= p.d) { return; }
+    var dg = 0.0;
+    var db = 0.0;
+    for (var c = 0u; c < p.chunks; c++) {
+        dg += partial_in[(c * 2u) * p.d + col];
+        db += partial_in[(c * 2u + 1u) * p.d + col];
+    }
+    if (p.accumulate != 0u) {
+        dg += dgamma[col];
+        db += dbeta[col];
+    }
+    dgamma[col] = dg;
+    dbeta[col] = db;
+}

@@ -1,0 +1,152 @@
+//! LayerNorm over the last axis, with saved row statistics for the backward.
+use crate::device::{gpu, split_groups, Params};
+use crate::kernel;
+use crate::tensor::Tensor;
+use crate::Result;
+
+kernel!(
+    LN_FWD,
+    "layernorm",
+    "layernorm_forward",
+    [Read, Read, Read, ReadWrite, ReadWrite, ReadWrite]
+);
+kernel!(
+    LN_BWD_X,
+    "layernorm",
+    "layernorm_backward_input",
+    [Read, Read, Read, Read, Read, ReadWrite]
+);
+kernel!(
+    LN_BWD_P1,
+    "layernorm",
+    "layernorm_backward_params_partial",
+    [Read, Read, Read, Read, ReadWrite]
+);
+kernel!(
+    LN_BWD_P2,
+    "layernorm",
+    "layernorm_backward_params_final",
+    [Read, ReadWrite, ReadWrite]
+);
+
+const WG: u32 = 64;
+const CHUNK: usize = 256;
+
+/// What the backward needs: per-row mean and 1/std.
+#[derive(Clone, Debug)]
+pub struct LayerNormSaved {
+    pub mean: Tensor,
+    pub rstd: Tensor,
+}
+
+fn row_groups(rows: usize) -> [u32; 3] {
+    split_groups((rows as u32).div_ceil(WG))
+}
+
+/// y = LayerNorm(x) * gamma + beta over the last axis of `x`.
+pub fn layernorm(
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    eps: f32,
+) -> Result<(Tensor, LayerNormSaved)> {
+    let d = x.last_dim();
+    gamma.expect("layernorm", "gamma", &[d])?;
+    beta.expect("layernorm", "beta", &[d])?;
+    let rows = x.rows();
+    let y = Tensor::empty(x.shape());
+    let saved = LayerNormSaved {
+        mean: Tensor::empty(&[rows]),
+        rstd: Tensor::empty(&[rows]),
+    };
+    gpu().dispatch(
+        &LN_FWD,
+        &[],
+        &Params::new().u(rows).u(d).f(eps),
+        &[
+            x.buffer(),
+            gamma.buffer(),
+            beta.buffer(),
+            y.buffer(),
+            saved.mean.buffer(),
+            saved.rstd.buffer(),
+        ],
+        row_groups(rows),
+    );
+    Ok((y, saved))
+}
+
+/// dx for upstream `dy`.
+pub fn layernorm_backward_input(
+    x: &Tensor,
+    gamma: &Tensor,
+    saved: &LayerNormSaved,
+    dy: &Tensor,
+) -> Result<Tensor> {
+    dy.expect("layernorm_backward", "dy", x.shape())?;
+    let (rows, d) = (x.rows(), x.last_dim());
+    let dx = Tensor::empty(x.shape());
+    gpu().dispatch(
+        &LN_BWD_X,
+        &[],
+        &Params::new().u(rows).u(d).f(0.0).u(0).u(0),
+        &[
+            x.buffer(),
+            gamma.buffer(),
+            saved.mean.buffer(),
+            saved.rstd.buffer(),
+            dy.buffer(),
+            dx.buffer(),
+        ],
+        row_groups(rows),
+    );
+    Ok(dx)
+}
+
+/// (dgamma, dbeta), added into `acc` when given.
+pub fn layernorm_backward_params(
+    x: &Tensor,
+    saved: &LayerNormSaved,
+    dy: &Tensor,
+    acc: Option<(&Tensor, &Tensor)>,
+) -> Result<(Tensor, Tensor)> {
+    dy.expect("layernorm_backward", "dy", x.shape())?;
+    let (rows, d) = (x.rows(), x.last_dim());
+    let chunks = rows.div_ceil(CHUNK).max(1);
+    let partial = Tensor::empty(&[chunks, 2, d]);
+    let g = gpu();
+    g.dispatch(
+        &LN_BWD_P1,
+        &[],
+        &Params::new().u(rows).u(d).f(0.0).u(chunks),
+        &[
+            x.buffer(),
+            saved.mean.buffer(),
+            saved.rstd.buffer(),
+            dy.buffer(),
+            partial.buffer(),
+        ],
+        [(d as u32).div_ceil(WG), chunks as u32, 1],
+    );
+    let (dgamma, dbeta) = match acc {
+        Some((a, b)) => {
+            a.expect("layernorm_backward", "dgamma accumulator", &[d])?;
+            b.expect("layernorm_backward", "dbeta accumulator", &[d])?;
+            (a.clone(), b.clone())
+        }
+        None => (Tensor::empty(&[d]), Tensor::empty(&[d])),
+    };
+    g.dispatch(
+        &LN_BWD_P2,
+        &[],
+        &Params::new()
+            .u(rows)
+            .u(d)
+            .f(0.0)
+            .u(chunks)
+            .u(acc.is_some() as usize),
+        &[partial.buffer(), dgamma.buffer(), dbeta.buffer()],
+        [(d as u32).div_ceil(WG), 1, 1],
+    );
+    Ok((dgamma, dbeta))
+}
