@@ -204,3 +204,43 @@ fn shape_errors_name_op_and_shapes() {
     .to_string();
     assert!(e.contains("bias") && e.contains("[3]"), "{e}");
 }
+
+#[test]
+fn column_ranges_read_and_write_slices() {
+    // C[:, 8..16] of a [rows, 24] tensor += X[:, 4..12] (8 cols) * W^T, W [8, 8]
+    let mut rng = Rng::new(5);
+    for &(rows, lead) in &[(6usize, 4usize), (5, 1)] {
+        // lead = 1 makes the offset and stride odd, forcing the scalar path
+        let xw = 12 + lead;
+        let x = rng.vec(rows * xw, 1.0);
+        let w = rng.vec(64, 1.0);
+        let c0 = rng.vec(rows * 24, 1.0);
+        let acc = upload(&c0, &[rows, 24]);
+        matmul_spec(
+            &upload(&x, &[rows, xw]),
+            &upload(&w, &[8, 8]),
+            MatmulSpec {
+                trans_b: true,
+                accumulate: Some(&acc),
+                a_cols: Some((lead, 8)),
+                c_cols: Some((8, 8)),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let mut want = c0.clone();
+        for r in 0..rows {
+            for j in 0..8 {
+                let s: f64 = (0..8).map(|p| x[r * xw + lead + p] * w[j * 8 + p]).sum();
+                want[r * 24 + 8 + j] += s;
+            }
+        }
+        assert_close(
+            &format!("column-range matmul lead={lead}"),
+            &download(&acc),
+            &want,
+            1e-5,
+            1e-5,
+        );
+    }
+}

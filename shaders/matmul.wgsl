@@ -5,6 +5,10 @@
 // Backward of C = A B is two more calls of the same kernel: dA = dC B^T, dB = A^T dC
 // (see kernels::matmul), so forward and backward share one register-tiled loop.
 //
+// Operands may be column ranges of wider row-major tensors (the q and v parts of a packed
+// qkv projection): lda/ldb/ldc are the stored row strides and a_off/b_off/c_off the element
+// offsets of the first used element, so LoRA can add into a slice without copies.
+//
 // Host-defined constants (prepended): TM x TN outputs per invocation (TN % 4 == 0,
 // TM % 4 == 0), WGX x WGY invocations per workgroup, TA, TB.
 //
@@ -22,6 +26,12 @@ struct Params {
     c_stride: u32,
     has_bias: u32,
     accumulate: u32,
+    lda: u32,
+    ldb: u32,
+    ldc: u32,
+    a_off: u32,
+    b_off: u32,
+    c_off: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -40,7 +50,7 @@ fn store(row: u32, col: u32, cbase: u32, v: f32) {
     if (p.has_bias != 0u) {
         out += bias[col];
     }
-    let idx = cbase + row * p.n + col;
+    let idx = cbase + row * p.ldc + col;
     if (p.accumulate != 0u) {
         out += c[idx];
     }
@@ -54,11 +64,13 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
     if (m0 >= p.m || n0 >= p.n) {
         return;
     }
-    let abase = wg.z * p.a_stride / 4u;
-    let bbase = wg.z * p.b_stride / 4u;
+    let abase = (wg.z * p.a_stride + p.a_off) / 4u;
+    let bbase = (wg.z * p.b_stride + p.b_off) / 4u;
     let k4n = (p.k + 3u) / 4u;
     let m4 = p.m / 4u;
     let n4 = p.n / 4u;
+    let lda4 = p.lda / 4u;
+    let ldb4 = p.ldb / 4u;
     var acc: array<vec4<f32>, TM * TN4>;
     for (var k4 = 0u; k4 < k4n; k4++) {
         let k = k4 * 4u;
@@ -67,7 +79,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
         if (TA == 0u) {
             for (var i = 0u; i < TM; i++) {
                 let row = min(m0 + i, p.m - 1u);
-                ar[i] = a4[abase + row * k4n + k4];
+                ar[i] = a4[abase + row * lda4 + k4];
             }
         } else {
             for (var kk = 0u; kk < 4u; kk++) {
@@ -76,7 +88,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
                 let krc = min(kr, p.k - 1u);
                 for (var i4 = 0u; i4 < TM / 4u; i4++) {
                     let col4 = min(m0 / 4u + i4, m4 - 1u);
-                    let v = select(vec4<f32>(0.0), a4[abase + krc * m4 + col4], ok);
+                    let v = select(vec4<f32>(0.0), a4[abase + krc * lda4 + col4], ok);
                     ar[i4 * 4u][kk] = v.x;
                     ar[i4 * 4u + 1u][kk] = v.y;
                     ar[i4 * 4u + 2u][kk] = v.z;
@@ -93,13 +105,13 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
                 let krc = min(kr, p.k - 1u);
                 for (var j4 = 0u; j4 < TN4; j4++) {
                     let col4 = min(n0 / 4u + j4, n4 - 1u);
-                    br[kk * TN4 + j4] = select(vec4<f32>(0.0), b4[bbase + krc * n4 + col4], ok);
+                    br[kk * TN4 + j4] = select(vec4<f32>(0.0), b4[bbase + krc * ldb4 + col4], ok);
                 }
             }
         } else {
             for (var j = 0u; j < TN; j++) {
                 let row = min(n0 + j, p.n - 1u);
-                let v = b4[bbase + row * k4n + k4];
+                let v = b4[bbase + row * ldb4 + k4];
                 br[j / 4u][j % 4u] = v.x;
                 br[TN4 + j / 4u][j % 4u] = v.y;
                 br[2u * TN4 + j / 4u][j % 4u] = v.z;
@@ -115,7 +127,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
             }
         }
     }
-    let cbase = wg.z * p.c_stride;
+    let cbase = wg.z * p.c_stride + p.c_off;
     for (var i = 0u; i < TM; i++) {
         let row = m0 + i;
         if (row >= p.m) {
@@ -132,16 +144,16 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 
 fn a_at(base: u32, row: u32, k: u32) -> f32 {
     if (TA == 0u) {
-        return a1[base + row * p.k + k];
+        return a1[base + row * p.lda + k];
     }
-    return a1[base + k * p.m + row];
+    return a1[base + k * p.lda + row];
 }
 
 fn b_at(base: u32, k: u32, col: u32) -> f32 {
     if (TB == 0u) {
-        return b1[base + k * p.n + col];
+        return b1[base + k * p.ldb + col];
     }
-    return b1[base + col * p.k + k];
+    return b1[base + col * p.ldb + k];
 }
 
 @compute @workgroup_size(WGX, WGY, 1)
@@ -151,8 +163,8 @@ fn matmul_scalar(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
     if (m0 >= p.m || n0 >= p.n) {
         return;
     }
-    let abase = wg.z * p.a_stride;
-    let bbase = wg.z * p.b_stride;
+    let abase = wg.z * p.a_stride + p.a_off;
+    let bbase = wg.z * p.b_stride + p.b_off;
     var acc: array<f32, TM * TN>;
     for (var k = 0u; k < p.k; k++) {
         var ar: array<f32, TM>;
@@ -166,7 +178,7 @@ fn matmul_scalar(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
             }
         }
     }
-    let cbase = wg.z * p.c_stride;
+    let cbase = wg.z * p.c_stride + p.c_off;
     for (var i = 0u; i < TM; i++) {
         let row = m0 + i;
         if (row >= p.m) {

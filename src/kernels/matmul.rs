@@ -31,6 +31,49 @@ pub struct MatmulSpec<'a> {
     pub bias: Option<&'a Tensor>,
     /// Accumulate into this tensor (C += A B) instead of allocating a new one.
     pub accumulate: Option<&'a Tensor>,
+    /// Use only columns `start..start + len` of the stored A / B / accumulator (e.g. the q
+    /// part of a packed qkv tensor); the other columns are neither read nor written.
+    pub a_cols: Option<(usize, usize)>,
+    pub b_cols: Option<(usize, usize)>,
+    pub c_cols: Option<(usize, usize)>,
+}
+
+/// A stored operand: batch, rows, used columns, row stride, batch stride, first element.
+struct Stored {
+    batch: usize,
+    rows: usize,
+    cols: usize,
+    ld: usize,
+    batch_stride: usize,
+    offset: usize,
+}
+
+fn stored(
+    op: &'static str,
+    what: &str,
+    t: &Tensor,
+    cols: Option<(usize, usize)>,
+) -> Result<Stored> {
+    let (batch, rows, width) = dims(op, what, t)?;
+    let (offset, used) = cols.unwrap_or((0, width));
+    if offset + used > width {
+        return shape_err(
+            op,
+            format!(
+                "{what} columns {offset}..{} out of range for {:?}",
+                offset + used,
+                t.shape()
+            ),
+        );
+    }
+    Ok(Stored {
+        batch,
+        rows,
+        cols: used,
+        ld: width,
+        batch_stride: if batch == 1 { 0 } else { rows * width },
+        offset,
+    })
 }
 
 /// (batch, rows, cols, batch stride) of a rank-2 or rank-3 operand.
@@ -45,10 +88,18 @@ fn dims(op: &'static str, what: &str, t: &Tensor) -> Result<(usize, usize, usize
 /// C = op(A) op(B) (+ bias) (+ C). A rank-2 operand is shared across the other's batch.
 pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
     const OP: &str = "matmul";
-    let (ba, ra, ca) = dims(OP, "A", a)?;
-    let (bb, rb, cb) = dims(OP, "B", b)?;
-    let (m, ka) = if spec.trans_a { (ca, ra) } else { (ra, ca) };
-    let (kb, n) = if spec.trans_b { (cb, rb) } else { (rb, cb) };
+    let sa = stored(OP, "A", a, spec.a_cols)?;
+    let sb = stored(OP, "B", b, spec.b_cols)?;
+    let (m, ka) = if spec.trans_a {
+        (sa.cols, sa.rows)
+    } else {
+        (sa.rows, sa.cols)
+    };
+    let (kb, n) = if spec.trans_b {
+        (sb.cols, sb.rows)
+    } else {
+        (sb.rows, sb.cols)
+    };
     if ka != kb {
         return shape_err(
             OP,
@@ -61,28 +112,45 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
             ),
         );
     }
-    if ba != bb && ba != 1 && bb != 1 {
+    if sa.batch != sb.batch && sa.batch != 1 && sb.batch != 1 {
         return shape_err(
             OP,
             format!("batch sizes differ: A {:?}, B {:?}", a.shape(), b.shape()),
         );
     }
     let k = ka;
-    let batch = ba.max(bb);
-    let out_shape: Vec<usize> = if a.rank() == 3 || b.rank() == 3 {
-        vec![batch, m, n]
-    } else {
-        vec![m, n]
-    };
+    let batch = sa.batch.max(sb.batch);
     if let Some(bias) = spec.bias {
         bias.expect(OP, "bias", &[n])?;
     }
-    let c = match spec.accumulate {
+    let (c, sc) = match spec.accumulate {
         Some(c) => {
-            c.expect(OP, "accumulator", &out_shape)?;
-            c.clone()
+            let sc = stored(OP, "accumulator", c, spec.c_cols)?;
+            if sc.rows != m || sc.cols != n || sc.batch != batch {
+                return shape_err(
+                    OP,
+                    format!(
+                        "accumulator {:?} (columns {:?}) cannot hold a {batch} x {m} x {n} result",
+                        c.shape(),
+                        spec.c_cols
+                    ),
+                );
+            }
+            (c.clone(), sc)
         }
-        None => Tensor::empty(&out_shape),
+        None => {
+            if spec.c_cols.is_some() {
+                return shape_err(OP, "c_cols needs an accumulator".to_string());
+            }
+            let shape: Vec<usize> = if a.rank() == 3 || b.rank() == 3 {
+                vec![batch, m, n]
+            } else {
+                vec![m, n]
+            };
+            let c = Tensor::empty(&shape);
+            let sc = stored(OP, "C", &c, None)?;
+            (c, sc)
+        }
     };
     if m == 0 || n == 0 {
         return Ok(c);
@@ -93,12 +161,14 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
         }
         return Ok(c);
     }
-    let a_stride = if ba == 1 { 0 } else { m * k };
-    let b_stride = if bb == 1 { 0 } else { k * n };
-    // vec4 loads need the contiguous axis of each operand (and the batch strides) in fours.
-    let a_contig = if spec.trans_a { m } else { k };
-    let b_contig = if spec.trans_b { k } else { n };
-    let vec4 = a_contig % 4 == 0 && b_contig % 4 == 0;
+    // vec4 loads need the contiguous axis of each operand, its row stride, offset and batch
+    // stride in multiples of four.
+    let fours = |s: &Stored| {
+        s.cols % 4 == 0 && s.ld % 4 == 0 && s.offset % 4 == 0 && s.batch_stride % 4 == 0
+    };
+    let a_contig_ok = if spec.trans_a { m % 4 == 0 } else { k % 4 == 0 };
+    let b_contig_ok = if spec.trans_b { k % 4 == 0 } else { n % 4 == 0 };
+    let vec4 = fours(&sa) && fours(&sb) && a_contig_ok && b_contig_ok;
     let g = gpu();
     let defines = tile_defines(spec.trans_a, spec.trans_b);
     let (tm, tn) = g.tuning.mm_tile;
@@ -107,11 +177,17 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
         .u(m)
         .u(n)
         .u(k)
-        .u(a_stride)
-        .u(b_stride)
-        .u(m * n)
+        .u(sa.batch_stride)
+        .u(sb.batch_stride)
+        .u(sc.batch_stride)
         .u(spec.bias.is_some() as usize)
-        .u(spec.accumulate.is_some() as usize);
+        .u(spec.accumulate.is_some() as usize)
+        .u(sa.ld)
+        .u(sb.ld)
+        .u(sc.ld)
+        .u(sa.offset)
+        .u(sb.offset)
+        .u(sc.offset);
     let bias_buf = spec.bias.map_or(&g.dummy, |b| b.buffer());
     let groups = [
         (n as u32).div_ceil(wgx * tn),
