@@ -101,3 +101,11 @@ fn sigmoid_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocat
     let y = a[i];
     out2[i] = b[i] * y * (1.0 - y);
 }
+
+// out = s (a is unused; bound to a dummy buffer).
+@compute @workgroup_size(WG)
+fn fill(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = index(wg, lid, nwg);
+    if (i >= p.n) { return; }
+    out[i] = p.s;
+}

@@ -7,10 +7,12 @@
 mod adapter;
 mod pool;
 mod recorder;
+mod timer;
 
 pub use adapter::{choose_adapter, parse_backends, DeviceOptions};
 pub use pool::PooledBuffer;
 pub use recorder::{split_groups, Access, Kernel, Params};
+pub use timer::GpuTimer;
 
 use crate::error::{Error, Result};
 use std::collections::HashMap;

@@ -1,4 +1,4 @@
-//! GELU (tanh approximation), ReLU, sigmoid, add, scale and in-place axpy.
+//! GELU (tanh approximation), ReLU, sigmoid, add, scale, fill and in-place axpy.
 use super::{launch_1d, same_shape};
 use crate::device::Params;
 use crate::kernel;
@@ -14,6 +14,7 @@ kernel!(
     [Read, ReadWrite]
 );
 kernel!(SCALE_FWD, "elementwise", "scale_forward", [Read, ReadWrite]);
+kernel!(FILL, "elementwise", "fill", [Read, ReadWrite]);
 kernel!(AXPY, "elementwise", "axpy_inplace", [Read, ReadWrite]);
 kernel!(
     ADD_FWD,
@@ -56,6 +57,21 @@ fn binary(
     let y = Tensor::empty(a.shape());
     launch_1d(k, a.numel(), Params::new().u(a.numel()), &[a, b, &y]);
     Ok(y)
+}
+
+/// A tensor filled with `value`, without a host upload (no flush mid-step).
+pub fn full(shape: &[usize], value: f32) -> Tensor {
+    let y = Tensor::empty(shape);
+    let n = y.numel();
+    let g = crate::device::gpu();
+    g.dispatch(
+        &FILL,
+        &[],
+        &Params::new().u(n).f(value),
+        &[&g.dummy, y.buffer()],
+        crate::device::split_groups(n.div_ceil(256) as u32),
+    );
+    y
 }
 
 pub fn gelu(x: &Tensor) -> Tensor {

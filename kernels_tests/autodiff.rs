@@ -1,0 +1,170 @@
+//! The autodiff tape: gradients of composed graphs against central finite differences of the
+//! same GPU forward pass (f32, eps 1e-2 on an O(1..10) loss: rounding noise ~1e-4, truncation
+//! ~1e-4), tolerance atol 1e-3 + rtol 1e-2 on gradients of O(0.1); frozen parameters get no
+//! gradient.
+mod common;
+use common::*;
+use ntr::autodiff::{Graph, LoraAdapter, Param};
+use ntr::Tensor;
+
+fn param(rng: &mut Rng, name: &str, shape: &[usize], scale: f64, trainable: bool) -> Param {
+    let n: usize = shape.iter().product();
+    Param::new(name, upload(&rng.vec(n, scale), shape), trainable)
+}
+
+/// Sum of sigmoid(y) * target: a smooth scalar whose gradients are O(0.1), well above the
+/// absolute tolerance (a mean would shrink them towards it and hide missing terms).
+fn loss_of(g: &Graph, y: &ntr::autodiff::Var, target: &Tensor) -> ntr::autodiff::Var {
+    let s = g.sigmoid(y).unwrap();
+    let n = s.value.numel();
+    // sum(s * t) / n as a matmul of [1, n] x [n, 1]
+    let s_row = g.reshape(&s, &[1, n]).unwrap();
+    let t = g.input(&target.reshape(&[n, 1]).unwrap());
+    let l = g.matmul(&s_row, &t, false, false).unwrap();
+    g.reshape(&l, &[1]).unwrap()
+}
+
+/// Check d loss / d p for every trainable param by central differences of `forward`.
+fn check_params(params: &[&Param], forward: &dyn Fn() -> (Graph, ntr::autodiff::Var)) {
+    let (g, loss) = forward();
+    let grads = g.backward(&loss).unwrap();
+    let mut rng = Rng::new(99);
+    for p in params {
+        let got = grads.param(p).map(download);
+        if !p.trainable {
+            assert!(got.is_none(), "{}: frozen parameter got a gradient", p.name);
+            continue;
+        }
+        let got = got.unwrap_or_else(|| panic!("{}: no gradient", p.name));
+        let base = download(&p.value);
+        let coords = sample_coords(&mut rng, base.len(), 12);
+        let mut fd = Vec::new();
+        for &i in &coords {
+            let mut v = base.clone();
+            let eps = 1e-2;
+            v[i] = base[i] + eps;
+            p.value.write(&to_f32(&v)).unwrap();
+            let lp = forward().1.value.item() as f64;
+            v[i] = base[i] - eps;
+            p.value.write(&to_f32(&v)).unwrap();
+            let lm = forward().1.value.item() as f64;
+            fd.push((lp - lm) / (2.0 * eps));
+        }
+        p.value.write(&to_f32(&base)).unwrap();
+        assert_close(
+            &format!("d loss / d {}", p.name),
+            &pick(&got, &coords),
+            &fd,
+            1e-3,
+            1e-2,
+        );
+    }
+}
+
+#[test]
+fn mlp_with_lora_layernorm_residual() {
+    let mut rng = Rng::new(7);
+    let (rows, d, hidden, r) = (6, 8, 12, 2);
+    let x = upload(&rng.vec(rows * d, 1.0), &[2, rows / 2, d]);
+    let target = upload(&rng.vec(rows * d, 1.0), &[2, rows / 2, d]);
+    let ln_g = param(&mut rng, "ln.weight", &[d], 1.0, true);
+    let ln_b = param(&mut rng, "ln.bias", &[d], 0.5, true);
+    let w1 = param(&mut rng, "fc1.weight", &[hidden, d], 0.5, false); // frozen base
+    let b1 = param(&mut rng, "fc1.bias", &[hidden], 0.5, false);
+    let la = param(&mut rng, "fc1.lora_a", &[r, d], 0.5, true);
+    let lb = param(&mut rng, "fc1.lora_b", &[4, r], 0.5, true); // adapts columns 3..7
+    let w2 = param(&mut rng, "fc2.weight", &[d, hidden], 0.5, true);
+    let b2 = param(&mut rng, "fc2.bias", &[d], 0.5, true);
+    let forward = || {
+        let g = Graph::new();
+        let xv = g.input(&x);
+        let h = g
+            .layernorm(&xv, &g.param(&ln_g), &g.param(&ln_b), 1e-6)
+            .unwrap();
+        let (a, b) = (g.param(&la), g.param(&lb));
+        let h = g
+            .linear_lora(
+                &h,
+                &g.param(&w1),
+                Some(&g.param(&b1)),
+                &[LoraAdapter {
+                    a: &a,
+                    b: &b,
+                    col: 3,
+                }],
+            )
+            .unwrap();
+        let h = g.gelu(&h).unwrap();
+        let h = g.linear(&h, &g.param(&w2), Some(&g.param(&b2))).unwrap();
+        let y = g.add(&xv, &h).unwrap();
+        let l = loss_of(&g, &y, &target);
+        (g, l)
+    };
+    check_params(&[&ln_g, &ln_b, &w1, &b1, &la, &lb, &w2, &b2], &forward);
+}
+
+#[test]
+fn shared_parameter_gradients_add() {
+    // the same weight used twice: its gradient is the sum of both uses
+    let mut rng = Rng::new(8);
+    let x = upload(&rng.vec(12, 1.0), &[3, 4]);
+    let target = upload(&rng.vec(12, 1.0), &[3, 4]);
+    let w = param(&mut rng, "w", &[4, 4], 0.5, true);
+    let forward = || {
+        let g = Graph::new();
+        let h = g.linear(&g.input(&x), &g.param(&w), None).unwrap();
+        let h = g.relu(&h).unwrap();
+        let y = g.linear(&h, &g.param(&w), None).unwrap();
+        let l = loss_of(&g, &y, &target);
+        (g, l)
+    };
+    check_params(&[&w], &forward);
+}
+
+#[test]
+fn input_gradient_and_detach() {
+    let mut rng = Rng::new(9);
+    let w = param(&mut rng, "w", &[3, 3], 0.5, true);
+    let x = upload(&rng.vec(6, 1.0), &[2, 3]);
+    let g = Graph::new();
+    let h = g.linear(&g.input(&x), &g.param(&w), None).unwrap();
+    let cut = g.detach(&h);
+    let y = g.linear(&cut, &g.param(&w), None).unwrap();
+    let l = g
+        .reshape(
+            &g.matmul(
+                &g.reshape(&y, &[1, 6]).unwrap(),
+                &g.input(&upload(&[1.0; 6], &[6, 1])),
+                false,
+                false,
+            )
+            .unwrap(),
+            &[1],
+        )
+        .unwrap();
+    let grads = g.backward(&l).unwrap();
+    // only the second use contributes: dW = sum over rows of 1 x h
+    let hv = download(&h.value);
+    let mut want = vec![0.0; 9];
+    for o in 0..3 {
+        for i in 0..3 {
+            want[o * 3 + i] = hv[i] + hv[3 + i];
+        }
+    }
+    assert_close(
+        "detached first use",
+        &download(grads.param(&w).unwrap()),
+        &want,
+        1e-5,
+        1e-5,
+    );
+    assert!(grads.of(&cut).is_none());
+}
+
+#[test]
+fn backward_needs_a_scalar() {
+    let g = Graph::new();
+    let v = g.input(&upload(&[1.0, 2.0], &[2]));
+    let e = g.backward(&v).err().expect("error").to_string();
+    assert!(e.contains("backward") && e.contains("[2]"), "{e}");
+}

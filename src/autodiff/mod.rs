@@ -1,0 +1,187 @@
+//! Reverse-mode autodiff at op granularity: a tape of GPU ops, each with a backward closure
+//! that owns the tensors it saved. Models are written once as forward code on a `Graph`;
+//! `Graph::backward` replays the tape in reverse and returns exact gradients.
+//!
+//! Frozen parameters and inputs enter the graph without `requires_grad`; an op none of whose
+//! inputs requires a gradient records nothing, and a backward closure is told which inputs
+//! need gradients so it skips the rest (a frozen ViT weight costs no backward matmul).
+mod ops;
+pub use ops::LoraAdapter;
+
+use crate::kernels::elementwise;
+use crate::tensor::Tensor;
+use crate::Result;
+use std::cell::RefCell;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// A named model parameter. Its value is updated in place by the optimizer, so every clone
+/// of `value` sees the new numbers.
+#[derive(Clone, Debug)]
+pub struct Param {
+    pub id: u64,
+    pub name: String,
+    pub value: Tensor,
+    pub trainable: bool,
+}
+
+static NEXT_PARAM: AtomicU64 = AtomicU64::new(1);
+
+impl Param {
+    pub fn new(name: impl Into<String>, value: Tensor, trainable: bool) -> Self {
+        Param {
+            id: NEXT_PARAM.fetch_add(1, Ordering::Relaxed),
+            name: name.into(),
+            value,
+            trainable,
+        }
+    }
+}
+
+/// A value on the tape.
+#[derive(Clone, Debug)]
+pub struct Var {
+    pub id: usize,
+    pub value: Tensor,
+    pub requires_grad: bool,
+}
+
+impl Var {
+    pub fn shape(&self) -> &[usize] {
+        self.value.shape()
+    }
+}
+
+/// Given the output gradient and which inputs need one, the gradients of the inputs.
+pub(crate) type BackwardFn = Box<dyn FnOnce(&Tensor, &[bool]) -> Result<Vec<Option<Tensor>>>>;
+
+struct Entry {
+    inputs: Vec<usize>,
+    backward: Option<BackwardFn>,
+}
+
+#[derive(Default)]
+pub struct Graph {
+    tape: RefCell<Vec<Entry>>,
+    /// (param id, var id) of every parameter that entered this graph.
+    params: RefCell<Vec<(u64, usize)>>,
+    /// Var ids of trainable leaves.
+    trainable: RefCell<Vec<usize>>,
+}
+
+/// Gradients after `Graph::backward`, by var or by parameter.
+pub struct Gradients {
+    by_var: Vec<Option<Tensor>>,
+    params: Vec<(u64, usize)>,
+}
+
+impl Gradients {
+    pub fn of(&self, v: &Var) -> Option<&Tensor> {
+        self.by_var.get(v.id).and_then(|g| g.as_ref())
+    }
+    pub fn param(&self, p: &Param) -> Option<&Tensor> {
+        self.params
+            .iter()
+            .find(|(id, _)| *id == p.id)
+            .and_then(|(_, v)| self.by_var[*v].as_ref())
+    }
+}
+
+impl Graph {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    fn push(&self, inputs: Vec<usize>, backward: Option<BackwardFn>) -> usize {
+        let mut tape = self.tape.borrow_mut();
+        tape.push(Entry { inputs, backward });
+        tape.len() - 1
+    }
+
+    /// A value that needs no gradient (data, frozen weights).
+    pub fn input(&self, t: &Tensor) -> Var {
+        Var {
+            id: self.push(vec![], None),
+            value: t.clone(),
+            requires_grad: false,
+        }
+    }
+
+    /// A parameter leaf; a parameter entering twice gets the same var, so its gradients add.
+    pub fn param(&self, p: &Param) -> Var {
+        if let Some(&(_, v)) = self.params.borrow().iter().find(|(id, _)| *id == p.id) {
+            return Var {
+                id: v,
+                value: p.value.clone(),
+                requires_grad: p.trainable,
+            };
+        }
+        let id = self.push(vec![], None);
+        self.params.borrow_mut().push((p.id, id));
+        if p.trainable {
+            self.trainable.borrow_mut().push(id);
+        }
+        Var {
+            id,
+            value: p.value.clone(),
+            requires_grad: p.trainable,
+        }
+    }
+
+    /// Stop-gradient: the same value, cut from the tape.
+    pub fn detach(&self, v: &Var) -> Var {
+        self.input(&v.value)
+    }
+
+    /// Record an op's output. When no input needs a gradient nothing is kept for backward.
+    pub(crate) fn record(&self, value: Tensor, inputs: &[&Var], backward: BackwardFn) -> Var {
+        let requires_grad = inputs.iter().any(|v| v.requires_grad);
+        let ids = inputs.iter().map(|v| v.id).collect();
+        let id = self.push(ids, requires_grad.then_some(backward));
+        Var {
+            id,
+            value,
+            requires_grad,
+        }
+    }
+
+    /// Gradients of the scalar `loss` ([1]) with respect to every var that requires one.
+    pub fn backward(&self, loss: &Var) -> Result<Gradients> {
+        if loss.value.numel() != 1 {
+            return crate::error::shape_err(
+                "backward",
+                format!("loss must have one element, got {:?}", loss.shape()),
+            );
+        }
+        let mut tape = self.tape.borrow_mut();
+        let mut grads: Vec<Option<Tensor>> = vec![None; tape.len()];
+        // A var needs a gradient when it is a trainable leaf or an op output that depends on one.
+        let mut needs: Vec<bool> = tape.iter().map(|e| e.backward.is_some()).collect();
+        for &v in self.trainable.borrow().iter() {
+            needs[v] = true;
+        }
+        grads[loss.id] = Some(elementwise::full(loss.shape(), 1.0));
+        for i in (0..=loss.id).rev() {
+            let Some(backward) = tape[i].backward.take() else {
+                continue;
+            };
+            let Some(dy) = grads[i].take() else {
+                continue;
+            };
+            let inputs = tape[i].inputs.clone();
+            let mask: Vec<bool> = inputs.iter().map(|&j| needs[j]).collect();
+            let dxs = backward(&dy, &mask)?;
+            for (&j, dx) in inputs.iter().zip(dxs) {
+                let Some(dx) = dx else { continue };
+                grads[j] = Some(match grads[j].take() {
+                    None => dx,
+                    // out of place: backward closures may hand the same buffer to two inputs
+                    Some(acc) => elementwise::add(&acc, &dx)?,
+                });
+            }
+        }
+        Ok(Gradients {
+            by_var: grads,
+            params: self.params.borrow().clone(),
+        })
+    }
+}

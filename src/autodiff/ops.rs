@@ -1,0 +1,279 @@
+//! Differentiable ops on a `Graph`: each calls the forward kernel wrapper and records a
+//! closure that calls the matching backward wrappers.
+use super::{Graph, Var};
+use crate::kernels::matmul::{self, MatmulSpec};
+use crate::kernels::{elementwise as ew, layernorm as ln};
+use crate::tensor::Tensor;
+use crate::Result;
+
+/// A low-rank adapter on output columns `col..col + B.rows` of a linear layer: adds x A^T B^T.
+pub struct LoraAdapter<'a> {
+    /// [rank, in]
+    pub a: &'a Var,
+    /// [out_cols, rank]
+    pub b: &'a Var,
+    pub col: usize,
+}
+
+impl Graph {
+    /// op(a) op(b) for rank-2 operands.
+    pub fn matmul(&self, a: &Var, b: &Var, ta: bool, tb: bool) -> Result<Var> {
+        let y = matmul::matmul(&a.value, &b.value, ta, tb)?;
+        let (av, bv) = (a.value.clone(), b.value.clone());
+        Ok(self.record(
+            y,
+            &[a, b],
+            Box::new(move |dy, _need| {
+                let (da, db) = matmul::matmul_backward(&av, &bv, ta, tb, dy)?;
+                Ok(vec![Some(da), Some(db)])
+            }),
+        ))
+    }
+
+    /// y = x W^T + b over the last axis of x; W is (out, in) as in PyTorch.
+    pub fn linear(&self, x: &Var, w: &Var, b: Option<&Var>) -> Result<Var> {
+        self.linear_lora(x, w, b, &[])
+    }
+
+    /// y = x W^T + b + sum over adapters of (x A^T) B^T written into the adapter's columns.
+    /// The frozen base W gets no gradient work when it does not require one.
+    pub fn linear_lora(
+        &self,
+        x: &Var,
+        w: &Var,
+        b: Option<&Var>,
+        adapters: &[LoraAdapter],
+    ) -> Result<Var> {
+        let [out, inp] = *w.shape() else {
+            return crate::error::shape_err(
+                "linear",
+                format!("weight must be (out, in), got {:?}", w.shape()),
+            );
+        };
+        if x.value.last_dim() != inp {
+            return crate::error::shape_err(
+                "linear",
+                format!(
+                    "input {:?} does not end in the weight's in-size {inp} (weight {:?})",
+                    x.shape(),
+                    w.shape()
+                ),
+            );
+        }
+        let rows = x.value.rows();
+        let x2 = x.value.reshape(&[rows, inp])?;
+        let y = matmul::matmul_spec(
+            &x2,
+            &w.value,
+            MatmulSpec {
+                trans_b: true,
+                bias: b.map(|b| &b.value),
+                ..Default::default()
+            },
+        )?;
+        // LoRA: h = x A^T [rows, r], then y[:, cols] += h B^T
+        let mut hidden = Vec::new();
+        for ad in adapters {
+            let [r, ain] = *ad.a.shape() else {
+                return crate::error::shape_err(
+                    "linear_lora",
+                    format!("A must be (rank, in), got {:?}", ad.a.shape()),
+                );
+            };
+            let [bout, br] = *ad.b.shape() else {
+                return crate::error::shape_err(
+                    "linear_lora",
+                    format!("B must be (out, rank), got {:?}", ad.b.shape()),
+                );
+            };
+            if ain != inp || br != r || ad.col + bout > out {
+                return crate::error::shape_err(
+                    "linear_lora",
+                    format!(
+                        "A {:?}, B {:?} at column {} do not fit weight {:?}",
+                        ad.a.shape(),
+                        ad.b.shape(),
+                        ad.col,
+                        w.shape()
+                    ),
+                );
+            }
+            let h = matmul::matmul(&x2, &ad.a.value, false, true)?;
+            matmul::matmul_spec(
+                &h,
+                &ad.b.value,
+                MatmulSpec {
+                    trans_b: true,
+                    accumulate: Some(&y),
+                    c_cols: Some((ad.col, bout)),
+                    ..Default::default()
+                },
+            )?;
+            hidden.push((h, ad.a.value.clone(), ad.b.value.clone(), ad.col, bout));
+        }
+        let mut out_shape = x.shape().to_vec();
+        *out_shape.last_mut().expect("rank >= 1") = out;
+        let y = y.reshape(&out_shape)?;
+        let wv = w.value.clone();
+        let x_shape = x.shape().to_vec();
+        let mut inputs: Vec<&Var> = vec![x, w];
+        if let Some(b) = b {
+            inputs.push(b);
+        }
+        let has_bias = b.is_some();
+        for ad in adapters {
+            inputs.push(ad.a);
+            inputs.push(ad.b);
+        }
+        Ok(self.record(
+            y,
+            &inputs,
+            Box::new(move |dy, need| {
+                let dy2 = dy.reshape(&[rows, out])?;
+                let mut grads = Vec::new();
+                // dx = dY W (+ LoRA terms below)
+                let dx = need[0]
+                    .then(|| matmul::matmul(&dy2, &wv, false, false))
+                    .transpose()?;
+                let dw = need[1]
+                    .then(|| matmul::matmul(&dy2, &x2, true, false))
+                    .transpose()?;
+                grads.push(None); // dx, filled in at the end
+                grads.push(dw);
+                if has_bias {
+                    grads.push(
+                        need[2]
+                            .then(|| matmul::bias_backward(&dy2, None))
+                            .transpose()?,
+                    );
+                }
+                let first = 2 + has_bias as usize;
+                for (i, (h, a, bm, col, bout)) in hidden.into_iter().enumerate() {
+                    let cols = Some((col, bout));
+                    // dH = dY[:, cols] B  [rows, r]
+                    let dh = matmul::matmul_spec(
+                        &dy2,
+                        &bm,
+                        MatmulSpec {
+                            a_cols: cols,
+                            ..Default::default()
+                        },
+                    )?;
+                    let need_a = need[first + 2 * i];
+                    let need_b = need[first + 2 * i + 1];
+                    grads.push(
+                        need_a
+                            .then(|| matmul::matmul(&dh, &x2, true, false))
+                            .transpose()?,
+                    );
+                    grads.push(
+                        need_b
+                            .then(|| {
+                                matmul::matmul_spec(
+                                    &dy2,
+                                    &h,
+                                    MatmulSpec {
+                                        trans_a: true,
+                                        a_cols: cols,
+                                        ..Default::default()
+                                    },
+                                )
+                            })
+                            .transpose()?,
+                    );
+                    if let Some(dx) = &dx {
+                        matmul::matmul_spec(
+                            &dh,
+                            &a,
+                            MatmulSpec {
+                                accumulate: Some(dx),
+                                ..Default::default()
+                            },
+                        )?;
+                    }
+                }
+                grads[0] = dx.map(|d| d.reshape(&x_shape)).transpose()?;
+                Ok(grads)
+            }),
+        ))
+    }
+
+    /// LayerNorm over the last axis.
+    pub fn layernorm(&self, x: &Var, gamma: &Var, beta: &Var, eps: f32) -> Result<Var> {
+        let (y, saved) = ln::layernorm(&x.value, &gamma.value, &beta.value, eps)?;
+        let (xv, gv) = (x.value.clone(), gamma.value.clone());
+        Ok(self.record(
+            y,
+            &[x, gamma, beta],
+            Box::new(move |dy, need| {
+                let dx = need[0]
+                    .then(|| ln::layernorm_backward_input(&xv, &gv, &saved, dy))
+                    .transpose()?;
+                let (dg, db) = if need[1] || need[2] {
+                    let (dg, db) = ln::layernorm_backward_params(&xv, &saved, dy, None)?;
+                    (Some(dg), Some(db))
+                } else {
+                    (None, None)
+                };
+                Ok(vec![dx, dg, db])
+            }),
+        ))
+    }
+
+    pub fn gelu(&self, x: &Var) -> Result<Var> {
+        let xv = x.value.clone();
+        Ok(self.record(
+            ew::gelu(&x.value),
+            &[x],
+            Box::new(move |dy, _| Ok(vec![Some(ew::gelu_backward(&xv, dy)?)])),
+        ))
+    }
+
+    pub fn relu(&self, x: &Var) -> Result<Var> {
+        let xv = x.value.clone();
+        Ok(self.record(
+            ew::relu(&x.value),
+            &[x],
+            Box::new(move |dy, _| Ok(vec![Some(ew::relu_backward(&xv, dy)?)])),
+        ))
+    }
+
+    pub fn sigmoid(&self, x: &Var) -> Result<Var> {
+        let y = ew::sigmoid(&x.value);
+        let yv = y.clone();
+        Ok(self.record(
+            y,
+            &[x],
+            Box::new(move |dy, _| Ok(vec![Some(ew::sigmoid_backward(&yv, dy)?)])),
+        ))
+    }
+
+    /// a + b (same shape); the residual connection.
+    pub fn add(&self, a: &Var, b: &Var) -> Result<Var> {
+        let y = ew::add(&a.value, &b.value)?;
+        Ok(self.record(
+            y,
+            &[a, b],
+            Box::new(|dy: &Tensor, _| Ok(vec![Some(dy.clone()), Some(dy.clone())])),
+        ))
+    }
+
+    pub fn scale(&self, x: &Var, s: f32) -> Result<Var> {
+        Ok(self.record(
+            ew::scale(&x.value, s),
+            &[x],
+            Box::new(move |dy, _| Ok(vec![Some(ew::scale(dy, s))])),
+        ))
+    }
+
+    /// The same values seen with another shape.
+    pub fn reshape(&self, x: &Var, shape: &[usize]) -> Result<Var> {
+        let y = x.value.reshape(shape)?;
+        let back = x.shape().to_vec();
+        Ok(self.record(
+            y,
+            &[x],
+            Box::new(move |dy, _| Ok(vec![Some(dy.reshape(&back)?)])),
+        ))
+    }
+}
