@@ -8,6 +8,8 @@ pub mod data;
 pub mod device;
 pub mod error;
 pub mod kernels;
+pub mod nn;
+pub mod rng;
 pub mod tensor;
 
 pub use error::{Error, Result};

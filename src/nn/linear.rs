@@ -1,0 +1,151 @@
+//! Linear (with optional LoRA adapters on column ranges), LayerNorm and a two-layer MLP.
+use super::{Init, Module};
+use crate::autodiff::{Graph, LoraAdapter, Param, Var};
+use crate::rng::Rng;
+use crate::Result;
+
+/// A rank-r adapter on output columns `col..col + out` of a Linear: y[:, cols] += x A^T B^T.
+/// A is kaiming-uniform, B zeros, so training starts from the base model (scale 1).
+pub struct Lora {
+    pub a: Param,
+    pub b: Param,
+    pub col: usize,
+}
+
+pub struct Linear {
+    pub weight: Param,
+    pub bias: Option<Param>,
+    pub lora: Vec<Lora>,
+}
+
+impl Linear {
+    /// `name.weight` (out, in) and `name.bias` with PyTorch's default init.
+    pub fn new(name: &str, inp: usize, out: usize, bias: bool, rng: &Rng, trainable: bool) -> Self {
+        Linear {
+            weight: Init::KaimingUniform { fan_in: inp }.param(
+                &format!("{name}.weight"),
+                &[out, inp],
+                rng,
+                trainable,
+            ),
+            bias: bias.then(|| {
+                Init::FanInUniform { fan_in: inp }.param(
+                    &format!("{name}.bias"),
+                    &[out],
+                    rng,
+                    trainable,
+                )
+            }),
+            lora: Vec::new(),
+        }
+    }
+
+    pub fn in_features(&self) -> usize {
+        self.weight.value.shape()[1]
+    }
+    pub fn out_features(&self) -> usize {
+        self.weight.value.shape()[0]
+    }
+
+    /// Add a trainable adapter of `rank` on output columns `col..col + width`.
+    pub fn add_lora(&mut self, name: &str, rank: usize, col: usize, width: usize, rng: &Rng) {
+        let inp = self.in_features();
+        self.lora.push(Lora {
+            a: Init::KaimingUniform { fan_in: inp }.param(
+                &format!("{name}.lora_a"),
+                &[rank, inp],
+                rng,
+                true,
+            ),
+            b: Init::Zeros.param(&format!("{name}.lora_b"), &[width, rank], rng, true),
+            col,
+        });
+    }
+
+    pub fn forward(&self, g: &Graph, x: &Var) -> Result<Var> {
+        let w = g.param(&self.weight);
+        let b = self.bias.as_ref().map(|b| g.param(b));
+        let vars: Vec<(Var, Var, usize)> = self
+            .lora
+            .iter()
+            .map(|l| (g.param(&l.a), g.param(&l.b), l.col))
+            .collect();
+        let adapters: Vec<LoraAdapter> = vars
+            .iter()
+            .map(|(a, b, col)| LoraAdapter { a, b, col: *col })
+            .collect();
+        g.linear_lora(x, &w, b.as_ref(), &adapters)
+    }
+}
+
+impl Module for Linear {
+    fn params(&self) -> Vec<&Param> {
+        let mut p = vec![&self.weight];
+        p.extend(self.bias.as_ref());
+        for l in &self.lora {
+            p.push(&l.a);
+            p.push(&l.b);
+        }
+        p
+    }
+}
+
+pub struct LayerNorm {
+    pub weight: Param,
+    pub bias: Param,
+    pub eps: f32,
+}
+
+impl LayerNorm {
+    pub fn new(name: &str, d: usize, eps: f32, rng: &Rng, trainable: bool) -> Self {
+        LayerNorm {
+            weight: Init::Ones.param(&format!("{name}.weight"), &[d], rng, trainable),
+            bias: Init::Zeros.param(&format!("{name}.bias"), &[d], rng, trainable),
+            eps,
+        }
+    }
+    pub fn forward(&self, g: &Graph, x: &Var) -> Result<Var> {
+        g.layernorm(x, &g.param(&self.weight), &g.param(&self.bias), self.eps)
+    }
+}
+
+impl Module for LayerNorm {
+    fn params(&self) -> Vec<&Param> {
+        vec![&self.weight, &self.bias]
+    }
+}
+
+/// fc1 -> GELU -> fc2 (timm's `mlp.fc1`, `mlp.fc2`).
+pub struct Mlp {
+    pub fc1: Linear,
+    pub fc2: Linear,
+}
+
+impl Mlp {
+    pub fn new(
+        name: &str,
+        d: usize,
+        hidden: usize,
+        out: usize,
+        rng: &Rng,
+        trainable: bool,
+    ) -> Self {
+        Mlp {
+            fc1: Linear::new(&format!("{name}.fc1"), d, hidden, true, rng, trainable),
+            fc2: Linear::new(&format!("{name}.fc2"), hidden, out, true, rng, trainable),
+        }
+    }
+    pub fn forward(&self, g: &Graph, x: &Var) -> Result<Var> {
+        let h = self.fc1.forward(g, x)?;
+        let h = g.gelu(&h)?;
+        self.fc2.forward(g, &h)
+    }
+}
+
+impl Module for Mlp {
+    fn params(&self) -> Vec<&Param> {
+        let mut p = self.fc1.params();
+        p.extend(self.fc2.params());
+        p
+    }
+}
