@@ -43,7 +43,6 @@ struct Params {
 @group(0) @binding(1) var<storage, read> a1: array<f32>;
 @group(0) @binding(2) var<storage, read> b1: array<f32>;
 
-const TN4: u32 = TN / 4u;
 
 fn store(row: u32, col: u32, cbase: u32, v: f32) {
     var out = v;
@@ -57,6 +56,8 @@ fn store(row: u32, col: u32, cbase: u32, v: f32) {
     c[idx] = out;
 }
 
+// Register tile written with //@for blocks that the host unrolls (device::unroll): llvmpipe
+// does not unroll loops, and a loop-indexed private array would live in memory.
 @compute @workgroup_size(WGX, WGY, 1)
 fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
     let m0 = (wg.y * WGY + lid.y) * TM;
@@ -67,79 +68,97 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
     let abase = (wg.z * p.a_stride + p.a_off) / 4u;
     let bbase = (wg.z * p.b_stride + p.b_off) / 4u;
     let k4n = (p.k + 3u) / 4u;
-    let m4 = p.m / 4u;
-    let n4 = p.n / 4u;
     let lda4 = p.lda / 4u;
     let ldb4 = p.ldb / 4u;
-    var acc: array<vec4<f32>, TM * TN4>;
+//@for i in 0..TM
+//@for j in 0..TN/4
+    var acc{i}_{j} = vec4<f32>(0.0);
+//@end
+//@end
+    // Clamped row (or vec4 column) offsets: edge tiles re-read the last row instead of
+    // branching, and their extra outputs are never stored.
+//@if 1 - TA
+//@for i in 0..TM
+    let ra{i} = abase + min(m0 + {i}u, p.m - 1u) * lda4;
+//@end
+//@end
+//@if TA
+//@for i in 0..TM/4
+    let ca{i} = abase + min(m0 / 4u + {i}u, p.m / 4u - 1u);
+//@end
+//@end
+//@if 1 - TB
+//@for j in 0..TN/4
+    let cb{j} = bbase + min(n0 / 4u + {j}u, p.n / 4u - 1u);
+//@end
+//@end
+//@if TB
+//@for j in 0..TN
+    let rb{j} = bbase + min(n0 + {j}u, p.n - 1u) * ldb4;
+//@end
+//@end
     for (var k4 = 0u; k4 < k4n; k4++) {
         let k = k4 * 4u;
-        // ar[i] = A[m0 + i, k .. k + 4]
-        var ar: array<vec4<f32>, TM>;
-        if (TA == 0u) {
-            for (var i = 0u; i < TM; i++) {
-                let row = min(m0 + i, p.m - 1u);
-                ar[i] = a4[abase + row * lda4 + k4];
-            }
-        } else {
-            for (var kk = 0u; kk < 4u; kk++) {
-                let kr = k + kk;
-                let ok = kr < p.k;
-                let krc = min(kr, p.k - 1u);
-                for (var i4 = 0u; i4 < TM / 4u; i4++) {
-                    let col4 = min(m0 / 4u + i4, m4 - 1u);
-                    let v = select(vec4<f32>(0.0), a4[abase + krc * lda4 + col4], ok);
-                    ar[i4 * 4u][kk] = v.x;
-                    ar[i4 * 4u + 1u][kk] = v.y;
-                    ar[i4 * 4u + 2u][kk] = v.z;
-                    ar[i4 * 4u + 3u][kk] = v.w;
-                }
-            }
-        }
-        // br[kk * TN4 + j4] = B[k + kk, n0 + 4 j4 .. + 4]
-        var br: array<vec4<f32>, 4u * TN4>;
-        if (TB == 0u) {
-            for (var kk = 0u; kk < 4u; kk++) {
-                let kr = k + kk;
-                let ok = kr < p.k;
-                let krc = min(kr, p.k - 1u);
-                for (var j4 = 0u; j4 < TN4; j4++) {
-                    let col4 = min(n0 / 4u + j4, n4 - 1u);
-                    br[kk * TN4 + j4] = select(vec4<f32>(0.0), b4[bbase + krc * ldb4 + col4], ok);
-                }
-            }
-        } else {
-            for (var j = 0u; j < TN; j++) {
-                let row = min(n0 + j, p.n - 1u);
-                let v = b4[bbase + row * ldb4 + k4];
-                br[j / 4u][j % 4u] = v.x;
-                br[TN4 + j / 4u][j % 4u] = v.y;
-                br[2u * TN4 + j / 4u][j % 4u] = v.z;
-                br[3u * TN4 + j / 4u][j % 4u] = v.w;
-            }
-        }
-        for (var i = 0u; i < TM; i++) {
-            for (var kk = 0u; kk < 4u; kk++) {
-                let av = vec4<f32>(ar[i][kk]);
-                for (var j4 = 0u; j4 < TN4; j4++) {
-                    acc[i * TN4 + j4] = fma(av, br[kk * TN4 + j4], acc[i * TN4 + j4]);
-                }
-            }
-        }
+        // av{i} = A[m0 + i, k .. k + 4] (locals must not shadow the a4/b4 buffers)
+//@if 1 - TA
+//@for i in 0..TM
+        let av{i} = a4[ra{i} + k4];
+//@end
+//@end
+//@if TA
+//@for kk in 0..4
+        let ka{kk} = min(k + {kk}u, p.k - 1u) * lda4;
+        let oka{kk} = k + {kk}u < p.k;
+//@for i in 0..TM/4
+        let ta{kk}_{i} = select(vec4<f32>(0.0), a4[ca{i} + ka{kk}], oka{kk});
+//@end
+//@end
+//@for i in 0..TM/4
+//@for c in 0..4
+        let av{i*4+c} = vec4<f32>(ta0_{i}[{c}], ta1_{i}[{c}], ta2_{i}[{c}], ta3_{i}[{c}]);
+//@end
+//@end
+//@end
+        // bv{kk}_{j} = B[k + kk, n0 + 4 j .. + 4]
+//@if 1 - TB
+//@for kk in 0..4
+        let kb{kk} = min(k + {kk}u, p.k - 1u) * ldb4;
+        let okb{kk} = k + {kk}u < p.k;
+//@for j in 0..TN/4
+        let bv{kk}_{j} = select(vec4<f32>(0.0), b4[cb{j} + kb{kk}], okb{kk});
+//@end
+//@end
+//@end
+//@if TB
+//@for j in 0..TN
+        let tb{j} = b4[rb{j} + k4];
+//@end
+//@for kk in 0..4
+//@for j in 0..TN/4
+        let bv{kk}_{j} = vec4<f32>(tb{4*j}[{kk}], tb{4*j+1}[{kk}], tb{4*j+2}[{kk}], tb{4*j+3}[{kk}]);
+//@end
+//@end
+//@end
+//@for i in 0..TM
+//@for kk in 0..4
+//@for j in 0..TN/4
+        acc{i}_{j} = fma(vec4<f32>(av{i}[{kk}]), bv{kk}_{j}, acc{i}_{j});
+//@end
+//@end
+//@end
     }
     let cbase = wg.z * p.c_stride + p.c_off;
-    for (var i = 0u; i < TM; i++) {
-        let row = m0 + i;
-        if (row >= p.m) {
-            break;
+//@for i in 0..TM
+    if (m0 + {i}u < p.m) {
+//@for j in 0..TN/4
+//@for c in 0..4
+        if (n0 + {4*j+c}u < p.n) {
+            store(m0 + {i}u, n0 + {4*j+c}u, cbase, acc{i}_{j}[{c}]);
         }
-        for (var j = 0u; j < TN; j++) {
-            let col = n0 + j;
-            if (col < p.n) {
-                store(row, col, cbase, acc[i * TN4 + j / 4u][j % 4u]);
-            }
-        }
+//@end
+//@end
     }
+//@end
 }
 
 fn a_at(base: u32, row: u32, k: u32) -> f32 {

@@ -8,6 +8,7 @@ mod adapter;
 mod pool;
 mod recorder;
 mod timer;
+pub mod unroll;
 
 pub use adapter::{choose_adapter, parse_backends, DeviceOptions};
 pub use pool::PooledBuffer;

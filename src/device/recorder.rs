@@ -134,6 +134,8 @@ impl Gpu {
         if let Some(p) = self.pipelines.lock().unwrap().get(&key) {
             return p.clone();
         }
+        let body = super::unroll::expand(k.source, defines)
+            .unwrap_or_else(|e| panic!("shaders/{}.wgsl: {e}", k.family));
         let header: String = defines
             .iter()
             .map(|(n, v)| format!("const {n}: u32 = {v}u;\n"))
@@ -142,7 +144,7 @@ impl Gpu {
             .device
             .create_shader_module(wgpu::ShaderModuleDescriptor {
                 label: Some(k.family),
-                source: wgpu::ShaderSource::Wgsl(format!("{header}{}", k.source).into()),
+                source: wgpu::ShaderSource::Wgsl(format!("{header}{body}").into()),
             });
         let mut entries = vec![wgpu::BindGroupLayoutEntry {
             binding: 0,
