@@ -29,11 +29,31 @@ pub struct Tuning {
 }
 
 impl Tuning {
+    /// The defaults for this adapter class, overridable with `NTR_MM_TILE=RxC` and
+    /// `NTR_MM_WORKGROUP=XxY` for tuning on new hardware.
     fn for_adapter(info: &wgpu::AdapterInfo) -> Self {
+        let mut t = Self::default_for(info);
+        let pair = |k: &str| -> Option<(u32, u32)> {
+            let v = std::env::var(k).ok()?;
+            let (a, b) = v.split_once('x')?;
+            Some((a.trim().parse().ok()?, b.trim().parse().ok()?))
+        };
+        if let Some((r, c)) =
+            pair("NTR_MM_TILE").filter(|(r, c)| r % 4 == 0 && c % 4 == 0 && *r > 0 && *c > 0)
+        {
+            t.mm_tile = (r, c);
+        }
+        if let Some(wg) = pair("NTR_MM_WORKGROUP").filter(|(x, y)| x * y > 0 && x * y <= 256) {
+            t.mm_workgroup = wg;
+        }
+        t
+    }
+
+    fn default_for(info: &wgpu::AdapterInfo) -> Self {
         match info.device_type {
             // llvmpipe: big per-invocation tiles, small workgroups, no shared memory.
             wgpu::DeviceType::Cpu => Tuning {
-                mm_tile: (8, 16),
+                mm_tile: (16, 16),
                 mm_workgroup: (8, 4),
             },
             _ => Tuning {

@@ -127,6 +127,10 @@ pub fn split_groups(n: u32) -> [u32; 3] {
     }
 }
 
+fn checks_enabled() -> bool {
+    std::env::var("NTR_SHADER_CHECKS").is_ok_and(|v| v != "0")
+}
+
 impl Gpu {
     fn pipeline(&self, k: &'static Kernel, defines: &[(&str, u32)]) -> Arc<Pipeline> {
         let key_defs: String = defines.iter().map(|(n, v)| format!("{n}={v};")).collect();
@@ -140,12 +144,21 @@ impl Gpu {
             .iter()
             .map(|(n, v)| format!("const {n}: u32 = {v}u;\n"))
             .collect();
-        let module = self
-            .device
-            .create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some(k.family),
-                source: wgpu::ShaderSource::Wgsl(format!("{header}{body}").into()),
-            });
+        let desc = wgpu::ShaderModuleDescriptor {
+            label: Some(k.family),
+            source: wgpu::ShaderSource::Wgsl(format!("{header}{body}").into()),
+        };
+        // SAFETY: every kernel clamps its indices or guards its stores (verified by
+        // kernels_tests/), so wgpu's per-access bounds checks only cost time;
+        // NTR_SHADER_CHECKS=1 turns them back on for debugging.
+        let module = if checks_enabled() {
+            self.device.create_shader_module(desc)
+        } else {
+            unsafe {
+                self.device
+                    .create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked())
+            }
+        };
         let mut entries = vec![wgpu::BindGroupLayoutEntry {
             binding: 0,
             visibility: wgpu::ShaderStages::COMPUTE,

@@ -14,14 +14,21 @@
 use std::collections::HashMap;
 
 pub fn expand(source: &str, defines: &[(&str, u32)]) -> Result<String, String> {
-    let vars: HashMap<String, i64> = defines.iter().map(|(k, v)| (k.to_string(), *v as i64)).collect();
+    let vars: HashMap<String, i64> = defines
+        .iter()
+        .map(|(k, v)| (k.to_string(), *v as i64))
+        .collect();
     let lines: Vec<&str> = source.lines().collect();
     let mut out = String::with_capacity(source.len() * 2);
     expand_lines(&lines, &vars, &mut out)?;
     Ok(out)
 }
 
-fn expand_lines(lines: &[&str], vars: &HashMap<String, i64>, out: &mut String) -> Result<(), String> {
+fn expand_lines(
+    lines: &[&str],
+    vars: &HashMap<String, i64>,
+    out: &mut String,
+) -> Result<(), String> {
     let mut i = 0;
     while i < lines.len() {
         let line = lines[i];
@@ -99,9 +106,9 @@ fn substitute(line: &str, vars: &HashMap<String, i64>) -> Result<String, String>
 
 fn is_expr(s: &str, vars: &HashMap<String, i64>) -> bool {
     !s.trim().is_empty()
-        && s.chars().all(|c| c.is_ascii_alphanumeric() || "_+-*/%() ".contains(c))
-        && s
-            .split(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+        && s.chars()
+            .all(|c| c.is_ascii_alphanumeric() || "_+-*/%() ".contains(c))
+        && s.split(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
             .filter(|w| !w.is_empty() && !w.chars().all(|c| c.is_ascii_digit()))
             .all(|w| vars.contains_key(w))
 }
@@ -189,9 +196,13 @@ mod tests {
 
     #[test]
     fn expands_nested_loops_with_arithmetic() {
-        let src = "a\n//@for i in 0..2\n//@for j in 0..N\nx{i*N+j} = y[{i}]; {keep}\n//@end\n//@end\nb";
+        let src =
+            "a\n//@for i in 0..2\n//@for j in 0..N\nx{i*N+j} = y[{i}]; {keep}\n//@end\n//@end\nb";
         let out = expand(src, &[("N", 2)]).unwrap();
-        assert_eq!(out, "a\nx0 = y[0]; {keep}\nx1 = y[0]; {keep}\nx2 = y[1]; {keep}\nx3 = y[1]; {keep}\nb\n");
+        assert_eq!(
+            out,
+            "a\nx0 = y[0]; {keep}\nx1 = y[0]; {keep}\nx2 = y[1]; {keep}\nx3 = y[1]; {keep}\nb\n"
+        );
     }
 
     #[test]
@@ -203,7 +214,9 @@ mod tests {
 
     #[test]
     fn reports_unclosed_blocks() {
-        assert!(expand("//@for i in 0..2\nx", &[]).unwrap_err().contains("no //@end"));
+        assert!(expand("//@for i in 0..2\nx", &[])
+            .unwrap_err()
+            .contains("no //@end"));
     }
 }
 #[cfg(test)]
@@ -211,7 +224,18 @@ mod dump {
     #[test]
     #[ignore]
     fn dump_matmul() {
-        let s = super::expand(include_str!("../../shaders/matmul.wgsl"), &[("TM", 8), ("TN", 16), ("WGX", 8), ("WGY", 4), ("TA", 0), ("TB", 1)]).unwrap();
+        let s = super::expand(
+            include_str!("../../shaders/matmul.wgsl"),
+            &[
+                ("TM", 8),
+                ("TN", 16),
+                ("WGX", 8),
+                ("WGY", 4),
+                ("TA", 0),
+                ("TB", 1),
+            ],
+        )
+        .unwrap();
         std::fs::write("/tmp/matmul_expanded.wgsl", s).unwrap();
     }
 }
