@@ -2,7 +2,10 @@
 //! Each wrapper checks shapes (errors name the op and the shapes), allocates its output from
 //! the pool and records one or a few dispatches; nothing waits for the GPU.
 pub mod elementwise;
+pub mod loss;
 pub mod matmul;
+pub mod optim;
+pub mod reduce;
 
 use crate::device::{gpu, split_groups, Kernel, Params};
 use crate::tensor::Tensor;
