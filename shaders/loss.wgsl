@@ -1,0 +1,220 @@
+// Losses: forward kernels write per-chunk partial sums (finished into a [1] scalar by
+// reduce.wgsl's sum_partial, fixed order, no atomics); backward kernels read the upstream
+// scalar gradient dloss[0] on the GPU, so nothing is read back.
+//
+// l1 and bce: workgroup g reduces elements [g*chunk, min((g+1)*chunk, n)) like sum_partial;
+// an optional per-element weight multiplies each term (has_weight = 0: weight is not read).
+// wta: one workgroup per sample picks the proposal with the smallest L1 (lowest index on
+// ties); a non-finite proposal loss poisons the sample (NaN) so the step gets flagged.
+
+struct Params {
+    n: u32,
+    chunk: u32,
+    scale: f32,
+    has_weight: u32,
+}
+
+struct WtaParams {
+    batch: u32,
+    modes: u32,
+    // T * C values per proposal
+    per_mode: u32,
+    // forward: 1 / per_mode; backward: 1 / (batch * per_mode)
+    scale: f32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(0) var<uniform> wp: WtaParams;
+@group(0) @binding(1) var<storage, read> pred: array<f32>;
+@group(0) @binding(2) var<storage, read> target: array<f32>;
+@group(0) @binding(3) var<storage, read> weight: array<f32>;
+@group(0) @binding(3) var<storage, read_write> winner_out: array<u32>;
+@group(0) @binding(3) var<storage, read> winner: array<u32>;
+@group(0) @binding(4) var<storage, read_write> partial: array<f32>;
+@group(0) @binding(4) var<storage, read> dloss: array<f32>;
+@group(0) @binding(5) var<storage, read_write> grad: array<f32>;
+
+const WG: u32 = 256u;
+const WTA_WG: u32 = 64u;
+
+var<workgroup> scratch: array<f32, WG>;
+var<workgroup> scratch2: array<f32, 16>;
+var<workgroup> best_val: array<f32, WTA_WG>;
+var<workgroup> best_idx: array<u32, WTA_WG>;
+
+// Same fixed two-level order as reduce.wgsl (few barriers: they are costly on software).
+fn block_sum(lid: u32, v: f32) -> f32 {
+    scratch[lid] = v;
+    workgroupBarrier();
+    if (lid < 16u) {
+        var acc = 0.0;
+        for (var j = 0u; j < 16u; j++) {
+            acc += scratch[lid * 16u + j];
+        }
+        scratch2[lid] = acc;
+    }
+    workgroupBarrier();
+    var total = 0.0;
+    for (var j = 0u; j < 16u; j++) {
+        total += scratch2[j];
+    }
+    return total;
+}
+
+fn group_index(wg: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return wg.x + wg.y * nwg.x;
+}
+
+fn element_index(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return group_index(wg, nwg) * WG + lid.x;
+}
+
+fn weight_at(i: u32) -> f32 {
+    if (p.has_weight != 0u) {
+        return weight[i];
+    }
+    return 1.0;
+}
+
+// log(1 + e) for e in [0, 1], accurate where 1 + e rounds to 1 (WGSL has no log1p).
+fn log1p_small(e: f32) -> f32 {
+    if (e < 1e-3) {
+        return e * (1.0 - e * (0.5 - e * (1.0 / 3.0)));
+    }
+    return log(1.0 + e);
+}
+
+fn bce_term(x: f32, t: f32) -> f32 {
+    return max(x, 0.0) - x * t + log1p_small(exp(-abs(x)));
+}
+
+fn sigmoid(x: f32) -> f32 {
+    // exp of a non-positive number only: no overflow for |x| up to f32 max.
+    let e = exp(-abs(x));
+    return select(e / (1.0 + e), 1.0 / (1.0 + e), x >= 0.0);
+}
+
+@compute @workgroup_size(WG)
+fn l1_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let lid = lid3.x;
+    let g = group_index(wg, nwg);
+    let start = g * p.chunk;
+    let end = min(start + p.chunk, p.n);
+    var acc = 0.0;
+    for (var i = start + lid; i < end; i += WG) {
+        acc += weight_at(i) * abs(pred[i] - target[i]);
+    }
+    let total = block_sum(lid, acc);
+    if (lid == 0u && start < p.n) {
+        partial[g] = total * p.scale;
+    }
+}
+
+// d/dpred of scale * sum w |pred - target|, with sign(0) = 0. scale = 1/n.
+@compute @workgroup_size(WG)
+fn l1_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = element_index(wg, lid, nwg);
+    if (i >= p.n) { return; }
+    grad[i] = dloss[0] * p.scale * weight_at(i) * sign(pred[i] - target[i]);
+}
+
+// pred = logits, target = soft labels in [0, 1].
+@compute @workgroup_size(WG)
+fn bce_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let lid = lid3.x;
+    let g = group_index(wg, nwg);
+    let start = g * p.chunk;
+    let end = min(start + p.chunk, p.n);
+    var acc = 0.0;
+    for (var i = start + lid; i < end; i += WG) {
+        acc += weight_at(i) * bce_term(pred[i], target[i]);
+    }
+    let total = block_sum(lid, acc);
+    if (lid == 0u && start < p.n) {
+        partial[g] = total * p.scale;
+    }
+}
+
+@compute @workgroup_size(WG)
+fn bce_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = element_index(wg, lid, nwg);
+    if (i >= p.n) { return; }
+    grad[i] = dloss[0] * p.scale * weight_at(i) * (sigmoid(pred[i]) - target[i]);
+}
+
+fn is_nonfinite(v: f32) -> bool {
+    return (bitcast<u32>(v) & 0x7f800000u) == 0x7f800000u;
+}
+
+// (va, ia) beats (vb, ib): NaN first (sticky), then smaller loss, then lower index.
+fn wins(va: f32, ia: u32, vb: f32, ib: u32) -> bool {
+    let na = is_nonfinite(va);
+    let nb = is_nonfinite(vb);
+    if (na != nb) {
+        return na;
+    }
+    if (na || va == vb) {
+        return ia < ib;
+    }
+    return va < vb;
+}
+
+// One workgroup per sample b: winner_out[b] = argmin_m L1(pred[b, m], target[b]) / per_mode,
+// partial[b] = that minimum (NaN if any proposal's loss is not finite).
+@compute @workgroup_size(WTA_WG)
+fn wta_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let lid = lid3.x;
+    let b = group_index(wg, nwg);
+    let valid = b < wp.batch;
+    var v = bitcast<f32>(0x7f7fffffu); // f32 max: loses to any real proposal
+    var idx = 0xffffffffu;
+    if (valid) {
+        let tbase = b * wp.per_mode;
+        for (var m = lid; m < wp.modes; m += WTA_WG) {
+            let pbase = (b * wp.modes + m) * wp.per_mode;
+            var acc = 0.0;
+            for (var k = 0u; k < wp.per_mode; k++) {
+                acc += abs(pred[pbase + k] - target[tbase + k]);
+            }
+            var l = acc * wp.scale;
+            if (is_nonfinite(l)) {
+                // Inf -> NaN (quiet bit); a NaN literal would be a shader-creation error
+                l = bitcast<f32>(bitcast<u32>(l) | 0x7fc00000u);
+            }
+            if (wins(l, m, v, idx)) {
+                v = l;
+                idx = m;
+            }
+        }
+    }
+    best_val[lid] = v;
+    best_idx[lid] = idx;
+    workgroupBarrier();
+    for (var s = WTA_WG / 2u; s > 0u; s = s >> 1u) {
+        if (lid < s && wins(best_val[lid + s], best_idx[lid + s], best_val[lid], best_idx[lid])) {
+            best_val[lid] = best_val[lid + s];
+            best_idx[lid] = best_idx[lid + s];
+        }
+        workgroupBarrier();
+    }
+    if (lid == 0u && valid) {
+        winner_out[b] = best_idx[0];
+        partial[b] = best_val[0];
+    }
+}
+
+// Gradient of mean_b min_m L1 w.r.t. pred [B, M, per_mode]: only the winning proposal.
+@compute @workgroup_size(WG)
+fn wta_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = element_index(wg, lid, nwg);
+    let per_sample = wp.modes * wp.per_mode;
+    if (i >= wp.batch * per_sample) { return; }
+    let b = i / per_sample;
+    let m = (i % per_sample) / wp.per_mode;
+    let k = i % wp.per_mode;
+    var g = 0.0;
+    if (m == winner[b]) {
+        g = dloss[0] * wp.scale * sign(pred[i] - target[b * wp.per_mode + k]);
+    }
+    grad[i] = g;
+}

@@ -1,0 +1,223 @@
+//! Losses, each a forward into a [1] GPU scalar and a backward that takes the upstream
+//! gradient as a [1] GPU tensor (so an autodiff tape composes them without readback):
+//! L1 (mean |pred - target|, NTR's L_rec), BCE-with-logits with soft targets, and the
+//! planner's winner-takes-all min-L1 over trajectory proposals. Targets get no gradient.
+use super::launch_1d;
+use super::reduce::{dispatch_groups, reduce_to_scalar, sum_partials_into};
+use crate::device::{Kernel, Params};
+use crate::error::shape_err;
+use crate::kernel;
+use crate::tensor::{DType, Tensor};
+use crate::Result;
+
+kernel!(
+    L1_PARTIAL,
+    "loss",
+    "l1_partial",
+    [Read, Read, Read, ReadWrite]
+);
+kernel!(
+    L1_BWD,
+    "loss",
+    "l1_backward",
+    [Read, Read, Read, Read, ReadWrite]
+);
+kernel!(
+    BCE_PARTIAL,
+    "loss",
+    "bce_partial",
+    [Read, Read, Read, ReadWrite]
+);
+kernel!(
+    BCE_BWD,
+    "loss",
+    "bce_backward",
+    [Read, Read, Read, Read, ReadWrite]
+);
+kernel!(
+    WTA_FWD,
+    "loss",
+    "wta_forward",
+    [Read, Read, ReadWrite, ReadWrite]
+);
+kernel!(
+    WTA_BWD,
+    "loss",
+    "wta_backward",
+    [Read, Read, Read, Read, ReadWrite]
+);
+
+/// Check pred/target/weight/dloss of an elementwise loss; returns n = pred.numel().
+fn check_elementwise(
+    op: &'static str,
+    pred: &Tensor,
+    target: &Tensor,
+    weight: Option<&Tensor>,
+    dloss: Option<&Tensor>,
+) -> Result<usize> {
+    pred.expect_dtype(op, "prediction", DType::F32)?;
+    target.expect(op, "target", pred.shape())?;
+    if let Some(w) = weight {
+        w.expect(op, "weight", pred.shape())?;
+    }
+    if let Some(d) = dloss {
+        d.expect(op, "upstream gradient", &[1])?;
+    }
+    if pred.numel() == 0 {
+        return shape_err(op, format!("mean over an empty tensor {:?}", pred.shape()));
+    }
+    Ok(pred.numel())
+}
+
+fn inv(n: usize) -> f32 {
+    (1.0 / n as f64) as f32
+}
+
+/// mean_i w_i * term(pred_i, target_i) as a [1] tensor.
+fn elementwise_forward(
+    op: &'static str,
+    k: &'static Kernel,
+    pred: &Tensor,
+    target: &Tensor,
+    weight: Option<&Tensor>,
+) -> Result<Tensor> {
+    let n = check_elementwise(op, pred, target, weight, None)?;
+    let w = weight.unwrap_or(target); // not read when has_weight = 0
+    let has_weight = weight.is_some() as usize;
+    Ok(reduce_to_scalar(
+        k,
+        &[pred, target, w],
+        n,
+        inv(n),
+        |chunk, s| Params::new().u(n).u(chunk).f(s).u(has_weight),
+    ))
+}
+
+fn elementwise_backward(
+    op: &'static str,
+    k: &'static Kernel,
+    pred: &Tensor,
+    target: &Tensor,
+    weight: Option<&Tensor>,
+    dloss: &Tensor,
+) -> Result<Tensor> {
+    let n = check_elementwise(op, pred, target, weight, Some(dloss))?;
+    let w = weight.unwrap_or(target);
+    let grad = Tensor::empty(pred.shape());
+    let p = Params::new()
+        .u(n)
+        .u(0)
+        .f(inv(n))
+        .u(weight.is_some() as usize);
+    launch_1d(k, n, p, &[pred, target, w, dloss, &grad]);
+    Ok(grad)
+}
+
+/// mean over all elements of w * |pred - target| (w = 1 without a weight), shape [1].
+pub fn l1_loss(pred: &Tensor, target: &Tensor, weight: Option<&Tensor>) -> Result<Tensor> {
+    elementwise_forward("l1_loss", &L1_PARTIAL, pred, target, weight)
+}
+
+/// d loss / d pred = dloss * w * sign(pred - target) / n, with sign(0) = 0.
+pub fn l1_loss_backward(
+    pred: &Tensor,
+    target: &Tensor,
+    weight: Option<&Tensor>,
+    dloss: &Tensor,
+) -> Result<Tensor> {
+    elementwise_backward("l1_loss_backward", &L1_BWD, pred, target, weight, dloss)
+}
+
+/// mean over elements of w * (max(x,0) - x t + log(1 + exp(-|x|))) for logits x and soft
+/// targets t in [0, 1]; finite for any finite logits. Shape [1].
+pub fn bce_with_logits(
+    logits: &Tensor,
+    targets: &Tensor,
+    weight: Option<&Tensor>,
+) -> Result<Tensor> {
+    elementwise_forward("bce_with_logits", &BCE_PARTIAL, logits, targets, weight)
+}
+
+/// d loss / d logits = dloss * w * (sigmoid(x) - t) / n.
+pub fn bce_with_logits_backward(
+    logits: &Tensor,
+    targets: &Tensor,
+    weight: Option<&Tensor>,
+    dloss: &Tensor,
+) -> Result<Tensor> {
+    let op = "bce_with_logits_backward";
+    elementwise_backward(op, &BCE_BWD, logits, targets, weight, dloss)
+}
+
+/// Winner-takes-all result: the loss, and per sample the winning proposal and its L1.
+pub struct WtaLoss {
+    /// mean over the batch of the per-sample minimum, [1].
+    pub loss: Tensor,
+    /// index of the winning proposal per sample (lowest index on ties), u32 [B].
+    pub winner: Tensor,
+    /// the winning proposal's L1 (averaged over T * C) per sample, [B].
+    pub per_sample: Tensor,
+}
+
+/// (B, M, T * C) of pred [B, M, T, C] against target [B, T, C].
+fn wta_dims(op: &'static str, pred: &Tensor, target: &Tensor) -> Result<(usize, usize, usize)> {
+    pred.expect_dtype(op, "prediction", DType::F32)?;
+    let [b, m, t, c] = *pred.shape() else {
+        return shape_err(
+            op,
+            format!("prediction must be [B, M, T, C], got {:?}", pred.shape()),
+        );
+    };
+    if b * m * t * c == 0 {
+        return shape_err(op, format!("prediction {:?} is empty", pred.shape()));
+    }
+    target.expect(op, "target", &[b, t, c])?;
+    Ok((b, m, t * c))
+}
+
+/// min over the M proposals of mean_{T,C} |pred[b, m] - target[b]|, averaged over B.
+/// A sample whose proposals include a non-finite loss gets NaN (so the step gets flagged).
+/// The winner tensor is created with an upload, which submits the commands recorded so far.
+pub fn wta_l1_loss(pred: &Tensor, target: &Tensor) -> Result<WtaLoss> {
+    let (b, m, per_mode) = wta_dims("wta_l1_loss", pred, target)?;
+    let winner = Tensor::from_u32(&vec![0; b], &[b])?;
+    let per_sample = Tensor::empty(&[b]);
+    let p = Params::new().u(b).u(m).u(per_mode).f(inv(per_mode));
+    dispatch_groups(&WTA_FWD, &p, &[pred, target, &winner, &per_sample], b);
+    let loss = Tensor::empty(&[1]);
+    sum_partials_into(&per_sample, b, inv(b), &loss);
+    Ok(WtaLoss {
+        loss,
+        winner,
+        per_sample,
+    })
+}
+
+/// Gradient w.r.t. pred: dloss * sign(pred - target) / (B * T * C) on each sample's winning
+/// proposal, zero on the others.
+pub fn wta_l1_loss_backward(
+    pred: &Tensor,
+    target: &Tensor,
+    winner: &Tensor,
+    dloss: &Tensor,
+) -> Result<Tensor> {
+    const OP: &str = "wta_l1_loss_backward";
+    let (b, m, per_mode) = wta_dims(OP, pred, target)?;
+    winner.expect_dtype(OP, "winner", DType::U32)?;
+    if winner.shape() != [b] {
+        return shape_err(
+            OP,
+            format!("winner has shape {:?}, expected [{b}]", winner.shape()),
+        );
+    }
+    dloss.expect(OP, "upstream gradient", &[1])?;
+    let grad = Tensor::empty(pred.shape());
+    let p = Params::new().u(b).u(m).u(per_mode).f(inv(b * per_mode));
+    launch_1d(
+        &WTA_BWD,
+        pred.numel(),
+        p,
+        &[pred, target, winner, dloss, &grad],
+    );
+    Ok(grad)
+}
