@@ -26,7 +26,7 @@ struct WtaParams {
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(0) var<uniform> wp: WtaParams;
 @group(0) @binding(1) var<storage, read> pred: array<f32>;
-@group(0) @binding(2) var<storage, read> target: array<f32>;
+@group(0) @binding(2) var<storage, read> truth: array<f32>;
 @group(0) @binding(3) var<storage, read> weight: array<f32>;
 @group(0) @binding(3) var<storage, read_write> winner_out: array<u32>;
 @group(0) @binding(3) var<storage, read> winner: array<u32>;
@@ -102,7 +102,7 @@ fn l1_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id
     let end = min(start + p.chunk, p.n);
     var acc = 0.0;
     for (var i = start + lid; i < end; i += WG) {
-        acc += weight_at(i) * abs(pred[i] - target[i]);
+        acc += weight_at(i) * abs(pred[i] - truth[i]);
     }
     let total = block_sum(lid, acc);
     if (lid == 0u && start < p.n) {
@@ -110,15 +110,15 @@ fn l1_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id
     }
 }
 
-// d/dpred of scale * sum w |pred - target|, with sign(0) = 0. scale = 1/n.
+// d/dpred of scale * sum w |pred - truth|, with sign(0) = 0. scale = 1/n.
 @compute @workgroup_size(WG)
 fn l1_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = element_index(wg, lid, nwg);
     if (i >= p.n) { return; }
-    grad[i] = dloss[0] * p.scale * weight_at(i) * sign(pred[i] - target[i]);
+    grad[i] = dloss[0] * p.scale * weight_at(i) * sign(pred[i] - truth[i]);
 }
 
-// pred = logits, target = soft labels in [0, 1].
+// pred = logits, truth = soft labels in [0, 1].
 @compute @workgroup_size(WG)
 fn bce_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let lid = lid3.x;
@@ -127,7 +127,7 @@ fn bce_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
     let end = min(start + p.chunk, p.n);
     var acc = 0.0;
     for (var i = start + lid; i < end; i += WG) {
-        acc += weight_at(i) * bce_term(pred[i], target[i]);
+        acc += weight_at(i) * bce_term(pred[i], truth[i]);
     }
     let total = block_sum(lid, acc);
     if (lid == 0u && start < p.n) {
@@ -139,7 +139,7 @@ fn bce_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 fn bce_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = element_index(wg, lid, nwg);
     if (i >= p.n) { return; }
-    grad[i] = dloss[0] * p.scale * weight_at(i) * (sigmoid(pred[i]) - target[i]);
+    grad[i] = dloss[0] * p.scale * weight_at(i) * (sigmoid(pred[i]) - truth[i]);
 }
 
 fn is_nonfinite(v: f32) -> bool {
@@ -159,7 +159,7 @@ fn wins(va: f32, ia: u32, vb: f32, ib: u32) -> bool {
     return va < vb;
 }
 
-// One workgroup per sample b: winner_out[b] = argmin_m L1(pred[b, m], target[b]) / per_mode,
+// One workgroup per sample b: winner_out[b] = argmin_m L1(pred[b, m], truth[b]) / per_mode,
 // partial[b] = that minimum (NaN if any proposal's loss is not finite).
 @compute @workgroup_size(WTA_WG)
 fn wta_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -174,7 +174,7 @@ fn wta_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
             let pbase = (b * wp.modes + m) * wp.per_mode;
             var acc = 0.0;
             for (var k = 0u; k < wp.per_mode; k++) {
-                acc += abs(pred[pbase + k] - target[tbase + k]);
+                acc += abs(pred[pbase + k] - truth[tbase + k]);
             }
             var l = acc * wp.scale;
             if (is_nonfinite(l)) {
@@ -214,7 +214,7 @@ fn wta_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
     let k = i % wp.per_mode;
     var g = 0.0;
     if (m == winner[b]) {
-        g = dloss[0] * wp.scale * sign(pred[i] - target[b * wp.per_mode + k]);
+        g = dloss[0] * wp.scale * sign(pred[i] - truth[b * wp.per_mode + k]);
     }
     grad[i] = g;
 }

@@ -150,6 +150,7 @@ pub fn bce_with_logits_backward(
 }
 
 /// Winner-takes-all result: the loss, and per sample the winning proposal and its L1.
+#[derive(Debug)]
 pub struct WtaLoss {
     /// mean over the batch of the per-sample minimum, [1].
     pub loss: Tensor,

@@ -142,6 +142,7 @@ pub fn ema_update(teacher: &[&Tensor], online: &[&Tensor], mu: f32) -> Result<()
 }
 
 /// Global gradient norm of a list of tensors, all on the GPU.
+#[derive(Debug)]
 pub struct GradNorm {
     /// sqrt of the sum of squares over all gradients, [1].
     pub norm: Tensor,
