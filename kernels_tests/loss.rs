@@ -463,3 +463,51 @@ fn errors_name_the_op_and_shapes() {
         "{e}"
     );
 }
+
+/// Prints per-call timings (run with --ignored --nocapture): 1M-element L1 and BCE forward
+/// and backward, and WTA at the planner's B = 64, M = 64, T = 8, C = 3.
+#[test]
+#[ignore]
+fn timing() {
+    let n = 1 << 20;
+    let mut rng = Rng::new(11);
+    let (p, t) = (
+        upload(&rng.vec(n, 1.0), &[n]),
+        upload(&rng.vec(n, 1.0), &[n]),
+    );
+    let one = scalar(1.0);
+    let time = |name: &str, f: &dyn Fn() -> Tensor| {
+        f().to_vec();
+        let reps = 20;
+        let t0 = std::time::Instant::now();
+        let mut last = None;
+        for _ in 0..reps {
+            last = Some(f());
+        }
+        last.unwrap().to_vec();
+        let us = t0.elapsed().as_secs_f64() * 1e6 / reps as f64;
+        eprintln!("{name}: {us:.0} us per call");
+    };
+    time("baseline: elementwise add 1M", &|| {
+        ntr::kernels::elementwise::add(&p, &t).unwrap()
+    });
+    time("l1_loss 1M", &|| loss::l1_loss(&p, &t, None).unwrap());
+    time("l1_loss_backward 1M", &|| {
+        loss::l1_loss_backward(&p, &t, None, &one).unwrap()
+    });
+    time("bce_with_logits 1M", &|| {
+        loss::bce_with_logits(&p, &t, None).unwrap()
+    });
+    time("bce_with_logits_backward 1M", &|| {
+        loss::bce_with_logits_backward(&p, &t, None, &one).unwrap()
+    });
+    let (w, _) = wta_case(&mut rng, 64, 64, 24);
+    let (wp, wt) = w.upload(8, 3);
+    time("wta_l1_loss 64x64x8x3", &|| {
+        loss::wta_l1_loss(&wp, &wt).unwrap().loss
+    });
+    let win = loss::wta_l1_loss(&wp, &wt).unwrap().winner;
+    time("wta_l1_loss_backward 64x64x8x3", &|| {
+        loss::wta_l1_loss_backward(&wp, &wt, &win, &one).unwrap()
+    });
+}

@@ -373,3 +373,47 @@ fn errors_name_the_op_and_shapes() {
     let e = optim::flag_nonfinite(&p, &p).unwrap_err().to_string();
     assert!(e.contains("flag_nonfinite") && e.contains("flag"), "{e}");
 }
+
+/// Prints per-call timings at 1M parameters (run with --ignored --nocapture), next to an
+/// elementwise op over the same data as the baseline.
+#[test]
+#[ignore]
+fn timing_1m() {
+    let n = 1 << 20;
+    let mut rng = Rng::new(10);
+    let [p, g, m, v] = [0, 1, 2, 3].map(|_| upload(&rng.vec(n, 1.0), &[n]));
+    let time = |name: &str, f: &dyn Fn()| {
+        f();
+        p.to_vec();
+        let reps = 20;
+        let t0 = std::time::Instant::now();
+        for _ in 0..reps {
+            f();
+        }
+        p.to_vec();
+        let us = t0.elapsed().as_secs_f64() * 1e6 / reps as f64;
+        eprintln!("{name}: {us:.0} us per call");
+    };
+    time("baseline: axpy_inplace 1M", &|| {
+        ntr::kernels::elementwise::axpy_inplace(&p, 1e-9, &g).unwrap()
+    });
+    time("AdamW step 1M", &|| {
+        AdamW::default().step(3, &[(&p, &g, &m, &v)], None).unwrap()
+    });
+    time("ema_update 1M", &|| {
+        optim::ema_update(&[&p], &[&g], 0.999).unwrap()
+    });
+    time("grad_norm 1M", &|| {
+        optim::grad_norm(&[&g], 1e9).unwrap();
+    });
+    time("clip_grad_norm 1M", &|| {
+        optim::clip_grad_norm(&[&g], 1e9).unwrap();
+    });
+    let pieces: Vec<Tensor> = (0..64)
+        .map(|_| upload(&rng.vec(n / 64, 1.0), &[n / 64]))
+        .collect();
+    let refs: Vec<&Tensor> = pieces.iter().collect();
+    time("grad_norm 64 tensors x 16K", &|| {
+        optim::grad_norm(&refs, 1e9).unwrap();
+    });
+}
