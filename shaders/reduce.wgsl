@@ -1,7 +1,7 @@
 // Deterministic reductions: no atomics, and the summation order depends only on the sizes.
 //
 // sum_partial: workgroup g sums x (or its squares) over [g*chunk, min((g+1)*chunk, n)): each
-// invocation a strided serial sum, then a fixed tree in workgroup memory; it writes
+// invocation a strided serial sum, then a fixed two-level sum in workgroup memory; it writes
 // scale * total to out[out_offset + g]. A big tensor takes two dispatches: chunks -> partials,
 // then one workgroup over the partials. With chunk = row length it is a row sum.
 //

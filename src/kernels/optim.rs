@@ -1,9 +1,11 @@
 //! The optimizer step: AdamW (PyTorch semantics), EMA of a parameter set (NTR's teacher),
 //! and global gradient-norm clipping with a non-finite flag, all without host readback.
 //!
-//! A step: `let gn = clip_grad_norm(&grads, 1.0)?` (or `grad_norm` and pass `gn.scale` to
-//! `AdamW::step`), `flag_nonfinite(&gn.nonfinite, &loss)?`, `adam.step(t, .., Some(&gn.scale))`,
-//! then one readback of loss, norm and flag for the log.
+//! A step, after backward: `let gn = grad_norm(&grads, max_norm)?`,
+//! `flag_nonfinite(&gn.nonfinite, &loss)?`, `adam.step(t, &params, Some(&gn.scale))?`
+//! (clipping folded into AdamW; a step with NaN/Inf gradients is skipped on the GPU), then
+//! one readback of loss, `gn.norm` and `gn.nonfinite` for the log. `clip_grad_norm` instead
+//! scales the gradients in place (then step with `None`; it does not skip bad steps).
 use super::launch_1d;
 use super::reduce::{
     dispatch_groups, ChunkParams, CHUNK, FLAG_NONFINITE, NORM_FINALIZE, SUMSQ_PARTIAL,

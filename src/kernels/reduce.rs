@@ -1,4 +1,4 @@
-//! Deterministic reductions (fixed tree order, no atomics): whole-tensor sum, mean and sum of
+//! Deterministic reductions (fixed summation order, no atomics): whole-tensor sum, mean and sum of
 //! squares into a [1] tensor, row sums/means over the last axis, column sums over rows.
 //! Inputs above one chunk take two dispatches (chunk partials, then one workgroup over them).
 use crate::device::{gpu, split_groups, Kernel, Params};
@@ -26,7 +26,7 @@ kernel!(COLS_SUM, "reduce", "cols_sum", [Read, ReadWrite]);
 
 /// Elements per workgroup in a first pass: 256 invocations x 16 serial adds each.
 pub(crate) const CHUNK: usize = 4096;
-/// Rows a first pass may hand a row-serial kernel before the work is split in two passes.
+/// Up to this many rows, column sums take one pass (one serial sum per column).
 const SERIAL_ROWS: usize = 256;
 /// Rows at least this long get a whole workgroup each instead of one invocation, unless
 /// there are at least MANY_ROWS of them (then one invocation per row keeps every core busy
