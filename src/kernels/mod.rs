@@ -3,7 +3,10 @@
 //! the pool and records one or a few dispatches; nothing waits for the GPU.
 pub mod elementwise;
 pub mod layernorm;
+pub mod loss;
 pub mod matmul;
+pub mod optim;
+pub mod reduce;
 
 use crate::device::{gpu, split_groups, Kernel, Params};
 use crate::tensor::Tensor;
