@@ -43,6 +43,11 @@ impl Tensor {
         Self::alloc(shape, DType::F32)
     }
 
+    /// Uninitialised u32 tensor (indices, flags, winners) without an upload.
+    pub fn empty_u32(shape: &[usize]) -> Tensor {
+        Self::alloc(shape, DType::U32)
+    }
+
     pub fn zeros(shape: &[usize]) -> Tensor {
         let t = Self::empty(shape);
         t.fill_zero();

@@ -181,7 +181,8 @@ fn wta_dims(op: &'static str, pred: &Tensor, target: &Tensor) -> Result<(usize, 
 /// The winner tensor is created with an upload, which submits the commands recorded so far.
 pub fn wta_l1_loss(pred: &Tensor, target: &Tensor) -> Result<WtaLoss> {
     let (b, m, per_mode) = wta_dims("wta_l1_loss", pred, target)?;
-    let winner = Tensor::from_u32(&vec![0; b], &[b])?;
+    let winner = Tensor::empty_u32(&[b]);
+    winner.fill_zero();
     let per_sample = Tensor::empty(&[b]);
     let p = Params::new().u(b).u(m).u(per_mode).f(inv(per_mode));
     dispatch_groups(&WTA_FWD, &p, &[pred, target, &winner, &per_sample], b);

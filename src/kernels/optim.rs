@@ -185,7 +185,9 @@ pub fn grad_norm(grads: &[&Tensor], max_norm: f32) -> Result<GradNorm> {
     }
     let norm = Tensor::empty(&[1]);
     let scale = Tensor::empty(&[1]);
-    let nonfinite = Tensor::from_u32(&[0], &[1])?;
+    // zeroed in order with the recorded work: an upload would force a submit mid-step
+    let nonfinite = Tensor::empty_u32(&[1]);
+    nonfinite.fill_zero();
     let mut p = ChunkParams::new(total, total, 1.0);
     p.flag_offset = total;
     p.max_norm = max_norm;
