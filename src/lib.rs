@@ -7,6 +7,7 @@ pub mod data;
 pub mod device;
 pub mod error;
 pub mod kernels;
+pub mod metrics;
 pub mod tensor;
 
 pub use error::{Error, Result};

@@ -1,0 +1,336 @@
+//! The PDM-style scorer on hand-built scenes with known answers: at-fault collisions (NC 0,
+//! 0.5 static, not when rear-ended or stationary), leaving the road and running a red light
+//! (DAC 0), oncoming-lane driving (DDC), time-to-collision, progress normalised by the best
+//! valid proposal, comfort, and the PDMS formula; plus the oriented-box test against a
+//! brute-force reference. Scores are exact (0, 0.5, 1) except EP, checked to 1e-4.
+mod common;
+use common::Rng;
+use glam::Vec2;
+use ntr::data::{
+    AgentKind, AgentTrack, DrivingCommand, EgoState, LightState, Pose2, SceneGeometry,
+    TrafficLight, Trajectory,
+};
+use ntr::metrics::pdm::{self, Obb};
+
+/// Straight two-lane road along +x; the ego at the origin in the right lane (y in
+/// [-1.75, 1.75]), oncoming lane y in [1.75, 5.25]; route along y = 0.
+fn road() -> SceneGeometry {
+    SceneGeometry {
+        dt: 0.5,
+        agents: vec![],
+        drivable_area: vec![vec![
+            Vec2::new(-20.0, -1.75),
+            Vec2::new(200.0, -1.75),
+            Vec2::new(200.0, 5.25),
+            Vec2::new(-20.0, 5.25),
+        ]],
+        route: (0..=40)
+            .map(|i| Vec2::new(-10.0 + 5.0 * i as f32, 0.0))
+            .collect(),
+        traffic_lights: vec![],
+        ego_size: [4.6, 2.0],
+    }
+}
+
+fn ego(v: f32) -> EgoState {
+    EgoState {
+        pose: Pose2::default(),
+        velocity: [v, 0.0],
+        acceleration: [0.0, 0.0],
+        command: DrivingCommand::Straight,
+    }
+}
+
+/// 8 poses at 0.5 s from position function `f(t) -> (x, y)`, headings from the motion.
+fn traj(f: impl Fn(f32) -> (f32, f32)) -> Trajectory {
+    let poses = (1..=8)
+        .map(|i| {
+            let t = i as f32 * 0.5;
+            let (x, y) = f(t);
+            let (x2, y2) = f(t + 0.05);
+            let heading = if (x2 - x).hypot(y2 - y) > 1e-4 {
+                (y2 - y).atan2(x2 - x)
+            } else {
+                0.0
+            };
+            Pose2 { x, y, heading }
+        })
+        .collect();
+    Trajectory { dt: 0.5, poses }
+}
+
+fn cruise(v: f32) -> Trajectory {
+    traj(move |t| (v * t, 0.0))
+}
+
+/// Comfortable stop from `v` over `d` metres: constant deceleration v^2/(2d), then standing.
+fn stop_within(v: f32, d: f32) -> Trajectory {
+    let a = v * v / (2.0 * d);
+    let t_stop = v / a;
+    traj(move |t| {
+        let t = t.min(t_stop);
+        (v * t - 0.5 * a * t * t, 0.0)
+    })
+}
+
+fn agent(kind: AgentKind, x: f32, y: f32, vx: f32, vy: f32) -> AgentTrack {
+    let heading = if vx == 0.0 && vy == 0.0 {
+        0.0
+    } else {
+        vy.atan2(vx)
+    };
+    let (length, width) = match kind {
+        AgentKind::Vehicle => (4.5, 1.9),
+        AgentKind::Pedestrian => (0.5, 0.6),
+        AgentKind::Cyclist => (1.8, 0.6),
+        AgentKind::StaticObstacle => (1.0, 1.0),
+    };
+    AgentTrack {
+        kind,
+        length,
+        width,
+        poses: (0..=8)
+            .map(|j| {
+                let t = j as f32 * 0.5;
+                Pose2 {
+                    x: x + vx * t,
+                    y: y + vy * t,
+                    heading,
+                }
+            })
+            .collect(),
+    }
+}
+
+fn score1(g: &SceneGeometry, e: &EgoState, t: &Trajectory) -> pdm::PdmScores {
+    pdm::score_proposals(g, e, std::slice::from_ref(t))[0]
+}
+
+#[test]
+fn free_road_cruise_scores_one() {
+    let s = score1(&road(), &ego(10.0), &cruise(10.0));
+    assert_eq!(
+        (s.nc, s.dac, s.ddc, s.ttc, s.ep, s.c, s.pdms),
+        (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0),
+        "{s:?}"
+    );
+    assert!((s.progress - 40.0).abs() < 1e-3);
+}
+
+#[test]
+fn collisions_by_kind() {
+    for (kind, want) in [
+        (AgentKind::Vehicle, 0.0),
+        (AgentKind::Pedestrian, 0.0),
+        (AgentKind::Cyclist, 0.0),
+        (AgentKind::StaticObstacle, 0.5),
+    ] {
+        let mut g = road();
+        g.agents.push(agent(kind, 20.0, 0.0, 0.0, 0.0));
+        let s = score1(&g, &ego(10.0), &cruise(10.0));
+        assert_eq!(s.nc, want, "{kind:?}: {s:?}");
+        assert_eq!(s.pdms, want * (5.0 * s.ttc + 5.0 * s.ep + 2.0 * s.c) / 12.0);
+        assert_eq!(s.ttc, 0.0);
+    }
+    // A pedestrian crossing into the lane at 1.5 m/s from y = -6 reaches y = 0 at 4 s where
+    // the ego is at x = 40 → put it at x = 30, meeting the ego at t = 3 s.
+    let mut g = road();
+    g.agents
+        .push(agent(AgentKind::Pedestrian, 30.0, -4.5, 0.0, 1.5));
+    assert_eq!(score1(&g, &ego(10.0), &cruise(10.0)).nc, 0.0);
+}
+
+#[test]
+fn not_at_fault_when_rear_ended_or_stationary() {
+    // A faster car from behind runs into the ego.
+    let mut g = road();
+    g.agents
+        .push(agent(AgentKind::Vehicle, -12.0, 0.0, 16.0, 0.0));
+    let s = score1(&g, &ego(5.0), &cruise(5.0));
+    assert_eq!(s.nc, 1.0, "{s:?}");
+    // A car drives into the standing ego from the side.
+    let mut g = road();
+    g.agents
+        .push(agent(AgentKind::Vehicle, 0.0, 5.0, 0.0, -3.0));
+    let s = score1(&g, &ego(0.0), &traj(|_| (0.0, 0.0)));
+    assert_eq!(s.nc, 1.0, "{s:?}");
+    // Agents already overlapping at the sample time are ignored.
+    let mut g = road();
+    g.agents
+        .push(agent(AgentKind::StaticObstacle, 0.5, 0.0, 0.0, 0.0));
+    assert_eq!(score1(&g, &ego(10.0), &cruise(10.0)).nc, 1.0);
+}
+
+#[test]
+fn leaving_the_road_and_red_lights_fail_dac() {
+    let g = road();
+    let off = traj(|t| (8.0 * t, -0.8 * t * t));
+    let s = score1(&g, &ego(8.0), &off);
+    assert_eq!(s.dac, 0.0, "{s:?}");
+    assert_eq!(s.pdms, 0.0);
+    assert!(!s.red_light);
+    for (state, want) in [
+        (LightState::Red, 0.0),
+        (LightState::Yellow, 1.0),
+        (LightState::Green, 1.0),
+    ] {
+        let mut g = road();
+        g.traffic_lights.push(TrafficLight {
+            stop_line: [Vec2::new(20.0, -1.75), Vec2::new(20.0, 1.75)],
+            states: vec![state; 9],
+        });
+        let s = score1(&g, &ego(10.0), &cruise(10.0));
+        assert_eq!(s.dac, want, "{state:?}: {s:?}");
+        assert_eq!(s.red_light, want == 0.0);
+        // Stopping before the line is fine.
+        let s = score1(&g, &ego(10.0), &stop_within(10.0, 15.0));
+        assert_eq!(s.dac, 1.0, "{state:?} stopping: {s:?}");
+    }
+}
+
+#[test]
+fn oncoming_lane_driving_fails_ddc() {
+    let g = road();
+    let s = score1(&g, &ego(10.0), &traj(|t| (10.0 * t, 3.5)));
+    assert_eq!(s.ddc, 0.0, "{s:?}");
+    let s = score1(
+        &g,
+        &ego(10.0),
+        &traj(|t| (10.0 * t, if t > 3.5 { 3.5 } else { 0.0 })),
+    );
+    assert_eq!(s.ddc, 0.5, "{s:?}");
+    assert_eq!(score1(&g, &ego(10.0), &traj(|t| (10.0 * t, 1.0))).ddc, 1.0);
+}
+
+#[test]
+fn ttc_flags_closing_in_without_contact() {
+    // Standing car whose rear is 3.5 m past the ego's final front bumper: no contact
+    // within 4 s, but 0.9 s at 10 m/s closes the gap.
+    let mut g = road();
+    g.agents.push(agent(
+        AgentKind::Vehicle,
+        40.0 + 2.3 + 3.5 + 2.25,
+        0.0,
+        0.0,
+        0.0,
+    ));
+    let s = score1(&g, &ego(10.0), &cruise(10.0));
+    assert_eq!((s.nc, s.ttc), (1.0, 0.0), "{s:?}");
+    // Following a car at the same speed is fine.
+    let mut g = road();
+    g.agents
+        .push(agent(AgentKind::Vehicle, 15.0, 0.0, 10.0, 0.0));
+    let s = score1(&g, &ego(10.0), &cruise(10.0));
+    assert_eq!((s.nc, s.ttc), (1.0, 1.0), "{s:?}");
+}
+
+#[test]
+fn stopping_before_an_obstacle_is_valid_with_less_progress() {
+    let mut g = road();
+    g.agents
+        .push(agent(AgentKind::StaticObstacle, 30.0, 0.0, 0.0, 0.0));
+    let early = stop_within(8.0, 10.0);
+    let late = stop_within(8.0, 16.0);
+    let through = cruise(8.0);
+    let s = pdm::score_proposals(&g, &ego(8.0), &[early, late, through]);
+    assert_eq!((s[0].nc, s[1].nc, s[2].nc), (1.0, 1.0, 0.5), "{s:?}");
+    assert!((s[1].ep - 1.0).abs() < 1e-4);
+    let want = s[0].progress / s[1].progress;
+    assert!((s[0].ep - want).abs() < 1e-4 && s[0].ep < 1.0, "{:?}", s[0]);
+    assert!((s[0].progress - 10.0).abs() < 0.05 && (s[1].progress - 16.0).abs() < 0.05);
+    // The through-driver's larger progress does not set the bar: it is not valid.
+    assert!(s[2].progress > s[1].progress);
+    // Everyone standing: progress below 5 m gives EP 1 all round.
+    let s = pdm::score_proposals(
+        &road(),
+        &ego(0.0),
+        &[traj(|_| (0.0, 0.0)), traj(|t| (0.5 * t, 0.0))],
+    );
+    assert_eq!((s[0].ep, s[1].ep), (1.0, 1.0));
+}
+
+#[test]
+fn uncomfortable_trajectories_fail_c() {
+    let g = road();
+    let e = ego(10.0);
+    // Full stop within 0.5 s of 10 m/s, a 3 Hz weave, and a jump in speed.
+    let slam = traj(|t| (10.0 * t.min(0.5) - 10.0 * t.min(0.5).powi(2), 0.0));
+    let weave = traj(|t| (10.0 * t, 0.8 * (t * 6.0).sin()));
+    let jump = cruise(16.0);
+    for (name, t) in [("slam", slam), ("weave", weave), ("jump", jump)] {
+        let s = score1(&g, &e, &t);
+        assert_eq!(s.c, 0.0, "{name}: {s:?}");
+    }
+    // Gentle braking at 2 m/s^2 and a wide curve are comfortable.
+    assert_eq!(score1(&g, &e, &traj(|t| (10.0 * t - t * t, 0.0))).c, 1.0);
+    assert_eq!(
+        score1(
+            &g,
+            &e,
+            &traj(|t| (10.0 * t, 0.05 * (10.0 * t).powi(2) / 10.0))
+        )
+        .c,
+        1.0
+    );
+    assert_eq!(pdm::comfort(&cruise(10.0), &e), 1.0);
+}
+
+/// SAT overlap against a reference: boxes overlap iff a corner of one lies in the other or
+/// two edges cross (exact for convex quads).
+#[test]
+fn obb_overlap_matches_reference() {
+    fn inside(b: &Obb, p: Vec2) -> bool {
+        let (s, c) = b.heading.sin_cos();
+        let d = p - b.center;
+        (d.x * c + d.y * s).abs() <= b.half.x && (-d.x * s + d.y * c).abs() <= b.half.y
+    }
+    fn cross(p0: Vec2, p1: Vec2, q0: Vec2, q1: Vec2) -> bool {
+        let c = |a: Vec2, b: Vec2| a.x * b.y - a.y * b.x;
+        let (r, s) = (p1 - p0, q1 - q0);
+        let den = c(r, s);
+        if den.abs() < 1e-12 {
+            return false;
+        }
+        let t = c(q0 - p0, s) / den;
+        let u = c(q0 - p0, r) / den;
+        (0.0..=1.0).contains(&t) && (0.0..=1.0).contains(&u)
+    }
+    let mut rng = Rng::new(9);
+    let (mut n_overlap, mut n_apart) = (0, 0);
+    for _ in 0..4000 {
+        let mk = |rng: &mut Rng| Obb {
+            center: Vec2::new(rng.uniform() as f32 * 5.0, rng.uniform() as f32 * 5.0),
+            heading: rng.uniform() as f32 * 3.2,
+            half: Vec2::new(
+                0.2 + rng.uniform().abs() as f32 * 2.5,
+                0.2 + rng.uniform().abs() as f32,
+            ),
+        };
+        let (a, b) = (mk(&mut rng), mk(&mut rng));
+        let (ca, cb) = (a.corners(), b.corners());
+        let reference = ca.iter().any(|&p| inside(&b, p))
+            || cb.iter().any(|&p| inside(&a, p))
+            || (0..4)
+                .any(|i| (0..4).any(|j| cross(ca[i], ca[(i + 1) % 4], cb[j], cb[(j + 1) % 4])));
+        assert_eq!(a.overlaps(&b), reference, "{a:?} {b:?}");
+        if reference {
+            n_overlap += 1
+        } else {
+            n_apart += 1
+        }
+    }
+    assert!(n_overlap > 500 && n_apart > 500);
+}
+
+#[test]
+fn route_projection() {
+    let route = [
+        Vec2::new(0.0, 0.0),
+        Vec2::new(10.0, 0.0),
+        Vec2::new(10.0, 10.0),
+    ];
+    let (s, d) = pdm::project_on_route(&route, Vec2::new(5.0, 1.0));
+    assert!((s - 5.0).abs() < 1e-5 && (d - 1.0).abs() < 1e-5);
+    let (s, d) = pdm::project_on_route(&route, Vec2::new(11.0, 4.0));
+    assert!((s - 14.0).abs() < 1e-5 && (d + 1.0).abs() < 1e-5);
+}

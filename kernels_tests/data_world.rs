@@ -1,0 +1,512 @@
+//! The synthetic world: determinism, sample shapes and config variants, the QP expert's
+//! constraints (checked on its solution, and its cost against a hand-made feasible profile),
+//! stopping for red lights / following a lead, and the renderer's pixel-exact masks and
+//! pinhole calibration.
+//! Tolerances: QP constraints hold to 1e-3 (clarabel's default feasibility tolerance 1e-8
+//! relative, f32 output); the comfort bounds to 1e-3 on top of the QP's own margin.
+mod common;
+use common::Rng as TestRng;
+use ntr::data::world::expert::{self, SpeedProblem, QP_COMFORT};
+use ntr::data::world::scene::{Agent, Gate, Light};
+use ntr::data::world::{self as world, render, World, WorldConfig, EGO_S0};
+use ntr::data::{AgentKind, LightState, Pose2, CATEGORIES};
+use ntr::metrics::pdm;
+
+fn small() -> WorldConfig {
+    WorldConfig {
+        width: 64,
+        height: 40,
+        samples_per_scene: 3,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn same_seed_same_samples_different_seed_differs() {
+    let cfg = small();
+    let a = world::generate_scene(11, &cfg).unwrap();
+    let b = world::generate_scene(11, &cfg).unwrap();
+    assert_eq!(a, b, "generate_scene is not deterministic");
+    let c = world::generate_scene(12, &cfg).unwrap();
+    assert_ne!(a[0].cameras[0].rgb, c[0].cameras[0].rgb);
+}
+
+#[test]
+fn sample_shapes_follow_the_config() {
+    for (cams, w, h, horizon, dt) in [
+        (4, 64, 40, 8, 0.5),
+        (1, 33, 17, 20, 0.25),
+        (6, 24, 16, 3, 1.0),
+    ] {
+        let cfg = WorldConfig {
+            cameras: cams,
+            width: w,
+            height: h,
+            horizon,
+            dt,
+            samples_per_scene: 3,
+            ..Default::default()
+        };
+        let samples = world::generate_scene(3, &cfg).unwrap();
+        assert_eq!(samples.len(), 3);
+        for (i, s) in samples.iter().enumerate() {
+            assert_eq!(s.cameras.len(), cams);
+            for c in &s.cameras {
+                assert_eq!((c.calib.width, c.calib.height), (w, h));
+                assert_eq!(c.rgb.len(), (w * h * 3) as usize);
+                assert_eq!(c.mask_bits.len(), (w * h) as usize);
+            }
+            assert_eq!(s.expert.poses.len(), horizon);
+            assert_eq!(s.expert.dt, dt);
+            assert_eq!(s.raters.len(), 3);
+            assert_eq!(s.raters[0].score, 10.0);
+            assert_eq!(s.raters[0].trajectory, s.expert);
+            for r in &s.raters[1..] {
+                assert!((0.0..=9.0).contains(&r.score), "rater score {}", r.score);
+                assert_eq!(r.trajectory.poses.len(), horizon);
+            }
+            let g = s.geometry.as_ref().unwrap();
+            assert!(g.agents.iter().all(|a| a.poses.len() == horizon + 1));
+            assert!(g
+                .traffic_lights
+                .iter()
+                .all(|l| l.states.len() == horizon + 1));
+            assert!(!g.drivable_area.is_empty() && g.route.len() > 10);
+            if i > 0 {
+                let gap = s.timestamp_ns - samples[i - 1].timestamp_ns;
+                assert!((gap as f64 - 1e9).abs() < 0.15e9, "sample spacing {gap} ns");
+            }
+        }
+        if cams == 4 {
+            let names: Vec<&str> = samples[0]
+                .cameras
+                .iter()
+                .map(|c| c.calib.name.as_str())
+                .collect();
+            assert_eq!(names, ["front", "left", "right", "back"]);
+        }
+    }
+}
+
+#[test]
+fn bad_config_is_an_error() {
+    for cfg in [
+        WorldConfig {
+            cameras: 0,
+            ..Default::default()
+        },
+        WorldConfig {
+            dt: 0.0,
+            ..Default::default()
+        },
+        WorldConfig {
+            width: 2,
+            ..Default::default()
+        },
+    ] {
+        let e = world::generate_scene(0, &cfg).unwrap_err().to_string();
+        assert!(e.contains("world config"), "{e}");
+    }
+}
+
+/// Check every hard and soft constraint of a solved speed QP.
+fn check_profile(p: &SpeedProblem, s: &expert::SpeedProfile) {
+    let tol = 1e-3;
+    let h = p.h;
+    assert!(s.s[0].abs() < tol && (s.v[0] - p.v0).abs() < tol);
+    for k in 0..p.steps {
+        let ds = s.s[k] + h * s.v[k] + h * h / 2.0 * s.a[k] - s.s[k + 1];
+        assert!(ds.abs() < tol, "position dynamics at {k}: {ds}");
+        assert!(
+            (s.v[k] + h * s.a[k] - s.v[k + 1]).abs() < tol,
+            "speed dynamics at {k}"
+        );
+        assert!(
+            (s.a[k + 1] - s.a[k]).abs() <= p.comfort.jerk * h + tol,
+            "jerk at {k}"
+        );
+    }
+    assert!((s.a[0] - p.a0).abs() <= p.comfort.jerk * h + tol);
+    for k in 0..=p.steps {
+        assert!(s.v[k] >= -tol);
+        assert!(
+            s.a[k] >= p.comfort.a_min - tol && s.a[k] <= p.comfort.a_max + tol,
+            "accel {} at {k}",
+            s.a[k]
+        );
+        assert!(s.v[k] <= p.v_max[k] + s.max_slack + tol);
+    }
+    for &(k, smax) in &p.stops {
+        assert!(
+            s.s[k] <= smax + s.max_slack + tol,
+            "stop at {k}: {} > {smax}",
+            s.s[k]
+        );
+    }
+    for &(k, lim) in &p.follow {
+        assert!(
+            s.s[k] + p.headway * s.v[k] <= lim + s.max_slack + tol,
+            "follow at {k}"
+        );
+    }
+}
+
+fn cost(p: &SpeedProblem, v: &[f32], a: &[f32]) -> f64 {
+    let mut c = 0.0;
+    for k in 0..=p.steps {
+        c += ((v[k] - p.v_ref) as f64).powi(2) + (a[k] as f64).powi(2);
+        if k < p.steps {
+            c += 0.3 * (((a[k + 1] - a[k]) / p.h) as f64).powi(2);
+        }
+    }
+    c
+}
+
+#[test]
+fn speed_qp_respects_stops_follow_and_comfort() {
+    let n = 60;
+    let h = 0.1;
+    // Red light 40 m ahead for the first 4.5 s, a lead vehicle, a 6 m/s curve limit late.
+    let p = SpeedProblem {
+        h,
+        steps: n,
+        v0: 10.0,
+        a0: 0.0,
+        v_ref: 12.0,
+        v_max: (0..=n).map(|k| if k > 50 { 6.0 } else { 14.0 }).collect(),
+        stops: (0..=45).map(|k| (k, 40.0)).collect(),
+        follow: (1..=n)
+            .map(|k| (k, 60.0 + 4.0 * k as f32 * h - 7.0))
+            .collect(),
+        headway: 1.0,
+        pull: 0.0,
+        w_speed: 1.0,
+        comfort: QP_COMFORT,
+    };
+    let s = expert::solve_speed_profile(&p).unwrap();
+    assert!(
+        s.max_slack < 1e-3,
+        "feasible problem needed slack {}",
+        s.max_slack
+    );
+    check_profile(&p, &s);
+    // It does brake for the line (the QP knows the light turns at 4.5 s and times it).
+    assert!(
+        s.v[30] < 9.0 && s.s[45] <= 40.001,
+        "v {} s {}",
+        s.v[30],
+        s.s[45]
+    );
+    // Optimal: no worse than a hand-made feasible profile, a raised-cosine brake to a stop
+    // over 4.5 s (peak decel 3.5 m/s^2, peak jerk 2.4 m/s^3), checked feasible first.
+    let big_t = 4.5f32;
+    let vel = |t: f32| {
+        if t < big_t {
+            p.v0 * (1.0 + (std::f32::consts::PI * t / big_t).cos()) / 2.0
+        } else {
+            0.0
+        }
+    };
+    let hv: Vec<f32> = (0..=n).map(|k| vel(k as f32 * h)).collect();
+    let mut ha: Vec<f32> = (0..n).map(|k| (hv[k + 1] - hv[k]) / h).collect();
+    ha.push(0.0);
+    let mut hs = vec![0.0f32];
+    for k in 0..n {
+        hs.push(hs[k] + h * hv[k] + h * h / 2.0 * ha[k]);
+    }
+    let hand = expert::SpeedProfile {
+        s: hs,
+        v: hv.clone(),
+        a: ha.clone(),
+        max_slack: 0.0,
+    };
+    check_profile(&p, &hand);
+    assert!(cost(&p, &s.v, &s.a) <= cost(&p, &hv, &ha) + 1e-3);
+}
+
+#[test]
+fn speed_qp_infeasible_world_uses_slack_and_bad_input_errors() {
+    let n = 20;
+    let p = SpeedProblem {
+        h: 0.1,
+        steps: n,
+        v0: 15.0,
+        a0: 0.0,
+        v_ref: 15.0,
+        v_max: vec![20.0; n + 1],
+        stops: vec![(n, 3.0)], // cannot stop from 15 m/s in 3 m
+        follow: vec![],
+        headway: 1.0,
+        pull: 0.0,
+        w_speed: 1.0,
+        comfort: QP_COMFORT,
+    };
+    let s = expert::solve_speed_profile(&p).unwrap();
+    assert!(s.max_slack > 1.0);
+    check_profile(&p, &s);
+    let e = expert::solve_speed_profile(&SpeedProblem {
+        v_max: vec![1.0; 3],
+        ..p
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("speed QP") && e.contains("v_max 3"), "{e}");
+}
+
+/// Fine-grid comfort of a generated expert plan along its (curved) route.
+#[test]
+fn generated_experts_are_comfortable_and_clean() {
+    let cfg = small();
+    let mut clean = 0;
+    for seed in 0..12u64 {
+        let info = world::plan_scene(seed, &cfg).unwrap();
+        let (w, p) = (&info.world, &info.plan);
+        if p.max_slack <= 0.05 {
+            clean += 1;
+        }
+        let h = w.h;
+        for k in 0..w.steps {
+            assert!(
+                p.a[k] >= -4.05 && p.a[k] <= 2.40,
+                "seed {seed} accel {}",
+                p.a[k]
+            );
+            assert!(
+                ((p.a[k + 1] - p.a[k]) / h).abs() <= 4.13,
+                "seed {seed} jerk"
+            );
+            let kappa = w.route.kappa_at(EGO_S0 + p.s[k]);
+            assert!(
+                p.v[k] * p.v[k] * kappa.abs() <= 4.89 + 1e-3,
+                "seed {seed} lat accel"
+            );
+            assert!(p.v[k] * kappa.abs() <= 0.95 + 1e-3, "seed {seed} yaw rate");
+            assert!(p.s[k + 1] >= p.s[k] - 1e-3, "seed {seed} goes backwards");
+        }
+        // Obstacles are never passed (lights and crosswalks are checked by the scorer's
+        // red-light rule in `experts_score_high_and_raters_rank_below`).
+        for g in w.gates.iter().filter(|g| !g.conditional) {
+            let crosses =
+                (0..=w.steps).any(|k| g.blocked[k] && EGO_S0 + p.s[k] > g.s + 0.05 + p.max_slack);
+            assert!(!crosses, "seed {seed}: expert passes a blocked gate");
+        }
+    }
+    assert!(clean >= 11, "only {clean}/12 scenes planned without slack");
+}
+
+fn world_with(steps: usize, h: f32) -> World {
+    let mut w = World::empty(steps, h);
+    w.ego_v0 = 10.0;
+    w.v_cruise = 10.0;
+    w
+}
+
+#[test]
+fn expert_stops_for_red_light_and_passes_green() {
+    let (steps, h) = (110, 0.1);
+    let line = EGO_S0 + 35.0;
+    // Red until 8 s: the ego (3.5 s away at 10 m/s) must stop before the line, then go.
+    for (red_until, must_stop) in [(8.0f32, true), (0.0, false)] {
+        let mut w = world_with(steps, h);
+        let blocked: Vec<bool> = (0..=steps).map(|k| (k as f32 * h) < red_until).collect();
+        w.gates.push(Gate {
+            s: World::gate_before(line),
+            blocked: blocked.clone(),
+            conditional: true,
+        });
+        let p = expert::plan_expert(&w).unwrap();
+        let k_green = (red_until / h) as usize;
+        assert!(p.max_slack < 0.05);
+        if must_stop {
+            // It does not know when the light turns: it comes to a halt and waits.
+            for k in 0..k_green {
+                assert!(
+                    EGO_S0 + p.s[k] + 2.3 < line,
+                    "front bumper past the stop line at step {k}"
+                );
+            }
+            let slowest = p.v[..k_green].iter().cloned().fold(f32::MAX, f32::min);
+            assert!(slowest < 0.5, "never stopped: slowest {slowest}");
+            assert!(p.s[steps] > p.s[k_green] + 1.0, "did not go on green");
+        } else {
+            assert!(EGO_S0 + p.s[steps] > line + 10.0, "stopped on green");
+        }
+    }
+    // Yellow->red after the ego has passed: no stop.
+    let mut w = world_with(steps, h);
+    w.gates.push(Gate {
+        s: World::gate_before(EGO_S0 + 10.0),
+        blocked: (0..=steps).map(|k| k as f32 * h > 3.0).collect(),
+        conditional: true,
+    });
+    let p = expert::plan_expert(&w).unwrap();
+    assert!(p.s[steps] > 60.0, "stopped for a light it had passed");
+}
+
+#[test]
+fn expert_follows_a_slower_lead() {
+    let (steps, h) = (80, 0.1);
+    let mut w = world_with(steps, h);
+    let s_lead: Vec<f32> = (0..=steps)
+        .map(|k| EGO_S0 + 30.0 + 5.0 * k as f32 * h)
+        .collect();
+    w.agents.push(Agent {
+        kind: AgentKind::Vehicle,
+        length: 4.5,
+        width: 1.9,
+        height: 1.5,
+        color: glam::Vec3::X,
+        poses: s_lead.iter().map(|&s| w.route.pose_at(s)).collect(),
+    });
+    w.lead = Some((0, s_lead.clone()));
+    let p = expert::plan_expert(&w).unwrap();
+    assert!(p.max_slack < 0.05, "slack {}", p.max_slack);
+    let gap = 4.5 / 2.0 + 2.3 + expert::FOLLOW_GAP;
+    for k in 1..=steps {
+        let lim = s_lead[k] - EGO_S0 - gap;
+        assert!(
+            p.s[k] + expert::HEADWAY * p.v[k] <= lim + 1e-2,
+            "too close at {k}"
+        );
+    }
+    assert!(
+        (p.v[steps] - 5.0).abs() < 1.0,
+        "does not settle near the lead's speed: {}",
+        p.v[steps]
+    );
+}
+
+/// One red car 15 m ahead on an empty road: the pixels that change when it is added are
+/// exactly its vehicle-bit pixels, and its centre projects (through the sample's calibration)
+/// onto a vehicle pixel.
+#[test]
+fn masks_are_pixel_exact_and_calibration_projects() {
+    let cfg = WorldConfig {
+        width: 96,
+        height: 64,
+        ..Default::default()
+    };
+    let rig = world::camera_rig(&cfg);
+    let mut w = World::empty(4, 0.5);
+    let ego = w.route.pose_at(EGO_S0);
+    let map = render::GroundMap::build(&w, &[ego], 120.0);
+    let empty: Vec<_> = rig
+        .iter()
+        .map(|c| render::render_camera(&w, &map, &render::parts_at(&w, 0), ego, c))
+        .collect();
+    let car = Pose2 {
+        x: ego.x + 15.0,
+        y: ego.y + 0.5,
+        heading: 0.3,
+    };
+    w.agents.push(Agent {
+        kind: AgentKind::Vehicle,
+        length: 4.5,
+        width: 1.9,
+        height: 1.5,
+        color: glam::Vec3::new(0.9, 0.05, 0.05),
+        poses: vec![car; 5],
+    });
+    let parts = render::parts_at(&w, 0);
+    for (ci, cam) in rig.iter().enumerate() {
+        let (rgb, mask) = render::render_camera(&w, &map, &parts, ego, cam);
+        let mut n_car = 0;
+        for i in 0..mask.len() {
+            let changed = rgb[i * 3..i * 3 + 3] != empty[ci].0[i * 3..i * 3 + 3];
+            let is_car = mask[i] & render::BIT_VEHICLE != 0;
+            assert_eq!(
+                changed, is_car,
+                "camera {ci} pixel {i}: changed {changed} vehicle bit {is_car}"
+            );
+            n_car += is_car as usize;
+        }
+        if ci == 0 {
+            assert!(n_car > 50, "front camera sees {n_car} car pixels");
+            // Project the car's centre (0.75 m up) with the calibration alone.
+            let p_ego = glam::Vec3::new(15.0, 0.5, 0.75);
+            let pc = cam.cam_to_ego.inverse().transform_point3(p_ego);
+            let (u, v) = (cam.fx * pc.x / pc.z + cam.cx, cam.fy * pc.y / pc.z + cam.cy);
+            let i = v as usize * cam.width as usize + u as usize;
+            assert!(
+                mask[i] & render::BIT_VEHICLE != 0,
+                "centre projects to ({u}, {v}) without the vehicle bit"
+            );
+        } else if ci == 3 {
+            assert_eq!(n_car, 0, "back camera sees the car ahead");
+        }
+        // Ground straight below the horizon ahead is drivable; the top row is sky.
+        if ci == 0 {
+            let bottom = (cam.height as usize - 1) * cam.width as usize + cam.width as usize / 2;
+            assert!(mask[bottom] & render::BIT_DRIVABLE != 0);
+            assert!(mask[..cam.width as usize].iter().all(|&m| m == 0));
+        }
+    }
+    assert_eq!(CATEGORIES[0], "vehicle");
+    assert_eq!(CATEGORIES[3], "drivable_area");
+}
+
+/// A light ahead shows its state: the lit lamp's colour appears only for that state.
+#[test]
+fn traffic_light_state_is_visible() {
+    let cfg = WorldConfig {
+        width: 160,
+        height: 96,
+        hfov_deg: 40.0,
+        ..Default::default()
+    };
+    let cam = &world::camera_rig(&cfg)[0];
+    let mut w = World::empty(2, 0.5);
+    let ego = w.route.pose_at(EGO_S0);
+    let map = render::GroundMap::build(&w, &[ego], 120.0);
+    // Lit lamps are emissive (only fog dims them): a strongly red or green light pixel.
+    let red = |c: &[u8]| c[0] > 200 && c[1] < 90;
+    let green = |c: &[u8]| c[1] > 200 && c[0] < 90;
+    let count = |w: &World, want: &dyn Fn(&[u8]) -> bool| {
+        let (rgb, mask) = render::render_camera(w, &map, &render::parts_at(w, 0), ego, cam);
+        (0..mask.len())
+            .filter(|&i| mask[i] & render::BIT_TRAFFIC_LIGHT != 0 && want(&rgb[i * 3..i * 3 + 3]))
+            .count()
+    };
+    for (state, lit, other) in [
+        (
+            LightState::Red,
+            &red as &dyn Fn(&[u8]) -> bool,
+            &green as &dyn Fn(&[u8]) -> bool,
+        ),
+        (LightState::Green, &green, &red),
+    ] {
+        w.lights = vec![Light {
+            pos: glam::Vec3::new(ego.x + 20.0, ego.y + 1.0, 2.2),
+            yaw: std::f32::consts::PI,
+            stop_line: [glam::Vec2::ZERO, glam::Vec2::ONE],
+            states: vec![state; 3],
+        }];
+        assert!(count(&w, lit) > 0, "{state:?} lamp not visible");
+        assert_eq!(count(&w, other), 0, "{state:?}: the other lamp is lit");
+    }
+}
+
+/// The expert of every sample scores cleanly with the PDM scorer and raters rank below it.
+#[test]
+fn experts_score_high_and_raters_rank_below() {
+    let cfg = small();
+    let mut total = 0.0;
+    let mut n = 0;
+    let mut rng = TestRng::new(5);
+    for _ in 0..6 {
+        let seed = rng.next_u64() % 1000;
+        for s in world::generate_scene(seed, &cfg).unwrap() {
+            let g = s.geometry.as_ref().unwrap();
+            let sc = pdm::score_proposals(g, &s.ego, &[s.expert.clone()])[0];
+            assert_eq!((sc.nc, sc.dac), (1.0, 1.0), "seed {seed}: expert {sc:?}");
+            total += sc.pdms;
+            n += 1;
+            assert!(s.raters[1].score < 10.0 && s.raters[2].score < 10.0);
+        }
+    }
+    assert!(
+        total / n as f32 > 0.9,
+        "mean expert PDMS {}",
+        total / n as f32
+    );
+}

@@ -1,0 +1,457 @@
+//! The built-in synthetic driving world: procedural scenes (`scene`), a CPU camera renderer
+//! with pixel-exact semantic masks (`render`), a QP expert (`expert`) and rater trajectories.
+//! `generate_scene(seed, cfg)` turns one seed into a short drive of several samples.
+pub mod expert;
+pub mod path;
+pub mod render;
+pub mod scene;
+
+use crate::data::{
+    AgentTrack, CameraCalib, CameraImage, EgoState, Pose2, RaterTrajectory, Sample, SceneGeometry,
+    TrafficLight, Trajectory, CAMERA_NAMES,
+};
+use crate::metrics::pdm;
+use crate::{Error, Result};
+use glam::{Affine3A, Mat3, Vec2, Vec3};
+pub use scene::{World, EGO_S0, EGO_SIZE};
+
+/// SplitMix64: small, deterministic, platform independent.
+#[derive(Clone, Debug)]
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Self {
+        Rng(seed ^ 0x5DEE_CE66_D1CE_4E5B)
+    }
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [0, 1).
+    pub fn uniform01(&mut self) -> f32 {
+        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
+    }
+    pub fn range(&mut self, lo: f32, hi: f32) -> f32 {
+        lo + (hi - lo) * self.uniform01()
+    }
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.next_u64() % n as u64) as usize
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct WorldConfig {
+    /// Number of cameras: up to 4 use the front/left/right/back rig, more are spread evenly.
+    pub cameras: usize,
+    pub width: u32,
+    pub height: u32,
+    /// Expert/rater poses per trajectory and their spacing (s).
+    pub horizon: usize,
+    pub dt: f32,
+    /// Samples per scene and their spacing (s, rounded to the planning grid).
+    pub samples_per_scene: usize,
+    pub sample_interval: f32,
+    /// Horizontal field of view of each camera (degrees).
+    pub hfov_deg: f32,
+}
+
+impl Default for WorldConfig {
+    fn default() -> Self {
+        WorldConfig {
+            cameras: 4,
+            width: 224,
+            height: 128,
+            horizon: 8,
+            dt: 0.5,
+            samples_per_scene: 4,
+            sample_interval: 1.0,
+            hfov_deg: 90.0,
+        }
+    }
+}
+
+impl WorldConfig {
+    /// Waymo-style rater-feedback setting: 20 poses at 4 Hz.
+    pub fn rfs() -> Self {
+        WorldConfig {
+            horizon: 20,
+            dt: 0.25,
+            ..Default::default()
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        let bad = |what: String| Err(Error::Data(format!("world config: {what}")));
+        if self.cameras == 0 || self.cameras > 16 {
+            return bad(format!("cameras must be 1..=16, got {}", self.cameras));
+        }
+        if self.width < 8 || self.height < 8 || self.width > 4096 || self.height > 4096 {
+            return bad(format!(
+                "image size {}x{} outside 8..=4096",
+                self.width, self.height
+            ));
+        }
+        if self.horizon == 0 || !(self.dt > 0.0 && self.dt <= 2.0) {
+            return bad(format!(
+                "horizon {} / dt {} (need horizon >= 1, 0 < dt <= 2)",
+                self.horizon, self.dt
+            ));
+        }
+        if self.horizon as f32 * self.dt > 12.0 {
+            return bad(format!(
+                "horizon {} x dt {} exceeds 12 s",
+                self.horizon, self.dt
+            ));
+        }
+        if self.samples_per_scene == 0 || !(self.sample_interval > 0.0) {
+            return bad(format!(
+                "samples_per_scene {} / sample_interval {}",
+                self.samples_per_scene, self.sample_interval
+            ));
+        }
+        if !(self.hfov_deg > 10.0 && self.hfov_deg < 170.0) {
+            return bad(format!("hfov_deg {} outside (10, 170)", self.hfov_deg));
+        }
+        Ok(())
+    }
+
+    /// Fine planning steps per trajectory step (planning grid <= 0.1 s).
+    fn substeps(&self) -> usize {
+        ((self.dt / 0.1) - 1e-4).ceil().max(1.0) as usize
+    }
+}
+
+/// Pinhole cameras on the ego roof: front, left, right, back (or evenly spread beyond 4),
+/// 1.6 m up, pitched 4 degrees down.
+pub fn camera_rig(cfg: &WorldConfig) -> Vec<CameraCalib> {
+    let fx = cfg.width as f32 / 2.0 / (cfg.hfov_deg.to_radians() / 2.0).tan();
+    (0..cfg.cameras)
+        .map(|i| {
+            let (name, yaw, pos) = if cfg.cameras <= 4 {
+                let yaw = [0.0f32, 90.0, -90.0, 180.0][i].to_radians();
+                let pos = [
+                    Vec3::new(1.6, 0.0, 1.6),
+                    Vec3::new(0.6, 0.9, 1.6),
+                    Vec3::new(0.6, -0.9, 1.6),
+                    Vec3::new(-1.8, 0.0, 1.6),
+                ][i];
+                (CAMERA_NAMES[i].to_string(), yaw, pos)
+            } else {
+                let yaw = std::f32::consts::TAU * i as f32 / cfg.cameras as f32;
+                (
+                    format!("cam{i}"),
+                    yaw,
+                    Vec3::new(0.3 * yaw.cos(), 0.3 * yaw.sin(), 1.6),
+                )
+            };
+            // Optical axes (x right, y down, z forward) in the ego frame for a camera looking
+            // along +x, then pitch down and yaw.
+            let look = Mat3::from_cols(Vec3::NEG_Y, Vec3::NEG_Z, Vec3::X);
+            let rot = Mat3::from_rotation_z(yaw) * Mat3::from_rotation_y(4f32.to_radians()) * look;
+            CameraCalib {
+                name,
+                width: cfg.width,
+                height: cfg.height,
+                fx,
+                fy: fx,
+                cx: cfg.width as f32 / 2.0,
+                cy: cfg.height as f32 / 2.0,
+                cam_to_ego: Affine3A::from_mat3_translation(rot, pos),
+            }
+        })
+        .collect()
+}
+
+/// Express a world pose in the frame of `ego`.
+pub fn to_ego(ego: Pose2, p: Pose2) -> Pose2 {
+    let v = to_ego_pt(ego, Vec2::new(p.x, p.y));
+    Pose2 {
+        x: v.x,
+        y: v.y,
+        heading: wrap(p.heading - ego.heading),
+    }
+}
+
+pub fn to_ego_pt(ego: Pose2, p: Vec2) -> Vec2 {
+    let (s, c) = ego.heading.sin_cos();
+    let d = p - Vec2::new(ego.x, ego.y);
+    Vec2::new(c * d.x + s * d.y, -s * d.x + c * d.y)
+}
+
+pub fn wrap(a: f32) -> f32 {
+    let t = std::f32::consts::TAU;
+    a - t * ((a + std::f32::consts::PI) / t).floor()
+}
+
+/// The scene geometry around the ego at fine step `k`, in its frame: agents within 100 m
+/// with poses every `dt` (sub = fine steps per dt) for `horizon` steps, road polygons within
+/// 120 m, the route ahead and the traffic lights.
+pub fn geometry_at(
+    w: &World,
+    ego: Pose2,
+    k: usize,
+    s_ego: f32,
+    sub: usize,
+    horizon: usize,
+    dt: f32,
+) -> SceneGeometry {
+    let idx = |j: usize| (k + j * sub).min(w.steps);
+    let near = |p: Pose2| Vec2::new(p.x - ego.x, p.y - ego.y).length() < 100.0;
+    let agents = w
+        .agents
+        .iter()
+        .filter(|a| near(a.poses[k]))
+        .map(|a| AgentTrack {
+            kind: a.kind,
+            length: a.length,
+            width: a.width,
+            poses: (0..=horizon)
+                .map(|j| to_ego(ego, a.poses[idx(j)]))
+                .collect(),
+        })
+        .collect();
+    let mut drivable_area = vec![];
+    for road in &w.roads {
+        let c = &road.center;
+        let e = Vec2::new(ego.x, ego.y);
+        let (mut s0, mut s1) = (f32::MAX, f32::MIN);
+        for (i, p) in c.pts.iter().enumerate() {
+            if (*p - e).length() < 120.0 {
+                s0 = s0.min(i as f32 * c.step);
+                s1 = s1.max(i as f32 * c.step);
+            }
+        }
+        if s1 > s0 {
+            let poly = c.band_polygon(-scene::LANE, scene::LANE, s0, s1, 2.0);
+            drivable_area.push(poly.into_iter().map(|p| to_ego_pt(ego, p)).collect());
+        }
+    }
+    for j in &w.junctions {
+        let (c, d) = (j.center, j.half);
+        let sq = [
+            Vec2::new(c.x - d, c.y - d),
+            Vec2::new(c.x + d, c.y - d),
+            Vec2::new(c.x + d, c.y + d),
+            Vec2::new(c.x - d, c.y + d),
+        ];
+        drivable_area.push(sq.iter().map(|&p| to_ego_pt(ego, p)).collect());
+    }
+    let mut route = vec![];
+    let mut s = (s_ego - 10.0).max(0.0);
+    while s <= (s_ego + 120.0).min(w.route.length()) {
+        let p = w.route.pose_at(s);
+        route.push(to_ego_pt(ego, Vec2::new(p.x, p.y)));
+        s += 1.0;
+    }
+    let traffic_lights = w
+        .lights
+        .iter()
+        .map(|l| TrafficLight {
+            stop_line: [
+                to_ego_pt(ego, l.stop_line[0]),
+                to_ego_pt(ego, l.stop_line[1]),
+            ],
+            states: (0..=horizon).map(|j| l.states[idx(j)]).collect(),
+        })
+        .collect();
+    SceneGeometry {
+        dt,
+        agents,
+        drivable_area,
+        route,
+        traffic_lights,
+        ego_size: EGO_SIZE,
+    }
+}
+
+/// Poses of the route at relative arc lengths `s` (ego centre), in the frame of `ego`.
+fn along_route(w: &World, ego: Pose2, s: impl Iterator<Item = f32>, dt: f32) -> Trajectory {
+    Trajectory {
+        dt,
+        poses: s
+            .map(|s| to_ego(ego, w.route.pose_at(EGO_S0 + s)))
+            .collect(),
+    }
+}
+
+/// Rater trajectories: the expert (score 10), a too-slow one (progress scaled down to 60%
+/// by the end) and one drifting sideways by `drift_m` at the end (positive left). The alternatives are rated
+/// 10 * PDMS * DDC of the PDM scorer against this geometry, capped at 9.
+pub fn raters(
+    expert: &Trajectory,
+    slow: Trajectory,
+    drift_m: f32,
+    geom: &SceneGeometry,
+    ego: &EgoState,
+) -> Vec<RaterTrajectory> {
+    let n = expert.poses.len();
+    let drift = Trajectory {
+        dt: expert.dt,
+        poses: expert
+            .poses
+            .iter()
+            .enumerate()
+            .map(|(j, p)| {
+                let u = (j + 1) as f32 / n as f32;
+                let d = drift_m * u * u * (3.0 - 2.0 * u);
+                Pose2 {
+                    x: p.x - d * p.heading.sin(),
+                    y: p.y + d * p.heading.cos(),
+                    heading: p.heading,
+                }
+            })
+            .collect(),
+    };
+    let trajs = [expert.clone(), slow, drift];
+    let scores = pdm::score_proposals(geom, ego, &trajs);
+    trajs
+        .into_iter()
+        .zip(scores)
+        .enumerate()
+        .map(|(i, (trajectory, sc))| RaterTrajectory {
+            trajectory,
+            score: if i == 0 {
+                10.0
+            } else {
+                (10.0 * sc.pdms * sc.ddc).clamp(0.0, 9.0)
+            },
+        })
+        .collect()
+}
+
+/// What `generate_scene` decided, for tests and diagnostics.
+#[derive(Clone, Debug)]
+pub struct SceneInfo {
+    pub world: World,
+    pub plan: expert::SpeedProfile,
+    /// Fine steps per trajectory step and per sample interval.
+    pub substeps: usize,
+    pub interval_steps: usize,
+    /// Which attempt (re-seeded world) was accepted.
+    pub attempt: usize,
+}
+
+/// Build the world for `seed` and plan the expert; worlds whose expert had to break a soft
+/// constraint (slack > 5 cm) or whose expert collides / leaves the road are re-drawn
+/// (deterministically) up to 16 times.
+pub fn plan_scene(seed: u64, cfg: &WorldConfig) -> Result<SceneInfo> {
+    cfg.validate()?;
+    let sub = cfg.substeps();
+    let h = cfg.dt / sub as f32;
+    let interval_steps = ((cfg.sample_interval / h).round() as usize).max(1);
+    let steps = (cfg.samples_per_scene - 1) * interval_steps + cfg.horizon * sub;
+    let mut last = None;
+    for attempt in 0..16 {
+        let world_seed = seed
+            .wrapping_mul(0x2545_F491_4F6C_DD1D)
+            .wrapping_add(attempt as u64);
+        let world = scene::build_world(world_seed, steps, h);
+        let plan = expert::plan_expert(&world)?;
+        let info = SceneInfo {
+            world,
+            plan,
+            substeps: sub,
+            interval_steps,
+            attempt,
+        };
+        if info.plan.max_slack <= 0.05 && expert_is_clean(&info, cfg) {
+            return Ok(info);
+        }
+        last = Some(info);
+    }
+    Ok(last.expect("16 attempts"))
+}
+
+fn expert_is_clean(info: &SceneInfo, cfg: &WorldConfig) -> bool {
+    (0..cfg.samples_per_scene).all(|i| {
+        let (ego, geom, expert, _, _) = sample_parts(info, cfg, i);
+        let sc = pdm::score_proposals(&geom, &ego, &[expert])[0];
+        sc.nc == 1.0 && sc.dac == 1.0 && sc.ddc == 1.0
+    })
+}
+
+/// Ego state, geometry, expert trajectory, slow alternative and ego world pose of sample `i`.
+fn sample_parts(
+    info: &SceneInfo,
+    cfg: &WorldConfig,
+    i: usize,
+) -> (EgoState, SceneGeometry, Trajectory, Trajectory, Pose2) {
+    let (w, plan, sub) = (&info.world, &info.plan, info.substeps);
+    let k = i * info.interval_steps;
+    let s = plan.s[k];
+    let pose = w.route.pose_at(EGO_S0 + s);
+    let v = plan.v[k];
+    let kappa = w.route.kappa_at(EGO_S0 + s);
+    let ego = EgoState {
+        pose,
+        velocity: [v, 0.0],
+        acceleration: [if k == 0 { 0.0 } else { plan.a[k - 1] }, v * v * kappa],
+        command: w.command,
+    };
+    let future = |j: usize| plan.s[(k + j * sub).min(w.steps)];
+    let expert = along_route(w, pose, (1..=cfg.horizon).map(future), cfg.dt);
+    // Too slow: the expert's progress scaled by a factor easing from 1 to 0.6.
+    let h = cfg.horizon as f32;
+    let slow = along_route(
+        w,
+        pose,
+        (1..=cfg.horizon).map(|j| s + (1.0 - 0.4 * j as f32 / h) * (future(j) - s)),
+        cfg.dt,
+    );
+    let geom = geometry_at(w, pose, k, EGO_S0 + s, sub, cfg.horizon, cfg.dt);
+    (ego, geom, expert, slow, pose)
+}
+
+/// A short synthetic drive: `cfg.samples_per_scene` samples `sample_interval` apart, each with
+/// `cfg.cameras` rendered images and masks, ego state, QP expert, three raters and geometry.
+pub fn generate_scene(seed: u64, cfg: &WorldConfig) -> Result<Vec<Sample>> {
+    let info = plan_scene(seed, cfg)?;
+    let w = &info.world;
+    let rig = camera_rig(cfg);
+    let ego_path: Vec<Pose2> = info
+        .plan
+        .s
+        .iter()
+        .map(|&s| w.route.pose_at(EGO_S0 + s))
+        .collect();
+    let map = render::GroundMap::build(w, &ego_path, 170.0);
+    let mut rng = Rng::new(seed ^ 0xA5A5);
+    let base_ns = 1_700_000_000_000_000_000u64 + (seed % 1_000_000) * 60_000_000_000;
+    let mut out = vec![];
+    for i in 0..cfg.samples_per_scene {
+        let (ego, geom, expert, slow, pose) = sample_parts(&info, cfg, i);
+        let k = i * info.interval_steps;
+        let parts = render::parts_at(w, k);
+        let cameras = rig
+            .iter()
+            .map(|calib| {
+                let (rgb, mask_bits) = render::render_camera(w, &map, &parts, pose, calib);
+                CameraImage {
+                    calib: calib.clone(),
+                    rgb,
+                    mask_bits,
+                }
+            })
+            .collect();
+        let drift = if rng.below(2) == 0 {
+            rng.range(1.0, 2.5)
+        } else {
+            -rng.range(0.5, 1.2)
+        };
+        let raters = raters(&expert, slow, drift, &geom, &ego);
+        out.push(Sample {
+            timestamp_ns: base_ns
+                + (k as f64 * (cfg.dt as f64 / info.substeps as f64) * 1e9).round() as u64,
+            scene: format!("synth-{seed:08}"),
+            cameras,
+            ego,
+            expert,
+            raters,
+            geometry: Some(geom),
+        });
+    }
+    Ok(out)
+}
