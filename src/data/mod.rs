@@ -1,3 +1,4 @@
 //! Driving data: the sample type, MCAP reading and writing, the synthetic world and the loader.
 pub mod sample;
 pub use sample::*;
+pub mod mcap;

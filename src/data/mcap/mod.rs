@@ -1,0 +1,44 @@
+//! Driving samples in MCAP: the topic layout (TOPICS.md), a chunked zstd writer with summary
+//! and indexes, and a streaming reader that also reads other tools' foxglove layouts
+//! (nuScenes-to-MCAP style camera topics with poses from `/tf` or `/pose`).
+mod codec;
+mod msgs;
+mod reader;
+mod writer;
+
+pub use codec::ImageFormat;
+pub use msgs::{
+    EgoStateMsg, ExtrinsicsMsg, GeometryMsg, PoseMsg, RaterMsg, RatersMsg, TrajectoryMsg,
+};
+pub use reader::{camera_name, open_samples, ReadOptions, ReadReport, SampleStream, TopicStats};
+pub use writer::{Compression, SampleWriter, WriterOptions};
+
+/// Topic names of the ntr layout.
+pub mod topic {
+    /// `ntr.EgoState` (JSON): scene, rig camera names, world pose, velocity, acceleration, command.
+    pub const EGO_STATE: &str = "/ego/state";
+    /// `foxglove.PoseInFrame`: world pose of the ego (for Foxglove and other tools).
+    pub const EGO_POSE: &str = "/ego/pose";
+    /// `foxglove.FrameTransforms`: world -> ego and ego -> cam_<name>.
+    pub const TF: &str = "/tf";
+    /// `ntr.Trajectory` (JSON).
+    pub const EXPERT: &str = "/plan/expert";
+    /// `ntr.RaterTrajectories` (JSON).
+    pub const RATERS: &str = "/plan/raters";
+    /// `ntr.SceneGeometry` (JSON).
+    pub const GEOMETRY: &str = "/scene/geometry";
+    /// Per-camera topic suffixes, see [`camera`].
+    pub const IMAGE: &str = "/image";
+    pub const CALIBRATION: &str = "/calibration";
+    pub const EXTRINSICS: &str = "/extrinsics";
+    pub const MASK: &str = "/mask";
+
+    /// `/cam/<name><suffix>`, e.g. `camera("front", IMAGE)` = `/cam/front/image`.
+    pub fn camera(name: &str, suffix: &str) -> String {
+        format!("/cam/{name}{suffix}")
+    }
+}
+
+pub(crate) fn data_err(msg: impl Into<String>) -> crate::Error {
+    crate::Error::Data(msg.into())
+}
