@@ -10,7 +10,9 @@ pub use codec::ImageFormat;
 pub use msgs::{
     EgoStateMsg, ExtrinsicsMsg, GeometryMsg, PoseMsg, RaterMsg, RatersMsg, TrajectoryMsg,
 };
-pub use reader::{camera_name, open_samples, ReadOptions, ReadReport, SampleStream, TopicStats};
+pub use reader::{
+    camera_name, mcap_files, open_samples, ReadOptions, ReadReport, SampleStream, TopicStats,
+};
 pub use writer::{Compression, SampleWriter, WriterOptions};
 
 /// Topic names of the ntr layout.

@@ -96,9 +96,9 @@ pub struct SampleStream {
     done: bool,
 }
 
-/// Open a `.mcap` file, or every `.mcap` file of a directory (sorted by name, not recursive).
-pub fn open_samples(path: &Path, opts: &ReadOptions) -> Result<SampleStream> {
-    let files = if path.is_dir() {
+/// The `.mcap` files of a directory (sorted by name, not recursive), or the file itself.
+pub fn mcap_files(path: &Path) -> Result<Vec<PathBuf>> {
+    if path.is_dir() {
         let mut v: Vec<PathBuf> = std::fs::read_dir(path)
             .map_err(|e| data_err(format!("{}: {e}", path.display())))?
             .filter_map(|e| e.ok().map(|e| e.path()))
@@ -111,17 +111,21 @@ pub fn open_samples(path: &Path, opts: &ReadOptions) -> Result<SampleStream> {
                 path.display()
             )));
         }
-        v
+        Ok(v)
     } else if path.is_file() {
-        vec![path.to_path_buf()]
+        Ok(vec![path.to_path_buf()])
     } else {
-        return Err(data_err(format!(
+        Err(data_err(format!(
             "{}: no such file or directory",
             path.display()
-        )));
-    };
+        )))
+    }
+}
+
+/// Open a `.mcap` file, or every `.mcap` file of a directory (sorted by name, not recursive).
+pub fn open_samples(path: &Path, opts: &ReadOptions) -> Result<SampleStream> {
     Ok(SampleStream {
-        files: files.into(),
+        files: mcap_files(path)?.into(),
         opts: opts.clone(),
         current: None,
         report: ReadReport::default(),
