@@ -3,3 +3,5 @@ pub mod gen;
 pub mod sample;
 pub mod world;
 pub use sample::*;
+pub mod loader;
+pub mod mcap;
