@@ -510,3 +510,112 @@ fn experts_score_high_and_raters_rank_below() {
         total / n as f32
     );
 }
+
+/// gen-data: deterministic splits and manifest, MCAP files that read back to the same samples,
+/// thread count not changing the output, and `ensure_dataset_with` generating only once.
+#[test]
+fn gen_data_writes_splits_that_read_back() {
+    use ntr::data::gen;
+    use ntr::data::mcap::{open_samples, ReadOptions};
+    let dir = std::env::temp_dir().join(format!("ntr_gen_test_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let cfg = WorldConfig {
+        cameras: 2,
+        width: 32,
+        height: 24,
+        samples_per_scene: 2,
+        ..Default::default()
+    };
+    let s = gen::generate_dataset(&dir.join("a"), 5, 7, &cfg, 2, false, &gen::write_scene).unwrap();
+    assert_eq!((s.scenes, s.samples, s.per_split), (5, 10, [6, 2, 2]));
+    assert_eq!(
+        ["train", "train", "train", "val", "test"],
+        [0, 1, 2, 3, 4].map(|i| gen::split_of(i, 5))
+    );
+    let manifest = std::fs::read_to_string(dir.join("a/dataset.json")).unwrap();
+    assert!(manifest.contains("\"complete\": true"));
+    let opts = ReadOptions {
+        horizon: 0,
+        ..Default::default()
+    };
+    let read: Vec<_> = open_samples(&dir.join("a/val/scene_00003.mcap"), &opts)
+        .unwrap()
+        .collect::<ntr::Result<Vec<_>>>()
+        .unwrap();
+    let want = world::generate_scene(gen::scene_seed(7, 3), &cfg).unwrap();
+    assert_eq!(read.len(), want.len());
+    for (r, w) in read.iter().zip(&want) {
+        assert_eq!(r.timestamp_ns, w.timestamp_ns);
+        assert_eq!(r.cameras.len(), 2);
+        assert_eq!(
+            r.cameras[0].rgb, w.cameras[0].rgb,
+            "PNG round trip is lossless"
+        );
+        assert_eq!(r.cameras[1].mask_bits, w.cameras[1].mask_bits);
+        assert_eq!(r.expert.poses.len(), w.expert.poses.len());
+        for (a, b) in r.expert.poses.iter().zip(&w.expert.poses) {
+            assert!((a.x - b.x).abs() < 1e-4 && (a.y - b.y).abs() < 1e-4);
+        }
+        assert_eq!(r.raters.len(), 3);
+        assert!(r.geometry.is_some());
+    }
+    // One thread gives byte-identical files.
+    gen::generate_dataset(&dir.join("b"), 5, 7, &cfg, 1, false, &gen::write_scene).unwrap();
+    for (split, i) in [("train", 0), ("val", 3), ("test", 4)] {
+        let f = format!("{split}/scene_{i:05}.mcap");
+        assert_eq!(
+            std::fs::read(dir.join("a").join(&f)).unwrap(),
+            std::fs::read(dir.join("b").join(&f)).unwrap(),
+            "{f}"
+        );
+    }
+    // Missing parent is an error naming the path.
+    let blocker = dir.join("file");
+    std::fs::write(&blocker, b"x").unwrap();
+    let e = gen::generate_dataset(
+        &blocker.join("sub"),
+        1,
+        0,
+        &cfg,
+        1,
+        false,
+        &gen::write_scene,
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("file"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// ensure_dataset_with: generates once (counting writes), then returns the existing root.
+#[test]
+fn ensure_dataset_generates_once() {
+    use ntr::data::gen;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let dir = std::env::temp_dir().join(format!("ntr_ensure_test_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let writes = AtomicUsize::new(0);
+    let sink = |p: &std::path::Path, s: &[ntr::data::Sample]| {
+        writes.fetch_add(1, Ordering::Relaxed);
+        assert_eq!(s.len(), 4);
+        assert_eq!(s[0].cameras.len(), 4);
+        std::fs::write(p, b"").map_err(ntr::Error::Io)
+    };
+    let t0 = std::time::Instant::now();
+    let root = gen::ensure_dataset_with(&dir, &sink).unwrap();
+    eprintln!(
+        "default dataset (in-memory sink): {:.2} s",
+        t0.elapsed().as_secs_f64()
+    );
+    assert_eq!(writes.load(Ordering::Relaxed), gen::DEFAULT_SCENES);
+    assert_eq!(root, dir.join(gen::DEFAULT_NAME));
+    assert!(root.join("test/scene_00023.mcap").exists());
+    let again = gen::ensure_dataset_with(&dir, &sink).unwrap();
+    assert_eq!(again, root);
+    assert_eq!(
+        writes.load(Ordering::Relaxed),
+        gen::DEFAULT_SCENES,
+        "regenerated"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -26,6 +26,8 @@ struct Cli {
 enum Command {
     /// Print the adapter ntr picks, its limits and the adapters it can see.
     Info,
+    /// Generate a synthetic driving dataset (MCAP, train/val/test splits).
+    GenData(ntr::data::gen::GenArgs),
 }
 
 fn device_options(cli: &Cli) -> DeviceOptions {
@@ -59,6 +61,7 @@ fn run(cli: Cli) -> ntr::Result<i32> {
             println!("tuning: {:?}", gpu.tuning);
             Ok(0)
         }
+        Command::GenData(args) => ntr::data::gen::run(&args),
     }
 }
 

@@ -1,1 +1,264 @@
-//! `ntr gen-data` and the embedded default dataset (placeholder until the MCAP writer lands).
+//! `ntr gen-data` and the embedded default dataset: synthetic scenes written as one MCAP file
+//! per scene under `train/`, `val/` and `test/`, plus a `dataset.json` manifest. Output is a
+//! function of (seed, scenes, world config) only, whatever the thread count.
+use crate::data::mcap::{SampleWriter, WriterOptions};
+use crate::data::world::{self, WorldConfig};
+use crate::data::Sample;
+use crate::{Error, Result};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+pub const SPLITS: [&str; 3] = ["train", "val", "test"];
+/// Bumped whenever generation changes what a seed produces.
+pub const DATASET_VERSION: u32 = 1;
+/// The embedded dataset: 24 scenes x 4 samples, 4 cameras at 224x128, 8 poses at 0.5 s.
+pub const DEFAULT_NAME: &str = "ntr-synth-v1";
+pub const DEFAULT_SCENES: usize = 24;
+pub const DEFAULT_SEED: u64 = 2024;
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct GenArgs {
+    /// Output directory (gets train/, val/, test/ and dataset.json)
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Number of scenes (about 10% each go to val and test)
+    #[arg(long, default_value_t = DEFAULT_SCENES)]
+    pub scenes: usize,
+    #[arg(long, default_value_t = DEFAULT_SEED)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 4)]
+    pub cameras: usize,
+    #[arg(long, default_value_t = 224)]
+    pub width: u32,
+    #[arg(long, default_value_t = 128)]
+    pub height: u32,
+    /// Expert poses per trajectory
+    #[arg(long, default_value_t = 8)]
+    pub horizon: usize,
+    /// Seconds between expert poses
+    #[arg(long, default_value_t = 0.5)]
+    pub dt: f32,
+    #[arg(long, default_value_t = 4)]
+    pub samples_per_scene: usize,
+    /// Worker threads (0: all cores)
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+}
+
+impl GenArgs {
+    pub fn world(&self) -> WorldConfig {
+        WorldConfig {
+            cameras: self.cameras,
+            width: self.width,
+            height: self.height,
+            horizon: self.horizon,
+            dt: self.dt,
+            samples_per_scene: self.samples_per_scene,
+            ..WorldConfig::default()
+        }
+    }
+}
+
+/// Split of scene `index` out of `scenes`: the last ~10% are test, the ~10% before are val
+/// (at least one each from 3 scenes on).
+pub fn split_of(index: usize, scenes: usize) -> &'static str {
+    let held = if scenes >= 3 { (scenes / 10).max(1) } else { 0 };
+    if index + held >= scenes {
+        "test"
+    } else if index + 2 * held >= scenes {
+        "val"
+    } else {
+        "train"
+    }
+}
+
+/// World seed of scene `index`.
+pub fn scene_seed(seed: u64, index: usize) -> u64 {
+    seed.wrapping_mul(1_000_003).wrapping_add(index as u64)
+}
+
+/// Write one scene's samples to `path` as MCAP (zstd chunks, PNG images; the layout of
+/// `crate::data::mcap`).
+pub fn write_scene(path: &Path, samples: &[Sample]) -> Result<()> {
+    let mut w = SampleWriter::create(path, &WriterOptions::default())?;
+    for s in samples {
+        w.write(s)?;
+    }
+    w.finish()
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct DatasetSummary {
+    pub root: PathBuf,
+    pub scenes: usize,
+    pub samples: usize,
+    pub per_split: [usize; 3],
+    pub seconds: f64,
+}
+
+/// Generate `scenes` scenes into `root` with `threads` workers (0: all cores), writing each
+/// with `write` (the MCAP writer for the CLI; tests can pass an in-memory sink).
+pub fn generate_dataset(
+    root: &Path,
+    scenes: usize,
+    seed: u64,
+    cfg: &WorldConfig,
+    threads: usize,
+    progress: bool,
+    write: &(dyn Fn(&Path, &[Sample]) -> Result<()> + Sync),
+) -> Result<DatasetSummary> {
+    let t0 = std::time::Instant::now();
+    for split in SPLITS {
+        std::fs::create_dir_all(root.join(split))
+            .map_err(|e| Error::Data(format!("{}: {e}", root.join(split).display())))?;
+    }
+    let threads = if threads == 0 {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        threads
+    }
+    .min(scenes.max(1));
+    let bar = if progress {
+        indicatif::ProgressBar::new(scenes as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{prefix} [{bar:30}] {pos}/{len} scenes {elapsed} (eta {eta})",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    bar.set_prefix("gen-data");
+    let next = AtomicUsize::new(0);
+    let counts = Mutex::new(([0usize; 3], 0usize));
+    let first_err: Mutex<Option<Error>> = Mutex::new(None);
+    std::thread::scope(|sc| {
+        for _ in 0..threads {
+            sc.spawn(|| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                if i >= scenes || first_err.lock().unwrap().is_some() {
+                    break;
+                }
+                let split = split_of(i, scenes);
+                let path = root.join(split).join(format!("scene_{i:05}.mcap"));
+                let r = world::generate_scene(scene_seed(seed, i), cfg)
+                    .and_then(|s| write(&path, &s).map(|_| s.len()));
+                match r {
+                    Ok(n) => {
+                        let mut c = counts.lock().unwrap();
+                        c.0[SPLITS.iter().position(|&s| s == split).unwrap()] += n;
+                        c.1 += n;
+                        bar.inc(1);
+                    }
+                    Err(e) => {
+                        first_err.lock().unwrap().get_or_insert(e);
+                    }
+                }
+            });
+        }
+    });
+    bar.finish_and_clear();
+    if let Some(e) = first_err.into_inner().unwrap() {
+        return Err(e);
+    }
+    let (per_split, samples) = counts.into_inner().unwrap();
+    let summary = DatasetSummary {
+        root: root.to_path_buf(),
+        scenes,
+        samples,
+        per_split,
+        seconds: t0.elapsed().as_secs_f64(),
+    };
+    let manifest = serde_json::json!({
+        "format": "ntr-synthetic",
+        "version": DATASET_VERSION,
+        "complete": true,
+        "seed": seed,
+        "scenes": scenes,
+        "samples": samples,
+        "samples_per_split": { "train": per_split[0], "val": per_split[1], "test": per_split[2] },
+        "world": {
+            "cameras": cfg.cameras, "width": cfg.width, "height": cfg.height,
+            "horizon": cfg.horizon, "dt": cfg.dt, "samples_per_scene": cfg.samples_per_scene,
+            "sample_interval": cfg.sample_interval, "hfov_deg": cfg.hfov_deg,
+        },
+    });
+    let text = serde_json::to_string_pretty(&manifest).map_err(|e| Error::Data(e.to_string()))?;
+    std::fs::write(root.join("dataset.json"), text)
+        .map_err(|e| Error::Data(format!("{}: {e}", root.join("dataset.json").display())))?;
+    Ok(summary)
+}
+
+fn is_complete(root: &Path) -> bool {
+    std::fs::read_to_string(root.join("dataset.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .is_some_and(|m| m["complete"] == true && m["version"] == DATASET_VERSION)
+}
+
+/// The small embedded dataset under `dir/ntr-synth-v1` (train/val/test), generated on first
+/// use (into a temporary directory, then renamed, so an interrupted run leaves nothing
+/// half-written behind). Returns its root.
+pub fn ensure_default_dataset(dir: &Path) -> Result<PathBuf> {
+    ensure_dataset_with(dir, &write_scene)
+}
+
+/// `ensure_default_dataset` with a custom scene writer.
+pub fn ensure_dataset_with(
+    dir: &Path,
+    write: &(dyn Fn(&Path, &[Sample]) -> Result<()> + Sync),
+) -> Result<PathBuf> {
+    let root = dir.join(DEFAULT_NAME);
+    if is_complete(&root) {
+        return Ok(root);
+    }
+    let tmp = dir.join(format!(".{DEFAULT_NAME}.tmp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    generate_dataset(
+        &tmp,
+        DEFAULT_SCENES,
+        DEFAULT_SEED,
+        &WorldConfig::default(),
+        0,
+        true,
+        write,
+    )?;
+    if root.exists() && !is_complete(&root) {
+        let _ = std::fs::remove_dir_all(&root);
+    }
+    if let Err(e) = std::fs::rename(&tmp, &root) {
+        let _ = std::fs::remove_dir_all(&tmp);
+        if !is_complete(&root) {
+            return Err(Error::Data(format!("{}: {e}", root.display())));
+        }
+    }
+    Ok(root)
+}
+
+/// `ntr gen-data`.
+pub fn run(args: &GenArgs) -> Result<i32> {
+    let cfg = args.world();
+    let s = generate_dataset(
+        &args.out,
+        args.scenes,
+        args.seed,
+        &cfg,
+        args.threads,
+        true,
+        &write_scene,
+    )?;
+    println!(
+        "wrote {} scenes / {} samples (train {}, val {}, test {}) to {} in {:.1} s",
+        s.scenes,
+        s.samples,
+        s.per_split[0],
+        s.per_split[1],
+        s.per_split[2],
+        s.root.display(),
+        s.seconds
+    );
+    Ok(0)
+}
