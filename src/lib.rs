@@ -8,6 +8,7 @@ pub mod data;
 pub mod device;
 pub mod error;
 pub mod kernels;
+pub mod metrics;
 pub mod nn;
 pub mod rng;
 pub mod tensor;
