@@ -1,9 +1,12 @@
 //! Thin host wrappers over the WGSL kernels in `shaders/`, one module per op family.
 //! Each wrapper checks shapes (errors name the op and the shapes), allocates its output from
 //! the pool and records one or a few dispatches; nothing waits for the GPU.
+pub mod dropout;
 pub mod elementwise;
 pub mod layernorm;
 pub mod matmul;
+pub mod patch_embed;
+pub mod tokens;
 
 use crate::device::{gpu, split_groups, Kernel, Params};
 use crate::tensor::Tensor;
