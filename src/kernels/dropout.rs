@@ -1,0 +1,83 @@
+//! Dropout (per element) and drop-path (per sample: a whole [T, D] block of sample b), both
+//! with probability p and kept values scaled by 1/(1-p). The mask is regenerated from
+//! (seed, step, unit index) by a counter-based hash (see shaders/dropout.wgsl), so backward
+//! needs no saved mask and a step replays exactly. Use a distinct seed per layer (e.g. a hash
+//! of the layer index) and the optimizer step as `step`.
+//!
+//! p = 0 is the identity and returns the input itself (shared storage, no dispatch).
+use super::launch_1d;
+use crate::device::Params;
+use crate::error::Error;
+use crate::kernel;
+use crate::tensor::{DType, Tensor};
+use crate::Result;
+
+kernel!(DROPOUT, "dropout", "dropout_apply", [Read, ReadWrite]);
+
+/// Mixed into the high seed word for drop-path, so a layer using one seed for both dropout
+/// and drop-path gets independent masks.
+pub const DROP_PATH_SALT: u32 = 0x9E37_79B9;
+
+/// The hash threshold: a unit is kept iff its hash >= round(p * 2^32).
+pub fn keep_threshold(p: f32) -> u32 {
+    (p as f64 * 4294967296.0).round().min(u32::MAX as f64) as u32
+}
+
+fn check_p(op: &'static str, p: f32) -> Result<()> {
+    if !(0.0..1.0).contains(&p) {
+        return Err(Error::Config(format!("{op}: p = {p} must be in [0, 1)")));
+    }
+    Ok(())
+}
+
+/// y = x * keep(i / per) / (1 - p).
+fn apply(
+    op: &'static str,
+    x: &Tensor,
+    p: f32,
+    seed: u64,
+    step: u32,
+    per: usize,
+    salt: u32,
+) -> Result<Tensor> {
+    check_p(op, p)?;
+    x.expect_dtype(op, "input", DType::F32)?;
+    if p == 0.0 {
+        return Ok(x.clone());
+    }
+    let y = Tensor::empty(x.shape());
+    let n = x.numel();
+    let params = Params::new()
+        .u(n)
+        .u(per.max(1))
+        .u(keep_threshold(p) as usize)
+        .f(1.0 / (1.0 - p))
+        .u(seed as u32 as usize)
+        .u(((seed >> 32) as u32 ^ salt) as usize)
+        .u(step as usize);
+    launch_1d(&DROPOUT, n, params, &[x, &y]);
+    Ok(y)
+}
+
+/// Element dropout: y[i] = x[i] / (1 - p) with probability 1 - p, else 0.
+pub fn dropout(x: &Tensor, p: f32, seed: u64, step: u32) -> Result<Tensor> {
+    apply("dropout", x, p, seed, step, 1, 0)
+}
+
+/// dx = dy * mask / (1 - p) with the mask of `dropout(.., p, seed, step)`.
+pub fn dropout_backward(dy: &Tensor, p: f32, seed: u64, step: u32) -> Result<Tensor> {
+    apply("dropout_backward", dy, p, seed, step, 1, 0)
+}
+
+/// Drop-path (stochastic depth) on x [B, ...]: sample b's whole block is kept and scaled by
+/// 1/(1-p) with probability 1 - p, else zeroed. Apply to a residual branch before the add.
+pub fn drop_path(x: &Tensor, p: f32, seed: u64, step: u32) -> Result<Tensor> {
+    let per = x.numel() / x.shape().first().copied().unwrap_or(1).max(1);
+    apply("drop_path", x, p, seed, step, per, DROP_PATH_SALT)
+}
+
+/// dx = dy * keep(b) / (1 - p) with the per-sample mask of `drop_path(.., p, seed, step)`.
+pub fn drop_path_backward(dy: &Tensor, p: f32, seed: u64, step: u32) -> Result<Tensor> {
+    let per = dy.numel() / dy.shape().first().copied().unwrap_or(1).max(1);
+    apply("drop_path_backward", dy, p, seed, step, per, DROP_PATH_SALT)
+}
