@@ -1,0 +1,89 @@
+// Patch embedding helpers: im2col / col2im for a Conv2d with kernel = stride = P and no
+// padding (patches do not overlap, so both are permutations), and image normalisation.
+// The matmul itself is kernels::matmul. Layouts: images [B, C, H, W]; cols
+// [B * Hp * Wp, C * P * P] with rows in patch order (py, px) and columns in (c, ky, kx) order,
+// the flattening of a PyTorch conv weight [D, C, P, P].
+
+struct Params {
+    n: u32, // B * C * H * W
+    c: u32,
+    h: u32,
+    w: u32,
+    p: u32,
+}
+
+@group(0) @binding(0) var<uniform> pr: Params;
+@group(0) @binding(1) var<storage, read> src: array<f32>;
+@group(0) @binding(2) var<storage, read_write> dst: array<f32>;
+
+const WG: u32 = 256u;
+
+fn index(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return (wg.x + wg.y * nwg.x) * WG + lid.x;
+}
+
+// Position in cols of image element i = ((b * C + c) * H + y) * W + x.
+fn col_index(i: u32) -> u32 {
+    let x = i % pr.w;
+    let y = (i / pr.w) % pr.h;
+    let c = (i / (pr.w * pr.h)) % pr.c;
+    let b = i / (pr.w * pr.h * pr.c);
+    let hp = pr.h / pr.p;
+    let wp = pr.w / pr.p;
+    let row = (b * hp + y / pr.p) * wp + x / pr.p;
+    let col = (c * pr.p + y % pr.p) * pr.p + x % pr.p;
+    return row * (pr.c * pr.p * pr.p) + col;
+}
+
+// One invocation per image element in both directions: reads (im2col) or writes (col2im)
+// stay contiguous along the image rows.
+@compute @workgroup_size(WG)
+fn im2col(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = index(wg, lid, nwg);
+    if (i >= pr.n) { return; }
+    dst[col_index(i)] = src[i];
+}
+
+@compute @workgroup_size(WG)
+fn col2im(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = index(wg, lid, nwg);
+    if (i >= pr.n) { return; }
+    dst[i] = src[col_index(i)];
+}
+
+// ---- normalise RGB HWC (u8 packed 4 per word, or f32 in [0, 1]) to f32 CHW ----
+// out[b, c, y, x] = (in[b, y, x, c] / (255 if u8) - mean[c]) / std[c].
+struct NormParams {
+    n: u32, // B * 3 * H * W
+    h: u32,
+    w: u32,
+    is_u8: u32,
+    mean0: f32,
+    mean1: f32,
+    mean2: f32,
+    std0: f32,
+    std1: f32,
+    std2: f32,
+}
+@group(0) @binding(0) var<uniform> np: NormParams;
+@group(0) @binding(1) var<storage, read> raw: array<u32>;
+@group(0) @binding(2) var<storage, read_write> norm_out: array<f32>;
+
+@compute @workgroup_size(WG)
+fn normalize_hwc(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = index(wg, lid, nwg);
+    if (i >= np.n) { return; }
+    let hw = np.h * np.w;
+    let c = (i / hw) % 3u;
+    let b = i / (3u * hw);
+    let s = (b * hw + i % hw) * 3u + c;
+    var v: f32;
+    if (np.is_u8 != 0u) {
+        v = f32((raw[s / 4u] >> (8u * (s % 4u))) & 255u) / 255.0;
+    } else {
+        v = bitcast<f32>(raw[s]);
+    }
+    var means = array<f32, 3>(np.mean0, np.mean1, np.mean2);
+    var stds = array<f32, 3>(np.std0, np.std1, np.std2);
+    norm_out[i] = (v - means[c]) / stds[c];
+}
