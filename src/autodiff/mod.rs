@@ -6,7 +6,9 @@
 //! inputs requires a gradient records nothing, and a backward closure is told which inputs
 //! need gradients so it skips the rest (a frozen ViT weight costs no backward matmul).
 mod ops;
+mod token_ops;
 pub use ops::LoraAdapter;
+pub use token_ops::DropSeed;
 
 use crate::kernels::elementwise;
 use crate::tensor::Tensor;

@@ -1,0 +1,150 @@
+//! Differentiable token-axis ops (concat, slice, gather, mask token, positional embedding,
+//! LayerScale), dropout and drop-path, and patch embedding.
+use super::{Graph, Var};
+use crate::kernels::{dropout as dr, patch_embed as pe, tokens as tk};
+use crate::tensor::Tensor;
+use crate::Result;
+
+/// Where a dropout mask comes from: (seed, step) make every step's mask reproducible.
+#[derive(Clone, Copy, Debug)]
+pub struct DropSeed {
+    pub seed: u64,
+    pub step: u32,
+}
+
+impl DropSeed {
+    /// An independent seed for another use in the same step (another layer or branch).
+    pub fn derive(self, tag: u64) -> DropSeed {
+        let mut z = self.seed ^ tag.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        DropSeed {
+            seed: z ^ (z >> 31),
+            step: self.step,
+        }
+    }
+}
+
+impl Graph {
+    /// Concatenate along the token axis; inputs of batch 1 are broadcast (parameters).
+    pub fn concat_tokens(&self, parts: &[&Var]) -> Result<Var> {
+        let values: Vec<&Tensor> = parts.iter().map(|v| &v.value).collect();
+        let y = tk::concat_tokens(&values)?;
+        let dims: Vec<(usize, usize)> =
+            parts.iter().map(|v| (v.shape()[0], v.shape()[1])).collect();
+        Ok(self.record(
+            y,
+            parts,
+            Box::new(move |dy, _| {
+                Ok(tk::concat_tokens_backward(dy, &dims)?
+                    .into_iter()
+                    .map(Some)
+                    .collect())
+            }),
+        ))
+    }
+
+    /// Tokens `start..end` of every sample.
+    pub fn slice_tokens(&self, x: &Var, start: usize, end: usize) -> Result<Var> {
+        let tokens = x.shape()[1];
+        Ok(self.record(
+            tk::slice_tokens(&x.value, start, end)?,
+            &[x],
+            Box::new(move |dy, _| Ok(vec![Some(tk::slice_tokens_backward(dy, tokens, start)?)])),
+        ))
+    }
+
+    /// Rows of x at u32 indices idx [B, M].
+    pub fn gather_tokens(&self, x: &Var, idx: &Tensor) -> Result<Var> {
+        let (xb, tokens) = (x.shape()[0], x.shape()[1]);
+        let iv = idx.clone();
+        Ok(self.record(
+            tk::gather_tokens(&x.value, idx)?,
+            &[x],
+            Box::new(move |dy, _| Ok(vec![Some(tk::gather_tokens_backward(dy, &iv, xb, tokens)?)])),
+        ))
+    }
+
+    /// Rows where mask [B, T] (u32) is set replaced by the learnable `token` [D].
+    pub fn mask_tokens(&self, x: &Var, mask: &Tensor, token: &Var) -> Result<Var> {
+        let mv = mask.clone();
+        Ok(self.record(
+            tk::mask_tokens(&x.value, mask, &token.value)?,
+            &[x, token],
+            Box::new(move |dy, _| {
+                let (dx, dt) = tk::mask_tokens_backward(dy, &mv)?;
+                Ok(vec![Some(dx), Some(dt)])
+            }),
+        ))
+    }
+
+    /// x + pos on tokens offset..offset + P, broadcast over the batch.
+    pub fn add_pos_embed(&self, x: &Var, pos: &Var, offset: usize) -> Result<Var> {
+        let p = pos.value.rows();
+        let pos_shape = pos.shape().to_vec();
+        Ok(self.record(
+            tk::add_pos_embed(&x.value, &pos.value, offset)?,
+            &[x, pos],
+            Box::new(move |dy, need| {
+                let (dx, dp) = tk::add_pos_embed_backward(dy, p, offset)?;
+                Ok(vec![
+                    Some(dx),
+                    need[1].then(|| dp.reshape(&pos_shape)).transpose()?,
+                ])
+            }),
+        ))
+    }
+
+    /// LayerScale: x * gamma over the last axis.
+    pub fn layer_scale(&self, x: &Var, gamma: &Var) -> Result<Var> {
+        let (xv, gv) = (x.value.clone(), gamma.value.clone());
+        Ok(self.record(
+            tk::layer_scale(&x.value, &gamma.value)?,
+            &[x, gamma],
+            Box::new(move |dy, _| {
+                let (dx, dg) = tk::layer_scale_backward(&xv, &gv, dy)?;
+                Ok(vec![Some(dx), Some(dg)])
+            }),
+        ))
+    }
+
+    /// Element dropout with probability p (identity when p = 0).
+    pub fn dropout(&self, x: &Var, p: f32, s: DropSeed) -> Result<Var> {
+        if p == 0.0 {
+            return Ok(x.clone());
+        }
+        Ok(self.record(
+            dr::dropout(&x.value, p, s.seed, s.step)?,
+            &[x],
+            Box::new(move |dy, _| Ok(vec![Some(dr::dropout_backward(dy, p, s.seed, s.step)?)])),
+        ))
+    }
+
+    /// Drop-path (stochastic depth): whole samples of a residual branch dropped with probability p.
+    pub fn drop_path(&self, x: &Var, p: f32, s: DropSeed) -> Result<Var> {
+        if p == 0.0 {
+            return Ok(x.clone());
+        }
+        Ok(self.record(
+            dr::drop_path(&x.value, p, s.seed, s.step)?,
+            &[x],
+            Box::new(move |dy, _| Ok(vec![Some(dr::drop_path_backward(dy, p, s.seed, s.step)?)])),
+        ))
+    }
+}
+
+impl Graph {
+    /// Patch embedding (Conv2d with kernel = stride = P): images [B, C, H, W] (an input, no
+    /// gradient) -> tokens [B, Hp*Wp, D] with weight [D, C, P, P] and bias [D].
+    pub fn patch_embed(&self, images: &Tensor, weight: &Var, bias: &Var) -> Result<Var> {
+        let (iv, wv) = (images.clone(), weight.value.clone());
+        Ok(self.record(
+            pe::patch_embed(images, &weight.value, Some(&bias.value))?,
+            &[weight, bias],
+            Box::new(move |dy, _| {
+                let g = pe::patch_embed_backward(&iv, &wv, dy, false)?;
+                Ok(vec![Some(g.dweight), Some(g.dbias)])
+            }),
+        ))
+    }
+}
