@@ -168,3 +168,59 @@ fn backward_needs_a_scalar() {
     let e = g.backward(&v).err().expect("error").to_string();
     assert!(e.contains("backward") && e.contains("[2]"), "{e}");
 }
+
+#[test]
+fn token_pipeline_patch_embed_concat_mask_slice_gather() {
+    // The ViT's input path: patches -> + pos -> mask token -> [scene, cls, patches] -> LN ->
+    // LayerScale -> slice scene tokens / gather patches.
+    let mut rng = Rng::new(21);
+    let (b, c, h, w, p, d) = (2, 3, 4, 6, 2, 5); // 2 x 3 = 6 patches per image
+    let images = upload(&rng.vec(b * c * h * w, 1.0), &[b, c, h, w]);
+    let pw = param(
+        &mut rng,
+        "patch_embed.proj.weight",
+        &[d, c, p, p],
+        0.5,
+        true,
+    );
+    let pb = param(&mut rng, "patch_embed.proj.bias", &[d], 0.5, true);
+    let pos = param(&mut rng, "pos_embed", &[1, 6, d], 0.5, true);
+    let cls = param(&mut rng, "cls_token", &[1, 1, d], 0.5, true);
+    let scene = param(&mut rng, "scene_tokens", &[b, 2, d], 0.5, true); // one set per "camera"
+    let mask_tok = param(&mut rng, "mask_token", &[d], 0.5, true);
+    let gamma = param(&mut rng, "ls.gamma", &[d], 1.0, true);
+    let ln_g = param(&mut rng, "norm.weight", &[d], 1.0, true);
+    let ln_b = param(&mut rng, "norm.bias", &[d], 0.5, false);
+    let mask = ntr::Tensor::from_u32(&[0, 1, 0, 0, 1, 0, 1, 0, 0, 0, 0, 1], &[b, 6]).unwrap();
+    let idx = ntr::Tensor::from_u32(&[1, 4, 4, 0, 5, 2], &[b, 3]).unwrap(); // duplicates
+    let t1 = upload(&rng.vec(b * 2 * d, 1.0), &[b, 2, d]);
+    let t2 = upload(&rng.vec(b * 3 * d, 1.0), &[b, 3, d]);
+    let forward = || {
+        let g = Graph::new();
+        let x = g
+            .patch_embed(&images, &g.param(&pw), &g.param(&pb))
+            .unwrap();
+        let x = g.add_pos_embed(&x, &g.param(&pos), 0).unwrap();
+        let x = g.mask_tokens(&x, &mask, &g.param(&mask_tok)).unwrap();
+        let x = g
+            .concat_tokens(&[&g.param(&scene), &g.param(&cls), &x])
+            .unwrap();
+        let x = g
+            .layernorm(&x, &g.param(&ln_g), &g.param(&ln_b), 1e-6)
+            .unwrap();
+        let x = g.layer_scale(&x, &g.param(&gamma)).unwrap();
+        let s = g.slice_tokens(&x, 0, 2).unwrap();
+        let patches = g.slice_tokens(&x, 3, 9).unwrap();
+        let z = g.gather_tokens(&patches, &idx).unwrap();
+        let l1 = loss_of(&g, &s, &t1);
+        let l2 = loss_of(&g, &z, &t2);
+        let l = g.add(&l1, &l2).unwrap();
+        (g, l)
+    };
+    check_params(
+        &[
+            &pw, &pb, &pos, &cls, &scene, &mask_tok, &gamma, &ln_g, &ln_b,
+        ],
+        &forward,
+    );
+}

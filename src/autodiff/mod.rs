@@ -173,7 +173,10 @@ impl Graph {
             let mask: Vec<bool> = inputs.iter().map(|&j| needs[j]).collect();
             let dxs = backward(&dy, &mask)?;
             for (&j, dx) in inputs.iter().zip(dxs) {
-                let Some(dx) = dx else { continue };
+                // an op may compute a gradient it was not asked for (shared kernels)
+                let Some(dx) = dx.filter(|_| needs[j]) else {
+                    continue;
+                };
                 grads[j] = Some(match grads[j].take() {
                     None => dx,
                     // out of place: backward closures may hand the same buffer to two inputs
