@@ -161,6 +161,109 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@end
 }
 
+// CPU-adapter variant (llvmpipe runs invocations as SIMD lanes and loads per lane unless the
+// address is provably the same for all lanes). Lanes walk M: each invocation owns RM rows and
+// the workgroup's TN columns, so every B load depends only on the workgroup id and is a
+// uniform (scalar) load; only the A loads are per lane. Workgroup (WGM, 1, 1).
+@compute @workgroup_size(WGM, 1, 1)
+fn matmul_rows(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
+    let m0 = (wg.x * WGM + lid.x) * RM;
+    let n0 = wg.y * TN;
+    if (m0 >= p.m) {
+        return;
+    }
+    let abase = (wg.z * p.a_stride + p.a_off) / 4u;
+    let bbase = (wg.z * p.b_stride + p.b_off) / 4u;
+    let k4n = (p.k + 3u) / 4u;
+    let lda4 = p.lda / 4u;
+    let ldb4 = p.ldb / 4u;
+//@for i in 0..RM
+//@for j in 0..TN/4
+    var acc{i}_{j} = vec4<f32>(0.0);
+//@end
+//@end
+//@if 1 - TA
+//@for i in 0..RM
+    let ra{i} = abase + min(m0 + {i}u, p.m - 1u) * lda4;
+//@end
+//@end
+//@if TA
+//@for i in 0..RM/4
+    let ca{i} = abase + min(m0 / 4u + {i}u, p.m / 4u - 1u);
+//@end
+//@end
+//@if 1 - TB
+//@for j in 0..TN/4
+    let cb{j} = bbase + min(n0 / 4u + {j}u, p.n / 4u - 1u);
+//@end
+//@end
+//@if TB
+//@for j in 0..TN
+    let rb{j} = bbase + min(n0 + {j}u, p.n - 1u) * ldb4;
+//@end
+//@end
+    for (var k4 = 0u; k4 < k4n; k4++) {
+        let k = k4 * 4u;
+//@if 1 - TA
+//@for i in 0..RM
+        let av{i} = a4[ra{i} + k4];
+//@end
+//@end
+//@if TA
+//@for kk in 0..4
+        let ka{kk} = min(k + {kk}u, p.k - 1u) * lda4;
+        let oka{kk} = k + {kk}u < p.k;
+//@for i in 0..RM/4
+        let ta{kk}_{i} = select(vec4<f32>(0.0), a4[ca{i} + ka{kk}], oka{kk});
+//@end
+//@end
+//@for i in 0..RM/4
+//@for c in 0..4
+        let av{i*4+c} = vec4<f32>(ta0_{i}[{c}], ta1_{i}[{c}], ta2_{i}[{c}], ta3_{i}[{c}]);
+//@end
+//@end
+//@end
+//@if 1 - TB
+//@for kk in 0..4
+        let kb{kk} = min(k + {kk}u, p.k - 1u) * ldb4;
+        let okb{kk} = k + {kk}u < p.k;
+//@for j in 0..TN/4
+        let bv{kk}_{j} = select(vec4<f32>(0.0), b4[cb{j} + kb{kk}], okb{kk});
+//@end
+//@end
+//@end
+//@if TB
+//@for j in 0..TN
+        let tb{j} = b4[rb{j} + k4];
+//@end
+//@for kk in 0..4
+//@for j in 0..TN/4
+        let bv{kk}_{j} = vec4<f32>(tb{4*j}[{kk}], tb{4*j+1}[{kk}], tb{4*j+2}[{kk}], tb{4*j+3}[{kk}]);
+//@end
+//@end
+//@end
+//@for i in 0..RM
+//@for kk in 0..4
+//@for j in 0..TN/4
+        acc{i}_{j} = fma(vec4<f32>(av{i}[{kk}]), bv{kk}_{j}, acc{i}_{j});
+//@end
+//@end
+//@end
+    }
+    let cbase = wg.z * p.c_stride + p.c_off;
+//@for i in 0..RM
+    if (m0 + {i}u < p.m) {
+//@for j in 0..TN/4
+//@for c in 0..4
+        if (n0 + {4*j+c}u < p.n) {
+            store(m0 + {i}u, n0 + {4*j+c}u, cbase, acc{i}_{j}[{c}]);
+        }
+//@end
+//@end
+    }
+//@end
+}
+
 fn a_at(base: u32, row: u32, k: u32) -> f32 {
     if (TA == 0u) {
         return a1[base + row * p.lda + k];

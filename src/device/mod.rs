@@ -26,6 +26,10 @@ pub struct Tuning {
     pub mm_tile: (u32, u32),
     /// Matmul workgroup (x over columns, y over rows).
     pub mm_workgroup: (u32, u32),
+    /// Use the lanes-along-M kernel (`matmul_rows`): B loads uniform across SIMD lanes,
+    /// which is what llvmpipe needs; `mm_tile` is then (rows per lane, columns per workgroup)
+    /// and the workgroup is `mm_workgroup.0 * mm_workgroup.1` lanes along M.
+    pub mm_rows: bool,
 }
 
 impl Tuning {
@@ -46,6 +50,11 @@ impl Tuning {
         if let Some(wg) = pair("NTR_MM_WORKGROUP").filter(|(x, y)| x * y > 0 && x * y <= 256) {
             t.mm_workgroup = wg;
         }
+        match std::env::var("NTR_MM_KERNEL").as_deref() {
+            Ok("rows") => t.mm_rows = true,
+            Ok("tiles") => t.mm_rows = false,
+            _ => {}
+        }
         t
     }
 
@@ -53,12 +62,14 @@ impl Tuning {
         match info.device_type {
             // llvmpipe: big per-invocation tiles, small workgroups, no shared memory.
             wgpu::DeviceType::Cpu => Tuning {
-                mm_tile: (16, 16),
-                mm_workgroup: (8, 4),
+                mm_tile: (4, 32),
+                mm_workgroup: (8, 1),
+                mm_rows: true,
             },
             _ => Tuning {
                 mm_tile: (4, 8),
                 mm_workgroup: (16, 16),
+                mm_rows: false,
             },
         }
     }
