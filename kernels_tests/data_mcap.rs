@@ -937,3 +937,64 @@ fn python_mcap_reads_our_files() {
         "{stdout}"
     );
 }
+
+#[test]
+fn data_info_command() {
+    let d = tmp("info");
+    let (good, s) = good_file(&d, 3);
+    let run = |p: &Path| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_ntr"))
+            .arg("data-info")
+            .arg(p)
+            .env("NTR_QUIET", "1")
+            .output()
+            .unwrap();
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stdout).into_owned(),
+        )
+    };
+    let (code, out) = run(&good);
+    assert_eq!(code, Some(0), "{out}");
+    for want in [
+        "samples:   3",
+        "front        20x10 (3)",
+        "left         12x8 (3)",
+        "8 poses at 0.5 s (3)",
+        "/cam/front/image",
+        "foxglove.CompressedImage",
+        "time span: 1.000000000 .. 2.000000000 (1.000 s)",
+        "problems:  none",
+        "verdict:   usable",
+    ] {
+        assert!(out.contains(want), "missing '{want}' in:\n{out}");
+    }
+    // A directory with a truncated file and a nuScenes-style file with ignored topics.
+    let bytes = std::fs::read(&good).unwrap();
+    std::fs::write(d.join("cut.mcap"), &bytes[..bytes.len() / 2]).unwrap();
+    write_nuscenes_like(&d.join("nusc.mcap"), 5.0, None);
+    let (code, out) = run(&d);
+    assert_eq!(code, Some(1), "{out}");
+    for want in [
+        "3 files",
+        "cut.mcap: truncated file",
+        "/LIDAR_TOP",
+        "topics ignored:",
+        "not enough future",
+        "NOT usable as it is",
+    ] {
+        assert!(out.contains(want), "missing '{want}' in:\n{out}");
+    }
+    let ignored = &out[out.find("topics ignored:").unwrap()..];
+    assert!(ignored.contains("/LIDAR_TOP"));
+    // Nothing usable at all.
+    let empty = d.join("junk.mcap");
+    std::fs::write(&empty, b"not an mcap file").unwrap();
+    let (code, out) = run(&empty);
+    assert_eq!(code, Some(1), "{out}");
+    assert!(
+        out.contains("not an MCAP file") && out.contains("verdict:   NOT usable"),
+        "{out}"
+    );
+    let _ = s;
+}

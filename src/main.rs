@@ -26,6 +26,8 @@ struct Cli {
 enum Command {
     /// Print the adapter ntr picks, its limits and the adapters it can see.
     Info,
+    /// Summarise an MCAP file or directory as driving samples; exit 1 if unusable.
+    DataInfo(ntr::data::info::DataInfoArgs),
 }
 
 fn device_options(cli: &Cli) -> DeviceOptions {
@@ -59,6 +61,7 @@ fn run(cli: Cli) -> ntr::Result<i32> {
             println!("tuning: {:?}", gpu.tuning);
             Ok(0)
         }
+        Command::DataInfo(args) => ntr::data::info::run(&args),
     }
 }
 

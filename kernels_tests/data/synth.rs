@@ -58,8 +58,15 @@ pub fn sample(seed: u64, t: u64, sizes: &[(u32, u32)], masks: bool) -> Sample {
                     }
                 }
             }
+            // Random bits in 4x4 blocks: exercises every bit, compresses like real masks.
             let mask_bits = if masks {
-                (0..w * h).map(|_| r.next_u64() as u8).collect()
+                let bw = w.div_ceil(4);
+                let blocks: Vec<u8> = (0..bw * h.div_ceil(4))
+                    .map(|_| r.next_u64() as u8)
+                    .collect();
+                (0..w * h)
+                    .map(|i| blocks[((i / w / 4) * bw + (i % w) / 4) as usize])
+                    .collect()
             } else {
                 Vec::new()
             };

@@ -32,6 +32,8 @@ pub struct LoaderConfig {
     /// Streaming (MCAP) sources shuffle file order and then within a buffer of this many
     /// samples; in-memory sources shuffle exactly.
     pub shuffle_buffer: usize,
+    /// Threads resizing / pooling the cameras of a batch (0: all cores, up to 8).
+    pub workers: usize,
 }
 
 impl Default for LoaderConfig {
@@ -46,6 +48,7 @@ impl Default for LoaderConfig {
             drop_last: false,
             prefetch: 2,
             shuffle_buffer: 256,
+            workers: 0,
         }
     }
 }
@@ -280,8 +283,8 @@ pub fn make_batch(samples: Vec<Arc<Sample>>, cfg: &LoaderConfig) -> Result<HostB
         samples: Vec::new(),
     };
     let (img_n, mask_n) = (3 * oh * ow, k * hp * wp);
-    for (i, s) in samples.iter().enumerate() {
-        for (j, c) in s.cameras.iter().enumerate() {
+    for s in &samples {
+        for c in &s.cameras {
             let (w, h) = (c.calib.width as usize, c.calib.height as usize);
             if c.rgb.len() != w * h * 3 || (!c.mask_bits.is_empty() && c.mask_bits.len() != w * h) {
                 return Err(Error::Data(format!(
@@ -289,25 +292,42 @@ pub fn make_batch(samples: Vec<Arc<Sample>>, cfg: &LoaderConfig) -> Result<HostB
                     s.scene, s.timestamp_ns, c.calib.name
                 )));
             }
-            let bv = i * v + j;
-            normalize_image(&c.rgb, w, h, ow, oh, &mut hb.images[bv * img_n..][..img_n]);
-            if !c.mask_bits.is_empty() {
-                mask_coverage(
-                    &c.mask_bits,
-                    w,
-                    h,
-                    hp,
-                    wp,
-                    &mut hb.masks[bv * mask_n..][..mask_n],
-                );
-                hb.mask_valid[bv] = 1.0;
-            }
         }
         hb.ego.extend_from_slice(&s.ego.features());
         for p in &s.expert.poses {
             hb.expert.extend_from_slice(&[p.x, p.y, p.heading]);
         }
     }
+    // One job per (sample, camera), writing disjoint slices: the result does not depend on
+    // the number of threads.
+    let mut jobs: Vec<_> = samples
+        .iter()
+        .flat_map(|s| s.cameras.iter())
+        .zip(hb.images.chunks_mut(img_n))
+        .zip(hb.masks.chunks_mut(mask_n))
+        .zip(hb.mask_valid.iter_mut())
+        .collect();
+    let workers = match cfg.workers {
+        0 => std::thread::available_parallelism().map_or(1, |n| n.get().min(8)),
+        n => n,
+    }
+    .min(jobs.len())
+    .max(1);
+    let per = jobs.len().div_ceil(workers);
+    std::thread::scope(|scope| {
+        for part in jobs.chunks_mut(per) {
+            scope.spawn(move || {
+                for (((c, img), mask), valid) in part.iter_mut() {
+                    let (w, h) = (c.calib.width as usize, c.calib.height as usize);
+                    normalize_image(&c.rgb, w, h, ow, oh, img);
+                    if !c.mask_bits.is_empty() {
+                        mask_coverage(&c.mask_bits, w, h, hp, wp, mask);
+                        **valid = 1.0;
+                    }
+                }
+            });
+        }
+    });
     hb.samples = samples;
     Ok(hb)
 }

@@ -1,5 +1,6 @@
 //! Driving data: the sample type, MCAP reading and writing, the synthetic world and the loader.
 pub mod sample;
 pub use sample::*;
+pub mod info;
 pub mod loader;
 pub mod mcap;

@@ -39,6 +39,9 @@ pub struct ReadOptions {
     pub cameras: Vec<String>,
     /// Step in seconds of the finite differences giving velocity and acceleration from poses.
     pub diff_dt: f32,
+    /// Do not print skipped files to stderr (they are in the report either way; `NTR_QUIET=1`
+    /// does the same).
+    pub quiet: bool,
 }
 
 impl Default for ReadOptions {
@@ -50,6 +53,7 @@ impl Default for ReadOptions {
             dt: 0.5,
             cameras: Vec::new(),
             diff_dt: 0.1,
+            quiet: false,
         }
     }
 }
@@ -181,8 +185,11 @@ impl SampleStream {
     /// Skip the file (returns None) or end the stream with the error.
     fn fail(&mut self, path: PathBuf, e: Error) -> Option<Error> {
         if self.opts.skip_bad_files {
-            let msg = e.to_string();
-            if std::env::var("NTR_QUIET").map_or(true, |v| v == "0") {
+            let msg = match e {
+                Error::Data(m) => m,
+                other => other.to_string(),
+            };
+            if !self.opts.quiet && std::env::var("NTR_QUIET").map_or(true, |v| v == "0") {
                 eprintln!("ntr: skipping bad file: {msg}");
             }
             self.report.skipped_files.push((path, msg));
