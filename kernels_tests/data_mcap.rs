@@ -243,6 +243,7 @@ fn trajectory_is_resampled_to_the_requested_horizon() {
 
 #[test]
 fn directory_is_read_in_file_order() {
+    fn is_send<T: Send>(_: &T) {}
     let d = tmp("dir");
     let a = synth::samples(6, 3, &SIZES[..2], false);
     let mut b = synth::samples(7, 2, &SIZES[..2], false);
@@ -263,7 +264,9 @@ fn directory_is_read_in_file_order() {
         ImageFormat::Png,
     );
     std::fs::write(d.join("notes.txt"), "not an mcap").unwrap();
-    let got = read_all(&d, &ReadOptions::default()).unwrap();
+    let stream = open_samples(&d, &ReadOptions::default()).unwrap();
+    is_send(&stream);
+    let got: Vec<Sample> = stream.map(|s| s.unwrap()).collect();
     assert_eq!(got, [a, b].concat());
     let empty = tmp("empty");
     assert!(open_samples(&empty, &ReadOptions::default()).is_err());

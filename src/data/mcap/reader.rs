@@ -362,13 +362,14 @@ impl PoseTrack {
 /// Counts the bytes handed to the MCAP reader, to find the chunk an error happened in.
 struct Counting {
     inner: BufReader<File>,
-    pos: std::rc::Rc<std::cell::Cell<u64>>,
+    pos: std::sync::Arc<std::sync::atomic::AtomicU64>,
 }
 
 impl std::io::Read for Counting {
     fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
         let n = self.inner.read(buf)?;
-        self.pos.set(self.pos.get() + n as u64);
+        self.pos
+            .fetch_add(n as u64, std::sync::atomic::Ordering::Relaxed);
         Ok(n)
     }
 }
@@ -415,7 +416,7 @@ fn chunk_times(path: &Path, pos: u64) -> Option<(u64, u64, u64)> {
 struct FileReader {
     path: PathBuf,
     msgs: mcap::io::MessageReader<Counting>,
-    pos: std::rc::Rc<std::cell::Cell<u64>>,
+    pos: std::sync::Arc<std::sync::atomic::AtomicU64>,
     roles: HashMap<u16, (Role, String)>,
     group: Option<Group>,
     pending: VecDeque<Pending>,
@@ -473,7 +474,7 @@ impl FileReader {
                     .collect()
             })
             .unwrap_or_default();
-        let pos = std::rc::Rc::new(std::cell::Cell::new(0));
+        let pos = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
         let src = Counting {
             inner: BufReader::with_capacity(1 << 20, f),
             pos: pos.clone(),
@@ -518,7 +519,10 @@ impl FileReader {
             Some((t, topic)) => format!("after log time {t} (last message on {topic})"),
             None => "before the first message".into(),
         };
-        if let Some((off, t0, t1)) = chunk_times(&self.path, self.pos.get()) {
+        if let Some((off, t0, t1)) = chunk_times(
+            &self.path,
+            self.pos.load(std::sync::atomic::Ordering::Relaxed),
+        ) {
             at += &format!(", in the chunk at byte {off} with log times {t0}..{t1}");
         }
         data_err(format!("{}: {kind} {at}: {e}", self.path.display()))
