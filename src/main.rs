@@ -28,6 +28,8 @@ enum Command {
     Info,
     /// Generate a synthetic driving dataset (MCAP, train/val/test splits).
     GenData(ntr::data::gen::GenArgs),
+    /// Summarise an MCAP file or directory as driving samples; exit 1 if unusable.
+    DataInfo(ntr::data::info::DataInfoArgs),
 }
 
 fn device_options(cli: &Cli) -> DeviceOptions {
@@ -62,6 +64,7 @@ fn run(cli: Cli) -> ntr::Result<i32> {
             Ok(0)
         }
         Command::GenData(args) => ntr::data::gen::run(&args),
+        Command::DataInfo(args) => ntr::data::info::run(&args),
     }
 }
 

@@ -3,5 +3,6 @@ pub mod gen;
 pub mod sample;
 pub mod world;
 pub use sample::*;
+pub mod info;
 pub mod loader;
 pub mod mcap;

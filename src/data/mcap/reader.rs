@@ -39,6 +39,9 @@ pub struct ReadOptions {
     pub cameras: Vec<String>,
     /// Step in seconds of the finite differences giving velocity and acceleration from poses.
     pub diff_dt: f32,
+    /// Do not print skipped files to stderr (they are in the report either way; `NTR_QUIET=1`
+    /// does the same).
+    pub quiet: bool,
 }
 
 impl Default for ReadOptions {
@@ -50,6 +53,7 @@ impl Default for ReadOptions {
             dt: 0.5,
             cameras: Vec::new(),
             diff_dt: 0.1,
+            quiet: false,
         }
     }
 }
@@ -181,8 +185,11 @@ impl SampleStream {
     /// Skip the file (returns None) or end the stream with the error.
     fn fail(&mut self, path: PathBuf, e: Error) -> Option<Error> {
         if self.opts.skip_bad_files {
-            let msg = e.to_string();
-            if std::env::var("NTR_QUIET").map_or(true, |v| v == "0") {
+            let msg = match e {
+                Error::Data(m) => m,
+                other => other.to_string(),
+            };
+            if !self.opts.quiet && std::env::var("NTR_QUIET").map_or(true, |v| v == "0") {
                 eprintln!("ntr: skipping bad file: {msg}");
             }
             self.report.skipped_files.push((path, msg));
@@ -355,13 +362,14 @@ impl PoseTrack {
 /// Counts the bytes handed to the MCAP reader, to find the chunk an error happened in.
 struct Counting {
     inner: BufReader<File>,
-    pos: std::rc::Rc<std::cell::Cell<u64>>,
+    pos: std::sync::Arc<std::sync::atomic::AtomicU64>,
 }
 
 impl std::io::Read for Counting {
     fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
         let n = self.inner.read(buf)?;
-        self.pos.set(self.pos.get() + n as u64);
+        self.pos
+            .fetch_add(n as u64, std::sync::atomic::Ordering::Relaxed);
         Ok(n)
     }
 }
@@ -408,7 +416,7 @@ fn chunk_times(path: &Path, pos: u64) -> Option<(u64, u64, u64)> {
 struct FileReader {
     path: PathBuf,
     msgs: mcap::io::MessageReader<Counting>,
-    pos: std::rc::Rc<std::cell::Cell<u64>>,
+    pos: std::sync::Arc<std::sync::atomic::AtomicU64>,
     roles: HashMap<u16, (Role, String)>,
     group: Option<Group>,
     pending: VecDeque<Pending>,
@@ -466,7 +474,7 @@ impl FileReader {
                     .collect()
             })
             .unwrap_or_default();
-        let pos = std::rc::Rc::new(std::cell::Cell::new(0));
+        let pos = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
         let src = Counting {
             inner: BufReader::with_capacity(1 << 20, f),
             pos: pos.clone(),
@@ -511,7 +519,10 @@ impl FileReader {
             Some((t, topic)) => format!("after log time {t} (last message on {topic})"),
             None => "before the first message".into(),
         };
-        if let Some((off, t0, t1)) = chunk_times(&self.path, self.pos.get()) {
+        if let Some((off, t0, t1)) = chunk_times(
+            &self.path,
+            self.pos.load(std::sync::atomic::Ordering::Relaxed),
+        ) {
             at += &format!(", in the chunk at byte {off} with log times {t0}..{t1}");
         }
         data_err(format!("{}: {kind} {at}: {e}", self.path.display()))
