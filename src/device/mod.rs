@@ -26,10 +26,6 @@ pub struct Tuning {
     pub mm_tile: (u32, u32),
     /// Matmul workgroup (x over columns, y over rows).
     pub mm_workgroup: (u32, u32),
-    /// Use the lanes-along-M kernel (`matmul_rows`): B loads uniform across SIMD lanes,
-    /// which is what llvmpipe needs; `mm_tile` is then (rows per lane, columns per workgroup)
-    /// and the workgroup is `mm_workgroup.0 * mm_workgroup.1` lanes along M.
-    pub mm_rows: bool,
 }
 
 impl Tuning {
@@ -50,26 +46,21 @@ impl Tuning {
         if let Some(wg) = pair("NTR_MM_WORKGROUP").filter(|(x, y)| x * y > 0 && x * y <= 256) {
             t.mm_workgroup = wg;
         }
-        match std::env::var("NTR_MM_KERNEL").as_deref() {
-            Ok("rows") => t.mm_rows = true,
-            Ok("tiles") => t.mm_rows = false,
-            _ => {}
-        }
         t
     }
 
     fn default_for(info: &wgpu::AdapterInfo) -> Self {
         match info.device_type {
             // llvmpipe: big per-invocation tiles, small workgroups, no shared memory.
+            // llvmpipe: every storage-buffer element a lane loads costs ~60 cycles per
+            // 8-lane SIMD group (measured), so the biggest tile that still compiles quickly.
             wgpu::DeviceType::Cpu => Tuning {
-                mm_tile: (4, 32),
-                mm_workgroup: (8, 1),
-                mm_rows: true,
+                mm_tile: (16, 16),
+                mm_workgroup: (8, 4),
             },
             _ => Tuning {
                 mm_tile: (4, 8),
                 mm_workgroup: (16, 16),
-                mm_rows: false,
             },
         }
     }

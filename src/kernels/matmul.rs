@@ -18,7 +18,6 @@ kernel!(
     "matmul_scalar",
     [Read, Read, Read, ReadWrite]
 );
-kernel!(MM_ROWS, "matmul", "matmul_rows", [Read, Read, Read, ReadWrite]);
 kernel!(BIAS_BWD, "matmul", "bias_backward", [Read, ReadWrite]);
 
 /// How to read the operands and where the result goes.
@@ -190,28 +189,12 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
         .u(sb.offset)
         .u(sc.offset);
     let bias_buf = spec.bias.map_or(&g.dummy, |b| b.buffer());
-    let (kernel, groups) = if !vec4 {
-        let groups = [
-            (n as u32).div_ceil(wgx * tn),
-            (m as u32).div_ceil(wgy * tm),
-            batch as u32,
-        ];
-        (&MM_SCALAR, groups)
-    } else if g.tuning.mm_rows {
-        let groups = [
-            (m as u32).div_ceil(wgx * wgy * tm),
-            (n as u32).div_ceil(tn),
-            batch as u32,
-        ];
-        (&MM_ROWS, groups)
-    } else {
-        let groups = [
-            (n as u32).div_ceil(wgx * tn),
-            (m as u32).div_ceil(wgy * tm),
-            batch as u32,
-        ];
-        (&MM_VEC4, groups)
-    };
+    let groups = [
+        (n as u32).div_ceil(wgx * tn),
+        (m as u32).div_ceil(wgy * tm),
+        batch as u32,
+    ];
+    let kernel = if vec4 { &MM_VEC4 } else { &MM_SCALAR };
     g.dispatch(
         kernel,
         &defines,
@@ -223,7 +206,7 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
 }
 
 /// The shader's compile-time constants: per-adapter tiles and the operand layouts.
-fn tile_defines(trans_a: bool, trans_b: bool) -> [(&'static str, u32); 8] {
+fn tile_defines(trans_a: bool, trans_b: bool) -> [(&'static str, u32); 6] {
     let t = gpu().tuning;
     [
         ("TM", t.mm_tile.0),
@@ -232,8 +215,6 @@ fn tile_defines(trans_a: bool, trans_b: bool) -> [(&'static str, u32); 8] {
         ("WGY", t.mm_workgroup.1),
         ("TA", trans_a as u32),
         ("TB", trans_b as u32),
-        ("RM", t.mm_tile.0),
-        ("WGM", t.mm_workgroup.0 * t.mm_workgroup.1),
     ]
 }
 
