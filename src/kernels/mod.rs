@@ -1,8 +1,10 @@
 //! Thin host wrappers over the WGSL kernels in `shaders/`, one module per op family.
 //! Each wrapper checks shapes (errors name the op and the shapes), allocates its output from
 //! the pool and records one or a few dispatches; nothing waits for the GPU.
+pub mod attention;
 pub mod elementwise;
 pub mod matmul;
+pub mod softmax;
 
 use crate::device::{gpu, split_groups, Kernel, Params};
 use crate::tensor::Tensor;

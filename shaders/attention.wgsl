@@ -1,0 +1,429 @@
+// Fused multi-head attention, forward and backward, FlashAttention style: the Tq x Tk score
+// matrix is never stored. Q [B, Tq, *], K and V [B, Tk, *], head h at columns
+// off + h*DH .. off + (h+1)*DH of rows that are `stride` floats apart, so q, k and v may be
+// column ranges of one packed qkv tensor (the same buffer bound three times).
+//
+// forward:   S = scale Q K^T (masked keys -inf), P = softmax_rows(S), O = P V,
+//            LSE = log sum_j exp S (-inf for a row whose keys are all masked; its O is 0).
+//            Online softmax over blocks of BK keys keeps only running max, sum and O.
+// backward:  stats = (LSE, D = rowsum(dO * O)) per row            (attention_backward_stats)
+//            P = exp(S - LSE), dS = P (dO V^T - D)
+//            dQ = scale dS K        (attention_backward_dq: over query blocks, loops keys)
+//            dK = scale dS^T Q, dV = P^T dO (attention_backward_dkv: over key blocks, loops
+//            queries). Each gradient element is summed by one invocation in a fixed order:
+//            no atomics, deterministic.
+//
+// Work split: workgroup (x: block of WG*TQ query rows (keys for dkv), y: head, z: batch).
+// Invocation `lid` owns rows first + i*WG, i < TQ (TK for dkv), kept in registers; every
+// invocation of a workgroup walks the same keys (queries), so those loads have uniform
+// addresses (one load broadcast to all lanes on lavapipe, a broadcast on a GPU).
+//
+// Host-defined constants (prepended): DH head dim; WG invocations per workgroup; TQ query
+// rows per invocation and BK keys per block (forward, dq); TK key rows per invocation and BQ
+// queries per block (dkv). Scale is folded into q on load.
+
+struct Params {
+    batch: u32,
+    tq: u32,
+    tk: u32,
+    heads: u32,
+    scale: f32,
+    has_mask: u32,
+    // row stride and column offset (elements) of each operand
+    q_stride: u32,
+    q_off: u32,
+    k_stride: u32,
+    k_off: u32,
+    v_stride: u32,
+    v_off: u32,
+    // O and dO: contiguous [B, Tq, heads*DH]
+    o_stride: u32,
+    // gradients: dq (dq kernel) or dk (dkv kernel) at binding 7, dv at binding 8
+    ga_stride: u32,
+    ga_off: u32,
+    gb_stride: u32,
+    gb_off: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> q_in: array<f32>;
+@group(0) @binding(2) var<storage, read> k_in: array<f32>;
+@group(0) @binding(3) var<storage, read> v_in: array<f32>;
+@group(0) @binding(4) var<storage, read> mask_in: array<u32>;
+// forward outputs
+@group(0) @binding(5) var<storage, read_write> o_out: array<f32>;
+@group(0) @binding(6) var<storage, read_write> lse_out: array<f32>;
+// backward inputs and outputs
+@group(0) @binding(5) var<storage, read> do_in: array<f32>;
+@group(0) @binding(6) var<storage, read> stats_in: array<vec2<f32>>;
+@group(0) @binding(7) var<storage, read_write> grad_a: array<f32>;
+@group(0) @binding(8) var<storage, read_write> grad_b: array<f32>;
+
+const DH4: u32 = (DH + 3u) / 4u;
+// Running-max start and masked-score value: finite so that exp(m - m_new) is never NaN.
+const NEG: f32 = -1.0e30;
+
+// Four consecutive head-dim elements from d4*4 (zero past DH when DH % 4 != 0). One function
+// per buffer: an entry point may only touch the globals of its own binding layout.
+fn ld_q(base: u32, d4: u32) -> vec4<f32> {
+    let i = base + d4 * 4u;
+    if (DH % 4u == 0u) {
+        return vec4<f32>(q_in[i], q_in[i + 1u], q_in[i + 2u], q_in[i + 3u]);
+    }
+    var r = vec4<f32>(0.0);
+    for (var c = 0u; c < 4u; c++) {
+        if (d4 * 4u + c < DH) {
+            r[c] = q_in[i + c];
+        }
+    }
+    return r;
+}
+
+fn ld_k(base: u32, d4: u32) -> vec4<f32> {
+    let i = base + d4 * 4u;
+    if (DH % 4u == 0u) {
+        return vec4<f32>(k_in[i], k_in[i + 1u], k_in[i + 2u], k_in[i + 3u]);
+    }
+    var r = vec4<f32>(0.0);
+    for (var c = 0u; c < 4u; c++) {
+        if (d4 * 4u + c < DH) {
+            r[c] = k_in[i + c];
+        }
+    }
+    return r;
+}
+
+fn ld_v(base: u32, d4: u32) -> vec4<f32> {
+    let i = base + d4 * 4u;
+    if (DH % 4u == 0u) {
+        return vec4<f32>(v_in[i], v_in[i + 1u], v_in[i + 2u], v_in[i + 3u]);
+    }
+    var r = vec4<f32>(0.0);
+    for (var c = 0u; c < 4u; c++) {
+        if (d4 * 4u + c < DH) {
+            r[c] = v_in[i + c];
+        }
+    }
+    return r;
+}
+
+fn ld_do(base: u32, d4: u32) -> vec4<f32> {
+    let i = base + d4 * 4u;
+    if (DH % 4u == 0u) {
+        return vec4<f32>(do_in[i], do_in[i + 1u], do_in[i + 2u], do_in[i + 3u]);
+    }
+    var r = vec4<f32>(0.0);
+    for (var c = 0u; c < 4u; c++) {
+        if (d4 * 4u + c < DH) {
+            r[c] = do_in[i + c];
+        }
+    }
+    return r;
+}
+
+// Store four head-dim elements from d4*4, skipping those past DH.
+fn st_o(base: u32, d4: u32, v: vec4<f32>) {
+    for (var c = 0u; c < 4u; c++) {
+        if (DH % 4u == 0u || d4 * 4u + c < DH) {
+            o_out[base + d4 * 4u + c] = v[c];
+        }
+    }
+}
+
+fn st_ga(base: u32, d4: u32, v: vec4<f32>) {
+    for (var c = 0u; c < 4u; c++) {
+        if (DH % 4u == 0u || d4 * 4u + c < DH) {
+            grad_a[base + d4 * 4u + c] = v[c];
+        }
+    }
+}
+
+fn st_gb(base: u32, d4: u32, v: vec4<f32>) {
+    for (var c = 0u; c < 4u; c++) {
+        if (DH % 4u == 0u || d4 * 4u + c < DH) {
+            grad_b[base + d4 * 4u + c] = v[c];
+        }
+    }
+}
+
+fn hsum(v: vec4<f32>) -> f32 {
+    return (v.x + v.y) + (v.z + v.w);
+}
+
+fn key_ok(b: u32, j: u32) -> bool {
+    return j < p.tk && (p.has_mask == 0u || mask_in[b * p.tk + min(j, p.tk - 1u)] != 0u);
+}
+
+// Element offset of head `h` in row `row` of batch `b` of an operand with `t` rows.
+fn row_base(b: u32, t: u32, row: u32, stride: u32, off: u32, h: u32) -> u32 {
+    return (b * t + row) * stride + off + h * DH;
+}
+
+@compute @workgroup_size(WG)
+fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
+    let h = wg.y;
+    let b = wg.z;
+    let first = wg.x * WG * TQ + lid.x;
+    var q: array<vec4<f32>, TQ * DH4>;
+    var o: array<vec4<f32>, TQ * DH4>;
+    var m: array<f32, TQ>;
+    var l: array<f32, TQ>;
+    for (var i = 0u; i < TQ; i++) {
+        // rows past Tq are clamped (and not stored) so every lane runs the same loop
+        let row = min(first + i * WG, p.tq - 1u);
+        let base = row_base(b, p.tq, row, p.q_stride, p.q_off, h);
+        for (var d4 = 0u; d4 < DH4; d4++) {
+            q[i * DH4 + d4] = ld_q(base, d4) * p.scale;
+            o[i * DH4 + d4] = vec4<f32>(0.0);
+        }
+        m[i] = NEG;
+        l[i] = 0.0;
+    }
+    for (var k0 = 0u; k0 < p.tk; k0 += BK) {
+        // s[i * BK + jj]: score of query i with key k0 + jj, then its unnormalised probability
+        var s: array<f32, TQ * BK>;
+        var ok: array<bool, BK>;
+        for (var jj = 0u; jj < BK; jj++) {
+            let j = k0 + jj;
+            ok[jj] = key_ok(b, j);
+            let kb = row_base(b, p.tk, min(j, p.tk - 1u), p.k_stride, p.k_off, h);
+            var acc: array<vec4<f32>, TQ>;
+            for (var d4 = 0u; d4 < DH4; d4++) {
+                let kv = ld_k(kb, d4);
+                for (var i = 0u; i < TQ; i++) {
+                    acc[i] = fma(q[i * DH4 + d4], kv, acc[i]);
+                }
+            }
+            for (var i = 0u; i < TQ; i++) {
+                s[i * BK + jj] = select(NEG, hsum(acc[i]), ok[jj]);
+            }
+        }
+        var corr: array<f32, TQ>;
+        for (var i = 0u; i < TQ; i++) {
+            var mx = m[i];
+            for (var jj = 0u; jj < BK; jj++) {
+                mx = max(mx, s[i * BK + jj]);
+            }
+            corr[i] = exp(m[i] - mx);
+            var sum = 0.0;
+            for (var jj = 0u; jj < BK; jj++) {
+                let e = select(0.0, exp(s[i * BK + jj] - mx), ok[jj]);
+                s[i * BK + jj] = e;
+                sum += e;
+            }
+            l[i] = l[i] * corr[i] + sum;
+            m[i] = mx;
+        }
+        for (var d4 = 0u; d4 < DH4; d4++) {
+            var acc: array<vec4<f32>, TQ>;
+            for (var i = 0u; i < TQ; i++) {
+                acc[i] = o[i * DH4 + d4] * corr[i];
+            }
+            for (var jj = 0u; jj < BK; jj++) {
+                let vb = row_base(b, p.tk, min(k0 + jj, p.tk - 1u), p.v_stride, p.v_off, h);
+                let vv = ld_v(vb, d4);
+                for (var i = 0u; i < TQ; i++) {
+                    acc[i] = fma(vec4<f32>(s[i * BK + jj]), vv, acc[i]);
+                }
+            }
+            for (var i = 0u; i < TQ; i++) {
+                o[i * DH4 + d4] = acc[i];
+            }
+        }
+    }
+    for (var i = 0u; i < TQ; i++) {
+        let row = first + i * WG;
+        if (row < p.tq) {
+            let has = l[i] > 0.0;
+            let inv = select(0.0, 1.0 / l[i], has);
+            let base = row_base(b, p.tq, row, p.o_stride, 0u, h);
+            for (var d4 = 0u; d4 < DH4; d4++) {
+                st_o(base, d4, o[i * DH4 + d4] * inv);
+            }
+            let neg_inf = bitcast<f32>(0xff800000u);
+            lse_out[(b * p.heads + h) * p.tq + row] = select(neg_inf, m[i] + log(l[i]), has);
+        }
+    }
+}
+
+// stats[(b*H + h)*Tq + i] = (LSE, rowsum(dO * O)); one invocation per row, 64 per workgroup.
+// Bindings: 1 O, 2 dO, 3 LSE, 4 stats.
+@group(0) @binding(1) var<storage, read> so_in: array<f32>;
+@group(0) @binding(2) var<storage, read> sdo_in: array<f32>;
+@group(0) @binding(3) var<storage, read> slse_in: array<f32>;
+@group(0) @binding(4) var<storage, read_write> stats_out: array<vec2<f32>>;
+
+@compute @workgroup_size(64)
+fn attention_backward_stats(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = (wg.x + wg.y * nwg.x) * 64u + lid.x;
+    let bh = idx / p.tq;
+    if (bh >= p.batch * p.heads) {
+        return;
+    }
+    let row = idx % p.tq;
+    let b = bh / p.heads;
+    let h = bh % p.heads;
+    let base = row_base(b, p.tq, row, p.o_stride, 0u, h);
+    var acc = 0.0;
+    for (var d = 0u; d < DH; d++) {
+        acc = fma(so_in[base + d], sdo_in[base + d], acc);
+    }
+    stats_out[idx] = vec2<f32>(slse_in[idx], acc);
+}
+
+@compute @workgroup_size(WG)
+fn attention_backward_dq(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
+    let h = wg.y;
+    let b = wg.z;
+    let first = wg.x * WG * TQ + lid.x;
+    var q: array<vec4<f32>, TQ * DH4>;
+    var dout: array<vec4<f32>, TQ * DH4>;
+    var dq: array<vec4<f32>, TQ * DH4>;
+    var lse: array<f32, TQ>;
+    var drow: array<f32, TQ>;
+    for (var i = 0u; i < TQ; i++) {
+        let row = min(first + i * WG, p.tq - 1u);
+        let qb = row_base(b, p.tq, row, p.q_stride, p.q_off, h);
+        let ob = row_base(b, p.tq, row, p.o_stride, 0u, h);
+        for (var d4 = 0u; d4 < DH4; d4++) {
+            q[i * DH4 + d4] = ld_q(qb, d4) * p.scale;
+            dout[i * DH4 + d4] = ld_do(ob, d4);
+            dq[i * DH4 + d4] = vec4<f32>(0.0);
+        }
+        let st = stats_in[(b * p.heads + h) * p.tq + row];
+        lse[i] = st.x;
+        drow[i] = st.y;
+    }
+    for (var k0 = 0u; k0 < p.tk; k0 += BK) {
+        var ds: array<f32, TQ * BK>;
+        for (var jj = 0u; jj < BK; jj++) {
+            let j = k0 + jj;
+            let ok = key_ok(b, j);
+            let jc = min(j, p.tk - 1u);
+            let kb = row_base(b, p.tk, jc, p.k_stride, p.k_off, h);
+            let vb = row_base(b, p.tk, jc, p.v_stride, p.v_off, h);
+            var sacc: array<vec4<f32>, TQ>;
+            var pacc: array<vec4<f32>, TQ>;
+            for (var d4 = 0u; d4 < DH4; d4++) {
+                let kv = ld_k(kb, d4);
+                let vv = ld_v(vb, d4);
+                for (var i = 0u; i < TQ; i++) {
+                    sacc[i] = fma(q[i * DH4 + d4], kv, sacc[i]);
+                    pacc[i] = fma(dout[i * DH4 + d4], vv, pacc[i]);
+                }
+            }
+            for (var i = 0u; i < TQ; i++) {
+                // select, not multiply: exp may be inf for a fully masked row (LSE = -inf)
+                let pr = select(0.0, exp(hsum(sacc[i]) - lse[i]), ok);
+                ds[i * BK + jj] = pr * (hsum(pacc[i]) - drow[i]);
+            }
+        }
+        for (var d4 = 0u; d4 < DH4; d4++) {
+            var acc: array<vec4<f32>, TQ>;
+            for (var i = 0u; i < TQ; i++) {
+                acc[i] = dq[i * DH4 + d4];
+            }
+            for (var jj = 0u; jj < BK; jj++) {
+                let kb = row_base(b, p.tk, min(k0 + jj, p.tk - 1u), p.k_stride, p.k_off, h);
+                let kv = ld_k(kb, d4);
+                for (var i = 0u; i < TQ; i++) {
+                    acc[i] = fma(vec4<f32>(ds[i * BK + jj]), kv, acc[i]);
+                }
+            }
+            for (var i = 0u; i < TQ; i++) {
+                dq[i * DH4 + d4] = acc[i];
+            }
+        }
+    }
+    for (var i = 0u; i < TQ; i++) {
+        let row = first + i * WG;
+        if (row < p.tq) {
+            let base = row_base(b, p.tq, row, p.ga_stride, p.ga_off, h);
+            for (var d4 = 0u; d4 < DH4; d4++) {
+                st_ga(base, d4, dq[i * DH4 + d4] * p.scale);
+            }
+        }
+    }
+}
+
+@compute @workgroup_size(WG)
+fn attention_backward_dkv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
+    let h = wg.y;
+    let b = wg.z;
+    let first = wg.x * WG * TK + lid.x;
+    var kr: array<vec4<f32>, TK * DH4>;
+    var vr: array<vec4<f32>, TK * DH4>;
+    var dk: array<vec4<f32>, TK * DH4>;
+    var dv: array<vec4<f32>, TK * DH4>;
+    var ok: array<bool, TK>;
+    for (var jj = 0u; jj < TK; jj++) {
+        let j = first + jj * WG;
+        ok[jj] = key_ok(b, j);
+        let jc = min(j, p.tk - 1u);
+        let kb = row_base(b, p.tk, jc, p.k_stride, p.k_off, h);
+        let vb = row_base(b, p.tk, jc, p.v_stride, p.v_off, h);
+        for (var d4 = 0u; d4 < DH4; d4++) {
+            kr[jj * DH4 + d4] = ld_k(kb, d4);
+            vr[jj * DH4 + d4] = ld_v(vb, d4);
+            dk[jj * DH4 + d4] = vec4<f32>(0.0);
+            dv[jj * DH4 + d4] = vec4<f32>(0.0);
+        }
+    }
+    for (var i0 = 0u; i0 < p.tq; i0 += BQ) {
+        // pr, ds[jj * BQ + ii]: probability and score gradient of key jj with query i0 + ii
+        var pr: array<f32, TK * BQ>;
+        var ds: array<f32, TK * BQ>;
+        for (var ii = 0u; ii < BQ; ii++) {
+            let i = i0 + ii;
+            let ic = min(i, p.tq - 1u);
+            let qb = row_base(b, p.tq, ic, p.q_stride, p.q_off, h);
+            let ob = row_base(b, p.tq, ic, p.o_stride, 0u, h);
+            let st = stats_in[(b * p.heads + h) * p.tq + ic];
+            var sacc: array<vec4<f32>, TK>;
+            var pacc: array<vec4<f32>, TK>;
+            for (var d4 = 0u; d4 < DH4; d4++) {
+                let qv = ld_q(qb, d4) * p.scale;
+                let dov = ld_do(ob, d4);
+                for (var jj = 0u; jj < TK; jj++) {
+                    sacc[jj] = fma(kr[jj * DH4 + d4], qv, sacc[jj]);
+                    pacc[jj] = fma(vr[jj * DH4 + d4], dov, pacc[jj]);
+                }
+            }
+            for (var jj = 0u; jj < TK; jj++) {
+                let pj = select(0.0, exp(hsum(sacc[jj]) - st.x), ok[jj] && i < p.tq);
+                pr[jj * BQ + ii] = pj;
+                ds[jj * BQ + ii] = pj * (hsum(pacc[jj]) - st.y);
+            }
+        }
+        for (var d4 = 0u; d4 < DH4; d4++) {
+            var qv: array<vec4<f32>, BQ>;
+            var dov: array<vec4<f32>, BQ>;
+            for (var ii = 0u; ii < BQ; ii++) {
+                let ic = min(i0 + ii, p.tq - 1u);
+                qv[ii] = ld_q(row_base(b, p.tq, ic, p.q_stride, p.q_off, h), d4) * p.scale;
+                dov[ii] = ld_do(row_base(b, p.tq, ic, p.o_stride, 0u, h), d4);
+            }
+            for (var jj = 0u; jj < TK; jj++) {
+                var a = dk[jj * DH4 + d4];
+                var c = dv[jj * DH4 + d4];
+                for (var ii = 0u; ii < BQ; ii++) {
+                    a = fma(vec4<f32>(ds[jj * BQ + ii]), qv[ii], a);
+                    c = fma(vec4<f32>(pr[jj * BQ + ii]), dov[ii], c);
+                }
+                dk[jj * DH4 + d4] = a;
+                dv[jj * DH4 + d4] = c;
+            }
+        }
+    }
+    for (var jj = 0u; jj < TK; jj++) {
+        let j = first + jj * WG;
+        if (j < p.tk) {
+            let kb = row_base(b, p.tk, j, p.ga_stride, p.ga_off, h);
+            let vb = row_base(b, p.tk, j, p.gb_stride, p.gb_off, h);
+            for (var d4 = 0u; d4 < DH4; d4++) {
+                st_ga(kb, d4, dk[jj * DH4 + d4]);
+                st_gb(vb, d4, dv[jj * DH4 + d4]);
+            }
+        }
+    }
+}
