@@ -4,62 +4,7 @@
 //! gradient.
 mod common;
 use common::*;
-use ntr::autodiff::{Graph, LoraAdapter, Param};
-use ntr::Tensor;
-
-fn param(rng: &mut Rng, name: &str, shape: &[usize], scale: f64, trainable: bool) -> Param {
-    let n: usize = shape.iter().product();
-    Param::new(name, upload(&rng.vec(n, scale), shape), trainable)
-}
-
-/// Sum of sigmoid(y) * target: a smooth scalar whose gradients are O(0.1), well above the
-/// absolute tolerance (a mean would shrink them towards it and hide missing terms).
-fn loss_of(g: &Graph, y: &ntr::autodiff::Var, target: &Tensor) -> ntr::autodiff::Var {
-    let s = g.sigmoid(y).unwrap();
-    let n = s.value.numel();
-    // sum(s * t) / n as a matmul of [1, n] x [n, 1]
-    let s_row = g.reshape(&s, &[1, n]).unwrap();
-    let t = g.input(&target.reshape(&[n, 1]).unwrap());
-    let l = g.matmul(&s_row, &t, false, false).unwrap();
-    g.reshape(&l, &[1]).unwrap()
-}
-
-/// Check d loss / d p for every trainable param by central differences of `forward`.
-fn check_params(params: &[&Param], forward: &dyn Fn() -> (Graph, ntr::autodiff::Var)) {
-    let (g, loss) = forward();
-    let grads = g.backward(&loss).unwrap();
-    let mut rng = Rng::new(99);
-    for p in params {
-        let got = grads.param(p).map(download);
-        if !p.trainable {
-            assert!(got.is_none(), "{}: frozen parameter got a gradient", p.name);
-            continue;
-        }
-        let got = got.unwrap_or_else(|| panic!("{}: no gradient", p.name));
-        let base = download(&p.value);
-        let coords = sample_coords(&mut rng, base.len(), 12);
-        let mut fd = Vec::new();
-        for &i in &coords {
-            let mut v = base.clone();
-            let eps = 1e-2;
-            v[i] = base[i] + eps;
-            p.value.write(&to_f32(&v)).unwrap();
-            let lp = forward().1.value.item() as f64;
-            v[i] = base[i] - eps;
-            p.value.write(&to_f32(&v)).unwrap();
-            let lm = forward().1.value.item() as f64;
-            fd.push((lp - lm) / (2.0 * eps));
-        }
-        p.value.write(&to_f32(&base)).unwrap();
-        assert_close(
-            &format!("d loss / d {}", p.name),
-            &pick(&got, &coords),
-            &fd,
-            1e-3,
-            1e-2,
-        );
-    }
-}
+use ntr::autodiff::{Graph, LoraAdapter};
 
 #[test]
 fn mlp_with_lora_layernorm_residual() {

@@ -5,6 +5,7 @@
 //! Frozen parameters and inputs enter the graph without `requires_grad`; an op none of whose
 //! inputs requires a gradient records nothing, and a backward closure is told which inputs
 //! need gradients so it skips the rest (a frozen ViT weight costs no backward matmul).
+mod attn_ops;
 mod ops;
 mod token_ops;
 pub use ops::LoraAdapter;

@@ -1,6 +1,7 @@
 //! Thin host wrappers over the WGSL kernels in `shaders/`, one module per op family.
 //! Each wrapper checks shapes (errors name the op and the shapes), allocates its output from
 //! the pool and records one or a few dispatches; nothing waits for the GPU.
+pub mod attention;
 pub mod dropout;
 pub mod elementwise;
 pub mod layernorm;
@@ -9,6 +10,7 @@ pub mod matmul;
 pub mod optim;
 pub mod patch_embed;
 pub mod reduce;
+pub mod softmax;
 pub mod tokens;
 
 use crate::device::{gpu, split_groups, Kernel, Params};

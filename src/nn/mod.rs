@@ -2,6 +2,7 @@
 //! and lists its parameters with their checkpoint names (timm names for the ViT).
 mod init;
 mod linear;
+pub mod vit;
 
 pub use init::Init;
 pub use linear::{LayerNorm, Linear, Lora, Mlp};

@@ -1,0 +1,82 @@
+//! The composed check of issue #2: a 2-block pre-norm ViT (LayerNorm, packed-qkv attention
+//! with LoRA on q and v, LayerScale, GELU MLP) built through the autodiff; the loss gradient
+//! w.r.t. every trainable parameter against central finite differences of the GPU forward
+//! (f32, eps 1e-2; tolerance atol 1e-3 + rtol 1e-2, see common::check_params).
+mod common;
+use common::*;
+use ntr::autodiff::{Graph, Param};
+use ntr::nn::vit::{Block, VitConfig};
+use ntr::nn::Module;
+use ntr::rng::Rng as ParamRng;
+
+fn tiny(train_base: bool) -> VitConfig {
+    VitConfig {
+        dim: 16,
+        depth: 2,
+        heads: 2,
+        mlp_hidden: 24,
+        patch: 2,
+        in_chans: 3,
+        grid: (2, 2),
+        registers: 1,
+        scene_tokens: 2,
+        views: 1,
+        lora_rank: 2,
+        ln_eps: 1e-6,
+        // large enough that both residual branches matter for the gradients
+        layerscale_init: 0.5,
+        train_base,
+    }
+}
+
+fn blocks(cfg: &VitConfig) -> Vec<Block> {
+    let rng = ParamRng::new(5);
+    let blocks: Vec<Block> = (0..cfg.depth)
+        .map(|i| Block::new(&format!("blocks.{i}"), cfg, &rng))
+        .collect();
+    // LoRA B starts at zero, which would make dA vanish: give it values for the check.
+    let mut r = Rng::new(6);
+    for b in &blocks {
+        for l in &b.qkv.lora {
+            let n = l.b.value.numel();
+            l.b.value.write(&to_f32(&r.vec(n, 0.3))).unwrap();
+        }
+    }
+    blocks
+}
+
+fn check(train_base: bool) {
+    let cfg = tiny(train_base);
+    let blocks = blocks(&cfg);
+    let mut rng = Rng::new(7);
+    let (b, t, d) = (2, 7, cfg.dim);
+    let x = upload(&rng.vec(b * t * d, 1.0), &[b, t, d]);
+    let target = upload(&rng.vec(b * t * d, 1.0), &[b, t, d]);
+    let forward = || {
+        let g = Graph::new();
+        let mut h = g.input(&x);
+        for blk in &blocks {
+            h = blk.forward(&g, &h, None).unwrap();
+        }
+        let l = loss_of(&g, &h, &target);
+        (g, l)
+    };
+    let params: Vec<&Param> = blocks.iter().flat_map(|b| b.params()).collect();
+    let trainable = params.iter().filter(|p| p.trainable).count();
+    assert_eq!(
+        trainable,
+        if train_base { params.len() } else { 2 * 4 },
+        "trainable count"
+    );
+    check_params(&params, &forward);
+}
+
+#[test]
+fn every_parameter_of_a_two_block_vit() {
+    check(true);
+}
+
+#[test]
+fn frozen_base_trains_only_lora() {
+    check(false);
+}

@@ -1,0 +1,79 @@
+//! Differentiable fused multi-head attention (self- and cross-attention) and softmax.
+use super::{Graph, Var};
+use crate::kernels::{attention as at, softmax as sm};
+use crate::tensor::Tensor;
+use crate::Result;
+
+impl Graph {
+    /// Softmax over the last axis.
+    pub fn softmax(&self, x: &Var) -> Result<Var> {
+        let y = sm::softmax(&x.value)?;
+        let yv = y.clone();
+        Ok(self.record(
+            y,
+            &[x],
+            Box::new(move |dy, _| Ok(vec![Some(sm::softmax_backward(&yv, dy)?)])),
+        ))
+    }
+
+    /// Multi-head attention of q [B, Tq, H*Dh] over k, v [B, Tk, H*Dh], scale 1/sqrt(Dh);
+    /// `key_mask` [B, Tk] (u32, 1 = attend). The backward recomputes the probabilities from
+    /// the saved row log-sum-exp instead of storing them.
+    pub fn attention(
+        &self,
+        q: &Var,
+        k: &Var,
+        v: &Var,
+        heads: usize,
+        key_mask: Option<&Tensor>,
+    ) -> Result<Var> {
+        let (o, lse) = at::attention_forward(&q.value, &k.value, &v.value, heads, key_mask, None)?;
+        let (qv, kv, vv, ov) = (q.value.clone(), k.value.clone(), v.value.clone(), o.clone());
+        let mask = key_mask.cloned();
+        Ok(self.record(
+            o,
+            &[q, k, v],
+            Box::new(move |d_o, _| {
+                let (dq, dk, dv) = at::attention_backward(
+                    &qv,
+                    &kv,
+                    &vv,
+                    &ov,
+                    &lse,
+                    d_o,
+                    heads,
+                    mask.as_ref(),
+                    None,
+                )?;
+                Ok(vec![Some(dq), Some(dk), Some(dv)])
+            }),
+        ))
+    }
+
+    /// Self-attention on a packed qkv [B, T, 3D] (the ViT's fused projection) -> [B, T, D].
+    pub fn self_attention_packed(
+        &self,
+        qkv: &Var,
+        heads: usize,
+        key_mask: Option<&Tensor>,
+    ) -> Result<Var> {
+        let (o, lse) = at::attention_packed_forward(&qkv.value, heads, key_mask, None)?;
+        let (qkvv, ov) = (qkv.value.clone(), o.clone());
+        let mask = key_mask.cloned();
+        Ok(self.record(
+            o,
+            &[qkv],
+            Box::new(move |d_o, _| {
+                Ok(vec![Some(at::attention_packed_backward(
+                    &qkvv,
+                    &ov,
+                    &lse,
+                    d_o,
+                    heads,
+                    mask.as_ref(),
+                    None,
+                )?)])
+            }),
+        ))
+    }
+}

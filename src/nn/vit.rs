@@ -1,0 +1,133 @@
+//! A DINOv2-style pre-norm ViT block and encoder with timm parameter names, LoRA on the q and
+//! v parts of the fused qkv projection, LayerScale, and learnable scene tokens per camera.
+//!
+//! Token order per camera: [scene x N_s, CLS, registers, patches]; the positional embedding is
+//! added to the patches only (timm `no_embed_class`), scene tokens get none.
+use super::{Init, LayerNorm, Linear, Mlp, Module};
+use crate::autodiff::{DropSeed, Graph, Param, Var};
+use crate::rng::Rng;
+use crate::Result;
+
+#[derive(Clone, Debug)]
+pub struct VitConfig {
+    pub dim: usize,
+    pub depth: usize,
+    pub heads: usize,
+    pub mlp_hidden: usize,
+    pub patch: usize,
+    pub in_chans: usize,
+    /// Patch grid (rows, columns) of one camera image.
+    pub grid: (usize, usize),
+    pub registers: usize,
+    pub scene_tokens: usize,
+    pub views: usize,
+    /// LoRA rank on q and v (0: none).
+    pub lora_rank: usize,
+    pub ln_eps: f32,
+    pub layerscale_init: f32,
+    /// Train the pretrained weights too (false in NTR: only LoRA and scene tokens train).
+    pub train_base: bool,
+}
+
+impl VitConfig {
+    /// ViT-S/14 with 4 registers (DINOv2), 16 scene tokens per camera, LoRA rank 32.
+    pub fn vit_s14(grid: (usize, usize), views: usize) -> Self {
+        VitConfig {
+            dim: 384,
+            depth: 12,
+            heads: 6,
+            mlp_hidden: 1536,
+            patch: 14,
+            in_chans: 3,
+            grid,
+            registers: 4,
+            scene_tokens: 16,
+            views,
+            lora_rank: 32,
+            ln_eps: 1e-6,
+            layerscale_init: 1e-5,
+            train_base: false,
+        }
+    }
+
+    /// Tokens per camera sequence.
+    pub fn tokens(&self) -> usize {
+        self.scene_tokens + 1 + self.registers + self.grid.0 * self.grid.1
+    }
+}
+
+/// Pre-norm block: x + ls1 * proj(attn(norm1 x)); then x + ls2 * mlp(norm2 x).
+pub struct Block {
+    pub norm1: LayerNorm,
+    pub qkv: Linear,
+    pub proj: Linear,
+    pub ls1: Param,
+    pub norm2: LayerNorm,
+    pub mlp: Mlp,
+    pub ls2: Param,
+    pub heads: usize,
+}
+
+impl Block {
+    pub fn new(name: &str, cfg: &VitConfig, rng: &Rng) -> Self {
+        let (d, t) = (cfg.dim, cfg.train_base);
+        let mut qkv = Linear::new(&format!("{name}.attn.qkv"), d, 3 * d, true, rng, t);
+        if cfg.lora_rank > 0 {
+            qkv.add_lora(&format!("{name}.attn.qkv.q"), cfg.lora_rank, 0, d, rng);
+            qkv.add_lora(&format!("{name}.attn.qkv.v"), cfg.lora_rank, 2 * d, d, rng);
+        }
+        Block {
+            norm1: LayerNorm::new(&format!("{name}.norm1"), d, cfg.ln_eps, rng, t),
+            qkv,
+            proj: Linear::new(&format!("{name}.attn.proj"), d, d, true, rng, t),
+            ls1: Init::Constant(cfg.layerscale_init).param(
+                &format!("{name}.ls1.gamma"),
+                &[d],
+                rng,
+                t,
+            ),
+            norm2: LayerNorm::new(&format!("{name}.norm2"), d, cfg.ln_eps, rng, t),
+            mlp: Mlp::new(&format!("{name}.mlp"), d, cfg.mlp_hidden, d, rng, t),
+            ls2: Init::Constant(cfg.layerscale_init).param(
+                &format!("{name}.ls2.gamma"),
+                &[d],
+                rng,
+                t,
+            ),
+            heads: cfg.heads,
+        }
+    }
+
+    /// x [B, T, D]; drop-path on both residual branches when `drop` is given.
+    pub fn forward(&self, g: &Graph, x: &Var, drop: Option<(f32, DropSeed)>) -> Result<Var> {
+        let h = self.norm1.forward(g, x)?;
+        let h = self.qkv.forward(g, &h)?;
+        let h = g.self_attention_packed(&h, self.heads, None)?;
+        let h = self.proj.forward(g, &h)?;
+        let mut h = g.layer_scale(&h, &g.param(&self.ls1))?;
+        if let Some((p, s)) = drop {
+            h = g.drop_path(&h, p, s)?;
+        }
+        let x = g.add(x, &h)?;
+        let h = self.norm2.forward(g, &x)?;
+        let h = self.mlp.forward(g, &h)?;
+        let mut h = g.layer_scale(&h, &g.param(&self.ls2))?;
+        if let Some((p, s)) = drop {
+            h = g.drop_path(&h, p, s.derive(1))?;
+        }
+        g.add(&x, &h)
+    }
+}
+
+impl Module for Block {
+    fn params(&self) -> Vec<&Param> {
+        let mut p = self.norm1.params();
+        p.extend(self.qkv.params());
+        p.extend(self.proj.params());
+        p.push(&self.ls1);
+        p.extend(self.norm2.params());
+        p.extend(self.mlp.params());
+        p.push(&self.ls2);
+        p
+    }
+}
