@@ -2,8 +2,10 @@
 //! Prints GFLOP/s (or GB/s) per case with the adapter, timing with GPU timestamp queries
 //! where the adapter has them, and appends one JSON line per case to
 //! target/bench/kernels.jsonl so figures can be compared across commits.
+use ntr::autodiff::{Graph, Param};
 use ntr::device::{gpu, GpuTimer};
-use ntr::kernels::{layernorm, matmul};
+use ntr::kernels::{attention, layernorm, matmul};
+use ntr::nn::vit::{Block, VitConfig};
 use ntr::Tensor;
 use std::io::Write;
 use std::time::Instant;
@@ -162,8 +164,90 @@ fn bench_layernorm(b: &mut Bench) {
     );
 }
 
+fn bench_attention(b: &mut Bench) {
+    let (t, h, dh) = (1024, 6, 64);
+    let d = h * dh;
+    let qkv = rand_tensor(&[1, t, 3 * d], 8);
+    // QK^T and PV: 2 * 2 * T^2 * D
+    let flops = 4.0 * (t * t * d) as f64;
+    b.run(
+        Case {
+            name: "attention forward (packed qkv)".into(),
+            shape: format!("{t} tok, {h}x{dh}"),
+            work: flops,
+            bytes: false,
+        },
+        || {
+            attention::attention_packed_forward(&qkv, h, None, None).unwrap();
+        },
+    );
+    let (o, lse) = attention::attention_packed_forward(&qkv, h, None, None).unwrap();
+    let d_o = rand_tensor(&[1, t, d], 9);
+    b.run(
+        Case {
+            name: "attention backward (packed qkv)".into(),
+            shape: format!("{t} tok, {h}x{dh}"),
+            // recompute QK^T, then dV, dP, dQ, dK: 5 matmul-sized products
+            work: 2.5 * flops,
+            bytes: false,
+        },
+        || {
+            attention::attention_packed_backward(&qkv, &o, &lse, &d_o, h, None, None).unwrap();
+        },
+    );
+}
+
+/// One pre-norm ViT-S block (D 384, 6 heads, MLP 1536) on 1024 tokens, batch 1, with the NTR
+/// training setup: frozen base weights, LoRA rank 32 on q and v, input gradient needed.
+fn bench_block(b: &mut Bench) {
+    let cfg = VitConfig::vit_s14((32, 32), 1);
+    let rng = ntr::rng::Rng::new(1);
+    let block = Block::new("blocks.0", &cfg, &rng);
+    let t = 1024;
+    let x = Param::new("x", rand_tensor(&[1, t, cfg.dim], 10), true);
+    // 2 flops per MAC: qkv + proj + fc1 + fc2, plus attention
+    let d = cfg.dim;
+    let fwd = 2.0 * (t * d * (3 * d + d + 2 * cfg.mlp_hidden)) as f64 + 4.0 * (t * t * d) as f64;
+    let shape = format!("{t} tok, D {d}");
+    b.run(
+        Case {
+            name: "vit-s block forward".into(),
+            shape: shape.clone(),
+            work: fwd,
+            bytes: false,
+        },
+        || {
+            let g = Graph::new();
+            block.forward(&g, &g.param(&x), None).unwrap();
+        },
+    );
+    b.run(
+        Case {
+            name: "vit-s block forward+backward".into(),
+            shape,
+            // backward of frozen layers is the input gradient only (1x), attention 2.5x
+            work: 2.0 * fwd + 1.5 * 4.0 * (t * t * d) as f64,
+            bytes: false,
+        },
+        || {
+            let g = Graph::new();
+            let y = block.forward(&g, &g.param(&x), None).unwrap();
+            let n = y.value.numel();
+            let flat = g.reshape(&y, &[1, n]).unwrap();
+            let ones = g.input(&ntr::kernels::elementwise::full(&[n, 1], 1.0 / n as f32));
+            let l = g.matmul(&flat, &ones, false, false).unwrap();
+            let l = g.reshape(&l, &[1]).unwrap();
+            g.backward(&l).unwrap();
+        },
+    );
+}
+
 fn main() {
     let mut b = Bench::new();
+    // The block first, so its first iteration is the cold start (shader compilation; Mesa
+    // caches compiled shaders on disk, set MESA_SHADER_CACHE_DISABLE=true for a true cold run).
+    bench_block(&mut b);
+    bench_attention(&mut b);
     bench_matmul(&mut b);
     bench_layernorm(&mut b);
 }

@@ -8,6 +8,7 @@
 use crate::data::mcap::{mcap_files, open_samples, ReadOptions};
 use crate::data::sample::{Sample, CATEGORIES};
 use crate::error::{Error, Result};
+use crate::rng::Rng;
 use crate::Tensor;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{sync_channel, Receiver};
@@ -333,23 +334,9 @@ pub fn make_batch(samples: Vec<Arc<Sample>>, cfg: &LoaderConfig) -> Result<HostB
 }
 
 /// SplitMix64, seeded per epoch, for shuffling.
-struct Rng(u64);
-impl Rng {
-    fn new(seed: u64, epoch: usize) -> Self {
-        Rng(seed ^ (epoch as u64).wrapping_mul(0xD1B5_4A32_D192_ED03) ^ 0x9E37_79B9_7F4A_7C15)
-    }
-    fn below(&mut self, n: usize) -> usize {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) % n as u64) as usize
-    }
-    fn shuffle<T>(&mut self, v: &mut [T]) {
-        for i in (1..v.len()).rev() {
-            v.swap(i, self.below(i + 1));
-        }
-    }
+/// The shuffle stream of one epoch (the crate's SplitMix64).
+fn epoch_rng(seed: u64, epoch: usize) -> Rng {
+    Rng::new(seed ^ (epoch as u64).wrapping_mul(0xD1B5_4A32_D192_ED03))
 }
 
 enum Source {
@@ -411,7 +398,7 @@ impl Loader {
     pub fn epoch(&self, epoch: usize) -> EpochIter {
         let (tx, rx) = sync_channel::<Result<HostBatch>>(self.cfg.prefetch.max(1));
         let cfg = self.cfg.clone();
-        let mut rng = Rng::new(cfg.seed, epoch);
+        let mut rng = epoch_rng(cfg.seed, epoch);
         let source = match &self.source {
             Source::Memory(s) => Source::Memory(s.clone()),
             Source::Mcap { files, opts } => Source::Mcap {

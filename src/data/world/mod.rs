@@ -15,31 +15,12 @@ use crate::{Error, Result};
 use glam::{Affine3A, Mat3, Vec2, Vec3};
 pub use scene::{World, EGO_S0, EGO_SIZE};
 
-/// SplitMix64: small, deterministic, platform independent.
-#[derive(Clone, Debug)]
-pub struct Rng(u64);
+pub use crate::rng::Rng;
 
-impl Rng {
-    pub fn new(seed: u64) -> Self {
-        Rng(seed ^ 0x5DEE_CE66_D1CE_4E5B)
-    }
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1).
-    pub fn uniform01(&mut self) -> f32 {
-        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
-    }
-    pub fn range(&mut self, lo: f32, hi: f32) -> f32 {
-        lo + (hi - lo) * self.uniform01()
-    }
-    pub fn below(&mut self, n: usize) -> usize {
-        (self.next_u64() % n as u64) as usize
-    }
+/// The world's random stream for `seed` (the crate's SplitMix64 with the world's own salt,
+/// so scenes do not change with other users of the generator).
+pub fn world_rng(seed: u64) -> Rng {
+    Rng::new(seed ^ 0x5DEE_CE66_D1CE_4E5B ^ 0x9E37_79B9_7F4A_7C15)
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -418,7 +399,7 @@ pub fn generate_scene(seed: u64, cfg: &WorldConfig) -> Result<Vec<Sample>> {
         .map(|&s| w.route.pose_at(EGO_S0 + s))
         .collect();
     let map = render::GroundMap::build(w, &ego_path, 170.0);
-    let mut rng = Rng::new(seed ^ 0xA5A5);
+    let mut rng = world_rng(seed ^ 0xA5A5);
     let base_ns = 1_700_000_000_000_000_000u64 + (seed % 1_000_000) * 60_000_000_000;
     let mut out = vec![];
     for i in 0..cfg.samples_per_scene {

@@ -312,7 +312,7 @@ fn pedestrian(rng: &mut Rng, poses: Vec<Pose2>) -> Agent {
 /// Ego light phase per step: `Green` always, red then green, or green-yellow-red.
 fn ego_phase(rng: &mut Rng, steps: usize, h: f32) -> Vec<LightState> {
     let t_end = steps as f32 * h;
-    let r = rng.uniform01();
+    let r = rng.uniform();
     let state_at: Box<dyn Fn(f32) -> LightState> = if r < 0.3 {
         Box::new(|_| LightState::Green)
     } else if r < 0.65 {
@@ -358,7 +358,7 @@ fn cross_phase(ego: &[LightState], h: f32) -> Vec<LightState> {
 
 /// Build a random world for `seed`, sampled over `steps` fine steps of `h` seconds.
 pub fn build_world(seed: u64, steps: usize, h: f32) -> World {
-    let mut rng = Rng::new(seed);
+    let mut rng = super::world_rng(seed);
     let n = steps + 1;
     let mut w = World::empty(steps, h);
     w.lighting = match rng.below(3) {
@@ -488,7 +488,7 @@ pub fn build_world(seed: u64, steps: usize, h: f32) -> World {
             marking: CenterMarking::DoubleYellow,
         };
     }
-    let has_lead = rng.uniform01() < 0.5;
+    let has_lead = rng.uniform() < 0.5;
     w.ego_v0 = rng.range(2.0, 11.0).min(v0_cap);
     let near_junction = |p: Vec2, margin: f32, w: &World| {
         w.junctions.iter().any(|j| {
@@ -561,7 +561,7 @@ pub fn build_world(seed: u64, steps: usize, h: f32) -> World {
             .map(|&s| s != LightState::Green)
             .collect();
         for dir in [1.0f32, -1.0] {
-            if rng.uniform01() < 0.6 {
+            if rng.uniform() < 0.6 {
                 let path = Path::straight(
                     Pose2 {
                         x: c.x + dir * LANE / 2.0,
@@ -588,7 +588,7 @@ pub fn build_world(seed: u64, steps: usize, h: f32) -> World {
     }
 
     // Crosswalk with a crossing pedestrian (not at intersections).
-    if w.layout != Layout::Intersection && rng.uniform01() < 0.35 {
+    if w.layout != Layout::Intersection && rng.uniform() < 0.35 {
         let s_cw = EGO_S0 + rng.range(20.0, 60.0);
         w.crosswalks.push(Crosswalk {
             road: 0,
@@ -633,7 +633,7 @@ pub fn build_world(seed: u64, steps: usize, h: f32) -> World {
 
     // An obstacle blocking the ego lane (never together with a lead).
     let mut in_lane_obstacle = false;
-    if w.layout != Layout::Intersection && !has_lead && rng.uniform01() < 0.2 {
+    if w.layout != Layout::Intersection && !has_lead && rng.uniform() < 0.2 {
         let s_obs = EGO_S0 + rng.range(22.0, 55.0);
         let p = w.route.pose_at(s_obs);
         let barrier = rng.below(2) == 0;
@@ -664,7 +664,7 @@ pub fn build_world(seed: u64, steps: usize, h: f32) -> World {
 
     // Lead vehicle or cyclist in the ego lane.
     if has_lead && !in_lane_obstacle {
-        let is_cyclist = rng.uniform01() < 0.25;
+        let is_cyclist = rng.uniform() < 0.25;
         let mut a = if is_cyclist {
             cyclist(&mut rng, vec![])
         } else {
@@ -672,7 +672,7 @@ pub fn build_world(seed: u64, steps: usize, h: f32) -> World {
         };
         let v_des = if is_cyclist {
             rng.range(3.0, 6.0)
-        } else if rng.uniform01() < 0.15 {
+        } else if rng.uniform() < 0.15 {
             0.0
         } else {
             rng.range(3.0, 11.0)
@@ -692,7 +692,7 @@ pub fn build_world(seed: u64, steps: usize, h: f32) -> World {
     // Oncoming traffic in the opposite lane.
     let n_oncoming = rng.below(3);
     for _ in 0..n_oncoming {
-        let is_cyclist = rng.uniform01() < 0.2;
+        let is_cyclist = rng.uniform() < 0.2;
         let v = if is_cyclist {
             rng.range(3.0, 6.0)
         } else {
