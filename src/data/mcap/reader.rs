@@ -100,18 +100,15 @@ pub struct SampleStream {
     done: bool,
 }
 
-/// The `.mcap` files of a directory (sorted by name, not recursive), or the file itself.
+/// The `.mcap` files below a directory (recursively, sorted by path), or the file itself.
 pub fn mcap_files(path: &Path) -> Result<Vec<PathBuf>> {
     if path.is_dir() {
-        let mut v: Vec<PathBuf> = std::fs::read_dir(path)
-            .map_err(|e| data_err(format!("{}: {e}", path.display())))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.is_file() && p.extension().is_some_and(|x| x == "mcap"))
-            .collect();
+        let mut v = Vec::new();
+        collect_mcap(path, &mut v)?;
         v.sort();
         if v.is_empty() {
             return Err(data_err(format!(
-                "{}: no .mcap files in directory",
+                "{}: no .mcap files in directory or its subdirectories",
                 path.display()
             )));
         }
@@ -126,7 +123,22 @@ pub fn mcap_files(path: &Path) -> Result<Vec<PathBuf>> {
     }
 }
 
-/// Open a `.mcap` file, or every `.mcap` file of a directory (sorted by name, not recursive).
+/// Every `.mcap` below `dir` (a dataset root holds train/val/test subdirectories).
+fn collect_mcap(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+    for e in std::fs::read_dir(dir).map_err(|e| data_err(format!("{}: {e}", dir.display())))? {
+        let p = e
+            .map_err(|e| data_err(format!("{}: {e}", dir.display())))?
+            .path();
+        if p.is_dir() {
+            collect_mcap(&p, out)?;
+        } else if p.extension().is_some_and(|x| x == "mcap") {
+            out.push(p);
+        }
+    }
+    Ok(())
+}
+
+/// Open a `.mcap` file, or every `.mcap` file below a directory (sorted by path).
 pub fn open_samples(path: &Path, opts: &ReadOptions) -> Result<SampleStream> {
     Ok(SampleStream {
         files: mcap_files(path)?.into(),
