@@ -249,7 +249,7 @@ fn long_sequence_forward_and_backward() {
     let c = case(1, 300, 300, 1, 64);
     check(c, true, false, 9);
     let mut rng = Rng::new(10);
-    let c = case(1, 160, 301, 2, 32);
+    let c = case(1, 160, 301, 2, 64);
     let x = inputs(&mut rng, c, false);
     let w = c.width();
     let (tq, tk, tv, tdo) = (
@@ -325,7 +325,7 @@ fn pack(q: &[f64], k: &[f64], v: &[f64], d: usize) -> Vec<f64> {
 #[test]
 fn packed_matches_unpacked() {
     for (c, masked) in [
-        (case(2, 37, 37, 3, 16), false),
+        (case(2, 37, 37, 3, 8), false),
         (case(2, 9, 9, 2, 20), true),
     ] {
         let mut rng = Rng::new(13);
@@ -355,7 +355,15 @@ fn packed_matches_unpacked() {
         let want = pack(&download(&dq), &download(&dk), &download(&dv), w);
         assert_close("packed dqkv", &download(&dqkv), &want, 1e-6, 0.0);
         // and against the reference, so a shared bug cannot hide
-        let (gq, gk, gv) = attn_grad_ref(c, &x.q, &x.k, &x.v, &x.d_o, x.mask.as_deref(), 1.0 / (c.dh as f64).sqrt());
+        let (gq, gk, gv) = attn_grad_ref(
+            c,
+            &x.q,
+            &x.k,
+            &x.v,
+            &x.d_o,
+            x.mask.as_deref(),
+            1.0 / (c.dh as f64).sqrt(),
+        );
         assert_close(
             "packed dqkv vs analytic",
             &download(&dqkv),

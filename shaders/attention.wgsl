@@ -14,9 +14,11 @@
 //            no atomics, deterministic.
 //
 // Work split: workgroup (x: block of WG*TQ query rows (keys for dkv), y: head, z: batch).
-// Invocation `lid` owns rows first + i*WG, i < TQ (TK for dkv), kept in registers; every
+// Invocation `lid` owns rows first + i*WG, i < TQ (TK for dkv), in private arrays; every
 // invocation of a workgroup walks the same keys (queries), so those loads have uniform
-// addresses (one load broadcast to all lanes on lavapipe, a broadcast on a GPU).
+// addresses (one load broadcast to all lanes on lavapipe, a broadcast on a GPU). Loops run
+// over the head dim outermost so that each read of a private row (a per-lane gather on
+// lavapipe) feeds a whole block of BK keys (BQ queries) held in registers.
 //
 // Host-defined constants (prepended): DH head dim; WG invocations per workgroup; TQ query
 // rows per invocation and BK keys per block (forward, dq); TK key rows per invocation and BQ
@@ -121,6 +123,48 @@ fn ld_do(base: u32, d4: u32) -> vec4<f32> {
     return r;
 }
 
+fn ld_o(base: u32, d4: u32) -> vec4<f32> {
+    let i = base + d4 * 4u;
+    if (DH % 4u == 0u) {
+        return vec4<f32>(o_out[i], o_out[i + 1u], o_out[i + 2u], o_out[i + 3u]);
+    }
+    var r = vec4<f32>(0.0);
+    for (var c = 0u; c < 4u; c++) {
+        if (d4 * 4u + c < DH) {
+            r[c] = o_out[i + c];
+        }
+    }
+    return r;
+}
+
+fn ld_ga(base: u32, d4: u32) -> vec4<f32> {
+    let i = base + d4 * 4u;
+    if (DH % 4u == 0u) {
+        return vec4<f32>(grad_a[i], grad_a[i + 1u], grad_a[i + 2u], grad_a[i + 3u]);
+    }
+    var r = vec4<f32>(0.0);
+    for (var c = 0u; c < 4u; c++) {
+        if (d4 * 4u + c < DH) {
+            r[c] = grad_a[i + c];
+        }
+    }
+    return r;
+}
+
+fn ld_gb(base: u32, d4: u32) -> vec4<f32> {
+    let i = base + d4 * 4u;
+    if (DH % 4u == 0u) {
+        return vec4<f32>(grad_b[i], grad_b[i + 1u], grad_b[i + 2u], grad_b[i + 3u]);
+    }
+    var r = vec4<f32>(0.0);
+    for (var c = 0u; c < 4u; c++) {
+        if (d4 * 4u + c < DH) {
+            r[c] = grad_b[i + c];
+        }
+    }
+    return r;
+}
+
 // Store four head-dim elements from d4*4, skipping those past DH.
 fn st_o(base: u32, d4: u32, v: vec4<f32>) {
     for (var c = 0u; c < 4u; c++) {
@@ -164,38 +208,48 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
     let h = wg.y;
     let b = wg.z;
     let first = wg.x * WG * TQ + lid.x;
-    var q: array<vec4<f32>, TQ * DH4>;
-    var o: array<vec4<f32>, TQ * DH4>;
+    // per query row: q and O row offsets; O accumulates in place (unnormalised)
+    var qb: array<u32, TQ>;
+    var ob: array<u32, TQ>;
+    var mine: array<bool, TQ>;
     var m: array<f32, TQ>;
     var l: array<f32, TQ>;
     for (var i = 0u; i < TQ; i++) {
-        // rows past Tq are clamped (and not stored) so every lane runs the same loop
+        // rows past Tq are clamped and never stored, so every lane runs the same loops
+        mine[i] = first + i * WG < p.tq;
         let row = min(first + i * WG, p.tq - 1u);
-        let base = row_base(b, p.tq, row, p.q_stride, p.q_off, h);
-        for (var d4 = 0u; d4 < DH4; d4++) {
-            q[i * DH4 + d4] = ld_q(base, d4) * p.scale;
-            o[i * DH4 + d4] = vec4<f32>(0.0);
+        qb[i] = row_base(b, p.tq, row, p.q_stride, p.q_off, h);
+        ob[i] = row_base(b, p.tq, row, p.o_stride, 0u, h);
+        if (mine[i]) {
+            for (var d4 = 0u; d4 < DH4; d4++) {
+                st_o(ob[i], d4, vec4<f32>(0.0));
+            }
         }
         m[i] = NEG;
         l[i] = 0.0;
     }
     for (var k0 = 0u; k0 < p.tk; k0 += BK) {
-        // s[i * BK + jj]: score of query i with key k0 + jj, then its unnormalised probability
+        // s[i * BK + jj]: score of query i with key k0 + jj, then its unnormalised probability.
+        // d outermost: each per-lane q read feeds BK keys (uniform loads).
         var s: array<f32, TQ * BK>;
-        var ok: array<bool, BK>;
-        for (var jj = 0u; jj < BK; jj++) {
-            let j = k0 + jj;
-            ok[jj] = key_ok(b, j);
-            let kb = row_base(b, p.tk, min(j, p.tk - 1u), p.k_stride, p.k_off, h);
-            var acc: array<vec4<f32>, TQ>;
-            for (var d4 = 0u; d4 < DH4; d4++) {
+        for (var d4 = 0u; d4 < DH4; d4++) {
+            var qv: array<vec4<f32>, TQ>;
+            for (var i = 0u; i < TQ; i++) {
+                qv[i] = ld_q(qb[i], d4) * p.scale;
+            }
+            for (var jj = 0u; jj < BK; jj++) {
+                let kb = row_base(b, p.tk, min(k0 + jj, p.tk - 1u), p.k_stride, p.k_off, h);
                 let kv = ld_k(kb, d4);
                 for (var i = 0u; i < TQ; i++) {
-                    acc[i] = fma(q[i * DH4 + d4], kv, acc[i]);
+                    s[i * BK + jj] += dot(qv[i], kv);
                 }
             }
+        }
+        var ok: array<bool, BK>;
+        for (var jj = 0u; jj < BK; jj++) {
+            ok[jj] = key_ok(b, k0 + jj);
             for (var i = 0u; i < TQ; i++) {
-                s[i * BK + jj] = select(NEG, hsum(acc[i]), ok[jj]);
+                s[i * BK + jj] = select(NEG, s[i * BK + jj], ok[jj]);
             }
         }
         var corr: array<f32, TQ>;
@@ -217,7 +271,7 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
         for (var d4 = 0u; d4 < DH4; d4++) {
             var acc: array<vec4<f32>, TQ>;
             for (var i = 0u; i < TQ; i++) {
-                acc[i] = o[i * DH4 + d4] * corr[i];
+                acc[i] = ld_o(ob[i], d4) * corr[i];
             }
             for (var jj = 0u; jj < BK; jj++) {
                 let vb = row_base(b, p.tk, min(k0 + jj, p.tk - 1u), p.v_stride, p.v_off, h);
@@ -227,7 +281,9 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
                 }
             }
             for (var i = 0u; i < TQ; i++) {
-                o[i * DH4 + d4] = acc[i];
+                if (mine[i]) {
+                    st_o(ob[i], d4, acc[i]);
+                }
             }
         }
     }
@@ -238,7 +294,7 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
             let inv = select(0.0, 1.0 / l[i], has);
             let base = row_base(b, p.tq, row, p.o_stride, 0u, h);
             for (var d4 = 0u; d4 < DH4; d4++) {
-                st_o(base, d4, o[i * DH4 + d4] * inv);
+                st_o(base, d4, ld_o(base, d4) * inv);
             }
             let neg_inf = bitcast<f32>(0xff800000u);
             lse_out[(b * p.heads + h) * p.tq + row] = select(neg_inf, m[i] + log(l[i]), has);
@@ -276,52 +332,61 @@ fn attention_backward_dq(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
     let h = wg.y;
     let b = wg.z;
     let first = wg.x * WG * TQ + lid.x;
-    var q: array<vec4<f32>, TQ * DH4>;
-    var dout: array<vec4<f32>, TQ * DH4>;
-    var dq: array<vec4<f32>, TQ * DH4>;
+    // per query row: q, dO and dq row offsets, LSE, rowsum(dO * O); dq accumulates in place
+    var qb: array<u32, TQ>;
+    var ob: array<u32, TQ>;
+    var gb: array<u32, TQ>;
+    var mine: array<bool, TQ>;
     var lse: array<f32, TQ>;
     var drow: array<f32, TQ>;
     for (var i = 0u; i < TQ; i++) {
+        mine[i] = first + i * WG < p.tq;
         let row = min(first + i * WG, p.tq - 1u);
-        let qb = row_base(b, p.tq, row, p.q_stride, p.q_off, h);
-        let ob = row_base(b, p.tq, row, p.o_stride, 0u, h);
-        for (var d4 = 0u; d4 < DH4; d4++) {
-            q[i * DH4 + d4] = ld_q(qb, d4) * p.scale;
-            dout[i * DH4 + d4] = ld_do(ob, d4);
-            dq[i * DH4 + d4] = vec4<f32>(0.0);
-        }
+        qb[i] = row_base(b, p.tq, row, p.q_stride, p.q_off, h);
+        ob[i] = row_base(b, p.tq, row, p.o_stride, 0u, h);
+        gb[i] = row_base(b, p.tq, row, p.ga_stride, p.ga_off, h);
         let st = stats_in[(b * p.heads + h) * p.tq + row];
         lse[i] = st.x;
         drow[i] = st.y;
+        if (mine[i]) {
+            for (var d4 = 0u; d4 < DH4; d4++) {
+                st_ga(gb[i], d4, vec4<f32>(0.0));
+            }
+        }
     }
     for (var k0 = 0u; k0 < p.tk; k0 += BK) {
+        // ds[i * BK + jj] for query i and key k0 + jj, from the scores and dp = dO . v
         var ds: array<f32, TQ * BK>;
-        for (var jj = 0u; jj < BK; jj++) {
-            let j = k0 + jj;
-            let ok = key_ok(b, j);
-            let jc = min(j, p.tk - 1u);
-            let kb = row_base(b, p.tk, jc, p.k_stride, p.k_off, h);
-            let vb = row_base(b, p.tk, jc, p.v_stride, p.v_off, h);
-            var sacc: array<vec4<f32>, TQ>;
-            var pacc: array<vec4<f32>, TQ>;
-            for (var d4 = 0u; d4 < DH4; d4++) {
-                let kv = ld_k(kb, d4);
-                let vv = ld_v(vb, d4);
+        var dp: array<f32, TQ * BK>;
+        for (var d4 = 0u; d4 < DH4; d4++) {
+            var qv: array<vec4<f32>, TQ>;
+            var dov: array<vec4<f32>, TQ>;
+            for (var i = 0u; i < TQ; i++) {
+                qv[i] = ld_q(qb[i], d4) * p.scale;
+                dov[i] = ld_do(ob[i], d4);
+            }
+            for (var jj = 0u; jj < BK; jj++) {
+                let jc = min(k0 + jj, p.tk - 1u);
+                let kv = ld_k(row_base(b, p.tk, jc, p.k_stride, p.k_off, h), d4);
+                let vv = ld_v(row_base(b, p.tk, jc, p.v_stride, p.v_off, h), d4);
                 for (var i = 0u; i < TQ; i++) {
-                    sacc[i] = fma(q[i * DH4 + d4], kv, sacc[i]);
-                    pacc[i] = fma(dout[i * DH4 + d4], vv, pacc[i]);
+                    ds[i * BK + jj] += dot(qv[i], kv);
+                    dp[i * BK + jj] += dot(dov[i], vv);
                 }
             }
+        }
+        for (var jj = 0u; jj < BK; jj++) {
+            let ok = key_ok(b, k0 + jj);
             for (var i = 0u; i < TQ; i++) {
                 // select, not multiply: exp may be inf for a fully masked row (LSE = -inf)
-                let pr = select(0.0, exp(hsum(sacc[i]) - lse[i]), ok);
-                ds[i * BK + jj] = pr * (hsum(pacc[i]) - drow[i]);
+                let pr = select(0.0, exp(ds[i * BK + jj] - lse[i]), ok);
+                ds[i * BK + jj] = p.scale * pr * (dp[i * BK + jj] - drow[i]);
             }
         }
         for (var d4 = 0u; d4 < DH4; d4++) {
             var acc: array<vec4<f32>, TQ>;
             for (var i = 0u; i < TQ; i++) {
-                acc[i] = dq[i * DH4 + d4];
+                acc[i] = ld_ga(gb[i], d4);
             }
             for (var jj = 0u; jj < BK; jj++) {
                 let kb = row_base(b, p.tk, min(k0 + jj, p.tk - 1u), p.k_stride, p.k_off, h);
@@ -331,16 +396,9 @@ fn attention_backward_dq(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
                 }
             }
             for (var i = 0u; i < TQ; i++) {
-                dq[i * DH4 + d4] = acc[i];
-            }
-        }
-    }
-    for (var i = 0u; i < TQ; i++) {
-        let row = first + i * WG;
-        if (row < p.tq) {
-            let base = row_base(b, p.tq, row, p.ga_stride, p.ga_off, h);
-            for (var d4 = 0u; d4 < DH4; d4++) {
-                st_ga(base, d4, dq[i * DH4 + d4] * p.scale);
+                if (mine[i]) {
+                    st_ga(gb[i], d4, acc[i]);
+                }
             }
         }
     }
@@ -351,48 +409,57 @@ fn attention_backward_dkv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_i
     let h = wg.y;
     let b = wg.z;
     let first = wg.x * WG * TK + lid.x;
-    var kr: array<vec4<f32>, TK * DH4>;
-    var vr: array<vec4<f32>, TK * DH4>;
-    var dk: array<vec4<f32>, TK * DH4>;
-    var dv: array<vec4<f32>, TK * DH4>;
+    // per key row: k, v, dk, dv row offsets; dk and dv accumulate in place
+    var kb: array<u32, TK>;
+    var vb: array<u32, TK>;
+    var gkb: array<u32, TK>;
+    var gvb: array<u32, TK>;
     var ok: array<bool, TK>;
+    var mine: array<bool, TK>;
     for (var jj = 0u; jj < TK; jj++) {
         let j = first + jj * WG;
+        mine[jj] = j < p.tk;
         ok[jj] = key_ok(b, j);
         let jc = min(j, p.tk - 1u);
-        let kb = row_base(b, p.tk, jc, p.k_stride, p.k_off, h);
-        let vb = row_base(b, p.tk, jc, p.v_stride, p.v_off, h);
-        for (var d4 = 0u; d4 < DH4; d4++) {
-            kr[jj * DH4 + d4] = ld_k(kb, d4);
-            vr[jj * DH4 + d4] = ld_v(vb, d4);
-            dk[jj * DH4 + d4] = vec4<f32>(0.0);
-            dv[jj * DH4 + d4] = vec4<f32>(0.0);
+        kb[jj] = row_base(b, p.tk, jc, p.k_stride, p.k_off, h);
+        vb[jj] = row_base(b, p.tk, jc, p.v_stride, p.v_off, h);
+        gkb[jj] = row_base(b, p.tk, jc, p.ga_stride, p.ga_off, h);
+        gvb[jj] = row_base(b, p.tk, jc, p.gb_stride, p.gb_off, h);
+        if (mine[jj]) {
+            for (var d4 = 0u; d4 < DH4; d4++) {
+                st_ga(gkb[jj], d4, vec4<f32>(0.0));
+                st_gb(gvb[jj], d4, vec4<f32>(0.0));
+            }
         }
     }
     for (var i0 = 0u; i0 < p.tq; i0 += BQ) {
         // pr, ds[jj * BQ + ii]: probability and score gradient of key jj with query i0 + ii
         var pr: array<f32, TK * BQ>;
         var ds: array<f32, TK * BQ>;
-        for (var ii = 0u; ii < BQ; ii++) {
-            let i = i0 + ii;
-            let ic = min(i, p.tq - 1u);
-            let qb = row_base(b, p.tq, ic, p.q_stride, p.q_off, h);
-            let ob = row_base(b, p.tq, ic, p.o_stride, 0u, h);
-            let st = stats_in[(b * p.heads + h) * p.tq + ic];
-            var sacc: array<vec4<f32>, TK>;
-            var pacc: array<vec4<f32>, TK>;
-            for (var d4 = 0u; d4 < DH4; d4++) {
-                let qv = ld_q(qb, d4) * p.scale;
-                let dov = ld_do(ob, d4);
+        for (var d4 = 0u; d4 < DH4; d4++) {
+            var kv: array<vec4<f32>, TK>;
+            var vv: array<vec4<f32>, TK>;
+            for (var jj = 0u; jj < TK; jj++) {
+                kv[jj] = ld_k(kb[jj], d4);
+                vv[jj] = ld_v(vb[jj], d4);
+            }
+            for (var ii = 0u; ii < BQ; ii++) {
+                let ic = min(i0 + ii, p.tq - 1u);
+                let qv = ld_q(row_base(b, p.tq, ic, p.q_stride, p.q_off, h), d4) * p.scale;
+                let dov = ld_do(row_base(b, p.tq, ic, p.o_stride, 0u, h), d4);
                 for (var jj = 0u; jj < TK; jj++) {
-                    sacc[jj] = fma(kr[jj * DH4 + d4], qv, sacc[jj]);
-                    pacc[jj] = fma(vr[jj * DH4 + d4], dov, pacc[jj]);
+                    pr[jj * BQ + ii] += dot(kv[jj], qv);
+                    ds[jj * BQ + ii] += dot(vv[jj], dov);
                 }
             }
+        }
+        for (var ii = 0u; ii < BQ; ii++) {
+            let i = i0 + ii;
+            let st = stats_in[(b * p.heads + h) * p.tq + min(i, p.tq - 1u)];
             for (var jj = 0u; jj < TK; jj++) {
-                let pj = select(0.0, exp(hsum(sacc[jj]) - st.x), ok[jj] && i < p.tq);
+                let pj = select(0.0, exp(pr[jj * BQ + ii] - st.x), ok[jj] && i < p.tq);
                 pr[jj * BQ + ii] = pj;
-                ds[jj * BQ + ii] = pj * (hsum(pacc[jj]) - st.y);
+                ds[jj * BQ + ii] = pj * (ds[jj * BQ + ii] - st.y);
             }
         }
         for (var d4 = 0u; d4 < DH4; d4++) {
@@ -404,25 +471,16 @@ fn attention_backward_dkv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_i
                 dov[ii] = ld_do(row_base(b, p.tq, ic, p.o_stride, 0u, h), d4);
             }
             for (var jj = 0u; jj < TK; jj++) {
-                var a = dk[jj * DH4 + d4];
-                var c = dv[jj * DH4 + d4];
+                var a = ld_ga(gkb[jj], d4);
+                var c = ld_gb(gvb[jj], d4);
                 for (var ii = 0u; ii < BQ; ii++) {
                     a = fma(vec4<f32>(ds[jj * BQ + ii]), qv[ii], a);
                     c = fma(vec4<f32>(pr[jj * BQ + ii]), dov[ii], c);
                 }
-                dk[jj * DH4 + d4] = a;
-                dv[jj * DH4 + d4] = c;
-            }
-        }
-    }
-    for (var jj = 0u; jj < TK; jj++) {
-        let j = first + jj * WG;
-        if (j < p.tk) {
-            let kb = row_base(b, p.tk, j, p.ga_stride, p.ga_off, h);
-            let vb = row_base(b, p.tk, j, p.gb_stride, p.gb_off, h);
-            for (var d4 = 0u; d4 < DH4; d4++) {
-                st_ga(kb, d4, dk[jj * DH4 + d4]);
-                st_gb(vb, d4, dv[jj * DH4 + d4]);
+                if (mine[jj]) {
+                    st_ga(gkb[jj], d4, a);
+                    st_gb(gvb[jj], d4, c);
+                }
             }
         }
     }

@@ -56,12 +56,14 @@ impl AttentionTiles {
     /// arrays (rows x dh floats, 2-4 of them) stay the same size.
     pub fn for_gpu(g: &Gpu, dh: usize) -> Self {
         let base = if g.is_software() {
+            // llvmpipe: every per-lane value costs a gather, so big register blocks; past
+            // ~128 scores per invocation the blocks stop being unrolled and speed collapses.
             AttentionTiles {
-                wg: 32,
-                tq: 4,
-                bk: 4,
-                tk: 4,
-                bq: 4,
+                wg: 16,
+                tq: 16,
+                bk: 8,
+                tk: 8,
+                bq: 8,
             }
         } else {
             AttentionTiles {
