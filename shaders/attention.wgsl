@@ -14,11 +14,12 @@
 //            no atomics, deterministic.
 //
 // Work split: workgroup (x: block of WG*TQ query rows (keys for dkv), y: head, z: batch).
-// Invocation `lid` owns rows first + i*WG, i < TQ (TK for dkv), in private arrays; every
-// invocation of a workgroup walks the same keys (queries), so those loads have uniform
-// addresses (one load broadcast to all lanes on lavapipe, a broadcast on a GPU). Loops run
-// over the head dim outermost so that each read of a private row (a per-lane gather on
-// lavapipe) feeds a whole block of BK keys (BQ queries) held in registers.
+// Invocation `lid` owns rows first + i*WG, i < TQ (TK for dkv) and accumulates O (dq; dk, dv)
+// in place in the output buffer: no private row arrays, which lavapipe spills to slow
+// per-lane scratch and compiles for minutes. Every invocation of a workgroup walks the same
+// keys (queries), so those loads have uniform addresses. Loops run over the head dim
+// outermost so that each per-lane row read feeds a block of BK keys (BQ queries) whose
+// TQ x BK scores live in registers. Rows past the end are clamped for loads and never stored.
 //
 // Host-defined constants (prepended): DH head dim; WG invocations per workgroup; TQ query
 // rows per invocation and BK keys per block (forward, dq); TK key rows per invocation and BQ
