@@ -61,7 +61,8 @@ impl Bench {
         f();
         self.timer.mark(g);
         let one = self.timer.intervals_ms(g)[0].max(1e-3);
-        let iters = ((500.0 / one) as usize).clamp(3, 200);
+        // at least two timed iterations, more for fast kernels
+        let iters = ((500.0 / one) as usize).clamp(2, 200);
         self.timer.mark(g);
         for _ in 0..iters {
             f();

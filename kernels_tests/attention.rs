@@ -324,10 +324,7 @@ fn pack(q: &[f64], k: &[f64], v: &[f64], d: usize) -> Vec<f64> {
 
 #[test]
 fn packed_matches_unpacked() {
-    for (c, masked) in [
-        (case(2, 37, 37, 3, 8), false),
-        (case(2, 9, 9, 2, 20), true),
-    ] {
+    for (c, masked) in [(case(2, 37, 37, 3, 8), false), (case(2, 9, 9, 2, 20), true)] {
         let mut rng = Rng::new(13);
         let x = inputs(&mut rng, c, masked);
         let w = c.width();

@@ -219,23 +219,3 @@ mod tests {
             .contains("no //@end"));
     }
 }
-#[cfg(test)]
-mod dump {
-    #[test]
-    #[ignore]
-    fn dump_matmul() {
-        let s = super::expand(
-            include_str!("../../shaders/matmul.wgsl"),
-            &[
-                ("TM", 8),
-                ("TN", 16),
-                ("WGX", 8),
-                ("WGY", 4),
-                ("TA", 0),
-                ("TB", 1),
-            ],
-        )
-        .unwrap();
-        std::fs::write("/tmp/matmul_expanded.wgsl", s).unwrap();
-    }
-}
