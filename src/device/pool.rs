@@ -50,6 +50,9 @@ impl super::Gpu {
     /// A storage buffer of at least `bytes` (rounded up to 16), contents undefined.
     pub fn alloc(&self, bytes: u64) -> PooledBuffer {
         let bytes = bytes.max(16).div_ceil(16) * 16;
+        if let Err(e) = self.check_fits("a tensor", bytes) {
+            panic!("ntr: {e}");
+        }
         let mut pool = self.pool.lock().unwrap();
         if let Some(b) = pool.free.get_mut(&bytes).and_then(|v| v.pop()) {
             return PooledBuffer {
