@@ -3,19 +3,15 @@
 #![allow(dead_code)]
 use ntr::Tensor;
 
-/// SplitMix64: tiny, deterministic, good enough for test inputs.
-pub struct Rng(u64);
+/// The crate's SplitMix64 (`ntr::rng`) with f64 helpers for test inputs.
+pub struct Rng(ntr::rng::Rng);
 
 impl Rng {
     pub fn new(seed: u64) -> Self {
-        Rng(seed ^ 0x9E37_79B9_7F4A_7C15)
+        Rng(ntr::rng::Rng::new(seed))
     }
     pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        self.0.next_u64()
     }
     /// Uniform in [-1, 1).
     pub fn uniform(&mut self) -> f64 {

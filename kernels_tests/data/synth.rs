@@ -3,21 +3,18 @@
 #![allow(dead_code)]
 use ntr::data::*;
 
-pub struct SplitMix(u64);
+/// The crate's SplitMix64 with the helpers these generators use.
+pub struct SplitMix(ntr::rng::Rng);
 impl SplitMix {
     pub fn new(seed: u64) -> Self {
-        SplitMix(seed ^ 0x9E37_79B9_7F4A_7C15)
+        SplitMix(ntr::rng::Rng::new(seed))
     }
     pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        self.0.next_u64()
     }
     /// Uniform in [-1, 1).
     pub fn f(&mut self) -> f32 {
-        ((self.next_u64() >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        self.0.uniform() * 2.0 - 1.0
     }
     pub fn below(&mut self, n: u64) -> u64 {
         self.next_u64() % n
