@@ -78,6 +78,8 @@ pub struct Gpu {
     pipelines: Mutex<HashMap<(&'static str, &'static str, String), Arc<recorder::Pipeline>>>,
     pool: Mutex<pool::Pool>,
     rec: Mutex<recorder::Recorder>,
+    /// Mappable readback buffers by size (see `Gpu::read`).
+    staging: Mutex<HashMap<u64, wgpu::Buffer>>,
 }
 
 static GPU: OnceLock<Gpu> = OnceLock::new();
@@ -158,6 +160,7 @@ impl Gpu {
             pipelines: Mutex::new(HashMap::new()),
             pool: Mutex::new(pool::Pool::default()),
             rec: Mutex::new(rec),
+            staging: Mutex::new(HashMap::new()),
         })
     }
 

@@ -309,11 +309,16 @@ impl Gpu {
     /// Read `bytes` bytes of a buffer back to the host (submits and waits).
     pub fn read(&self, buffer: &wgpu::Buffer, bytes: u64) -> Vec<u8> {
         let size = bytes.div_ceil(4) * 4;
-        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("ntr.readback"),
-            size: size.max(4),
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
+        // Readback buffers are kept per power-of-two size: a step's logged scalars reuse one.
+        let cap = size.max(256).next_power_of_two();
+        let reused = self.staging.lock().unwrap().remove(&cap);
+        let staging = reused.unwrap_or_else(|| {
+            self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("ntr.readback"),
+                size: cap,
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            })
         });
         {
             let mut rec = self.rec.lock().unwrap();
@@ -321,7 +326,7 @@ impl Gpu {
                 .copy_buffer_to_buffer(buffer, 0, &staging, 0, size);
             rec.submit(&self.queue);
         }
-        let slice = staging.slice(..);
+        let slice = staging.slice(..size.max(4));
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
@@ -332,6 +337,7 @@ impl Gpu {
             .expect("mapping a readback buffer");
         let out = slice.get_mapped_range().expect("mapped")[..bytes as usize].to_vec();
         staging.unmap();
+        self.staging.lock().unwrap().insert(cap, staging);
         out
     }
 
