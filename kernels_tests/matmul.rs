@@ -34,7 +34,9 @@ fn stored(rows: usize, cols: usize, trans: bool) -> [usize; 2] {
 }
 
 // (m, n, k): vec4-eligible and not, smaller and larger than one tile, edge sizes.
-const SHAPES: [(usize, usize, usize); 9] = [
+// Shapes whose stored rows are multiples of 64 floats also take the texture-operand path on
+// CPU adapters ((64, 128, 64) in every layout; (130, 64, 128) and (40, 64, 256) in some).
+const SHAPES: [(usize, usize, usize); 11] = [
     (1, 1, 1),
     (1, 4, 4),
     (4, 1, 8),
@@ -44,6 +46,8 @@ const SHAPES: [(usize, usize, usize); 9] = [
     (67, 130, 33),
     (40, 64, 256),
     (129, 36, 300),
+    (64, 128, 64),
+    (130, 64, 128),
 ];
 
 #[test]
@@ -203,6 +207,44 @@ fn shape_errors_name_op_and_shapes() {
     .unwrap_err()
     .to_string();
     assert!(e.contains("bias") && e.contains("[3]"), "{e}");
+}
+
+#[test]
+fn texture_and_storage_paths_agree_with_batches_and_column_ranges() {
+    // batched A against a shared weight, and a column range of a 128-wide accumulator
+    let mut rng = Rng::new(6);
+    let (bsz, m, k, n) = (2, 33, 64, 64);
+    let a = rng.vec(bsz * m * k, 1.0);
+    let w = rng.vec(n * k, 1.0);
+    let c0 = rng.vec(bsz * m * 128, 1.0);
+    let acc = upload(&c0, &[bsz, m, 128]);
+    matmul_spec(
+        &upload(&a, &[bsz, m, k]),
+        &upload(&w, &[n, k]),
+        MatmulSpec {
+            trans_b: true,
+            accumulate: Some(&acc),
+            c_cols: Some((64, 64)),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let mut want = c0.clone();
+    for b in 0..bsz {
+        let c = mm_ref(&a[b * m * k..(b + 1) * m * k], &w, m, n, k, false, true);
+        for i in 0..m {
+            for j in 0..n {
+                want[(b * m + i) * 128 + 64 + j] += c[i * n + j];
+            }
+        }
+    }
+    assert_close(
+        "batched texture-path matmul into columns 64..128",
+        &download(&acc),
+        &want,
+        1e-4,
+        1e-4,
+    );
 }
 
 #[test]

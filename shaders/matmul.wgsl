@@ -42,6 +42,8 @@ struct Params {
 @group(0) @binding(2) var<storage, read> b4: array<vec4<f32>>;
 @group(0) @binding(1) var<storage, read> a1: array<f32>;
 @group(0) @binding(2) var<storage, read> b1: array<f32>;
+@group(0) @binding(1) var texa: texture_2d<f32>;
+@group(0) @binding(2) var texb: texture_2d<f32>;
 
 
 fn store(row: u32, col: u32, cbase: u32, v: f32) {
@@ -132,6 +134,112 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@if TB
 //@for j in 0..TN
         let tb{j} = b4[rb{j} + k4];
+//@end
+//@for kk in 0..4
+//@for j in 0..TN/4
+        let bv{kk}_{j} = vec4<f32>(tb{4*j}[{kk}], tb{4*j+1}[{kk}], tb{4*j+2}[{kk}], tb{4*j+3}[{kk}]);
+//@end
+//@end
+//@end
+//@for i in 0..TM
+//@for kk in 0..4
+//@for j in 0..TN/4
+        acc{i}_{j} = fma(vec4<f32>(av{i}[{kk}]), bv{kk}_{j}, acc{i}_{j});
+//@end
+//@end
+//@end
+    }
+    let cbase = wg.z * p.c_stride + p.c_off;
+//@for i in 0..TM
+    if (m0 + {i}u < p.m) {
+//@for j in 0..TN/4
+//@for c in 0..4
+        if (n0 + {4*j+c}u < p.n) {
+            store(m0 + {i}u, n0 + {4*j+c}u, cbase, acc{i}_{j}[{c}]);
+        }
+//@end
+//@end
+    }
+//@end
+}
+
+// The same tile reading A and B as rgba32float textures (one texel = 4 floats of a row): on
+// llvmpipe a texel fetch costs about an eighth of a storage-buffer load.
+@compute @workgroup_size(WGX, WGY, 1)
+fn matmul_tex(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
+    let m0 = (wg.y * WGY + lid.y) * TM;
+    let n0 = (wg.x * WGX + lid.x) * TN;
+    if (m0 >= p.m || n0 >= p.n) {
+        return;
+    }
+    // texel (x, y) = (column / 4, row); batches are stacked along y
+    let arow0 = wg.z * (p.a_stride / p.lda);
+    let brow0 = wg.z * (p.b_stride / p.ldb);
+    let aoff4 = p.a_off / 4u;
+    let boff4 = p.b_off / 4u;
+    let k4n = (p.k + 3u) / 4u;
+//@for i in 0..TM
+//@for j in 0..TN/4
+    var acc{i}_{j} = vec4<f32>(0.0);
+//@end
+//@end
+    // Clamped row (or vec4 column) offsets: edge tiles re-read the last row instead of
+    // branching, and their extra outputs are never stored.
+//@if 1 - TA
+//@for i in 0..TM
+    let ra{i} = arow0 + min(m0 + {i}u, p.m - 1u);
+//@end
+//@end
+//@if TA
+//@for i in 0..TM/4
+    let ca{i} = aoff4 + min(m0 / 4u + {i}u, p.m / 4u - 1u);
+//@end
+//@end
+//@if 1 - TB
+//@for j in 0..TN/4
+    let cb{j} = boff4 + min(n0 / 4u + {j}u, p.n / 4u - 1u);
+//@end
+//@end
+//@if TB
+//@for j in 0..TN
+    let rb{j} = brow0 + min(n0 + {j}u, p.n - 1u);
+//@end
+//@end
+    for (var k4 = 0u; k4 < k4n; k4++) {
+        let k = k4 * 4u;
+        // av{i} = A[m0 + i, k .. k + 4] (locals must not shadow the a4/b4 buffers)
+//@if 1 - TA
+//@for i in 0..TM
+        let av{i} = textureLoad(texa, vec2<u32>(aoff4 + k4, ra{i}), 0);
+//@end
+//@end
+//@if TA
+//@for kk in 0..4
+        let ka{kk} = arow0 + min(k + {kk}u, p.k - 1u);
+        let oka{kk} = k + {kk}u < p.k;
+//@for i in 0..TM/4
+        let ta{kk}_{i} = select(vec4<f32>(0.0), textureLoad(texa, vec2<u32>(ca{i}, ka{kk}), 0), oka{kk});
+//@end
+//@end
+//@for i in 0..TM/4
+//@for c in 0..4
+        let av{i*4+c} = vec4<f32>(ta0_{i}[{c}], ta1_{i}[{c}], ta2_{i}[{c}], ta3_{i}[{c}]);
+//@end
+//@end
+//@end
+        // bv{kk}_{j} = B[k + kk, n0 + 4 j .. + 4]
+//@if 1 - TB
+//@for kk in 0..4
+        let kb{kk} = brow0 + min(k + {kk}u, p.k - 1u);
+        let okb{kk} = k + {kk}u < p.k;
+//@for j in 0..TN/4
+        let bv{kk}_{j} = select(vec4<f32>(0.0), textureLoad(texb, vec2<u32>(cb{j}, kb{kk}), 0), okb{kk});
+//@end
+//@end
+//@end
+//@if TB
+//@for j in 0..TN
+        let tb{j} = textureLoad(texb, vec2<u32>(boff4 + k4, rb{j}), 0);
 //@end
 //@for kk in 0..4
 //@for j in 0..TN/4

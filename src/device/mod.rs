@@ -11,8 +11,8 @@ mod timer;
 pub mod unroll;
 
 pub use adapter::{choose_adapter, parse_backends, DeviceOptions};
-pub use pool::PooledBuffer;
-pub use recorder::{split_groups, Access, Kernel, Params};
+pub use pool::{PooledBuffer, PooledTexture};
+pub use recorder::{split_groups, Access, Kernel, Params, Resource};
 pub use timer::GpuTimer;
 
 use crate::error::{Error, Result};
@@ -26,6 +26,9 @@ pub struct Tuning {
     pub mm_tile: (u32, u32),
     /// Matmul workgroup (x over columns, y over rows).
     pub mm_workgroup: (u32, u32),
+    /// Read matmul operands through rgba32float textures when their rows are multiples of 64
+    /// floats (copies them first): far cheaper loads on llvmpipe. `NTR_MM_TEXTURES=0|1`.
+    pub mm_textures: bool,
 }
 
 impl Tuning {
@@ -43,6 +46,9 @@ impl Tuning {
         {
             t.mm_tile = (r, c);
         }
+        if let Ok(v) = std::env::var("NTR_MM_TEXTURES") {
+            t.mm_textures = v != "0";
+        }
         if let Some(wg) = pair("NTR_MM_WORKGROUP").filter(|(x, y)| x * y > 0 && x * y <= 256) {
             t.mm_workgroup = wg;
         }
@@ -57,10 +63,12 @@ impl Tuning {
             wgpu::DeviceType::Cpu => Tuning {
                 mm_tile: (16, 16),
                 mm_workgroup: (8, 4),
+                mm_textures: true,
             },
             _ => Tuning {
                 mm_tile: (4, 8),
                 mm_workgroup: (16, 16),
+                mm_textures: false,
             },
         }
     }

@@ -8,6 +8,7 @@ use std::collections::HashMap;
 #[derive(Default)]
 pub(crate) struct Pool {
     free: HashMap<u64, Vec<wgpu::Buffer>>,
+    textures: HashMap<(u32, u32), Vec<(wgpu::Texture, wgpu::TextureView)>>,
     pub(crate) allocated_bytes: u64,
     pub(crate) allocations: u64,
 }
@@ -79,5 +80,93 @@ impl super::Gpu {
     pub fn pool_stats(&self) -> (u64, u64) {
         let p = self.pool.lock().unwrap();
         (p.allocations, p.allocated_bytes)
+    }
+}
+
+/// An rgba32float texture (width in texels = 4 floats) that goes back to the pool when dropped.
+pub struct PooledTexture {
+    tex: Option<(wgpu::Texture, wgpu::TextureView)>,
+    key: (u32, u32),
+}
+
+impl PooledTexture {
+    pub fn view(&self) -> &wgpu::TextureView {
+        &self.tex.as_ref().expect("live until drop").1
+    }
+}
+
+impl Drop for PooledTexture {
+    fn drop(&mut self) {
+        if let Some(t) = self.tex.take() {
+            let gpu = super::gpu();
+            gpu.pool
+                .lock()
+                .unwrap()
+                .textures
+                .entry(self.key)
+                .or_default()
+                .push(t);
+        }
+    }
+}
+
+impl super::Gpu {
+    /// Copy `rows` rows of `cols` floats (cols % 64 == 0: texture copies need 256-byte rows)
+    /// of a storage buffer into a pooled rgba32float texture, ordered with recorded work.
+    pub fn buffer_to_texture(&self, buf: &wgpu::Buffer, rows: u32, cols: u32) -> PooledTexture {
+        assert!(cols % 64 == 0, "buffer_to_texture: {cols} columns");
+        let key = (cols / 4, rows);
+        let reused = self
+            .pool
+            .lock()
+            .unwrap()
+            .textures
+            .get_mut(&key)
+            .and_then(|v| v.pop());
+        let (tex, view) = reused.unwrap_or_else(|| {
+            let t = self.device.create_texture(&wgpu::TextureDescriptor {
+                label: Some("ntr.operand"),
+                size: wgpu::Extent3d {
+                    width: key.0,
+                    height: key.1,
+                    depth_or_array_layers: 1,
+                },
+                mip_level_count: 1,
+                sample_count: 1,
+                dimension: wgpu::TextureDimension::D2,
+                format: wgpu::TextureFormat::Rgba32Float,
+                usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+                view_formats: &[],
+            });
+            let v = t.create_view(&Default::default());
+            (t, v)
+        });
+        self.record(|enc| {
+            enc.copy_buffer_to_texture(
+                wgpu::TexelCopyBufferInfo {
+                    buffer: buf,
+                    layout: wgpu::TexelCopyBufferLayout {
+                        offset: 0,
+                        bytes_per_row: Some(cols * 4),
+                        rows_per_image: Some(rows),
+                    },
+                },
+                wgpu::TexelCopyTextureInfo {
+                    texture: &tex,
+                    mip_level: 0,
+                    origin: wgpu::Origin3d::ZERO,
+                    aspect: wgpu::TextureAspect::All,
+                },
+                wgpu::Extent3d {
+                    width: key.0,
+                    height: rows,
+                    depth_or_array_layers: 1,
+                },
+            )
+        });
+        PooledTexture {
+            tex: Some((tex, view)),
+            key,
+        }
     }
 }

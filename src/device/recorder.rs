@@ -7,6 +7,16 @@ use std::sync::Arc;
 pub enum Access {
     Read,
     ReadWrite,
+    /// A `texture_2d<f32>` read with `textureLoad` (rgba32float operands: on llvmpipe a
+    /// texel fetch costs ~1/8 of a storage-buffer load).
+    Texture,
+}
+
+/// What a binding holds at dispatch time.
+#[derive(Clone, Copy)]
+pub enum Resource<'a> {
+    Buffer(&'a wgpu::Buffer),
+    Texture(&'a wgpu::TextureView),
 }
 
 /// One WGSL entry point with its bindings: `@binding(0)` uniform params, then one storage
@@ -170,16 +180,24 @@ impl Gpu {
             count: None,
         }];
         for (i, a) in k.bindings.iter().enumerate() {
-            entries.push(wgpu::BindGroupLayoutEntry {
-                binding: i as u32 + 1,
-                visibility: wgpu::ShaderStages::COMPUTE,
-                ty: wgpu::BindingType::Buffer {
+            let ty = match a {
+                Access::Texture => wgpu::BindingType::Texture {
+                    sample_type: wgpu::TextureSampleType::Float { filterable: false },
+                    view_dimension: wgpu::TextureViewDimension::D2,
+                    multisampled: false,
+                },
+                _ => wgpu::BindingType::Buffer {
                     ty: wgpu::BufferBindingType::Storage {
                         read_only: *a == Access::Read,
                     },
                     has_dynamic_offset: false,
                     min_binding_size: None,
                 },
+            };
+            entries.push(wgpu::BindGroupLayoutEntry {
+                binding: i as u32 + 1,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty,
                 count: None,
             });
         }
@@ -220,6 +238,19 @@ impl Gpu {
         buffers: &[&wgpu::Buffer],
         groups: [u32; 3],
     ) {
+        let res: Vec<Resource> = buffers.iter().map(|b| Resource::Buffer(b)).collect();
+        self.dispatch_resources(k, defines, params, &res, groups);
+    }
+
+    /// `dispatch` for kernels that also bind textures.
+    pub fn dispatch_resources(
+        &self,
+        k: &'static Kernel,
+        defines: &[(&str, u32)],
+        params: &Params,
+        buffers: &[Resource],
+        groups: [u32; 3],
+    ) {
         assert_eq!(
             buffers.len(),
             k.bindings.len(),
@@ -255,7 +286,10 @@ impl Gpu {
         for (i, b) in buffers.iter().enumerate() {
             entries.push(wgpu::BindGroupEntry {
                 binding: i as u32 + 1,
-                resource: b.as_entire_binding(),
+                resource: match b {
+                    Resource::Buffer(b) => b.as_entire_binding(),
+                    Resource::Texture(v) => wgpu::BindingResource::TextureView(v),
+                },
             });
         }
         let bg = self.device.create_bind_group(&wgpu::BindGroupDescriptor {

@@ -1,6 +1,6 @@
 //! Batched matmul with either operand transposed, optional bias and accumulation, and its
 //! backward (two more matmuls plus the bias column sum).
-use crate::device::{gpu, Params};
+use crate::device::{gpu, Params, Resource};
 use crate::error::shape_err;
 use crate::kernel;
 use crate::tensor::Tensor;
@@ -17,6 +17,12 @@ kernel!(
     "matmul",
     "matmul_scalar",
     [Read, Read, Read, ReadWrite]
+);
+kernel!(
+    MM_TEX,
+    "matmul",
+    "matmul_tex",
+    [Texture, Texture, Read, ReadWrite]
 );
 kernel!(BIAS_BWD, "matmul", "bias_backward", [Read, ReadWrite]);
 
@@ -194,6 +200,20 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
         (m as u32).div_ceil(wgy * tm),
         batch as u32,
     ];
+    let max_tex = g.limits.max_texture_dimension_2d as usize;
+    let fits = |s: &Stored| s.ld % 64 == 0 && s.ld / 4 <= max_tex && s.batch * s.rows <= max_tex;
+    if vec4 && g.tuning.mm_textures && fits(&sa) && fits(&sb) {
+        let ta = g.buffer_to_texture(a.buffer(), (sa.batch * sa.rows) as u32, sa.ld as u32);
+        let tb = g.buffer_to_texture(b.buffer(), (sb.batch * sb.rows) as u32, sb.ld as u32);
+        let res = [
+            Resource::Texture(ta.view()),
+            Resource::Texture(tb.view()),
+            Resource::Buffer(bias_buf),
+            Resource::Buffer(c.buffer()),
+        ];
+        g.dispatch_resources(&MM_TEX, &defines, &params, &res, groups);
+        return Ok(c);
+    }
     let kernel = if vec4 { &MM_VEC4 } else { &MM_SCALAR };
     g.dispatch(
         kernel,
