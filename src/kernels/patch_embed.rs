@@ -78,15 +78,18 @@ pub fn col2im(cols: &Tensor, image_shape: &[usize], p: usize) -> Result<Tensor> 
     Ok(images)
 }
 
-/// tokens [B, Hp*Wp, D] = conv(images [B, C, H, W], weight [D, C, P, P]) + bias [D].
-pub fn patch_embed(images: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-    const OP: &str = "patch_embed";
-    let (d, c, p) = weight_dims(OP, weight)?;
-    images.expect_dtype(OP, "images", DType::F32)?;
-    let g = Geometry::of(OP, images.shape(), p)?;
+/// (D, C, P, image geometry) after checking that images and weight go together.
+fn check_operands(
+    op: &'static str,
+    images: &Tensor,
+    weight: &Tensor,
+) -> Result<(usize, usize, usize, Geometry)> {
+    let (d, c, p) = weight_dims(op, weight)?;
+    images.expect_dtype(op, "images", DType::F32)?;
+    let g = Geometry::of(op, images.shape(), p)?;
     if g.c != c {
         return shape_err(
-            OP,
+            op,
             format!(
                 "images {:?} have {} channels, weight {:?} expects {c}",
                 images.shape(),
@@ -95,6 +98,13 @@ pub fn patch_embed(images: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> R
             ),
         );
     }
+    Ok((d, c, p, g))
+}
+
+/// tokens [B, Hp*Wp, D] = conv(images [B, C, H, W], weight [D, C, P, P]) + bias [D].
+pub fn patch_embed(images: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    const OP: &str = "patch_embed";
+    let (d, c, p, g) = check_operands(OP, images, weight)?;
     let cols = im2col(images, p)?;
     let w2 = weight.reshape(&[d, c * p * p])?;
     let spec = MatmulSpec {
@@ -124,20 +134,7 @@ pub fn patch_embed_backward(
     want_dimages: bool,
 ) -> Result<PatchEmbedGrads> {
     const OP: &str = "patch_embed_backward";
-    let (d, c, p) = weight_dims(OP, weight)?;
-    images.expect_dtype(OP, "images", DType::F32)?;
-    let g = Geometry::of(OP, images.shape(), p)?;
-    if g.c != c {
-        return shape_err(
-            OP,
-            format!(
-                "images {:?} have {} channels, weight {:?} expects {c}",
-                images.shape(),
-                g.c,
-                weight.shape()
-            ),
-        );
-    }
+    let (d, c, p, g) = check_operands(OP, images, weight)?;
     dtokens.expect(OP, "dtokens", &[g.b, g.patches(), d])?;
     let dy = dtokens.reshape(&[g.b * g.patches(), d])?;
     let cols = im2col(images, p)?;
