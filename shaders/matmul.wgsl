@@ -10,10 +10,10 @@
 // offsets of the first used element, so LoRA can add into a slice without copies.
 //
 // Host-defined constants (prepended): TM x TN outputs per invocation (TN % 4 == 0,
-// TM % 4 == 0), WGX x WGY invocations per workgroup, TA, TB.
+// TM % 4 == 0), WGX x WGY invocations per workgroup, TA, TB, TEX.
 //
-// matmul_vec4 reads A and B as vec4 along their contiguous axis (the host checks those axes
-// are multiples of 4); matmul_scalar handles every other shape. Out-of-range rows and
+// matmul_vec4 reads A and B as vec4 along their contiguous axis and writes C as vec4 (the host
+// checks those axes are multiples of 4); matmul_scalar handles every other shape. Out-of-range rows and
 // columns are clamped on load and skipped on store, so any M, N, K works.
 
 struct Params {
@@ -44,6 +44,8 @@ struct Params {
 @group(0) @binding(2) var<storage, read> b1: array<f32>;
 @group(0) @binding(1) var texa: texture_2d<f32>;
 @group(0) @binding(2) var texb: texture_2d<f32>;
+@group(0) @binding(3) var<storage, read> bias4: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> c4: array<vec4<f32>>;
 
 
 fn store(row: u32, col: u32, cbase: u32, v: f32) {
@@ -60,6 +62,10 @@ fn store(row: u32, col: u32, cbase: u32, v: f32) {
 
 // Register tile written with //@for blocks that the host unrolls (device::unroll): llvmpipe
 // does not unroll loops, and a loop-indexed private array would live in memory.
+// TEX = 1 reads A and B as rgba32float textures (texel (x, y) = (column / 4, stored row),
+// batches stacked along y): on llvmpipe a texel fetch costs about an eighth of a
+// storage-buffer load. Stores are vec4 (the host checks N, ldc, c_off and the C batch stride
+// are multiples of 4).
 @compute @workgroup_size(WGX, WGY, 1)
 fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
     let m0 = (wg.y * WGY + lid.y) * TM;
@@ -67,11 +73,25 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
     if (m0 >= p.m || n0 >= p.n) {
         return;
     }
+//@if TEX
+    // A and B addresses are (texel column, texel row)
+    let abase = p.a_off / 4u;
+    let bbase = p.b_off / 4u;
+    let arow0 = wg.z * (p.a_stride / p.lda);
+    let brow0 = wg.z * (p.b_stride / p.ldb);
+    let lda4 = 1u;
+    let ldb4 = 1u;
+//@end
+//@if 1 - TEX
+    // A and B addresses are vec4 indices; rows are scaled by the row stride
     let abase = (wg.z * p.a_stride + p.a_off) / 4u;
     let bbase = (wg.z * p.b_stride + p.b_off) / 4u;
-    let k4n = (p.k + 3u) / 4u;
+    let arow0 = 0u;
+    let brow0 = 0u;
     let lda4 = p.lda / 4u;
     let ldb4 = p.ldb / 4u;
+//@end
+    let k4n = (p.k + 3u) / 4u;
 //@for i in 0..TM
 //@for j in 0..TN/4
     var acc{i}_{j} = vec4<f32>(0.0);
@@ -81,7 +101,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
     // branching, and their extra outputs are never stored.
 //@if 1 - TA
 //@for i in 0..TM
-    let ra{i} = abase + min(m0 + {i}u, p.m - 1u) * lda4;
+    let ra{i} = (arow0 + min(m0 + {i}u, p.m - 1u)) * lda4;
 //@end
 //@end
 //@if TA
@@ -96,7 +116,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@end
 //@if TB
 //@for j in 0..TN
-    let rb{j} = bbase + min(n0 + {j}u, p.n - 1u) * ldb4;
+    let rb{j} = (brow0 + min(n0 + {j}u, p.n - 1u)) * ldb4;
 //@end
 //@end
     for (var k4 = 0u; k4 < k4n; k4++) {
@@ -104,15 +124,25 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
         // av{i} = A[m0 + i, k .. k + 4] (locals must not shadow the a4/b4 buffers)
 //@if 1 - TA
 //@for i in 0..TM
-        let av{i} = a4[ra{i} + k4];
+//@if TEX
+        let av{i} = textureLoad(texa, vec2<u32>(abase + k4, ra{i}), 0);
+//@end
+//@if 1 - TEX
+        let av{i} = a4[abase + ra{i} + k4];
+//@end
 //@end
 //@end
 //@if TA
 //@for kk in 0..4
-        let ka{kk} = min(k + {kk}u, p.k - 1u) * lda4;
+        let ka{kk} = (arow0 + min(k + {kk}u, p.k - 1u)) * lda4;
         let oka{kk} = k + {kk}u < p.k;
 //@for i in 0..TM/4
+//@if TEX
+        let ta{kk}_{i} = select(vec4<f32>(0.0), textureLoad(texa, vec2<u32>(ca{i}, ka{kk}), 0), oka{kk});
+//@end
+//@if 1 - TEX
         let ta{kk}_{i} = select(vec4<f32>(0.0), a4[ca{i} + ka{kk}], oka{kk});
+//@end
 //@end
 //@end
 //@for i in 0..TM/4
@@ -124,16 +154,26 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
         // bv{kk}_{j} = B[k + kk, n0 + 4 j .. + 4]
 //@if 1 - TB
 //@for kk in 0..4
-        let kb{kk} = min(k + {kk}u, p.k - 1u) * ldb4;
+        let kb{kk} = (brow0 + min(k + {kk}u, p.k - 1u)) * ldb4;
         let okb{kk} = k + {kk}u < p.k;
 //@for j in 0..TN/4
+//@if TEX
+        let bv{kk}_{j} = select(vec4<f32>(0.0), textureLoad(texb, vec2<u32>(cb{j}, kb{kk}), 0), okb{kk});
+//@end
+//@if 1 - TEX
         let bv{kk}_{j} = select(vec4<f32>(0.0), b4[cb{j} + kb{kk}], okb{kk});
 //@end
 //@end
 //@end
+//@end
 //@if TB
 //@for j in 0..TN
-        let tb{j} = b4[rb{j} + k4];
+//@if TEX
+        let tb{j} = textureLoad(texb, vec2<u32>(bbase + k4, rb{j}), 0);
+//@end
+//@if 1 - TEX
+        let tb{j} = b4[bbase + rb{j} + k4];
+//@end
 //@end
 //@for kk in 0..4
 //@for j in 0..TN/4
@@ -149,121 +189,25 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@end
 //@end
     }
-    let cbase = wg.z * p.c_stride + p.c_off;
+    // vec4 stores; bias loaded once per column group
+    let cbase4 = (wg.z * p.c_stride + p.c_off) / 4u;
+//@for j in 0..TN/4
+    var badd{j} = vec4<f32>(0.0);
+    if (p.has_bias != 0u) {
+        badd{j} = bias4[min(n0 / 4u + {j}u, p.n / 4u - 1u)];
+    }
+//@end
 //@for i in 0..TM
     if (m0 + {i}u < p.m) {
+        let crow{i} = cbase4 + (m0 + {i}u) * (p.ldc / 4u) + n0 / 4u;
 //@for j in 0..TN/4
-//@for c in 0..4
-        if (n0 + {4*j+c}u < p.n) {
-            store(m0 + {i}u, n0 + {4*j+c}u, cbase, acc{i}_{j}[{c}]);
+        if (n0 + {4*j}u < p.n) {
+            var v{i}_{j} = acc{i}_{j} + badd{j};
+            if (p.accumulate != 0u) {
+                v{i}_{j} += c4[crow{i} + {j}u];
+            }
+            c4[crow{i} + {j}u] = v{i}_{j};
         }
-//@end
-//@end
-    }
-//@end
-}
-
-// The same tile reading A and B as rgba32float textures (one texel = 4 floats of a row): on
-// llvmpipe a texel fetch costs about an eighth of a storage-buffer load.
-@compute @workgroup_size(WGX, WGY, 1)
-fn matmul_tex(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
-    let m0 = (wg.y * WGY + lid.y) * TM;
-    let n0 = (wg.x * WGX + lid.x) * TN;
-    if (m0 >= p.m || n0 >= p.n) {
-        return;
-    }
-    // texel (x, y) = (column / 4, row); batches are stacked along y
-    let arow0 = wg.z * (p.a_stride / p.lda);
-    let brow0 = wg.z * (p.b_stride / p.ldb);
-    let aoff4 = p.a_off / 4u;
-    let boff4 = p.b_off / 4u;
-    let k4n = (p.k + 3u) / 4u;
-//@for i in 0..TM
-//@for j in 0..TN/4
-    var acc{i}_{j} = vec4<f32>(0.0);
-//@end
-//@end
-    // Clamped row (or vec4 column) offsets: edge tiles re-read the last row instead of
-    // branching, and their extra outputs are never stored.
-//@if 1 - TA
-//@for i in 0..TM
-    let ra{i} = arow0 + min(m0 + {i}u, p.m - 1u);
-//@end
-//@end
-//@if TA
-//@for i in 0..TM/4
-    let ca{i} = aoff4 + min(m0 / 4u + {i}u, p.m / 4u - 1u);
-//@end
-//@end
-//@if 1 - TB
-//@for j in 0..TN/4
-    let cb{j} = boff4 + min(n0 / 4u + {j}u, p.n / 4u - 1u);
-//@end
-//@end
-//@if TB
-//@for j in 0..TN
-    let rb{j} = brow0 + min(n0 + {j}u, p.n - 1u);
-//@end
-//@end
-    for (var k4 = 0u; k4 < k4n; k4++) {
-        let k = k4 * 4u;
-        // av{i} = A[m0 + i, k .. k + 4] (locals must not shadow the a4/b4 buffers)
-//@if 1 - TA
-//@for i in 0..TM
-        let av{i} = textureLoad(texa, vec2<u32>(aoff4 + k4, ra{i}), 0);
-//@end
-//@end
-//@if TA
-//@for kk in 0..4
-        let ka{kk} = arow0 + min(k + {kk}u, p.k - 1u);
-        let oka{kk} = k + {kk}u < p.k;
-//@for i in 0..TM/4
-        let ta{kk}_{i} = select(vec4<f32>(0.0), textureLoad(texa, vec2<u32>(ca{i}, ka{kk}), 0), oka{kk});
-//@end
-//@end
-//@for i in 0..TM/4
-//@for c in 0..4
-        let av{i*4+c} = vec4<f32>(ta0_{i}[{c}], ta1_{i}[{c}], ta2_{i}[{c}], ta3_{i}[{c}]);
-//@end
-//@end
-//@end
-        // bv{kk}_{j} = B[k + kk, n0 + 4 j .. + 4]
-//@if 1 - TB
-//@for kk in 0..4
-        let kb{kk} = brow0 + min(k + {kk}u, p.k - 1u);
-        let okb{kk} = k + {kk}u < p.k;
-//@for j in 0..TN/4
-        let bv{kk}_{j} = select(vec4<f32>(0.0), textureLoad(texb, vec2<u32>(cb{j}, kb{kk}), 0), okb{kk});
-//@end
-//@end
-//@end
-//@if TB
-//@for j in 0..TN
-        let tb{j} = textureLoad(texb, vec2<u32>(boff4 + k4, rb{j}), 0);
-//@end
-//@for kk in 0..4
-//@for j in 0..TN/4
-        let bv{kk}_{j} = vec4<f32>(tb{4*j}[{kk}], tb{4*j+1}[{kk}], tb{4*j+2}[{kk}], tb{4*j+3}[{kk}]);
-//@end
-//@end
-//@end
-//@for i in 0..TM
-//@for kk in 0..4
-//@for j in 0..TN/4
-        acc{i}_{j} = fma(vec4<f32>(av{i}[{kk}]), bv{kk}_{j}, acc{i}_{j});
-//@end
-//@end
-//@end
-    }
-    let cbase = wg.z * p.c_stride + p.c_off;
-//@for i in 0..TM
-    if (m0 + {i}u < p.m) {
-//@for j in 0..TN/4
-//@for c in 0..4
-        if (n0 + {4*j+c}u < p.n) {
-            store(m0 + {i}u, n0 + {4*j+c}u, cbase, acc{i}_{j}[{c}]);
-        }
-//@end
 //@end
     }
 //@end

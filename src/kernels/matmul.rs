@@ -18,10 +18,11 @@ kernel!(
     "matmul_scalar",
     [Read, Read, Read, ReadWrite]
 );
+// The same entry point compiled with TEX = 1 reads A and B through textures.
 kernel!(
     MM_TEX,
     "matmul",
-    "matmul_tex",
+    "matmul_vec4",
     [Texture, Texture, Read, ReadWrite]
 );
 kernel!(BIAS_BWD, "matmul", "bias_backward", [Read, ReadWrite]);
@@ -167,16 +168,19 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
         }
         return Ok(c);
     }
-    // vec4 loads need the contiguous axis of each operand, its row stride, offset and batch
-    // stride in multiples of four.
+    // vec4 loads and stores need the contiguous axis of each operand and of C, its row
+    // stride, offset and batch stride in multiples of four.
     let fours = |s: &Stored| {
         s.cols % 4 == 0 && s.ld % 4 == 0 && s.offset % 4 == 0 && s.batch_stride % 4 == 0
     };
     let a_contig_ok = if spec.trans_a { m % 4 == 0 } else { k % 4 == 0 };
     let b_contig_ok = if spec.trans_b { k % 4 == 0 } else { n % 4 == 0 };
-    let vec4 = fours(&sa) && fours(&sb) && a_contig_ok && b_contig_ok;
+    let vec4 = fours(&sa) && fours(&sb) && fours(&sc) && n % 4 == 0 && a_contig_ok && b_contig_ok;
     let g = gpu();
-    let defines = tile_defines(spec.trans_a, spec.trans_b);
+    let max_tex = g.limits.max_texture_dimension_2d as usize;
+    let fits = |s: &Stored| s.ld % 64 == 0 && s.ld / 4 <= max_tex && s.batch * s.rows <= max_tex;
+    let tex = vec4 && g.tuning.mm_textures && fits(&sa) && fits(&sb);
+    let defines = tile_defines(spec.trans_a, spec.trans_b, tex);
     let (tm, tn) = g.tuning.mm_tile;
     let (wgx, wgy) = g.tuning.mm_workgroup;
     let params = Params::new()
@@ -200,9 +204,7 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
         (m as u32).div_ceil(wgy * tm),
         batch as u32,
     ];
-    let max_tex = g.limits.max_texture_dimension_2d as usize;
-    let fits = |s: &Stored| s.ld % 64 == 0 && s.ld / 4 <= max_tex && s.batch * s.rows <= max_tex;
-    if vec4 && g.tuning.mm_textures && fits(&sa) && fits(&sb) {
+    if tex {
         let ta = g.buffer_to_texture(a.buffer(), (sa.batch * sa.rows) as u32, sa.ld as u32);
         let tb = g.buffer_to_texture(b.buffer(), (sb.batch * sb.rows) as u32, sb.ld as u32);
         let res = [
@@ -226,7 +228,7 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
 }
 
 /// The shader's compile-time constants: per-adapter tiles and the operand layouts.
-fn tile_defines(trans_a: bool, trans_b: bool) -> [(&'static str, u32); 6] {
+fn tile_defines(trans_a: bool, trans_b: bool, tex: bool) -> [(&'static str, u32); 7] {
     let t = gpu().tuning;
     [
         ("TM", t.mm_tile.0),
@@ -235,6 +237,7 @@ fn tile_defines(trans_a: bool, trans_b: bool) -> [(&'static str, u32); 6] {
         ("WGY", t.mm_workgroup.1),
         ("TA", trans_a as u32),
         ("TB", trans_b as u32),
+        ("TEX", tex as u32),
     ]
 }
 
@@ -288,7 +291,7 @@ pub fn bias_backward(dc: &Tensor, acc: Option<&Tensor>) -> Result<Tensor> {
     };
     gpu().dispatch(
         &BIAS_BWD,
-        &tile_defines(false, false),
+        &tile_defines(false, false, false),
         &Params::new().u(dc.rows()).u(n).u(acc.is_some() as usize),
         &[dc.buffer(), out.buffer()],
         [(n as u32).div_ceil(64), 1, 1],
