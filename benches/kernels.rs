@@ -1,7 +1,8 @@
 //! Kernel throughput: `cargo bench --bench kernels [-- FILTER]`.
 //! Prints GFLOP/s (or GB/s) per case with the adapter, timing with GPU timestamp queries
 //! where the adapter has them, and appends one JSON line per case to
-//! target/bench/kernels.jsonl so figures can be compared across commits.
+//! target/bench/kernels.jsonl so figures can be compared across commits. NTR_PROFILE=1 adds
+//! a per-kernel GPU time breakdown of one more iteration of each case.
 use ntr::autodiff::{Graph, Param};
 use ntr::device::{gpu, GpuTimer};
 use ntr::kernels::{attention, layernorm, matmul};
@@ -84,6 +85,20 @@ impl Bench {
             g.info.name.replace('"', "'"),
         )
         .expect("write jsonl");
+        // NTR_PROFILE=1: one more iteration with a timestamp around every dispatch.
+        if std::env::var("NTR_PROFILE").is_ok_and(|v| v != "0") && g.start_profile() {
+            f();
+            let rows = g.take_profile();
+            let total: f64 = rows.iter().map(|r| r.2).sum();
+            for (kernel, n, ms) in rows {
+                println!(
+                    "    {kernel:<50} {n:>5} x {:>9.3} ms {:>9.3} ms {:>5.1}%",
+                    ms / n as f64,
+                    ms,
+                    100.0 * ms / total
+                );
+            }
+        }
     }
 }
 
@@ -233,10 +248,13 @@ fn bench_block(b: &mut Bench) {
         || {
             let g = Graph::new();
             let y = block.forward(&g, &g.param(&x), None).unwrap();
-            let n = y.value.numel();
-            let flat = g.reshape(&y, &[1, n]).unwrap();
-            let ones = g.input(&ntr::kernels::elementwise::full(&[n, 1], 1.0 / n as f32));
-            let l = g.matmul(&flat, &ones, false, false).unwrap();
+            // loss = mean(y) as two matmuls with ones (rows, then tokens): cheap next to
+            // the block, unlike one 1 x N x 1 product that a single invocation would sum
+            let (rows, cols) = (y.value.numel() / d, d);
+            let y2 = g.reshape(&y, &[rows, cols]).unwrap();
+            let ones = |n: usize, v: f32| g.input(&ntr::kernels::elementwise::full(&[n, 1], v));
+            let per_row = g.matmul(&y2, &ones(cols, 1.0 / cols as f32), false, false).unwrap();
+            let l = g.matmul(&per_row, &ones(rows, 1.0 / rows as f32), true, false).unwrap();
             let l = g.reshape(&l, &[1]).unwrap();
             g.backward(&l).unwrap();
         },

@@ -32,6 +32,17 @@ struct Params {
     a_off: u32,
     b_off: u32,
     c_off: u32,
+    // each batch entry holds `heads` products, head h starting h * x_hstride elements after
+    // the entry's first element (attention's per-head products over column ranges)
+    heads: u32,
+    a_hstride: u32,
+    b_hstride: u32,
+    c_hstride: u32,
+}
+
+// First element of operand block z = batch * heads + head.
+fn block_start(z: u32, stride: u32, hstride: u32, off: u32) -> u32 {
+    return (z / p.heads) * stride + (z % p.heads) * hstride + off;
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -73,19 +84,21 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
     if (m0 >= p.m || n0 >= p.n) {
         return;
     }
+    let a0 = block_start(wg.z, p.a_stride, p.a_hstride, p.a_off);
+    let b0 = block_start(wg.z, p.b_stride, p.b_hstride, p.b_off);
 //@if TEX
     // A and B addresses are (texel column, texel row)
-    let abase = p.a_off / 4u;
-    let bbase = p.b_off / 4u;
-    let arow0 = wg.z * (p.a_stride / p.lda);
-    let brow0 = wg.z * (p.b_stride / p.ldb);
+    let abase = (a0 % p.lda) / 4u;
+    let bbase = (b0 % p.ldb) / 4u;
+    let arow0 = a0 / p.lda;
+    let brow0 = b0 / p.ldb;
     let lda4 = 1u;
     let ldb4 = 1u;
 //@end
 //@if 1 - TEX
     // A and B addresses are vec4 indices; rows are scaled by the row stride
-    let abase = (wg.z * p.a_stride + p.a_off) / 4u;
-    let bbase = (wg.z * p.b_stride + p.b_off) / 4u;
+    let abase = a0 / 4u;
+    let bbase = b0 / 4u;
     let arow0 = 0u;
     let brow0 = 0u;
     let lda4 = p.lda / 4u;
@@ -190,7 +203,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@end
     }
     // vec4 stores; bias loaded once per column group
-    let cbase4 = (wg.z * p.c_stride + p.c_off) / 4u;
+    let cbase4 = block_start(wg.z, p.c_stride, p.c_hstride, p.c_off) / 4u;
 //@for j in 0..TN/4
     var badd{j} = vec4<f32>(0.0);
     if (p.has_bias != 0u) {
@@ -234,8 +247,8 @@ fn matmul_scalar(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
     if (m0 >= p.m || n0 >= p.n) {
         return;
     }
-    let abase = wg.z * p.a_stride + p.a_off;
-    let bbase = wg.z * p.b_stride + p.b_off;
+    let abase = block_start(wg.z, p.a_stride, p.a_hstride, p.a_off);
+    let bbase = block_start(wg.z, p.b_stride, p.b_hstride, p.b_off);
     var acc: array<f32, TM * TN>;
     for (var k = 0u; k < p.k; k++) {
         var ar: array<f32, TM>;
@@ -249,7 +262,7 @@ fn matmul_scalar(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
             }
         }
     }
-    let cbase = wg.z * p.c_stride + p.c_off;
+    let cbase = block_start(wg.z, p.c_stride, p.c_hstride, p.c_off);
     for (var i = 0u; i < TM; i++) {
         let row = m0 + i;
         if (row >= p.m) {

@@ -81,9 +81,75 @@ pub(crate) struct Recorder {
     pending: usize,
     pub(crate) dispatches: u64,
     pub(crate) submits: u64,
+    /// Per-kernel GPU times when `NTR_PROFILE=1` and the adapter has timestamps.
+    profile: Option<Profile>,
 }
 
 const ARENA_BYTES: u64 = 4 << 20;
+
+/// Timestamps around every dispatch, summed per kernel (`NTR_PROFILE=1`): a pass per dispatch
+/// gets begin/end writes; each submit resolves them and waits, so profiling costs time.
+struct Profile {
+    set: wgpu::QuerySet,
+    resolve: wgpu::Buffer,
+    readback: wgpu::Buffer,
+    /// Kernel of each pass recorded since the last submit.
+    labels: Vec<String>,
+    totals: std::collections::BTreeMap<String, (u64, f64)>,
+    period_ns: f64,
+}
+
+const PROFILE_PASSES: u32 = 2048;
+
+impl Profile {
+    fn new(device: &wgpu::Device, queue: &wgpu::Queue) -> Self {
+        let bytes = PROFILE_PASSES as u64 * 16;
+        let buf = |label, usage| {
+            device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(label),
+                size: bytes,
+                usage,
+                mapped_at_creation: false,
+            })
+        };
+        Profile {
+            set: device.create_query_set(&wgpu::QuerySetDescriptor {
+                label: Some("ntr.profile"),
+                ty: wgpu::QueryType::Timestamp,
+                count: PROFILE_PASSES * 2,
+            }),
+            resolve: buf(
+                "ntr.profile.resolve",
+                wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            ),
+            readback: buf(
+                "ntr.profile.readback",
+                wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            ),
+            labels: Vec::new(),
+            totals: Default::default(),
+            period_ns: queue.get_timestamp_period() as f64,
+        }
+    }
+
+    /// Read the timestamps of the submit just made and add them to the totals.
+    fn collect(&mut self, device: &wgpu::Device) {
+        let n = self.labels.len() as u64 * 16;
+        let slice = self.readback.slice(..n);
+        slice.map_async(wgpu::MapMode::Read, |_| {});
+        let _ = device.poll(wgpu::PollType::wait_indefinitely());
+        {
+            let data = slice.get_mapped_range().expect("profile readback");
+            let ticks: &[u64] = bytemuck::cast_slice(&data);
+            for (label, t) in self.labels.drain(..).zip(ticks.chunks(2)) {
+                let e = self.totals.entry(label).or_default();
+                e.0 += 1;
+                e.1 += t[1].saturating_sub(t[0]) as f64 * self.period_ns / 1e6;
+            }
+        }
+        self.readback.unmap();
+    }
+}
 
 impl Recorder {
     pub(crate) fn new(device: &wgpu::Device, limits: &wgpu::Limits) -> Self {
@@ -95,6 +161,7 @@ impl Recorder {
             mapped_at_creation: false,
         });
         Recorder {
+            profile: None,
             encoder: None,
             params: Vec::new(),
             arena,
@@ -112,15 +179,27 @@ impl Recorder {
         })
     }
 
-    fn submit(&mut self, queue: &wgpu::Queue) {
-        if let Some(enc) = self.encoder.take() {
+    fn submit(&mut self, device: &wgpu::Device, queue: &wgpu::Queue) {
+        if let Some(mut enc) = self.encoder.take() {
             if !self.params.is_empty() {
                 queue.write_buffer(&self.arena, 0, &self.params);
                 self.params.clear();
             }
+            let profiled = match &self.profile {
+                Some(p) if !p.labels.is_empty() => {
+                    let n = p.labels.len() as u32 * 2;
+                    enc.resolve_query_set(&p.set, 0..n, &p.resolve, 0);
+                    enc.copy_buffer_to_buffer(&p.resolve, 0, &p.readback, 0, n as u64 * 8);
+                    true
+                }
+                _ => false,
+            };
             queue.submit(Some(enc.finish()));
             self.submits += 1;
             self.pending = 0;
+            if profiled {
+                self.profile.as_mut().unwrap().collect(device);
+            }
         }
     }
 }
@@ -266,8 +345,12 @@ impl Gpu {
         }
         let p = self.pipeline(k, defines);
         let mut rec = self.rec.lock().unwrap();
-        if rec.pending as u64 >= rec.capacity {
-            rec.submit(&self.queue);
+        let profile_full = rec
+            .profile
+            .as_ref()
+            .is_some_and(|p| p.labels.len() as u32 >= PROFILE_PASSES);
+        if rec.pending as u64 >= rec.capacity || profile_full {
+            rec.submit(&self.device, &self.queue);
         }
         let offset = rec.params.len() as u64;
         let mut block = vec![0u8; rec.stride as usize];
@@ -297,11 +380,35 @@ impl Gpu {
             layout: &p.layout,
             entries: &entries,
         });
-        let enc = rec.encoder(&self.device);
+        let timestamps = rec.profile.as_mut().map(|prof| {
+            let i = prof.labels.len() as u32 * 2;
+            let tex = defines.iter().any(|&(n, v)| n == "TEX" && v == 1);
+            prof.labels.push(format!(
+                "{}.{}{}",
+                k.family,
+                k.entry,
+                if tex { " (textures)" } else { "" }
+            ));
+            i
+        });
+        let Recorder {
+            encoder, profile, ..
+        } = &mut *rec;
+        let enc = encoder.get_or_insert_with(|| {
+            self.device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("ntr") })
+        });
         {
             let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some(k.entry),
-                timestamp_writes: None,
+                timestamp_writes: match (profile.as_ref(), timestamps) {
+                    (Some(prof), Some(i)) => Some(wgpu::ComputePassTimestampWrites {
+                        query_set: &prof.set,
+                        beginning_of_pass_write_index: Some(i),
+                        end_of_pass_write_index: Some(i + 1),
+                    }),
+                    _ => None,
+                },
             });
             pass.set_pipeline(&p.pipeline);
             pass.set_bind_group(0, &bg, &[]);
@@ -320,7 +427,7 @@ impl Gpu {
 
     /// Submit everything recorded so far.
     pub fn flush(&self) {
-        self.rec.lock().unwrap().submit(&self.queue);
+        self.rec.lock().unwrap().submit(&self.device, &self.queue);
     }
 
     /// Submit and wait until the GPU is idle.
@@ -335,7 +442,7 @@ impl Gpu {
         // queue.write_buffer runs before the next submit's commands, so pending commands
         // that still read the old contents must go first.
         if rec.encoder.is_some() {
-            rec.submit(&self.queue);
+            rec.submit(&self.device, &self.queue);
         }
         self.queue.write_buffer(buffer, offset, data);
     }
@@ -358,7 +465,7 @@ impl Gpu {
             let mut rec = self.rec.lock().unwrap();
             rec.encoder(&self.device)
                 .copy_buffer_to_buffer(buffer, 0, &staging, 0, size);
-            rec.submit(&self.queue);
+            rec.submit(&self.device, &self.queue);
         }
         let slice = staging.slice(..size.max(4));
         let (tx, rx) = std::sync::mpsc::channel();
@@ -373,6 +480,27 @@ impl Gpu {
         staging.unmap();
         self.staging.lock().unwrap().insert(cap, staging);
         out
+    }
+
+    /// Start summing GPU time per kernel (needs timestamp queries; false without them).
+    pub fn start_profile(&self) -> bool {
+        if !self.has_timestamps() {
+            return false;
+        }
+        self.sync();
+        self.rec.lock().unwrap().profile = Some(Profile::new(&self.device, &self.queue));
+        true
+    }
+
+    /// Stop profiling: (kernel, dispatches, total ms) by descending time.
+    pub fn take_profile(&self) -> Vec<(String, u64, f64)> {
+        self.sync();
+        let prof = self.rec.lock().unwrap().profile.take();
+        let mut rows: Vec<_> = prof
+            .map(|p| p.totals.into_iter().map(|(k, (n, ms))| (k, n, ms)).collect())
+            .unwrap_or_default();
+        rows.sort_by(|a, b| b.2.total_cmp(&a.2));
+        rows
     }
 
     /// (dispatches, submits) since start: a training step should add few submits.

@@ -1,6 +1,6 @@
 //! Batched matmul with either operand transposed, optional bias and accumulation, and its
 //! backward (two more matmuls plus the bias column sum).
-use crate::device::{gpu, Params, Resource};
+use crate::device::{gpu, Params, PooledTexture, Resource};
 use crate::error::shape_err;
 use crate::kernel;
 use crate::tensor::Tensor;
@@ -45,23 +45,68 @@ pub struct MatmulSpec<'a> {
     pub c_cols: Option<(usize, usize)>,
 }
 
-/// A stored operand: batch, rows, used columns, row stride, batch stride, first element.
-struct Stored {
-    batch: usize,
-    rows: usize,
-    cols: usize,
-    ld: usize,
-    batch_stride: usize,
-    offset: usize,
+/// Where a matmul operand lies in its tensor: each batch entry holds `heads` blocks of
+/// `rows` x `cols` with row stride `ld`; block (b, h) starts at element
+/// `offset + b * batch_stride + h * head_stride`.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct View {
+    pub rows: usize,
+    pub cols: usize,
+    pub ld: usize,
+    pub batch_stride: usize,
+    pub head_stride: usize,
+    pub offset: usize,
 }
 
-fn stored(
-    op: &'static str,
-    what: &str,
-    t: &Tensor,
-    cols: Option<(usize, usize)>,
-) -> Result<Stored> {
-    let (batch, rows, width) = dims(op, what, t)?;
+impl View {
+    /// One past the last element the view touches over `batch` x `heads` blocks.
+    fn extent(&self, batch: usize, heads: usize) -> usize {
+        if self.rows == 0 || self.cols == 0 {
+            return 0;
+        }
+        self.offset
+            + (batch - 1) * self.batch_stride
+            + (heads - 1) * self.head_stride
+            + (self.rows - 1) * self.ld
+            + self.cols
+    }
+
+    /// Every stride and offset a multiple of 4 (vec4 loads and stores).
+    fn fours(&self) -> bool {
+        [self.ld, self.batch_stride, self.head_stride, self.offset, self.cols]
+            .iter()
+            .all(|v| v % 4 == 0)
+    }
+}
+
+/// One batched product over views: C[z] = op(A[z]) op(B[z]) (+ bias) (+ C[z] when
+/// accumulating) for z over batch x heads. Shapes are checked by the caller; `product`
+/// checks that every view stays inside its tensor.
+pub(crate) struct Product<'a> {
+    pub a: &'a Tensor,
+    pub av: View,
+    pub b: &'a Tensor,
+    pub bv: View,
+    pub c: &'a Tensor,
+    pub cv: View,
+    pub batch: usize,
+    pub heads: usize,
+    pub trans_a: bool,
+    pub trans_b: bool,
+    pub bias: Option<&'a Tensor>,
+    pub accumulate: bool,
+    /// Texture copies of A / B made earlier (`operand_texture`), reused instead of copying.
+    pub a_tex: Option<&'a PooledTexture>,
+    pub b_tex: Option<&'a PooledTexture>,
+}
+
+/// The view of a rank-2 or rank-3 tensor's column range, one head.
+fn stored(op: &'static str, what: &str, t: &Tensor, cols: Option<(usize, usize)>) -> Result<(usize, View)> {
+    let (batch, rows, width) = match *t.shape() {
+        [r, c] => (1, r, c),
+        [b, r, c] => (b, r, c),
+        ref s => return shape_err(op, format!("{what} must be rank 2 or 3, got {s:?}")),
+    };
     let (offset, used) = cols.unwrap_or((0, width));
     if offset + used > width {
         return shape_err(
@@ -73,39 +118,31 @@ fn stored(
             ),
         );
     }
-    Ok(Stored {
-        batch,
+    let view = View {
         rows,
         cols: used,
         ld: width,
         batch_stride: if batch == 1 { 0 } else { rows * width },
+        head_stride: 0,
         offset,
-    })
-}
-
-/// (batch, rows, cols, batch stride) of a rank-2 or rank-3 operand.
-fn dims(op: &'static str, what: &str, t: &Tensor) -> Result<(usize, usize, usize)> {
-    match *t.shape() {
-        [r, c] => Ok((1, r, c)),
-        [b, r, c] => Ok((b, r, c)),
-        ref s => shape_err(op, format!("{what} must be rank 2 or 3, got {s:?}")),
-    }
+    };
+    Ok((batch, view))
 }
 
 /// C = op(A) op(B) (+ bias) (+ C). A rank-2 operand is shared across the other's batch.
 pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
     const OP: &str = "matmul";
-    let sa = stored(OP, "A", a, spec.a_cols)?;
-    let sb = stored(OP, "B", b, spec.b_cols)?;
+    let (a_batch, av) = stored(OP, "A", a, spec.a_cols)?;
+    let (b_batch, bv) = stored(OP, "B", b, spec.b_cols)?;
     let (m, ka) = if spec.trans_a {
-        (sa.cols, sa.rows)
+        (av.cols, av.rows)
     } else {
-        (sa.rows, sa.cols)
+        (av.rows, av.cols)
     };
     let (kb, n) = if spec.trans_b {
-        (sb.cols, sb.rows)
+        (bv.cols, bv.rows)
     } else {
-        (sb.rows, sb.cols)
+        (bv.rows, bv.cols)
     };
     if ka != kb {
         return shape_err(
@@ -119,21 +156,20 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
             ),
         );
     }
-    if sa.batch != sb.batch && sa.batch != 1 && sb.batch != 1 {
+    if a_batch != b_batch && a_batch != 1 && b_batch != 1 {
         return shape_err(
             OP,
             format!("batch sizes differ: A {:?}, B {:?}", a.shape(), b.shape()),
         );
     }
-    let k = ka;
-    let batch = sa.batch.max(sb.batch);
+    let batch = a_batch.max(b_batch);
     if let Some(bias) = spec.bias {
         bias.expect(OP, "bias", &[n])?;
     }
-    let (c, sc) = match spec.accumulate {
+    let (c, cv) = match spec.accumulate {
         Some(c) => {
-            let sc = stored(OP, "accumulator", c, spec.c_cols)?;
-            if sc.rows != m || sc.cols != n || sc.batch != batch {
+            let (c_batch, cv) = stored(OP, "accumulator", c, spec.c_cols)?;
+            if cv.rows != m || cv.cols != n || c_batch != batch {
                 return shape_err(
                     OP,
                     format!(
@@ -143,7 +179,7 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
                     ),
                 );
             }
-            (c.clone(), sc)
+            (c.clone(), cv)
         }
         None => {
             if spec.c_cols.is_some() {
@@ -155,76 +191,133 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
                 vec![m, n]
             };
             let c = Tensor::empty(&shape);
-            let sc = stored(OP, "C", &c, None)?;
-            (c, sc)
+            let (_, cv) = stored(OP, "C", &c, None)?;
+            (c, cv)
         }
     };
-    if m == 0 || n == 0 {
+    if ka == 0 && spec.accumulate.is_none() {
+        c.fill_zero();
         return Ok(c);
     }
-    if k == 0 {
-        if spec.accumulate.is_none() {
-            c.fill_zero();
-        }
-        return Ok(c);
-    }
-    // vec4 loads and stores need the contiguous axis of each operand and of C, its row
-    // stride, offset and batch stride in multiples of four.
-    let fours = |s: &Stored| {
-        s.cols % 4 == 0 && s.ld % 4 == 0 && s.offset % 4 == 0 && s.batch_stride % 4 == 0
-    };
-    let a_contig_ok = if spec.trans_a { m % 4 == 0 } else { k % 4 == 0 };
-    let b_contig_ok = if spec.trans_b { k % 4 == 0 } else { n % 4 == 0 };
-    let vec4 = fours(&sa) && fours(&sb) && fours(&sc) && n % 4 == 0 && a_contig_ok && b_contig_ok;
+    product(&Product {
+        a,
+        av,
+        b,
+        bv,
+        c: &c,
+        cv,
+        batch,
+        heads: 1,
+        trans_a: spec.trans_a,
+        trans_b: spec.trans_b,
+        bias: spec.bias,
+        accumulate: spec.accumulate.is_some(),
+        a_tex: None,
+        b_tex: None,
+    })?;
+    Ok(c)
+}
+
+/// A texture copy of `t` seen as rows of `ld` floats, when the matmul would read it through
+/// textures on this adapter (rows a multiple of 64 floats, within the texture limits).
+pub(crate) fn operand_texture(t: &Tensor, ld: usize) -> Option<PooledTexture> {
     let g = gpu();
-    let max_tex = g.limits.max_texture_dimension_2d as usize;
-    let fits = |s: &Stored| s.ld % 64 == 0 && s.ld / 4 <= max_tex && s.batch * s.rows <= max_tex;
-    let tex = vec4 && g.tuning.mm_textures && fits(&sa) && fits(&sb);
-    let defines = tile_defines(spec.trans_a, spec.trans_b, tex);
-    let (tm, tn) = g.tuning.mm_tile;
-    let (wgx, wgy) = g.tuning.mm_workgroup;
+    let max = g.limits.max_texture_dimension_2d as usize;
+    let n = t.numel();
+    let ok = g.tuning.mm_textures
+        && ld % 64 == 0
+        && ld / 4 <= max
+        && n % ld == 0
+        && n / ld <= max
+        && n > 0;
+    ok.then(|| g.buffer_to_texture(t.buffer(), (n / ld) as u32, ld as u32))
+}
+
+/// Record one `Product`: the texture kernel where both operands can be textures, else the
+/// vec4 kernel where every axis allows, else the scalar one.
+pub(crate) fn product(p: &Product) -> Result<()> {
+    const OP: &str = "matmul";
+    let (m, k) = if p.trans_a {
+        (p.av.cols, p.av.rows)
+    } else {
+        (p.av.rows, p.av.cols)
+    };
+    let n = if p.trans_b { p.bv.rows } else { p.bv.cols };
+    for (what, t, v) in [("A", p.a, p.av), ("B", p.b, p.bv), ("C", p.c, p.cv)] {
+        if v.extent(p.batch, p.heads) > t.numel() {
+            return shape_err(OP, format!("{what} view {v:?} overruns {:?}", t.shape()));
+        }
+    }
+    if m == 0 || n == 0 || p.batch * p.heads == 0 {
+        return Ok(());
+    }
+    // vec4 loads and stores need the contiguous axis of each operand and of C, and every
+    // stride and offset, in multiples of four.
+    let a_contig_ok = if p.trans_a { m % 4 == 0 } else { k % 4 == 0 };
+    let b_contig_ok = if p.trans_b { k % 4 == 0 } else { n % 4 == 0 };
+    let vec4 = p.av.fours() && p.bv.fours() && p.cv.fours() && a_contig_ok && b_contig_ok;
+    let g = gpu();
     let params = Params::new()
         .u(m)
         .u(n)
         .u(k)
-        .u(sa.batch_stride)
-        .u(sb.batch_stride)
-        .u(sc.batch_stride)
-        .u(spec.bias.is_some() as usize)
-        .u(spec.accumulate.is_some() as usize)
-        .u(sa.ld)
-        .u(sb.ld)
-        .u(sc.ld)
-        .u(sa.offset)
-        .u(sb.offset)
-        .u(sc.offset);
-    let bias_buf = spec.bias.map_or(&g.dummy, |b| b.buffer());
+        .u(p.av.batch_stride)
+        .u(p.bv.batch_stride)
+        .u(p.cv.batch_stride)
+        .u(p.bias.is_some() as usize)
+        .u(p.accumulate as usize)
+        .u(p.av.ld)
+        .u(p.bv.ld)
+        .u(p.cv.ld)
+        .u(p.av.offset)
+        .u(p.bv.offset)
+        .u(p.cv.offset)
+        .u(p.heads)
+        .u(p.av.head_stride)
+        .u(p.bv.head_stride)
+        .u(p.cv.head_stride);
+    let bias_buf = p.bias.map_or(&g.dummy, |b| b.buffer());
+    let (tm, tn) = g.tuning.mm_tile;
+    let (wgx, wgy) = g.tuning.mm_workgroup;
     let groups = [
         (n as u32).div_ceil(wgx * tn),
         (m as u32).div_ceil(wgy * tm),
-        batch as u32,
+        (p.batch * p.heads) as u32,
     ];
-    if tex {
-        let ta = g.buffer_to_texture(a.buffer(), (sa.batch * sa.rows) as u32, sa.ld as u32);
-        let tb = g.buffer_to_texture(b.buffer(), (sb.batch * sb.rows) as u32, sb.ld as u32);
-        let res = [
-            Resource::Texture(ta.view()),
-            Resource::Texture(tb.view()),
-            Resource::Buffer(bias_buf),
-            Resource::Buffer(c.buffer()),
-        ];
-        g.dispatch_resources(&MM_TEX, &defines, &params, &res, groups);
-        return Ok(c);
+    if vec4 && g.tuning.mm_textures {
+        // A and B of one buffer (q and k of a packed qkv) share one copy.
+        let shared = p.a.same_storage(p.b) && p.av.ld == p.bv.ld;
+        let made_a = match p.a_tex {
+            Some(_) => None,
+            None => operand_texture(p.a, p.av.ld),
+        };
+        let ta = p.a_tex.or(made_a.as_ref());
+        let made_b = match (p.b_tex, shared) {
+            (Some(_), _) | (None, true) => None,
+            (None, false) => operand_texture(p.b, p.bv.ld),
+        };
+        let tb = p.b_tex.or(made_b.as_ref()).or(if shared { ta } else { None });
+        if let (Some(ta), Some(tb)) = (ta, tb) {
+            let res = [
+                Resource::Texture(ta.view()),
+                Resource::Texture(tb.view()),
+                Resource::Buffer(bias_buf),
+                Resource::Buffer(p.c.buffer()),
+            ];
+            let defines = tile_defines(p.trans_a, p.trans_b, true);
+            g.dispatch_resources(&MM_TEX, &defines, &params, &res, groups);
+            return Ok(());
+        }
     }
     let kernel = if vec4 { &MM_VEC4 } else { &MM_SCALAR };
     g.dispatch(
         kernel,
-        &defines,
+        &tile_defines(p.trans_a, p.trans_b, false),
         &params,
-        &[a.buffer(), b.buffer(), bias_buf, c.buffer()],
+        &[p.a.buffer(), p.b.buffer(), bias_buf, p.c.buffer()],
         groups,
     );
-    Ok(c)
+    Ok(())
 }
 
 /// The shader's compile-time constants: per-adapter tiles and the operand layouts.
