@@ -223,6 +223,17 @@ fn case(b: usize, tq: usize, tk: usize, heads: usize, dh: usize) -> Case {
     }
 }
 
+/// Shapes that take the materialized-scores path on CPU adapters (Tk and Dh multiples of 4;
+/// `.ci/test` reruns this file with NTR_ATTN_SCORES=0 for the fused kernel): with texture
+/// copies (widths and Tk multiples of 64), with storage reads, masked (the last batch entry
+/// fully masked) and not.
+#[test]
+fn scores_path_shapes() {
+    check(case(2, 67, 128, 4, 16), true, true, 10);
+    check(case(3, 9, 20, 3, 8), true, true, 11);
+    check(case(1, 33, 64, 2, 32), false, true, 12);
+}
+
 #[test]
 fn self_attention_odd_sizes() {
     check(case(2, 67, 67, 2, 8), false, true, 1);

@@ -486,3 +486,4 @@ fn attention_backward_dkv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_i
         }
     }
 }
+

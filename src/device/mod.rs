@@ -29,6 +29,9 @@ pub struct Tuning {
     /// Read matmul operands through rgba32float textures when their rows are multiples of 64
     /// floats (copies them first): far cheaper loads on llvmpipe. `NTR_MM_TEXTURES=0|1`.
     pub mm_textures: bool,
+    /// Attention as matmuls through materialized scores (kernels::attention_scores) instead
+    /// of the fused kernel: faster where the matmul reads textures. `NTR_ATTN_SCORES=0|1`.
+    pub attn_scores: bool,
 }
 
 impl Tuning {
@@ -49,6 +52,9 @@ impl Tuning {
         if let Ok(v) = std::env::var("NTR_MM_TEXTURES") {
             t.mm_textures = v != "0";
         }
+        if let Ok(v) = std::env::var("NTR_ATTN_SCORES") {
+            t.attn_scores = v != "0";
+        }
         if let Some(wg) = pair("NTR_MM_WORKGROUP").filter(|(x, y)| x * y > 0 && x * y <= 256) {
             t.mm_workgroup = wg;
         }
@@ -64,11 +70,13 @@ impl Tuning {
                 mm_tile: (16, 16),
                 mm_workgroup: (8, 4),
                 mm_textures: true,
+                attn_scores: true,
             },
             _ => Tuning {
                 mm_tile: (4, 8),
                 mm_workgroup: (16, 16),
                 mm_textures: false,
+                attn_scores: false,
             },
         }
     }

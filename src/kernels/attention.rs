@@ -4,6 +4,7 @@
 //! Q [B, Tq, H*Dh], K and V [B, Tk, H*Dh], heads interleaved along the last axis; O like Q;
 //! LSE [B, H, Tq]. The packed variants read q, k, v as the column ranges 0, D, 2D of one
 //! [B, T, 3D] tensor (the ViT's qkv Linear) without copies.
+use super::attention_scores;
 use crate::device::{gpu, split_groups, Gpu, Params};
 use crate::error::shape_err;
 use crate::kernel;
@@ -85,14 +86,14 @@ impl AttentionTiles {
 
 /// A column range of a [B, T, stride] tensor: head h of it at columns off + h*Dh.
 #[derive(Clone, Copy)]
-struct Operand<'a> {
-    t: &'a Tensor,
-    stride: usize,
-    off: usize,
+pub(super) struct Operand<'a> {
+    pub t: &'a Tensor,
+    pub stride: usize,
+    pub off: usize,
 }
 
 impl<'a> Operand<'a> {
-    fn whole(t: &'a Tensor) -> Self {
+    pub(super) fn whole(t: &'a Tensor) -> Self {
         Operand {
             t,
             stride: t.last_dim(),
@@ -102,12 +103,12 @@ impl<'a> Operand<'a> {
 }
 
 #[derive(Clone, Copy)]
-struct Dims {
-    b: usize,
-    tq: usize,
-    tk: usize,
-    heads: usize,
-    dh: usize,
+pub(super) struct Dims {
+    pub b: usize,
+    pub tq: usize,
+    pub tk: usize,
+    pub heads: usize,
+    pub dh: usize,
 }
 
 fn rank3(op: &'static str, what: &str, t: &Tensor) -> Result<(usize, usize, usize)> {
@@ -270,6 +271,10 @@ fn forward_raw(
     if o.numel() == 0 {
         return (o, lse);
     }
+    if let Some(chunk) = attention_scores::chunk(d) {
+        attention_scores::forward(q, k, v, d, mask, scale, &o, &lse, chunk);
+        return (o, lse);
+    }
     let defs = defines(d);
     let t = AttentionTiles::for_gpu(gpu(), d.dh);
     gpu().dispatch(
@@ -324,6 +329,11 @@ fn backward_raw(
         &[o.buffer(), d_o.buffer(), lse.buffer(), stats.buffer()],
         split_groups(rows.div_ceil(64) as u32),
     );
+    if let Some(chunk) = attention_scores::chunk(d) {
+        let grads = (dq, dk, dv);
+        attention_scores::backward(q, k, v, d_o, &stats, d, mask, scale, grads, chunk);
+        return;
+    }
     let m = mask.unwrap_or(q.t).buffer();
     let ins = [
         q.t.buffer(),

@@ -1,0 +1,110 @@
+// Attention through materialized scores, for CPU adapters (kernels::attention_scores): the
+// products are matmuls; S = Q K^T [rows = B*H*Tq, Tk] comes from the matmul and these turn it into
+// probabilities in place. TEX = 1 reads S (and dP) from texture copies: on llvmpipe a texel
+// fetch is ~8x cheaper than a storage-buffer load. Tk % 4 == 0 (the host checks).
+//
+// scores_softmax:  P = softmax_rows(scale S) over unmasked keys, LSE per row (-inf and P = 0
+//                  for a row with no unmasked key).
+// scores_backward: P = exp(scale S - LSE) and dS = scale P (dP - D), D = rowsum(dO * O),
+//                  written over S and dP.
+struct ScoreParams {
+    rows: u32,
+    tk: u32,
+    // rows per batch entry (H * Tq): the mask's batch index is row / rows_per_batch
+    rows_per_batch: u32,
+    has_mask: u32,
+    scale: f32,
+    // global index of this call's first row (calls may cover a chunk of the batch)
+    row0: u32,
+}
+@group(0) @binding(0) var<uniform> sp: ScoreParams;
+@group(0) @binding(1) var sc_tex: texture_2d<f32>;
+@group(0) @binding(2) var dp_tex: texture_2d<f32>;
+@group(0) @binding(3) var<storage, read_write> sc_rw: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> dp_rw: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read> sc_stats: array<vec2<f32>>;
+@group(0) @binding(6) var<storage, read> sc_mask: array<u32>;
+@group(0) @binding(7) var<storage, read_write> sc_lse: array<f32>;
+
+fn score4(r: u32, j4: u32) -> vec4<f32> {
+//@if TEX
+    return textureLoad(sc_tex, vec2<u32>(j4, r), 0);
+//@end
+//@if 1 - TEX
+    return sc_rw[r * (sp.tk / 4u) + j4];
+//@end
+}
+
+fn dp4(r: u32, j4: u32) -> vec4<f32> {
+//@if TEX
+    return textureLoad(dp_tex, vec2<u32>(j4, r), 0);
+//@end
+//@if 1 - TEX
+    return dp_rw[r * (sp.tk / 4u) + j4];
+//@end
+}
+
+// Running-max start and masked-score value: finite so that exp(m - m_new) is never NaN.
+const NEG: f32 = -1.0e30;
+
+fn hsum(v: vec4<f32>) -> f32 {
+    return (v.x + v.y) + (v.z + v.w);
+}
+
+// Which of keys 4 j4 .. 4 j4 + 3 of batch entry b are attended.
+fn keys_ok4(b: u32, j4: u32) -> vec4<bool> {
+    if (sp.has_mask == 0u) {
+        return vec4<bool>(true);
+    }
+    let i = b * sp.tk + j4 * 4u;
+    return vec4<bool>(sc_mask[i] != 0u, sc_mask[i + 1u] != 0u, sc_mask[i + 2u] != 0u, sc_mask[i + 3u] != 0u);
+}
+
+fn score_row(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return (wg.x + wg.y * nwg.x) * 64u + lid.x;
+}
+
+@compute @workgroup_size(64)
+fn scores_softmax(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let r = score_row(wg, lid, nwg);
+    if (r >= sp.rows) {
+        return;
+    }
+    let b = (sp.row0 + r) / sp.rows_per_batch;
+    let tk4 = sp.tk / 4u;
+    let neg = vec4<f32>(NEG);
+    var mx = NEG;
+    for (var j4 = 0u; j4 < tk4; j4++) {
+        let s = select(neg, score4(r, j4) * sp.scale, keys_ok4(b, j4));
+        mx = max(mx, max(max(s.x, s.y), max(s.z, s.w)));
+    }
+    var sum = 0.0;
+    for (var j4 = 0u; j4 < tk4; j4++) {
+        sum += hsum(select(vec4<f32>(0.0), exp(score4(r, j4) * sp.scale - mx), keys_ok4(b, j4)));
+    }
+    let has = sum > 0.0;
+    let inv = select(0.0, 1.0 / sum, has);
+    for (var j4 = 0u; j4 < tk4; j4++) {
+        let e = select(vec4<f32>(0.0), exp(score4(r, j4) * sp.scale - mx), keys_ok4(b, j4));
+        sc_rw[r * tk4 + j4] = e * inv;
+    }
+    sc_lse[sp.row0 + r] = select(bitcast<f32>(0xff800000u), mx + log(sum), has);
+}
+
+@compute @workgroup_size(64)
+fn scores_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let r = score_row(wg, lid, nwg);
+    if (r >= sp.rows) {
+        return;
+    }
+    let b = (sp.row0 + r) / sp.rows_per_batch;
+    let st = sc_stats[sp.row0 + r];
+    let tk4 = sp.tk / 4u;
+    for (var j4 = 0u; j4 < tk4; j4++) {
+        // select, not multiply: exp may be inf for a fully masked row (LSE = -inf)
+        let pr = select(vec4<f32>(0.0), exp(score4(r, j4) * sp.scale - st.x), keys_ok4(b, j4));
+        let ds = sp.scale * pr * (dp4(r, j4) - st.y);
+        sc_rw[r * tk4 + j4] = pr;
+        dp_rw[r * tk4 + j4] = ds;
+    }
+}

@@ -1,0 +1,284 @@
+//! Attention through materialized scores: S = Q K^T, a row softmax, O = P V, each product a
+//! matmul over per-head views of the operands; the backward recomputes S the same way (only
+//! O and LSE are kept from the forward) and gets dQ, dK, dV as three more products.
+//!
+//! Chosen on CPU adapters (`Tuning::attn_scores`): there the texture-reading matmul is about
+//! ten times faster than the fused kernel's per-lane loads. The scores of one call are at
+//! most `SCORE_BYTES`; a larger batch is split into chunks of batch entries.
+use super::attention::{Dims, Operand};
+use super::matmul::{operand_texture, product, Product, View};
+use crate::device::{gpu, split_groups, Params, PooledTexture, Resource};
+use crate::kernel;
+use crate::tensor::Tensor;
+
+kernel!(
+    SOFTMAX,
+    "attention_scores",
+    "scores_softmax",
+    [Read, Read, ReadWrite, Read, Read, Read, ReadWrite]
+);
+kernel!(
+    SOFTMAX_TEX,
+    "attention_scores",
+    "scores_softmax",
+    [Texture, Read, ReadWrite, Read, Read, Read, ReadWrite]
+);
+kernel!(
+    BACKWARD,
+    "attention_scores",
+    "scores_backward",
+    [Read, Read, ReadWrite, ReadWrite, Read, Read, Read]
+);
+kernel!(
+    BACKWARD_TEX,
+    "attention_scores",
+    "scores_backward",
+    [Texture, Texture, ReadWrite, ReadWrite, Read, Read, Read]
+);
+
+/// Most bytes of scores one call holds (per chunk of the batch).
+const SCORE_BYTES: usize = 128 << 20;
+
+/// Batch entries per chunk, or None when this path does not apply to `d` here: vec4 rows
+/// need Tk and Dh multiples of 4, and one batch entry's scores must fit the chunk size.
+pub(crate) fn chunk(d: Dims) -> Option<usize> {
+    let g = gpu();
+    let per_entry = d.heads * d.tq * d.tk * 4;
+    let limit = SCORE_BYTES.min(g.limits.max_storage_buffer_binding_size as usize);
+    let ok = g.tuning.attn_scores
+        && d.tk > 0
+        && d.tq > 0
+        && d.tk % 4 == 0
+        && d.dh % 4 == 0
+        && per_entry <= limit;
+    ok.then(|| (limit / per_entry).clamp(1, d.b))
+}
+
+/// Head h of batch entry b0 + z of an operand with `t` rows per batch entry.
+fn head_view(op: Operand, t: usize, dh: usize, b0: usize) -> View {
+    View {
+        rows: t,
+        cols: dh,
+        ld: op.stride,
+        batch_stride: t * op.stride,
+        head_stride: dh,
+        offset: b0 * t * op.stride + op.off,
+    }
+}
+
+/// The scores of a chunk: [chunk * H * Tq, Tk], head blocks of Tq rows.
+fn score_view(d: Dims) -> View {
+    View {
+        rows: d.tq,
+        cols: d.tk,
+        ld: d.tk,
+        batch_stride: d.heads * d.tq * d.tk,
+        head_stride: d.tq * d.tk,
+        offset: 0,
+    }
+}
+
+/// Texture copies of operands, one per distinct buffer and row length.
+struct Textures<'a> {
+    made: Vec<(&'a Tensor, usize, Option<PooledTexture>)>,
+}
+
+impl<'a> Textures<'a> {
+    fn new(ops: &[Operand<'a>]) -> Self {
+        let mut made: Vec<(&'a Tensor, usize, Option<PooledTexture>)> = Vec::new();
+        for op in ops {
+            if !made
+                .iter()
+                .any(|(t, ld, _)| t.same_storage(op.t) && *ld == op.stride)
+            {
+                made.push((op.t, op.stride, operand_texture(op.t, op.stride)));
+            }
+        }
+        Textures { made }
+    }
+    fn of(&self, op: Operand) -> Option<&PooledTexture> {
+        self.made
+            .iter()
+            .find(|(t, ld, _)| t.same_storage(op.t) && *ld == op.stride)
+            .and_then(|(_, _, tex)| tex.as_ref())
+    }
+}
+
+/// One per-head product of a chunk of `n` batch entries.
+#[allow(clippy::too_many_arguments)]
+fn per_head(
+    (a, av, a_tex): (&Tensor, View, Option<&PooledTexture>),
+    (b, bv, b_tex): (&Tensor, View, Option<&PooledTexture>),
+    (c, cv): (&Tensor, View),
+    trans_a: bool,
+    trans_b: bool,
+    n: usize,
+    heads: usize,
+) {
+    product(&Product {
+        a,
+        av,
+        b,
+        bv,
+        c,
+        cv,
+        batch: n,
+        heads,
+        trans_a,
+        trans_b,
+        bias: None,
+        accumulate: false,
+        a_tex,
+        b_tex,
+    })
+    .expect("attention views are built in range");
+}
+
+fn score_params(d: Dims, rows: usize, row0: usize, scale: f32, has_mask: bool) -> Params {
+    Params::new()
+        .u(rows)
+        .u(d.tk)
+        .u(d.heads * d.tq)
+        .u(has_mask as usize)
+        .f(scale)
+        .u(row0)
+}
+
+/// O [B, Tq, H*Dh] and LSE [B, H, Tq] (both preallocated).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn forward(
+    q: Operand,
+    k: Operand,
+    v: Operand,
+    d: Dims,
+    mask: Option<&Tensor>,
+    scale: f32,
+    o: &Tensor,
+    lse: &Tensor,
+    chunk: usize,
+) {
+    let g = gpu();
+    let tex = Textures::new(&[q, k, v]);
+    let o_op = Operand::whole(o);
+    let mask_buf = mask.map_or(&g.dummy, |m| m.buffer());
+    for b0 in (0..d.b).step_by(chunk) {
+        let n = chunk.min(d.b - b0);
+        let rows = n * d.heads * d.tq;
+        let s = Tensor::empty(&[rows, d.tk]);
+        let sv = score_view(d);
+        per_head(
+            (q.t, head_view(q, d.tq, d.dh, b0), tex.of(q)),
+            (k.t, head_view(k, d.tk, d.dh, b0), tex.of(k)),
+            (&s, sv),
+            false,
+            true,
+            n,
+            d.heads,
+        );
+        let params = score_params(d, rows, b0 * d.heads * d.tq, scale, mask.is_some());
+        let groups = split_groups(rows.div_ceil(64) as u32);
+        let s_tex = operand_texture(&s, d.tk);
+        let rest = [
+            Resource::Buffer(&g.dummy),
+            Resource::Buffer(s.buffer()),
+            Resource::Buffer(&g.dummy),
+            Resource::Buffer(&g.dummy),
+            Resource::Buffer(mask_buf),
+            Resource::Buffer(lse.buffer()),
+        ];
+        match &s_tex {
+            Some(t) => {
+                let res: Vec<Resource> = [Resource::Texture(t.view())]
+                    .into_iter()
+                    .chain(rest)
+                    .collect();
+                g.dispatch_resources(&SOFTMAX_TEX, &[("TEX", 1)], &params, &res, groups);
+            }
+            None => {
+                let res: Vec<Resource> = [Resource::Buffer(&g.dummy)]
+                    .into_iter()
+                    .chain(rest)
+                    .collect();
+                g.dispatch_resources(&SOFTMAX, &[("TEX", 0)], &params, &res, groups);
+            }
+        }
+        drop(s_tex);
+        per_head(
+            (&s, sv, None),
+            (v.t, head_view(v, d.tk, d.dh, b0), tex.of(v)),
+            (o, head_view(o_op, d.tq, d.dh, b0)),
+            false,
+            false,
+            n,
+            d.heads,
+        );
+    }
+}
+
+/// dq, dk, dv (preallocated, possibly one packed buffer) from the saved stats
+/// [B*H*Tq, 2] = (LSE, rowsum(dO * O)) and dO.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn backward(
+    q: Operand,
+    k: Operand,
+    v: Operand,
+    d_o: &Tensor,
+    stats: &Tensor,
+    d: Dims,
+    mask: Option<&Tensor>,
+    scale: f32,
+    (dq, dk, dv): (Operand, Operand, Operand),
+    chunk: usize,
+) {
+    let g = gpu();
+    let do_op = Operand::whole(d_o);
+    let tex = Textures::new(&[q, k, v, do_op]);
+    let mask_buf = mask.map_or(&g.dummy, |m| m.buffer());
+    for b0 in (0..d.b).step_by(chunk) {
+        let n = chunk.min(d.b - b0);
+        let rows = n * d.heads * d.tq;
+        let sv = score_view(d);
+        let (qv, kv, vv) = (
+            head_view(q, d.tq, d.dh, b0),
+            head_view(k, d.tk, d.dh, b0),
+            head_view(v, d.tk, d.dh, b0),
+        );
+        let dov = head_view(do_op, d.tq, d.dh, b0);
+        // S = Q K^T, dP = dO V^T
+        let s = Tensor::empty(&[rows, d.tk]);
+        let dp = Tensor::empty(&[rows, d.tk]);
+        per_head((q.t, qv, tex.of(q)), (k.t, kv, tex.of(k)), (&s, sv), false, true, n, d.heads);
+        per_head((d_o, dov, tex.of(do_op)), (v.t, vv, tex.of(v)), (&dp, sv), false, true, n, d.heads);
+        // P over S, dS over dP
+        let params = score_params(d, rows, b0 * d.heads * d.tq, scale, mask.is_some());
+        let groups = split_groups(rows.div_ceil(64) as u32);
+        let rest = [
+            Resource::Buffer(s.buffer()),
+            Resource::Buffer(dp.buffer()),
+            Resource::Buffer(stats.buffer()),
+            Resource::Buffer(mask_buf),
+            Resource::Buffer(&g.dummy),
+        ];
+        match (operand_texture(&s, d.tk), operand_texture(&dp, d.tk)) {
+            (Some(ts), Some(tdp)) => {
+                let res: Vec<Resource> = [Resource::Texture(ts.view()), Resource::Texture(tdp.view())]
+                    .into_iter()
+                    .chain(rest)
+                    .collect();
+                g.dispatch_resources(&BACKWARD_TEX, &[("TEX", 1)], &params, &res, groups);
+            }
+            _ => {
+                let res: Vec<Resource> = [Resource::Buffer(&g.dummy), Resource::Buffer(&g.dummy)]
+                    .into_iter()
+                    .chain(rest)
+                    .collect();
+                g.dispatch_resources(&BACKWARD, &[("TEX", 0)], &params, &res, groups);
+            }
+        }
+        // dQ = dS K, dK = dS^T Q, dV = P^T dO (scale is folded into dS)
+        let dsv = (&dp, sv, None);
+        per_head(dsv, (k.t, kv, tex.of(k)), (dq.t, head_view(dq, d.tq, d.dh, b0)), false, false, n, d.heads);
+        per_head(dsv, (q.t, qv, tex.of(q)), (dk.t, head_view(dk, d.tk, d.dh, b0)), true, false, n, d.heads);
+        per_head((&s, sv, None), (d_o, dov, tex.of(do_op)), (dv.t, head_view(dv, d.tk, d.dh, b0)), true, false, n, d.heads);
+    }
+}
