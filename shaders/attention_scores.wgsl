@@ -1,6 +1,6 @@
 // Attention through materialized scores, for CPU adapters (kernels::attention_scores): the
 // products are matmuls; S = Q K^T [rows = B*H*Tq, Tk] comes from the matmul and these turn it into
-// probabilities in place. TEX = 1 reads S (and dP) from texture copies: on llvmpipe a texel
+// probabilities in place. TEX = 1 reads S (and dP) from flat texture copies: on llvmpipe a texel
 // fetch is ~8x cheaper than a storage-buffer load. Tk % 4 == 0 (the host checks).
 //
 // scores_softmax:  P = softmax_rows(scale S) over unmasked keys, LSE per row (-inf and P = 0
@@ -26,9 +26,14 @@ struct ScoreParams {
 @group(0) @binding(6) var<storage, read> sc_mask: array<u32>;
 @group(0) @binding(7) var<storage, read_write> sc_lse: array<f32>;
 
+// Texel of vec4 index t in a flat texture copy (device::FLAT_TEXELS = TEXW per row).
+fn flat(t: u32) -> vec2<u32> {
+    return vec2<u32>(t % TEXW, t / TEXW);
+}
+
 fn score4(r: u32, j4: u32) -> vec4<f32> {
 //@if TEX
-    return textureLoad(sc_tex, vec2<u32>(j4, r), 0);
+    return textureLoad(sc_tex, flat(r * (sp.tk / 4u) + j4), 0);
 //@end
 //@if 1 - TEX
     return sc_rw[r * (sp.tk / 4u) + j4];
@@ -37,7 +42,7 @@ fn score4(r: u32, j4: u32) -> vec4<f32> {
 
 fn dp4(r: u32, j4: u32) -> vec4<f32> {
 //@if TEX
-    return textureLoad(dp_tex, vec2<u32>(j4, r), 0);
+    return textureLoad(dp_tex, flat(r * (sp.tk / 4u) + j4), 0);
 //@end
 //@if 1 - TEX
     return dp_rw[r * (sp.tk / 4u) + j4];

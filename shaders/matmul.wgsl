@@ -10,7 +10,7 @@
 // offsets of the first used element, so LoRA can add into a slice without copies.
 //
 // Host-defined constants (prepended): TM x TN outputs per invocation (TN % 4 == 0,
-// TM % 4 == 0), WGX x WGY invocations per workgroup, TA, TB, TEX.
+// TM % 4 == 0), WGX x WGY invocations per workgroup, TA, TB, TEX, TEXW.
 //
 // matmul_vec4 reads A and B as vec4 along their contiguous axis and writes C as vec4 (the host
 // checks those axes are multiples of 4); matmul_scalar handles every other shape. Out-of-range rows and
@@ -38,6 +38,18 @@ struct Params {
     a_hstride: u32,
     b_hstride: u32,
     c_hstride: u32,
+    // column tiles per workgroup (a power of two dividing WGX * WGY): fewer than WGX for
+    // narrow products (a head's 64 columns) so that no lane idles
+    wg_cols: u32,
+}
+
+// The workgroup's WGX * WGY invocations cover wg_cols x (WGX * WGY / wg_cols) tiles.
+fn tile_col(wg: vec3<u32>, lid: vec3<u32>) -> u32 {
+    return wg.x * p.wg_cols + (lid.y * WGX + lid.x) % p.wg_cols;
+}
+
+fn tile_row(wg: vec3<u32>, lid: vec3<u32>) -> u32 {
+    return wg.y * (WGX * WGY / p.wg_cols) + (lid.y * WGX + lid.x) / p.wg_cols;
 }
 
 // First element of operand block z = batch * heads + head.
@@ -71,39 +83,28 @@ fn store(row: u32, col: u32, cbase: u32, v: f32) {
     c[idx] = out;
 }
 
+// Texel of vec4 index t in a flat operand texture (device::FLAT_TEXELS = TEXW per row).
+fn flat(t: u32) -> vec2<u32> {
+    return vec2<u32>(t % TEXW, t / TEXW);
+}
+
 // Register tile written with //@for blocks that the host unrolls (device::unroll): llvmpipe
 // does not unroll loops, and a loop-indexed private array would live in memory.
-// TEX = 1 reads A and B as rgba32float textures (texel (x, y) = (column / 4, stored row),
-// batches stacked along y): on llvmpipe a texel fetch costs about an eighth of a
+// TEX = 1 reads A and B from flat rgba32float texture copies of their buffers: on llvmpipe a texel fetch costs about an eighth of a
 // storage-buffer load. Stores are vec4 (the host checks N, ldc, c_off and the C batch stride
 // are multiples of 4).
 @compute @workgroup_size(WGX, WGY, 1)
 fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
-    let m0 = (wg.y * WGY + lid.y) * TM;
-    let n0 = (wg.x * WGX + lid.x) * TN;
+    let m0 = tile_row(wg, lid) * TM;
+    let n0 = tile_col(wg, lid) * TN;
     if (m0 >= p.m || n0 >= p.n) {
         return;
     }
-    let a0 = block_start(wg.z, p.a_stride, p.a_hstride, p.a_off);
-    let b0 = block_start(wg.z, p.b_stride, p.b_hstride, p.b_off);
-//@if TEX
-    // A and B addresses are (texel column, texel row)
-    let abase = (a0 % p.lda) / 4u;
-    let bbase = (b0 % p.ldb) / 4u;
-    let arow0 = a0 / p.lda;
-    let brow0 = b0 / p.ldb;
-    let lda4 = 1u;
-    let ldb4 = 1u;
-//@end
-//@if 1 - TEX
-    // A and B addresses are vec4 indices; rows are scaled by the row stride
-    let abase = a0 / 4u;
-    let bbase = b0 / 4u;
-    let arow0 = 0u;
-    let brow0 = 0u;
+    // vec4 indices of the blocks' first elements; rows are scaled by the row stride
+    let abase = block_start(wg.z, p.a_stride, p.a_hstride, p.a_off) / 4u;
+    let bbase = block_start(wg.z, p.b_stride, p.b_hstride, p.b_off) / 4u;
     let lda4 = p.lda / 4u;
     let ldb4 = p.ldb / 4u;
-//@end
     let k4n = (p.k + 3u) / 4u;
 //@for i in 0..TM
 //@for j in 0..TN/4
@@ -114,7 +115,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
     // branching, and their extra outputs are never stored.
 //@if 1 - TA
 //@for i in 0..TM
-    let ra{i} = (arow0 + min(m0 + {i}u, p.m - 1u)) * lda4;
+    let ra{i} = abase + min(m0 + {i}u, p.m - 1u) * lda4;
 //@end
 //@end
 //@if TA
@@ -129,7 +130,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@end
 //@if TB
 //@for j in 0..TN
-    let rb{j} = (brow0 + min(n0 + {j}u, p.n - 1u)) * ldb4;
+    let rb{j} = bbase + min(n0 + {j}u, p.n - 1u) * ldb4;
 //@end
 //@end
     for (var k4 = 0u; k4 < k4n; k4++) {
@@ -138,20 +139,20 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@if 1 - TA
 //@for i in 0..TM
 //@if TEX
-        let av{i} = textureLoad(texa, vec2<u32>(abase + k4, ra{i}), 0);
+        let av{i} = textureLoad(texa, flat(ra{i} + k4), 0);
 //@end
 //@if 1 - TEX
-        let av{i} = a4[abase + ra{i} + k4];
+        let av{i} = a4[ra{i} + k4];
 //@end
 //@end
 //@end
 //@if TA
 //@for kk in 0..4
-        let ka{kk} = (arow0 + min(k + {kk}u, p.k - 1u)) * lda4;
+        let ka{kk} = min(k + {kk}u, p.k - 1u) * lda4;
         let oka{kk} = k + {kk}u < p.k;
 //@for i in 0..TM/4
 //@if TEX
-        let ta{kk}_{i} = select(vec4<f32>(0.0), textureLoad(texa, vec2<u32>(ca{i}, ka{kk}), 0), oka{kk});
+        let ta{kk}_{i} = select(vec4<f32>(0.0), textureLoad(texa, flat(ca{i} + ka{kk}), 0), oka{kk});
 //@end
 //@if 1 - TEX
         let ta{kk}_{i} = select(vec4<f32>(0.0), a4[ca{i} + ka{kk}], oka{kk});
@@ -167,11 +168,11 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
         // bv{kk}_{j} = B[k + kk, n0 + 4 j .. + 4]
 //@if 1 - TB
 //@for kk in 0..4
-        let kb{kk} = (brow0 + min(k + {kk}u, p.k - 1u)) * ldb4;
+        let kb{kk} = min(k + {kk}u, p.k - 1u) * ldb4;
         let okb{kk} = k + {kk}u < p.k;
 //@for j in 0..TN/4
 //@if TEX
-        let bv{kk}_{j} = select(vec4<f32>(0.0), textureLoad(texb, vec2<u32>(cb{j}, kb{kk}), 0), okb{kk});
+        let bv{kk}_{j} = select(vec4<f32>(0.0), textureLoad(texb, flat(cb{j} + kb{kk}), 0), okb{kk});
 //@end
 //@if 1 - TEX
         let bv{kk}_{j} = select(vec4<f32>(0.0), b4[cb{j} + kb{kk}], okb{kk});
@@ -182,10 +183,10 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@if TB
 //@for j in 0..TN
 //@if TEX
-        let tb{j} = textureLoad(texb, vec2<u32>(bbase + k4, rb{j}), 0);
+        let tb{j} = textureLoad(texb, flat(rb{j} + k4), 0);
 //@end
 //@if 1 - TEX
-        let tb{j} = b4[bbase + rb{j} + k4];
+        let tb{j} = b4[rb{j} + k4];
 //@end
 //@end
 //@for kk in 0..4
@@ -242,8 +243,8 @@ fn b_at(base: u32, k: u32, col: u32) -> f32 {
 
 @compute @workgroup_size(WGX, WGY, 1)
 fn matmul_scalar(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
-    let m0 = (wg.y * WGY + lid.y) * TM;
-    let n0 = (wg.x * WGX + lid.x) * TN;
+    let m0 = tile_row(wg, lid) * TM;
+    let n0 = tile_col(wg, lid) * TN;
     if (m0 >= p.m || n0 >= p.n) {
         return;
     }

@@ -11,7 +11,7 @@ mod timer;
 pub mod unroll;
 
 pub use adapter::{choose_adapter, parse_backends, DeviceOptions};
-pub use pool::{PooledBuffer, PooledTexture};
+pub use pool::{PooledBuffer, PooledTexture, FLAT_TEXELS};
 pub use recorder::{split_groups, Access, Kernel, Params, Resource};
 pub use timer::GpuTimer;
 
@@ -55,7 +55,10 @@ impl Tuning {
         if let Ok(v) = std::env::var("NTR_ATTN_SCORES") {
             t.attn_scores = v != "0";
         }
-        if let Some(wg) = pair("NTR_MM_WORKGROUP").filter(|(x, y)| x * y > 0 && x * y <= 256) {
+        // powers of two, so that narrow products can regroup the lanes (see matmul.wgsl)
+        if let Some(wg) = pair("NTR_MM_WORKGROUP")
+            .filter(|(x, y)| x.is_power_of_two() && y.is_power_of_two() && x * y <= 256)
+        {
             t.mm_workgroup = wg;
         }
         t

@@ -83,6 +83,10 @@ impl super::Gpu {
     }
 }
 
+/// Texels per row of a flat operand texture (`Gpu::buffer_to_texture`); shaders get it as the
+/// constant TEXW. 1024 texels = 16 KiB rows, within every adapter's texture limits.
+pub const FLAT_TEXELS: u32 = 1024;
+
 /// An rgba32float texture (width in texels = 4 floats) that goes back to the pool when dropped.
 pub struct PooledTexture {
     tex: Option<(wgpu::Texture, wgpu::TextureView)>,
@@ -111,11 +115,15 @@ impl Drop for PooledTexture {
 }
 
 impl super::Gpu {
-    /// Copy `rows` rows of `cols` floats (cols % 64 == 0: texture copies need 256-byte rows)
-    /// of a storage buffer into a pooled rgba32float texture, ordered with recorded work.
-    pub fn buffer_to_texture(&self, buf: &wgpu::Buffer, rows: u32, cols: u32) -> PooledTexture {
-        assert!(cols % 64 == 0, "buffer_to_texture: {cols} columns");
-        let key = (cols / 4, rows);
+    /// Copy the first `floats` floats (a multiple of 4) of a storage buffer into a pooled
+    /// rgba32float texture laid out flat: float 4 t .. 4 t + 3 is texel
+    /// (t % FLAT_TEXELS, t / FLAT_TEXELS), so any vec4-aligned view of the buffer can be read
+    /// through it. Ordered with recorded work.
+    pub fn buffer_to_texture(&self, buf: &wgpu::Buffer, floats: usize) -> PooledTexture {
+        assert!(floats % 4 == 0 && floats > 0, "buffer_to_texture: {floats} floats");
+        let texels = (floats / 4) as u32;
+        let w = FLAT_TEXELS;
+        let key = (w, texels.div_ceil(w));
         let reused = self
             .pool
             .lock()
@@ -141,28 +149,38 @@ impl super::Gpu {
             let v = t.create_view(&Default::default());
             (t, v)
         });
+        // whole rows, then the partial last row (the buffer may end inside it)
+        let (full, tail) = (texels / w, texels % w);
         self.record(|enc| {
-            enc.copy_buffer_to_texture(
-                wgpu::TexelCopyBufferInfo {
-                    buffer: buf,
-                    layout: wgpu::TexelCopyBufferLayout {
-                        offset: 0,
-                        bytes_per_row: Some(cols * 4),
-                        rows_per_image: Some(rows),
+            let mut copy = |row: u32, width: u32, height: u32| {
+                enc.copy_buffer_to_texture(
+                    wgpu::TexelCopyBufferInfo {
+                        buffer: buf,
+                        layout: wgpu::TexelCopyBufferLayout {
+                            offset: row as u64 * w as u64 * 16,
+                            bytes_per_row: Some(w * 16),
+                            rows_per_image: Some(height),
+                        },
                     },
-                },
-                wgpu::TexelCopyTextureInfo {
-                    texture: &tex,
-                    mip_level: 0,
-                    origin: wgpu::Origin3d::ZERO,
-                    aspect: wgpu::TextureAspect::All,
-                },
-                wgpu::Extent3d {
-                    width: key.0,
-                    height: rows,
-                    depth_or_array_layers: 1,
-                },
-            )
+                    wgpu::TexelCopyTextureInfo {
+                        texture: &tex,
+                        mip_level: 0,
+                        origin: wgpu::Origin3d { x: 0, y: row, z: 0 },
+                        aspect: wgpu::TextureAspect::All,
+                    },
+                    wgpu::Extent3d {
+                        width,
+                        height,
+                        depth_or_array_layers: 1,
+                    },
+                )
+            };
+            if full > 0 {
+                copy(0, w, full);
+            }
+            if tail > 0 {
+                copy(full, tail, 1);
+            }
         });
         PooledTexture {
             tex: Some((tex, view)),

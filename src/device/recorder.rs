@@ -382,13 +382,13 @@ impl Gpu {
         });
         let timestamps = rec.profile.as_mut().map(|prof| {
             let i = prof.labels.len() as u32 * 2;
-            let tex = defines.iter().any(|&(n, v)| n == "TEX" && v == 1);
-            prof.labels.push(format!(
-                "{}.{}{}",
-                k.family,
-                k.entry,
-                if tex { " (textures)" } else { "" }
-            ));
+            // variants apart (layouts, textures), tile sizes aside
+            let variant: String = defines
+                .iter()
+                .filter(|(n, _)| !matches!(*n, "TM" | "TN" | "WGX" | "WGY" | "WG"))
+                .map(|(n, v)| format!(" {n}={v}"))
+                .collect();
+            prof.labels.push(format!("{}.{}{variant}", k.family, k.entry));
             i
         });
         let Recorder {

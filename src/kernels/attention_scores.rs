@@ -7,7 +7,7 @@
 //! most `SCORE_BYTES`; a larger batch is split into chunks of batch entries.
 use super::attention::{Dims, Operand};
 use super::matmul::{operand_texture, product, Product, View};
-use crate::device::{gpu, split_groups, Params, PooledTexture, Resource};
+use crate::device::{gpu, split_groups, Params, PooledTexture, Resource, FLAT_TEXELS};
 use crate::kernel;
 use crate::tensor::Tensor;
 
@@ -78,20 +78,17 @@ fn score_view(d: Dims) -> View {
     }
 }
 
-/// Texture copies of operands, one per distinct buffer and row length.
+/// Texture copies of operands, one per distinct buffer.
 struct Textures<'a> {
-    made: Vec<(&'a Tensor, usize, Option<PooledTexture>)>,
+    made: Vec<(&'a Tensor, Option<PooledTexture>)>,
 }
 
 impl<'a> Textures<'a> {
     fn new(ops: &[Operand<'a>]) -> Self {
-        let mut made: Vec<(&'a Tensor, usize, Option<PooledTexture>)> = Vec::new();
+        let mut made: Vec<(&'a Tensor, Option<PooledTexture>)> = Vec::new();
         for op in ops {
-            if !made
-                .iter()
-                .any(|(t, ld, _)| t.same_storage(op.t) && *ld == op.stride)
-            {
-                made.push((op.t, op.stride, operand_texture(op.t, op.stride)));
+            if !made.iter().any(|(t, _)| t.same_storage(op.t)) {
+                made.push((op.t, operand_texture(op.t)));
             }
         }
         Textures { made }
@@ -99,8 +96,8 @@ impl<'a> Textures<'a> {
     fn of(&self, op: Operand) -> Option<&PooledTexture> {
         self.made
             .iter()
-            .find(|(t, ld, _)| t.same_storage(op.t) && *ld == op.stride)
-            .and_then(|(_, _, tex)| tex.as_ref())
+            .find(|(t, _)| t.same_storage(op.t))
+            .and_then(|(_, tex)| tex.as_ref())
     }
 }
 
@@ -132,6 +129,10 @@ fn per_head(
         b_tex,
     })
     .expect("attention views are built in range");
+}
+
+fn tex_defines(tex: bool) -> [(&'static str, u32); 2] {
+    [("TEX", tex as u32), ("TEXW", FLAT_TEXELS)]
 }
 
 fn score_params(d: Dims, rows: usize, row0: usize, scale: f32, has_mask: bool) -> Params {
@@ -177,7 +178,7 @@ pub(crate) fn forward(
         );
         let params = score_params(d, rows, b0 * d.heads * d.tq, scale, mask.is_some());
         let groups = split_groups(rows.div_ceil(64) as u32);
-        let s_tex = operand_texture(&s, d.tk);
+        let s_tex = operand_texture(&s);
         let rest = [
             Resource::Buffer(&g.dummy),
             Resource::Buffer(s.buffer()),
@@ -192,14 +193,14 @@ pub(crate) fn forward(
                     .into_iter()
                     .chain(rest)
                     .collect();
-                g.dispatch_resources(&SOFTMAX_TEX, &[("TEX", 1)], &params, &res, groups);
+                g.dispatch_resources(&SOFTMAX_TEX, &tex_defines(true), &params, &res, groups);
             }
             None => {
                 let res: Vec<Resource> = [Resource::Buffer(&g.dummy)]
                     .into_iter()
                     .chain(rest)
                     .collect();
-                g.dispatch_resources(&SOFTMAX, &[("TEX", 0)], &params, &res, groups);
+                g.dispatch_resources(&SOFTMAX, &tex_defines(false), &params, &res, groups);
             }
         }
         drop(s_tex);
@@ -259,20 +260,20 @@ pub(crate) fn backward(
             Resource::Buffer(mask_buf),
             Resource::Buffer(&g.dummy),
         ];
-        match (operand_texture(&s, d.tk), operand_texture(&dp, d.tk)) {
+        match (operand_texture(&s), operand_texture(&dp)) {
             (Some(ts), Some(tdp)) => {
                 let res: Vec<Resource> = [Resource::Texture(ts.view()), Resource::Texture(tdp.view())]
                     .into_iter()
                     .chain(rest)
                     .collect();
-                g.dispatch_resources(&BACKWARD_TEX, &[("TEX", 1)], &params, &res, groups);
+                g.dispatch_resources(&BACKWARD_TEX, &tex_defines(true), &params, &res, groups);
             }
             _ => {
                 let res: Vec<Resource> = [Resource::Buffer(&g.dummy), Resource::Buffer(&g.dummy)]
                     .into_iter()
                     .chain(rest)
                     .collect();
-                g.dispatch_resources(&BACKWARD, &[("TEX", 0)], &params, &res, groups);
+                g.dispatch_resources(&BACKWARD, &tex_defines(false), &params, &res, groups);
             }
         }
         // dQ = dS K, dK = dS^T Q, dV = P^T dO (scale is folded into dS)

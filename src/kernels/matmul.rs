@@ -1,6 +1,6 @@
 //! Batched matmul with either operand transposed, optional bias and accumulation, and its
 //! backward (two more matmuls plus the bias column sum).
-use crate::device::{gpu, Params, PooledTexture, Resource};
+use crate::device::{gpu, Params, PooledTexture, Resource, FLAT_TEXELS};
 use crate::error::shape_err;
 use crate::kernel;
 use crate::tensor::Tensor;
@@ -218,19 +218,17 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
     Ok(c)
 }
 
-/// A texture copy of `t` seen as rows of `ld` floats, when the matmul would read it through
-/// textures on this adapter (rows a multiple of 64 floats, within the texture limits).
-pub(crate) fn operand_texture(t: &Tensor, ld: usize) -> Option<PooledTexture> {
+/// A flat texture copy of `t` (`Gpu::buffer_to_texture`) when this adapter reads matmul
+/// operands through textures and `t` fits the texture limits.
+pub(crate) fn operand_texture(t: &Tensor) -> Option<PooledTexture> {
     let g = gpu();
-    let max = g.limits.max_texture_dimension_2d as usize;
     let n = t.numel();
+    let rows = (n / 4).div_ceil(FLAT_TEXELS as usize);
     let ok = g.tuning.mm_textures
-        && ld % 64 == 0
-        && ld / 4 <= max
-        && n % ld == 0
-        && n / ld <= max
-        && n > 0;
-    ok.then(|| g.buffer_to_texture(t.buffer(), (n / ld) as u32, ld as u32))
+        && n % 4 == 0
+        && n > 0
+        && rows <= g.limits.max_texture_dimension_2d as usize;
+    ok.then(|| g.buffer_to_texture(t.buffer(), n))
 }
 
 /// Record one `Product`: the texture kernel where both operands can be textures, else the
@@ -276,25 +274,29 @@ pub(crate) fn product(p: &Product) -> Result<()> {
         .u(p.av.head_stride)
         .u(p.bv.head_stride)
         .u(p.cv.head_stride);
-    let bias_buf = p.bias.map_or(&g.dummy, |b| b.buffer());
     let (tm, tn) = g.tuning.mm_tile;
     let (wgx, wgy) = g.tuning.mm_workgroup;
+    // narrow products get workgroups of fewer column tiles and more row tiles
+    let wg_cols = wgx.min((n as u32).div_ceil(tn).next_power_of_two());
+    let wg_rows = wgx * wgy / wg_cols;
+    let params = params.u(wg_cols as usize);
     let groups = [
-        (n as u32).div_ceil(wgx * tn),
-        (m as u32).div_ceil(wgy * tm),
+        (n as u32).div_ceil(wg_cols * tn),
+        (m as u32).div_ceil(wg_rows * tm),
         (p.batch * p.heads) as u32,
     ];
+    let bias_buf = p.bias.map_or(&g.dummy, |b| b.buffer());
     if vec4 && g.tuning.mm_textures {
         // A and B of one buffer (q and k of a packed qkv) share one copy.
-        let shared = p.a.same_storage(p.b) && p.av.ld == p.bv.ld;
+        let shared = p.a.same_storage(p.b);
         let made_a = match p.a_tex {
             Some(_) => None,
-            None => operand_texture(p.a, p.av.ld),
+            None => operand_texture(p.a),
         };
         let ta = p.a_tex.or(made_a.as_ref());
         let made_b = match (p.b_tex, shared) {
             (Some(_), _) | (None, true) => None,
-            (None, false) => operand_texture(p.b, p.bv.ld),
+            (None, false) => operand_texture(p.b),
         };
         let tb = p.b_tex.or(made_b.as_ref()).or(if shared { ta } else { None });
         if let (Some(ta), Some(tb)) = (ta, tb) {
@@ -321,7 +323,7 @@ pub(crate) fn product(p: &Product) -> Result<()> {
 }
 
 /// The shader's compile-time constants: per-adapter tiles and the operand layouts.
-fn tile_defines(trans_a: bool, trans_b: bool, tex: bool) -> [(&'static str, u32); 7] {
+fn tile_defines(trans_a: bool, trans_b: bool, tex: bool) -> [(&'static str, u32); 8] {
     let t = gpu().tuning;
     [
         ("TM", t.mm_tile.0),
@@ -331,6 +333,7 @@ fn tile_defines(trans_a: bool, trans_b: bool, tex: bool) -> [(&'static str, u32)
         ("TA", trans_a as u32),
         ("TB", trans_b as u32),
         ("TEX", tex as u32),
+        ("TEXW", FLAT_TEXELS),
     ]
 }
 
