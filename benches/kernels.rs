@@ -92,7 +92,7 @@ impl Bench {
             let total: f64 = rows.iter().map(|r| r.2).sum();
             for (kernel, n, ms) in rows {
                 println!(
-                    "    {kernel:<50} {n:>5} x {:>9.3} ms {:>9.3} ms {:>5.1}%",
+                    "    {kernel:<56} {n:>5} x {:>9.3} ms {:>9.3} ms {:>5.1}%",
                     ms / n as f64,
                     ms,
                     100.0 * ms / total
@@ -248,13 +248,19 @@ fn bench_block(b: &mut Bench) {
         || {
             let g = Graph::new();
             let y = block.forward(&g, &g.param(&x), None).unwrap();
-            // loss = mean(y) as two matmuls with ones (rows, then tokens): cheap next to
-            // the block, unlike one 1 x N x 1 product that a single invocation would sum
+            // loss = mean(y) through products with constant matrices, 4 wide so that the
+            // big ones take the vec4 kernel: cheap next to the block
             let (rows, cols) = (y.value.numel() / d, d);
             let y2 = g.reshape(&y, &[rows, cols]).unwrap();
-            let ones = |n: usize, v: f32| g.input(&ntr::kernels::elementwise::full(&[n, 1], v));
-            let per_row = g.matmul(&y2, &ones(cols, 1.0 / cols as f32), false, false).unwrap();
-            let l = g.matmul(&per_row, &ones(rows, 1.0 / rows as f32), true, false).unwrap();
+            let full = |r: usize, c: usize, v: f32| {
+                g.input(&ntr::kernels::elementwise::full(&[r, c], v))
+            };
+            let z = g.matmul(&y2, &full(cols, 4, 0.25 / (rows * cols) as f32), false, false);
+            let w = g.matmul(&z.unwrap(), &full(rows, 4, 1.0), true, false).unwrap();
+            let w = g.reshape(&w, &[1, 16]).unwrap();
+            let l = g.matmul(&w, &full(16, 4, 0.25), false, false).unwrap();
+            let l = g.reshape(&l, &[1, 4, 1]).unwrap();
+            let l = g.slice_tokens(&l, 0, 1).unwrap();
             let l = g.reshape(&l, &[1]).unwrap();
             g.backward(&l).unwrap();
         },

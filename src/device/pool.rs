@@ -118,12 +118,14 @@ impl super::Gpu {
     /// Copy the first `floats` floats (a multiple of 4) of a storage buffer into a pooled
     /// rgba32float texture laid out flat: float 4 t .. 4 t + 3 is texel
     /// (t % FLAT_TEXELS, t / FLAT_TEXELS), so any vec4-aligned view of the buffer can be read
-    /// through it. Ordered with recorded work.
+    /// through it; the height is rounded up to a power of two. Ordered with recorded work.
     pub fn buffer_to_texture(&self, buf: &wgpu::Buffer, floats: usize) -> PooledTexture {
         assert!(floats % 4 == 0 && floats > 0, "buffer_to_texture: {floats} floats");
         let texels = (floats / 4) as u32;
         let w = FLAT_TEXELS;
-        let key = (w, texels.div_ceil(w));
+        // Power-of-two heights: llvmpipe compiles a shader variant per bound texture's
+        // "power of two" flags, so varying heights would recompile kernels many times.
+        let key = (w, texels.div_ceil(w).next_power_of_two());
         let reused = self
             .pool
             .lock()

@@ -223,7 +223,7 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
 pub(crate) fn operand_texture(t: &Tensor) -> Option<PooledTexture> {
     let g = gpu();
     let n = t.numel();
-    let rows = (n / 4).div_ceil(FLAT_TEXELS as usize);
+    let rows = (n / 4).div_ceil(FLAT_TEXELS as usize).next_power_of_two();
     let ok = g.tuning.mm_textures
         && n % 4 == 0
         && n > 0
