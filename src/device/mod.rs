@@ -35,8 +35,9 @@ pub struct Tuning {
 }
 
 impl Tuning {
-    /// The defaults for this adapter class, overridable with `NTR_MM_TILE=RxC` and
-    /// `NTR_MM_WORKGROUP=XxY` for tuning on new hardware.
+    /// The defaults for this adapter class, overridable with `NTR_MM_TILE=RxC`,
+    /// `NTR_MM_WORKGROUP=XxY`, `NTR_MM_TEXTURES` and `NTR_ATTN_SCORES` for tuning on new
+    /// hardware.
     fn for_adapter(info: &wgpu::AdapterInfo) -> Self {
         let mut t = Self::default_for(info);
         let pair = |k: &str| -> Option<(u32, u32)> {

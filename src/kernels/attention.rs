@@ -1,5 +1,6 @@
 //! Fused multi-head attention (FlashAttention style) and its backward; see
-//! shaders/attention.wgsl for the math and the work split.
+//! shaders/attention.wgsl for the math and the work split. On CPU adapters the same calls
+//! run through materialized scores instead (`attention_scores`, `Tuning::attn_scores`).
 //!
 //! Q [B, Tq, H*Dh], K and V [B, Tk, H*Dh], heads interleaved along the last axis; O like Q;
 //! LSE [B, H, Tq]. The packed variants read q, k, v as the column ranges 0, D, 2D of one
