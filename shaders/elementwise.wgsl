@@ -1,5 +1,7 @@
-// Elementwise ops, forward beside backward. One invocation per element; the linear index
-// spans x and y workgroups (see device::split_groups). GELU is the tanh approximation.
+// Elementwise ops, forward beside backward. One invocation per 4 elements (4 q .. 4 q + 3,
+// the tail guarded), so that inputs read as one texel on CPU adapters (`//@input`, see
+// device::unroll); the linear index spans x and y workgroups (device::split_groups).
+// GELU is the tanh approximation.
 
 struct Params {
     n: u32,
@@ -7,105 +9,155 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> a: array<f32>;
+//@input a 1
 @group(0) @binding(2) var<storage, read_write> out: array<f32>;
 
 const WG: u32 = 256u;
 
-fn index(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+fn quad(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return (wg.x + wg.y * nwg.x) * WG + lid.x;
+}
+
+// Elements 4 q .. 4 q + 3 of a (zeros past n: the tail of a length that is not a multiple
+// of 4 reads element by element).
+fn a_quad(q: u32) -> vec4<f32> {
+    if (4u * q + 3u < p.n) {
+        return a4(q);
+    }
+    var v = vec4<f32>(0.0);
+    for (var c = 0u; c < 4u; c++) {
+        if (4u * q + c < p.n) {
+            v[c] = a(4u * q + c);
+        }
+    }
+    return v;
+}
+
+fn put(q: u32, v: vec4<f32>) {
+    for (var c = 0u; c < 4u; c++) {
+        if (4u * q + c < p.n) {
+            out[4u * q + c] = v[c];
+        }
+    }
 }
 
 const SQRT_2_OVER_PI: f32 = 0.7978845608028654;
 const GELU_C: f32 = 0.044715;
 
-fn tanh_safe(x: f32) -> f32 {
+fn tanh_safe(x: vec4<f32>) -> vec4<f32> {
     // tanh(x) = 1 - 2 / (exp(2x) + 1), clamped so exp cannot overflow.
-    let e = exp(2.0 * clamp(x, -15.0, 15.0));
+    let e = exp(2.0 * clamp(x, vec4<f32>(-15.0), vec4<f32>(15.0)));
     return 1.0 - 2.0 / (e + 1.0);
 }
 
 @compute @workgroup_size(WG)
 fn gelu_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(wg, lid, nwg);
-    if (i >= p.n) { return; }
-    let x = a[i];
+    let q = quad(wg, lid, nwg);
+    if (4u * q >= p.n) { return; }
+    let x = a_quad(q);
     let t = tanh_safe(SQRT_2_OVER_PI * (x + GELU_C * x * x * x));
-    out[i] = 0.5 * x * (1.0 + t);
+    put(q, 0.5 * x * (1.0 + t));
 }
 
 @compute @workgroup_size(WG)
 fn relu_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(wg, lid, nwg);
-    if (i >= p.n) { return; }
-    out[i] = max(a[i], 0.0);
+    let q = quad(wg, lid, nwg);
+    if (4u * q >= p.n) { return; }
+    put(q, max(a_quad(q), vec4<f32>(0.0)));
 }
 
 @compute @workgroup_size(WG)
 fn sigmoid_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(wg, lid, nwg);
-    if (i >= p.n) { return; }
-    out[i] = 1.0 / (1.0 + exp(-clamp(a[i], -80.0, 80.0)));
+    let q = quad(wg, lid, nwg);
+    if (4u * q >= p.n) { return; }
+    put(q, 1.0 / (1.0 + exp(-clamp(a_quad(q), vec4<f32>(-80.0), vec4<f32>(80.0)))));
 }
 
 @compute @workgroup_size(WG)
 fn scale_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(wg, lid, nwg);
-    if (i >= p.n) { return; }
-    out[i] = p.s * a[i];
+    let q = quad(wg, lid, nwg);
+    if (4u * q >= p.n) { return; }
+    put(q, p.s * a_quad(q));
 }
 
 // out += s * a (gradient accumulation, residual branches).
 @compute @workgroup_size(WG)
 fn axpy_inplace(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(wg, lid, nwg);
-    if (i >= p.n) { return; }
-    out[i] = out[i] + p.s * a[i];
-}
-
-// ---- two-input ops: a, b -> out2 (binding 2 is read-only here; WGSL allows one binding
-// slot to hold different variables as long as no entry point uses both) ----
-@group(0) @binding(2) var<storage, read> b: array<f32>;
-@group(0) @binding(3) var<storage, read_write> out2: array<f32>;
-
-@compute @workgroup_size(WG)
-fn add_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(wg, lid, nwg);
-    if (i >= p.n) { return; }
-    out2[i] = a[i] + b[i];
-}
-
-// Backward of the unary ops: a = saved input (or output for sigmoid), out = dy, out2 = dx.
-@compute @workgroup_size(WG)
-fn gelu_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(wg, lid, nwg);
-    if (i >= p.n) { return; }
-    let x = a[i];
-    let u = SQRT_2_OVER_PI * (x + GELU_C * x * x * x);
-    let t = tanh_safe(u);
-    let du = SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * x * x);
-    out2[i] = b[i] * (0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * du);
-}
-
-@compute @workgroup_size(WG)
-fn relu_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(wg, lid, nwg);
-    if (i >= p.n) { return; }
-    out2[i] = select(0.0, b[i], a[i] > 0.0);
-}
-
-@compute @workgroup_size(WG)
-fn sigmoid_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(wg, lid, nwg);
-    if (i >= p.n) { return; }
-    let y = a[i];
-    out2[i] = b[i] * y * (1.0 - y);
+    let q = quad(wg, lid, nwg);
+    if (4u * q >= p.n) { return; }
+    let v = a_quad(q);
+    for (var c = 0u; c < 4u; c++) {
+        let i = 4u * q + c;
+        if (i < p.n) {
+            out[i] = out[i] + p.s * v[c];
+        }
+    }
 }
 
 // out = s (a is unused; bound to a dummy buffer).
 @compute @workgroup_size(WG)
 fn fill(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(wg, lid, nwg);
-    if (i >= p.n) { return; }
-    out[i] = p.s;
+    let q = quad(wg, lid, nwg);
+    if (4u * q >= p.n) { return; }
+    put(q, vec4<f32>(p.s));
+}
+
+// ---- two-input ops: a, b -> out2 (binding 2 is an input here; WGSL allows one binding
+// slot to hold different variables as long as no entry point uses both) ----
+//@input b 2
+@group(0) @binding(3) var<storage, read_write> out2: array<f32>;
+
+fn b_quad(q: u32) -> vec4<f32> {
+    if (4u * q + 3u < p.n) {
+        return b4(q);
+    }
+    var v = vec4<f32>(0.0);
+    for (var c = 0u; c < 4u; c++) {
+        if (4u * q + c < p.n) {
+            v[c] = b(4u * q + c);
+        }
+    }
+    return v;
+}
+
+fn put2(q: u32, v: vec4<f32>) {
+    for (var c = 0u; c < 4u; c++) {
+        if (4u * q + c < p.n) {
+            out2[4u * q + c] = v[c];
+        }
+    }
+}
+
+@compute @workgroup_size(WG)
+fn add_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let q = quad(wg, lid, nwg);
+    if (4u * q >= p.n) { return; }
+    put2(q, a_quad(q) + b_quad(q));
+}
+
+// Backward of the unary ops: a = saved input (or output for sigmoid), b = dy, out2 = dx.
+@compute @workgroup_size(WG)
+fn gelu_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let q = quad(wg, lid, nwg);
+    if (4u * q >= p.n) { return; }
+    let x = a_quad(q);
+    let u = SQRT_2_OVER_PI * (x + GELU_C * x * x * x);
+    let t = tanh_safe(u);
+    let du = SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * x * x);
+    put2(q, b_quad(q) * (0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * du));
+}
+
+@compute @workgroup_size(WG)
+fn relu_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let q = quad(wg, lid, nwg);
+    if (4u * q >= p.n) { return; }
+    put2(q, select(vec4<f32>(0.0), b_quad(q), a_quad(q) > vec4<f32>(0.0)));
+}
+
+@compute @workgroup_size(WG)
+fn sigmoid_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let q = quad(wg, lid, nwg);
+    if (4u * q >= p.n) { return; }
+    let y = a_quad(q);
+    put2(q, b_quad(q) * y * (1.0 - y));
 }

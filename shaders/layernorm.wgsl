@@ -21,10 +21,20 @@ fn row_index(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return (wg.x + wg.y * nwg.x) * WG + lid.x;
 }
 
+// Inputs are read with `//@input` accessors (textures on CPU adapters). Rows are walked in
+// quads (x4) when D % 4 == 0, else element by element; `quads` is 0 in the latter case.
+fn quads() -> u32 {
+    return select(0u, p.d / 4u, p.d % 4u == 0u);
+}
+
+fn hsum(v: vec4<f32>) -> f32 {
+    return (v.x + v.y) + (v.z + v.w);
+}
+
 // ---- forward: x, gamma, beta -> y, mean, rstd ----
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> gamma: array<f32>;
-@group(0) @binding(3) var<storage, read> beta: array<f32>;
+//@input x 1
+//@input gamma 2
+//@input beta 3
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 @group(0) @binding(5) var<storage, read_write> mean_out: array<f32>;
 @group(0) @binding(6) var<storage, read_write> rstd_out: array<f32>;
@@ -34,14 +44,22 @@ fn layernorm_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
     let r = row_index(wg, lid, nwg);
     if (r >= p.rows) { return; }
     let base = r * p.d;
+    let nq = quads();
+    let b4 = base / 4u;
     var s = 0.0;
-    for (var i = 0u; i < p.d; i++) { s += x[base + i]; }
+    for (var q = 0u; q < nq; q++) { s += hsum(x4(b4 + q)); }
+    for (var i = nq * 4u; i < p.d; i++) { s += x(base + i); }
     let mean = s / f32(p.d);
     var v = 0.0;
-    for (var i = 0u; i < p.d; i++) { let c = x[base + i] - mean; v += c * c; }
+    for (var q = 0u; q < nq; q++) { let c = x4(b4 + q) - mean; v += dot(c, c); }
+    for (var i = nq * 4u; i < p.d; i++) { let c = x(base + i) - mean; v += c * c; }
     let rstd = inverseSqrt(v / f32(p.d) + p.eps);
-    for (var i = 0u; i < p.d; i++) {
-        y[base + i] = (x[base + i] - mean) * rstd * gamma[i] + beta[i];
+    for (var q = 0u; q < nq; q++) {
+        let o = (x4(b4 + q) - mean) * rstd * gamma4(q) + beta4(q);
+        for (var c = 0u; c < 4u; c++) { y[base + 4u * q + c] = o[c]; }
+    }
+    for (var i = nq * 4u; i < p.d; i++) {
+        y[base + i] = (x(base + i) - mean) * rstd * gamma(i) + beta(i);
     }
     mean_out[r] = mean;
     rstd_out[r] = rstd;
@@ -49,36 +67,51 @@ fn layernorm_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
 
 // ---- backward, input gradient: x, gamma, mean, rstd, dy -> dx ----
 // dx = rstd * (dy*g - mean(dy*g) - xhat * mean(dy*g*xhat))
-@group(0) @binding(2) var<storage, read> gamma_b: array<f32>;
+//@input gamma_b 2
 @group(0) @binding(3) var<storage, read> mean_in: array<f32>;
 @group(0) @binding(4) var<storage, read> rstd_in: array<f32>;
-@group(0) @binding(5) var<storage, read> dy: array<f32>;
+//@input dy 5
 @group(0) @binding(6) var<storage, read_write> dx: array<f32>;
+
+fn put_dx(i: u32, v: f32) {
+    if (p.accumulate != 0u) {
+        dx[i] += v;
+    } else {
+        dx[i] = v;
+    }
+}
 
 @compute @workgroup_size(WG)
 fn layernorm_backward_input(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let r = row_index(wg, lid, nwg);
     if (r >= p.rows) { return; }
     let base = r * p.d;
+    let nq = quads();
+    let b4 = base / 4u;
     let mean = mean_in[r];
     let rstd = rstd_in[r];
     var s1 = 0.0;
     var s2 = 0.0;
-    for (var i = 0u; i < p.d; i++) {
-        let g = dy[base + i] * gamma_b[i];
+    for (var q = 0u; q < nq; q++) {
+        let g = dy4(b4 + q) * gamma_b4(q);
+        s1 += hsum(g);
+        s2 += dot(g, (x4(b4 + q) - mean) * rstd);
+    }
+    for (var i = nq * 4u; i < p.d; i++) {
+        let g = dy(base + i) * gamma_b(i);
         s1 += g;
-        s2 += g * (x[base + i] - mean) * rstd;
+        s2 += g * (x(base + i) - mean) * rstd;
     }
     s1 = s1 / f32(p.d);
     s2 = s2 / f32(p.d);
-    for (var i = 0u; i < p.d; i++) {
-        let xhat = (x[base + i] - mean) * rstd;
-        let v = rstd * (dy[base + i] * gamma_b[i] - s1 - xhat * s2);
-        if (p.accumulate != 0u) {
-            dx[base + i] += v;
-        } else {
-            dx[base + i] = v;
-        }
+    for (var q = 0u; q < nq; q++) {
+        let xhat = (x4(b4 + q) - mean) * rstd;
+        let v = rstd * (dy4(b4 + q) * gamma_b4(q) - s1 - xhat * s2);
+        for (var c = 0u; c < 4u; c++) { put_dx(base + 4u * q + c, v[c]); }
+    }
+    for (var i = nq * 4u; i < p.d; i++) {
+        let xhat = (x(base + i) - mean) * rstd;
+        put_dx(base + i, rstd * (dy(base + i) * gamma_b(i) - s1 - xhat * s2));
     }
 }
 
@@ -99,7 +132,7 @@ fn layernorm_backward_params_partial(@builtin(global_invocation_id) gid: vec3<u3
     var db = 0.0;
     for (var r = r0; r < r1; r++) {
         let g = dy_p[r * p.d + col];
-        dg += g * (x[r * p.d + col] - mean_p[r]) * rstd_p[r];
+        dg += g * (x(r * p.d + col) - mean_p[r]) * rstd_p[r];
         db += g;
     }
     partial[(chunk * 2u) * p.d + col] = dg;

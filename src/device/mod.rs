@@ -26,9 +26,10 @@ pub struct Tuning {
     pub mm_tile: (u32, u32),
     /// Matmul workgroup (x over columns, y over rows).
     pub mm_workgroup: (u32, u32),
-    /// Read matmul operands through rgba32float textures when their rows are multiples of 64
-    /// floats (copies them first): far cheaper loads on llvmpipe. `NTR_MM_TEXTURES=0|1`.
-    pub mm_textures: bool,
+    /// Read kernel inputs (matmul operands, `Access::Input` tensors) through flat rgba32float
+    /// texture copies: on llvmpipe a texel fetch costs ~1/6 of a storage-buffer load per
+    /// float. `NTR_TEXTURES=0|1`.
+    pub textures: bool,
     /// Attention as matmuls through materialized scores (kernels::attention_scores) instead
     /// of the fused kernel: faster where the matmul reads textures. `NTR_ATTN_SCORES=0|1`.
     pub attn_scores: bool,
@@ -36,7 +37,7 @@ pub struct Tuning {
 
 impl Tuning {
     /// The defaults for this adapter class, overridable with `NTR_MM_TILE=RxC`,
-    /// `NTR_MM_WORKGROUP=XxY`, `NTR_MM_TEXTURES` and `NTR_ATTN_SCORES` for tuning on new
+    /// `NTR_MM_WORKGROUP=XxY`, `NTR_TEXTURES` and `NTR_ATTN_SCORES` for tuning on new
     /// hardware.
     fn for_adapter(info: &wgpu::AdapterInfo) -> Self {
         let mut t = Self::default_for(info);
@@ -50,8 +51,8 @@ impl Tuning {
         {
             t.mm_tile = (r, c);
         }
-        if let Ok(v) = std::env::var("NTR_MM_TEXTURES") {
-            t.mm_textures = v != "0";
+        if let Ok(v) = std::env::var("NTR_TEXTURES") {
+            t.textures = v != "0";
         }
         if let Ok(v) = std::env::var("NTR_ATTN_SCORES") {
             t.attn_scores = v != "0";
@@ -73,13 +74,13 @@ impl Tuning {
             wgpu::DeviceType::Cpu => Tuning {
                 mm_tile: (16, 16),
                 mm_workgroup: (8, 4),
-                mm_textures: true,
+                textures: true,
                 attn_scores: true,
             },
             _ => Tuning {
                 mm_tile: (4, 8),
                 mm_workgroup: (16, 16),
-                mm_textures: false,
+                textures: false,
                 attn_scores: false,
             },
         }

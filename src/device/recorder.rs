@@ -10,6 +10,9 @@ pub enum Access {
     /// A `texture_2d<f32>` read with `textureLoad` (rgba32float operands: on llvmpipe a
     /// texel fetch costs ~1/8 of a storage-buffer load).
     Texture,
+    /// A read-only f32 tensor declared with `//@input` (device::unroll): a texture when the
+    /// pipeline's define TEX is 1, else a read-only storage buffer.
+    Input,
 }
 
 /// What a binding holds at dispatch time.
@@ -258,16 +261,18 @@ impl Gpu {
             },
             count: None,
         }];
+        let tex_inputs = defines.iter().any(|&(n, v)| n == "TEX" && v != 0);
         for (i, a) in k.bindings.iter().enumerate() {
-            let ty = match a {
-                Access::Texture => wgpu::BindingType::Texture {
+            let texture = *a == Access::Texture || (*a == Access::Input && tex_inputs);
+            let ty = match texture {
+                true => wgpu::BindingType::Texture {
                     sample_type: wgpu::TextureSampleType::Float { filterable: false },
                     view_dimension: wgpu::TextureViewDimension::D2,
                     multisampled: false,
                 },
-                _ => wgpu::BindingType::Buffer {
+                false => wgpu::BindingType::Buffer {
                     ty: wgpu::BufferBindingType::Storage {
-                        read_only: *a == Access::Read,
+                        read_only: *a != Access::ReadWrite,
                     },
                     has_dynamic_offset: false,
                     min_binding_size: None,

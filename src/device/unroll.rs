@@ -11,6 +11,12 @@
 //! over loop variables and defines: + - * / % and parentheses). `//@if EXPR` ... `//@end`
 //! keeps its block only when EXPR is non-zero (layout variants without runtime branches).
 //! Blocks nest.
+//!
+//! `//@input NAME BINDING` declares a read-only f32 tensor input (`Access::Input`) and its
+//! accessors `NAME(i) -> f32` and `NAME4(i4) -> vec4<f32>` (element i, vec4 index i4): with
+//! the define TEX = 1 the binding is a flat texture copy of the tensor (texel t at
+//! (t % TEXW, t / TEXW), see `Gpu::buffer_to_texture`), else a storage buffer. On llvmpipe a
+//! texel fetch is ~6x cheaper per float than a storage-buffer load.
 use std::collections::HashMap;
 
 pub fn expand(source: &str, defines: &[(&str, u32)]) -> Result<String, String> {
@@ -38,6 +44,9 @@ fn expand_lines(
                 expand_lines(&lines[i + 1..end], vars, out)?;
             }
             i = end + 1;
+        } else if let Some(decl) = line.trim().strip_prefix("//@input ") {
+            out.push_str(&input_decl(decl, vars)?);
+            i += 1;
         } else if let Some(head) = line.trim().strip_prefix("//@for ") {
             let end = matching_end(lines, i)?;
             let (var, range) = head
@@ -62,6 +71,34 @@ fn expand_lines(
     Ok(())
 }
 
+/// The binding and accessors of one `//@input NAME BINDING`.
+fn input_decl(decl: &str, vars: &HashMap<String, i64>) -> Result<String, String> {
+    let mut words = decl.split_whitespace();
+    let (Some(name), Some(binding), None) = (words.next(), words.next(), words.next()) else {
+        return Err(format!("unroll: bad input declaration `{decl}`"));
+    };
+    let binding: u32 = binding
+        .parse()
+        .map_err(|_| format!("unroll: bad binding in `{decl}`"))?;
+    let tex = vars.get("TEX").copied().unwrap_or(0) != 0;
+    Ok(if tex {
+        let w = vars
+            .get("TEXW")
+            .ok_or_else(|| format!("unroll: `{decl}` with TEX = 1 needs TEXW"))?;
+        format!(
+            "@group(0) @binding({binding}) var {name}_tex: texture_2d<f32>;\n\
+             fn {name}4(i4: u32) -> vec4<f32> {{ return textureLoad({name}_tex, vec2<u32>(i4 % {w}u, i4 / {w}u), 0); }}\n\
+             fn {name}(i: u32) -> f32 {{ return {name}4(i / 4u)[i % 4u]; }}\n"
+        )
+    } else {
+        format!(
+            "@group(0) @binding({binding}) var<storage, read> {name}_buf: array<f32>;\n\
+             fn {name}(i: u32) -> f32 {{ return {name}_buf[i]; }}\n\
+             fn {name}4(i4: u32) -> vec4<f32> {{ let i = i4 * 4u; return vec4<f32>({name}_buf[i], {name}_buf[i + 1u], {name}_buf[i + 2u], {name}_buf[i + 3u]); }}\n"
+        )
+    })
+}
+
 fn matching_end(lines: &[&str], start: usize) -> Result<usize, String> {
     let mut depth = 0;
     for (j, l) in lines.iter().enumerate().skip(start) {
@@ -81,7 +118,8 @@ fn matching_end(lines: &[&str], start: usize) -> Result<usize, String> {
 /// Replace `{expr}` by its value where every identifier in expr is a known variable;
 /// other braces (WGSL blocks) are left alone.
 fn substitute(line: &str, vars: &HashMap<String, i64>) -> Result<String, String> {
-    if vars.is_empty() || !line.contains('{') {
+    // comments are left alone (they may hold braces like `end_{k-1}`)
+    if vars.is_empty() || !line.contains('{') || line.trim_start().starts_with("//") {
         return Ok(line.to_string());
     }
     let mut out = String::with_capacity(line.len());
@@ -203,6 +241,17 @@ mod tests {
             out,
             "a\nx0 = y[0]; {keep}\nx1 = y[0]; {keep}\nx2 = y[1]; {keep}\nx3 = y[1]; {keep}\nb\n"
         );
+    }
+
+    #[test]
+    fn input_declarations() {
+        let buf = expand("//@input x 2", &[]).unwrap();
+        assert!(buf.contains("@binding(2) var<storage, read> x_buf: array<f32>;"));
+        assert!(buf.contains("fn x(i: u32) -> f32") && buf.contains("fn x4(i4: u32)"));
+        let tex = expand("//@input x 2", &[("TEX", 1), ("TEXW", 1024)]).unwrap();
+        assert!(tex.contains("@binding(2) var x_tex: texture_2d<f32>;"));
+        assert!(tex.contains("i4 % 1024u"));
+        assert!(expand("//@input x", &[]).is_err());
     }
 
     #[test]

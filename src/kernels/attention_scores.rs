@@ -6,7 +6,8 @@
 //! ten times faster than the fused kernel's per-lane loads. The scores of one call are at
 //! most `SCORE_BYTES`; a larger batch is split into chunks of batch entries.
 use super::attention::{Dims, Operand};
-use super::matmul::{operand_texture, product, Product, View};
+use super::matmul::{product, Product, View};
+use super::texture_copy;
 use crate::device::{gpu, split_groups, Params, PooledTexture, Resource, FLAT_TEXELS};
 use crate::kernel;
 use crate::tensor::Tensor;
@@ -88,7 +89,7 @@ impl<'a> Textures<'a> {
         let mut made: Vec<(&'a Tensor, Option<PooledTexture>)> = Vec::new();
         for op in ops {
             if !made.iter().any(|(t, _)| t.same_storage(op.t)) {
-                made.push((op.t, operand_texture(op.t)));
+                made.push((op.t, texture_copy(op.t)));
             }
         }
         Textures { made }
@@ -178,7 +179,7 @@ pub(crate) fn forward(
         );
         let params = score_params(d, rows, b0 * d.heads * d.tq, scale, mask.is_some());
         let groups = split_groups(rows.div_ceil(64) as u32);
-        let s_tex = operand_texture(&s);
+        let s_tex = texture_copy(&s);
         let rest = [
             Resource::Buffer(&g.dummy),
             Resource::Buffer(s.buffer()),
@@ -260,7 +261,7 @@ pub(crate) fn backward(
             Resource::Buffer(mask_buf),
             Resource::Buffer(&g.dummy),
         ];
-        match (operand_texture(&s), operand_texture(&dp)) {
+        match (texture_copy(&s), texture_copy(&dp)) {
             (Some(ts), Some(tdp)) => {
                 let res: Vec<Resource> = [Resource::Texture(ts.view()), Resource::Texture(tdp.view())]
                     .into_iter()

@@ -1,49 +1,56 @@
 //! GELU (tanh approximation), ReLU, sigmoid, add, scale, fill and in-place axpy.
-use super::{launch_1d, same_shape};
+use super::{launch, same_shape};
+use crate::device::split_groups;
 use crate::device::Params;
 use crate::kernel;
 use crate::tensor::Tensor;
 use crate::Result;
 
-kernel!(GELU_FWD, "elementwise", "gelu_forward", [Read, ReadWrite]);
-kernel!(RELU_FWD, "elementwise", "relu_forward", [Read, ReadWrite]);
+kernel!(GELU_FWD, "elementwise", "gelu_forward", [Input, ReadWrite]);
+kernel!(RELU_FWD, "elementwise", "relu_forward", [Input, ReadWrite]);
 kernel!(
     SIGMOID_FWD,
     "elementwise",
     "sigmoid_forward",
-    [Read, ReadWrite]
+    [Input, ReadWrite]
 );
-kernel!(SCALE_FWD, "elementwise", "scale_forward", [Read, ReadWrite]);
+kernel!(SCALE_FWD, "elementwise", "scale_forward", [Input, ReadWrite]);
 kernel!(FILL, "elementwise", "fill", [Read, ReadWrite]);
-kernel!(AXPY, "elementwise", "axpy_inplace", [Read, ReadWrite]);
+kernel!(AXPY, "elementwise", "axpy_inplace", [Input, ReadWrite]);
 kernel!(
     ADD_FWD,
     "elementwise",
     "add_forward",
-    [Read, Read, ReadWrite]
+    [Input, Input, ReadWrite]
 );
 kernel!(
     GELU_BWD,
     "elementwise",
     "gelu_backward",
-    [Read, Read, ReadWrite]
+    [Input, Input, ReadWrite]
 );
 kernel!(
     RELU_BWD,
     "elementwise",
     "relu_backward",
-    [Read, Read, ReadWrite]
+    [Input, Input, ReadWrite]
 );
 kernel!(
     SIGMOID_BWD,
     "elementwise",
     "sigmoid_backward",
-    [Read, Read, ReadWrite]
+    [Input, Input, ReadWrite]
 );
+
+/// Record an elementwise kernel over `n` elements: one invocation per 4.
+fn launch_quads(k: &'static crate::device::Kernel, n: usize, s: f32, tensors: &[&Tensor]) {
+    let groups = split_groups(n.div_ceil(4 * 256) as u32);
+    launch(k, &[], &Params::new().u(n).f(s), tensors, groups);
+}
 
 fn unary(k: &'static crate::device::Kernel, x: &Tensor, s: f32) -> Tensor {
     let y = Tensor::empty(x.shape());
-    launch_1d(k, x.numel(), Params::new().u(x.numel()).f(s), &[x, &y]);
+    launch_quads(k, x.numel(), s, &[x, &y]);
     y
 }
 
@@ -55,7 +62,7 @@ fn binary(
 ) -> Result<Tensor> {
     same_shape(op, a, b)?;
     let y = Tensor::empty(a.shape());
-    launch_1d(k, a.numel(), Params::new().u(a.numel()), &[a, b, &y]);
+    launch_quads(k, a.numel(), 0.0, &[a, b, &y]);
     Ok(y)
 }
 
@@ -69,7 +76,7 @@ pub fn full(shape: &[usize], value: f32) -> Tensor {
         &[],
         &Params::new().u(n).f(value),
         &[&g.dummy, y.buffer()],
-        crate::device::split_groups(n.div_ceil(256) as u32),
+        split_groups(n.div_ceil(4 * 256) as u32),
     );
     y
 }
@@ -103,6 +110,6 @@ pub fn sigmoid_backward(y: &Tensor, dy: &Tensor) -> Result<Tensor> {
 /// `acc += s * x`, in place.
 pub fn axpy_inplace(acc: &Tensor, s: f32, x: &Tensor) -> Result<()> {
     same_shape("axpy_inplace", acc, x)?;
-    launch_1d(&AXPY, x.numel(), Params::new().u(x.numel()).f(s), &[x, acc]);
+    launch_quads(&AXPY, x.numel(), s, &[x, acc]);
     Ok(())
 }

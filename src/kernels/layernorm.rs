@@ -1,4 +1,5 @@
 //! LayerNorm over the last axis, with saved row statistics for the backward.
+use super::launch;
 use crate::device::{gpu, split_groups, Params};
 use crate::kernel;
 use crate::tensor::Tensor;
@@ -8,19 +9,19 @@ kernel!(
     LN_FWD,
     "layernorm",
     "layernorm_forward",
-    [Read, Read, Read, ReadWrite, ReadWrite, ReadWrite]
+    [Input, Input, Input, ReadWrite, ReadWrite, ReadWrite]
 );
 kernel!(
     LN_BWD_X,
     "layernorm",
     "layernorm_backward_input",
-    [Read, Read, Read, Read, Read, ReadWrite]
+    [Input, Input, Read, Read, Input, ReadWrite]
 );
 kernel!(
     LN_BWD_P1,
     "layernorm",
     "layernorm_backward_params_partial",
-    [Read, Read, Read, Read, ReadWrite]
+    [Input, Read, Read, Read, ReadWrite]
 );
 kernel!(
     LN_BWD_P2,
@@ -59,18 +60,11 @@ pub fn layernorm(
         mean: Tensor::empty(&[rows]),
         rstd: Tensor::empty(&[rows]),
     };
-    gpu().dispatch(
+    launch(
         &LN_FWD,
         &[],
         &Params::new().u(rows).u(d).f(eps),
-        &[
-            x.buffer(),
-            gamma.buffer(),
-            beta.buffer(),
-            y.buffer(),
-            saved.mean.buffer(),
-            saved.rstd.buffer(),
-        ],
+        &[x, gamma, beta, &y, &saved.mean, &saved.rstd],
         row_groups(rows),
     );
     Ok((y, saved))
@@ -86,18 +80,11 @@ pub fn layernorm_backward_input(
     dy.expect("layernorm_backward", "dy", x.shape())?;
     let (rows, d) = (x.rows(), x.last_dim());
     let dx = Tensor::empty(x.shape());
-    gpu().dispatch(
+    launch(
         &LN_BWD_X,
         &[],
         &Params::new().u(rows).u(d).f(0.0).u(0).u(0),
-        &[
-            x.buffer(),
-            gamma.buffer(),
-            saved.mean.buffer(),
-            saved.rstd.buffer(),
-            dy.buffer(),
-            dx.buffer(),
-        ],
+        &[x, gamma, &saved.mean, &saved.rstd, dy, &dx],
         row_groups(rows),
     );
     Ok(dx)
@@ -115,17 +102,11 @@ pub fn layernorm_backward_params(
     let chunks = rows.div_ceil(CHUNK).max(1);
     let partial = Tensor::empty(&[chunks, 2, d]);
     let g = gpu();
-    g.dispatch(
+    launch(
         &LN_BWD_P1,
         &[],
         &Params::new().u(rows).u(d).f(0.0).u(chunks),
-        &[
-            x.buffer(),
-            saved.mean.buffer(),
-            saved.rstd.buffer(),
-            dy.buffer(),
-            partial.buffer(),
-        ],
+        &[x, &saved.mean, &saved.rstd, dy, &partial],
         [(d as u32).div_ceil(WG), chunks as u32, 1],
     );
     let (dgamma, dbeta) = match acc {

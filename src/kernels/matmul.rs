@@ -1,5 +1,6 @@
 //! Batched matmul with either operand transposed, optional bias and accumulation, and its
 //! backward (two more matmuls plus the bias column sum).
+use super::texture_copy;
 use crate::device::{gpu, Params, PooledTexture, Resource, FLAT_TEXELS};
 use crate::error::shape_err;
 use crate::kernel;
@@ -218,19 +219,6 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
     Ok(c)
 }
 
-/// A flat texture copy of `t` (`Gpu::buffer_to_texture`) when this adapter reads matmul
-/// operands through textures and `t` fits the texture limits.
-pub(crate) fn operand_texture(t: &Tensor) -> Option<PooledTexture> {
-    let g = gpu();
-    let n = t.numel();
-    let rows = (n / 4).div_ceil(FLAT_TEXELS as usize).next_power_of_two();
-    let ok = g.tuning.mm_textures
-        && n % 4 == 0
-        && n > 0
-        && rows <= g.limits.max_texture_dimension_2d as usize;
-    ok.then(|| g.buffer_to_texture(t.buffer(), n))
-}
-
 /// Record one `Product`: the texture kernel where both operands can be textures, else the
 /// vec4 kernel where every axis allows, else the scalar one.
 pub(crate) fn product(p: &Product) -> Result<()> {
@@ -286,17 +274,17 @@ pub(crate) fn product(p: &Product) -> Result<()> {
         (p.batch * p.heads) as u32,
     ];
     let bias_buf = p.bias.map_or(&g.dummy, |b| b.buffer());
-    if vec4 && g.tuning.mm_textures {
+    if vec4 && g.tuning.textures {
         // A and B of one buffer (q and k of a packed qkv) share one copy.
         let shared = p.a.same_storage(p.b);
         let made_a = match p.a_tex {
             Some(_) => None,
-            None => operand_texture(p.a),
+            None => texture_copy(p.a),
         };
         let ta = p.a_tex.or(made_a.as_ref());
         let made_b = match (p.b_tex, shared) {
             (Some(_), _) | (None, true) => None,
-            (None, false) => operand_texture(p.b),
+            (None, false) => texture_copy(p.b),
         };
         let tb = p.b_tex.or(made_b.as_ref()).or(if shared { ta } else { None });
         if let (Some(ta), Some(tb)) = (ta, tb) {

@@ -14,13 +14,65 @@ pub mod reduce;
 pub mod softmax;
 pub mod tokens;
 
-use crate::device::{gpu, split_groups, Kernel, Params};
+use crate::device::{gpu, split_groups, Access, Kernel, Params, PooledTexture, Resource};
+use crate::device::FLAT_TEXELS;
 use crate::tensor::Tensor;
 
+/// Whether this adapter reads kernel inputs through textures (`Tuning::textures`) and `t`
+/// fits a flat texture copy.
+pub(crate) fn texture_ok(t: &Tensor) -> bool {
+    let g = gpu();
+    let n = t.numel();
+    let rows = (n / 4).div_ceil(FLAT_TEXELS as usize).next_power_of_two();
+    g.tuning.textures && n % 4 == 0 && n > 0 && rows <= g.limits.max_texture_dimension_2d as usize
+}
+
+/// A flat texture copy of `t` (`Gpu::buffer_to_texture`) when `texture_ok`.
+pub(crate) fn texture_copy(t: &Tensor) -> Option<PooledTexture> {
+    texture_ok(t).then(|| gpu().buffer_to_texture(t.buffer(), t.numel()))
+}
+
+/// Record `k` with `tensors` bound in order (binding 1..). Its `Access::Input` tensors are
+/// read through texture copies (define TEX = 1) when every one of them can be, else from
+/// their buffers (TEX = 0); `defines` come first.
+pub(crate) fn launch(
+    k: &'static Kernel,
+    defines: &[(&'static str, u32)],
+    params: &Params,
+    tensors: &[&Tensor],
+    groups: [u32; 3],
+) {
+    let inputs: Vec<&Tensor> = (0..tensors.len())
+        .filter(|&i| k.bindings[i] == Access::Input)
+        .map(|i| tensors[i])
+        .collect();
+    let tex = !inputs.is_empty() && inputs.iter().all(|t| texture_ok(t));
+    // one copy per buffer (an op may read one tensor twice)
+    let mut copies: Vec<(&Tensor, PooledTexture)> = Vec::new();
+    if tex {
+        for t in inputs {
+            if !copies.iter().any(|(c, _)| c.same_storage(t)) {
+                copies.push((t, gpu().buffer_to_texture(t.buffer(), t.numel())));
+            }
+        }
+    }
+    let res: Vec<Resource> = tensors
+        .iter()
+        .zip(k.bindings)
+        .map(|(t, a)| match copies.iter().find(|(c, _)| c.same_storage(t)) {
+            Some((_, copy)) if *a == Access::Input => Resource::Texture(copy.view()),
+            _ => Resource::Buffer(t.buffer()),
+        })
+        .collect();
+    let mut defs = defines.to_vec();
+    defs.push(("TEX", tex as u32));
+    defs.push(("TEXW", FLAT_TEXELS));
+    gpu().dispatch_resources(k, &defs, params, &res, groups);
+}
+
 /// Record `k` over `n` elements with 256-wide workgroups (the elementwise convention).
-pub(crate) fn launch_1d(k: &'static Kernel, n: usize, params: Params, buffers: &[&Tensor]) {
-    let bufs: Vec<&wgpu::Buffer> = buffers.iter().map(|t| t.buffer()).collect();
-    gpu().dispatch(k, &[], &params, &bufs, split_groups(n.div_ceil(256) as u32));
+pub(crate) fn launch_1d(k: &'static Kernel, n: usize, params: Params, tensors: &[&Tensor]) {
+    launch(k, &[], &params, tensors, split_groups(n.div_ceil(256) as u32));
 }
 
 /// Error unless `a` and `b` have the same shape.
