@@ -129,8 +129,9 @@ struct RowParams {
 @group(0) @binding(2) var<storage, read> row_mask: array<u32>;
 @group(0) @binding(3) var<storage, read> row_token: array<f32>;
 @group(0) @binding(4) var<storage, read_write> row_out: array<f32>;
-// LayerScale uses (x, gamma, out) at bindings 1..3.
-@group(0) @binding(2) var<storage, read> ls_gamma: array<f32>;
+// LayerScale uses (x, gamma, out) at bindings 1..3; x and gamma are `//@input`s.
+//@input ls_x 1
+//@input ls_gamma 2
 @group(0) @binding(3) var<storage, read_write> ls_out: array<f32>;
 
 // y = token where mask[row] != 0, else x (the row keeps its slot, so a positional embedding
@@ -142,11 +143,20 @@ fn mask_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
     row_out[i] = select(row_x[i], row_token[i % rp.d], row_mask[i / rp.d] != 0u);
 }
 
+// One invocation per 4 elements: a texel of x and one of gamma when D % 4 == 0.
 @compute @workgroup_size(WG)
 fn layer_scale_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(wg, lid, nwg);
-    if (i >= rp.n) { return; }
-    ls_out[i] = row_x[i] * ls_gamma[i % rp.d];
+    let q = index(wg, lid, nwg);
+    if (4u * q >= rp.n) { return; }
+    if (rp.d % 4u == 0u) {
+        let v = ls_x4(q) * ls_gamma4((4u * q % rp.d) / 4u);
+        for (var c = 0u; c < 4u; c++) { ls_out[4u * q + c] = v[c]; }
+        return;
+    }
+    for (var c = 0u; c < 4u; c++) {
+        let i = 4u * q + c;
+        if (i < rp.n) { ls_out[i] = ls_x(i) * ls_gamma(i % rp.d); }
+    }
 }
 
 // ---- fused backward + column partial sums ----
@@ -160,10 +170,8 @@ struct ReduceParams {
     chunk: u32,
 }
 @group(0) @binding(0) var<uniform> redp: ReduceParams;
-// layer_scale_backward: x, gamma, dy -> dx, partial
-@group(0) @binding(1) var<storage, read> lsb_x: array<f32>;
-@group(0) @binding(2) var<storage, read> lsb_gamma: array<f32>;
-@group(0) @binding(3) var<storage, read> lsb_dy: array<f32>;
+// layer_scale_backward: x, gamma, dy -> dx, partial (x and gamma as in the forward)
+//@input lsb_dy 3
 @group(0) @binding(4) var<storage, read_write> lsb_dx: array<f32>;
 @group(0) @binding(5) var<storage, read_write> lsb_partial: array<f32>;
 
@@ -173,14 +181,14 @@ fn layer_scale_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
     if (i >= redp.n) { return; }
     let d = i % redp.d;
     let c = i / redp.d;
-    let g = lsb_gamma[d];
+    let g = ls_gamma(d);
     let r1 = min((c + 1u) * redp.chunk, redp.rows);
     var s = 0.0;
     for (var r = c * redp.chunk; r < r1; r++) {
         let e = r * redp.d + d;
-        let dy = lsb_dy[e];
+        let dy = lsb_dy(e);
         lsb_dx[e] = dy * g;
-        s += dy * lsb_x[e];
+        s += dy * ls_x(e);
     }
     lsb_partial[i] = s;
 }

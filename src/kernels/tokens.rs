@@ -40,13 +40,13 @@ kernel!(
     LS_FWD,
     "tokens",
     "layer_scale_forward",
-    [Read, Read, ReadWrite]
+    [Input, Input, ReadWrite]
 );
 kernel!(
     LS_BWD,
     "tokens",
     "layer_scale_backward",
-    [Read, Read, Read, ReadWrite, ReadWrite]
+    [Input, Input, Input, ReadWrite, ReadWrite]
 );
 kernel!(
     GATHER_FWD,
@@ -407,9 +407,10 @@ pub fn layer_scale(x: &Tensor, gamma: &Tensor) -> Result<Tensor> {
     let d = x.last_dim();
     expect_channels(OP, "gamma", gamma, d)?;
     let y = Tensor::empty(x.shape());
+    // one invocation per 4 elements
     launch_1d(
         &LS_FWD,
-        y.numel(),
+        y.numel().div_ceil(4),
         Params::new().u(y.numel()).u(d),
         &[x, gamma, &y],
     );
