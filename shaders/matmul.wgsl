@@ -135,37 +135,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@end
     for (var k4 = 0u; k4 < k4n; k4++) {
         let k = k4 * 4u;
-        // av{i} = A[m0 + i, k .. k + 4] (locals must not shadow the a4/b4 buffers)
-//@if 1 - TA
-//@for i in 0..TM
-//@if TEX
-        let av{i} = textureLoad(texa, flat(ra{i} + k4), 0);
-//@end
-//@if 1 - TEX
-        let av{i} = a4[ra{i} + k4];
-//@end
-//@end
-//@end
-//@if TA
-//@for kk in 0..4
-        let ka{kk} = min(k + {kk}u, p.k - 1u) * lda4;
-        let oka{kk} = k + {kk}u < p.k;
-//@for i in 0..TM/4
-//@if TEX
-        let ta{kk}_{i} = select(vec4<f32>(0.0), textureLoad(texa, flat(ca{i} + ka{kk}), 0), oka{kk});
-//@end
-//@if 1 - TEX
-        let ta{kk}_{i} = select(vec4<f32>(0.0), a4[ca{i} + ka{kk}], oka{kk});
-//@end
-//@end
-//@end
-//@for i in 0..TM/4
-//@for c in 0..4
-        let av{i*4+c} = vec4<f32>(ta0_{i}[{c}], ta1_{i}[{c}], ta2_{i}[{c}], ta3_{i}[{c}]);
-//@end
-//@end
-//@end
-        // bv{kk}_{j} = B[k + kk, n0 + 4 j .. + 4]
+        // bv{kk}_{j} = B[k + kk, n0 + 4 j .. + 4], all of them first
 //@if 1 - TB
 //@for kk in 0..4
         let kb{kk} = min(k + {kk}u, p.k - 1u) * ldb4;
@@ -195,10 +165,44 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@end
 //@end
 //@end
-//@for i in 0..TM
+//@if TA
 //@for kk in 0..4
+        let ka{kk} = min(k + {kk}u, p.k - 1u) * lda4;
+        let oka{kk} = k + {kk}u < p.k;
+//@end
+//@end
+        // then A four rows at a time, each used right away: av{i} = A[m0 + i, k .. k + 4]
+        // (locals must not shadow the a4/b4 buffers). Per row and column group the four k
+        // steps run back to back, so an accumulator stays in registers across them.
+//@for g in 0..TM/4
+//@if 1 - TA
+//@for c in 0..4
+//@if TEX
+        let av{g*4+c} = textureLoad(texa, flat(ra{g*4+c} + k4), 0);
+//@end
+//@if 1 - TEX
+        let av{g*4+c} = a4[ra{g*4+c} + k4];
+//@end
+//@end
+//@end
+//@if TA
+//@for kk in 0..4
+//@if TEX
+        let ta{kk}_{g} = select(vec4<f32>(0.0), textureLoad(texa, flat(ca{g} + ka{kk}), 0), oka{kk});
+//@end
+//@if 1 - TEX
+        let ta{kk}_{g} = select(vec4<f32>(0.0), a4[ca{g} + ka{kk}], oka{kk});
+//@end
+//@end
+//@for c in 0..4
+        let av{g*4+c} = vec4<f32>(ta0_{g}[{c}], ta1_{g}[{c}], ta2_{g}[{c}], ta3_{g}[{c}]);
+//@end
+//@end
+//@for c in 0..4
 //@for j in 0..TN/4
-        acc{i}_{j} = fma(vec4<f32>(av{i}[{kk}]), bv{kk}_{j}, acc{i}_{j});
+//@for kk in 0..4
+        acc{g*4+c}_{j} = fma(vec4<f32>(av{g*4+c}[{kk}]), bv{kk}_{j}, acc{g*4+c}_{j});
+//@end
 //@end
 //@end
 //@end
