@@ -68,11 +68,12 @@ impl Tuning {
 
     fn default_for(info: &wgpu::AdapterInfo) -> Self {
         match info.device_type {
-            // llvmpipe: big per-invocation tiles, small workgroups, no shared memory.
-            // llvmpipe: every storage-buffer element a lane loads costs ~60 cycles per
-            // 8-lane SIMD group (measured), so the biggest tile that still compiles quickly.
+            // llvmpipe: big per-invocation tiles, small workgroups, no shared memory, inputs
+            // through textures. The matmul is texel-fetch bound, so the biggest tile that
+            // still compiles in seconds: 32x16 (~5 s per layout, 19.5 GFLOP/s at 512^3 on
+            // the CI machine), against 16x16 (~2 s, 16) and 32x32 (~18 s, 22.7).
             wgpu::DeviceType::Cpu => Tuning {
-                mm_tile: (16, 16),
+                mm_tile: (32, 16),
                 mm_workgroup: (8, 4),
                 textures: true,
                 attn_scores: true,
