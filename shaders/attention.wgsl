@@ -305,8 +305,8 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
 
 // stats[(b*H + h)*Tq + i] = (LSE, rowsum(dO * O)); one invocation per row, 64 per workgroup.
 // Bindings: 1 O, 2 dO, 3 LSE, 4 stats.
-@group(0) @binding(1) var<storage, read> so_in: array<f32>;
-@group(0) @binding(2) var<storage, read> sdo_in: array<f32>;
+//@input so_in 1
+//@input sdo_in 2
 @group(0) @binding(3) var<storage, read> slse_in: array<f32>;
 @group(0) @binding(4) var<storage, read_write> stats_out: array<vec2<f32>>;
 
@@ -322,8 +322,15 @@ fn attention_backward_stats(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local
     let h = bh % p.heads;
     let base = row_base(b, p.tq, row, p.o_stride, 0u, h);
     var acc = 0.0;
-    for (var d = 0u; d < DH; d++) {
-        acc = fma(so_in[base + d], sdo_in[base + d], acc);
+    if (DH % 4u == 0u) {
+        // base is a multiple of 4 too: rows hold heads * DH floats
+        for (var d4 = 0u; d4 < DH / 4u; d4++) {
+            acc += dot(so_in4(base / 4u + d4), sdo_in4(base / 4u + d4));
+        }
+    } else {
+        for (var d = 0u; d < DH; d++) {
+            acc = fma(so_in(base + d), sdo_in(base + d), acc);
+        }
     }
     stats_out[idx] = vec2<f32>(slse_in[idx], acc);
 }

@@ -78,14 +78,15 @@ fn scores_softmax(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocatio
     let b = (sp.row0 + r) / sp.rows_per_batch;
     let tk4 = sp.tk / 4u;
     let neg = vec4<f32>(NEG);
+    // one pass for the running max and the sum rescaled to it, one to write P
     var mx = NEG;
-    for (var j4 = 0u; j4 < tk4; j4++) {
-        let s = select(neg, score4(r, j4) * sp.scale, keys_ok4(b, j4));
-        mx = max(mx, max(max(s.x, s.y), max(s.z, s.w)));
-    }
     var sum = 0.0;
     for (var j4 = 0u; j4 < tk4; j4++) {
-        sum += hsum(select(vec4<f32>(0.0), exp(score4(r, j4) * sp.scale - mx), keys_ok4(b, j4)));
+        let ok = keys_ok4(b, j4);
+        let s = select(neg, score4(r, j4) * sp.scale, ok);
+        let mn = max(mx, max(max(s.x, s.y), max(s.z, s.w)));
+        sum = sum * exp(mx - mn) + hsum(select(vec4<f32>(0.0), exp(s - mn), ok));
+        mx = mn;
     }
     let has = sum > 0.0;
     let inv = select(0.0, 1.0 / sum, has);

@@ -22,7 +22,7 @@ kernel!(
     ATTN_BWD_STATS,
     "attention",
     "attention_backward_stats",
-    [Read, Read, Read, ReadWrite]
+    [Input, Input, Read, ReadWrite]
 );
 kernel!(
     ATTN_BWD_DQ,
@@ -323,11 +323,11 @@ fn backward_raw(
     let defs = defines(d);
     let t = AttentionTiles::for_gpu(g, d.dh);
     let stats = Tensor::empty(&[rows, 2]);
-    g.dispatch(
+    super::launch(
         &ATTN_BWD_STATS,
         &defs,
         &params(d, scale, false, q, k, v, None, None),
-        &[o.buffer(), d_o.buffer(), lse.buffer(), stats.buffer()],
+        &[o, d_o, lse, &stats],
         split_groups(rows.div_ceil(64) as u32),
     );
     if let Some(chunk) = attention_scores::chunk(d) {

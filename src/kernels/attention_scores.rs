@@ -278,7 +278,9 @@ pub(crate) fn backward(
             }
         }
         // dQ = dS K, dK = dS^T Q, dV = P^T dO (scale is folded into dS)
-        let dsv = (&dp, sv, None);
+        // dS feeds two products: one texture copy for both
+        let ds_tex = texture_copy(&dp);
+        let dsv = (&dp, sv, ds_tex.as_ref());
         per_head(dsv, (k.t, kv, tex.of(k)), (dq.t, head_view(dq, d.tq, d.dh, b0)), false, false, n, d.heads);
         per_head(dsv, (q.t, qv, tex.of(q)), (dk.t, head_view(dk, d.tk, d.dh, b0)), true, false, n, d.heads);
         per_head((&s, sv, None), (d_o, dov, tex.of(do_op)), (dv.t, head_view(dv, d.tk, d.dh, b0)), true, false, n, d.heads);
