@@ -5,7 +5,8 @@
 //! a per-kernel GPU time breakdown of one more iteration of each case.
 use ntr::autodiff::{Graph, Param};
 use ntr::device::{gpu, GpuTimer};
-use ntr::kernels::{attention, layernorm, matmul};
+use ntr::kernels::optim::{self, AdamW};
+use ntr::kernels::{attention, layernorm, loss, matmul, reduce};
 use ntr::nn::vit::{Block, VitConfig};
 use ntr::Tensor;
 use std::io::Write;
@@ -267,6 +268,54 @@ fn bench_block(b: &mut Bench) {
     );
 }
 
+/// The per-step training ops at 1M elements: reductions, optimizer, EMA, losses (GB/s of
+/// the tensors each call reads and writes).
+fn bench_training_ops(b: &mut Bench) {
+    let n = 1 << 20;
+    let mb = |tensors: usize| (tensors * n * 4) as f64;
+    let case = |name: &str, shape: &str, tensors: usize| Case {
+        name: name.into(),
+        shape: shape.into(),
+        work: mb(tensors),
+        bytes: true,
+    };
+    let x = rand_tensor(&[n], 10);
+    let y = rand_tensor(&[n], 11);
+    let xm = x.reshape(&[1024, 1024]).unwrap();
+    b.run(case("sum", "1M", 1), || {
+        reduce::sum(&x).unwrap();
+    });
+    b.run(case("sum_rows", "1024x1024", 1), || {
+        reduce::sum_rows(&xm).unwrap();
+    });
+    b.run(case("sum_cols", "1024x1024", 1), || {
+        reduce::sum_cols(&xm).unwrap();
+    });
+    let [p, g, m, v] = [12, 13, 14, 15].map(|s| rand_tensor(&[n], s));
+    // reads p, g, m, v; writes p, m, v
+    b.run(case("AdamW step", "1M params", 7), || {
+        AdamW::default().step(3, &[(&p, &g, &m, &v)], None).unwrap();
+    });
+    // reads teacher and online, writes teacher
+    b.run(case("EMA update", "1M params", 3), || {
+        optim::ema_update(&[&p], &[&g], 0.999).unwrap();
+    });
+    let pieces: Vec<Tensor> = (0..64).map(|s| rand_tensor(&[n / 64], 20 + s)).collect();
+    let refs: Vec<&Tensor> = pieces.iter().collect();
+    b.run(case("grad norm", "64 tensors x 16K", 1), || {
+        optim::grad_norm(&refs, 1e9).unwrap();
+    });
+    let one = ntr::kernels::elementwise::full(&[1], 1.0);
+    b.run(case("L1 loss forward + backward", "1M", 5), || {
+        loss::l1_loss(&x, &y, None).unwrap();
+        loss::l1_loss_backward(&x, &y, None, &one).unwrap();
+    });
+    b.run(case("BCE with logits forward + backward", "1M", 5), || {
+        loss::bce_with_logits(&x, &y, None).unwrap();
+        loss::bce_with_logits_backward(&x, &y, None, &one).unwrap();
+    });
+}
+
 fn main() {
     let mut b = Bench::new();
     // The block first, so its first iteration is the cold start (shader compilation; Mesa
@@ -275,4 +324,5 @@ fn main() {
     bench_attention(&mut b);
     bench_matmul(&mut b);
     bench_layernorm(&mut b);
+    bench_training_ops(&mut b);
 }

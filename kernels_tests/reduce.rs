@@ -174,37 +174,3 @@ fn errors_name_the_op_and_shapes() {
     let e = reduce::sum_cols(&z).unwrap_err().to_string();
     assert!(e.contains("sum_cols") && e.contains("[4, 0]"), "{e}");
 }
-
-/// Prints timings of 1M-element reductions (run with --ignored --nocapture; debug builds
-/// time the host side too, the GPU work is the same).
-#[test]
-#[ignore]
-fn timing_1m() {
-    let n = 1 << 20;
-    let mut rng = Rng::new(5);
-    let x = upload(&rng.vec(n, 1.0), &[n]);
-    let xm = x.reshape(&[1024, 1024]).unwrap();
-    let ops: [(&str, &dyn Fn() -> Tensor); 5] = [
-        ("baseline: elementwise scale 1M", &|| {
-            ntr::kernels::elementwise::scale(&x, 2.0)
-        }),
-        ("sum 1M", &|| reduce::sum(&x).unwrap()),
-        ("sum_rows 1024x1024", &|| reduce::sum_rows(&xm).unwrap()),
-        ("sum_cols 1024x1024", &|| reduce::sum_cols(&xm).unwrap()),
-        ("sum_rows 131072x8", &|| {
-            reduce::sum_rows(&x.reshape(&[131072, 8]).unwrap()).unwrap()
-        }),
-    ];
-    for (name, f) in ops {
-        f().to_vec();
-        let reps = 20;
-        let t0 = std::time::Instant::now();
-        let mut last = None;
-        for _ in 0..reps {
-            last = Some(f());
-        }
-        last.unwrap().to_vec();
-        let us = t0.elapsed().as_secs_f64() * 1e6 / reps as f64;
-        eprintln!("{name}: {us:.0} us per call");
-    }
-}

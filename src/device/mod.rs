@@ -33,6 +33,21 @@ pub struct Tuning {
     /// Attention as matmuls through materialized scores (kernels::attention_scores) instead
     /// of the fused kernel: faster where the matmul reads textures. `NTR_ATTN_SCORES=0|1`.
     pub attn_scores: bool,
+    /// Tiles of the fused attention kernel (kernels::attention).
+    pub attn_tiles: AttentionTiles,
+}
+
+/// Tile sizes of the fused attention kernel, prepended to its shader as constants.
+#[derive(Clone, Copy, Debug)]
+pub struct AttentionTiles {
+    /// Invocations per workgroup.
+    pub wg: u32,
+    /// Query rows per invocation and keys per block (forward, dQ).
+    pub tq: u32,
+    pub bk: u32,
+    /// Key rows per invocation and queries per block (dK, dV).
+    pub tk: u32,
+    pub bq: u32,
 }
 
 impl Tuning {
@@ -77,12 +92,28 @@ impl Tuning {
                 mm_workgroup: (8, 4),
                 textures: true,
                 attn_scores: true,
+                // every per-lane value costs a gather, so big register blocks; past ~128
+                // scores per invocation the blocks stop being unrolled and speed collapses
+                attn_tiles: AttentionTiles {
+                    wg: 16,
+                    tq: 16,
+                    bk: 8,
+                    tk: 8,
+                    bq: 8,
+                },
             },
             _ => Tuning {
                 mm_tile: (4, 8),
                 mm_workgroup: (16, 16),
                 textures: false,
                 attn_scores: false,
+                attn_tiles: AttentionTiles {
+                    wg: 64,
+                    tq: 2,
+                    bk: 8,
+                    tk: 2,
+                    bq: 8,
+                },
             },
         }
     }

@@ -6,7 +6,7 @@
 //! LSE [B, H, Tq]. The packed variants read q, k, v as the column ranges 0, D, 2D of one
 //! [B, T, 3D] tensor (the ViT's qkv Linear) without copies.
 use super::attention_scores;
-use crate::device::{gpu, split_groups, Gpu, Params};
+use crate::device::{gpu, split_groups, AttentionTiles, Params};
 use crate::error::shape_err;
 use crate::kernel;
 use crate::tensor::{DType, Tensor};
@@ -40,48 +40,16 @@ kernel!(
 /// Largest supported head dim (per-invocation rows live in registers).
 pub const MAX_HEAD_DIM: usize = 256;
 
-/// Tile sizes, prepended to the shader as constants. Per adapter class, like `Tuning`.
-#[derive(Clone, Copy, Debug)]
-pub struct AttentionTiles {
-    /// Invocations per workgroup.
-    pub wg: u32,
-    /// Query rows per invocation and keys per block (forward, dQ).
-    pub tq: u32,
-    pub bk: u32,
-    /// Key rows per invocation and queries per block (dK, dV).
-    pub tk: u32,
-    pub bq: u32,
-}
-
-impl AttentionTiles {
-    /// Tiles for head dim `dh`: fewer rows per invocation for wide heads so the per-invocation
-    /// arrays (rows x dh floats, 2-4 of them) stay the same size.
-    pub fn for_gpu(g: &Gpu, dh: usize) -> Self {
-        let base = if g.is_software() {
-            // llvmpipe: every per-lane value costs a gather, so big register blocks; past
-            // ~128 scores per invocation the blocks stop being unrolled and speed collapses.
-            AttentionTiles {
-                wg: 16,
-                tq: 16,
-                bk: 8,
-                tk: 8,
-                bq: 8,
-            }
-        } else {
-            AttentionTiles {
-                wg: 64,
-                tq: 2,
-                bk: 8,
-                tk: 2,
-                bq: 8,
-            }
-        };
-        let shrink = (dh.div_ceil(64)) as u32; // 1 up to 64, 4 at 256
-        AttentionTiles {
-            tq: (base.tq / shrink).max(1),
-            tk: (base.tk / shrink).max(1),
-            ..base
-        }
+/// The fused kernel's tiles for head dim `dh`: the adapter's `Tuning::attn_tiles`, with fewer
+/// rows per invocation for wide heads so the per-invocation arrays (rows x dh floats, 2-4 of
+/// them) stay the same size.
+fn tiles(dh: usize) -> AttentionTiles {
+    let base = gpu().tuning.attn_tiles;
+    let shrink = (dh.div_ceil(64)) as u32; // 1 up to 64, 4 at 256
+    AttentionTiles {
+        tq: (base.tq / shrink).max(1),
+        tk: (base.tk / shrink).max(1),
+        ..base
     }
 }
 
@@ -205,7 +173,7 @@ fn check_mask(op: &'static str, mask: Option<&Tensor>, d: Dims) -> Result<()> {
 }
 
 fn defines(d: Dims) -> [(&'static str, u32); 6] {
-    let t = AttentionTiles::for_gpu(gpu(), d.dh);
+    let t = tiles(d.dh);
     [
         ("DH", d.dh as u32),
         ("WG", t.wg),
@@ -277,7 +245,7 @@ fn forward_raw(
         return (o, lse);
     }
     let defs = defines(d);
-    let t = AttentionTiles::for_gpu(gpu(), d.dh);
+    let t = tiles(d.dh);
     gpu().dispatch(
         &ATTN_FWD,
         &defs,
@@ -321,7 +289,7 @@ fn backward_raw(
     }
     let g = gpu();
     let defs = defines(d);
-    let t = AttentionTiles::for_gpu(g, d.dh);
+    let t = tiles(d.dh);
     let stats = Tensor::empty(&[rows, 2]);
     super::launch(
         &ATTN_BWD_STATS,
