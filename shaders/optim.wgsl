@@ -32,12 +32,45 @@ struct EmaParams {
 @group(0) @binding(0) var<uniform> ep: EmaParams;
 
 @group(0) @binding(1) var<storage, read_write> param: array<f32>;
-@group(0) @binding(2) var<storage, read> grad: array<f32>;
+//@input grad 2
 @group(0) @binding(3) var<storage, read_write> m: array<f32>;
 @group(0) @binding(4) var<storage, read_write> v: array<f32>;
 @group(0) @binding(5) var<storage, read> grad_scale: array<f32>;
+// With TEX = 1 (CPU adapters) the old values of param, m and v are read from texture copies
+// (on llvmpipe reading a read-write buffer is as slow as any storage read); with TEX = 0
+// these bind the gradient again and are not read.
+//@input param_in 6
+//@input m_in 7
+//@input v_in 8
 
-// ema_update: teacher = binding 1, online = binding 2.
+fn old_param(i: u32) -> f32 {
+//@if TEX
+    return param_in(i);
+//@end
+//@if 1 - TEX
+    return param[i];
+//@end
+}
+
+fn old_m(i: u32) -> f32 {
+//@if TEX
+    return m_in(i);
+//@end
+//@if 1 - TEX
+    return m[i];
+//@end
+}
+
+fn old_v(i: u32) -> f32 {
+//@if TEX
+    return v_in(i);
+//@end
+//@if 1 - TEX
+    return v[i];
+//@end
+}
+
+// ema_update: teacher = binding 1 (its old values at binding 6), online = binding 2.
 // scale_by_inplace: x = binding 1, the scalar = binding 2.
 
 const WG: u32 = 256u;
@@ -54,18 +87,18 @@ fn is_nonfinite(x: f32) -> bool {
 fn adamw_step(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = index(wg, lid, nwg);
     if (i >= ap.n) { return; }
-    var g = grad[i];
+    var g = grad(i);
     if (ap.has_scale != 0u) {
         let s = grad_scale[0];
         if (is_nonfinite(s)) { return; }
         g = g * s;
     }
-    let mi = ap.beta1 * m[i] + ap.one_minus_beta1 * g;
-    let vi = ap.beta2 * v[i] + ap.one_minus_beta2 * g * g;
+    let mi = ap.beta1 * old_m(i) + ap.one_minus_beta1 * g;
+    let vi = ap.beta2 * old_v(i) + ap.one_minus_beta2 * g * g;
     m[i] = mi;
     v[i] = vi;
     let denom = sqrt(vi) / ap.bc2_sqrt + ap.eps;
-    param[i] = param[i] * ap.decay - ap.step_size * mi / denom;
+    param[i] = old_param(i) * ap.decay - ap.step_size * mi / denom;
 }
 
 // teacher = mu * teacher + (1 - mu) * online
@@ -73,7 +106,7 @@ fn adamw_step(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id
 fn ema_update(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = index(wg, lid, nwg);
     if (i >= ep.n) { return; }
-    param[i] = ep.mu * param[i] + ep.one_minus_mu * grad[i];
+    param[i] = ep.mu * old_param(i) + ep.one_minus_mu * grad(i);
 }
 
 // x *= s[0]: applies the clip factor without reading it back.
@@ -81,5 +114,5 @@ fn ema_update(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id
 fn scale_by_inplace(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = index(wg, lid, nwg);
     if (i >= ep.n) { return; }
-    param[i] = param[i] * grad[0];
+    param[i] = param[i] * grad(0u);
 }

@@ -23,7 +23,7 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
+//@input x 1
 @group(0) @binding(2) var<storage, read_write> out: array<f32>;
 // norm_finalize: out = norm, scale_out = clip factor, flag = any non-finite.
 @group(0) @binding(3) var<storage, read_write> scale_out: array<f32>;
@@ -73,11 +73,11 @@ fn sum_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
     var acc = 0.0;
     if (p.square != 0u) {
         for (var i = start + lid; i < end; i += WG) {
-            acc += x[i] * x[i];
+            acc += x(i) * x(i);
         }
     } else {
         for (var i = start + lid; i < end; i += WG) {
-            acc += x[i];
+            acc += x(i);
         }
     }
     let total = block_sum(lid, acc);
@@ -95,7 +95,7 @@ fn sumsq_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
     var acc = 0.0;
     var bad = 0.0;
     for (var i = start + lid; i < end; i += WG) {
-        let v = x[i];
+        let v = x(i);
         acc += v * v;
         bad = max(bad, select(0.0, 1.0, is_nonfinite(v)));
     }
@@ -114,8 +114,8 @@ fn norm_finalize(@builtin(local_invocation_id) lid3: vec3<u32>) {
     var acc = 0.0;
     var bad = 0.0;
     for (var i = lid; i < p.n; i += WG) {
-        acc += x[i];
-        bad = max(bad, x[p.flag_offset + i]);
+        acc += x(i);
+        bad = max(bad, x(p.flag_offset + i));
     }
     let total = block_sum(lid, acc);
     let bad_count = block_sum(lid, bad);
@@ -139,7 +139,7 @@ fn flag_nonfinite(@builtin(local_invocation_id) lid3: vec3<u32>) {
     let lid = lid3.x;
     var bad = 0.0;
     for (var i = lid; i < p.n; i += WG) {
-        bad = max(bad, select(0.0, 1.0, is_nonfinite(x[i])));
+        bad = max(bad, select(0.0, 1.0, is_nonfinite(x(i))));
     }
     let bad_count = block_sum(lid, bad);
     if (lid == 0u && bad_count > 0.0) {
@@ -167,7 +167,7 @@ fn rows_sum(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) 
     var acc = 0.0;
     let base = r * rc.cols;
     for (var c = 0u; c < rc.cols; c++) {
-        acc += x[base + c];
+        acc += x(base + c);
     }
     out[r] = acc * rc.scale;
 }
@@ -185,7 +185,7 @@ fn cols_sum(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) 
     let r1 = min(r0 + rc.rows_per_block, rc.rows);
     var acc = 0.0;
     for (var r = r0; r < r1; r++) {
-        acc += x[r * rc.cols + col];
+        acc += x(r * rc.cols + col);
     }
     out[i] = acc * rc.scale;
 }

@@ -6,7 +6,7 @@
 //! (clipping folded into AdamW; a step with NaN/Inf gradients is skipped on the GPU), then
 //! one readback of loss, `gn.norm` and `gn.nonfinite` for the log. `clip_grad_norm` instead
 //! scales the gradients in place (then step with `None`; it does not skip bad steps).
-use super::launch_1d;
+use super::{launch_1d, texture_ok};
 use super::reduce::{
     dispatch_groups, ChunkParams, CHUNK, FLAG_NONFINITE, NORM_FINALIZE, SUMSQ_PARTIAL,
 };
@@ -20,9 +20,14 @@ kernel!(
     ADAMW,
     "optim",
     "adamw_step",
-    [ReadWrite, Read, ReadWrite, ReadWrite, Read]
+    [ReadWrite, Input, ReadWrite, ReadWrite, Read, Input, Input, Input]
 );
-kernel!(EMA, "optim", "ema_update", [ReadWrite, Read]);
+kernel!(
+    EMA,
+    "optim",
+    "ema_update",
+    [ReadWrite, Input, Read, Read, Read, Input]
+);
 kernel!(SCALE_BY, "optim", "scale_by_inplace", [ReadWrite, Read]);
 
 /// AdamW hyper-parameters; `lr` may change every step (schedule it on the host).
@@ -95,7 +100,10 @@ impl AdamW {
         for (p, g, m, v) in params {
             let n = p.numel();
             let scale = grad_scale.unwrap_or(g); // not read without a scale
-            launch_1d(&ADAMW, n, words(n), &[p, g, m, v, scale]);
+            // old values from texture copies where inputs are textures (all four have one
+            // size, so `launch` decides the same for them as for g alone)
+            let [pi, mi, vi] = if texture_ok(g) { [*p, *m, *v] } else { [*g; 3] };
+            launch_1d(&ADAMW, n, words(n), &[p, g, m, v, scale, pi, mi, vi]);
         }
         Ok(())
     }
@@ -138,7 +146,10 @@ pub fn ema_update(teacher: &[&Tensor], online: &[&Tensor], mu: f32) -> Result<()
     let one_minus = (1.0 - mu as f64) as f32;
     for (t, o) in teacher.iter().zip(online) {
         let n = t.numel();
-        launch_1d(&EMA, n, Params::new().u(n).f(mu).f(one_minus), &[t, o]);
+        // teacher's old values from a texture copy where inputs are textures (same size)
+        let ti = if texture_ok(o) { *t } else { *o };
+        let p = Params::new().u(n).f(mu).f(one_minus);
+        launch_1d(&EMA, n, p, &[t, o, o, o, o, ti]);
     }
     Ok(())
 }

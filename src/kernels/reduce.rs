@@ -1,28 +1,28 @@
 //! Deterministic reductions (fixed summation order, no atomics): whole-tensor sum, mean and sum of
 //! squares into a [1] tensor, row sums/means over the last axis, column sums over rows.
 //! Inputs above one chunk take two dispatches (chunk partials, then one workgroup over them).
-use crate::device::{gpu, split_groups, Kernel, Params};
+use crate::device::{split_groups, Kernel, Params};
 use crate::error::shape_err;
 use crate::kernel;
 use crate::tensor::{DType, Tensor};
 use crate::Result;
 
-kernel!(SUM_PARTIAL, "reduce", "sum_partial", [Read, ReadWrite]);
-kernel!(SUMSQ_PARTIAL, "reduce", "sumsq_partial", [Read, ReadWrite]);
+kernel!(SUM_PARTIAL, "reduce", "sum_partial", [Input, ReadWrite]);
+kernel!(SUMSQ_PARTIAL, "reduce", "sumsq_partial", [Input, ReadWrite]);
 kernel!(
     NORM_FINALIZE,
     "reduce",
     "norm_finalize",
-    [Read, ReadWrite, ReadWrite, ReadWrite]
+    [Input, ReadWrite, ReadWrite, ReadWrite]
 );
 kernel!(
     FLAG_NONFINITE,
     "reduce",
     "flag_nonfinite",
-    [Read, ReadWrite]
+    [Input, ReadWrite]
 );
-kernel!(ROWS_SUM, "reduce", "rows_sum", [Read, ReadWrite]);
-kernel!(COLS_SUM, "reduce", "cols_sum", [Read, ReadWrite]);
+kernel!(ROWS_SUM, "reduce", "rows_sum", [Input, ReadWrite]);
+kernel!(COLS_SUM, "reduce", "cols_sum", [Input, ReadWrite]);
 
 /// Elements per workgroup in a first pass: 256 invocations x 16 serial adds each.
 pub(crate) const CHUNK: usize = 4096;
@@ -70,9 +70,8 @@ impl ChunkParams {
 }
 
 /// Record `k` over `groups` workgroups (linear index split over x and y).
-pub(crate) fn dispatch_groups(k: &'static Kernel, p: &Params, buffers: &[&Tensor], groups: usize) {
-    let bufs: Vec<&wgpu::Buffer> = buffers.iter().map(|t| t.buffer()).collect();
-    gpu().dispatch(k, &[], p, &bufs, split_groups(groups.max(1) as u32));
+pub(crate) fn dispatch_groups(k: &'static Kernel, p: &Params, tensors: &[&Tensor], groups: usize) {
+    super::launch(k, &[], p, tensors, split_groups(groups.max(1) as u32));
 }
 
 /// Record a chunked reduction over `n` elements of `inputs` and finish it into a fresh [1]
@@ -180,7 +179,7 @@ fn rows_reduce(op: &'static str, x: &Tensor, mean: bool) -> Result<Tensor> {
     } else {
         let p = Params::new().u(rows).u(cols).u(0).f(scale);
         let groups = split_groups(rows.div_ceil(256) as u32);
-        gpu().dispatch(&ROWS_SUM, &[], &p, &[x.buffer(), out.buffer()], groups);
+        super::launch(&ROWS_SUM, &[], &p, &[x, &out], groups);
     }
     Ok(out)
 }
@@ -199,7 +198,7 @@ fn cols_pass(x: &Tensor, rows: usize, cols: usize, rows_per_block: usize, out: &
     let p = Params::new().u(rows).u(cols).u(rows_per_block).f(1.0);
     let n = rows.div_ceil(rows_per_block) * cols;
     let groups = split_groups(n.div_ceil(256) as u32);
-    gpu().dispatch(&COLS_SUM, &[], &p, &[x.buffer(), out.buffer()], groups);
+    super::launch(&COLS_SUM, &[], &p, &[x, &out], groups);
 }
 
 /// Sum over all rows of the (rows, last axis) view: [.., C] -> [C].
