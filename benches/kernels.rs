@@ -253,11 +253,17 @@ fn bench_block(b: &mut Bench) {
             // big ones take the vec4 kernel: cheap next to the block
             let (rows, cols) = (y.value.numel() / d, d);
             let y2 = g.reshape(&y, &[rows, cols]).unwrap();
-            let full = |r: usize, c: usize, v: f32| {
-                g.input(&ntr::kernels::elementwise::full(&[r, c], v))
-            };
-            let z = g.matmul(&y2, &full(cols, 4, 0.25 / (rows * cols) as f32), false, false);
-            let w = g.matmul(&z.unwrap(), &full(rows, 4, 1.0), true, false).unwrap();
+            let full =
+                |r: usize, c: usize, v: f32| g.input(&ntr::kernels::elementwise::full(&[r, c], v));
+            let z = g.matmul(
+                &y2,
+                &full(cols, 4, 0.25 / (rows * cols) as f32),
+                false,
+                false,
+            );
+            let w = g
+                .matmul(&z.unwrap(), &full(rows, 4, 1.0), true, false)
+                .unwrap();
             let w = g.reshape(&w, &[1, 16]).unwrap();
             let l = g.matmul(&w, &full(16, 4, 0.25), false, false).unwrap();
             let l = g.reshape(&l, &[1, 4, 1]).unwrap();

@@ -120,7 +120,10 @@ impl super::Gpu {
     /// (t % FLAT_TEXELS, t / FLAT_TEXELS), so any vec4-aligned view of the buffer can be read
     /// through it; the height is rounded up to a power of two. Ordered with recorded work.
     pub fn buffer_to_texture(&self, buf: &wgpu::Buffer, floats: usize) -> PooledTexture {
-        assert!(floats % 4 == 0 && floats > 0, "buffer_to_texture: {floats} floats");
+        assert!(
+            floats % 4 == 0 && floats > 0,
+            "buffer_to_texture: {floats} floats"
+        );
         let texels = (floats / 4) as u32;
         let w = FLAT_TEXELS;
         // Power-of-two heights: llvmpipe compiles a shader variant per bound texture's

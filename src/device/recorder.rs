@@ -393,7 +393,8 @@ impl Gpu {
                 .filter(|(n, _)| !matches!(*n, "TM" | "TN" | "WGX" | "WGY" | "WG"))
                 .map(|(n, v)| format!(" {n}={v}"))
                 .collect();
-            prof.labels.push(format!("{}.{}{variant}", k.family, k.entry));
+            prof.labels
+                .push(format!("{}.{}{variant}", k.family, k.entry));
             i
         });
         let Recorder {
@@ -502,7 +503,12 @@ impl Gpu {
         self.sync();
         let prof = self.rec.lock().unwrap().profile.take();
         let mut rows: Vec<_> = prof
-            .map(|p| p.totals.into_iter().map(|(k, (n, ms))| (k, n, ms)).collect())
+            .map(|p| {
+                p.totals
+                    .into_iter()
+                    .map(|(k, (n, ms))| (k, n, ms))
+                    .collect()
+            })
             .unwrap_or_default();
         rows.sort_by(|a, b| b.2.total_cmp(&a.2));
         rows

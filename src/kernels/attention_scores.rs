@@ -249,8 +249,24 @@ pub(crate) fn backward(
         // S = Q K^T, dP = dO V^T
         let s = Tensor::empty(&[rows, d.tk]);
         let dp = Tensor::empty(&[rows, d.tk]);
-        per_head((q.t, qv, tex.of(q)), (k.t, kv, tex.of(k)), (&s, sv), false, true, n, d.heads);
-        per_head((d_o, dov, tex.of(do_op)), (v.t, vv, tex.of(v)), (&dp, sv), false, true, n, d.heads);
+        per_head(
+            (q.t, qv, tex.of(q)),
+            (k.t, kv, tex.of(k)),
+            (&s, sv),
+            false,
+            true,
+            n,
+            d.heads,
+        );
+        per_head(
+            (d_o, dov, tex.of(do_op)),
+            (v.t, vv, tex.of(v)),
+            (&dp, sv),
+            false,
+            true,
+            n,
+            d.heads,
+        );
         // P over S, dS over dP
         let params = score_params(d, rows, b0 * d.heads * d.tq, scale, mask.is_some());
         let groups = split_groups(rows.div_ceil(64) as u32);
@@ -263,10 +279,11 @@ pub(crate) fn backward(
         ];
         match (texture_copy(&s), texture_copy(&dp)) {
             (Some(ts), Some(tdp)) => {
-                let res: Vec<Resource> = [Resource::Texture(ts.view()), Resource::Texture(tdp.view())]
-                    .into_iter()
-                    .chain(rest)
-                    .collect();
+                let res: Vec<Resource> =
+                    [Resource::Texture(ts.view()), Resource::Texture(tdp.view())]
+                        .into_iter()
+                        .chain(rest)
+                        .collect();
                 g.dispatch_resources(&BACKWARD_TEX, &tex_defines(true), &params, &res, groups);
             }
             _ => {
@@ -281,8 +298,32 @@ pub(crate) fn backward(
         // dS feeds two products: one texture copy for both
         let ds_tex = texture_copy(&dp);
         let dsv = (&dp, sv, ds_tex.as_ref());
-        per_head(dsv, (k.t, kv, tex.of(k)), (dq.t, head_view(dq, d.tq, d.dh, b0)), false, false, n, d.heads);
-        per_head(dsv, (q.t, qv, tex.of(q)), (dk.t, head_view(dk, d.tk, d.dh, b0)), true, false, n, d.heads);
-        per_head((&s, sv, None), (d_o, dov, tex.of(do_op)), (dv.t, head_view(dv, d.tk, d.dh, b0)), true, false, n, d.heads);
+        per_head(
+            dsv,
+            (k.t, kv, tex.of(k)),
+            (dq.t, head_view(dq, d.tq, d.dh, b0)),
+            false,
+            false,
+            n,
+            d.heads,
+        );
+        per_head(
+            dsv,
+            (q.t, qv, tex.of(q)),
+            (dk.t, head_view(dk, d.tk, d.dh, b0)),
+            true,
+            false,
+            n,
+            d.heads,
+        );
+        per_head(
+            (&s, sv, None),
+            (d_o, dov, tex.of(do_op)),
+            (dv.t, head_view(dv, d.tk, d.dh, b0)),
+            true,
+            false,
+            n,
+            d.heads,
+        );
     }
 }

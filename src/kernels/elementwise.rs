@@ -14,7 +14,12 @@ kernel!(
     "sigmoid_forward",
     [Input, ReadWrite]
 );
-kernel!(SCALE_FWD, "elementwise", "scale_forward", [Input, ReadWrite]);
+kernel!(
+    SCALE_FWD,
+    "elementwise",
+    "scale_forward",
+    [Input, ReadWrite]
+);
 kernel!(FILL, "elementwise", "fill", [Read, ReadWrite]);
 kernel!(AXPY, "elementwise", "axpy_inplace", [Input, ReadWrite]);
 kernel!(

@@ -74,9 +74,15 @@ impl View {
 
     /// Every stride and offset a multiple of 4 (vec4 loads and stores).
     fn fours(&self) -> bool {
-        [self.ld, self.batch_stride, self.head_stride, self.offset, self.cols]
-            .iter()
-            .all(|v| v % 4 == 0)
+        [
+            self.ld,
+            self.batch_stride,
+            self.head_stride,
+            self.offset,
+            self.cols,
+        ]
+        .iter()
+        .all(|v| v % 4 == 0)
     }
 }
 
@@ -102,7 +108,12 @@ pub(crate) struct Product<'a> {
 }
 
 /// The view of a rank-2 or rank-3 tensor's column range, one head.
-fn stored(op: &'static str, what: &str, t: &Tensor, cols: Option<(usize, usize)>) -> Result<(usize, View)> {
+fn stored(
+    op: &'static str,
+    what: &str,
+    t: &Tensor,
+    cols: Option<(usize, usize)>,
+) -> Result<(usize, View)> {
     let (batch, rows, width) = match *t.shape() {
         [r, c] => (1, r, c),
         [b, r, c] => (b, r, c),
@@ -286,7 +297,10 @@ pub(crate) fn product(p: &Product) -> Result<()> {
             (Some(_), _) | (None, true) => None,
             (None, false) => texture_copy(p.b),
         };
-        let tb = p.b_tex.or(made_b.as_ref()).or(if shared { ta } else { None });
+        let tb = p
+            .b_tex
+            .or(made_b.as_ref())
+            .or(if shared { ta } else { None });
         if let (Some(ta), Some(tb)) = (ta, tb) {
             let res = [
                 Resource::Texture(ta.view()),

@@ -14,8 +14,8 @@ pub mod reduce;
 pub mod softmax;
 pub mod tokens;
 
-use crate::device::{gpu, split_groups, Access, Kernel, Params, PooledTexture, Resource};
 use crate::device::FLAT_TEXELS;
+use crate::device::{gpu, split_groups, Access, Kernel, Params, PooledTexture, Resource};
 use crate::tensor::Tensor;
 
 /// Whether this adapter reads kernel inputs through textures (`Tuning::textures`) and `t`
@@ -59,10 +59,12 @@ pub(crate) fn launch(
     let res: Vec<Resource> = tensors
         .iter()
         .zip(k.bindings)
-        .map(|(t, a)| match copies.iter().find(|(c, _)| c.same_storage(t)) {
-            Some((_, copy)) if *a == Access::Input => Resource::Texture(copy.view()),
-            _ => Resource::Buffer(t.buffer()),
-        })
+        .map(
+            |(t, a)| match copies.iter().find(|(c, _)| c.same_storage(t)) {
+                Some((_, copy)) if *a == Access::Input => Resource::Texture(copy.view()),
+                _ => Resource::Buffer(t.buffer()),
+            },
+        )
         .collect();
     let mut defs = defines.to_vec();
     defs.push(("TEX", tex as u32));
@@ -72,7 +74,13 @@ pub(crate) fn launch(
 
 /// Record `k` over `n` elements with 256-wide workgroups (the elementwise convention).
 pub(crate) fn launch_1d(k: &'static Kernel, n: usize, params: Params, tensors: &[&Tensor]) {
-    launch(k, &[], &params, tensors, split_groups(n.div_ceil(256) as u32));
+    launch(
+        k,
+        &[],
+        &params,
+        tensors,
+        split_groups(n.div_ceil(256) as u32),
+    );
 }
 
 /// Error unless `a` and `b` have the same shape.

@@ -6,10 +6,10 @@
 //! (clipping folded into AdamW; a step with NaN/Inf gradients is skipped on the GPU), then
 //! one readback of loss, `gn.norm` and `gn.nonfinite` for the log. `clip_grad_norm` instead
 //! scales the gradients in place (then step with `None`; it does not skip bad steps).
-use super::{launch_1d, texture_ok};
 use super::reduce::{
     dispatch_groups, ChunkParams, CHUNK, FLAG_NONFINITE, NORM_FINALIZE, SUMSQ_PARTIAL,
 };
+use super::{launch_1d, texture_ok};
 use crate::device::Params;
 use crate::error::{shape_err, Error};
 use crate::kernel;
@@ -100,8 +100,8 @@ impl AdamW {
         for (p, g, m, v) in params {
             let n = p.numel();
             let scale = grad_scale.unwrap_or(g); // not read without a scale
-            // old values from texture copies where inputs are textures (all four have one
-            // size, so `launch` decides the same for them as for g alone)
+                                                 // old values from texture copies where inputs are textures (all four have one
+                                                 // size, so `launch` decides the same for them as for g alone)
             let [pi, mi, vi] = if texture_ok(g) { [*p, *m, *v] } else { [*g; 3] };
             launch_1d(&ADAMW, n, words(n), &[p, g, m, v, scale, pi, mi, vi]);
         }
