@@ -232,6 +232,9 @@ fn scores_path_shapes() {
     check(case(2, 67, 128, 4, 16), true, true, 10);
     check(case(3, 9, 20, 3, 8), true, true, 11);
     check(case(1, 33, 64, 2, 32), false, true, 12);
+    // `.ci/test` reruns with NTR_ATTN_SCORE_BYTES=50000: this batch of 3 then goes in
+    // chunks of 2 and 1 entries
+    check(case(3, 40, 64, 2, 16), true, true, 13);
 }
 
 #[test]

@@ -33,6 +33,9 @@ pub struct Tuning {
     /// Attention as matmuls through materialized scores (kernels::attention_scores) instead
     /// of the fused kernel: faster where the matmul reads textures. `NTR_ATTN_SCORES=0|1`.
     pub attn_scores: bool,
+    /// Most bytes of transient scores one attention call holds on the scores path; a
+    /// larger batch is split into chunks. `NTR_ATTN_SCORE_BYTES=N`.
+    pub attn_score_bytes: usize,
     /// Tiles of the fused attention kernel (kernels::attention).
     pub attn_tiles: AttentionTiles,
 }
@@ -72,6 +75,12 @@ impl Tuning {
         if let Ok(v) = std::env::var("NTR_ATTN_SCORES") {
             t.attn_scores = v != "0";
         }
+        if let Some(n) = std::env::var("NTR_ATTN_SCORE_BYTES")
+            .ok()
+            .and_then(|v| v.trim().parse().ok())
+        {
+            t.attn_score_bytes = n;
+        }
         // powers of two, so that narrow products can regroup the lanes (see matmul.wgsl)
         if let Some(wg) = pair("NTR_MM_WORKGROUP")
             .filter(|(x, y)| x.is_power_of_two() && y.is_power_of_two() && x * y <= 256)
@@ -92,6 +101,7 @@ impl Tuning {
                 mm_workgroup: (8, 4),
                 textures: true,
                 attn_scores: true,
+                attn_score_bytes: 128 << 20,
                 // every per-lane value costs a gather, so big register blocks; past ~128
                 // scores per invocation the blocks stop being unrolled and speed collapses
                 attn_tiles: AttentionTiles {
@@ -107,6 +117,7 @@ impl Tuning {
                 mm_workgroup: (16, 16),
                 textures: false,
                 attn_scores: false,
+                attn_score_bytes: 128 << 20,
                 attn_tiles: AttentionTiles {
                     wg: 64,
                     tq: 2,

@@ -4,7 +4,7 @@
 //!
 //! Chosen on CPU adapters (`Tuning::attn_scores`): there the texture-reading matmul is about
 //! ten times faster than the fused kernel's per-lane loads. The scores of one call are at
-//! most `SCORE_BYTES`; a larger batch is split into chunks of batch entries.
+//! most `Tuning::attn_score_bytes`; a larger batch is split into chunks of batch entries.
 use super::attention::{Dims, Operand};
 use super::matmul::{product, Product, View};
 use super::texture_copy;
@@ -37,15 +37,15 @@ kernel!(
     [Texture, Texture, ReadWrite, ReadWrite, Read, Read, Read]
 );
 
-/// Most bytes of scores one call holds (per chunk of the batch).
-const SCORE_BYTES: usize = 128 << 20;
-
 /// Batch entries per chunk, or None when this path does not apply to `d` here: vec4 rows
 /// need Tk and Dh multiples of 4, and one batch entry's scores must fit the chunk size.
 pub(crate) fn chunk(d: Dims) -> Option<usize> {
     let g = gpu();
     let per_entry = d.heads * d.tq * d.tk * 4;
-    let limit = SCORE_BYTES.min(g.limits.max_storage_buffer_binding_size as usize);
+    let limit = g
+        .tuning
+        .attn_score_bytes
+        .min(g.limits.max_storage_buffer_binding_size as usize);
     let ok = g.tuning.attn_scores
         && d.tk > 0
         && d.tq > 0
