@@ -30,10 +30,10 @@ struct ConcatParams {
     bp3: u32,
 }
 @group(0) @binding(0) var<uniform> cp: ConcatParams;
-@group(0) @binding(1) var<storage, read> part0: array<f32>;
-@group(0) @binding(2) var<storage, read> part1: array<f32>;
-@group(0) @binding(3) var<storage, read> part2: array<f32>;
-@group(0) @binding(4) var<storage, read> part3: array<f32>;
+//@input part0 1
+//@input part1 2
+//@input part2 3
+//@input part3 4
 @group(0) @binding(5) var<storage, read_write> cat_out: array<f32>;
 
 fn part_index(b: u32, t_local: u32, t_part: u32, bp: u32, d: u32) -> u32 {
@@ -51,13 +51,13 @@ fn concat_place(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
     let b = r / span;
     var v: f32;
     if (t < cp.end0) {
-        v = part0[part_index(b, t - cp.t_begin, cp.end0 - cp.t_begin, cp.bp0, d)];
+        v = part0(part_index(b, t - cp.t_begin, cp.end0 - cp.t_begin, cp.bp0, d));
     } else if (t < cp.end1) {
-        v = part1[part_index(b, t - cp.end0, cp.end1 - cp.end0, cp.bp1, d)];
+        v = part1(part_index(b, t - cp.end0, cp.end1 - cp.end0, cp.bp1, d));
     } else if (t < cp.end2) {
-        v = part2[part_index(b, t - cp.end1, cp.end2 - cp.end1, cp.bp2, d)];
+        v = part2(part_index(b, t - cp.end1, cp.end2 - cp.end1, cp.bp2, d));
     } else {
-        v = part3[part_index(b, t - cp.end2, cp.end3 - cp.end2, cp.bp3, d)];
+        v = part3(part_index(b, t - cp.end2, cp.end3 - cp.end2, cp.bp3, d));
     }
     cat_out[(b * cp.t_out + t) * cp.d + d] = v;
 }
@@ -75,7 +75,7 @@ struct SliceParams {
     nsum: u32,
 }
 @group(0) @binding(0) var<uniform> sp: SliceParams;
-@group(0) @binding(1) var<storage, read> slice_src: array<f32>;
+//@input slice_src 1
 @group(0) @binding(2) var<storage, read_write> slice_out: array<f32>;
 
 @compute @workgroup_size(WG)
@@ -88,7 +88,7 @@ fn slice_sum(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id)
     let bo = r / sp.t_out;
     var s = 0.0;
     for (var j = 0u; j < sp.nsum; j++) {
-        s += slice_src[((j * sp.b_out + bo) * sp.t_in + sp.offset + t) * sp.d + d];
+        s += slice_src(((j * sp.b_out + bo) * sp.t_in + sp.offset + t) * sp.d + d);
     }
     slice_out[i] = s;
 }
@@ -102,8 +102,8 @@ struct PosParams {
     p_len: u32,
 }
 @group(0) @binding(0) var<uniform> pp: PosParams;
-@group(0) @binding(1) var<storage, read> pos_x: array<f32>;
-@group(0) @binding(2) var<storage, read> pos_table: array<f32>;
+//@input pos_x 1
+//@input pos_table 2
 @group(0) @binding(3) var<storage, read_write> pos_out: array<f32>;
 
 @compute @workgroup_size(WG)
@@ -112,9 +112,9 @@ fn add_pos(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) l
     if (i >= pp.n) { return; }
     let d = i % pp.d;
     let t = (i / pp.d) % pp.t;
-    var v = pos_x[i];
+    var v = pos_x(i);
     if (t >= pp.offset && t < pp.offset + pp.p_len) {
-        v += pos_table[(t - pp.offset) * pp.d + d];
+        v += pos_table((t - pp.offset) * pp.d + d);
     }
     pos_out[i] = v;
 }
@@ -125,9 +125,9 @@ struct RowParams {
     d: u32,
 }
 @group(0) @binding(0) var<uniform> rp: RowParams;
-@group(0) @binding(1) var<storage, read> row_x: array<f32>;
+//@input row_x 1
 @group(0) @binding(2) var<storage, read> row_mask: array<u32>;
-@group(0) @binding(3) var<storage, read> row_token: array<f32>;
+//@input row_token 3
 @group(0) @binding(4) var<storage, read_write> row_out: array<f32>;
 // LayerScale uses (x, gamma, out) at bindings 1..3; x and gamma are `//@input`s.
 //@input ls_x 1
@@ -140,7 +140,7 @@ struct RowParams {
 fn mask_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = index(wg, lid, nwg);
     if (i >= rp.n) { return; }
-    row_out[i] = select(row_x[i], row_token[i % rp.d], row_mask[i / rp.d] != 0u);
+    row_out[i] = select(row_x(i), row_token(i % rp.d), row_mask[i / rp.d] != 0u);
 }
 
 // One invocation per 4 elements: a texel of x and one of gamma when D % 4 == 0.
@@ -195,7 +195,7 @@ fn layer_scale_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
 
 // mask_backward: mask, dy -> dx (dy where kept, 0 where masked), partial (dy summed over masked rows)
 @group(0) @binding(1) var<storage, read> mb_mask: array<u32>;
-@group(0) @binding(2) var<storage, read> mb_dy: array<f32>;
+//@input mb_dy 2
 @group(0) @binding(3) var<storage, read_write> mb_dx: array<f32>;
 @group(0) @binding(4) var<storage, read_write> mb_partial: array<f32>;
 
@@ -209,7 +209,7 @@ fn mask_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
     var s = 0.0;
     for (var r = c * redp.chunk; r < r1; r++) {
         let e = r * redp.d + d;
-        let dy = mb_dy[e];
+        let dy = mb_dy(e);
         let masked = mb_mask[r] != 0u;
         mb_dx[e] = select(dy, 0.0, masked);
         s += select(0.0, dy, masked);
@@ -226,7 +226,7 @@ struct GatherParams {
     bx: u32, // batch of the gathered tensor (1 broadcasts it over the index batch)
 }
 @group(0) @binding(0) var<uniform> gp: GatherParams;
-@group(0) @binding(1) var<storage, read> g_src: array<f32>;
+//@input g_src 1
 @group(0) @binding(2) var<storage, read> g_idx: array<u32>;
 @group(0) @binding(3) var<storage, read_write> g_out: array<f32>;
 
@@ -241,7 +241,7 @@ fn gather_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocatio
     let t = g_idx[r];
     var v = 0.0;
     if (t < gp.t) {
-        v = g_src[((b % gp.bx) * gp.t + t) * gp.d + d];
+        v = g_src(((b % gp.bx) * gp.t + t) * gp.d + d);
     }
     g_out[i] = v;
 }
@@ -280,7 +280,7 @@ fn gather_link(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 
 // dx[b, idx[b, m], :] = sum of dy[b, m', :] over the chain starting at the first m (dx is
 // zero-filled by the host, so rows nobody gathered stay 0).
-@group(0) @binding(1) var<storage, read> s_dy: array<f32>;
+//@input s_dy 1
 @group(0) @binding(2) var<storage, read> s_idx: array<u32>;
 @group(0) @binding(3) var<storage, read> s_link: array<u32>;
 @group(0) @binding(4) var<storage, read_write> s_dx: array<f32>;
@@ -298,7 +298,7 @@ fn gather_scatter(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocatio
     var s = 0.0;
     var j = mi;
     loop {
-        s += s_dy[(base + j) * gp.d + d];
+        s += s_dy((base + j) * gp.d + d);
         j = s_link[base + j] & ~HAS_PRED;
         if (j >= gp.m) { break; }
     }

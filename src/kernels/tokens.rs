@@ -20,21 +20,21 @@ kernel!(
     CONCAT_PLACE,
     "tokens",
     "concat_place",
-    [Read, Read, Read, Read, ReadWrite]
+    [Input, Input, Input, Input, ReadWrite]
 );
-kernel!(SLICE_SUM, "tokens", "slice_sum", [Read, ReadWrite]);
-kernel!(ADD_POS, "tokens", "add_pos", [Read, Read, ReadWrite]);
+kernel!(SLICE_SUM, "tokens", "slice_sum", [Input, ReadWrite]);
+kernel!(ADD_POS, "tokens", "add_pos", [Input, Input, ReadWrite]);
 kernel!(
     MASK_FWD,
     "tokens",
     "mask_forward",
-    [Read, Read, Read, ReadWrite]
+    [Input, Read, Input, ReadWrite]
 );
 kernel!(
     MASK_BWD,
     "tokens",
     "mask_backward",
-    [Read, Read, ReadWrite, ReadWrite]
+    [Read, Input, ReadWrite, ReadWrite]
 );
 kernel!(
     LS_FWD,
@@ -52,14 +52,14 @@ kernel!(
     GATHER_FWD,
     "tokens",
     "gather_forward",
-    [Read, Read, ReadWrite]
+    [Input, Read, ReadWrite]
 );
 kernel!(GATHER_LINK, "tokens", "gather_link", [Read, ReadWrite]);
 kernel!(
     GATHER_SCATTER,
     "tokens",
     "gather_scatter",
-    [Read, Read, Read, ReadWrite]
+    [Input, Read, Read, ReadWrite]
 );
 
 /// Parts placed per concat dispatch (bindings: 4 inputs + the output).
