@@ -19,7 +19,7 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
+//@input x 1
 @group(0) @binding(2) var<storage, read_write> y: array<f32>;
 
 const WG: u32 = 256u;
@@ -43,5 +43,5 @@ fn dropout_apply(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
     let i = (wg.x + wg.y * nwg.x) * WG + lid.x;
     if (i >= p.n) { return; }
     let h = pcg4d(vec4<u32>(i / p.per, p.step, p.key0, p.key1)).x;
-    y[i] = select(0.0, x[i] * p.scale, h >= p.threshold);
+    y[i] = select(0.0, x(i) * p.scale, h >= p.threshold);
 }

@@ -25,9 +25,9 @@ struct WtaParams {
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(0) var<uniform> wp: WtaParams;
-@group(0) @binding(1) var<storage, read> pred: array<f32>;
-@group(0) @binding(2) var<storage, read> truth: array<f32>;
-@group(0) @binding(3) var<storage, read> weight: array<f32>;
+//@input pred 1
+//@input truth 2
+//@input weight 3
 @group(0) @binding(3) var<storage, read_write> winner_out: array<u32>;
 @group(0) @binding(3) var<storage, read> winner: array<u32>;
 @group(0) @binding(4) var<storage, read_write> partial: array<f32>;
@@ -71,7 +71,7 @@ fn element_index(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> u32 {
 
 fn weight_at(i: u32) -> f32 {
     if (p.has_weight != 0u) {
-        return weight[i];
+        return weight(i);
     }
     return 1.0;
 }
@@ -102,7 +102,7 @@ fn l1_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id
     let end = min(start + p.chunk, p.n);
     var acc = 0.0;
     for (var i = start + lid; i < end; i += WG) {
-        acc += weight_at(i) * abs(pred[i] - truth[i]);
+        acc += weight_at(i) * abs(pred(i) - truth(i));
     }
     let total = block_sum(lid, acc);
     if (lid == 0u && start < p.n) {
@@ -115,7 +115,7 @@ fn l1_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id
 fn l1_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = element_index(wg, lid, nwg);
     if (i >= p.n) { return; }
-    grad[i] = dloss[0] * p.scale * weight_at(i) * sign(pred[i] - truth[i]);
+    grad[i] = dloss[0] * p.scale * weight_at(i) * sign(pred(i) - truth(i));
 }
 
 // pred = logits, truth = soft labels in [0, 1].
@@ -127,7 +127,7 @@ fn bce_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
     let end = min(start + p.chunk, p.n);
     var acc = 0.0;
     for (var i = start + lid; i < end; i += WG) {
-        acc += weight_at(i) * bce_term(pred[i], truth[i]);
+        acc += weight_at(i) * bce_term(pred(i), truth(i));
     }
     let total = block_sum(lid, acc);
     if (lid == 0u && start < p.n) {
@@ -139,7 +139,7 @@ fn bce_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 fn bce_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = element_index(wg, lid, nwg);
     if (i >= p.n) { return; }
-    grad[i] = dloss[0] * p.scale * weight_at(i) * (sigmoid(pred[i]) - truth[i]);
+    grad[i] = dloss[0] * p.scale * weight_at(i) * (sigmoid(pred(i)) - truth(i));
 }
 
 fn is_nonfinite(v: f32) -> bool {
@@ -174,7 +174,7 @@ fn wta_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
             let pbase = (b * wp.modes + m) * wp.per_mode;
             var acc = 0.0;
             for (var k = 0u; k < wp.per_mode; k++) {
-                acc += abs(pred[pbase + k] - truth[tbase + k]);
+                acc += abs(pred(pbase + k) - truth(tbase + k));
             }
             var l = acc * wp.scale;
             if (is_nonfinite(l)) {
@@ -214,7 +214,7 @@ fn wta_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
     let k = i % wp.per_mode;
     var g = 0.0;
     if (m == winner[b]) {
-        g = dloss[0] * wp.scale * sign(pred[i] - truth[b * wp.per_mode + k]);
+        g = dloss[0] * wp.scale * sign(pred(i) - truth(b * wp.per_mode + k));
     }
     grad[i] = g;
 }

@@ -13,7 +13,7 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> pr: Params;
-@group(0) @binding(1) var<storage, read> src: array<f32>;
+//@input src 1
 @group(0) @binding(2) var<storage, read_write> dst: array<f32>;
 
 const WG: u32 = 256u;
@@ -41,14 +41,14 @@ fn col_index(i: u32) -> u32 {
 fn im2col(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = index(wg, lid, nwg);
     if (i >= pr.n) { return; }
-    dst[col_index(i)] = src[i];
+    dst[col_index(i)] = src(i);
 }
 
 @compute @workgroup_size(WG)
 fn col2im(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = index(wg, lid, nwg);
     if (i >= pr.n) { return; }
-    dst[i] = src[col_index(i)];
+    dst[i] = src(col_index(i));
 }
 
 // ---- normalise RGB HWC (u8 packed 4 per word, or f32 in [0, 1]) to f32 CHW ----

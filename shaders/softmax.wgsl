@@ -12,7 +12,7 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
+//@input x 1
 @group(0) @binding(2) var<storage, read_write> y: array<f32>;
 
 const WG: u32 = 64u;
@@ -49,22 +49,22 @@ fn softmax_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocati
     let base = row * p.cols;
     var mx = -3.4e38;
     for (var c = lid.x; c < p.cols; c += WG) {
-        mx = max(mx, x[base + c]);
+        mx = max(mx, x(base + c));
     }
     mx = reduce(lid.x, mx, true);
     var sum = 0.0;
     for (var c = lid.x; c < p.cols; c += WG) {
-        sum += exp(x[base + c] - mx);
+        sum += exp(x(base + c) - mx);
     }
     sum = reduce(lid.x, sum, false);
     let inv = 1.0 / sum;
     for (var c = lid.x; c < p.cols; c += WG) {
-        y[base + c] = exp(x[base + c] - mx) * inv;
+        y[base + c] = exp(x(base + c) - mx) * inv;
     }
 }
 
 // backward: y (saved output) at binding 1, dy at 2, dx at 3.
-@group(0) @binding(2) var<storage, read> dy: array<f32>;
+//@input dy 2
 @group(0) @binding(3) var<storage, read_write> dx: array<f32>;
 
 @compute @workgroup_size(WG)
@@ -76,10 +76,10 @@ fn softmax_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocat
     let base = row * p.cols;
     var dot = 0.0;
     for (var c = lid.x; c < p.cols; c += WG) {
-        dot += dy[base + c] * x[base + c];
+        dot += dy(base + c) * x(base + c);
     }
     dot = reduce(lid.x, dot, false);
     for (var c = lid.x; c < p.cols; c += WG) {
-        dx[base + c] = x[base + c] * (dy[base + c] - dot);
+        dx[base + c] = x(base + c) * (dy(base + c) - dot);
     }
 }

@@ -12,7 +12,7 @@ use crate::kernel;
 use crate::tensor::{DType, Tensor};
 use crate::Result;
 
-kernel!(DROPOUT, "dropout", "dropout_apply", [Read, ReadWrite]);
+kernel!(DROPOUT, "dropout", "dropout_apply", [Input, ReadWrite]);
 
 /// Mixed into the high seed word for drop-path, so a layer using one seed for both dropout
 /// and drop-path gets independent masks.

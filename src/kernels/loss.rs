@@ -14,37 +14,37 @@ kernel!(
     L1_PARTIAL,
     "loss",
     "l1_partial",
-    [Read, Read, Read, ReadWrite]
+    [Input, Input, Input, ReadWrite]
 );
 kernel!(
     L1_BWD,
     "loss",
     "l1_backward",
-    [Read, Read, Read, Read, ReadWrite]
+    [Input, Input, Input, Read, ReadWrite]
 );
 kernel!(
     BCE_PARTIAL,
     "loss",
     "bce_partial",
-    [Read, Read, Read, ReadWrite]
+    [Input, Input, Input, ReadWrite]
 );
 kernel!(
     BCE_BWD,
     "loss",
     "bce_backward",
-    [Read, Read, Read, Read, ReadWrite]
+    [Input, Input, Input, Read, ReadWrite]
 );
 kernel!(
     WTA_FWD,
     "loss",
     "wta_forward",
-    [Read, Read, ReadWrite, ReadWrite]
+    [Input, Input, ReadWrite, ReadWrite]
 );
 kernel!(
     WTA_BWD,
     "loss",
     "wta_backward",
-    [Read, Read, Read, Read, ReadWrite]
+    [Input, Input, Read, Read, ReadWrite]
 );
 
 /// Check pred/target/weight/dloss of an elementwise loss; returns n = pred.numel().

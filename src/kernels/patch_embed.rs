@@ -10,8 +10,8 @@ use crate::kernels::matmul::{bias_backward, matmul, matmul_spec, MatmulSpec};
 use crate::tensor::{DType, Tensor};
 use crate::Result;
 
-kernel!(IM2COL, "patch_embed", "im2col", [Read, ReadWrite]);
-kernel!(COL2IM, "patch_embed", "col2im", [Read, ReadWrite]);
+kernel!(IM2COL, "patch_embed", "im2col", [Input, ReadWrite]);
+kernel!(COL2IM, "patch_embed", "col2im", [Input, ReadWrite]);
 kernel!(NORMALIZE, "patch_embed", "normalize_hwc", [Read, ReadWrite]);
 
 /// Geometry of one patch embedding: images [b, c, h, w], patch p.

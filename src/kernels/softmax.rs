@@ -1,28 +1,27 @@
 //! Numerically stable softmax over the last axis, and its backward.
 use super::same_shape;
-use crate::device::{gpu, split_groups, Params};
+use crate::device::{split_groups, Params};
 use crate::error::shape_err;
 use crate::kernel;
 use crate::tensor::Tensor;
 use crate::Result;
 
-kernel!(SOFTMAX_FWD, "softmax", "softmax_forward", [Read, ReadWrite]);
+kernel!(
+    SOFTMAX_FWD,
+    "softmax",
+    "softmax_forward",
+    [Input, ReadWrite]
+);
 kernel!(
     SOFTMAX_BWD,
     "softmax",
     "softmax_backward",
-    [Read, Read, ReadWrite]
+    [Input, Input, ReadWrite]
 );
 
-fn launch(k: &'static crate::device::Kernel, rows: usize, cols: usize, bufs: &[&Tensor]) {
-    let bufs: Vec<&wgpu::Buffer> = bufs.iter().map(|t| t.buffer()).collect();
-    gpu().dispatch(
-        k,
-        &[],
-        &Params::new().u(rows).u(cols),
-        &bufs,
-        split_groups(rows as u32),
-    );
+fn launch(k: &'static crate::device::Kernel, rows: usize, cols: usize, tensors: &[&Tensor]) {
+    let params = Params::new().u(rows).u(cols);
+    super::launch(k, &[], &params, tensors, split_groups(rows as u32));
 }
 
 /// y = softmax(x) along the last axis (any rank >= 1).
