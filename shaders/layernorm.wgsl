@@ -118,7 +118,7 @@ fn layernorm_backward_input(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local
 // ---- backward, parameter gradients stage 1: per chunk of rows, partial [chunks, 2, D] ----
 @group(0) @binding(2) var<storage, read> mean_p: array<f32>;
 @group(0) @binding(3) var<storage, read> rstd_p: array<f32>;
-@group(0) @binding(4) var<storage, read> dy_p: array<f32>;
+//@input dy_p 4
 @group(0) @binding(5) var<storage, read_write> partial: array<f32>;
 
 @compute @workgroup_size(WG)
@@ -131,7 +131,7 @@ fn layernorm_backward_params_partial(@builtin(global_invocation_id) gid: vec3<u3
     var dg = 0.0;
     var db = 0.0;
     for (var r = r0; r < r1; r++) {
-        let g = dy_p[r * p.d + col];
+        let g = dy_p(r * p.d + col);
         dg += g * (x(r * p.d + col) - mean_p[r]) * rstd_p[r];
         db += g;
     }

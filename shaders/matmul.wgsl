@@ -290,7 +290,7 @@ struct SumParams {
     accumulate: u32,
 }
 @group(0) @binding(0) var<uniform> sp: SumParams;
-@group(0) @binding(1) var<storage, read> dc: array<f32>;
+//@input dc 1
 @group(0) @binding(2) var<storage, read_write> db: array<f32>;
 
 @compute @workgroup_size(64)
@@ -301,7 +301,7 @@ fn bias_backward(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     var s = 0.0;
     for (var r = 0u; r < sp.rows; r++) {
-        s += dc[r * sp.cols + col];
+        s += dc(r * sp.cols + col);
     }
     if (sp.accumulate != 0u) {
         s += db[col];

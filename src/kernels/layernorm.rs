@@ -21,7 +21,7 @@ kernel!(
     LN_BWD_P1,
     "layernorm",
     "layernorm_backward_params_partial",
-    [Input, Read, Read, Read, ReadWrite]
+    [Input, Read, Read, Input, ReadWrite]
 );
 kernel!(
     LN_BWD_P2,

@@ -26,7 +26,7 @@ kernel!(
     "matmul_vec4",
     [Texture, Texture, Read, ReadWrite]
 );
-kernel!(BIAS_BWD, "matmul", "bias_backward", [Read, ReadWrite]);
+kernel!(BIAS_BWD, "matmul", "bias_backward", [Input, ReadWrite]);
 
 /// How to read the operands and where the result goes.
 #[derive(Clone, Copy, Default)]
@@ -325,7 +325,14 @@ pub(crate) fn product(p: &Product) -> Result<()> {
 }
 
 /// The shader's compile-time constants: per-adapter tiles and the operand layouts.
-fn tile_defines(trans_a: bool, trans_b: bool, tex: bool) -> [(&'static str, u32); 8] {
+fn tile_defines(trans_a: bool, trans_b: bool, tex: bool) -> Vec<(&'static str, u32)> {
+    let mut d = layout_defines(trans_a, trans_b).to_vec();
+    d.extend([("TEX", tex as u32), ("TEXW", FLAT_TEXELS)]);
+    d
+}
+
+/// Tiles and operand layouts, without the texture choice (which `launch` adds).
+fn layout_defines(trans_a: bool, trans_b: bool) -> [(&'static str, u32); 6] {
     let t = gpu().tuning;
     [
         ("TM", t.mm_tile.0),
@@ -334,8 +341,6 @@ fn tile_defines(trans_a: bool, trans_b: bool, tex: bool) -> [(&'static str, u32)
         ("WGY", t.mm_workgroup.1),
         ("TA", trans_a as u32),
         ("TB", trans_b as u32),
-        ("TEX", tex as u32),
-        ("TEXW", FLAT_TEXELS),
     ]
 }
 
@@ -387,11 +392,11 @@ pub fn bias_backward(dc: &Tensor, acc: Option<&Tensor>) -> Result<Tensor> {
         }
         None => Tensor::empty(&[n]),
     };
-    gpu().dispatch(
+    super::launch(
         &BIAS_BWD,
-        &tile_defines(false, false, false),
+        &layout_defines(false, false),
         &Params::new().u(dc.rows()).u(n).u(acc.is_some() as usize),
-        &[dc.buffer(), out.buffer()],
+        &[dc, &out],
         [(n as u32).div_ceil(64), 1, 1],
     );
     Ok(out)
