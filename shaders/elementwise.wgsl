@@ -18,21 +18,6 @@ fn quad(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return (wg.x + wg.y * nwg.x) * WG + lid.x;
 }
 
-// Elements 4 q .. 4 q + 3 of a (zeros past n: the tail of a length that is not a multiple
-// of 4 reads element by element).
-fn a_quad(q: u32) -> vec4<f32> {
-    if (4u * q + 3u < p.n) {
-        return a4(q);
-    }
-    var v = vec4<f32>(0.0);
-    for (var c = 0u; c < 4u; c++) {
-        if (4u * q + c < p.n) {
-            v[c] = a(4u * q + c);
-        }
-    }
-    return v;
-}
-
 fn put(q: u32, v: vec4<f32>) {
     for (var c = 0u; c < 4u; c++) {
         if (4u * q + c < p.n) {
@@ -54,7 +39,7 @@ fn tanh_safe(x: vec4<f32>) -> vec4<f32> {
 fn gelu_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = quad(wg, lid, nwg);
     if (4u * q >= p.n) { return; }
-    let x = a_quad(q);
+    let x = a_quad(q, p.n);
     let t = tanh_safe(SQRT_2_OVER_PI * (x + GELU_C * x * x * x));
     put(q, 0.5 * x * (1.0 + t));
 }
@@ -63,21 +48,21 @@ fn gelu_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
 fn relu_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = quad(wg, lid, nwg);
     if (4u * q >= p.n) { return; }
-    put(q, max(a_quad(q), vec4<f32>(0.0)));
+    put(q, max(a_quad(q, p.n), vec4<f32>(0.0)));
 }
 
 @compute @workgroup_size(WG)
 fn sigmoid_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = quad(wg, lid, nwg);
     if (4u * q >= p.n) { return; }
-    put(q, 1.0 / (1.0 + exp(-clamp(a_quad(q), vec4<f32>(-80.0), vec4<f32>(80.0)))));
+    put(q, 1.0 / (1.0 + exp(-clamp(a_quad(q, p.n), vec4<f32>(-80.0), vec4<f32>(80.0)))));
 }
 
 @compute @workgroup_size(WG)
 fn scale_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = quad(wg, lid, nwg);
     if (4u * q >= p.n) { return; }
-    put(q, p.s * a_quad(q));
+    put(q, p.s * a_quad(q, p.n));
 }
 
 // out += s * a (gradient accumulation, residual branches).
@@ -85,7 +70,7 @@ fn scale_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
 fn axpy_inplace(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = quad(wg, lid, nwg);
     if (4u * q >= p.n) { return; }
-    let v = a_quad(q);
+    let v = a_quad(q, p.n);
     for (var c = 0u; c < 4u; c++) {
         let i = 4u * q + c;
         if (i < p.n) {
@@ -107,19 +92,6 @@ fn fill(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
 //@input b 2
 @group(0) @binding(3) var<storage, read_write> out2: array<f32>;
 
-fn b_quad(q: u32) -> vec4<f32> {
-    if (4u * q + 3u < p.n) {
-        return b4(q);
-    }
-    var v = vec4<f32>(0.0);
-    for (var c = 0u; c < 4u; c++) {
-        if (4u * q + c < p.n) {
-            v[c] = b(4u * q + c);
-        }
-    }
-    return v;
-}
-
 fn put2(q: u32, v: vec4<f32>) {
     for (var c = 0u; c < 4u; c++) {
         if (4u * q + c < p.n) {
@@ -132,7 +104,7 @@ fn put2(q: u32, v: vec4<f32>) {
 fn add_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = quad(wg, lid, nwg);
     if (4u * q >= p.n) { return; }
-    put2(q, a_quad(q) + b_quad(q));
+    put2(q, a_quad(q, p.n) + b_quad(q, p.n));
 }
 
 // Backward of the unary ops: a = saved input (or output for sigmoid), b = dy, out2 = dx.
@@ -140,24 +112,24 @@ fn add_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 fn gelu_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = quad(wg, lid, nwg);
     if (4u * q >= p.n) { return; }
-    let x = a_quad(q);
+    let x = a_quad(q, p.n);
     let u = SQRT_2_OVER_PI * (x + GELU_C * x * x * x);
     let t = tanh_safe(u);
     let du = SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * x * x);
-    put2(q, b_quad(q) * (0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * du));
+    put2(q, b_quad(q, p.n) * (0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * du));
 }
 
 @compute @workgroup_size(WG)
 fn relu_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = quad(wg, lid, nwg);
     if (4u * q >= p.n) { return; }
-    put2(q, select(vec4<f32>(0.0), b_quad(q), a_quad(q) > vec4<f32>(0.0)));
+    put2(q, select(vec4<f32>(0.0), b_quad(q, p.n), a_quad(q, p.n) > vec4<f32>(0.0)));
 }
 
 @compute @workgroup_size(WG)
 fn sigmoid_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = quad(wg, lid, nwg);
     if (4u * q >= p.n) { return; }
-    let y = a_quad(q);
-    put2(q, b_quad(q) * y * (1.0 - y));
+    let y = a_quad(q, p.n);
+    put2(q, b_quad(q, p.n) * y * (1.0 - y));
 }

@@ -2,7 +2,8 @@
 // reduce.wgsl's sum_partial, fixed order, no atomics); backward kernels read the upstream
 // scalar gradient dloss[0] on the GPU, so nothing is read back.
 //
-// l1 and bce: workgroup g reduces elements [g*chunk, min((g+1)*chunk, n)) like sum_partial;
+// l1 and bce: workgroup g reduces elements [g*chunk, min((g+1)*chunk, n)) like sum_partial,
+// and their backward kernels take one invocation per 4 elements;
 // an optional per-element weight multiplies each term (has_weight = 0: weight is not read).
 // wta: one workgroup per sample picks the proposal with the smallest L1 (lowest index on
 // ties); a non-finite proposal loss poisons the sample (NaN) so the step gets flagged.
@@ -69,29 +70,47 @@ fn element_index(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return group_index(wg, nwg) * WG + lid.x;
 }
 
-fn weight_at(i: u32) -> f32 {
+// Elements 4 q .. 4 q + 3 (one texel per input on CPU adapters; zeros from element n on).
+fn weight_quad_or_one(q: u32, n: u32) -> vec4<f32> {
     if (p.has_weight != 0u) {
-        return weight(i);
+        return weight_quad(q, n);
     }
-    return 1.0;
+    return vec4<f32>(1.0);
 }
 
 // log(1 + e) for e in [0, 1], accurate where 1 + e rounds to 1 (WGSL has no log1p).
-fn log1p_small(e: f32) -> f32 {
-    if (e < 1e-3) {
-        return e * (1.0 - e * (0.5 - e * (1.0 / 3.0)));
-    }
-    return log(1.0 + e);
+fn log1p_small(e: vec4<f32>) -> vec4<f32> {
+    let series = e * (1.0 - e * (0.5 - e * (1.0 / 3.0)));
+    return select(log(1.0 + e), series, e < vec4<f32>(1e-3));
 }
 
-fn bce_term(x: f32, t: f32) -> f32 {
-    return max(x, 0.0) - x * t + log1p_small(exp(-abs(x)));
+fn bce_term(x: vec4<f32>, t: vec4<f32>) -> vec4<f32> {
+    return max(x, vec4<f32>(0.0)) - x * t + log1p_small(exp(-abs(x)));
 }
 
-fn sigmoid(x: f32) -> f32 {
+fn sigmoid(x: vec4<f32>) -> vec4<f32> {
     // exp of a non-positive number only: no overflow for |x| up to f32 max.
     let e = exp(-abs(x));
-    return select(e / (1.0 + e), 1.0 / (1.0 + e), x >= 0.0);
+    return select(e / (1.0 + e), 1.0 / (1.0 + e), x >= vec4<f32>(0.0));
+}
+
+fn put_grad(q: u32, v: vec4<f32>) {
+    for (var c = 0u; c < 4u; c++) {
+        if (4u * q + c < p.n) {
+            grad[4u * q + c] = v[c];
+        }
+    }
+}
+
+fn sum4(v: vec4<f32>) -> f32 {
+    return (v.x + v.y) + (v.z + v.w);
+}
+
+// The partial kernels read quads, so chunk starts must be multiples of 4 (one chunk, or
+// chunks of kernels::reduce::CHUNK). Past the end quads read zeros: |0 - 0| adds nothing, but
+// BCE's term at 0 is log 2, so its tail is masked.
+fn live(q: u32, end: u32) -> vec4<f32> {
+    return select(vec4<f32>(0.0), vec4<f32>(1.0), 4u * q + vec4<u32>(0u, 1u, 2u, 3u) < vec4<u32>(end));
 }
 
 @compute @workgroup_size(WG)
@@ -100,11 +119,11 @@ fn l1_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id
     let g = group_index(wg, nwg);
     let start = g * p.chunk;
     let end = min(start + p.chunk, p.n);
-    var acc = 0.0;
-    for (var i = start + lid; i < end; i += WG) {
-        acc += weight_at(i) * abs(pred(i) - truth(i));
+    var acc = vec4<f32>(0.0);
+    for (var q = start / 4u + lid; 4u * q < end; q += WG) {
+        acc += weight_quad_or_one(q, end) * abs(pred_quad(q, end) - truth_quad(q, end));
     }
-    let total = block_sum(lid, acc);
+    let total = block_sum(lid, sum4(acc));
     if (lid == 0u && start < p.n) {
         partial[g] = total * p.scale;
     }
@@ -113,9 +132,10 @@ fn l1_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id
 // d/dpred of scale * sum w |pred - truth|, with sign(0) = 0. scale = 1/n.
 @compute @workgroup_size(WG)
 fn l1_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = element_index(wg, lid, nwg);
-    if (i >= p.n) { return; }
-    grad[i] = dloss[0] * p.scale * weight_at(i) * sign(pred(i) - truth(i));
+    let q = element_index(wg, lid, nwg);
+    if (4u * q >= p.n) { return; }
+    let d = sign(pred_quad(q, p.n) - truth_quad(q, p.n));
+    put_grad(q, dloss[0] * p.scale * weight_quad_or_one(q, p.n) * d);
 }
 
 // pred = logits, truth = soft labels in [0, 1].
@@ -125,11 +145,12 @@ fn bce_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
     let g = group_index(wg, nwg);
     let start = g * p.chunk;
     let end = min(start + p.chunk, p.n);
-    var acc = 0.0;
-    for (var i = start + lid; i < end; i += WG) {
-        acc += weight_at(i) * bce_term(pred(i), truth(i));
+    var acc = vec4<f32>(0.0);
+    for (var q = start / 4u + lid; 4u * q < end; q += WG) {
+        let w = weight_quad_or_one(q, end) * live(q, end);
+        acc += w * bce_term(pred_quad(q, end), truth_quad(q, end));
     }
-    let total = block_sum(lid, acc);
+    let total = block_sum(lid, sum4(acc));
     if (lid == 0u && start < p.n) {
         partial[g] = total * p.scale;
     }
@@ -137,9 +158,10 @@ fn bce_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 
 @compute @workgroup_size(WG)
 fn bce_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = element_index(wg, lid, nwg);
-    if (i >= p.n) { return; }
-    grad[i] = dloss[0] * p.scale * weight_at(i) * (sigmoid(pred(i)) - truth(i));
+    let q = element_index(wg, lid, nwg);
+    if (4u * q >= p.n) { return; }
+    let d = sigmoid(pred_quad(q, p.n)) - truth_quad(q, p.n);
+    put_grad(q, dloss[0] * p.scale * weight_quad_or_one(q, p.n) * d);
 }
 
 fn is_nonfinite(v: f32) -> bool {

@@ -1,4 +1,4 @@
-// Training-step kernels, one invocation per element, all in place: AdamW (PyTorch
+// Training-step kernels, one invocation per 4 elements, all in place: AdamW (PyTorch
 // semantics), EMA of a parameter set, and scaling by a GPU scalar (gradient clipping).
 //
 // AdamW, with the host's step t >= 1 folded into step_size = lr / (1 - beta1^t) and
@@ -43,30 +43,37 @@ struct EmaParams {
 //@input m_in 7
 //@input v_in 8
 
-fn old_param(i: u32) -> f32 {
+// Old values of elements 4 q .. 4 q + 3 (zeros past n).
+fn old_param(q: u32, n: u32) -> vec4<f32> {
 //@if TEX
-    return param_in(i);
+    return param_in_quad(q, n);
 //@end
 //@if 1 - TEX
-    return param[i];
+    var o = vec4<f32>(0.0);
+    for (var c = 0u; c < 4u; c++) { if (4u * q + c < n) { o[c] = param[4u * q + c]; } }
+    return o;
 //@end
 }
 
-fn old_m(i: u32) -> f32 {
+fn old_m(q: u32, n: u32) -> vec4<f32> {
 //@if TEX
-    return m_in(i);
+    return m_in_quad(q, n);
 //@end
 //@if 1 - TEX
-    return m[i];
+    var o = vec4<f32>(0.0);
+    for (var c = 0u; c < 4u; c++) { if (4u * q + c < n) { o[c] = m[4u * q + c]; } }
+    return o;
 //@end
 }
 
-fn old_v(i: u32) -> f32 {
+fn old_v(q: u32, n: u32) -> vec4<f32> {
 //@if TEX
-    return v_in(i);
+    return v_in_quad(q, n);
 //@end
 //@if 1 - TEX
-    return v[i];
+    var o = vec4<f32>(0.0);
+    for (var c = 0u; c < 4u; c++) { if (4u * q + c < n) { o[c] = v[4u * q + c]; } }
+    return o;
 //@end
 }
 
@@ -75,8 +82,14 @@ fn old_v(i: u32) -> f32 {
 
 const WG: u32 = 256u;
 
-fn index(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+// One invocation per 4 elements (4 q .. 4 q + 3, the tail guarded): an input quad is one
+// texel on CPU adapters.
+fn quad(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return (wg.x + wg.y * nwg.x) * WG + lid.x;
+}
+
+fn put_param(q: u32, n: u32, x: vec4<f32>) {
+    for (var c = 0u; c < 4u; c++) { if (4u * q + c < n) { param[4u * q + c] = x[c]; } }
 }
 
 fn is_nonfinite(x: f32) -> bool {
@@ -85,34 +98,43 @@ fn is_nonfinite(x: f32) -> bool {
 
 @compute @workgroup_size(WG)
 fn adamw_step(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(wg, lid, nwg);
-    if (i >= ap.n) { return; }
-    var g = grad(i);
+    let q = quad(wg, lid, nwg);
+    let n = ap.n;
+    if (4u * q >= n) { return; }
+    var g = grad_quad(q, n);
     if (ap.has_scale != 0u) {
         let s = grad_scale[0];
         if (is_nonfinite(s)) { return; }
         g = g * s;
     }
-    let mi = ap.beta1 * old_m(i) + ap.one_minus_beta1 * g;
-    let vi = ap.beta2 * old_v(i) + ap.one_minus_beta2 * g * g;
-    m[i] = mi;
-    v[i] = vi;
+    let mi = ap.beta1 * old_m(q, n) + ap.one_minus_beta1 * g;
+    let vi = ap.beta2 * old_v(q, n) + ap.one_minus_beta2 * g * g;
     let denom = sqrt(vi) / ap.bc2_sqrt + ap.eps;
-    param[i] = old_param(i) * ap.decay - ap.step_size * mi / denom;
+    let pi = old_param(q, n) * ap.decay - ap.step_size * mi / denom;
+    for (var c = 0u; c < 4u; c++) {
+        let i = 4u * q + c;
+        if (i < n) {
+            m[i] = mi[c];
+            v[i] = vi[c];
+        }
+    }
+    put_param(q, n, pi);
 }
 
 // teacher = mu * teacher + (1 - mu) * online
 @compute @workgroup_size(WG)
 fn ema_update(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(wg, lid, nwg);
-    if (i >= ep.n) { return; }
-    param[i] = ep.mu * old_param(i) + ep.one_minus_mu * grad(i);
+    let q = quad(wg, lid, nwg);
+    let n = ep.n;
+    if (4u * q >= n) { return; }
+    put_param(q, n, ep.mu * old_param(q, n) + ep.one_minus_mu * grad_quad(q, n));
 }
 
 // x *= s[0]: applies the clip factor without reading it back.
 @compute @workgroup_size(WG)
 fn scale_by_inplace(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(wg, lid, nwg);
-    if (i >= ep.n) { return; }
-    param[i] = param[i] * grad(0u);
+    let q = quad(wg, lid, nwg);
+    let n = ep.n;
+    if (4u * q >= n) { return; }
+    put_param(q, n, old_param(q, n) * grad(0u));
 }

@@ -1,7 +1,7 @@
 // Deterministic reductions: no atomics, and the summation order depends only on the sizes.
 //
 // sum_partial: workgroup g sums x (or its squares) over [g*chunk, min((g+1)*chunk, n)): each
-// invocation a strided serial sum, then a fixed two-level sum in workgroup memory; it writes
+// invocation a strided serial sum (of quads when chunk is a multiple of 4), then a fixed two-level sum in workgroup memory; it writes
 // scale * total to out[out_offset + g]. A big tensor takes two dispatches: chunks -> partials,
 // then one workgroup over the partials. With chunk = row length it is a row sum.
 //
@@ -71,7 +71,15 @@ fn sum_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
     let start = g * p.chunk;
     let end = min(start + p.chunk, p.n);
     var acc = 0.0;
-    if (p.square != 0u) {
+    if (p.chunk % 4u == 0u) {
+        // aligned chunks: a quad (one texel on CPU adapters) per read
+        var acc4 = vec4<f32>(0.0);
+        for (var q = start / 4u + lid; 4u * q < end; q += WG) {
+            let v = x_quad(q, end);
+            acc4 += select(v, v * v, p.square != 0u);
+        }
+        acc = (acc4.x + acc4.y) + (acc4.z + acc4.w);
+    } else if (p.square != 0u) {
         for (var i = start + lid; i < end; i += WG) {
             acc += x(i) * x(i);
         }
@@ -92,13 +100,16 @@ fn sumsq_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
     let g = group_index(wg, nwg);
     let start = g * p.chunk;
     let end = min(start + p.chunk, p.n);
-    var acc = 0.0;
+    var acc4 = vec4<f32>(0.0);
     var bad = 0.0;
-    for (var i = start + lid; i < end; i += WG) {
-        let v = x(i);
-        acc += v * v;
-        bad = max(bad, select(0.0, 1.0, is_nonfinite(v)));
+    // chunk is a multiple of 4 (the host's CHUNK or the whole tensor in one chunk)
+    for (var q = start / 4u + lid; 4u * q < end; q += WG) {
+        let v = x_quad(q, end);
+        acc4 += v * v;
+        let nonfinite = (bitcast<vec4<u32>>(v) & vec4<u32>(0x7f800000u)) == vec4<u32>(0x7f800000u);
+        bad = max(bad, select(0.0, 1.0, any(nonfinite)));
     }
+    let acc = (acc4.x + acc4.y) + (acc4.z + acc4.w);
     let total = block_sum(lid, acc);
     let bad_count = block_sum(lid, bad);
     if (lid == 0u && start < p.n) {

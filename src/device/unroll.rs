@@ -13,7 +13,8 @@
 //! Blocks nest.
 //!
 //! `//@input NAME BINDING` declares a read-only f32 tensor input (`Access::Input`) and its
-//! accessors `NAME(i) -> f32` and `NAME4(i4) -> vec4<f32>` (element i, vec4 index i4): with
+//! accessors `NAME(i) -> f32`, `NAME4(i4) -> vec4<f32>` (element i, vec4 index i4) and
+//! `NAME_quad(q, n) -> vec4<f32>` (elements 4q .. 4q + 3, zeros from element n on): with
 //! the define TEX = 1 the binding is a flat texture copy of the tensor (texel t at
 //! (t % TEXW, t / TEXW), see `Gpu::buffer_to_texture`), else a storage buffer. On llvmpipe a
 //! texel fetch is ~6x cheaper per float than a storage-buffer load.
@@ -81,7 +82,16 @@ fn input_decl(decl: &str, vars: &HashMap<String, i64>) -> Result<String, String>
         .parse()
         .map_err(|_| format!("unroll: bad binding in `{decl}`"))?;
     let tex = vars.get("TEX").copied().unwrap_or(0) != 0;
-    Ok(if tex {
+    // whole quads in one read; the tail of a length that is not a multiple of 4 element-wise
+    let quad = format!(
+        "fn {name}_quad(q: u32, n: u32) -> vec4<f32> {{\n\
+         \x20   if (4u * q + 3u < n) {{ return {name}4(q); }}\n\
+         \x20   var v = vec4<f32>(0.0);\n\
+         \x20   for (var c = 0u; c < 4u; c++) {{ if (4u * q + c < n) {{ v[c] = {name}(4u * q + c); }} }}\n\
+         \x20   return v;\n\
+         }}\n"
+    );
+    let access = if tex {
         let w = vars
             .get("TEXW")
             .ok_or_else(|| format!("unroll: `{decl}` with TEX = 1 needs TEXW"))?;
@@ -96,7 +106,8 @@ fn input_decl(decl: &str, vars: &HashMap<String, i64>) -> Result<String, String>
              fn {name}(i: u32) -> f32 {{ return {name}_buf[i]; }}\n\
              fn {name}4(i4: u32) -> vec4<f32> {{ let i = i4 * 4u; return vec4<f32>({name}_buf[i], {name}_buf[i + 1u], {name}_buf[i + 2u], {name}_buf[i + 3u]); }}\n"
         )
-    })
+    };
+    Ok(access + &quad)
 }
 
 fn matching_end(lines: &[&str], start: usize) -> Result<usize, String> {
@@ -248,6 +259,7 @@ mod tests {
         let buf = expand("//@input x 2", &[]).unwrap();
         assert!(buf.contains("@binding(2) var<storage, read> x_buf: array<f32>;"));
         assert!(buf.contains("fn x(i: u32) -> f32") && buf.contains("fn x4(i4: u32)"));
+        assert!(buf.contains("fn x_quad(q: u32, n: u32) -> vec4<f32>"));
         let tex = expand("//@input x 2", &[("TEX", 1), ("TEXW", 1024)]).unwrap();
         assert!(tex.contains("@binding(2) var x_tex: texture_2d<f32>;"));
         assert!(tex.contains("i4 % 1024u"));

@@ -1,5 +1,5 @@
 //! GELU (tanh approximation), ReLU, sigmoid, add, scale, fill and in-place axpy.
-use super::{launch, same_shape};
+use super::same_shape;
 use crate::device::split_groups;
 use crate::device::Params;
 use crate::kernel;
@@ -47,10 +47,9 @@ kernel!(
     [Input, Input, ReadWrite]
 );
 
-/// Record an elementwise kernel over `n` elements: one invocation per 4.
+/// Record an elementwise kernel over `n` elements with scalar `s`.
 fn launch_quads(k: &'static crate::device::Kernel, n: usize, s: f32, tensors: &[&Tensor]) {
-    let groups = split_groups(n.div_ceil(4 * 256) as u32);
-    launch(k, &[], &Params::new().u(n).f(s), tensors, groups);
+    super::launch_quads(k, n, Params::new().u(n).f(s), tensors);
 }
 
 fn unary(k: &'static crate::device::Kernel, x: &Tensor, s: f32) -> Tensor {

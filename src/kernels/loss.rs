@@ -2,8 +2,8 @@
 //! gradient as a [1] GPU tensor (so an autodiff tape composes them without readback):
 //! L1 (mean |pred - target|, NTR's L_rec), BCE-with-logits with soft targets, and the
 //! planner's winner-takes-all min-L1 over trajectory proposals. Targets get no gradient.
-use super::launch_1d;
 use super::reduce::{dispatch_groups, reduce_to_scalar, sum_partials_into};
+use super::{launch_1d, launch_quads};
 use crate::device::{Kernel, Params};
 use crate::error::shape_err;
 use crate::kernel;
@@ -109,7 +109,7 @@ fn elementwise_backward(
         .u(0)
         .f(inv(n))
         .u(weight.is_some() as usize);
-    launch_1d(k, n, p, &[pred, target, w, dloss, &grad]);
+    launch_quads(k, n, p, &[pred, target, w, dloss, &grad]);
     Ok(grad)
 }
 

@@ -83,6 +83,18 @@ pub(crate) fn launch_1d(k: &'static Kernel, n: usize, params: Params, tensors: &
     );
 }
 
+/// Record `k` over `n` elements with one invocation per 4 of them (elements 4 q .. 4 q + 3,
+/// read with `NAME_quad`) in 256-wide workgroups.
+pub(crate) fn launch_quads(k: &'static Kernel, n: usize, params: Params, tensors: &[&Tensor]) {
+    launch(
+        k,
+        &[],
+        &params,
+        tensors,
+        split_groups(n.div_ceil(4 * 256) as u32),
+    );
+}
+
 /// Error unless `a` and `b` have the same shape.
 pub(crate) fn same_shape(op: &'static str, a: &Tensor, b: &Tensor) -> crate::Result<()> {
     b.expect(op, "second operand", a.shape())

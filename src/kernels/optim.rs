@@ -9,7 +9,7 @@
 use super::reduce::{
     dispatch_groups, ChunkParams, CHUNK, FLAG_NONFINITE, NORM_FINALIZE, SUMSQ_PARTIAL,
 };
-use super::{launch_1d, texture_ok};
+use super::{launch_quads, texture_ok};
 use crate::device::Params;
 use crate::error::{shape_err, Error};
 use crate::kernel;
@@ -103,7 +103,7 @@ impl AdamW {
                                                  // old values from texture copies where inputs are textures (all four have one
                                                  // size, so `launch` decides the same for them as for g alone)
             let [pi, mi, vi] = if texture_ok(g) { [*p, *m, *v] } else { [*g; 3] };
-            launch_1d(&ADAMW, n, words(n), &[p, g, m, v, scale, pi, mi, vi]);
+            launch_quads(&ADAMW, n, words(n), &[p, g, m, v, scale, pi, mi, vi]);
         }
         Ok(())
     }
@@ -149,7 +149,7 @@ pub fn ema_update(teacher: &[&Tensor], online: &[&Tensor], mu: f32) -> Result<()
         // teacher's old values from a texture copy where inputs are textures (same size)
         let ti = if texture_ok(o) { *t } else { *o };
         let p = Params::new().u(n).f(mu).f(one_minus);
-        launch_1d(&EMA, n, p, &[t, o, o, o, o, ti]);
+        launch_quads(&EMA, n, p, &[t, o, o, o, o, ti]);
     }
     Ok(())
 }
@@ -226,7 +226,7 @@ pub fn scale_by_inplace(x: &Tensor, s: &Tensor) -> Result<()> {
     x.expect_dtype(OP, "x", DType::F32)?;
     scalar_f32(OP, "scale", s)?;
     let n = x.numel();
-    launch_1d(&SCALE_BY, n, Params::new().u(n), &[x, s]);
+    launch_quads(&SCALE_BY, n, Params::new().u(n), &[x, s]);
     Ok(())
 }
 
