@@ -70,7 +70,7 @@ fn main() {
         let t = Instant::now();
         let got = open_samples(&path, &ReadOptions::default())
             .unwrap()
-            .map(|s| s.unwrap())
+            .inspect(|s| assert!(s.is_ok(), "{:?}", s.as_ref().err()))
             .count();
         assert_eq!(got, n);
         rows.push((

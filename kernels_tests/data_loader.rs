@@ -165,7 +165,7 @@ fn mask_coverage_matches_reference() {
     assert!(close(&out[4..8], &[0.0; 4]));
     assert!(close(&out[8..12], &[0.5, 0.0, 0.5, 0.0]));
     let mut out = vec![0.0; 8 * 3 * 2];
-    mask_coverage(&vec![0xff; 17 * 11], 17, 11, 3, 2, &mut out);
+    mask_coverage(&[0xff; 17 * 11], 17, 11, 3, 2, &mut out);
     assert!(out.iter().all(|v| (v - 1.0).abs() < 1e-6));
 }
 

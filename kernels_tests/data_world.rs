@@ -362,8 +362,8 @@ fn expert_follows_a_slower_lead() {
     let p = expert::plan_expert(&w).unwrap();
     assert!(p.max_slack < 0.05, "slack {}", p.max_slack);
     let gap = 4.5 / 2.0 + 2.3 + expert::FOLLOW_GAP;
-    for k in 1..=steps {
-        let lim = s_lead[k] - EGO_S0 - gap;
+    for (k, s_k) in s_lead.iter().enumerate().take(steps + 1).skip(1) {
+        let lim = s_k - EGO_S0 - gap;
         assert!(
             p.s[k] + expert::HEADWAY * p.v[k] <= lim + 1e-2,
             "too close at {k}"
@@ -497,7 +497,7 @@ fn experts_score_high_and_raters_rank_below() {
         let seed = rng.next_u64() % 1000;
         for s in world::generate_scene(seed, &cfg).unwrap() {
             let g = s.geometry.as_ref().unwrap();
-            let sc = pdm::score_proposals(g, &s.ego, &[s.expert.clone()])[0];
+            let sc = pdm::score_proposals(g, &s.ego, std::slice::from_ref(&s.expert))[0];
             assert_eq!((sc.nc, sc.dac), (1.0, 1.0), "seed {seed}: expert {sc:?}");
             total += sc.pdms;
             n += 1;

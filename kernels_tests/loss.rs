@@ -76,6 +76,8 @@ fn weights(rng: &mut Rng, n: usize) -> Vec<f64> {
 type LossFwd = fn(&Tensor, &Tensor, Option<&Tensor>) -> ntr::Result<Tensor>;
 type LossBwd = fn(&Tensor, &Tensor, Option<&Tensor>, &Tensor) -> ntr::Result<Tensor>;
 type RefLoss = fn(&[f64], &[f64], Option<&[f64]>) -> f64;
+/// Random (pred, target) of n elements.
+type Inputs = fn(&mut Rng, usize) -> (Vec<f64>, Vec<f64>);
 
 /// Forward, analytic and FD checks of one elementwise loss on every shape, with and without
 /// weights. `analytic(p, t)` is d term / d p for one element.
@@ -85,7 +87,7 @@ fn check_elementwise(
     bwd: LossBwd,
     reference: RefLoss,
     analytic: fn(f64, f64) -> f64,
-    inputs: fn(&mut Rng, usize) -> (Vec<f64>, Vec<f64>),
+    inputs: Inputs,
 ) {
     let mut rng = Rng::new(name.len() as u64 + 10);
     for shape in shapes() {

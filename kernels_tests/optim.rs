@@ -54,8 +54,7 @@ impl State {
     }
 
     fn check(&self, what: &str) {
-        for i in 0..SIZES.len() {
-            let n = SIZES[i];
+        for (i, &n) in SIZES.iter().enumerate() {
             let w = format!("{what} n={n}");
             assert_close(
                 &format!("{w} param"),
@@ -96,8 +95,8 @@ fn run_adamw(o: AdamW, scale: Option<f64>, seed: u64) {
             .map(|i| (&s.tp[i], &tg[i], &s.tm[i], &s.tv[i]))
             .collect();
         opt.step(t, &list, ts.as_ref()).unwrap();
-        for i in 0..SIZES.len() {
-            let g: Vec<f64> = grads[i].iter().map(|g| g * scale.unwrap_or(1.0)).collect();
+        for (i, grad) in grads.iter().enumerate() {
+            let g: Vec<f64> = grad.iter().map(|g| g * scale.unwrap_or(1.0)).collect();
             adamw_ref(&opt, t, &mut s.p[i], &g, &mut s.m[i], &mut s.v[i]);
         }
         s.check(&format!("AdamW {o:?} scale {scale:?} step {t}"));
@@ -254,8 +253,8 @@ fn adamw_takes_the_clip_factor_as_grad_scale() {
         .map(|i| (&s.tp[i], &tg[i], &s.tm[i], &s.tv[i]))
         .collect();
     o.step(1, &list, Some(&gn.scale)).unwrap();
-    for i in 0..SIZES.len() {
-        let gi: Vec<f64> = g[i].iter().map(|v| v * factor).collect();
+    for (i, grad) in g.iter().enumerate() {
+        let gi: Vec<f64> = grad.iter().map(|v| v * factor).collect();
         adamw_ref(&o, 1, &mut s.p[i], &gi, &mut s.m[i], &mut s.v[i]);
     }
     s.check("AdamW with clip factor");

@@ -145,7 +145,8 @@ fn reductions_are_bit_identical_on_rerun() {
     let once = |f: &dyn Fn(&Tensor) -> Tensor| -> Vec<u32> {
         f(&x).to_vec().iter().map(|v| v.to_bits()).collect()
     };
-    let ops: [(&str, &dyn Fn(&Tensor) -> Tensor); 5] = [
+    type Op<'a> = (&'a str, &'a dyn Fn(&Tensor) -> Tensor);
+    let ops: [Op; 5] = [
         ("sum", &|t| reduce::sum(t).unwrap()),
         ("sum_squares", &|t| reduce::sum_squares(t).unwrap()),
         ("sum_rows", &|t| {

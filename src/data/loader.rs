@@ -67,7 +67,7 @@ impl LoaderConfig {
                 "loader: batch size, patch and image size must be > 0: {self:?}"
             )));
         }
-        if self.width % self.patch != 0 || self.height % self.patch != 0 {
+        if !self.width.is_multiple_of(self.patch) || !self.height.is_multiple_of(self.patch) {
             return Err(Error::Config(format!(
                 "loader: image size {}x{} is not a multiple of the patch size {}",
                 self.width, self.height, self.patch

@@ -139,12 +139,15 @@ pub struct Gpu {
     pub tuning: Tuning,
     /// A 16-byte storage buffer bound where a kernel's optional input is absent.
     pub dummy: wgpu::Buffer,
-    pipelines: Mutex<HashMap<(&'static str, &'static str, String), Arc<recorder::Pipeline>>>,
+    /// Compiled pipelines by (family, entry point, defines).
+    pipelines: Mutex<HashMap<PipelineKey, Arc<recorder::Pipeline>>>,
     pool: Mutex<pool::Pool>,
     rec: Mutex<recorder::Recorder>,
     /// Mappable readback buffers by size (see `Gpu::read`).
     staging: Mutex<HashMap<u64, wgpu::Buffer>>,
 }
+
+type PipelineKey = (&'static str, &'static str, String);
 
 static GPU: OnceLock<Gpu> = OnceLock::new();
 
@@ -246,7 +249,7 @@ impl Gpu {
 
     /// Check that one buffer of `bytes` fits the adapter's binding limit.
     pub fn check_fits(&self, what: &str, bytes: u64) -> Result<()> {
-        let max = self.limits.max_storage_buffer_binding_size as u64;
+        let max = self.limits.max_storage_buffer_binding_size;
         if bytes > max || bytes > self.limits.max_buffer_size {
             return Err(Error::Limits(format!(
                 "{what} needs a {bytes}-byte buffer; {} allows {max} bytes per binding \

@@ -121,7 +121,7 @@ impl super::Gpu {
     /// through it; the height is rounded up to a power of two. Ordered with recorded work.
     pub fn buffer_to_texture(&self, buf: &wgpu::Buffer, floats: usize) -> PooledTexture {
         assert!(
-            floats % 4 == 0 && floats > 0,
+            floats.is_multiple_of(4) && floats > 0,
             "buffer_to_texture: {floats} floats"
         );
         let texels = (floats / 4) as u32;

@@ -90,7 +90,7 @@ fn rank3(op: &'static str, what: &str, t: &Tensor) -> Result<(usize, usize, usiz
 
 /// Head dim of a width split over `heads`.
 fn head_dim(op: &'static str, width: usize, heads: usize, shape: &[usize]) -> Result<usize> {
-    if heads == 0 || width % heads != 0 {
+    if heads == 0 || !width.is_multiple_of(heads) {
         return shape_err(
             op,
             format!("{heads} heads do not divide the width {width} of {shape:?}"),

@@ -49,8 +49,8 @@ pub(crate) fn chunk(d: Dims) -> Option<usize> {
     let ok = g.tuning.attn_scores
         && d.tk > 0
         && d.tq > 0
-        && d.tk % 4 == 0
-        && d.dh % 4 == 0
+        && d.tk.is_multiple_of(4)
+        && d.dh.is_multiple_of(4)
         && per_entry <= limit;
     ok.then(|| (limit / per_entry).clamp(1, d.b))
 }

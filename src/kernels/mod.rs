@@ -24,7 +24,10 @@ pub(crate) fn texture_ok(t: &Tensor) -> bool {
     let g = gpu();
     let n = t.numel();
     let rows = (n / 4).div_ceil(FLAT_TEXELS as usize).next_power_of_two();
-    g.tuning.textures && n % 4 == 0 && n > 0 && rows <= g.limits.max_texture_dimension_2d as usize
+    g.tuning.textures
+        && n.is_multiple_of(4)
+        && n > 0
+        && rows <= g.limits.max_texture_dimension_2d as usize
 }
 
 /// A flat texture copy of `t` (`Gpu::buffer_to_texture`) when `texture_ok`.

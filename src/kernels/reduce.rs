@@ -198,7 +198,7 @@ fn cols_pass(x: &Tensor, rows: usize, cols: usize, rows_per_block: usize, out: &
     let p = Params::new().u(rows).u(cols).u(rows_per_block).f(1.0);
     let n = rows.div_ceil(rows_per_block) * cols;
     let groups = split_groups(n.div_ceil(256) as u32);
-    super::launch(&COLS_SUM, &[], &p, &[x, &out], groups);
+    super::launch(&COLS_SUM, &[], &p, &[x, out], groups);
 }
 
 /// Sum over all rows of the (rows, last axis) view: [.., C] -> [C].

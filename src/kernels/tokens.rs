@@ -435,7 +435,7 @@ fn fused_column_backward(
     dy: &Tensor,
     d: usize,
 ) -> Result<(Tensor, Tensor)> {
-    let rows = if d == 0 { 0 } else { dy.numel() / d };
+    let rows = dy.numel().checked_div(d).unwrap_or(0);
     let chunks = rows.div_ceil(ROW_CHUNK).max(1);
     let dx = Tensor::empty(dy.shape());
     let partial = Tensor::empty(&[chunks, d]);

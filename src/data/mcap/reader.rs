@@ -972,13 +972,12 @@ impl FileReader {
             Some((te, e)) => {
                 let ego = e.to_ego().map_err(|m| self.err(topic::EGO_STATE, *te, m))?;
                 let q = ego.pose;
-                if !(q.x.is_finite() && q.y.is_finite() && q.heading.is_finite())
-                    || !ego
-                        .velocity
-                        .iter()
-                        .chain(&ego.acceleration)
-                        .all(|v| v.is_finite())
-                {
+                let finite = [q.x, q.y, q.heading]
+                    .iter()
+                    .chain(&ego.velocity)
+                    .chain(&ego.acceleration)
+                    .all(|v| v.is_finite());
+                if !finite {
                     return Err(self.err(
                         topic::EGO_STATE,
                         *te,

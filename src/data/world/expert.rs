@@ -73,7 +73,7 @@ const SLACK_L2: f64 = 1.0;
 /// Solve the speed QP. Errors name the solver status when clarabel does not converge.
 pub fn solve_speed_profile(p: &SpeedProblem) -> Result<SpeedProfile> {
     let n = p.steps;
-    if n < 2 || p.v_max.len() != n + 1 || !(p.h > 0.0) {
+    if n < 2 || p.v_max.len() != n + 1 || p.h.is_nan() || p.h <= 0.0 {
         return Err(Error::Data(format!(
             "speed QP: need steps >= 2, h > 0 and v_max of length steps+1 (steps {n}, h {}, v_max {})",
             p.h,

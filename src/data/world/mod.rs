@@ -87,7 +87,10 @@ impl WorldConfig {
                 self.horizon, self.dt
             ));
         }
-        if self.samples_per_scene == 0 || !(self.sample_interval > 0.0) {
+        if self.samples_per_scene == 0
+            || self.sample_interval.is_nan()
+            || self.sample_interval <= 0.0
+        {
             return bad(format!(
                 "samples_per_scene {} / sample_interval {}",
                 self.samples_per_scene, self.sample_interval

@@ -191,6 +191,8 @@ pub struct Part {
     pub emissive: bool,
 }
 
+// A box: pose, offset along the heading, base height, length, width, height, look.
+#[allow(clippy::too_many_arguments)]
 fn part(p: Pose2, dx: f32, z0: f32, l: f32, w: f32, h: f32, color: Vec3, bits: u8) -> Part {
     let (s, c) = p.heading.sin_cos();
     Part {
