@@ -8,6 +8,7 @@ use ntr::device::{gpu, GpuTimer};
 use ntr::kernels::optim::{self, AdamW};
 use ntr::kernels::{attention, layernorm, loss, matmul, reduce};
 use ntr::nn::vit::{Block, VitConfig};
+use ntr::tensor::Packed;
 use ntr::Tensor;
 use std::io::Write;
 use std::time::Instant;
@@ -322,6 +323,62 @@ fn bench_training_ops(b: &mut Bench) {
     });
 }
 
+/// A whole optimizer step (gradient norm, AdamW with the clip factor, EMA teacher) over a
+/// model-like set of 192 tensors (biases, LoRA factors, matrices; 3M parameters): one
+/// dispatch per tensor and op, against the same tensors packed into one buffer (`Packed`,
+/// gradients gathered into it by buffer copies) where each op is one dispatch.
+fn bench_optimizer_step(b: &mut Bench) {
+    let shapes: Vec<Vec<usize>> = (0..192)
+        .map(|i| match i % 4 {
+            0 => vec![384],
+            1 => vec![32, 384],
+            2 => vec![384, 32],
+            _ => vec![96, 384],
+        })
+        .collect();
+    let params: usize = shapes.iter().map(|s| s.iter().product::<usize>()).sum();
+    // norm reads g; AdamW reads p, g, m, v and writes p, m, v; EMA reads two, writes one
+    let case = |name: &str| Case {
+        name: name.into(),
+        shape: format!("192 tensors, {:.1}M params", params as f64 / 1e6),
+        work: (11 * params * 4) as f64,
+        bytes: true,
+    };
+    let make = |seed: u32| -> Vec<Tensor> {
+        shapes
+            .iter()
+            .enumerate()
+            .map(|(i, s)| rand_tensor(s, seed + i as u32))
+            .collect()
+    };
+    let (p, g, m, v, t) = (make(100), make(400), make(700), make(1000), make(1300));
+    let opt = AdamW::default();
+    b.run(case("optimizer step, per tensor"), || {
+        let grads: Vec<&Tensor> = g.iter().collect();
+        let gn = optim::grad_norm(&grads, 1.0).unwrap();
+        let list: Vec<_> = (0..p.len()).map(|i| (&p[i], &g[i], &m[i], &v[i])).collect();
+        opt.step(3, &list, Some(&gn.scale)).unwrap();
+        let (tr, pr): (Vec<&Tensor>, Vec<&Tensor>) = t.iter().zip(&p).unzip();
+        optim::ema_update(&tr, &pr, 0.999).unwrap();
+    });
+    let refs: Vec<&[usize]> = shapes.iter().map(|s| s.as_slice()).collect();
+    let pp = Packed::zeros(&refs).unwrap();
+    let (gp, mp, vp, tp) = (
+        pp.zeros_like(),
+        pp.zeros_like(),
+        pp.zeros_like(),
+        pp.zeros_like(),
+    );
+    let sources: Vec<Option<&Tensor>> = g.iter().map(Some).collect();
+    b.run(case("optimizer step, packed"), || {
+        gp.gather(&sources).unwrap();
+        let gn = optim::grad_norm(&[&gp.whole], 1.0).unwrap();
+        let list = [(&pp.whole, &gp.whole, &mp.whole, &vp.whole)];
+        opt.step(3, &list, Some(&gn.scale)).unwrap();
+        optim::ema_update(&[&tp.whole], &[&pp.whole], 0.999).unwrap();
+    });
+}
+
 fn main() {
     let mut b = Bench::new();
     // The block first, so its first iteration is the cold start (shader compilation; Mesa
@@ -331,4 +388,5 @@ fn main() {
     bench_matmul(&mut b);
     bench_layernorm(&mut b);
     bench_training_ops(&mut b);
+    bench_optimizer_step(&mut b);
 }

@@ -1,7 +1,10 @@
-//! GPU tensors: a pooled storage buffer, a shape and an element type. Cloning shares the
-//! buffer; `reshape` is a free view. Ops never write into their inputs unless their name
-//! ends in `_inplace`.
-use crate::device::{gpu, PooledBuffer};
+//! GPU tensors: a pooled storage buffer (or an aligned range of one), a shape and an element
+//! type. Cloning shares the buffer; `reshape` and `view` are free. Ops never write into their
+//! inputs unless their name ends in `_inplace`.
+//!
+//! `Packed` lays many tensors out in one buffer (each part a view) so that one dispatch can
+//! update all of them: a model's parameters, their gradients and optimizer moments.
+use crate::device::{gpu, BufSlice, PooledBuffer};
 use crate::error::{shape_err, Result};
 use std::sync::Arc;
 
@@ -14,6 +17,8 @@ pub enum DType {
 #[derive(Clone)]
 pub struct Tensor {
     buf: Arc<PooledBuffer>,
+    /// Byte offset of element 0 in the buffer (0 unless a view).
+    offset: u64,
     shape: Vec<usize>,
     dtype: DType,
 }
@@ -33,6 +38,7 @@ impl Tensor {
         let bytes = (numel(shape) * 4) as u64;
         Tensor {
             buf: Arc::new(gpu().alloc(bytes)),
+            offset: 0,
             shape: shape.to_vec(),
             dtype,
         }
@@ -54,10 +60,35 @@ impl Tensor {
         t
     }
 
-    /// Zero the whole buffer, ordered with recorded dispatches.
+    /// Zero every element, ordered with recorded dispatches.
     pub fn fill_zero(&self) {
-        let b = self.buffer().clone();
-        gpu().record(move |enc| enc.clear_buffer(&b, 0, None));
+        let bytes = (self.numel() * 4) as u64;
+        if bytes > 0 {
+            let (b, offset) = (self.buf.buffer().clone(), self.offset);
+            gpu().record(move |enc| enc.clear_buffer(&b, offset, Some(bytes)));
+        }
+    }
+
+    /// Copy `src` (same dtype and element count) into this tensor, ordered with recorded
+    /// dispatches.
+    pub fn copy_from(&self, src: &Tensor) -> Result<()> {
+        if src.dtype != self.dtype || src.numel() != self.numel() {
+            return shape_err(
+                "Tensor::copy_from",
+                format!(
+                    "{:?} {:?} into {:?} {:?}",
+                    src.dtype, src.shape, self.dtype, self.shape
+                ),
+            );
+        }
+        let bytes = (self.numel() * 4) as u64;
+        if bytes > 0 {
+            let (from, to) = (src.slice(), self.slice());
+            let (fb, tb) = (from.buffer.clone(), to.buffer.clone());
+            let (fo, to) = (from.offset, to.offset);
+            gpu().record(move |enc| enc.copy_buffer_to_buffer(&fb, fo, &tb, to, bytes));
+        }
+        Ok(())
     }
 
     pub fn from_slice(data: &[f32], shape: &[usize]) -> Result<Tensor> {
@@ -80,7 +111,7 @@ impl Tensor {
             );
         }
         let t = Self::alloc(shape, DType::U32);
-        gpu().write(t.buffer(), 0, bytemuck::cast_slice(data));
+        gpu().write(t.slice().buffer, t.offset, bytemuck::cast_slice(data));
         Ok(t)
     }
 
@@ -93,7 +124,7 @@ impl Tensor {
             );
         }
         if !data.is_empty() {
-            gpu().write(self.buffer(), 0, bytemuck::cast_slice(data));
+            gpu().write(self.slice().buffer, self.offset, bytemuck::cast_slice(data));
         }
         Ok(())
     }
@@ -108,17 +139,17 @@ impl Tensor {
         if self.numel() == 0 {
             return Vec::new();
         }
-        bytemuck::cast_slice(&gpu().read(self.buffer(), (self.numel() * 4) as u64)).to_vec()
+        bytemuck::cast_slice(&gpu().read(self.slice(), (self.numel() * 4) as u64)).to_vec()
     }
 
     pub fn to_u32(&self) -> Vec<u32> {
         assert_eq!(self.dtype, DType::U32);
-        bytemuck::cast_slice(&gpu().read(self.buffer(), (self.numel() * 4) as u64)).to_vec()
+        bytemuck::cast_slice(&gpu().read(self.slice(), (self.numel() * 4) as u64)).to_vec()
     }
 
     /// First element, read back (for logged scalars).
     pub fn item(&self) -> f32 {
-        bytemuck::cast_slice::<u8, f32>(&gpu().read(self.buffer(), 4))[0]
+        bytemuck::cast_slice::<u8, f32>(&gpu().read(self.slice(), 4))[0]
     }
 
     pub fn shape(&self) -> &[usize] {
@@ -141,12 +172,41 @@ impl Tensor {
     pub fn rows(&self) -> usize {
         self.numel() / self.last_dim().max(1)
     }
-    pub fn buffer(&self) -> &wgpu::Buffer {
-        self.buf.buffer()
+    /// The buffer range to bind: this tensor's elements, rounded up to 16 bytes (a pooled
+    /// buffer is exactly that, and views start 16-byte aligned inside buffers of whole
+    /// 16-byte units, so the range never leaves the buffer).
+    pub fn slice(&self) -> BufSlice<'_> {
+        BufSlice {
+            buffer: self.buf.buffer(),
+            offset: self.offset,
+            size: ((self.numel() * 4) as u64).max(16).div_ceil(16) * 16,
+        }
     }
-    /// True when both share one buffer.
+    /// True when both are the same elements of one buffer.
     pub fn same_storage(&self, other: &Tensor) -> bool {
-        Arc::ptr_eq(&self.buf, &other.buf)
+        Arc::ptr_eq(&self.buf, &other.buf) && self.offset == other.offset
+    }
+
+    /// Elements `start ..` of this tensor seen as `shape`, sharing its storage. `start` must
+    /// be a multiple of `Gpu::view_align` / 4 elements (`Packed` aligns its parts so).
+    pub fn view(&self, start: usize, shape: &[usize]) -> Result<Tensor> {
+        let align = (gpu().view_align() / 4) as usize;
+        if !start.is_multiple_of(align) || start + numel(shape) > self.numel() {
+            return shape_err(
+                "Tensor::view",
+                format!(
+                    "elements {start}..{} as {shape:?} of {:?} (starts must be multiples of {align})",
+                    start + numel(shape),
+                    self.shape
+                ),
+            );
+        }
+        Ok(Tensor {
+            buf: self.buf.clone(),
+            offset: self.offset + (start * 4) as u64,
+            shape: shape.to_vec(),
+            dtype: self.dtype,
+        })
     }
 
     /// The same storage seen with another shape of equal size.
@@ -159,6 +219,7 @@ impl Tensor {
         }
         Ok(Tensor {
             buf: self.buf.clone(),
+            offset: self.offset,
             shape: shape.to_vec(),
             dtype: self.dtype,
         })
@@ -184,6 +245,61 @@ impl Tensor {
                 op,
                 format!("{what} must be {dtype:?}, got {:?}", self.dtype),
             );
+        }
+        Ok(())
+    }
+}
+
+/// Tensors laid out in one zero-initialised buffer, each part starting `Gpu::view_align`
+/// aligned, the padding between them zero: a model's parameters, their gradients or optimizer
+/// moments, so that AdamW, the EMA and the gradient norm take one dispatch over `whole`
+/// instead of one per tensor (padding stays zero under all three).
+#[derive(Clone, Debug)]
+pub struct Packed {
+    /// Every element of the buffer, padding included.
+    pub whole: Tensor,
+    /// The tensors, as views of `whole`.
+    pub parts: Vec<Tensor>,
+}
+
+impl Packed {
+    pub fn zeros(shapes: &[&[usize]]) -> Result<Packed> {
+        let align = (gpu().view_align() / 4) as usize;
+        let mut starts = Vec::with_capacity(shapes.len());
+        let mut total = 0;
+        for s in shapes {
+            starts.push(total);
+            total += numel(s).max(1).div_ceil(align) * align;
+        }
+        let whole = Tensor::zeros(&[total.max(align)]);
+        let parts = shapes
+            .iter()
+            .zip(starts)
+            .map(|(s, start)| whole.view(start, s))
+            .collect::<Result<_>>()?;
+        Ok(Packed { whole, parts })
+    }
+
+    /// A zeroed `Packed` with the same parts (gradients, moments).
+    pub fn zeros_like(&self) -> Packed {
+        let shapes: Vec<&[usize]> = self.parts.iter().map(|p| p.shape()).collect();
+        Packed::zeros(&shapes).expect("same layout as an existing Packed")
+    }
+
+    /// Copy each source into its part; `None` zeroes the part (a parameter that got no
+    /// gradient this step).
+    pub fn gather(&self, sources: &[Option<&Tensor>]) -> Result<()> {
+        if sources.len() != self.parts.len() {
+            return shape_err(
+                "Packed::gather",
+                format!("{} sources for {} parts", sources.len(), self.parts.len()),
+            );
+        }
+        for (part, src) in self.parts.iter().zip(sources) {
+            match src {
+                Some(s) => part.copy_from(s)?,
+                None => part.fill_zero(),
+            }
         }
         Ok(())
     }

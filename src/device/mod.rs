@@ -12,7 +12,7 @@ pub mod unroll;
 
 pub use adapter::{choose_adapter, parse_backends, DeviceOptions};
 pub use pool::{PooledBuffer, PooledTexture, FLAT_TEXELS};
-pub use recorder::{split_groups, Access, Kernel, Params, Resource};
+pub use recorder::{split_groups, Access, BufSlice, Kernel, Params, Resource};
 pub use timer::GpuTimer;
 
 use crate::error::{Error, Result};
@@ -245,6 +245,12 @@ impl Gpu {
 
     pub fn has_timestamps(&self) -> bool {
         self.features.contains(wgpu::Features::TIMESTAMP_QUERY)
+    }
+
+    /// Byte alignment of a tensor view's start (`Tensor::view`): the adapter's storage-binding
+    /// offset alignment, and at least one texel (16 bytes) so views copy into textures.
+    pub fn view_align(&self) -> u64 {
+        (self.limits.min_storage_buffer_offset_alignment as u64).max(16)
     }
 
     /// Check that one buffer of `bytes` fits the adapter's binding limit.

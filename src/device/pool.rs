@@ -115,11 +115,11 @@ impl Drop for PooledTexture {
 }
 
 impl super::Gpu {
-    /// Copy the first `floats` floats (a multiple of 4) of a storage buffer into a pooled
+    /// Copy the first `floats` floats (a multiple of 4) of a buffer range into a pooled
     /// rgba32float texture laid out flat: float 4 t .. 4 t + 3 is texel
     /// (t % FLAT_TEXELS, t / FLAT_TEXELS), so any vec4-aligned view of the buffer can be read
     /// through it; the height is rounded up to a power of two. Ordered with recorded work.
-    pub fn buffer_to_texture(&self, buf: &wgpu::Buffer, floats: usize) -> PooledTexture {
+    pub fn buffer_to_texture(&self, src: super::BufSlice, floats: usize) -> PooledTexture {
         assert!(
             floats.is_multiple_of(4) && floats > 0,
             "buffer_to_texture: {floats} floats"
@@ -160,9 +160,9 @@ impl super::Gpu {
             let mut copy = |row: u32, width: u32, height: u32| {
                 enc.copy_buffer_to_texture(
                     wgpu::TexelCopyBufferInfo {
-                        buffer: buf,
+                        buffer: src.buffer,
                         layout: wgpu::TexelCopyBufferLayout {
-                            offset: row as u64 * w as u64 * 16,
+                            offset: src.offset + row as u64 * w as u64 * 16,
                             bytes_per_row: Some(w * 16),
                             rows_per_image: Some(height),
                         },

@@ -15,10 +15,35 @@ pub enum Access {
     Input,
 }
 
+/// A byte range of a storage buffer: a whole buffer, or the part a tensor view covers
+/// (`Tensor::view`; its offset is a multiple of `Gpu::view_align`).
+#[derive(Clone, Copy, Debug)]
+pub struct BufSlice<'a> {
+    pub buffer: &'a wgpu::Buffer,
+    pub offset: u64,
+    pub size: u64,
+}
+
+impl<'a> BufSlice<'a> {
+    pub fn whole(buffer: &'a wgpu::Buffer) -> Self {
+        BufSlice {
+            buffer,
+            offset: 0,
+            size: buffer.size(),
+        }
+    }
+}
+
+impl<'a> From<&'a wgpu::Buffer> for BufSlice<'a> {
+    fn from(buffer: &'a wgpu::Buffer) -> Self {
+        BufSlice::whole(buffer)
+    }
+}
+
 /// What a binding holds at dispatch time.
 #[derive(Clone, Copy)]
 pub enum Resource<'a> {
-    Buffer(&'a wgpu::Buffer),
+    Buffer(BufSlice<'a>),
     Texture(&'a wgpu::TextureView),
 }
 
@@ -319,10 +344,10 @@ impl Gpu {
         k: &'static Kernel,
         defines: &[(&str, u32)],
         params: &Params,
-        buffers: &[&wgpu::Buffer],
+        buffers: &[BufSlice],
         groups: [u32; 3],
     ) {
-        let res: Vec<Resource> = buffers.iter().map(|b| Resource::Buffer(b)).collect();
+        let res: Vec<Resource> = buffers.iter().map(|b| Resource::Buffer(*b)).collect();
         self.dispatch_resources(k, defines, params, &res, groups);
     }
 
@@ -375,7 +400,11 @@ impl Gpu {
             entries.push(wgpu::BindGroupEntry {
                 binding: i as u32 + 1,
                 resource: match b {
-                    Resource::Buffer(b) => b.as_entire_binding(),
+                    Resource::Buffer(b) => wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: b.buffer,
+                        offset: b.offset,
+                        size: wgpu::BufferSize::new(b.size),
+                    }),
                     Resource::Texture(v) => wgpu::BindingResource::TextureView(v),
                 },
             });
@@ -453,8 +482,8 @@ impl Gpu {
         self.queue.write_buffer(buffer, offset, data);
     }
 
-    /// Read `bytes` bytes of a buffer back to the host (submits and waits).
-    pub fn read(&self, buffer: &wgpu::Buffer, bytes: u64) -> Vec<u8> {
+    /// Read the first `bytes` bytes of a buffer range back to the host (submits and waits).
+    pub fn read(&self, src: BufSlice, bytes: u64) -> Vec<u8> {
         let size = bytes.div_ceil(4) * 4;
         // Readback buffers are kept per power-of-two size: a step's logged scalars reuse one.
         let cap = size.max(256).next_power_of_two();
@@ -470,7 +499,7 @@ impl Gpu {
         {
             let mut rec = self.rec.lock().unwrap();
             rec.encoder(&self.device)
-                .copy_buffer_to_buffer(buffer, 0, &staging, 0, size);
+                .copy_buffer_to_buffer(src.buffer, src.offset, &staging, 0, size);
             rec.submit(&self.device, &self.queue);
         }
         let slice = staging.slice(..size.max(4));

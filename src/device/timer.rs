@@ -78,7 +78,7 @@ impl GpuTimer {
         let out = match &self.queries {
             Some((set, buf)) => {
                 gpu.record(|enc| enc.resolve_query_set(set, 0..n as u32, buf, 0));
-                let bytes = gpu.read(buf, n as u64 * 8);
+                let bytes = gpu.read(buf.into(), n as u64 * 8);
                 let ticks: &[u64] = bytemuck::cast_slice(&bytes);
                 let period_ns = gpu.queue.get_timestamp_period() as f64;
                 ticks

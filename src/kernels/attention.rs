@@ -251,12 +251,12 @@ fn forward_raw(
         &defs,
         &params(d, scale, mask.is_some(), q, k, v, None, None),
         &[
-            q.t.buffer(),
-            k.t.buffer(),
-            v.t.buffer(),
-            mask.unwrap_or(q.t).buffer(),
-            o.buffer(),
-            lse.buffer(),
+            q.t.slice(),
+            k.t.slice(),
+            v.t.slice(),
+            mask.unwrap_or(q.t).slice(),
+            o.slice(),
+            lse.slice(),
         ],
         groups(d.tq, t.wg * t.tq, d),
     );
@@ -303,28 +303,20 @@ fn backward_raw(
         attention_scores::backward(q, k, v, d_o, &stats, d, mask, scale, grads, chunk);
         return;
     }
-    let m = mask.unwrap_or(q.t).buffer();
+    let m = mask.unwrap_or(q.t).slice();
     let ins = [
-        q.t.buffer(),
-        k.t.buffer(),
-        v.t.buffer(),
+        q.t.slice(),
+        k.t.slice(),
+        v.t.slice(),
         m,
-        d_o.buffer(),
-        stats.buffer(),
+        d_o.slice(),
+        stats.slice(),
     ];
     g.dispatch(
         &ATTN_BWD_DQ,
         &defs,
         &params(d, scale, mask.is_some(), q, k, v, Some(dq), None),
-        &[
-            ins[0],
-            ins[1],
-            ins[2],
-            ins[3],
-            ins[4],
-            ins[5],
-            dq.t.buffer(),
-        ],
+        &[ins[0], ins[1], ins[2], ins[3], ins[4], ins[5], dq.t.slice()],
         groups(d.tq, t.wg * t.tq, d),
     );
     g.dispatch(
@@ -338,8 +330,8 @@ fn backward_raw(
             ins[3],
             ins[4],
             ins[5],
-            dk.t.buffer(),
-            dv.t.buffer(),
+            dk.t.slice(),
+            dv.t.slice(),
         ],
         groups(d.tk, t.wg * t.tk, d),
     );

@@ -8,7 +8,7 @@
 use super::attention::{Dims, Operand};
 use super::matmul::{product, Product, View};
 use super::texture_copy;
-use crate::device::{gpu, split_groups, Params, PooledTexture, Resource, FLAT_TEXELS};
+use crate::device::{gpu, split_groups, BufSlice, Params, PooledTexture, Resource, FLAT_TEXELS};
 use crate::kernel;
 use crate::tensor::Tensor;
 
@@ -162,7 +162,7 @@ pub(crate) fn forward(
     let g = gpu();
     let tex = Textures::new(&[q, k, v]);
     let o_op = Operand::whole(o);
-    let mask_buf = mask.map_or(&g.dummy, |m| m.buffer());
+    let mask_buf = mask.map_or(BufSlice::whole(&g.dummy), |m| m.slice());
     for b0 in (0..d.b).step_by(chunk) {
         let n = chunk.min(d.b - b0);
         let rows = n * d.heads * d.tq;
@@ -181,12 +181,12 @@ pub(crate) fn forward(
         let groups = split_groups(rows.div_ceil(64) as u32);
         let s_tex = texture_copy(&s);
         let rest = [
-            Resource::Buffer(&g.dummy),
-            Resource::Buffer(s.buffer()),
-            Resource::Buffer(&g.dummy),
-            Resource::Buffer(&g.dummy),
+            Resource::Buffer(BufSlice::whole(&g.dummy)),
+            Resource::Buffer(s.slice()),
+            Resource::Buffer(BufSlice::whole(&g.dummy)),
+            Resource::Buffer(BufSlice::whole(&g.dummy)),
             Resource::Buffer(mask_buf),
-            Resource::Buffer(lse.buffer()),
+            Resource::Buffer(lse.slice()),
         ];
         match &s_tex {
             Some(t) => {
@@ -197,7 +197,7 @@ pub(crate) fn forward(
                 g.dispatch_resources(&SOFTMAX_TEX, &tex_defines(true), &params, &res, groups);
             }
             None => {
-                let res: Vec<Resource> = [Resource::Buffer(&g.dummy)]
+                let res: Vec<Resource> = [Resource::Buffer(BufSlice::whole(&g.dummy))]
                     .into_iter()
                     .chain(rest)
                     .collect();
@@ -235,7 +235,7 @@ pub(crate) fn backward(
     let g = gpu();
     let do_op = Operand::whole(d_o);
     let tex = Textures::new(&[q, k, v, do_op]);
-    let mask_buf = mask.map_or(&g.dummy, |m| m.buffer());
+    let mask_buf = mask.map_or(BufSlice::whole(&g.dummy), |m| m.slice());
     for b0 in (0..d.b).step_by(chunk) {
         let n = chunk.min(d.b - b0);
         let rows = n * d.heads * d.tq;
@@ -271,11 +271,11 @@ pub(crate) fn backward(
         let params = score_params(d, rows, b0 * d.heads * d.tq, scale, mask.is_some());
         let groups = split_groups(rows.div_ceil(64) as u32);
         let rest = [
-            Resource::Buffer(s.buffer()),
-            Resource::Buffer(dp.buffer()),
-            Resource::Buffer(stats.buffer()),
+            Resource::Buffer(s.slice()),
+            Resource::Buffer(dp.slice()),
+            Resource::Buffer(stats.slice()),
             Resource::Buffer(mask_buf),
-            Resource::Buffer(&g.dummy),
+            Resource::Buffer(BufSlice::whole(&g.dummy)),
         ];
         match (texture_copy(&s), texture_copy(&dp)) {
             (Some(ts), Some(tdp)) => {
@@ -287,10 +287,13 @@ pub(crate) fn backward(
                 g.dispatch_resources(&BACKWARD_TEX, &tex_defines(true), &params, &res, groups);
             }
             _ => {
-                let res: Vec<Resource> = [Resource::Buffer(&g.dummy), Resource::Buffer(&g.dummy)]
-                    .into_iter()
-                    .chain(rest)
-                    .collect();
+                let res: Vec<Resource> = [
+                    Resource::Buffer(BufSlice::whole(&g.dummy)),
+                    Resource::Buffer(BufSlice::whole(&g.dummy)),
+                ]
+                .into_iter()
+                .chain(rest)
+                .collect();
                 g.dispatch_resources(&BACKWARD, &tex_defines(false), &params, &res, groups);
             }
         }

@@ -1,7 +1,7 @@
 //! GELU (tanh approximation), ReLU, sigmoid, add, scale, fill and in-place axpy.
 use super::same_shape;
-use crate::device::split_groups;
 use crate::device::Params;
+use crate::device::{split_groups, BufSlice};
 use crate::kernel;
 use crate::tensor::Tensor;
 use crate::Result;
@@ -79,7 +79,7 @@ pub fn full(shape: &[usize], value: f32) -> Tensor {
         &FILL,
         &[],
         &Params::new().u(n).f(value),
-        &[&g.dummy, y.buffer()],
+        &[BufSlice::whole(&g.dummy), y.slice()],
         split_groups(n.div_ceil(4 * 256) as u32),
     );
     y

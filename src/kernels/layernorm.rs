@@ -126,7 +126,7 @@ pub fn layernorm_backward_params(
             .f(0.0)
             .u(chunks)
             .u(acc.is_some() as usize),
-        &[partial.buffer(), dgamma.buffer(), dbeta.buffer()],
+        &[partial.slice(), dgamma.slice(), dbeta.slice()],
         [(d as u32).div_ceil(WG), 1, 1],
     );
     Ok((dgamma, dbeta))

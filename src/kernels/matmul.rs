@@ -1,7 +1,7 @@
 //! Batched matmul with either operand transposed, optional bias and accumulation, and its
 //! backward (two more matmuls plus the bias column sum).
 use super::texture_copy;
-use crate::device::{gpu, Params, PooledTexture, Resource, FLAT_TEXELS};
+use crate::device::{gpu, BufSlice, Params, PooledTexture, Resource, FLAT_TEXELS};
 use crate::error::shape_err;
 use crate::kernel;
 use crate::tensor::Tensor;
@@ -284,7 +284,7 @@ pub(crate) fn product(p: &Product) -> Result<()> {
         (m as u32).div_ceil(wg_rows * tm),
         (p.batch * p.heads) as u32,
     ];
-    let bias_buf = p.bias.map_or(&g.dummy, |b| b.buffer());
+    let bias_buf = p.bias.map_or(BufSlice::whole(&g.dummy), |b| b.slice());
     if vec4 && g.tuning.textures {
         // A and B of one buffer (q and k of a packed qkv) share one copy.
         let shared = p.a.same_storage(p.b);
@@ -306,7 +306,7 @@ pub(crate) fn product(p: &Product) -> Result<()> {
                 Resource::Texture(ta.view()),
                 Resource::Texture(tb.view()),
                 Resource::Buffer(bias_buf),
-                Resource::Buffer(p.c.buffer()),
+                Resource::Buffer(p.c.slice()),
             ];
             let defines = tile_defines(p.trans_a, p.trans_b, true);
             g.dispatch_resources(&MM_TEX, &defines, &params, &res, groups);
@@ -318,7 +318,7 @@ pub(crate) fn product(p: &Product) -> Result<()> {
         kernel,
         &tile_defines(p.trans_a, p.trans_b, false),
         &params,
-        &[p.a.buffer(), p.b.buffer(), bias_buf, p.c.buffer()],
+        &[p.a.slice(), p.b.slice(), bias_buf, p.c.slice()],
         groups,
     );
     Ok(())

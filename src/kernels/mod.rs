@@ -32,7 +32,7 @@ pub(crate) fn texture_ok(t: &Tensor) -> bool {
 
 /// A flat texture copy of `t` (`Gpu::buffer_to_texture`) when `texture_ok`.
 pub(crate) fn texture_copy(t: &Tensor) -> Option<PooledTexture> {
-    texture_ok(t).then(|| gpu().buffer_to_texture(t.buffer(), t.numel()))
+    texture_ok(t).then(|| gpu().buffer_to_texture(t.slice(), t.numel()))
 }
 
 /// Record `k` with `tensors` bound in order (binding 1..). Its `Access::Input` tensors are
@@ -55,7 +55,7 @@ pub(crate) fn launch(
     if tex {
         for t in inputs {
             if !copies.iter().any(|(c, _)| c.same_storage(t)) {
-                copies.push((t, gpu().buffer_to_texture(t.buffer(), t.numel())));
+                copies.push((t, gpu().buffer_to_texture(t.slice(), t.numel())));
             }
         }
     }
@@ -65,7 +65,7 @@ pub(crate) fn launch(
         .map(
             |(t, a)| match copies.iter().find(|(c, _)| c.same_storage(t)) {
                 Some((_, copy)) if *a == Access::Input => Resource::Texture(copy.view()),
-                _ => Resource::Buffer(t.buffer()),
+                _ => Resource::Buffer(t.slice()),
             },
         )
         .collect();
