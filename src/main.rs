@@ -53,11 +53,12 @@ fn run(cli: Cli) -> ntr::Result<i32> {
             println!("adapter: {}", gpu.describe());
             println!("driver: {} {}", gpu.info.driver, gpu.info.driver_info);
             println!(
-                "limits: storage binding {} MiB, buffer {} MiB, workgroup storage {} KiB, {} invocations",
+                "limits: storage binding {} MiB, buffer {} MiB, workgroup storage {} KiB, {} invocations, views aligned to {} bytes",
                 gpu.limits.max_storage_buffer_binding_size >> 20,
                 gpu.limits.max_buffer_size >> 20,
                 gpu.limits.max_compute_workgroup_storage_size >> 10,
-                gpu.limits.max_compute_invocations_per_workgroup
+                gpu.limits.max_compute_invocations_per_workgroup,
+                gpu.view_align()
             );
             println!("timestamp queries: {}", gpu.has_timestamps());
             println!("tuning: {:?}", gpu.tuning);
