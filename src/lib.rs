@@ -4,6 +4,7 @@
 //! Layers, bottom up: `device` (adapter, pool, recorder), `tensor`, `kernels` (host wrappers
 //! over `shaders/*.wgsl`), `autodiff`, `nn`, then the model, `data`, training and the CLI.
 pub mod autodiff;
+pub mod checkpoint;
 pub mod data;
 pub mod device;
 pub mod error;

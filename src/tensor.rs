@@ -117,14 +117,20 @@ impl Tensor {
 
     /// Overwrite the contents (same number of elements).
     pub fn write(&self, data: &[f32]) -> Result<()> {
-        if data.len() != self.numel() {
-            return shape_err(
-                "Tensor::write",
-                format!("{} values into {:?}", data.len(), self.shape),
-            );
+        self.write_words("Tensor::write", data.len(), bytemuck::cast_slice(data))
+    }
+
+    /// Overwrite the contents of a u32 tensor (same number of elements).
+    pub fn write_u32(&self, data: &[u32]) -> Result<()> {
+        self.write_words("Tensor::write_u32", data.len(), bytemuck::cast_slice(data))
+    }
+
+    fn write_words(&self, op: &'static str, len: usize, bytes: &[u8]) -> Result<()> {
+        if len != self.numel() {
+            return shape_err(op, format!("{len} values into {:?}", self.shape));
         }
-        if !data.is_empty() {
-            gpu().write(self.slice().buffer, self.offset, bytemuck::cast_slice(data));
+        if len > 0 {
+            gpu().write(self.slice().buffer, self.offset, bytes);
         }
         Ok(())
     }
