@@ -41,8 +41,8 @@ impl Bench {
         let timer = GpuTimer::new(g);
         println!("adapter: {} | timing: {}", g.describe(), timer.method());
         println!(
-            "{:<34} {:<22} {:>10} {:>12} {:>10}",
-            "case", "shape", "ms/iter", "throughput", "first ms"
+            "{:<34} {:<22} {:>10} {:>10} {:>15} {:>10}",
+            "case", "shape", "ms/iter", "min ms", "throughput", "first ms"
         );
         Bench { filter, timer, out }
     }
@@ -59,29 +59,41 @@ impl Bench {
         f();
         g.sync();
         let first_ms = t0.elapsed().as_secs_f64() * 1e3;
-        // Size the run to ~0.5 s from one timed iteration.
+        // One timed iteration sizes the run: samples of k iterations (~50 ms each), at
+        // least 5 of them and ~1 s in all; the median sample is reported, since a noisy VM
+        // only ever adds time.
         self.timer.mark(g);
         f();
         self.timer.mark(g);
         let one = self.timer.intervals_ms(g)[0].max(1e-3);
-        // at least two timed iterations, more for fast kernels
-        let iters = ((500.0 / one) as usize).clamp(2, 200);
+        let k = ((50.0 / one).ceil() as usize).clamp(1, 200);
+        let samples = ((1000.0 / (k as f64 * one)) as usize).clamp(5, 31);
         self.timer.mark(g);
-        for _ in 0..iters {
-            f();
+        for _ in 0..samples {
+            for _ in 0..k {
+                f();
+            }
+            self.timer.mark(g);
         }
-        self.timer.mark(g);
-        let ms = self.timer.intervals_ms(g)[0] / iters as f64;
+        let mut per_iter: Vec<f64> = self
+            .timer
+            .intervals_ms(g)
+            .iter()
+            .map(|t| t / k as f64)
+            .collect();
+        per_iter.sort_by(f64::total_cmp);
+        let ms = per_iter[per_iter.len() / 2];
+        let ms_min = per_iter[0];
         let rate = case.work / (ms * 1e-3) / 1e9;
         let unit = if case.bytes { "GB/s" } else { "GFLOP/s" };
         println!(
-            "{:<34} {:<22} {:>10.3} {:>7.2} {:<7} {:>8.0}",
-            case.name, case.shape, ms, rate, unit, first_ms
+            "{:<34} {:<22} {:>10.3} {:>10.3} {:>7.2} {:<7} {:>8.0}",
+            case.name, case.shape, ms, ms_min, rate, unit, first_ms
         );
         let key = if case.bytes { "gbps" } else { "gflops" };
         writeln!(
             self.out,
-            "{{\"name\":\"{}\",\"shape\":\"{}\",\"adapter\":\"{}\",\"{key}\":{rate:.3},\"ms\":{ms:.4},\"first_ms\":{first_ms:.1},\"iters\":{iters}}}",
+            "{{\"name\":\"{}\",\"shape\":\"{}\",\"adapter\":\"{}\",\"{key}\":{rate:.3},\"ms\":{ms:.4},\"ms_min\":{ms_min:.4},\"first_ms\":{first_ms:.1},\"samples\":{samples},\"iters_per_sample\":{k}}}",
             case.name,
             case.shape,
             g.info.name.replace('"', "'"),
