@@ -8,6 +8,7 @@ use ntr::device::{gpu, GpuTimer};
 use ntr::kernels::optim::{self, AdamW};
 use ntr::kernels::{attention, layernorm, loss, matmul, reduce};
 use ntr::nn::vit::{Block, VitConfig};
+use ntr::nn::Module;
 use ntr::tensor::Packed;
 use ntr::Tensor;
 use std::io::Write;
@@ -262,29 +263,86 @@ fn bench_block(b: &mut Bench) {
         || {
             let g = Graph::new();
             let y = block.forward(&g, &g.param(&x), None).unwrap();
-            // loss = mean(y) through products with constant matrices, 4 wide so that the
-            // big ones take the vec4 kernel: cheap next to the block
-            let (rows, cols) = (y.value.numel() / d, d);
-            let y2 = g.reshape(&y, &[rows, cols]).unwrap();
-            let full =
-                |r: usize, c: usize, v: f32| g.input(&ntr::kernels::elementwise::full(&[r, c], v));
-            let z = g.matmul(
-                &y2,
-                &full(cols, 4, 0.25 / (rows * cols) as f32),
-                false,
-                false,
-            );
-            let w = g
-                .matmul(&z.unwrap(), &full(rows, 4, 1.0), true, false)
-                .unwrap();
-            let w = g.reshape(&w, &[1, 16]).unwrap();
-            let l = g.matmul(&w, &full(16, 4, 0.25), false, false).unwrap();
-            let l = g.reshape(&l, &[1, 4, 1]).unwrap();
-            let l = g.slice_tokens(&l, 0, 1).unwrap();
-            let l = g.reshape(&l, &[1]).unwrap();
-            g.backward(&l).unwrap();
+            g.backward(&mean_loss(&g, &y, d)).unwrap();
         },
     );
+}
+
+/// mean(y) for a [.., d] value, through products with constant matrices, 4 wide so that the
+/// big ones take the vec4 matmul: cheap next to a block.
+fn mean_loss(g: &Graph, y: &ntr::autodiff::Var, d: usize) -> ntr::autodiff::Var {
+    let (rows, cols) = (y.value.numel() / d, d);
+    let y2 = g.reshape(y, &[rows, cols]).unwrap();
+    let full = |r: usize, c: usize, v: f32| g.input(&ntr::kernels::elementwise::full(&[r, c], v));
+    let z = g.matmul(
+        &y2,
+        &full(cols, 4, 0.25 / (rows * cols) as f32),
+        false,
+        false,
+    );
+    let w = g
+        .matmul(&z.unwrap(), &full(rows, 4, 1.0), true, false)
+        .unwrap();
+    let w = g.reshape(&w, &[1, 16]).unwrap();
+    let l = g.matmul(&w, &full(16, 4, 0.25), false, false).unwrap();
+    let l = g.reshape(&l, &[1, 4, 1]).unwrap();
+    let l = g.slice_tokens(&l, 0, 1).unwrap();
+    g.reshape(&l, &[1]).unwrap()
+}
+
+/// Four ViT-S blocks (as bench_block) forward + backward, op by op and with gradient
+/// checkpointing per block (`Graph::checkpoint`): the time checkpointing costs (one more
+/// forward of each block) and the peak tensor memory it saves.
+fn bench_checkpoint(b: &mut Bench) {
+    let cfg = VitConfig::vit_s14((32, 32), 1);
+    let rng = ntr::rng::Rng::new(2);
+    let blocks: Vec<Block> = (0..4)
+        .map(|i| Block::new(&format!("blocks.{i}"), &cfg, &rng))
+        .collect();
+    let (t, d) = (1024, cfg.dim);
+    let x = Param::new("x", rand_tensor(&[1, t, d], 11), true);
+    let fwd = 2.0 * (t * d * (3 * d + d + 2 * cfg.mlp_hidden)) as f64 + 4.0 * (t * t * d) as f64;
+    for checkpointed in [false, true] {
+        let g = gpu();
+        g.sync();
+        g.reset_peak_memory();
+        let base = g.tensor_memory().0;
+        let name = if checkpointed {
+            "4 blocks fwd+bwd, checkpointed"
+        } else {
+            "4 blocks fwd+bwd"
+        };
+        b.run(
+            Case {
+                name: name.into(),
+                shape: format!("{t} tok, D {d}"),
+                // the block case's work (the re-run forward is not counted)
+                work: 4.0 * (2.0 * fwd + 1.5 * 4.0 * (t * t * d) as f64),
+                bytes: false,
+            },
+            || {
+                let g = Graph::new();
+                let mut h = g.param(&x);
+                for blk in &blocks {
+                    h = if checkpointed {
+                        let blk2 = blk.clone();
+                        g.checkpoint(&[&h], &blk.params(), move |g, xs| {
+                            blk2.forward(g, &xs[0], None)
+                        })
+                        .unwrap()
+                    } else {
+                        blk.forward(&g, &h, None).unwrap()
+                    };
+                }
+                g.backward(&mean_loss(&g, &h, d)).unwrap();
+            },
+        );
+        let peak = g.tensor_memory().1 - base;
+        println!(
+            "    peak tensor memory {:.0} MiB",
+            peak as f64 / (1 << 20) as f64
+        );
+    }
 }
 
 /// The per-step training ops at 1M elements: reductions, optimizer, EMA, losses (GB/s of
@@ -401,4 +459,5 @@ fn main() {
     bench_layernorm(&mut b);
     bench_training_ops(&mut b);
     bench_optimizer_step(&mut b);
+    bench_checkpoint(&mut b);
 }

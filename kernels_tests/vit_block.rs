@@ -1,7 +1,8 @@
 //! The composed check of issue #2: a 2-block pre-norm ViT (LayerNorm, packed-qkv attention
 //! with LoRA on q and v, LayerScale, GELU MLP) built through the autodiff; the loss gradient
 //! w.r.t. every trainable parameter against central finite differences of the GPU forward
-//! (f32, eps 1e-2; tolerance atol 1e-3 + rtol 1e-2, see common::check_params).
+//! (f32, eps 1e-2; tolerance atol 1e-3 + rtol 1e-2, see common::check_params); and the same
+//! blocks under gradient checkpointing, bit for bit against the plain tape.
 mod common;
 use common::*;
 use ntr::autodiff::{Graph, Param};
@@ -79,4 +80,65 @@ fn every_parameter_of_a_two_block_vit() {
 #[test]
 fn frozen_base_trains_only_lora() {
     check(false);
+}
+
+/// Gradient checkpointing (`Graph::checkpoint`) per block, with drop-path on: the loss and
+/// every gradient (trainable parameters and the input) equal the op-by-op tape's bit for bit,
+/// since the re-run repeats the same kernels and the same counter-based masks.
+fn check_checkpointed(train_base: bool) {
+    use ntr::autodiff::DropSeed;
+    let cfg = tiny(train_base);
+    let blocks = blocks(&cfg);
+    let mut rng = Rng::new(8);
+    let (b, t, d) = (2, 7, cfg.dim);
+    let x = Param::new("x", upload(&rng.vec(b * t * d, 1.0), &[b, t, d]), true);
+    let target = upload(&rng.vec(b * t * d, 1.0), &[b, t, d]);
+    let drop = |i: usize| Some((0.5, DropSeed { seed: 3, step: 1 }.derive(i as u64)));
+    let run = |checkpointed: bool| {
+        let g = Graph::new();
+        let mut h = g.param(&x);
+        for (i, blk) in blocks.iter().enumerate() {
+            h = if checkpointed {
+                let blk2 = blk.clone();
+                g.checkpoint(&[&h], &blk.params(), move |g, xs| {
+                    blk2.forward(g, &xs[0], drop(i))
+                })
+                .unwrap()
+            } else {
+                blk.forward(&g, &h, drop(i)).unwrap()
+            };
+        }
+        let l = loss_of(&g, &h, &target);
+        let grads = g.backward(&l).unwrap();
+        let mut out = vec![l.value.to_vec()];
+        out.push(grads.param(&x).unwrap().to_vec());
+        for p in blocks.iter().flat_map(|b| b.params()) {
+            assert_eq!(grads.param(p).is_some(), p.trainable, "{}", p.name);
+            if let Some(gp) = grads.param(p) {
+                out.push(gp.to_vec());
+            }
+        }
+        out
+    };
+    let (plain, ckpt) = (run(false), run(true));
+    assert_eq!(plain.len(), ckpt.len());
+    for (i, (a, c)) in plain.iter().zip(&ckpt).enumerate() {
+        assert_eq!(a.len(), c.len());
+        let diff = a
+            .iter()
+            .zip(c)
+            .position(|(x, y)| x.to_bits() != y.to_bits());
+        assert!(
+            diff.is_none(),
+            "value {i} (0: loss, 1: input gradient), element {diff:?}: {:?} vs {:?}",
+            diff.map(|j| a[j]),
+            diff.map(|j| c[j])
+        );
+    }
+}
+
+#[test]
+fn checkpointed_blocks_give_the_same_gradients() {
+    check_checkpointed(true);
+    check_checkpointed(false);
 }

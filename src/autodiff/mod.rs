@@ -110,12 +110,13 @@ impl Graph {
     }
 
     /// A parameter leaf; a parameter entering twice gets the same var, so its gradients add.
+    /// Its first entry decides whether this graph trains it (`checkpoint` relies on that).
     pub fn param(&self, p: &Param) -> Var {
         if let Some(&(_, v)) = self.params.borrow().iter().find(|(id, _)| *id == p.id) {
             return Var {
                 id: v,
                 value: p.value.clone(),
-                requires_grad: p.trainable,
+                requires_grad: self.trainable.borrow().contains(&v),
             };
         }
         let id = self.push(vec![], None);
@@ -147,6 +148,78 @@ impl Graph {
         }
     }
 
+    /// Gradient checkpointing: `f(graph, inputs)` runs now without keeping its intermediates
+    /// for backward, and runs again during backward, whose pass through the re-run gives the
+    /// gradients. The numbers are the same as recording `f` op by op (kernels are
+    /// deterministic, dropout masks come from counters); memory held between forward and
+    /// backward drops to the segment's inputs and output. `params` lists every parameter `f`
+    /// uses, so their gradients reach this graph.
+    pub fn checkpoint<F>(&self, inputs: &[&Var], params: &[&Param], f: F) -> Result<Var>
+    where
+        F: Fn(&Graph, &[Var]) -> Result<Var> + 'static,
+    {
+        // forward with nothing requiring a gradient: no op keeps saved tensors
+        let frozen: Vec<Param> = params
+            .iter()
+            .map(|p| Param {
+                trainable: false,
+                ..(*p).clone()
+            })
+            .collect();
+        let y = {
+            let g = Graph::new();
+            let xs: Vec<Var> = inputs.iter().map(|v| g.input(&v.value)).collect();
+            for p in &frozen {
+                g.param(p);
+            }
+            f(&g, &xs)?.value
+        };
+        let mut vars: Vec<Var> = inputs.iter().map(|v| (*v).clone()).collect();
+        vars.extend(params.iter().map(|p| self.param(p)));
+        let refs: Vec<&Var> = vars.iter().collect();
+        let (xs, ps): (Vec<Tensor>, Vec<Param>) = (
+            inputs.iter().map(|v| v.value.clone()).collect(),
+            params.iter().map(|p| (*p).clone()).collect(),
+        );
+        Ok(self.record(
+            y,
+            &refs,
+            Box::new(move |dy, need| {
+                let g = Graph::new();
+                // leaves that need a gradient enter as trainable stand-ins
+                let leaves: Vec<Option<Param>> = xs
+                    .iter()
+                    .zip(need)
+                    .map(|(x, &n)| n.then(|| Param::new("checkpoint.input", x.clone(), true)))
+                    .collect();
+                let in_vars: Vec<Var> = xs
+                    .iter()
+                    .zip(&leaves)
+                    .map(|(x, l)| l.as_ref().map_or_else(|| g.input(x), |p| g.param(p)))
+                    .collect();
+                let params: Vec<Param> = ps
+                    .iter()
+                    .zip(&need[xs.len()..])
+                    .map(|(p, &n)| Param {
+                        trainable: n,
+                        ..p.clone()
+                    })
+                    .collect();
+                for p in &params {
+                    g.param(p);
+                }
+                let y = f(&g, &in_vars)?;
+                let grads = g.backward_from(&y, dy.clone())?;
+                let mut out: Vec<Option<Tensor>> = leaves
+                    .iter()
+                    .map(|l| l.as_ref().and_then(|p| grads.param(p).cloned()))
+                    .collect();
+                out.extend(params.iter().map(|p| grads.param(p).cloned()));
+                Ok(out)
+            }),
+        ))
+    }
+
     /// Gradients of the scalar `loss` ([1]) with respect to every var that requires one.
     pub fn backward(&self, loss: &Var) -> Result<Gradients> {
         if loss.value.numel() != 1 {
@@ -155,6 +228,22 @@ impl Graph {
                 format!("loss must have one element, got {:?}", loss.shape()),
             );
         }
+        self.backward_from(loss, elementwise::full(loss.shape(), 1.0))
+    }
+
+    /// Gradients given the upstream gradient `dy` of `y` (any shape; `dy` has y's shape).
+    pub fn backward_from(&self, y: &Var, dy: Tensor) -> Result<Gradients> {
+        if dy.shape() != y.shape() {
+            return crate::error::shape_err(
+                "backward_from",
+                format!(
+                    "gradient {:?} for a value of shape {:?}",
+                    dy.shape(),
+                    y.shape()
+                ),
+            );
+        }
+        let loss = y;
         let mut tape = self.tape.borrow_mut();
         let mut grads: Vec<Option<Tensor>> = vec![None; tape.len()];
         // A var needs a gradient when it is a trainable leaf or an op output that depends on one.
@@ -162,7 +251,7 @@ impl Graph {
         for &v in self.trainable.borrow().iter() {
             needs[v] = true;
         }
-        grads[loss.id] = Some(elementwise::full(loss.shape(), 1.0));
+        grads[loss.id] = Some(dy);
         for i in (0..=loss.id).rev() {
             let Some(backward) = tape[i].backward.take() else {
                 continue;

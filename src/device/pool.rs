@@ -11,6 +11,16 @@ pub(crate) struct Pool {
     textures: HashMap<(u32, u32), Vec<(wgpu::Texture, wgpu::TextureView)>>,
     pub(crate) allocated_bytes: u64,
     pub(crate) allocations: u64,
+    /// Bytes of tensors alive now, and the most alive at once since `reset_peak_memory`.
+    in_use: u64,
+    peak: u64,
+}
+
+impl Pool {
+    fn take(&mut self, bytes: u64) {
+        self.in_use += bytes;
+        self.peak = self.peak.max(self.in_use);
+    }
 }
 
 /// A storage buffer that goes back to the device's pool when dropped.
@@ -32,13 +42,9 @@ impl Drop for PooledBuffer {
     fn drop(&mut self) {
         if let Some(b) = self.buffer.take() {
             let gpu = super::gpu();
-            gpu.pool
-                .lock()
-                .unwrap()
-                .free
-                .entry(self.bytes)
-                .or_default()
-                .push(b);
+            let mut pool = gpu.pool.lock().unwrap();
+            pool.in_use -= self.bytes;
+            pool.free.entry(self.bytes).or_default().push(b);
         }
     }
 }
@@ -55,6 +61,7 @@ impl super::Gpu {
             panic!("ntr: {e}");
         }
         let mut pool = self.pool.lock().unwrap();
+        pool.take(bytes);
         if let Some(b) = pool.free.get_mut(&bytes).and_then(|v| v.pop()) {
             return PooledBuffer {
                 buffer: Some(b),
@@ -80,6 +87,17 @@ impl super::Gpu {
     pub fn pool_stats(&self) -> (u64, u64) {
         let p = self.pool.lock().unwrap();
         (p.allocations, p.allocated_bytes)
+    }
+
+    /// (bytes of live tensors now, the most live at once since `reset_peak_memory`).
+    pub fn tensor_memory(&self) -> (u64, u64) {
+        let p = self.pool.lock().unwrap();
+        (p.in_use, p.peak)
+    }
+
+    pub fn reset_peak_memory(&self) {
+        let mut p = self.pool.lock().unwrap();
+        p.peak = p.in_use;
     }
 }
 

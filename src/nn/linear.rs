@@ -6,12 +6,14 @@ use crate::Result;
 
 /// A rank-r adapter on output columns `col..col + out` of a Linear: y[:, cols] += x A^T B^T.
 /// A is kaiming-uniform, B zeros, so training starts from the base model (scale 1).
+#[derive(Clone)]
 pub struct Lora {
     pub a: Param,
     pub b: Param,
     pub col: usize,
 }
 
+#[derive(Clone)]
 pub struct Linear {
     pub weight: Param,
     pub bias: Option<Param>,
@@ -90,6 +92,7 @@ impl Module for Linear {
     }
 }
 
+#[derive(Clone)]
 pub struct LayerNorm {
     pub weight: Param,
     pub bias: Param,
@@ -116,6 +119,7 @@ impl Module for LayerNorm {
 }
 
 /// fc1 -> GELU -> fc2 (timm's `mlp.fc1`, `mlp.fc2`).
+#[derive(Clone)]
 pub struct Mlp {
     pub fc1: Linear,
     pub fc2: Linear,

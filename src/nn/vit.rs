@@ -57,6 +57,7 @@ impl VitConfig {
 }
 
 /// Pre-norm block: x + ls1 * proj(attn(norm1 x)); then x + ls2 * mlp(norm2 x).
+#[derive(Clone)]
 pub struct Block {
     pub norm1: LayerNorm,
     pub qkv: Linear,
