@@ -142,3 +142,28 @@ fn checkpointed_blocks_give_the_same_gradients() {
     check_checkpointed(true);
     check_checkpointed(false);
 }
+
+#[test]
+fn checkpoint_names_a_parameter_left_out() {
+    let cfg = tiny(false);
+    let blocks = blocks(&cfg);
+    let x = upload(&[0.5; 2 * 7 * 16], &[2, 7, 16]);
+    let g = Graph::new();
+    let h = g.input(&x);
+    let blk = blocks[0].clone();
+    // every parameter but the LayerScale ls2
+    let params: Vec<&Param> = blocks[0]
+        .params()
+        .into_iter()
+        .filter(|p| !p.name.ends_with("ls2.gamma"))
+        .collect();
+    let err = g
+        .checkpoint(&[&h], &params, move |g, xs| blk.forward(g, &xs[0], None))
+        .err()
+        .expect("an unlisted parameter is an error");
+    let msg = err.to_string();
+    assert!(
+        msg.contains("checkpoint") && msg.contains("blocks.0.ls2.gamma"),
+        "{msg}"
+    );
+}

@@ -67,6 +67,8 @@ pub struct Graph {
     tape: RefCell<Vec<Entry>>,
     /// (param id, var id) of every parameter that entered this graph.
     params: RefCell<Vec<(u64, usize)>>,
+    /// Their names, in the same order (for errors).
+    param_names: RefCell<Vec<String>>,
     /// Var ids of trainable leaves.
     trainable: RefCell<Vec<usize>>,
 }
@@ -121,6 +123,7 @@ impl Graph {
         }
         let id = self.push(vec![], None);
         self.params.borrow_mut().push((p.id, id));
+        self.param_names.borrow_mut().push(p.name.clone());
         if p.trainable {
             self.trainable.borrow_mut().push(id);
         }
@@ -172,7 +175,17 @@ impl Graph {
             for p in &frozen {
                 g.param(p);
             }
-            f(&g, &xs)?.value
+            let declared = g.param_names.borrow().len();
+            let y = f(&g, &xs)?.value;
+            // a parameter missing from `params` would silently get no gradient
+            let missing: Vec<String> = g.param_names.borrow()[declared..].to_vec();
+            if !missing.is_empty() {
+                return Err(crate::Error::Config(format!(
+                    "checkpoint: the segment uses parameters not passed in `params`: {}",
+                    missing.join(", ")
+                )));
+            }
+            y
         };
         let mut vars: Vec<Var> = inputs.iter().map(|v| (*v).clone()).collect();
         vars.extend(params.iter().map(|p| self.param(p)));
