@@ -159,8 +159,7 @@ fn checkpoint_names_a_parameter_left_out() {
         .collect();
     let err = g
         .checkpoint(&[&h], &params, move |g, xs| blk.forward(g, &xs[0], None))
-        .err()
-        .expect("an unlisted parameter is an error");
+        .expect_err("an unlisted parameter is an error");
     let msg = err.to_string();
     assert!(
         msg.contains("checkpoint") && msg.contains("blocks.0.ls2.gamma"),
