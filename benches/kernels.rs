@@ -48,11 +48,16 @@ impl Bench {
         Bench { filter, timer, out }
     }
 
+    /// Whether the command line's filter selects case `name`.
+    fn selected(&self, name: &str) -> bool {
+        self.filter
+            .as_ref()
+            .is_none_or(|f| name.contains(f.as_str()))
+    }
+
     fn run(&mut self, case: Case, mut f: impl FnMut()) {
-        if let Some(flt) = &self.filter {
-            if !case.name.contains(flt.as_str()) {
-                return;
-            }
+        if !self.selected(&case.name) {
+            return;
         }
         let g = gpu();
         // Cold: the first call compiles pipelines.
@@ -312,6 +317,9 @@ fn bench_checkpoint(b: &mut Bench) {
         } else {
             "4 blocks fwd+bwd"
         };
+        if !b.selected(name) {
+            continue;
+        }
         b.run(
             Case {
                 name: name.into(),
