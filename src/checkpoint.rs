@@ -32,9 +32,16 @@ pub fn save(
     let host: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = tensors
         .iter()
         .map(|(name, t)| {
-            let (dtype, bytes) = match t.dtype() {
-                DType::F32 => (Dtype::F32, bytemuck::cast_slice(&t.to_vec()).to_vec()),
-                DType::U32 => (Dtype::U32, bytemuck::cast_slice(&t.to_u32()).to_vec()),
+            // safetensors data is little-endian whatever the host
+            let (dtype, bytes): (Dtype, Vec<u8>) = match t.dtype() {
+                DType::F32 => (
+                    Dtype::F32,
+                    t.to_vec().iter().flat_map(|v| v.to_le_bytes()).collect(),
+                ),
+                DType::U32 => (
+                    Dtype::U32,
+                    t.to_u32().iter().flat_map(|v| v.to_le_bytes()).collect(),
+                ),
             };
             (name.to_string(), dtype, t.shape().to_vec(), bytes)
         })
