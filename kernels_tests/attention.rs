@@ -1,4 +1,6 @@
-//! attention.wgsl: fused multi-head attention against a plain f64 softmax-attention reference
+//! attention.wgsl and attention_scores.wgsl (the same op through materialized scores, the
+//! default on CPU adapters; CI reruns this file with NTR_ATTN_SCORES=0 for the fused kernel):
+//! fused multi-head attention against a plain f64 softmax-attention reference
 //! (per head, full score matrix) for self- and cross-attention, Tq != Tk, sizes that are not
 //! multiples of the tiles, head dims 8, 20, 64, 7 and 256, with and without a key mask (and a
 //! batch whose keys are all masked); backward against central finite differences of the

@@ -190,36 +190,19 @@ fn errors_name_the_file_and_tensor() {
 
 #[test]
 fn python_safetensors_reads_our_checkpoints() {
-    let require = std::env::var("NTR_REQUIRE_PY_SAFETENSORS").is_ok_and(|v| v == "1");
-    let probe = std::process::Command::new("python3")
-        .args(["-c", "import safetensors, numpy"])
-        .output();
-    if !probe.as_ref().is_ok_and(|o| o.status.success()) {
-        assert!(
-            !require,
-            "NTR_REQUIRE_PY_SAFETENSORS=1 but python3 with safetensors and numpy is not available"
-        );
-        eprintln!("skipped: python3 packages safetensors / numpy not installed");
-        return;
-    }
     let dir = scratch_dir("python");
     let path = dir.join("py.safetensors");
     let w = Tensor::from_slice(&[0.5, -1.25, 2.0, 4.0, 0.125, 1.0], &[2, 3]).unwrap();
     let idx = Tensor::from_u32(&[1, 2, 3], &[3]).unwrap();
     checkpoint::save(&path, &[("w", &w), ("idx", &idx)], &meta(9)).unwrap();
-    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("kernels_tests/data/read_safetensors.py");
-    let out = std::process::Command::new("python3")
-        .arg(&script)
-        .arg(&path)
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "read_safetensors.py failed:\n{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let Some(stdout) = common::run_python(
+        "safetensors, numpy",
+        "NTR_REQUIRE_PY_SAFETENSORS",
+        "read_safetensors.py",
+        &[&path],
+    ) else {
+        return;
+    };
     assert!(stdout.contains("w float32 [2, 3] 6.375"), "{stdout}");
     assert!(stdout.contains("idx uint32 [3] 6.0"), "{stdout}");
     assert!(

@@ -6,6 +6,7 @@
 //! max <= 40/255 per channel on smooth images; derived ego state (poses at 100 Hz,
 //! constant acceleration 2 m/s^2): trajectory 1e-3 m / 1e-4 rad, velocity 1e-2 m/s,
 //! acceleration 5e-2 m/s^2 (linear pose interpolation error a*dt^2/8 over the diff step^2).
+mod common;
 #[path = "data/synth.rs"]
 mod synth;
 use ntr::data::mcap::*;
@@ -908,27 +909,14 @@ fn python_mcap_reads_our_files() {
     let path = d.join("py.mcap");
     let samples = synth::samples(14, 3, &SIZES[..2], true);
     write(&path, &samples, &WriterOptions::default(), ImageFormat::Png);
-    let require = std::env::var("NTR_REQUIRE_PY_MCAP").is_ok_and(|v| v == "1");
-    let probe = std::process::Command::new("python3")
-        .args(["-c", "import mcap, mcap_protobuf"])
-        .output();
-    if !probe.as_ref().is_ok_and(|o| o.status.success()) {
-        assert!(!require, "NTR_REQUIRE_PY_MCAP=1 but python3 with mcap and mcap-protobuf-support is not available");
-        eprintln!("skipped: python3 packages mcap / mcap-protobuf-support not installed");
+    let Some(stdout) = common::run_python(
+        "mcap, mcap_protobuf",
+        "NTR_REQUIRE_PY_MCAP",
+        "read_mcap.py",
+        &[&path],
+    ) else {
         return;
-    }
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("kernels_tests/data/read_mcap.py");
-    let out = std::process::Command::new("python3")
-        .arg(&script)
-        .arg(&path)
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "read_mcap.py failed:\n{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    };
     assert!(
         stdout.contains("/cam/front/image foxglove.CompressedImage 3"),
         "{stdout}"

@@ -164,3 +164,40 @@ pub fn check_params(params: &[&Param], forward: &dyn Fn() -> (Graph, Var)) {
         );
     }
 }
+
+// ---- other tools reading our files ----
+
+/// Run `kernels_tests/data/<script>` with python3 on `args` and return its stdout, when
+/// python3 can `import <modules>`. Without them the test skips (`None`), unless the
+/// environment variable `require` is 1 (CI installs the packages and sets it): then it fails.
+pub fn run_python(
+    modules: &str,
+    require: &str,
+    script: &str,
+    args: &[&std::path::Path],
+) -> Option<String> {
+    let required = std::env::var(require).is_ok_and(|v| v == "1");
+    let probe = std::process::Command::new("python3")
+        .args(["-c", &format!("import {modules}")])
+        .output();
+    if !probe.as_ref().is_ok_and(|o| o.status.success()) {
+        assert!(!required, "{require}=1 but python3 cannot import {modules}");
+        eprintln!("skipped: python3 cannot import {modules}");
+        return None;
+    }
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("kernels_tests/data")
+        .join(script);
+    let out = std::process::Command::new("python3")
+        .arg(&path)
+        .args(args)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{script} failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    Some(stdout)
+}
