@@ -111,7 +111,7 @@ impl Tensor {
             );
         }
         let t = Self::alloc(shape, DType::U32);
-        gpu().write(t.slice().buffer, t.offset, bytemuck::cast_slice(data));
+        t.write_u32(data)?;
         Ok(t)
     }
 
