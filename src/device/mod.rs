@@ -145,6 +145,28 @@ pub struct Gpu {
     rec: Mutex<recorder::Recorder>,
     /// Mappable readback buffers by size (see `Gpu::read`).
     staging: Mutex<HashMap<u64, wgpu::Buffer>>,
+    /// On GL, held around every wgpu call that takes the GL context (see `ApiLock`).
+    api: ApiLock,
+}
+
+/// wgpu's GL backend shares one context between threads and panics when a thread waits more
+/// than 1 s for it ("Could not lock adapter context"), which a shader compile or a wait on
+/// the GPU easily exceeds. On GL, ntr takes this lock (always after the recorder's, never
+/// before) around every call that uses the context, so threads queue here instead; on other
+/// backends it is absent and costs nothing.
+#[derive(Clone, Default)]
+pub(crate) struct ApiLock(Option<Arc<Mutex<()>>>);
+
+impl ApiLock {
+    fn for_backend(backend: wgpu::Backend) -> Self {
+        ApiLock((backend == wgpu::Backend::Gl).then(|| Arc::new(Mutex::new(()))))
+    }
+
+    pub(crate) fn hold(&self) -> Option<std::sync::MutexGuard<'_, ()>> {
+        self.0
+            .as_ref()
+            .map(|m| m.lock().unwrap_or_else(|e| e.into_inner()))
+    }
 }
 
 type PipelineKey = (&'static str, &'static str, String);
@@ -209,7 +231,8 @@ impl Gpu {
             trace: wgpu::Trace::Off,
         }))
         .map_err(|e| Error::Gpu(format!("request_device on {}: {e}", info.name)))?;
-        let rec = recorder::Recorder::new(&device, &limits);
+        let api = ApiLock::for_backend(info.backend);
+        let rec = recorder::Recorder::new(&device, &limits, api.clone());
         let dummy = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("ntr.dummy"),
             size: 16,
@@ -228,6 +251,7 @@ impl Gpu {
             pool: Mutex::new(pool::Pool::default()),
             rec: Mutex::new(rec),
             staging: Mutex::new(HashMap::new()),
+            api,
         })
     }
 

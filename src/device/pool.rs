@@ -71,6 +71,7 @@ impl super::Gpu {
         pool.allocated_bytes += bytes;
         pool.allocations += 1;
         drop(pool);
+        let _api = self.api.hold();
         let b = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("ntr.tensor"),
             size: bytes,
@@ -155,6 +156,7 @@ impl super::Gpu {
             .get_mut(&key)
             .and_then(|v| v.pop());
         let (tex, view) = reused.unwrap_or_else(|| {
+            let _api = self.api.hold();
             let t = self.device.create_texture(&wgpu::TextureDescriptor {
                 label: Some("ntr.operand"),
                 size: wgpu::Extent3d {

@@ -111,6 +111,7 @@ pub(crate) struct Recorder {
     pub(crate) submits: u64,
     /// Per-kernel GPU times when `NTR_PROFILE=1` and the adapter has timestamps.
     profile: Option<Profile>,
+    api: super::ApiLock,
 }
 
 const ARENA_BYTES: u64 = 4 << 20;
@@ -180,7 +181,7 @@ impl Profile {
 }
 
 impl Recorder {
-    pub(crate) fn new(device: &wgpu::Device, limits: &wgpu::Limits) -> Self {
+    pub(crate) fn new(device: &wgpu::Device, limits: &wgpu::Limits, api: super::ApiLock) -> Self {
         let stride = PARAM_BYTES.max(limits.min_uniform_buffer_offset_alignment as u64);
         let arena = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("ntr.params"),
@@ -198,6 +199,7 @@ impl Recorder {
             pending: 0,
             dispatches: 0,
             submits: 0,
+            api,
         }
     }
 
@@ -208,6 +210,8 @@ impl Recorder {
     }
 
     fn submit(&mut self, device: &wgpu::Device, queue: &wgpu::Queue) {
+        let api = self.api.clone();
+        let _api = api.hold();
         if let Some(mut enc) = self.encoder.take() {
             if !self.params.is_empty() {
                 queue.write_buffer(&self.arena, 0, &self.params);
@@ -261,6 +265,7 @@ impl Gpu {
             .iter()
             .map(|(n, v)| format!("const {n}: u32 = {v}u;\n"))
             .collect();
+        let _api = self.api.hold();
         let desc = wgpu::ShaderModuleDescriptor {
             label: Some(k.family),
             source: wgpu::ShaderSource::Wgsl(format!("{header}{body}").into()),
@@ -468,6 +473,7 @@ impl Gpu {
     /// Submit and wait until the GPU is idle.
     pub fn sync(&self) {
         self.flush();
+        let _api = self.api.hold();
         let _ = self.device.poll(wgpu::PollType::wait_indefinitely());
     }
 
@@ -479,6 +485,7 @@ impl Gpu {
         if rec.encoder.is_some() {
             rec.submit(&self.device, &self.queue);
         }
+        let _api = self.api.hold();
         self.queue.write_buffer(buffer, offset, data);
     }
 
@@ -489,6 +496,7 @@ impl Gpu {
         let cap = size.max(256).next_power_of_two();
         let reused = self.staging.lock().unwrap().remove(&cap);
         let staging = reused.unwrap_or_else(|| {
+            let _api = self.api.hold();
             self.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("ntr.readback"),
                 size: cap,
@@ -502,6 +510,7 @@ impl Gpu {
                 .copy_buffer_to_buffer(src.buffer, src.offset, &staging, 0, size);
             rec.submit(&self.device, &self.queue);
         }
+        let api = self.api.hold();
         let slice = staging.slice(..size.max(4));
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
@@ -513,6 +522,7 @@ impl Gpu {
             .expect("mapping a readback buffer");
         let out = slice.get_mapped_range().expect("mapped")[..bytes as usize].to_vec();
         staging.unmap();
+        drop(api);
         self.staging.lock().unwrap().insert(cap, staging);
         out
     }
@@ -523,7 +533,11 @@ impl Gpu {
             return false;
         }
         self.sync();
-        self.rec.lock().unwrap().profile = Some(Profile::new(&self.device, &self.queue));
+        let profile = {
+            let _api = self.api.hold();
+            Profile::new(&self.device, &self.queue)
+        };
+        self.rec.lock().unwrap().profile = Some(profile);
         true
     }
 

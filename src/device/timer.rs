@@ -14,6 +14,7 @@ const MAX_MARKS: u32 = 64;
 impl GpuTimer {
     pub fn new(gpu: &Gpu) -> Self {
         let queries = gpu.has_timestamps().then(|| {
+            let _api = gpu.api.hold();
             let set = gpu.device.create_query_set(&wgpu::QuerySetDescriptor {
                 label: Some("ntr.timer"),
                 ty: wgpu::QueryType::Timestamp,
