@@ -161,20 +161,12 @@ impl Graph {
     where
         F: Fn(&Graph, &[Var]) -> Result<Var> + 'static,
     {
+        let ps: Vec<Param> = params.iter().map(|p| (*p).clone()).collect();
         // forward with nothing requiring a gradient: no op keeps saved tensors
-        let frozen: Vec<Param> = params
-            .iter()
-            .map(|p| Param {
-                trainable: false,
-                ..(*p).clone()
-            })
-            .collect();
         let y = {
             let g = Graph::new();
             let xs: Vec<Var> = inputs.iter().map(|v| g.input(&v.value)).collect();
-            for p in &frozen {
-                g.param(p);
-            }
+            g.enter_params(&ps, |_| false);
             let declared = g.param_names.borrow().len();
             let y = f(&g, &xs)?.value;
             // a parameter missing from `params` would silently get no gradient
@@ -190,10 +182,7 @@ impl Graph {
         let mut vars: Vec<Var> = inputs.iter().map(|v| (*v).clone()).collect();
         vars.extend(params.iter().map(|p| self.param(p)));
         let refs: Vec<&Var> = vars.iter().collect();
-        let (xs, ps): (Vec<Tensor>, Vec<Param>) = (
-            inputs.iter().map(|v| v.value.clone()).collect(),
-            params.iter().map(|p| (*p).clone()).collect(),
-        );
+        let xs: Vec<Tensor> = inputs.iter().map(|v| v.value.clone()).collect();
         Ok(self.record(
             y,
             &refs,
@@ -210,27 +199,28 @@ impl Graph {
                     .zip(&leaves)
                     .map(|(x, l)| l.as_ref().map_or_else(|| g.input(x), |p| g.param(p)))
                     .collect();
-                let params: Vec<Param> = ps
-                    .iter()
-                    .zip(&need[xs.len()..])
-                    .map(|(p, &n)| Param {
-                        trainable: n,
-                        ..p.clone()
-                    })
-                    .collect();
-                for p in &params {
-                    g.param(p);
-                }
+                g.enter_params(&ps, |i| need[xs.len() + i]);
                 let y = f(&g, &in_vars)?;
                 let grads = g.backward_from(&y, dy.clone())?;
                 let mut out: Vec<Option<Tensor>> = leaves
                     .iter()
                     .map(|l| l.as_ref().and_then(|p| grads.param(p).cloned()))
                     .collect();
-                out.extend(params.iter().map(|p| grads.param(p).cloned()));
+                out.extend(ps.iter().map(|p| grads.param(p).cloned()));
                 Ok(out)
             }),
         ))
+    }
+
+    /// Enter `params` first, parameter i trained here when `trainable(i)` (the first entry
+    /// decides, so the segment's own `param` calls see these flags).
+    fn enter_params(&self, params: &[Param], trainable: impl Fn(usize) -> bool) {
+        for (i, p) in params.iter().enumerate() {
+            self.param(&Param {
+                trainable: trainable(i),
+                ..p.clone()
+            });
+        }
     }
 
     /// Gradients of the scalar `loss` ([1]) with respect to every var that requires one.
