@@ -21,8 +21,6 @@ fn tri_ref(n_in: usize, n_out: usize, o: usize, i: usize) -> f64 {
 
 /// f64 reference: 2-D triangle filter, weights normalised per output pixel.
 fn resize_ref(rgb: &[u8], w: usize, h: usize, ow: usize, oh: usize) -> Vec<f64> {
-    let mean = [0.485, 0.456, 0.406];
-    let std = [0.229, 0.224, 0.225];
     let mut out = vec![0.0; 3 * ow * oh];
     for oy in 0..oh {
         for ox in 0..ow {
@@ -37,7 +35,7 @@ fn resize_ref(rgb: &[u8], w: usize, h: usize, ow: usize, oh: usize) -> Vec<f64> 
                 }
             }
             for c in 0..3 {
-                out[(c * oh + oy) * ow + ox] = (acc[c] / wsum - mean[c]) / std[c];
+                out[(c * oh + oy) * ow + ox] = acc[c] / wsum;
             }
         }
     }
@@ -86,16 +84,15 @@ fn random_bytes(seed: u64, n: usize) -> Vec<u8> {
 }
 
 #[test]
-fn normalisation_at_identity_size() {
+fn resize_at_identity_size() {
     let (w, h) = (14, 28);
     let rgb = random_bytes(1, w * h * 3);
     let mut out = vec![0.0; 3 * w * h];
-    normalize_image(&rgb, w, h, w, h, &mut out);
+    resize_image(&rgb, w, h, w, h, &mut out);
     for y in 0..h {
         for x in 0..w {
             for c in 0..3 {
-                let want = (rgb[(y * w + x) * 3 + c] as f64 / 255.0 - IMAGENET_MEAN[c] as f64)
-                    / IMAGENET_STD[c] as f64;
+                let want = rgb[(y * w + x) * 3 + c] as f64 / 255.0;
                 assert!((out[(c * h + y) * w + x] as f64 - want).abs() < 1e-6);
             }
         }
@@ -118,16 +115,16 @@ fn resize_matches_reference() {
     {
         let rgb = random_bytes(10 + i as u64, w * h * 3);
         let mut out = vec![0.0; 3 * ow * oh];
-        normalize_image(&rgb, w, h, ow, oh, &mut out);
+        resize_image(&rgb, w, h, ow, oh, &mut out);
         let d = max_diff(&out, &resize_ref(&rgb, w, h, ow, oh));
         assert!(d < 1e-4, "{w}x{h} -> {ow}x{oh}: max diff {d}");
     }
     // A constant image stays constant.
     let rgb: Vec<u8> = [200u8, 100, 50].repeat(33 * 19);
     let mut out = vec![0.0; 3 * 28 * 14];
-    normalize_image(&rgb, 33, 19, 28, 14, &mut out);
+    resize_image(&rgb, 33, 19, 28, 14, &mut out);
     for c in 0..3 {
-        let want = ([200.0, 100.0, 50.0][c] / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
+        let want = [200.0f32, 100.0, 50.0][c] / 255.0;
         assert!(out[c * 28 * 14..(c + 1) * 28 * 14]
             .iter()
             .all(|v| (v - want).abs() < 1e-5));

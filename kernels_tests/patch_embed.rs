@@ -278,6 +278,18 @@ fn norm_ref(rgb_hwc: &[f64], b: usize, h: usize, w: usize, norm: &pe::ImageNorm)
     out
 }
 
+fn hwc_to_chw(x: &[f64], b: usize, h: usize, w: usize) -> Vec<f64> {
+    let mut out = vec![0.0; x.len()];
+    for n in 0..b {
+        for c in 0..3 {
+            for p in 0..h * w {
+                out[(n * 3 + c) * h * w + p] = x[(n * h * w + p) * 3 + c];
+            }
+        }
+    }
+    out
+}
+
 #[test]
 fn normalize_u8_and_f32_hwc() {
     let mut rng = Rng::new(7);
@@ -305,6 +317,16 @@ fn normalize_u8_and_f32_hwc() {
         let want = norm_ref(&xf, b, h, w, &pe::IMAGENET);
         assert_close(
             &format!("normalize f32 {b}x{h}x{w}"),
+            &download(&y),
+            &want,
+            1e-5,
+            1e-6,
+        );
+        // the same images already channel-major (the model's [B, 3, H, W] input)
+        let chw = upload(&hwc_to_chw(&xf, b, h, w), &[b, 3, h, w]);
+        let y = pe::normalize_chw(&chw, &pe::IMAGENET).unwrap();
+        assert_close(
+            &format!("normalize f32 chw {b}x{h}x{w}"),
             &download(&y),
             &want,
             1e-5,

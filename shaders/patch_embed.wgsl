@@ -76,9 +76,10 @@ fn normalize_hwc(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
     let hw = np.h * np.w;
     let c = (i / hw) % 3u;
     let b = i / (3u * hw);
-    let s = (b * hw + i % hw) * 3u + c;
+    var s = (b * hw + i % hw) * 3u + c;
+    if (np.is_u8 == 2u) { s = i; } // f32 [B, 3, H, W]: already channel-major
     var v: f32;
-    if (np.is_u8 != 0u) {
+    if (np.is_u8 == 1u) {
         v = f32((raw[s / 4u] >> (8u * (s % 4u))) & 255u) / 255.0;
     } else {
         v = bitcast<f32>(raw[s]);

@@ -10,9 +10,11 @@ pub mod device;
 pub mod error;
 pub mod kernels;
 pub mod metrics;
+pub mod model;
 pub mod nn;
 pub mod rng;
 pub mod tensor;
+pub mod train;
 
 pub use error::{Error, Result};
 pub use tensor::Tensor;

@@ -30,6 +30,9 @@ enum Command {
     GenData(ntr::data::gen::GenArgs),
     /// Summarise an MCAP file or directory as driving samples; exit 1 if unusable.
     DataInfo(ntr::data::info::DataInfoArgs),
+    /// One training step on one batch, written as a safetensors file (parameters, gradients,
+    /// batch, losses, the AdamW and EMA step) for checking against another implementation.
+    GradDump(ntr::train::dump::GradDumpArgs),
 }
 
 fn device_options(cli: &Cli) -> DeviceOptions {
@@ -66,6 +69,10 @@ fn run(cli: Cli) -> ntr::Result<i32> {
         }
         Command::GenData(args) => ntr::data::gen::run(&args),
         Command::DataInfo(args) => ntr::data::info::run(&args),
+        Command::GradDump(args) => {
+            device::init(&opts)?;
+            ntr::train::dump::run(&args)
+        }
     }
 }
 

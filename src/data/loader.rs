@@ -1,5 +1,5 @@
-//! Batches of samples as GPU-ready tensors: images resized to the model's input size and
-//! ImageNet-normalised `[B, V, 3, H, W]`, semantic masks pooled to the patch grid as
+//! Batches of samples as GPU-ready tensors: images resized to the model's input size,
+//! RGB in [0, 1] `[B, V, 3, H, W]` (the model normalises them once, on the GPU), semantic masks pooled to the patch grid as
 //! per-category coverage fractions `[B, V, K, Hp, Wp]`, ego features `[B, 11]`, expert
 //! trajectories `[B, T, 3]`, plus the `Sample`s themselves (geometry, raters) for the trainer.
 //!
@@ -13,9 +13,6 @@ use crate::Tensor;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{sync_channel, Receiver};
 use std::sync::Arc;
-
-pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
-pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
 #[derive(Clone, Debug)]
 pub struct LoaderConfig {
@@ -89,7 +86,7 @@ pub struct HostBatch {
     pub hp: usize,
     pub wp: usize,
     pub horizon: usize,
-    /// [B, V, 3, H, W], ImageNet-normalised.
+    /// [B, V, 3, H, W], RGB in [0, 1] (before ImageNet normalisation, which the model does).
     pub images: Vec<f32>,
     /// [B, V, K, Hp, Wp]: fraction of each patch covered by category k (0 without masks).
     pub masks: Vec<f32>,
@@ -153,8 +150,9 @@ fn filter_taps(n_in: usize, n_out: usize) -> Vec<(usize, Vec<f32>)> {
         .collect()
 }
 
-/// Resize RGB8 (`w x h`) to `ow x oh` and ImageNet-normalise into `out` = [3, oh, ow].
-pub fn normalize_image(rgb: &[u8], w: usize, h: usize, ow: usize, oh: usize, out: &mut [f32]) {
+/// Resize RGB8 (`w x h`) to `ow x oh` into `out` = [3, oh, ow] with values in [0, 1] (the
+/// model normalises on the GPU, once).
+pub fn resize_image(rgb: &[u8], w: usize, h: usize, ow: usize, oh: usize, out: &mut [f32]) {
     assert_eq!(rgb.len(), w * h * 3);
     assert_eq!(out.len(), 3 * ow * oh);
     let (tx, ty) = (filter_taps(w, ow), filter_taps(h, oh));
@@ -176,7 +174,7 @@ pub fn normalize_image(rgb: &[u8], w: usize, h: usize, ow: usize, oh: usize, out
             }
         }
     }
-    // Vertical pass into planar [3, oh, ow], then normalise.
+    // Vertical pass into planar [3, oh, ow].
     for (y, (lo, ws)) in ty.iter().enumerate() {
         for x in 0..ow {
             let mut acc = [0f32; 3];
@@ -187,7 +185,7 @@ pub fn normalize_image(rgb: &[u8], w: usize, h: usize, ow: usize, oh: usize, out
                 }
             }
             for c in 0..3 {
-                out[(c * oh + y) * ow + x] = (acc[c] - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
+                out[(c * oh + y) * ow + x] = acc[c];
             }
         }
     }
@@ -320,7 +318,7 @@ pub fn make_batch(samples: Vec<Arc<Sample>>, cfg: &LoaderConfig) -> Result<HostB
             scope.spawn(move || {
                 for (((c, img), mask), valid) in part.iter_mut() {
                     let (w, h) = (c.calib.width as usize, c.calib.height as usize);
-                    normalize_image(&c.rgb, w, h, ow, oh, img);
+                    resize_image(&c.rgb, w, h, ow, oh, img);
                     if !c.mask_bits.is_empty() {
                         mask_coverage(&c.mask_bits, w, h, hp, wp, mask);
                         **valid = 1.0;

@@ -166,10 +166,18 @@ pub const IMAGENET: ImageNorm = ImageNorm {
     std: [0.229, 0.224, 0.225],
 };
 
-fn normalize(raw: &Tensor, b: usize, h: usize, w: usize, is_u8: bool, norm: &ImageNorm) -> Tensor {
+/// `layout`: 0 f32 HWC, 1 u8 HWC (four bytes per word), 2 f32 CHW.
+fn normalize(
+    raw: &Tensor,
+    b: usize,
+    h: usize,
+    w: usize,
+    layout: usize,
+    norm: &ImageNorm,
+) -> Tensor {
     let out = Tensor::empty(&[b, 3, h, w]);
     let n = out.numel();
-    let mut params = Params::new().u(n).u(h).u(w).u(is_u8 as usize);
+    let mut params = Params::new().u(n).u(h).u(w).u(layout);
     for v in norm.mean.iter().chain(&norm.std) {
         params = params.f(*v);
     }
@@ -207,7 +215,7 @@ pub fn normalize_u8_hwc(
         .collect();
     let len = words.len();
     let raw = Tensor::from_u32(&words, &[len])?;
-    Ok(normalize(&raw, b, h, w, true, norm))
+    Ok(normalize(&raw, b, h, w, 1, norm))
 }
 
 /// Normalise f32 RGB images [B, H, W, 3] with values in [0, 1] to [B, 3, H, W].
@@ -215,7 +223,17 @@ pub fn normalize_hwc(x: &Tensor, norm: &ImageNorm) -> Result<Tensor> {
     const OP: &str = "normalize_hwc";
     x.expect_dtype(OP, "images", DType::F32)?;
     match *x.shape() {
-        [b, h, w, 3] => Ok(normalize(x, b, h, w, false, norm)),
+        [b, h, w, 3] => Ok(normalize(x, b, h, w, 0, norm)),
         ref s => shape_err(OP, format!("images must be [B, H, W, 3], got {s:?}")),
+    }
+}
+
+/// Normalise f32 RGB images [B, 3, H, W] with values in [0, 1] (the model's input) in CHW.
+pub fn normalize_chw(x: &Tensor, norm: &ImageNorm) -> Result<Tensor> {
+    const OP: &str = "normalize_chw";
+    x.expect_dtype(OP, "images", DType::F32)?;
+    match *x.shape() {
+        [b, 3, h, w] => Ok(normalize(x, b, h, w, 2, norm)),
+        ref s => shape_err(OP, format!("images must be [B, 3, H, W], got {s:?}")),
     }
 }

@@ -15,6 +15,12 @@ pub enum Init {
     KaimingUniform {
         fan_in: usize,
     },
+    /// U(-b, b) with b = sqrt(6 / (fan_in + fan_out)): PyTorch's `xavier_uniform_`
+    /// (nn.MultiheadAttention's in_proj_weight).
+    XavierUniform {
+        fan_in: usize,
+        fan_out: usize,
+    },
     /// U(-1/sqrt(fan_in), 1/sqrt(fan_in)): PyTorch's default Linear bias.
     FanInUniform {
         fan_in: usize,
@@ -30,6 +36,10 @@ impl Init {
             Init::Normal(std) => (0..n).map(|_| rng.normal() * std).collect(),
             Init::KaimingUniform { fan_in } => {
                 let b = (6.0 / (6.0 * fan_in.max(1) as f32)).sqrt();
+                (0..n).map(|_| rng.range(-b, b)).collect()
+            }
+            Init::XavierUniform { fan_in, fan_out } => {
+                let b = (6.0 / (fan_in + fan_out).max(1) as f32).sqrt();
                 (0..n).map(|_| rng.range(-b, b)).collect()
             }
             Init::FanInUniform { fan_in } => {

@@ -6,6 +6,7 @@
 use super::{Init, LayerNorm, Linear, Mlp, Module};
 use crate::autodiff::{DropSeed, Graph, Param, Var};
 use crate::rng::Rng;
+use crate::tensor::Tensor;
 use crate::Result;
 
 #[derive(Clone, Debug)]
@@ -101,9 +102,20 @@ impl Block {
 
     /// x [B, T, D]; drop-path on both residual branches when `drop` is given.
     pub fn forward(&self, g: &Graph, x: &Var, drop: Option<(f32, DropSeed)>) -> Result<Var> {
+        self.forward_masked(g, x, drop, None)
+    }
+
+    /// `forward` with a key mask [B, T] (u32, 1 = attend): padding tokens are never attended.
+    pub fn forward_masked(
+        &self,
+        g: &Graph,
+        x: &Var,
+        drop: Option<(f32, DropSeed)>,
+        key_mask: Option<&Tensor>,
+    ) -> Result<Var> {
         let h = self.norm1.forward(g, x)?;
         let h = self.qkv.forward(g, &h)?;
-        let h = g.self_attention_packed(&h, self.heads, None)?;
+        let h = g.self_attention_packed(&h, self.heads, key_mask)?;
         let h = self.proj.forward(g, &h)?;
         let mut h = g.layer_scale(&h, &g.param(&self.ls1))?;
         if let Some((p, s)) = drop {

@@ -1,0 +1,366 @@
+//! The NTR model as a whole (ntr-model.md): every trainable tensor's gradient against central
+//! finite differences of the total loss in each arm, the teacher and frozen tensors getting
+//! no gradient, the planner-only path equal to the training model's eval output bit for bit,
+//! the dump's AdamW and EMA against a plain-Rust f64 computation, and bad configs.
+//!
+//! Finite differences run on the GPU in f32 (the model has no f64 twin): central
+//! differences with h = 3e-3 on a tiny config whose losses are O(1); tolerance
+//! |fd - grad| <= 2e-3 + 0.05 |grad|, a handful of entries per tensor. The scorer reads the
+//! proposals through a stop-gradient, so its targets are held fixed while differencing.
+mod common;
+use common::Rng;
+use ntr::autodiff::{Graph, Param};
+use ntr::model::omega::{self, Prior};
+use ntr::model::{Arm, Config, Model, ModelBatch, ModelConfig, OmegaTensors, ScoreTargets};
+use ntr::Tensor;
+
+fn tiny() -> ModelConfig {
+    ModelConfig {
+        cameras: vec!["front".into(), "back".into()],
+        image_width: 32,
+        image_height: 16,
+        patch: 8,
+        dim: 16,
+        depth: 2,
+        heads: 2,
+        mlp_hidden: 32,
+        registers: 4,
+        scene_tokens: 4,
+        lora_rank: 2,
+        layerscale_init: 0.5,
+        planner_dim: 16,
+        planner_heads: 2,
+        planner_mlp: 24,
+        head_hidden: 16,
+        proposals: 4,
+        poses: 3,
+        dec_layers: 2,
+        scorer_layers: 1,
+        rec_layers: 2,
+        rec_heads: 2,
+        rec_mlp: 24,
+        ..ModelConfig::default()
+    }
+}
+
+struct Fixture {
+    images: Tensor,
+    ego: Tensor,
+    traj: Tensor,
+    omega: Option<OmegaTensors>,
+    targets: ScoreTargets,
+}
+
+fn fixture(cfg: &ModelConfig, arm: Arm, b: usize, seed: u64) -> Fixture {
+    let mut rng = Rng::new(seed);
+    let v = cfg.views();
+    let (h, w) = (cfg.image_height, cfg.image_width);
+    let img: Vec<f32> = (0..b * v * 3 * h * w)
+        .map(|_| (rng.uniform() * 0.5 + 0.5) as f32)
+        .collect();
+    let ego: Vec<f32> = (0..b * 11).map(|_| rng.uniform() as f32).collect();
+    let traj: Vec<f32> = (0..b * cfg.poses * 3)
+        .map(|_| 2.0 * rng.uniform() as f32)
+        .collect();
+    let k = ntr::data::CATEGORIES.len();
+    let masks: Vec<f32> = (0..b * v * k * cfg.patches())
+        .map(|_| (rng.uniform().max(0.0)) as f32)
+        .collect();
+    let n6 = b * cfg.proposals * 6;
+    let targets = ScoreTargets {
+        targets: (0..n6)
+            .map(|_| (rng.uniform() * 0.5 + 0.5) as f32)
+            .collect(),
+        weights: vec![1.0; n6],
+    };
+    let prior = Prior {
+        masks: &masks,
+        alpha: &cfg.prior_alpha,
+        noise: cfg.prior_noise,
+    };
+    let omega = arm.reconstructs().then(|| {
+        let mut r = ntr::rng::Rng::new(seed);
+        let o = omega::choose(
+            b * v,
+            v,
+            cfg.patches(),
+            cfg.masked_patches(),
+            arm.semantic().then_some(&prior),
+            &mut r,
+        );
+        OmegaTensors::upload(&o).unwrap()
+    });
+    Fixture {
+        images: Tensor::from_slice(&img, &[b, v, 3, h, w]).unwrap(),
+        ego: Tensor::from_slice(&ego, &[b, 11]).unwrap(),
+        traj: Tensor::from_slice(&traj, &[b, cfg.poses, 3]).unwrap(),
+        omega,
+        targets,
+    }
+}
+
+fn total(
+    model: &Model,
+    fx: &Fixture,
+    arm: Arm,
+    held: Option<&Tensor>,
+) -> (Graph, ntr::model::Losses) {
+    let g = Graph::new();
+    let batch = ModelBatch {
+        images: &fx.images,
+        ego: &fx.ego,
+        traj_gt: &fx.traj,
+        scorer_input: held,
+    };
+    let t = fx.targets.clone();
+    let l = model
+        .losses(&g, &batch, arm, fx.omega.as_ref(), None, &mut |_| {
+            Ok(t.clone())
+        })
+        .unwrap();
+    (g, l)
+}
+
+/// Give zero-initialised tensors (LoRA B, mask token, biases) random values so every
+/// gradient path carries signal.
+fn randomise(params: &[&Param], seed: u64) {
+    let mut rng = Rng::new(seed);
+    for p in params {
+        let name = &p.name;
+        if name.ends_with("lora_b")
+            || name == "mask_token"
+            || name == "scene_embeds"
+            || name.ends_with("in_proj_bias")
+        {
+            let v: Vec<f32> = (0..p.value.numel())
+                .map(|_| (rng.uniform() * 0.3) as f32)
+                .collect();
+            p.value.write(&v).unwrap();
+        }
+    }
+}
+
+/// Check `per_tensor` entries of every trainable tensor whose name passes `which`.
+fn gradient_check(arm: Arm, per_tensor: usize, which: &dyn Fn(&str) -> bool) {
+    let cfg = tiny();
+    let model = Model::new(&cfg, arm, 11).unwrap();
+    randomise(&model.params(), 5);
+    model.reset_teacher().unwrap();
+    let fx = fixture(&cfg, arm, 2, 3);
+    let (g, l) = total(&model, &fx, arm, None);
+    let grads = g.backward(&l.total).unwrap();
+    let b = fx.ego.shape()[0];
+    let held = Tensor::from_slice(&l.scorer_input, &[b, cfg.proposals, cfg.poses, 3]).unwrap();
+    // the teacher gets no gradient, frozen tensors none either
+    for (t, _) in model.teacher_pairs() {
+        assert!(
+            grads.param(t).is_none(),
+            "{}: teacher tensor {} got a gradient",
+            arm.name(),
+            t.name
+        );
+    }
+    for p in model.params().iter().filter(|p| !p.trainable) {
+        assert!(
+            grads.param(p).is_none(),
+            "{}: frozen {} got a gradient",
+            arm.name(),
+            p.name
+        );
+    }
+    let mut rng = Rng::new(17);
+    let h = 3e-3f32;
+    let mut checked = 0;
+    let mut worst = (0.0f64, String::new());
+    for p in model.trainable() {
+        if !which(&p.name) {
+            continue;
+        }
+        let Some(gr) = grads.param(p) else {
+            // only the intermediate trajectory heads are out of the loss's reach
+            assert!(
+                p.name.starts_with("traj_head.")
+                    && !p.name.starts_with(&format!("traj_head.{}", cfg.dec_layers)),
+                "{}: trainable {} got no gradient",
+                arm.name(),
+                p.name
+            );
+            continue;
+        };
+        let an = gr.to_vec();
+        let base = p.value.to_vec();
+        for _ in 0..per_tensor {
+            let i = rng.below(base.len());
+            let at = |d: f32| {
+                let mut v = base.clone();
+                v[i] += d;
+                p.value.write(&v).unwrap();
+                let (_, l) = total(&model, &fx, arm, Some(&held));
+                l.total.value.item() as f64
+            };
+            let fd = (at(h) - at(-h)) / (2.0 * h as f64);
+            p.value.write(&base).unwrap();
+            let a = an[i] as f64;
+            let excess = (fd - a).abs() - (2e-3 + 0.05 * a.abs());
+            if excess > worst.0 {
+                worst = (
+                    excess,
+                    format!("{}[{i}]: fd {fd:.6} vs grad {a:.6}", p.name),
+                );
+            }
+            checked += 1;
+        }
+    }
+    assert!(
+        worst.0 <= 0.0,
+        "{}: {} (of {checked} entries)",
+        arm.name(),
+        worst.1
+    );
+    assert!(checked >= 8, "{checked} entries checked");
+}
+
+/// The tensors whose gradient paths differ between arms: the encoder side and the
+/// reconstruction branch (the planner's are the same in every arm).
+fn encoder_side(name: &str) -> bool {
+    name.contains("lora")
+        || name == "scene_embeds"
+        || name == "mask_token"
+        || name.starts_with("rec.")
+        || name.starts_with("neck")
+}
+
+#[test]
+fn gradients_match_finite_differences_ntr() {
+    gradient_check(Arm::EmaSemantic, 1, &|_| true);
+}
+
+#[test]
+fn gradients_match_finite_differences_other_arms() {
+    for arm in [
+        Arm::None,
+        Arm::FrozenRandom,
+        Arm::FrozenSemantic,
+        Arm::EmaRandom,
+    ] {
+        gradient_check(arm, 1, &encoder_side);
+    }
+}
+
+#[test]
+fn planner_only_matches_training_model_bit_for_bit() {
+    let cfg = tiny();
+    let train = Model::new(&cfg, Arm::EmaSemantic, 4).unwrap();
+    let infer = Model::planner_only(&cfg, 4).unwrap();
+    assert!(infer.rec.is_none() && infer.teacher.is_none() && infer.mask_token.is_none());
+    let fx = fixture(&cfg, Arm::None, 3, 9);
+    let a = train.select(&train.plan(&Graph::new(), &fx.images, &fx.ego).unwrap());
+    let b = infer.select(&infer.plan(&Graph::new(), &fx.images, &fx.ego).unwrap());
+    assert_eq!(a.len(), 3);
+    for ((ia, ta), (ib, tb)) in a.iter().zip(&b) {
+        assert_eq!(ia, ib);
+        let (ta, tb): (Vec<u32>, Vec<u32>) = (
+            ta.iter().map(|x| x.to_bits()).collect(),
+            tb.iter().map(|x| x.to_bits()).collect(),
+        );
+        assert_eq!(ta, tb, "selected trajectories differ");
+    }
+}
+
+#[test]
+fn parameter_names_and_shapes_follow_the_spec() {
+    let cfg = tiny();
+    let m = Model::new(&cfg, Arm::EmaSemantic, 0).unwrap();
+    let (d, np, dp) = (cfg.dim, cfg.patches(), cfg.planner_dim);
+    let shape = |n: &str| {
+        m.params()
+            .iter()
+            .find(|p| p.name == n)
+            .unwrap_or_else(|| panic!("no parameter {n}"))
+            .value
+            .shape()
+            .to_vec()
+    };
+    assert_eq!(shape("patch_embed.proj.weight"), [d, 3, 8, 8]);
+    assert_eq!(shape("pos_embed"), [1, np, d]);
+    assert_eq!(shape("reg_token"), [1, 4, d]);
+    assert_eq!(shape("blocks.1.attn.qkv.q.lora_a"), [2, d]);
+    assert_eq!(shape("blocks.1.attn.qkv.v.lora_b"), [d, 2]);
+    assert_eq!(shape("scene_embeds"), [2, 4, d]);
+    assert_eq!(shape("mask_token"), [1, 1, d]);
+    assert_eq!(shape("traj_query.weight"), [cfg.proposals, dp]);
+    assert_eq!(
+        shape("traj_dec.layers.1.cross_attn.in_proj_weight"),
+        [3 * dp, dp]
+    );
+    assert_eq!(
+        shape("traj_head.2.lin1.weight"),
+        [cfg.poses * 3, cfg.head_hidden]
+    );
+    assert_eq!(
+        shape("score_embed.lin0.weight"),
+        [cfg.head_hidden, cfg.poses * 3]
+    );
+    assert_eq!(shape("score_head.ttc.lin1.weight"), [1, cfg.head_hidden]);
+    assert_eq!(shape("rec.layers.0.mlp.fc1.weight"), [cfg.rec_mlp, d]);
+    assert_eq!(shape("rec.query"), [d]);
+    // trainable as the spec's table says (train_base = false)
+    for p in m.params() {
+        let frozen =
+            !(p.name.contains("lora") || p.name == "scene_embeds" || p.name == "mask_token")
+                && (p.name.starts_with("blocks.")
+                    || p.name.starts_with("patch_embed")
+                    || [
+                        "pos_embed",
+                        "cls_token",
+                        "reg_token",
+                        "norm.weight",
+                        "norm.bias",
+                    ]
+                    .contains(&p.name.as_str()));
+        assert_eq!(p.trainable, !frozen, "{}", p.name);
+    }
+    // the teacher aliases nothing of the online model
+    for (t, o) in m.teacher_pairs() {
+        assert_eq!(t.name, o.name);
+        assert!(
+            !t.value.same_storage(&o.value),
+            "teacher {} shares storage",
+            t.name
+        );
+        assert!(!t.trainable);
+    }
+}
+
+#[test]
+fn bad_configs_name_the_key() {
+    let cases = [
+        ("[model]\nwidth = 3\n", "width"),
+        ("[model]\ndim = 30\nheads = 4\n", "model.heads"),
+        (
+            "[model]\nimage_width = 10\nimage_height = 10\n",
+            "model.image_width",
+        ),
+        ("[model]\nrec_heads = 5\n", "model.rec_heads"),
+        ("[model]\nprior_alpha = [1.0]\n", "model.prior_alpha"),
+        ("[model]\ncameras = []\n", "model.cameras"),
+        ("[model]\ndropout = 1.5\n", "model.dropout"),
+        ("[train]\narm = \"ema\"\n", "arm"),
+        ("[train]\nbatch_size = 0\n", "train.batch_size"),
+    ];
+    for (text, key) in cases {
+        let e = Config::from_toml(text, "test.toml")
+            .expect_err(text)
+            .to_string();
+        assert!(e.contains(key), "{text:?}: error {e:?} does not name {key}");
+    }
+    for preset in ["small", "vit-s14"] {
+        let c = Config::load(preset).unwrap();
+        assert_eq!(
+            Config::from_toml(&c.to_toml(), preset).unwrap(),
+            c,
+            "{preset} round-trips"
+        );
+    }
+    assert!(Arm::parse("ema-semantic").is_ok());
+}

@@ -1,0 +1,264 @@
+//! The image encoder (online and teacher alike): ImageNet normalisation, patch embedding,
+//! mask-token replacement at Omega (masked view only), positional embedding on the patches,
+//! [scene, CLS, registers, patches] per camera, the ViT blocks with LoRA on q and v, and the
+//! final norm. The B*V camera sequences of a batch go through the blocks as one batch.
+//!
+//! Sequences are padded with masked keys to a multiple of 4 tokens, so CPU adapters can use
+//! the materialized-scores attention; padding never changes the real tokens' values.
+use super::config::ModelConfig;
+use crate::autodiff::{Graph, Param, Var};
+use crate::kernels::patch_embed::{normalize_chw, IMAGENET};
+use crate::nn::vit::{Block, VitConfig};
+use crate::nn::{Init, LayerNorm, Module};
+use crate::rng::Rng;
+use crate::tensor::Tensor;
+use crate::Result;
+use std::cell::RefCell;
+use std::collections::HashMap;
+
+#[derive(Clone)]
+pub struct Encoder {
+    pub patch_w: Param,
+    pub patch_b: Param,
+    pub pos_embed: Param,
+    pub cls_token: Param,
+    pub reg_token: Param,
+    pub blocks: Vec<Block>,
+    pub norm: LayerNorm,
+    pub scene_embeds: Param,
+    pub views: usize,
+    pub scene_tokens: usize,
+    pub registers: usize,
+    pub patches: usize,
+    pub dim: usize,
+    /// Key masks and zero padding by batch size (created once, reused every step).
+    pad_cache: RefCell<HashMap<usize, (Tensor, Tensor)>>,
+}
+
+/// Encoder outputs for B*V camera sequences.
+pub struct EncoderOut {
+    /// Scene tokens [B*V, N_s, D].
+    pub scene: Var,
+    /// Patch outputs [B*V, Np, D].
+    pub patches: Var,
+}
+
+pub fn vit_config(cfg: &ModelConfig) -> VitConfig {
+    VitConfig {
+        dim: cfg.dim,
+        depth: cfg.depth,
+        heads: cfg.heads,
+        mlp_hidden: cfg.mlp_hidden,
+        patch: cfg.patch,
+        in_chans: 3,
+        grid: cfg.grid(),
+        registers: cfg.registers,
+        scene_tokens: cfg.scene_tokens,
+        views: cfg.views(),
+        lora_rank: cfg.lora_rank,
+        ln_eps: 1e-6,
+        layerscale_init: cfg.layerscale_init,
+        train_base: cfg.train_base,
+    }
+}
+
+impl Encoder {
+    pub fn new(cfg: &ModelConfig, rng: &Rng) -> Encoder {
+        let vc = vit_config(cfg);
+        let (d, p, t) = (cfg.dim, cfg.patch, cfg.train_base);
+        let np = cfg.patches();
+        let patch_fan = 3 * p * p;
+        Encoder {
+            patch_w: Init::KaimingUniform { fan_in: patch_fan }.param(
+                "patch_embed.proj.weight",
+                &[d, 3, p, p],
+                rng,
+                t,
+            ),
+            patch_b: Init::FanInUniform { fan_in: patch_fan }.param(
+                "patch_embed.proj.bias",
+                &[d],
+                rng,
+                t,
+            ),
+            // timm: trunc_normal(std 0.02) for pos_embed, 1e-6 normal for cls / registers
+            pos_embed: Init::Normal(0.02).param("pos_embed", &[1, np, d], rng, t),
+            cls_token: Init::Normal(1e-6).param("cls_token", &[1, 1, d], rng, t),
+            reg_token: Init::Normal(1e-6).param("reg_token", &[1, cfg.registers, d], rng, t),
+            blocks: (0..cfg.depth)
+                .map(|i| Block::new(&format!("blocks.{i}"), &vc, rng))
+                .collect(),
+            norm: LayerNorm::new("norm", d, 1e-6, rng, t),
+            scene_embeds: Init::Normal(1e-6).param(
+                "scene_embeds",
+                &[cfg.views(), cfg.scene_tokens, d],
+                rng,
+                true,
+            ),
+            views: cfg.views(),
+            scene_tokens: cfg.scene_tokens,
+            registers: cfg.registers,
+            patches: np,
+            dim: d,
+            pad_cache: RefCell::default(),
+        }
+    }
+
+    /// Tokens per camera sequence before padding.
+    pub fn tokens(&self) -> usize {
+        self.scene_tokens + 1 + self.registers + self.patches
+    }
+
+    fn padding(&self) -> usize {
+        (4 - self.tokens() % 4) % 4
+    }
+
+    /// The key mask [sequences, T + pad] and the zero padding [1, pad, D].
+    fn pad_for(&self, sequences: usize) -> Result<(Tensor, Tensor)> {
+        if let Some(p) = self.pad_cache.borrow().get(&sequences) {
+            return Ok(p.clone());
+        }
+        let (t, pad) = (self.tokens(), self.padding());
+        let mask: Vec<u32> = (0..sequences * (t + pad))
+            .map(|i| (i % (t + pad) < t) as u32)
+            .collect();
+        let mask = Tensor::from_u32(&mask, &[sequences, t + pad])?;
+        let zeros = Tensor::zeros(&[1, pad.max(1), self.dim]);
+        let entry = (mask, zeros);
+        self.pad_cache.borrow_mut().insert(sequences, entry.clone());
+        Ok(entry)
+    }
+
+    /// images [B, V, 3, H, W] in [0, 1]; `mask` [B*V, Np] (u32, 1 = replaced by the mask
+    /// token) for the masked view. Dropout and drop-path: none in the backbone.
+    pub fn forward(
+        &self,
+        g: &Graph,
+        images: &Tensor,
+        mask: Option<(&Tensor, &Param)>,
+    ) -> Result<EncoderOut> {
+        let [b, v, 3, h, w] = *images.shape() else {
+            return crate::error::shape_err(
+                "encoder",
+                format!("images must be [B, V, 3, H, W], got {:?}", images.shape()),
+            );
+        };
+        if v != self.views {
+            return crate::error::shape_err(
+                "encoder",
+                format!(
+                    "images {:?} have {v} cameras, the model {}",
+                    images.shape(),
+                    self.views
+                ),
+            );
+        }
+        let n = b * v;
+        let x = normalize_chw(&images.reshape(&[n, 3, h, w])?, &IMAGENET)?;
+        let mut tok = g.patch_embed(&x, &g.param(&self.patch_w), &g.param(&self.patch_b))?;
+        if tok.shape()[1] != self.patches {
+            return crate::error::shape_err(
+                "encoder",
+                format!(
+                    "images {h}x{w} give {} patches, the model has {}",
+                    tok.shape()[1],
+                    self.patches
+                ),
+            );
+        }
+        if let Some((m, token)) = mask {
+            let t = g.reshape(&g.param(token), &[self.dim])?;
+            tok = g.mask_tokens(&tok, m, &t)?;
+        }
+        let tok = g.add_pos_embed(&tok, &g.param(&self.pos_embed), 0)?;
+        let scene = g.param(&self.scene_embeds);
+        let cls = g.param(&self.cls_token);
+        let reg = g.param(&self.reg_token);
+        let (key_mask, zeros) = self.pad_for(n)?;
+        let pad = self.padding();
+        let zeros = g.input(&zeros);
+        let mut parts = vec![&scene, &cls, &reg, &tok];
+        if pad > 0 {
+            parts.push(&zeros);
+        }
+        let mut x = g.concat_tokens(&parts)?;
+        let km = (pad > 0).then_some(&key_mask);
+        for blk in &self.blocks {
+            x = blk.forward_masked(g, &x, None, km)?;
+        }
+        let x = self.norm.forward(g, &x)?;
+        let first = self.scene_tokens + 1 + self.registers;
+        Ok(EncoderOut {
+            scene: g.slice_tokens(&x, 0, self.scene_tokens)?,
+            patches: g.slice_tokens(&x, first, first + self.patches)?,
+        })
+    }
+}
+
+impl Module for Encoder {
+    /// timm order for the backbone, then the scene tokens.
+    fn params(&self) -> Vec<&Param> {
+        let mut p = vec![
+            &self.cls_token,
+            &self.reg_token,
+            &self.pos_embed,
+            &self.patch_w,
+            &self.patch_b,
+        ];
+        for b in &self.blocks {
+            p.extend(b.params());
+        }
+        p.extend(self.norm.params());
+        p.push(&self.scene_embeds);
+        p
+    }
+}
+
+impl Encoder {
+    /// A deep copy (new buffers) with every tensor frozen: the teacher.
+    pub fn frozen_copy(&self) -> Result<Encoder> {
+        let mut t = self.clone();
+        t.pad_cache = RefCell::default();
+        let mut err = None;
+        t.visit_params_mut(&mut |p| match super::copy_param(p, false) {
+            Ok(c) => *p = c,
+            Err(e) => err = Some(e),
+        });
+        err.map_or(Ok(t), Err)
+    }
+
+    /// Every parameter, mutably, in `params()` order.
+    fn visit_params_mut(&mut self, f: &mut dyn FnMut(&mut Param)) {
+        fn linear(l: &mut crate::nn::Linear, f: &mut dyn FnMut(&mut Param)) {
+            f(&mut l.weight);
+            if let Some(b) = &mut l.bias {
+                f(b);
+            }
+            for a in &mut l.lora {
+                f(&mut a.a);
+                f(&mut a.b);
+            }
+        }
+        fn norm(n: &mut LayerNorm, f: &mut dyn FnMut(&mut Param)) {
+            f(&mut n.weight);
+            f(&mut n.bias);
+        }
+        f(&mut self.cls_token);
+        f(&mut self.reg_token);
+        f(&mut self.pos_embed);
+        f(&mut self.patch_w);
+        f(&mut self.patch_b);
+        for b in &mut self.blocks {
+            norm(&mut b.norm1, f);
+            linear(&mut b.qkv, f);
+            linear(&mut b.proj, f);
+            f(&mut b.ls1);
+            norm(&mut b.norm2, f);
+            linear(&mut b.mlp.fc1, f);
+            linear(&mut b.mlp.fc2, f);
+            f(&mut b.ls2);
+        }
+        norm(&mut self.norm, f);
+        f(&mut self.scene_embeds);
+    }
+}

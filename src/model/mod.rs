@@ -1,0 +1,321 @@
+//! The NTR model, exactly as `ntr-model.md` specifies it: the LoRA-adapted ViT encoder with
+//! scene tokens (online on the masked view, an EMA or frozen teacher on the clean view), the
+//! DrivoR planner and scorer on the scene tokens, and the reconstruction branch. The
+//! planner-only model (`Model::planner_only`) allocates no teacher, decoder or mask token.
+pub mod config;
+pub mod decoder;
+pub mod encoder;
+pub mod omega;
+pub mod planner;
+pub mod recon;
+pub mod targets;
+
+pub use config::{Arm, Config, ModelConfig, TrainConfig};
+pub use omega::Omega;
+pub use planner::SUBSCORES;
+
+use crate::autodiff::{DropSeed, Graph, Param, Var};
+use crate::kernels::{loss, tokens};
+use crate::nn::{Init, Module};
+use crate::rng::Rng;
+use crate::tensor::Tensor;
+use crate::Result;
+use encoder::Encoder;
+use planner::Planner;
+use recon::Reconstruction;
+use std::cell::RefCell;
+use std::collections::HashMap;
+
+#[derive(Clone)]
+pub struct Model {
+    pub cfg: ModelConfig,
+    pub encoder: Encoder,
+    pub planner: Planner,
+    /// Training only (arms with reconstruction).
+    pub mask_token: Option<Param>,
+    pub rec: Option<Reconstruction>,
+    pub teacher: Option<Encoder>,
+    /// Zero indices [B*V, m] by batch size (the rec query broadcast).
+    rec_zeros: RefCell<HashMap<usize, Tensor>>,
+}
+
+/// One batch on the GPU as the model takes it.
+pub struct ModelBatch<'a> {
+    /// [B, V, 3, H, W], RGB in [0, 1].
+    pub images: &'a Tensor,
+    /// [B, 11].
+    pub ego: &'a Tensor,
+    /// [B, T, 3].
+    pub traj_gt: &'a Tensor,
+    /// Held scorer input [B, N, T, 3] instead of the detached proposals (gradient checks).
+    pub scorer_input: Option<&'a Tensor>,
+}
+
+/// Omega of a batch on the GPU.
+pub struct OmegaTensors {
+    /// u32 [B*V, m].
+    pub indices: Tensor,
+    /// u32 [B*V, Np].
+    pub mask: Tensor,
+}
+
+impl OmegaTensors {
+    pub fn upload(o: &Omega) -> Result<OmegaTensors> {
+        let n = o.indices.len() / o.m.max(1);
+        Ok(OmegaTensors {
+            indices: Tensor::from_u32(&o.indices, &[n, o.m])?,
+            mask: Tensor::from_u32(&o.mask, &[n, o.patches])?,
+        })
+    }
+}
+
+/// Score targets and weights [B, N, 6] for the BCE terms (weight 0 where a sample has no
+/// scene geometry to score against).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ScoreTargets {
+    pub targets: Vec<f32>,
+    pub weights: Vec<f32>,
+}
+
+/// The loss terms of one forward, all [1] GPU scalars, in `LOSS_TERMS` order.
+pub struct Losses {
+    pub total: Var,
+    pub terms: Vec<(&'static str, Tensor)>,
+    /// The detached proposals the scorer saw, [B, N, T, 3] on the host.
+    pub scorer_input: Vec<f32>,
+    pub targets: ScoreTargets,
+    /// Teacher patch outputs [B*V, Np, D] (arms with reconstruction).
+    pub teacher_z: Option<Tensor>,
+    /// Every head's proposals, [B, N, T, 3] each (P_last last).
+    pub proposals: Vec<Var>,
+}
+
+/// Names of the logged loss terms, in order.
+pub const LOSS_TERMS: [&str; 11] = [
+    "total",
+    "plan",
+    "traj",
+    "score",
+    "score_nc",
+    "score_dac",
+    "score_ddc",
+    "score_ttc",
+    "score_ep",
+    "score_c",
+    "rec",
+];
+
+/// A deep copy of `p` (new buffer), trainable or not.
+pub fn copy_param(p: &Param, trainable: bool) -> Result<Param> {
+    let t = Tensor::empty(p.value.shape());
+    t.copy_from(&p.value)?;
+    Ok(Param::new(p.name.clone(), t, trainable))
+}
+
+impl Model {
+    /// The training model of `arm`, initialised from `seed` (a teacher only for arms with
+    /// reconstruction: a frozen-from-now copy of the online encoder).
+    pub fn new(cfg: &ModelConfig, arm: Arm, seed: u64) -> Result<Model> {
+        cfg.validate()?;
+        let mut m = Model::planner_only(cfg, seed)?;
+        if arm.reconstructs() {
+            let rng = Rng::new(seed);
+            m.mask_token = Some(Init::Zeros.param("mask_token", &[1, 1, cfg.dim], &rng, true));
+            m.rec = Some(Reconstruction::new(cfg, &rng));
+            m.teacher = Some(m.encoder.frozen_copy()?);
+        }
+        Ok(m)
+    }
+
+    /// The inference model: encoder and planner only.
+    pub fn planner_only(cfg: &ModelConfig, seed: u64) -> Result<Model> {
+        cfg.validate()?;
+        let rng = Rng::new(seed);
+        Ok(Model {
+            cfg: cfg.clone(),
+            encoder: Encoder::new(cfg, &rng),
+            planner: Planner::new(cfg, &rng),
+            mask_token: None,
+            rec: None,
+            teacher: None,
+            rec_zeros: RefCell::default(),
+        })
+    }
+
+    /// Every parameter of the online model (checkpoint order): encoder, mask token, planner,
+    /// reconstruction.
+    pub fn params(&self) -> Vec<&Param> {
+        let mut p = self.encoder.params();
+        p.extend(self.mask_token.as_ref());
+        p.extend(self.planner.params());
+        if let Some(r) = &self.rec {
+            p.extend(r.params());
+        }
+        p
+    }
+
+    pub fn trainable(&self) -> Vec<&Param> {
+        self.params().into_iter().filter(|p| p.trainable).collect()
+    }
+
+    /// The teacher's tensors and the online tensors they follow by EMA, pairwise.
+    pub fn teacher_pairs(&self) -> Vec<(&Param, &Param)> {
+        match &self.teacher {
+            None => Vec::new(),
+            Some(t) => t.params().into_iter().zip(self.encoder.params()).collect(),
+        }
+    }
+
+    /// Re-copy the online encoder into the teacher (after loading a backbone, say).
+    pub fn reset_teacher(&self) -> Result<()> {
+        for (t, o) in self.teacher_pairs() {
+            t.value.copy_from(&o.value)?;
+        }
+        Ok(())
+    }
+
+    fn rec_zeros_for(&self, n: usize, m: usize) -> Result<Tensor> {
+        if let Some(z) = self.rec_zeros.borrow().get(&n) {
+            return Ok(z.clone());
+        }
+        let z = Tensor::from_u32(&vec![0; n * m], &[n, m])?;
+        self.rec_zeros.borrow_mut().insert(n, z.clone());
+        Ok(z)
+    }
+
+    /// Eval-mode planner on a batch: proposals of every head and the score logits.
+    pub fn plan(&self, g: &Graph, images: &Tensor, ego: &Tensor) -> Result<planner::PlannerOut> {
+        let enc = self.encoder.forward(g, images, None)?;
+        self.planner.forward(g, &enc.scene, ego, None, None)
+    }
+
+    /// Selected proposal per sample and its trajectory [T, 3], from an eval-mode forward.
+    pub fn select(&self, out: &planner::PlannerOut) -> Vec<(usize, Vec<f32>)> {
+        let logits = out.logits.value.to_vec();
+        let props = out.proposals.last().expect("heads").value.to_vec();
+        let (n, t) = (self.cfg.proposals, self.cfg.poses);
+        logits
+            .chunks_exact(n * 6)
+            .zip(props.chunks_exact(n * t * 3))
+            .map(|(l, p)| {
+                let i = planner::select(l, &self.cfg.select_weights);
+                (i, p[i * t * 3..(i + 1) * t * 3].to_vec())
+            })
+            .collect()
+    }
+
+    /// The training forward and every loss term of `arm` (ntr-model.md "Losses").
+    /// `omega` is required for arms with reconstruction; `drop` enables dropout and
+    /// drop-path; `score_targets` maps the detached final proposals [B, N, T, 3] (host) to
+    /// the BCE targets (the PDM scorer, or fixed targets in a gradient check).
+    pub fn losses(
+        &self,
+        g: &Graph,
+        batch: &ModelBatch,
+        arm: Arm,
+        omega: Option<&OmegaTensors>,
+        drop: Option<DropSeed>,
+        score_targets: &mut dyn FnMut(&[f32]) -> Result<ScoreTargets>,
+    ) -> Result<Losses> {
+        let reconstructs = arm.reconstructs();
+        let (b, v) = (batch.images.shape()[0], self.cfg.views());
+        // teacher first, on the clean images, on a graph of its own with nothing trainable
+        let teacher_z = match (reconstructs, &self.teacher) {
+            (false, _) => None,
+            (true, None) => {
+                return Err(crate::Error::Config(format!(
+                    "model: arm {} needs a teacher; this model was built without one",
+                    arm.name()
+                )))
+            }
+            (true, Some(t)) => Some(t.forward(&Graph::new(), batch.images, None)?.patches.value),
+        };
+        let omega = match (reconstructs, omega) {
+            (true, Some(o)) => Some(o),
+            (true, None) => {
+                return Err(crate::Error::Config(format!(
+                    "model: arm {} needs Omega",
+                    arm.name()
+                )))
+            }
+            (false, _) => None,
+        };
+        let mask = omega.map(|o| (&o.mask, self.mask_token.as_ref().expect("training model")));
+        let enc = self.encoder.forward(g, batch.images, mask)?;
+        let out = self
+            .planner
+            .forward(g, &enc.scene, batch.ego, drop, batch.scorer_input)?;
+        let last = out.proposals.last().expect("heads");
+        let (traj, _winner) = g.wta_l1_loss(last, batch.traj_gt)?;
+        // the scorer's targets need the proposals on the host: the step's one readback
+        let scorer_input = last.value.to_vec();
+        let st = score_targets(&scorer_input)?;
+        let k = SUBSCORES.len();
+        let n_scores = b * self.cfg.proposals * k;
+        if st.targets.len() != n_scores || st.weights.len() != n_scores {
+            return crate::error::shape_err(
+                "score targets",
+                format!(
+                    "{} targets and {} weights for logits {:?}",
+                    st.targets.len(),
+                    st.weights.len(),
+                    out.logits.shape()
+                ),
+            );
+        }
+        let shape = out.logits.shape().to_vec();
+        let targets = Tensor::from_slice(&st.targets, &shape)?;
+        // score = sum_k mean_(b,n) BCE_k = mean over all (b, n, k) of 6 w BCE
+        let w6: Vec<f32> = st.weights.iter().map(|w| w * k as f32).collect();
+        let score = g.bce_with_logits(
+            &out.logits,
+            &targets,
+            Some(&Tensor::from_slice(&w6, &shape)?),
+        )?;
+        let plan = g.add(&traj, &score)?;
+        let mut per_score = Vec::with_capacity(k);
+        for j in 0..k {
+            let wj: Vec<f32> = w6
+                .iter()
+                .enumerate()
+                .map(|(i, w)| if i % k == j { *w } else { 0.0 })
+                .collect();
+            let wj = Tensor::from_slice(&wj, &shape)?;
+            per_score.push(loss::bce_with_logits(
+                &out.logits.value,
+                &targets,
+                Some(&wj),
+            )?);
+        }
+        let (total, rec) = match (&self.rec, omega, &teacher_z) {
+            (Some(r), Some(o), Some(z)) => {
+                let pos = g.param(&self.encoder.pos_embed);
+                let zeros = self.rec_zeros_for(b * v, o.indices.shape()[1])?;
+                let z_hat = r.forward(g, &enc.scene, &pos, &o.indices, &zeros)?;
+                let target = tokens::gather_tokens(z, &o.indices)?;
+                let rec = g.l1_loss(&z_hat, &target, None)?;
+                let total = g.weighted_sum(&[(1.0, &plan), (self.cfg.lambda_rec, &rec)])?;
+                (total, Some(rec.value))
+            }
+            _ => (plan.clone(), None),
+        };
+        let mut terms = vec![
+            ("total", total.value.clone()),
+            ("plan", plan.value.clone()),
+            ("traj", traj.value.clone()),
+            ("score", score.value.clone()),
+        ];
+        terms.extend(LOSS_TERMS[4..10].iter().copied().zip(per_score));
+        if let Some(r) = rec {
+            terms.push(("rec", r));
+        }
+        Ok(Losses {
+            total,
+            terms,
+            scorer_input,
+            targets: st,
+            teacher_z,
+            proposals: out.proposals,
+        })
+    }
+}

@@ -1,0 +1,59 @@
+//! The data a config trains on: the directory from `--data` or the config, or the embedded
+//! synthetic dataset (generated on first use under `runs/data`), read with the model's
+//! cameras, horizon and image size.
+use crate::data::gen::ensure_default_dataset;
+use crate::data::loader::{Loader, LoaderConfig};
+use crate::data::mcap::ReadOptions;
+use crate::model::Config;
+use crate::Result;
+use std::path::{Path, PathBuf};
+
+/// Where the embedded dataset is generated when no data directory is given.
+pub const DEFAULT_DATA_DIR: &str = "runs/data";
+
+/// The dataset root: `data`, else the config's `train.data`, else the embedded dataset.
+pub fn data_root(cfg: &Config, data: Option<&Path>) -> Result<PathBuf> {
+    match data
+        .map(Path::to_path_buf)
+        .or(cfg.train.data.as_ref().map(PathBuf::from))
+    {
+        Some(p) => Ok(p),
+        None => ensure_default_dataset(Path::new(DEFAULT_DATA_DIR)),
+    }
+}
+
+pub fn read_options(cfg: &Config) -> ReadOptions {
+    ReadOptions {
+        horizon: cfg.model.poses,
+        dt: cfg.model.pose_dt,
+        cameras: cfg.model.cameras.clone(),
+        ..ReadOptions::default()
+    }
+}
+
+/// A loader over `root/split` (or `root` itself when it has no such folder).
+pub fn loader(
+    cfg: &Config,
+    root: &Path,
+    split: &str,
+    batch: usize,
+    shuffle: bool,
+) -> Result<Loader> {
+    let dir = root.join(split);
+    let path = if dir.exists() {
+        dir
+    } else {
+        root.to_path_buf()
+    };
+    let lc = LoaderConfig {
+        batch_size: batch,
+        width: cfg.model.image_width as u32,
+        height: cfg.model.image_height as u32,
+        patch: cfg.model.patch as u32,
+        shuffle,
+        seed: cfg.train.seed,
+        drop_last: false,
+        ..LoaderConfig::default()
+    };
+    Loader::from_mcap(&path, &read_options(cfg), &lc)
+}

@@ -1,0 +1,183 @@
+//! `ntr grad-dump`: one training step on one batch of the embedded data, written as one
+//! safetensors file with the names of `ntr-model.md` ("Gradient dump"), so that an
+//! independent implementation can recompute every loss term, gradient, the AdamW step and
+//! the EMA. Dropout and drop-path are off.
+use super::optimizer::{ema, lr_at, Optimizer};
+use crate::autodiff::Graph;
+use crate::checkpoint;
+use crate::data::loader::HostBatch;
+use crate::model::{omega, targets, Arm, Config, Model, ModelBatch, OmegaTensors};
+use crate::rng::Rng;
+use crate::tensor::Tensor;
+use crate::Result;
+use std::collections::HashMap;
+use std::path::Path;
+
+/// Omega of a host batch for `arm` (None for the baseline), seeded by `rng`.
+pub fn omega_for(model: &Model, arm: Arm, hb: &HostBatch, rng: &mut Rng) -> Option<omega::Omega> {
+    let cfg = &model.cfg;
+    if !arm.reconstructs() {
+        return None;
+    }
+    let prior = arm.semantic().then(|| omega::Prior {
+        masks: &hb.masks,
+        alpha: &cfg.prior_alpha,
+        noise: cfg.prior_noise,
+    });
+    Some(omega::choose(
+        hb.batch * hb.views,
+        hb.views,
+        cfg.patches(),
+        cfg.masked_patches(),
+        prior.as_ref(),
+        rng,
+    ))
+}
+
+/// Run one step of `model` (built for `arm`) on `hb` and write the dump to `out`.
+pub fn write_dump(cfg: &Config, model: &Model, arm: Arm, hb: &HostBatch, out: &Path) -> Result<()> {
+    let mc = &model.cfg;
+    let gb = hb.upload()?;
+    let mut rng = Rng::new(cfg.train.seed).fork("omega");
+    let om = omega_for(model, arm, hb, &mut rng);
+    let om_t = om.as_ref().map(OmegaTensors::upload).transpose()?;
+    let batch = ModelBatch {
+        images: &gb.images,
+        ego: &gb.ego,
+        traj_gt: &gb.expert,
+        scorer_input: None,
+    };
+    let g = Graph::new();
+    let samples = hb.samples.clone();
+    let (n, t, dt) = (mc.proposals, mc.poses, mc.pose_dt);
+    let losses = model.losses(&g, &batch, arm, om_t.as_ref(), None, &mut |p| {
+        Ok(targets::pdm_targets(&samples, p, n, t, dt))
+    })?;
+    let grads = g.backward(&losses.total)?;
+
+    // everything before the step, read now (the step updates parameters in place)
+    let mut tensors: Vec<(String, Tensor)> = Vec::new();
+    let snapshot = |t: &Tensor| -> Result<Tensor> {
+        let c = Tensor::empty(t.shape());
+        c.copy_from(t)?;
+        Ok(c)
+    };
+    for p in model.params() {
+        tensors.push((format!("param.{}", p.name), snapshot(&p.value)?));
+    }
+    let trainable = model.trainable();
+    // a trainable tensor the loss does not reach (the intermediate trajectory heads: the
+    // loss is on the last head only) has gradient zero
+    for p in &trainable {
+        let gr = match grads.param(p) {
+            Some(gr) => gr.clone(),
+            None => Tensor::zeros(p.value.shape()),
+        };
+        tensors.push((format!("grad.{}", p.name), gr));
+    }
+    for (tp, _) in model.teacher_pairs() {
+        tensors.push((format!("teacher.{}", tp.name), snapshot(&tp.value)?));
+    }
+    let (b, v) = (hb.batch, hb.views);
+    tensors.push(("batch.images".into(), gb.images.clone()));
+    tensors.push(("batch.ego".into(), gb.ego.clone()));
+    tensors.push(("batch.traj_gt".into(), gb.expert.clone()));
+    let st_shape = [b, n, 6];
+    tensors.push((
+        "batch.score_targets".into(),
+        Tensor::from_slice(&losses.targets.targets, &st_shape)?,
+    ));
+    tensors.push((
+        "batch.score_weights".into(),
+        Tensor::from_slice(&losses.targets.weights, &st_shape)?,
+    ));
+    tensors.push((
+        "batch.scorer_input".into(),
+        Tensor::from_slice(&losses.scorer_input, &[b, n, t, 3])?,
+    ));
+    if let (Some(o), Some(z)) = (&om, &losses.teacher_z) {
+        tensors.push((
+            "batch.omega".into(),
+            Tensor::from_u32(&o.indices, &[b, v, o.m])?,
+        ));
+        tensors.push((
+            "batch.teacher_z".into(),
+            z.reshape(&[b, v, mc.patches(), mc.dim])?,
+        ));
+    }
+    for (name, val) in &losses.terms {
+        tensors.push((format!("loss.{name}"), val.clone()));
+    }
+
+    // one optimizer step (step 0 of the configured schedule) and the EMA
+    let lr = lr_at(cfg.train.lr, 0, cfg.train.steps);
+    let mut opt = Optimizer::new(&cfg.train, &trainable);
+    opt.step(&trainable, &grads, lr)?;
+    if arm.ema() {
+        ema(&model.teacher_pairs(), cfg.train.ema_momentum)?;
+    }
+    for p in model.params() {
+        tensors.push((format!("next.{}", p.name), p.value.clone()));
+    }
+    for (tp, _) in model.teacher_pairs() {
+        tensors.push((format!("teacher_next.{}", tp.name), tp.value.clone()));
+    }
+
+    let mut meta = HashMap::new();
+    meta.insert(
+        "config".to_string(),
+        serde_json::to_string(cfg).expect("config serialises"),
+    );
+    meta.insert("arm".to_string(), arm.name().to_string());
+    meta.insert("lr".to_string(), format!("{lr:e}"));
+    meta.insert(
+        "ema_momentum".to_string(),
+        cfg.train.ema_momentum.to_string(),
+    );
+    meta.insert("format".to_string(), "ntr-grad-dump-1".to_string());
+    let refs: Vec<(&str, &Tensor)> = tensors.iter().map(|(n, t)| (n.as_str(), t)).collect();
+    checkpoint::save(out, &refs, &meta)
+}
+
+/// `ntr grad-dump`.
+#[derive(clap::Args, Debug)]
+pub struct GradDumpArgs {
+    /// A preset (`small`, `vit-s14`) or a TOML file.
+    #[arg(long, default_value = "small")]
+    pub config: String,
+    /// Output safetensors file.
+    #[arg(long)]
+    pub out: std::path::PathBuf,
+    /// none, frozen-random, frozen-semantic, ema-random or ema-semantic (default: the config's).
+    #[arg(long)]
+    pub arm: Option<String>,
+    /// Data directory (default: the config's, else the embedded dataset).
+    #[arg(long)]
+    pub data: Option<std::path::PathBuf>,
+    /// Samples in the batch.
+    #[arg(long, default_value_t = 2)]
+    pub batch: usize,
+}
+
+pub fn run(args: &GradDumpArgs) -> Result<i32> {
+    let cfg = Config::load(&args.config)?;
+    let arm = match &args.arm {
+        Some(a) => Arm::parse(a)?,
+        None => cfg.train.arm,
+    };
+    let root = super::data::data_root(&cfg, args.data.as_deref())?;
+    let loader = super::data::loader(&cfg, &root, "train", args.batch, false)?;
+    let hb = loader.epoch(0).next().ok_or_else(|| {
+        crate::Error::Data(format!("grad-dump: no samples under {}", root.display()))
+    })??;
+    let model = Model::new(&cfg.model, arm, cfg.train.seed)?;
+    write_dump(&cfg, &model, arm, &hb, &args.out)?;
+    println!(
+        "grad-dump: arm {}, {} samples, {} trainable tensors -> {}",
+        arm.name(),
+        hb.batch,
+        model.trainable().len(),
+        args.out.display()
+    );
+    Ok(0)
+}
