@@ -4,6 +4,8 @@
 mod codec;
 mod msgs;
 mod reader;
+mod source;
+mod viz;
 mod writer;
 
 pub use codec::ImageFormat;
@@ -13,6 +15,7 @@ pub use msgs::{
 pub use reader::{
     camera_name, mcap_files, open_samples, ReadOptions, ReadReport, SampleStream, TopicStats,
 };
+pub use viz::{agent_height, colorize_mask, MASK_PALETTE};
 pub use writer::{Compression, SampleWriter, WriterOptions};
 
 /// Topic names of the ntr layout.
@@ -29,11 +32,21 @@ pub mod topic {
     pub const RATERS: &str = "/plan/raters";
     /// `ntr.SceneGeometry` (JSON).
     pub const GEOMETRY: &str = "/scene/geometry";
+    /// `foxglove.PosesInFrame` (frame `ego`): the expert trajectory, for Foxglove.
+    pub const EXPERT_POSES: &str = "/plan/expert/poses";
+    /// `foxglove.SceneUpdate` (frame `ego`): the scene geometry, for Foxglove's 3D panel.
+    pub const SCENE: &str = "/scene/update";
+    /// `foxglove.PosesInFrame` (frame `ego`) of rater `k` (the order of `/plan/raters`).
+    pub fn rater_poses(k: usize) -> String {
+        format!("/plan/raters/{k}/poses")
+    }
     /// Per-camera topic suffixes, see [`camera`].
     pub const IMAGE: &str = "/image";
     pub const CALIBRATION: &str = "/calibration";
     pub const EXTRINSICS: &str = "/extrinsics";
     pub const MASK: &str = "/mask";
+    /// `foxglove.CompressedImage` PNG RGB: the mask in `MASK_PALETTE` colours (for viewing).
+    pub const MASK_COLOR: &str = "/mask_color";
 
     /// `/cam/<name><suffix>`, e.g. `camera("front", IMAGE)` = `/cam/front/image`.
     pub fn camera(name: &str, suffix: &str) -> String {

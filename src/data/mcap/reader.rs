@@ -13,14 +13,13 @@
 //! the poses reach `horizon * dt` past it.
 use super::codec;
 use super::msgs::{EgoStateMsg, ExtrinsicsMsg, GeometryMsg, RatersMsg, TrajectoryMsg};
+use super::source::{self, Source, SourceError};
 use super::{data_err, topic};
 use crate::data::sample::*;
 use crate::error::{Error, Result};
 use foxglove::messages as fm;
 use prost::Message as _;
 use std::collections::{BTreeMap, HashMap, VecDeque};
-use std::fs::File;
-use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
 #[derive(Clone, Debug)]
@@ -165,7 +164,7 @@ impl Iterator for SampleStream {
             if self.current.is_none() {
                 let path = self.files.pop_front()?;
                 self.report.files.push(path.clone());
-                match FileReader::open(&path, &self.opts) {
+                match FileReader::open(&path, &mut self.report) {
                     Ok(r) => self.current = Some(r),
                     Err(e) => match self.fail(path, e) {
                         Some(e) => return Some(Err(e)),
@@ -260,6 +259,8 @@ fn classify(ch: &mcap::Channel) -> Role {
     let proto = ch.message_encoding == "protobuf";
     let json = ch.message_encoding == "json";
     match schema {
+        // The colourised mask is for viewing only.
+        _ if t.starts_with("/cam/") && t.ends_with(topic::MASK_COLOR) => Role::Ignored,
         "foxglove.CompressedImage" | "foxglove.RawImage" if proto => {
             if t.starts_with("/cam/") && t.ends_with(topic::MASK) {
                 Role::Mask(camera_name(t))
@@ -371,64 +372,9 @@ impl PoseTrack {
     }
 }
 
-/// Counts the bytes handed to the MCAP reader, to find the chunk an error happened in.
-struct Counting {
-    inner: BufReader<File>,
-    pos: std::sync::Arc<std::sync::atomic::AtomicU64>,
-}
-
-impl std::io::Read for Counting {
-    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
-        let n = self.inner.read(buf)?;
-        self.pos
-            .fetch_add(n as u64, std::sync::atomic::Ordering::Relaxed);
-        Ok(n)
-    }
-}
-
-/// The summary section (channels, chunk indexes), when the file still has one.
-fn read_summary(path: &Path) -> Option<mcap::Summary> {
-    use std::io::{Read, Seek};
-    let mut f = File::open(path).ok()?;
-    let size = f.metadata().ok()?.len();
-    let mut r = mcap::sans_io::SummaryReader::new_with_options(
-        mcap::sans_io::SummaryReaderOptions::default().with_file_size(size),
-    );
-    while let Some(ev) = r.next_event() {
-        match ev.ok()? {
-            mcap::sans_io::SummaryReadEvent::ReadRequest(n) => {
-                let got = f.read(r.insert(n)).ok()?;
-                r.notify_read(got);
-            }
-            mcap::sans_io::SummaryReadEvent::SeekRequest(to) => {
-                let p = f.seek(to).ok()?;
-                r.notify_seeked(p);
-            }
-        }
-    }
-    r.finish()
-}
-
-/// Log-time range of the chunk that starts last before byte `pos`.
-fn chunk_times(path: &Path, pos: u64) -> Option<(u64, u64, u64)> {
-    read_summary(path)?
-        .chunk_indexes
-        .iter()
-        .filter(|c| c.chunk_start_offset < pos)
-        .max_by_key(|c| c.chunk_start_offset)
-        .map(|c| {
-            (
-                c.chunk_start_offset,
-                c.message_start_time,
-                c.message_end_time,
-            )
-        })
-}
-
 struct FileReader {
     path: PathBuf,
-    msgs: mcap::io::MessageReader<Counting>,
-    pos: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    source: Source,
     roles: HashMap<u16, (Role, String)>,
     group: Option<Group>,
     pending: VecDeque<Pending>,
@@ -446,6 +392,8 @@ struct FileReader {
     sizes: HashMap<String, (u32, u32)>,
     last: Option<(u64, String)>,
     eof: bool,
+    /// The error that ended the message stream early, handed out after the samples before it.
+    cut: Option<Error>,
 }
 
 fn ns(s: f32) -> u64 {
@@ -467,34 +415,34 @@ fn camera_order(names: &mut [String]) {
 }
 
 impl FileReader {
-    fn open(path: &Path, _opts: &ReadOptions) -> Result<Self> {
-        let f = File::open(path)
-            .map_err(|e| data_err(format!("{}: cannot open: {e}", path.display())))?;
-        let options = mcap::sans_io::LinearReaderOptions::default()
-            .with_prevalidate_chunk_crcs(true)
-            .with_validate_data_section_crc(true)
-            .with_validate_summary_section_crc(true)
-            .with_record_length_limit(1 << 30);
-        let confirmed = read_summary(path)
-            .map(|s| {
-                s.channels
-                    .values()
-                    .filter_map(|c| match classify(c) {
-                        Role::Calibration(cam) => Some(cam),
-                        _ => None,
-                    })
-                    .collect()
+    fn open(path: &Path, report: &mut ReadReport) -> Result<Self> {
+        let cannot = |e: std::io::Error| data_err(format!("{}: cannot open: {e}", path.display()));
+        if let Some(why) = source::not_mcap(path).map_err(cannot)? {
+            return Err(data_err(format!(
+                "{}: not an MCAP file ({why})",
+                path.display()
+            )));
+        }
+        let (source, fallback) = Source::open(path).map_err(cannot)?;
+        if let Some(why) = fallback {
+            report.warn(format!(
+                "{}: {why}; reading in file order (messages out of log-time order are dropped)",
+                path.display()
+            ));
+        }
+        let confirmed = source
+            .channels()
+            .map(|chs| {
+                chs.filter_map(|c| match classify(c) {
+                    Role::Calibration(cam) => Some(cam),
+                    _ => None,
+                })
+                .collect()
             })
             .unwrap_or_default();
-        let pos = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
-        let src = Counting {
-            inner: BufReader::with_capacity(1 << 20, f),
-            pos: pos.clone(),
-        };
         Ok(FileReader {
             path: path.to_path_buf(),
-            msgs: mcap::io::MessageReader::new_with_options(src, options),
-            pos,
+            source,
             roles: HashMap::new(),
             group: None,
             pending: VecDeque::new(),
@@ -509,6 +457,7 @@ impl FileReader {
             sizes: HashMap::new(),
             last: None,
             eof: false,
+            cut: None,
         })
     }
 
@@ -519,9 +468,9 @@ impl FileReader {
         ))
     }
 
-    fn mcap_err(&self, e: mcap::McapError) -> Error {
+    fn mcap_err(&self, e: SourceError) -> Error {
         use mcap::McapError as E;
-        let kind = match &e {
+        let kind = match &e.err {
             E::UnexpectedEof | E::UnexpectedEoc | E::BadFooter => "truncated file",
             E::BadChunkCrc { .. } | E::BadDataCrc { .. } | E::BadSummaryCrc { .. } => "bad CRC",
             E::BadMagic => "not an MCAP file",
@@ -531,13 +480,13 @@ impl FileReader {
             Some((t, topic)) => format!("after log time {t} (last message on {topic})"),
             None => "before the first message".into(),
         };
-        if let Some((off, t0, t1)) = chunk_times(
-            &self.path,
-            self.pos.load(std::sync::atomic::Ordering::Relaxed),
-        ) {
-            at += &format!(", in the chunk at byte {off} with log times {t0}..{t1}");
+        if let Some(c) = e.chunk {
+            at += &format!(
+                ", in the chunk at byte {} with log times {}..{}",
+                c.start_offset, c.start_time, c.end_time
+            );
         }
-        data_err(format!("{}: {kind} {at}: {e}", self.path.display()))
+        data_err(format!("{}: {kind} {at}: {}", self.path.display(), e.err))
     }
 
     /// Pose source used for derived ego states.
@@ -583,16 +532,26 @@ impl FileReader {
                 }
             }
             if self.eof {
-                return None;
+                return self.cut.take().map(Err);
             }
-            match self.msgs.next() {
+            match self.source.next_message() {
                 None => {
                     self.eof = true;
                     if let Some(g) = self.group.take() {
                         self.close(g, opts);
                     }
                 }
-                Some(Err(e)) => return Some(Err(self.mcap_err(e))),
+                Some(Err(e)) => {
+                    // The samples before the error come out first; the open group may lack
+                    // messages that were in the lost part, so it is dropped.
+                    self.eof = true;
+                    self.cut = Some(self.mcap_err(e));
+                    if self.group.take().is_some() {
+                        report.drop_group(
+                            "possibly incomplete: the readable part of the file ends in it".into(),
+                        );
+                    }
+                }
                 Some(Ok(m)) => {
                     if let Err(e) = self.on_message(m, opts, report) {
                         return Some(Err(e));

@@ -2,6 +2,7 @@
 //! zstd-compressed chunks with message/chunk indexes and a summary so readers can seek.
 use super::codec::{self, ImageFormat};
 use super::msgs::{self, EgoStateMsg, ExtrinsicsMsg, GeometryMsg, RatersMsg, TrajectoryMsg};
+use super::viz::{self, yaw_quat};
 use super::{data_err, topic};
 use crate::data::sample::*;
 use crate::error::Result;
@@ -50,16 +51,6 @@ fn proto_schema<T: foxglove::Encode>() -> foxglove::Schema {
 
 fn timestamp(ns: u64) -> fm::Timestamp {
     fm::Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32)
-}
-
-fn yaw_quat(h: f32) -> fm::Quaternion {
-    let h = h as f64 * 0.5;
-    fm::Quaternion {
-        x: 0.0,
-        y: 0.0,
-        z: h.sin(),
-        w: h.cos(),
-    }
 }
 
 fn finite_poses(p: &[Pose2]) -> bool {
@@ -287,6 +278,8 @@ impl SampleWriter {
             t,
             &TrajectoryMsg::from_traj(&s.expert),
         )?;
+        let ts = timestamp(t);
+        self.put_proto(topic::EXPERT_POSES, t, &viz::poses_in_frame(&s.expert, ts))?;
         if !s.raters.is_empty() {
             self.put_json(
                 topic::RATERS,
@@ -294,6 +287,10 @@ impl SampleWriter {
                 t,
                 &RatersMsg::from_raters(&s.raters),
             )?;
+            for (k, r) in s.raters.iter().enumerate() {
+                let m = viz::poses_in_frame(&r.trajectory, ts);
+                self.put_proto(&topic::rater_poses(k), t, &m)?;
+            }
         }
         if let Some(g) = &s.geometry {
             self.put_json(
@@ -302,6 +299,7 @@ impl SampleWriter {
                 t,
                 &GeometryMsg::from_geometry(g),
             )?;
+            self.put_proto(topic::SCENE, t, &viz::scene_update(g, ts))?;
         }
         self.last_time = Some(t);
         Ok(())
@@ -351,6 +349,20 @@ impl SampleWriter {
                 .map_err(|e| self.err(t, format!("camera {name}: {e}")))?;
             self.put_proto(
                 &topic::camera(name, topic::MASK),
+                t,
+                &fm::CompressedImage {
+                    timestamp: ts,
+                    frame_id: frame.clone(),
+                    data: data.into(),
+                    format: "png".into(),
+                },
+            )?;
+            // Mono8 bits look black in an image panel: the same mask in palette colours.
+            let rgb = viz::colorize_mask(&c.mask_bits);
+            let data = codec::encode_rgb(&rgb, k.width, k.height, ImageFormat::Png)
+                .map_err(|e| self.err(t, format!("camera {name}: {e}")))?;
+            self.put_proto(
+                &topic::camera(name, topic::MASK_COLOR),
                 t,
                 &fm::CompressedImage {
                     timestamp: ts,
