@@ -989,3 +989,227 @@ fn data_info_command() {
     );
     let _ = s;
 }
+
+// ---- log-time order, damaged summaries, files that are not MCAP ----
+
+/// Every message of `src`, in file order (the file's bytes live until the test ends).
+fn messages(src: &Path) -> Vec<::mcap::Message<'static>> {
+    let bytes: &'static [u8] = Box::leak(std::fs::read(src).unwrap().into_boxed_slice());
+    ::mcap::MessageStream::new(bytes)
+        .unwrap()
+        .map(|m| m.unwrap())
+        .collect()
+}
+
+/// Writes `groups` of messages in that order; each group ends its chunk when `chunk_per_group`
+/// (so chunks follow the groups' order), else chunks are cut every 4 kB.
+fn write_groups(dst: &Path, groups: &[Vec<::mcap::Message<'static>>], chunk_per_group: bool) {
+    let f = std::io::BufWriter::new(std::fs::File::create(dst).unwrap());
+    let mut w = ::mcap::WriteOptions::new()
+        .chunk_size((!chunk_per_group).then_some(4096))
+        .create(f)
+        .unwrap();
+    for g in groups {
+        for m in g {
+            w.write(m).unwrap();
+        }
+        if chunk_per_group {
+            w.flush().unwrap();
+        }
+    }
+    w.finish().unwrap();
+}
+
+fn read_with_report(path: &Path) -> (Vec<Sample>, ReadReport) {
+    let mut st = open_samples(path, &ReadOptions::default()).unwrap();
+    let v = st.by_ref().collect::<ntr::Result<Vec<_>>>().unwrap();
+    (v, st.into_report())
+}
+
+#[test]
+fn file_written_topic_by_topic_reads_in_log_time_order() {
+    let d = tmp("topics");
+    let (good, s) = good_file(&d, 4);
+    let mut by_topic: std::collections::BTreeMap<String, Vec<_>> = Default::default();
+    for m in messages(&good) {
+        by_topic.entry(m.channel.topic.clone()).or_default().push(m);
+    }
+    let groups: Vec<_> = by_topic.into_values().collect();
+    let path = d.join("by_topic.mcap");
+    write_groups(&path, &groups, false);
+    // The file really is out of order: log times go back between topics.
+    let times: Vec<u64> = messages(&path).iter().map(|m| m.log_time).collect();
+    assert!(times.windows(2).any(|w| w[1] < w[0]));
+    let (got, report) = read_with_report(&path);
+    assert_eq!(got, s);
+    assert!(report.warnings.is_empty(), "{:?}", report.warnings);
+    assert!(report.dropped.is_empty(), "{:?}", report.dropped);
+}
+
+#[test]
+fn chunks_in_reverse_time_order() {
+    let d = tmp("chunks");
+    let (good, s) = good_file(&d, 4);
+    let mut by_time: std::collections::BTreeMap<u64, Vec<_>> = Default::default();
+    for m in messages(&good) {
+        by_time.entry(m.log_time).or_default().push(m);
+    }
+    let groups: Vec<_> = by_time.into_values().rev().collect();
+    let path = d.join("reversed.mcap");
+    write_groups(&path, &groups, true);
+    let bytes = std::fs::read(&path).unwrap();
+    let chunks = ::mcap::Summary::read(&bytes)
+        .unwrap()
+        .unwrap()
+        .chunk_indexes;
+    assert!(chunks.len() >= 4);
+    assert!(chunks[0].message_start_time > chunks[chunks.len() - 1].message_start_time);
+    let (got, report) = read_with_report(&path);
+    assert_eq!(got, s);
+    assert!(report.dropped.is_empty(), "{:?}", report.dropped);
+}
+
+#[test]
+fn cut_or_corrupt_summary_keeps_every_sample() {
+    let d = tmp("summary_damage");
+    let (good, s) = good_file(&d, 4);
+    let bytes = std::fs::read(&good).unwrap();
+    let cut = d.join("cut100.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() - 100]).unwrap();
+    let (got, report) = read_with_report(&cut);
+    assert_eq!(got, s);
+    assert!(
+        report
+            .warnings
+            .iter()
+            .any(|w| w.contains("cut100.mcap") && w.contains("footer") && w.contains("file order")),
+        "{:?}",
+        report.warnings
+    );
+    // A flipped byte inside the summary section (its start is in the footer).
+    let footer = bytes.len() - 8 - 29;
+    let start = u64::from_le_bytes(bytes[footer + 9..footer + 17].try_into().unwrap()) as usize;
+    let mut bad = bytes.clone();
+    bad[start + 12] ^= 0x55;
+    let corrupt = d.join("corrupt_summary.mcap");
+    std::fs::write(&corrupt, &bad).unwrap();
+    let (got, report) = read_with_report(&corrupt);
+    assert_eq!(got, s);
+    assert!(
+        report
+            .warnings
+            .iter()
+            .any(|w| w.contains("corrupt summary") && w.contains("file order")),
+        "{:?}",
+        report.warnings
+    );
+    // A chunk index pointing at the wrong byte (summary CRC left out, so only the chunk
+    // header check sees it).
+    let mut chunks = ::mcap::Summary::read(&bytes)
+        .unwrap()
+        .unwrap()
+        .chunk_indexes;
+    chunks[1].chunk_start_offset += 1;
+    let moved = chunk_header_mismatch(&good, &d.join("moved_index.mcap"), &chunks);
+    let (got, report) = read_with_report(&moved);
+    assert_eq!(got, s);
+    assert!(
+        report
+            .warnings
+            .iter()
+            .any(|w| w.contains("does not match its index")),
+        "{:?}",
+        report.warnings
+    );
+}
+
+/// `src`'s data section followed by a summary holding `chunks` as its chunk indexes (and
+/// the channels and schemas), with no summary CRC.
+fn chunk_header_mismatch(
+    src: &Path,
+    dst: &Path,
+    chunks: &[::mcap::records::ChunkIndex],
+) -> PathBuf {
+    use std::io::Write;
+    let bytes = std::fs::read(src).unwrap();
+    let summary = ::mcap::Summary::read(&bytes).unwrap().unwrap();
+    let footer = bytes.len() - 8 - 29;
+    let start = u64::from_le_bytes(bytes[footer + 9..footer + 17].try_into().unwrap()) as usize;
+    let mut out = bytes[..start].to_vec();
+    let record = |out: &mut Vec<u8>, op: u8, body: &[u8]| {
+        out.push(op);
+        out.extend((body.len() as u64).to_le_bytes());
+        out.extend(body);
+    };
+    let summary_start = out.len() as u64;
+    for c in chunks {
+        let mut b = Vec::new();
+        for v in [
+            c.message_start_time,
+            c.message_end_time,
+            c.chunk_start_offset,
+            c.chunk_length,
+        ] {
+            b.extend(v.to_le_bytes());
+        }
+        b.extend(((c.message_index_offsets.len() * 10) as u32).to_le_bytes());
+        for (k, v) in &c.message_index_offsets {
+            b.extend(k.to_le_bytes());
+            b.extend(v.to_le_bytes());
+        }
+        b.extend(c.message_index_length.to_le_bytes());
+        b.extend((c.compression.len() as u32).to_le_bytes());
+        b.extend(c.compression.as_bytes());
+        b.extend(c.compressed_size.to_le_bytes());
+        b.extend(c.uncompressed_size.to_le_bytes());
+        record(&mut out, ::mcap::records::op::CHUNK_INDEX, &b);
+    }
+    let str_ = |b: &mut Vec<u8>, s: &str| {
+        b.extend((s.len() as u32).to_le_bytes());
+        b.extend(s.as_bytes());
+    };
+    for sc in summary.schemas.values() {
+        let mut b = sc.id.to_le_bytes().to_vec();
+        str_(&mut b, &sc.name);
+        str_(&mut b, &sc.encoding);
+        b.extend((sc.data.len() as u32).to_le_bytes());
+        b.extend(sc.data.iter());
+        record(&mut out, ::mcap::records::op::SCHEMA, &b);
+    }
+    for ch in summary.channels.values() {
+        let mut b = ch.id.to_le_bytes().to_vec();
+        b.extend(ch.schema.as_ref().map_or(0, |s| s.id).to_le_bytes());
+        str_(&mut b, &ch.topic);
+        str_(&mut b, &ch.message_encoding);
+        b.extend(0u32.to_le_bytes());
+        record(&mut out, ::mcap::records::op::CHANNEL, &b);
+    }
+    let mut b = summary_start.to_le_bytes().to_vec();
+    b.extend(0u64.to_le_bytes());
+    b.extend(0u32.to_le_bytes());
+    record(&mut out, ::mcap::records::op::FOOTER, &b);
+    out.extend(::mcap::MAGIC);
+    std::fs::File::create(dst).unwrap().write_all(&out).unwrap();
+    dst.to_path_buf()
+}
+
+#[test]
+fn empty_and_text_files_are_not_mcap() {
+    let d = tmp("notmcap");
+    for (name, bytes) in [
+        ("empty.mcap", &b""[..]),
+        (
+            "notes.mcap",
+            &b"just some text, long enough to look like a file\n"[..],
+        ),
+        ("short.mcap", &b"\x89MC"[..]),
+    ] {
+        let p = d.join(name);
+        std::fs::write(&p, bytes).unwrap();
+        let m = expect_err(
+            read_all(&p, &ReadOptions::default()),
+            &[name, "not an MCAP file"],
+        );
+        assert!(!m.contains("truncated"), "{m}");
+    }
+}
