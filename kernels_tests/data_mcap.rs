@@ -907,7 +907,15 @@ fn nan_in_foreign_pose() {
 fn python_mcap_reads_our_files() {
     let d = tmp("py");
     let path = d.join("py.mcap");
-    let samples = synth::samples(14, 3, &SIZES[..2], true);
+    let mut samples = synth::samples(14, 3, &SIZES[..2], true);
+    // Every sample with geometry and a rater, so that every Foxglove topic is there.
+    let donor = synth::samples(21, 6, &SIZES[..2], true);
+    let geometry = donor.iter().find_map(|x| x.geometry.clone());
+    let rater = donor.iter().find_map(|x| x.raters.first().cloned());
+    for x in &mut samples {
+        x.geometry = geometry.clone();
+        x.raters = rater.clone().into_iter().collect();
+    }
     write(&path, &samples, &WriterOptions::default(), ImageFormat::Png);
     let Some(stdout) = common::run_python(
         "mcap, mcap_protobuf",
@@ -927,6 +935,16 @@ fn python_mcap_reads_our_files() {
         stdout.contains(&format!("decoded /cam/front/image png {w}x{h}")),
         "{stdout}"
     );
+    let n = samples[0].expert.poses.len();
+    for want in [
+        "protobuf /scene/update SceneUpdate entities".to_string(),
+        format!("protobuf /plan/expert/poses PosesInFrame poses {n} frame ego"),
+        "protobuf /plan/raters/0/poses PosesInFrame".into(),
+        "protobuf /cam/front/mask_color CompressedImage".into(),
+        "/scene/update foxglove.SceneUpdate 3".into(),
+    ] {
+        assert!(stdout.contains(&want), "missing '{want}' in:\n{stdout}");
+    }
 }
 
 #[test]
@@ -1211,5 +1229,140 @@ fn empty_and_text_files_are_not_mcap() {
             &[name, "not an MCAP file"],
         );
         assert!(!m.contains("truncated"), "{m}");
+    }
+}
+
+#[test]
+fn truncated_data_section_yields_the_samples_before_the_cut() {
+    let d = tmp("trunc_prefix");
+    let (good, s) = good_file(&d, 6);
+    let bytes = std::fs::read(&good).unwrap();
+    let bad = d.join("cut.mcap");
+    std::fs::write(&bad, &bytes[..bytes.len() * 6 / 10]).unwrap();
+    let mut got = Vec::new();
+    let mut st = open_samples(&bad, &ReadOptions::default()).unwrap();
+    let err = loop {
+        match st.next() {
+            Some(Ok(x)) => got.push(x),
+            Some(Err(e)) => break e.to_string(),
+            None => panic!("expected an error after {} samples", got.len()),
+        }
+    };
+    assert!(err.contains("truncated"), "{err}");
+    assert!(!got.is_empty() && got.len() < s.len());
+    assert_eq!(got[..], s[..got.len()]);
+    assert!(st.next().is_none());
+}
+
+// ---- Foxglove-standard topics ----
+
+fn yaw_of(q: &foxglove::messages::Quaternion) -> f64 {
+    (2.0 * (q.w * q.z + q.x * q.y)).atan2(1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+}
+
+fn check_poses(m: &foxglove::messages::PosesInFrame, tr: &Trajectory) {
+    assert_eq!(m.frame_id, "ego");
+    assert_eq!(m.poses.len(), tr.poses.len());
+    for (p, want) in m.poses.iter().zip(&tr.poses) {
+        let pos = p.position.unwrap();
+        assert_eq!((pos.x as f32, pos.y as f32), (want.x, want.y));
+        let dh = yaw_of(&p.orientation.unwrap()) - want.heading as f64;
+        assert!(dh.sin().abs() < 1e-6, "heading {dh}");
+    }
+}
+
+#[test]
+fn foxglove_topics_are_written_and_decode() {
+    use foxglove::messages as fm;
+    let d = tmp("foxglove");
+    let path = d.join("fox.mcap");
+    let (w, h) = (20, 10);
+    let s = synth::samples(21, 6, &[(w, h)], true);
+    assert!(s.iter().any(|x| x.geometry.is_some()) && s.iter().any(|x| !x.raters.is_empty()));
+    write(&path, &s, &WriterOptions::default(), ImageFormat::Png);
+    let at = |t: u64| s.iter().find(|x| x.timestamp_ns == t).unwrap();
+    let mut counts: std::collections::BTreeMap<String, usize> = Default::default();
+    for m in messages(&path) {
+        let x = at(m.log_time);
+        let schema = m.channel.schema.as_ref().unwrap().name.as_str();
+        let topic = m.channel.topic.as_str();
+        match topic {
+            "/scene/update" => {
+                assert_eq!(schema, "foxglove.SceneUpdate");
+                let u = fm::SceneUpdate::decode(&m.data[..]).unwrap();
+                let g = x.geometry.as_ref().unwrap();
+                assert_eq!(u.deletions[0].r#type, 1, "delete all first");
+                let e = |id: &str| u.entities.iter().find(|e| e.id == id).unwrap();
+                assert!(u.entities.iter().all(|e| e.frame_id == "ego"));
+                assert_eq!(e("drivable_area").lines.len(), g.drivable_area.len());
+                assert_eq!(e("route").lines[0].points.len(), g.route.len());
+                for (i, a) in g.agents.iter().enumerate() {
+                    let c = &e(&format!("agent/{i}")).cubes[0];
+                    let (size, pos) = (c.size.unwrap(), c.pose.unwrap().position.unwrap());
+                    assert_eq!((size.x as f32, size.y as f32), (a.length, a.width));
+                    assert_eq!(size.z, agent_height(a.kind));
+                    assert_eq!((pos.x as f32, pos.y as f32), (a.poses[0].x, a.poses[0].y));
+                }
+                for (i, l) in g.traffic_lights.iter().enumerate() {
+                    let e = e(&format!("traffic_light/{i}"));
+                    let state = format!("{:?}", l.states[0]).to_lowercase();
+                    assert_eq!(e.metadata[0].value, state);
+                    let c = e.lines[0].color.unwrap();
+                    let want = match l.states[0] {
+                        LightState::Red => (1.0, 0.1),
+                        LightState::Green => (0.1, 0.9),
+                        LightState::Yellow => (1.0, 0.85),
+                        LightState::Unknown => (0.5, 0.5),
+                    };
+                    assert_eq!((c.r, c.g), want, "{state}");
+                }
+            }
+            "/plan/expert/poses" => {
+                assert_eq!(schema, "foxglove.PosesInFrame");
+                check_poses(&fm::PosesInFrame::decode(&m.data[..]).unwrap(), &x.expert);
+            }
+            t if t.starts_with("/plan/raters/") => {
+                assert_eq!(schema, "foxglove.PosesInFrame");
+                let k: usize = t.split('/').nth(3).unwrap().parse().unwrap();
+                let tr = &x.raters[k].trajectory;
+                check_poses(&fm::PosesInFrame::decode(&m.data[..]).unwrap(), tr);
+            }
+            "/cam/front/mask_color" => {
+                assert_eq!(schema, "foxglove.CompressedImage");
+                let c = fm::CompressedImage::decode(&m.data[..]).unwrap();
+                assert_eq!(
+                    (c.format.as_str(), c.frame_id.as_str()),
+                    ("png", "cam_front")
+                );
+                let img = image::load_from_memory(&c.data).unwrap().to_rgb8();
+                assert_eq!(img.dimensions(), (w, h));
+                assert_eq!(img.into_raw(), colorize_mask(&x.cameras[0].mask_bits));
+            }
+            _ => continue,
+        }
+        *counts.entry(topic.to_string()).or_default() += 1;
+    }
+    let with_geometry = s.iter().filter(|x| x.geometry.is_some()).count();
+    let max_raters = s.iter().map(|x| x.raters.len()).max().unwrap();
+    assert_eq!(counts["/scene/update"], with_geometry);
+    assert_eq!(counts["/plan/expert/poses"], s.len());
+    assert_eq!(counts["/cam/front/mask_color"], s.len());
+    for k in 0..max_raters {
+        let n = s.iter().filter(|x| x.raters.len() > k).count();
+        assert_eq!(counts[&format!("/plan/raters/{k}/poses")], n);
+    }
+    // The palette: top category wins, none is black.
+    let px = colorize_mask(&[0, 1 << 3, 0b11, 0xff]);
+    let want = [[0, 0, 0], MASK_PALETTE[3], MASK_PALETTE[1], MASK_PALETTE[1]].concat();
+    assert_eq!(px, want);
+    // The reader ignores the viewing topics and reads the same samples.
+    let (got, report) = read_with_report(&path);
+    assert_eq!(got, s);
+    for t in [
+        "/scene/update",
+        "/plan/expert/poses",
+        "/cam/front/mask_color",
+    ] {
+        assert!(!report.topics[t].used, "{t} should be ignored");
     }
 }

@@ -3,7 +3,9 @@
 Usage: python3 read_mcap.py FILE.mcap
 Prints one line per topic: `<topic> <schema> <message count>`, then decodes the first
 /cam/front/image (foxglove.CompressedImage, via mcap-protobuf-support) and prints
-`decoded <topic> <format> <W>x<H>` (the size read from the PNG/JPEG header).
+`decoded <topic> <format> <W>x<H>` (the size read from the PNG/JPEG header), then decodes
+the first message of every protobuf topic and prints `protobuf <topic> <message type>`
+(with the entity count for a SceneUpdate and the pose count for a PosesInFrame).
 """
 import struct
 import sys
@@ -34,7 +36,10 @@ def main(path: str) -> int:
         assert summary is not None and summary.statistics is not None, "no summary section"
         counts = Counter()
         names = {}
+        proto = set()
         for schema, channel, _message in reader.iter_messages():
+            if channel.message_encoding == "protobuf":
+                proto.add(channel.topic)
             counts[channel.topic] += 1
             names[channel.topic] = schema.name if schema else "(none)"
         for topic in sorted(counts):
@@ -48,6 +53,21 @@ def main(path: str) -> int:
         else:
             print("no /cam/front/image message", file=sys.stderr)
             return 1
+        f.seek(0)
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        first = {}
+        for _schema, channel, _message, msg in reader.iter_decoded_messages(topics=sorted(proto)):
+            if channel.topic not in first:
+                first[channel.topic] = msg
+        for topic in sorted(first):
+            msg = first[topic]
+            name = type(msg).__name__
+            extra = ""
+            if name == "SceneUpdate":
+                extra = f" entities {len(msg.entities)}"
+            elif name == "PosesInFrame":
+                extra = f" poses {len(msg.poses)} frame {msg.frame_id}"
+            print(f"protobuf {topic} {name}{extra}")
     return 0
 
 
