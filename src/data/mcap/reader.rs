@@ -38,8 +38,8 @@ pub struct ReadOptions {
     pub cameras: Vec<String>,
     /// Step in seconds of the finite differences giving velocity and acceleration from poses.
     pub diff_dt: f32,
-    /// Do not print skipped files to stderr (they are in the report either way; `NTR_QUIET=1`
-    /// does the same).
+    /// Do not print skipped files and file-order fallbacks to stderr (they are in the report
+    /// either way; `NTR_QUIET=1` does the same).
     pub quiet: bool,
 }
 
@@ -164,7 +164,7 @@ impl Iterator for SampleStream {
             if self.current.is_none() {
                 let path = self.files.pop_front()?;
                 self.report.files.push(path.clone());
-                match FileReader::open(&path, &mut self.report) {
+                match FileReader::open(&path, &self.opts, &mut self.report) {
                     Ok(r) => self.current = Some(r),
                     Err(e) => match self.fail(path, e) {
                         Some(e) => return Some(Err(e)),
@@ -200,7 +200,7 @@ impl SampleStream {
                 Error::Data(m) => m,
                 other => other.to_string(),
             };
-            if !self.opts.quiet && std::env::var("NTR_QUIET").map_or(true, |v| v == "0") {
+            if !quiet(&self.opts) {
                 eprintln!("ntr: skipping bad file: {msg}");
             }
             self.report.skipped_files.push((path, msg));
@@ -210,6 +210,11 @@ impl SampleStream {
             Some(e)
         }
     }
+}
+
+/// `ReadOptions::quiet` or `NTR_QUIET` set (other than 0): print nothing to stderr.
+fn quiet(opts: &ReadOptions) -> bool {
+    opts.quiet || std::env::var("NTR_QUIET").is_ok_and(|v| v != "0")
 }
 
 // ---- per file ----
@@ -415,7 +420,7 @@ fn camera_order(names: &mut [String]) {
 }
 
 impl FileReader {
-    fn open(path: &Path, report: &mut ReadReport) -> Result<Self> {
+    fn open(path: &Path, opts: &ReadOptions, report: &mut ReadReport) -> Result<Self> {
         let cannot = |e: std::io::Error| data_err(format!("{}: cannot open: {e}", path.display()));
         if let Some(why) = source::not_mcap(path).map_err(cannot)? {
             return Err(data_err(format!(
@@ -425,10 +430,14 @@ impl FileReader {
         }
         let (source, fallback) = Source::open(path).map_err(cannot)?;
         if let Some(why) = fallback {
-            report.warn(format!(
+            let w = format!(
                 "{}: {why}; reading in file order (messages out of log-time order are dropped)",
                 path.display()
-            ));
+            );
+            if !quiet(opts) {
+                eprintln!("ntr: warning: {w}");
+            }
+            report.warn(w);
         }
         let confirmed = source
             .channels()
