@@ -53,15 +53,23 @@ pub struct Indexed {
 
 /// Why a file is not an MCAP file (None: it starts with the MCAP magic).
 pub fn not_mcap(path: &Path) -> std::io::Result<Option<String>> {
-    let mut f = File::open(path)?;
+    let f = File::open(path)?;
     let size = f.metadata()?.len();
     if size == 0 {
         return Ok(Some("empty file (0 bytes)".into()));
     }
-    let mut head = [0u8; 8];
-    let n = f.read(&mut head)?;
-    Ok((head[..n] != mcap::MAGIC[..n.min(8)] || n < 8)
-        .then(|| format!("{size} bytes that do not start with the MCAP magic")))
+    let mut head = Vec::new();
+    f.take(8).read_to_end(&mut head)?;
+    let n = head.len();
+    Ok(if head[..n] != mcap::MAGIC[..n] {
+        Some(format!(
+            "{size} bytes that do not start with the MCAP magic"
+        ))
+    } else if n < 8 {
+        Some(format!("{size} bytes, shorter than the MCAP magic"))
+    } else {
+        None
+    })
 }
 
 /// The summary, when it is intact, and each chunk's header; Err says what is wrong with it.
