@@ -1,7 +1,9 @@
 //! MCAP layout, writer and streaming reader: exact PNG round trip, JPEG round trip within a
 //! tolerance, summary/index present, directory reading, other tools' foxglove layout (poses
-//! from /tf, derived trajectory / velocity / acceleration), and one test per kind of bad
-//! input, each checking the error names the file, the topic and the log time.
+//! from /tf, derived trajectory / velocity / acceleration), log-time order for files written
+//! out of order (topic by topic, chunks reversed), damaged or missing summaries, the Foxglove
+//! viewing topics, and one test per kind of bad input, each checking the error names the
+//! file, the topic and the log time.
 //! Tolerances: PNG round trip exact (Sample ==); JPEG (quality 90) mean abs error <= 3/255 and
 //! max <= 40/255 per channel on smooth images; derived ego state (poses at 100 Hz,
 //! constant acceleration 2 m/s^2): trajectory 1e-3 m / 1e-4 rad, velocity 1e-2 m/s,
@@ -1085,6 +1087,32 @@ fn chunks_in_reverse_time_order() {
     let (got, report) = read_with_report(&path);
     assert_eq!(got, s);
     assert!(report.dropped.is_empty(), "{:?}", report.dropped);
+}
+
+#[test]
+fn unchunked_file_reads_in_file_order_with_a_warning() {
+    let d = tmp("unchunked");
+    let (good, s) = good_file(&d, 3);
+    let path = d.join("flat.mcap");
+    let f = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+    let mut w = ::mcap::WriteOptions::new()
+        .use_chunks(false)
+        .create(f)
+        .unwrap();
+    for m in messages(&good) {
+        w.write(&m).unwrap();
+    }
+    w.finish().unwrap();
+    let (got, report) = read_with_report(&path);
+    assert_eq!(got, s);
+    assert!(
+        report
+            .warnings
+            .iter()
+            .any(|w| w.contains("flat.mcap") && w.contains("no chunk indexes")),
+        "{:?}",
+        report.warnings
+    );
 }
 
 #[test]

@@ -36,7 +36,11 @@ pub struct SourceError {
 }
 
 pub enum Source {
-    Linear(Box<mcap::io::MessageReader<BufReader<File>>>),
+    /// File order; with the summary when it is intact but has no chunk indexes.
+    Linear(
+        Box<mcap::io::MessageReader<BufReader<File>>>,
+        Option<Box<mcap::Summary>>,
+    ),
     Indexed(Box<Indexed>),
 }
 
@@ -239,7 +243,7 @@ impl Source {
     /// The indexed source when the summary allows it, else file order; the `String` says why
     /// the file is read in file order.
     pub fn open(path: &Path) -> std::io::Result<(Source, Option<String>)> {
-        let linear = |why: String| -> std::io::Result<(Source, Option<String>)> {
+        let linear = |why: String, summary| -> std::io::Result<(Source, Option<String>)> {
             let options = mcap::sans_io::LinearReaderOptions::default()
                 .with_prevalidate_chunk_crcs(true)
                 .with_validate_data_section_crc(true)
@@ -248,22 +252,23 @@ impl Source {
                 .with_skip_end_magic(true);
             let src = BufReader::with_capacity(1 << 20, File::open(path)?);
             let msgs = mcap::io::MessageReader::new_with_options(src, options);
-            Ok((Source::Linear(Box::new(msgs)), Some(why)))
+            Ok((Source::Linear(Box::new(msgs), summary), Some(why)))
         };
         let (summary, chunks) = match checked_summary(path) {
             Ok(s) => s,
-            Err(why) => return linear(why),
+            Err(why) => return linear(why, None),
         };
         let messages = summary.stats.as_ref().map_or(1, |s| s.message_count);
         if summary.chunk_indexes.is_empty() && messages > 0 {
-            return linear("the summary has no chunk indexes".into());
+            let why = "the summary has no chunk indexes".into();
+            return linear(why, Some(Box::new(summary)));
         }
         let opts = IndexedReaderOptions::new()
             .with_order(ReadOrder::LogTime)
             .with_record_length_limit(1 << 30);
         let mut reader = match IndexedReader::new_with_options(&summary, opts) {
             Ok(r) => r,
-            Err(e) => return linear(format!("unusable chunk indexes: {e}")),
+            Err(e) => return linear(format!("unusable chunk indexes: {e}"), None),
         };
         let crc = Arc::new(Mutex::new(None));
         for name in ["zstd", "lz4"] {
@@ -289,17 +294,18 @@ impl Source {
         Ok((Source::Indexed(Box::new(indexed)), None))
     }
 
-    /// The summary's channels, when the file is read through its index.
+    /// The summary's channels, when the file has an intact summary.
     pub fn channels(&self) -> Option<impl Iterator<Item = &mcap::Channel<'static>>> {
-        match self {
-            Source::Indexed(x) => Some(x.summary.channels.values().map(|c| c.as_ref())),
-            Source::Linear(_) => None,
-        }
+        let summary = match self {
+            Source::Indexed(x) => Some(&x.summary),
+            Source::Linear(_, s) => s.as_deref(),
+        };
+        summary.map(|s| s.channels.values().map(|c| c.as_ref()))
     }
 
     pub fn next_message(&mut self) -> Option<Result<Message<'static>, SourceError>> {
         match self {
-            Source::Linear(m) => m
+            Source::Linear(m, _) => m
                 .next()
                 .map(|r| r.map_err(|err| SourceError { err, chunk: None })),
             Source::Indexed(x) => x.next_message(),
