@@ -1,7 +1,9 @@
 //! MCAP layout, writer and streaming reader: exact PNG round trip, JPEG round trip within a
 //! tolerance, summary/index present, directory reading, other tools' foxglove layout (poses
-//! from /tf, derived trajectory / velocity / acceleration), and one test per kind of bad
-//! input, each checking the error names the file, the topic and the log time.
+//! from /tf, derived trajectory / velocity / acceleration), log-time order for files written
+//! out of order (topic by topic, chunks reversed), damaged or missing summaries, the Foxglove
+//! viewing topics, and one test per kind of bad input, each checking the error names the
+//! file, the topic and the log time.
 //! Tolerances: PNG round trip exact (Sample ==); JPEG (quality 90) mean abs error <= 3/255 and
 //! max <= 40/255 per channel on smooth images; derived ego state (poses at 100 Hz,
 //! constant acceleration 2 m/s^2): trajectory 1e-3 m / 1e-4 rad, velocity 1e-2 m/s,
@@ -907,7 +909,15 @@ fn nan_in_foreign_pose() {
 fn python_mcap_reads_our_files() {
     let d = tmp("py");
     let path = d.join("py.mcap");
-    let samples = synth::samples(14, 3, &SIZES[..2], true);
+    let mut samples = synth::samples(14, 3, &SIZES[..2], true);
+    // Every sample with geometry and a rater, so that every Foxglove topic is there.
+    let donor = synth::samples(21, 6, &SIZES[..2], true);
+    let geometry = donor.iter().find_map(|x| x.geometry.clone());
+    let rater = donor.iter().find_map(|x| x.raters.first().cloned());
+    for x in &mut samples {
+        x.geometry = geometry.clone();
+        x.raters = rater.clone().into_iter().collect();
+    }
     write(&path, &samples, &WriterOptions::default(), ImageFormat::Png);
     let Some(stdout) = common::run_python(
         "mcap, mcap_protobuf",
@@ -927,6 +937,16 @@ fn python_mcap_reads_our_files() {
         stdout.contains(&format!("decoded /cam/front/image png {w}x{h}")),
         "{stdout}"
     );
+    let n = samples[0].expert.poses.len();
+    for want in [
+        "protobuf /scene/update SceneUpdate entities".to_string(),
+        format!("protobuf /plan/expert/poses PosesInFrame poses {n} frame ego"),
+        "protobuf /plan/raters/0/poses PosesInFrame".into(),
+        "protobuf /cam/front/mask_color CompressedImage".into(),
+        "/scene/update foxglove.SceneUpdate 3".into(),
+    ] {
+        assert!(stdout.contains(&want), "missing '{want}' in:\n{stdout}");
+    }
 }
 
 #[test]
@@ -988,4 +1008,389 @@ fn data_info_command() {
         "{out}"
     );
     let _ = s;
+}
+
+// ---- log-time order, damaged summaries, files that are not MCAP ----
+
+/// Every message of `src`, in file order (the file's bytes live until the test ends).
+fn messages(src: &Path) -> Vec<::mcap::Message<'static>> {
+    let bytes: &'static [u8] = Box::leak(std::fs::read(src).unwrap().into_boxed_slice());
+    ::mcap::MessageStream::new(bytes)
+        .unwrap()
+        .map(|m| m.unwrap())
+        .collect()
+}
+
+/// Writes `groups` of messages in that order; each group ends its chunk when `chunk_per_group`
+/// (so chunks follow the groups' order), else chunks are cut every 4 kB.
+fn write_groups(dst: &Path, groups: &[Vec<::mcap::Message<'static>>], chunk_per_group: bool) {
+    let f = std::io::BufWriter::new(std::fs::File::create(dst).unwrap());
+    let mut w = ::mcap::WriteOptions::new()
+        .chunk_size((!chunk_per_group).then_some(4096))
+        .create(f)
+        .unwrap();
+    for g in groups {
+        for m in g {
+            w.write(m).unwrap();
+        }
+        if chunk_per_group {
+            w.flush().unwrap();
+        }
+    }
+    w.finish().unwrap();
+}
+
+fn read_with_report(path: &Path) -> (Vec<Sample>, ReadReport) {
+    let mut st = open_samples(path, &ReadOptions::default()).unwrap();
+    let v = st.by_ref().collect::<ntr::Result<Vec<_>>>().unwrap();
+    (v, st.into_report())
+}
+
+#[test]
+fn file_written_topic_by_topic_reads_in_log_time_order() {
+    let d = tmp("topics");
+    let (good, s) = good_file(&d, 4);
+    let mut by_topic: std::collections::BTreeMap<String, Vec<_>> = Default::default();
+    for m in messages(&good) {
+        by_topic.entry(m.channel.topic.clone()).or_default().push(m);
+    }
+    let groups: Vec<_> = by_topic.into_values().collect();
+    let path = d.join("by_topic.mcap");
+    write_groups(&path, &groups, false);
+    // The file really is out of order: log times go back between topics.
+    let times: Vec<u64> = messages(&path).iter().map(|m| m.log_time).collect();
+    assert!(times.windows(2).any(|w| w[1] < w[0]));
+    let (got, report) = read_with_report(&path);
+    assert_eq!(got, s);
+    assert!(report.warnings.is_empty(), "{:?}", report.warnings);
+    assert!(report.dropped.is_empty(), "{:?}", report.dropped);
+}
+
+#[test]
+fn chunks_in_reverse_time_order() {
+    let d = tmp("chunks");
+    let (good, s) = good_file(&d, 4);
+    let mut by_time: std::collections::BTreeMap<u64, Vec<_>> = Default::default();
+    for m in messages(&good) {
+        by_time.entry(m.log_time).or_default().push(m);
+    }
+    let groups: Vec<_> = by_time.into_values().rev().collect();
+    let path = d.join("reversed.mcap");
+    write_groups(&path, &groups, true);
+    let bytes = std::fs::read(&path).unwrap();
+    let chunks = ::mcap::Summary::read(&bytes)
+        .unwrap()
+        .unwrap()
+        .chunk_indexes;
+    assert!(chunks.len() >= 4);
+    assert!(chunks[0].message_start_time > chunks[chunks.len() - 1].message_start_time);
+    let (got, report) = read_with_report(&path);
+    assert_eq!(got, s);
+    assert!(report.dropped.is_empty(), "{:?}", report.dropped);
+}
+
+#[test]
+fn unchunked_file_reads_in_file_order_with_a_warning() {
+    let d = tmp("unchunked");
+    let (good, s) = good_file(&d, 3);
+    let path = d.join("flat.mcap");
+    let f = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+    let mut w = ::mcap::WriteOptions::new()
+        .use_chunks(false)
+        .create(f)
+        .unwrap();
+    for m in messages(&good) {
+        w.write(&m).unwrap();
+    }
+    w.finish().unwrap();
+    let (got, report) = read_with_report(&path);
+    assert_eq!(got, s);
+    assert!(
+        report
+            .warnings
+            .iter()
+            .any(|w| w.contains("flat.mcap") && w.contains("no chunk indexes")),
+        "{:?}",
+        report.warnings
+    );
+}
+
+#[test]
+fn cut_or_corrupt_summary_keeps_every_sample() {
+    let d = tmp("summary_damage");
+    let (good, s) = good_file(&d, 4);
+    let bytes = std::fs::read(&good).unwrap();
+    let cut = d.join("cut100.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() - 100]).unwrap();
+    let (got, report) = read_with_report(&cut);
+    assert_eq!(got, s);
+    assert!(
+        report
+            .warnings
+            .iter()
+            .any(|w| w.contains("cut100.mcap") && w.contains("footer") && w.contains("file order")),
+        "{:?}",
+        report.warnings
+    );
+    // A flipped byte inside the summary section (its start is in the footer).
+    let footer = bytes.len() - 8 - 29;
+    let start = u64::from_le_bytes(bytes[footer + 9..footer + 17].try_into().unwrap()) as usize;
+    let mut bad = bytes.clone();
+    bad[start + 12] ^= 0x55;
+    let corrupt = d.join("corrupt_summary.mcap");
+    std::fs::write(&corrupt, &bad).unwrap();
+    let (got, report) = read_with_report(&corrupt);
+    assert_eq!(got, s);
+    assert!(
+        report
+            .warnings
+            .iter()
+            .any(|w| w.contains("corrupt summary") && w.contains("file order")),
+        "{:?}",
+        report.warnings
+    );
+    // A chunk index pointing at the wrong byte (summary CRC left out, so only the chunk
+    // header check sees it).
+    let mut chunks = ::mcap::Summary::read(&bytes)
+        .unwrap()
+        .unwrap()
+        .chunk_indexes;
+    chunks[1].chunk_start_offset += 1;
+    let moved = chunk_header_mismatch(&good, &d.join("moved_index.mcap"), &chunks);
+    let (got, report) = read_with_report(&moved);
+    assert_eq!(got, s);
+    assert!(
+        report
+            .warnings
+            .iter()
+            .any(|w| w.contains("does not match its index")),
+        "{:?}",
+        report.warnings
+    );
+}
+
+/// `src`'s data section followed by a summary holding `chunks` as its chunk indexes (and
+/// the channels and schemas), with no summary CRC.
+fn chunk_header_mismatch(
+    src: &Path,
+    dst: &Path,
+    chunks: &[::mcap::records::ChunkIndex],
+) -> PathBuf {
+    use std::io::Write;
+    let bytes = std::fs::read(src).unwrap();
+    let summary = ::mcap::Summary::read(&bytes).unwrap().unwrap();
+    let footer = bytes.len() - 8 - 29;
+    let start = u64::from_le_bytes(bytes[footer + 9..footer + 17].try_into().unwrap()) as usize;
+    let mut out = bytes[..start].to_vec();
+    let record = |out: &mut Vec<u8>, op: u8, body: &[u8]| {
+        out.push(op);
+        out.extend((body.len() as u64).to_le_bytes());
+        out.extend(body);
+    };
+    let summary_start = out.len() as u64;
+    for c in chunks {
+        let mut b = Vec::new();
+        for v in [
+            c.message_start_time,
+            c.message_end_time,
+            c.chunk_start_offset,
+            c.chunk_length,
+        ] {
+            b.extend(v.to_le_bytes());
+        }
+        b.extend(((c.message_index_offsets.len() * 10) as u32).to_le_bytes());
+        for (k, v) in &c.message_index_offsets {
+            b.extend(k.to_le_bytes());
+            b.extend(v.to_le_bytes());
+        }
+        b.extend(c.message_index_length.to_le_bytes());
+        b.extend((c.compression.len() as u32).to_le_bytes());
+        b.extend(c.compression.as_bytes());
+        b.extend(c.compressed_size.to_le_bytes());
+        b.extend(c.uncompressed_size.to_le_bytes());
+        record(&mut out, ::mcap::records::op::CHUNK_INDEX, &b);
+    }
+    let str_ = |b: &mut Vec<u8>, s: &str| {
+        b.extend((s.len() as u32).to_le_bytes());
+        b.extend(s.as_bytes());
+    };
+    for sc in summary.schemas.values() {
+        let mut b = sc.id.to_le_bytes().to_vec();
+        str_(&mut b, &sc.name);
+        str_(&mut b, &sc.encoding);
+        b.extend((sc.data.len() as u32).to_le_bytes());
+        b.extend(sc.data.iter());
+        record(&mut out, ::mcap::records::op::SCHEMA, &b);
+    }
+    for ch in summary.channels.values() {
+        let mut b = ch.id.to_le_bytes().to_vec();
+        b.extend(ch.schema.as_ref().map_or(0, |s| s.id).to_le_bytes());
+        str_(&mut b, &ch.topic);
+        str_(&mut b, &ch.message_encoding);
+        b.extend(0u32.to_le_bytes());
+        record(&mut out, ::mcap::records::op::CHANNEL, &b);
+    }
+    let mut b = summary_start.to_le_bytes().to_vec();
+    b.extend(0u64.to_le_bytes());
+    b.extend(0u32.to_le_bytes());
+    record(&mut out, ::mcap::records::op::FOOTER, &b);
+    out.extend(::mcap::MAGIC);
+    std::fs::File::create(dst).unwrap().write_all(&out).unwrap();
+    dst.to_path_buf()
+}
+
+#[test]
+fn empty_and_text_files_are_not_mcap() {
+    let d = tmp("notmcap");
+    for (name, bytes) in [
+        ("empty.mcap", &b""[..]),
+        (
+            "notes.mcap",
+            &b"just some text, long enough to look like a file\n"[..],
+        ),
+        ("short.mcap", &b"\x89MC"[..]),
+    ] {
+        let p = d.join(name);
+        std::fs::write(&p, bytes).unwrap();
+        let m = expect_err(
+            read_all(&p, &ReadOptions::default()),
+            &[name, "not an MCAP file"],
+        );
+        assert!(!m.contains("truncated"), "{m}");
+    }
+}
+
+#[test]
+fn truncated_data_section_yields_the_samples_before_the_cut() {
+    let d = tmp("trunc_prefix");
+    let (good, s) = good_file(&d, 6);
+    let bytes = std::fs::read(&good).unwrap();
+    let bad = d.join("cut.mcap");
+    std::fs::write(&bad, &bytes[..bytes.len() * 6 / 10]).unwrap();
+    let mut got = Vec::new();
+    let mut st = open_samples(&bad, &ReadOptions::default()).unwrap();
+    let err = loop {
+        match st.next() {
+            Some(Ok(x)) => got.push(x),
+            Some(Err(e)) => break e.to_string(),
+            None => panic!("expected an error after {} samples", got.len()),
+        }
+    };
+    assert!(err.contains("truncated"), "{err}");
+    assert!(!got.is_empty() && got.len() < s.len());
+    assert_eq!(got[..], s[..got.len()]);
+    assert!(st.next().is_none());
+}
+
+// ---- Foxglove-standard topics ----
+
+fn yaw_of(q: &foxglove::messages::Quaternion) -> f64 {
+    (2.0 * (q.w * q.z + q.x * q.y)).atan2(1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+}
+
+fn check_poses(m: &foxglove::messages::PosesInFrame, tr: &Trajectory) {
+    assert_eq!(m.frame_id, "ego");
+    assert_eq!(m.poses.len(), tr.poses.len());
+    for (p, want) in m.poses.iter().zip(&tr.poses) {
+        let pos = p.position.unwrap();
+        assert_eq!((pos.x as f32, pos.y as f32), (want.x, want.y));
+        let dh = yaw_of(&p.orientation.unwrap()) - want.heading as f64;
+        assert!(dh.sin().abs() < 1e-6, "heading {dh}");
+    }
+}
+
+#[test]
+fn foxglove_topics_are_written_and_decode() {
+    use foxglove::messages as fm;
+    let d = tmp("foxglove");
+    let path = d.join("fox.mcap");
+    let (w, h) = (20, 10);
+    let s = synth::samples(21, 6, &[(w, h)], true);
+    assert!(s.iter().any(|x| x.geometry.is_some()) && s.iter().any(|x| !x.raters.is_empty()));
+    write(&path, &s, &WriterOptions::default(), ImageFormat::Png);
+    let at = |t: u64| s.iter().find(|x| x.timestamp_ns == t).unwrap();
+    let mut counts: std::collections::BTreeMap<String, usize> = Default::default();
+    for m in messages(&path) {
+        let x = at(m.log_time);
+        let schema = m.channel.schema.as_ref().unwrap().name.as_str();
+        let topic = m.channel.topic.as_str();
+        match topic {
+            "/scene/update" => {
+                assert_eq!(schema, "foxglove.SceneUpdate");
+                let u = fm::SceneUpdate::decode(&m.data[..]).unwrap();
+                let g = x.geometry.as_ref().unwrap();
+                assert_eq!(u.deletions[0].r#type, 1, "delete all first");
+                let e = |id: &str| u.entities.iter().find(|e| e.id == id).unwrap();
+                assert!(u.entities.iter().all(|e| e.frame_id == "ego"));
+                assert_eq!(e("drivable_area").lines.len(), g.drivable_area.len());
+                assert_eq!(e("route").lines[0].points.len(), g.route.len());
+                for (i, a) in g.agents.iter().enumerate() {
+                    let c = &e(&format!("agent/{i}")).cubes[0];
+                    let (size, pos) = (c.size.unwrap(), c.pose.unwrap().position.unwrap());
+                    assert_eq!((size.x as f32, size.y as f32), (a.length, a.width));
+                    assert_eq!(size.z, agent_height(a.kind));
+                    assert_eq!((pos.x as f32, pos.y as f32), (a.poses[0].x, a.poses[0].y));
+                }
+                for (i, l) in g.traffic_lights.iter().enumerate() {
+                    let e = e(&format!("traffic_light/{i}"));
+                    let state = format!("{:?}", l.states[0]).to_lowercase();
+                    assert_eq!(e.metadata[0].value, state);
+                    let c = e.lines[0].color.unwrap();
+                    let want = match l.states[0] {
+                        LightState::Red => (1.0, 0.1),
+                        LightState::Green => (0.1, 0.9),
+                        LightState::Yellow => (1.0, 0.85),
+                        LightState::Unknown => (0.5, 0.5),
+                    };
+                    assert_eq!((c.r, c.g), want, "{state}");
+                }
+            }
+            "/plan/expert/poses" => {
+                assert_eq!(schema, "foxglove.PosesInFrame");
+                check_poses(&fm::PosesInFrame::decode(&m.data[..]).unwrap(), &x.expert);
+            }
+            t if t.starts_with("/plan/raters/") => {
+                assert_eq!(schema, "foxglove.PosesInFrame");
+                let k: usize = t.split('/').nth(3).unwrap().parse().unwrap();
+                let tr = &x.raters[k].trajectory;
+                check_poses(&fm::PosesInFrame::decode(&m.data[..]).unwrap(), tr);
+            }
+            "/cam/front/mask_color" => {
+                assert_eq!(schema, "foxglove.CompressedImage");
+                let c = fm::CompressedImage::decode(&m.data[..]).unwrap();
+                assert_eq!(
+                    (c.format.as_str(), c.frame_id.as_str()),
+                    ("png", "cam_front")
+                );
+                let img = image::load_from_memory(&c.data).unwrap().to_rgb8();
+                assert_eq!(img.dimensions(), (w, h));
+                assert_eq!(img.into_raw(), colorize_mask(&x.cameras[0].mask_bits));
+            }
+            _ => continue,
+        }
+        *counts.entry(topic.to_string()).or_default() += 1;
+    }
+    let with_geometry = s.iter().filter(|x| x.geometry.is_some()).count();
+    let max_raters = s.iter().map(|x| x.raters.len()).max().unwrap();
+    assert_eq!(counts["/scene/update"], with_geometry);
+    assert_eq!(counts["/plan/expert/poses"], s.len());
+    assert_eq!(counts["/cam/front/mask_color"], s.len());
+    for k in 0..max_raters {
+        let n = s.iter().filter(|x| x.raters.len() > k).count();
+        assert_eq!(counts[&format!("/plan/raters/{k}/poses")], n);
+    }
+    // The palette: top category wins, none is black.
+    let px = colorize_mask(&[0, 1 << 3, 0b11, 0xff]);
+    let want = [[0, 0, 0], MASK_PALETTE[3], MASK_PALETTE[1], MASK_PALETTE[1]].concat();
+    assert_eq!(px, want);
+    // The reader ignores the viewing topics and reads the same samples.
+    let (got, report) = read_with_report(&path);
+    assert_eq!(got, s);
+    for t in [
+        "/scene/update",
+        "/plan/expert/poses",
+        "/cam/front/mask_color",
+    ] {
+        assert!(!report.topics[t].used, "{t} should be ignored");
+    }
 }
