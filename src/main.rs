@@ -33,6 +33,8 @@ enum Command {
     /// One training step on one batch, written as a safetensors file (parameters, gradients,
     /// batch, losses, the AdamW and EMA step) for checking against another implementation.
     GradDump(ntr::train::dump::GradDumpArgs),
+    /// Train a model (an arm of the ablation) with progress, a JSONL log and checkpoints.
+    Train(ntr::train::run::TrainArgs),
 }
 
 fn device_options(cli: &Cli) -> DeviceOptions {
@@ -72,6 +74,10 @@ fn run(cli: Cli) -> ntr::Result<i32> {
         Command::GradDump(args) => {
             device::init(&opts)?;
             ntr::train::dump::run(&args)
+        }
+        Command::Train(args) => {
+            device::init(&opts)?;
+            ntr::train::run::run(&args)
         }
     }
 }

@@ -1,4 +1,9 @@
-//! Training: the optimizer step and schedule, the gradient dump, and (next) `ntr train`.
+//! Training: the optimizer step and schedule, checkpoints of a run, the training loop
+//! (`ntr train`), validation, backbone loading and the gradient dump.
+pub mod backbone;
 pub mod data;
 pub mod dump;
 pub mod optimizer;
+pub mod run;
+pub mod state;
+pub mod validate;

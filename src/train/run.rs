@@ -1,0 +1,447 @@
+//! `ntr train`: the training loop. One step, scheduled by the host: Omega; the teacher on
+//! the clean images (no tape); the online encoder on the masked images, the planner, the PDM
+//! scorer's targets for every proposal (host, in parallel), the losses; backward through the
+//! trainable tensors; optional clip; AdamW with warm-up + cosine; EMA of the teacher.
+//!
+//! A run directory holds `config.toml` (the resolved config), `log.jsonl` (one line per step
+//! and per validation) and `checkpoints/`. Resuming continues from the newest checkpoint and
+//! gives the same losses step for step as an uninterrupted run on the same adapter.
+use super::data::{data_root, loader};
+use super::dump::omega_for;
+use super::optimizer::{ema, lr_at, Optimizer};
+use super::state;
+use crate::autodiff::{DropSeed, Graph};
+use crate::checkpoint::Checkpoint;
+use crate::data::loader::HostBatch;
+use crate::model::{targets, Arm, Config, Model, ModelBatch, OmegaTensors, LOSS_TERMS};
+use crate::rng::Rng;
+use crate::tensor::{Packed, Tensor};
+use crate::{Error, Result};
+use serde_json::json;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct TrainArgs {
+    /// A preset (`small`, `vit-s14`) or a TOML file.
+    #[arg(long, default_value = "small")]
+    pub config: String,
+    /// Data directory with train/val splits (default: the config's, else the embedded dataset).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Run directory (default runs/<arm>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Continue from the newest checkpoint in the run directory.
+    #[arg(long)]
+    pub resume: bool,
+    /// Total optimizer steps (overrides the config).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// none, frozen-random, frozen-semantic, ema-random or ema-semantic (overrides the config).
+    #[arg(long)]
+    pub arm: Option<String>,
+    /// Samples per batch (overrides the config).
+    #[arg(long)]
+    pub batch: Option<usize>,
+    /// Seed (overrides the config).
+    #[arg(long)]
+    pub seed: Option<u64>,
+}
+
+/// How a run is driven (the CLI, `ablate` and tests).
+#[derive(Clone, Default)]
+pub struct RunOptions {
+    pub data: Option<PathBuf>,
+    pub resume: bool,
+    pub progress: bool,
+    /// Set by Ctrl-C: save a checkpoint at the next step boundary and return.
+    pub stop: Option<Arc<AtomicBool>>,
+    /// Stop after this many steps of this invocation (tests of interruption).
+    pub stop_after: Option<usize>,
+    /// Tests: poison the batch of this step with a NaN pixel.
+    pub inject_nan_at: Option<usize>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunSummary {
+    pub steps_done: usize,
+    pub interrupted: bool,
+    /// The last step's loss terms, `LOSS_TERMS` order (rec 0 without reconstruction).
+    pub last_losses: Vec<f32>,
+    pub checkpoint: Option<PathBuf>,
+}
+
+/// The newest checkpoint of a run directory.
+pub fn latest_checkpoint(run_dir: &Path) -> Option<PathBuf> {
+    state::list(&run_dir.join("checkpoints")).pop().map(|c| c.1)
+}
+
+/// Check the data against the config before the first step.
+fn check_fits(cfg: &Config, hb: &HostBatch, arm: Arm) -> Result<()> {
+    let m = &cfg.model;
+    let first = &hb.samples[0];
+    let names: Vec<&str> = first
+        .cameras
+        .iter()
+        .map(|c| c.calib.name.as_str())
+        .collect();
+    if names != m.cameras.iter().map(String::as_str).collect::<Vec<_>>() {
+        return Err(Error::Config(format!(
+            "config model.cameras {:?} do not match the data's cameras {:?} (scene {})",
+            m.cameras, names, first.scene
+        )));
+    }
+    if hb.horizon != m.poses {
+        return Err(Error::Config(format!(
+            "config model.poses = {} but the data's expert trajectories have {} poses",
+            m.poses, hb.horizon
+        )));
+    }
+    if first.expert.dt != m.pose_dt && (first.expert.dt - m.pose_dt).abs() > 1e-4 {
+        return Err(Error::Config(format!(
+            "config model.pose_dt = {} but the data's poses are {} s apart",
+            m.pose_dt, first.expert.dt
+        )));
+    }
+    if arm.semantic() && hb.mask_valid.iter().all(|&v| v == 0.0) {
+        return Err(Error::Config(format!(
+            "arm {} needs semantic masks; the data (scene {}) has none on any camera",
+            arm.name(),
+            first.scene
+        )));
+    }
+    if hb.samples.iter().all(|s| s.geometry.is_none()) {
+        eprintln!("ntr: warning: the data has no scene geometry; the score heads get no targets");
+    }
+    Ok(())
+}
+
+/// The step's scalars gathered into one buffer, read back once.
+struct StepScalars {
+    packed: Packed,
+}
+
+impl StepScalars {
+    fn new() -> Result<StepScalars> {
+        let shapes: Vec<&[usize]> = vec![&[1]; LOSS_TERMS.len() + 1];
+        Ok(StepScalars {
+            packed: Packed::zeros(&shapes)?,
+        })
+    }
+    /// (loss terms, grad norm) on the host.
+    fn read(
+        &self,
+        terms: &[(&str, Tensor)],
+        grad_norm: Option<&Tensor>,
+    ) -> Result<(Vec<f32>, f32)> {
+        let mut src: Vec<Option<&Tensor>> = vec![None; LOSS_TERMS.len() + 1];
+        for (name, t) in terms {
+            let i = LOSS_TERMS
+                .iter()
+                .position(|n| n == name)
+                .expect("known term");
+            src[i] = Some(t);
+        }
+        src[LOSS_TERMS.len()] = grad_norm;
+        self.packed.gather(&src)?;
+        let all = self.packed.whole.to_vec();
+        let vals: Vec<f32> = self.packed_offsets().iter().map(|&o| all[o]).collect();
+        Ok((vals[..LOSS_TERMS.len()].to_vec(), vals[LOSS_TERMS.len()]))
+    }
+    fn packed_offsets(&self) -> Vec<usize> {
+        let align = (crate::device::gpu().view_align() / 4) as usize;
+        (0..self.packed.parts.len()).map(|i| i * align).collect()
+    }
+}
+
+/// Train `cfg` into `run_dir`.
+pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSummary> {
+    let arm = cfg.train.arm;
+    let total = cfg.train.steps;
+    let ck_dir = run_dir.join("checkpoints");
+    std::fs::create_dir_all(run_dir)
+        .map_err(|e| Error::Config(format!("{}: {e}", run_dir.display())))?;
+    let model = Model::new(&cfg.model, arm, cfg.train.seed)?;
+    super::backbone::load_configured(&cfg.model, &model)?;
+    let mut opt = Optimizer::new(&cfg.train, &model.trainable());
+    let mut step = 0;
+    let mut position = (0usize, 0usize); // (epoch, batch within the epoch)
+    if opts.resume {
+        if let Some(path) = latest_checkpoint(run_dir) {
+            let ck = Checkpoint::load(&path)?;
+            let stored = state::config_of(&ck)?;
+            if stored.model != cfg.model
+                || stored.train.arm != cfg.train.arm
+                || stored.train.seed != cfg.train.seed
+            {
+                return Err(Error::Config(format!(
+                    "--resume: {} was trained with another model, arm or seed than this config",
+                    path.display()
+                )));
+            }
+            step = state::load(&ck, &model, &mut opt)?;
+            let get = |k: &str| ck.metadata.get(k).and_then(|v| v.parse().ok()).unwrap_or(0);
+            position = (get("epoch"), get("epoch_batch"));
+            eprintln!("ntr: resuming {} at step {step}", path.display());
+        }
+    }
+    std::fs::write(run_dir.join("config.toml"), cfg.to_toml())
+        .map_err(|e| Error::Config(format!("{}: {e}", run_dir.display())))?;
+    let root = data_root(cfg, opts.data.as_deref())?;
+    let train_loader = loader(cfg, &root, "train", cfg.train.batch_size, true)?;
+    let val_loader = loader(cfg, &root, "val", cfg.train.batch_size, false).ok();
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(run_dir.join("log.jsonl"))
+        .map_err(|e| Error::Config(format!("{}: {e}", run_dir.display())))?;
+    let bar = opts.progress.then(|| progress_bar(total, step));
+    let scalars = StepScalars::new()?;
+    let save = |step: usize, pos: (usize, usize), opt: &Optimizer| -> Result<PathBuf> {
+        let extra = [
+            ("epoch", pos.0.to_string()),
+            ("epoch_batch", pos.1.to_string()),
+        ];
+        state::save(
+            &ck_dir,
+            step,
+            cfg,
+            &model,
+            opt,
+            cfg.train.keep_checkpoints,
+            &extra,
+        )
+    };
+    let mut last_losses = Vec::new();
+    let mut checkpoint = None;
+    let mut done_here = 0;
+    let started = Instant::now();
+    let mut checked = false;
+    'epochs: while step < total {
+        let (epoch, skip) = position;
+        let mut batches = train_loader.epoch(epoch).skip(skip);
+        let mut index = skip;
+        loop {
+            if step >= total {
+                break 'epochs;
+            }
+            let stop = opts.stop.as_ref().is_some_and(|s| s.load(Ordering::SeqCst))
+                || opts.stop_after.is_some_and(|n| done_here >= n);
+            if stop {
+                let p = save(step, (epoch, index), &opt)?;
+                if let Some(b) = &bar {
+                    b.abandon_with_message(format!(
+                        "stopped at step {step}; saved {}",
+                        p.display()
+                    ));
+                }
+                return Ok(RunSummary {
+                    steps_done: step,
+                    interrupted: true,
+                    last_losses,
+                    checkpoint: Some(p),
+                });
+            }
+            let t_data = Instant::now();
+            let Some(hb) = batches.next() else { break };
+            let mut hb = hb?;
+            index += 1;
+            if !checked {
+                check_fits(cfg, &hb, arm)?;
+                checked = true;
+            }
+            if opts.inject_nan_at == Some(step) {
+                hb.images[0] = f32::NAN;
+            }
+            let data_ms = t_data.elapsed().as_secs_f64() * 1e3;
+            let t0 = Instant::now();
+            crate::device::gpu().reset_peak_memory();
+            let lr = lr_at(cfg.train.lr, step, total);
+            let (terms, grad_norm, split) = train_step(cfg, &model, &mut opt, &hb, step, lr)?;
+            let (vals, gn) = scalars.read(&terms, Some(&grad_norm))?;
+            let step_ms = t0.elapsed().as_secs_f64() * 1e3;
+            if let Some(i) = vals.iter().position(|v| !v.is_finite()) {
+                let last = latest_checkpoint(run_dir);
+                return Err(Error::NonFinite(format!(
+                    "step {step}: loss term `{}` is {} (the update was skipped); last good checkpoint: {}",
+                    LOSS_TERMS[i],
+                    vals[i],
+                    last.map_or("none".into(), |p| p.display().to_string())
+                )));
+            }
+            if !gn.is_finite() {
+                return Err(Error::NonFinite(format!(
+                    "step {step}: the gradient norm is {gn} (the update was skipped); last good checkpoint: {}",
+                    latest_checkpoint(run_dir).map_or("none".into(), |p| p.display().to_string())
+                )));
+            }
+            step += 1;
+            done_here += 1;
+            let (_, peak) = crate::device::gpu().tensor_memory();
+            let mut line = json!({
+                "kind": "train", "step": step, "epoch": epoch, "lr": lr, "grad_norm": gn,
+                "samples": hb.batch, "step_ms": step_ms, "data_ms": data_ms,
+                "forward_ms": split.0, "targets_ms": split.1, "backward_ms": split.2, "optimizer_ms": split.3,
+                "peak_tensor_mib": peak as f64 / (1 << 20) as f64,
+            });
+            for (n, v) in LOSS_TERMS.iter().zip(&vals) {
+                line[*n] = json!(v);
+            }
+            writeln!(log, "{line}").map_err(Error::Io)?;
+            if let Some(b) = &bar {
+                let rate = done_here as f64 * hb.batch as f64 / started.elapsed().as_secs_f64();
+                b.set_position(step as u64);
+                b.set_message(format!(
+                    "traj {:.3} score {:.3} rec {:.3} total {:.3} lr {lr:.2e} {rate:.2} samples/s",
+                    vals[2], vals[3], vals[10], vals[0]
+                ));
+            }
+            last_losses = vals;
+            if cfg.train.val_every > 0 && step % cfg.train.val_every == 0 {
+                if let Some(vl) = &val_loader {
+                    let v = super::validate::validate(&model, vl)?;
+                    writeln!(log, "{}", json!({"kind": "val", "step": step, "ade": v.ade, "fde": v.fde, "samples": v.samples}))
+                        .map_err(Error::Io)?;
+                }
+            }
+            if cfg.train.checkpoint_every > 0
+                && step % cfg.train.checkpoint_every == 0
+                && step < total
+            {
+                checkpoint = Some(save(step, (epoch, index), &opt)?);
+            }
+        }
+        position = (epoch + 1, 0);
+    }
+    let p = save(step, position, &opt)?;
+    checkpoint = Some(p).or(checkpoint);
+    if let Some(b) = &bar {
+        b.finish_with_message(format!("done: {step} steps"));
+    }
+    Ok(RunSummary {
+        steps_done: step,
+        interrupted: false,
+        last_losses,
+        checkpoint,
+    })
+}
+
+/// One training step; returns the loss terms, the gradient norm (GPU scalars) and the
+/// host-side time split (forward, scorer targets, backward, optimizer) in ms.
+pub fn train_step(
+    cfg: &Config,
+    model: &Model,
+    opt: &mut Optimizer,
+    hb: &HostBatch,
+    step: usize,
+    lr: f32,
+) -> Result<(Vec<(&'static str, Tensor)>, Tensor, (f64, f64, f64, f64))> {
+    let arm = cfg.train.arm;
+    let mc = &model.cfg;
+    let mut rng = Rng::new(cfg.train.seed).fork(&format!("omega/{step}"));
+    let om = omega_for(model, arm, hb, &mut rng);
+    let om_t = om.as_ref().map(OmegaTensors::upload).transpose()?;
+    let gb = hb.upload()?;
+    let batch = ModelBatch {
+        images: &gb.images,
+        ego: &gb.ego,
+        traj_gt: &gb.expert,
+        scorer_input: None,
+    };
+    let drop = DropSeed {
+        seed: Rng::new(cfg.train.seed).fork("dropout").next_u64(),
+        step: step as u32,
+    };
+    let g = Graph::new();
+    let (n, t, dt) = (mc.proposals, mc.poses, mc.pose_dt);
+    let t0 = Instant::now();
+    let mut targets_ms = 0.0;
+    let losses = model.losses(&g, &batch, arm, om_t.as_ref(), Some(drop), &mut |p| {
+        let clock = Instant::now();
+        let st = targets::pdm_targets(&hb.samples, p, n, t, dt);
+        targets_ms = clock.elapsed().as_secs_f64() * 1e3;
+        Ok(st)
+    })?;
+    let forward_ms = t0.elapsed().as_secs_f64() * 1e3 - targets_ms;
+    let t1 = Instant::now();
+    let grads = g.backward(&losses.total)?;
+    let backward_ms = t1.elapsed().as_secs_f64() * 1e3;
+    let t2 = Instant::now();
+    let report = opt.step(&model.trainable(), &grads, lr)?;
+    if arm.ema() {
+        ema(&model.teacher_pairs(), cfg.train.ema_momentum)?;
+    }
+    let optimizer_ms = t2.elapsed().as_secs_f64() * 1e3;
+    Ok((
+        losses.terms,
+        report.grad_norm,
+        (forward_ms, targets_ms, backward_ms, optimizer_ms),
+    ))
+}
+
+fn progress_bar(total: usize, at: usize) -> indicatif::ProgressBar {
+    let b = indicatif::ProgressBar::new(total as u64);
+    b.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} step {pos}/{len} [{bar:30}] {elapsed_precise} ETA {eta_precise} {msg}",
+        )
+        .expect("template")
+        .progress_chars("=> "),
+    );
+    b.set_position(at as u64);
+    b.reset_eta();
+    b
+}
+
+/// `ntr train`.
+pub fn run(args: &TrainArgs) -> Result<i32> {
+    let mut cfg = Config::load(&args.config)?;
+    if let Some(a) = &args.arm {
+        cfg.train.arm = Arm::parse(a)?;
+    }
+    if let Some(s) = args.steps {
+        cfg.train.steps = s;
+    }
+    if let Some(b) = args.batch {
+        cfg.train.batch_size = b;
+    }
+    if let Some(s) = args.seed {
+        cfg.train.seed = s;
+    }
+    cfg.validate()?;
+    let run_dir = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("runs").join(cfg.train.arm.name()));
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    // Ctrl-C: finish the step, save, exit 0 (a second Ctrl-C kills as usual)
+    let _ = ctrlc::set_handler(move || {
+        if flag.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!("\nntr: Ctrl-C: saving a checkpoint after this step");
+    });
+    let opts = RunOptions {
+        data: args.data.clone(),
+        resume: args.resume,
+        progress: true,
+        stop: Some(stop),
+        ..RunOptions::default()
+    };
+    let s = train(&cfg, &run_dir, &opts)?;
+    println!(
+        "train: {} steps of {} ({}) in {}; checkpoint {}",
+        s.steps_done,
+        cfg.train.steps,
+        cfg.train.arm.name(),
+        run_dir.display(),
+        s.checkpoint
+            .map_or("none".into(), |p| p.display().to_string())
+    );
+    Ok(0)
+}

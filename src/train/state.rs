@@ -1,0 +1,116 @@
+//! Training checkpoints: the online and teacher tensors, the AdamW moments, the step and the
+//! config, in one safetensors file written atomically. The RNG and loader state need not be
+//! stored: Omega and dropout are drawn from (seed, step) and the loader's order from (seed,
+//! epoch), so the step number restores them exactly.
+use super::optimizer::Optimizer;
+use crate::checkpoint::{self, Checkpoint};
+use crate::model::{Config, Model};
+use crate::tensor::Tensor;
+use crate::{Error, Result};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+pub const FORMAT: &str = "ntr-train-1";
+
+/// Checkpoint file of `step` in `dir`.
+pub fn path_of(dir: &Path, step: usize) -> PathBuf {
+    dir.join(format!("step-{step:07}.safetensors"))
+}
+
+/// Checkpoints in `dir`, by step, oldest first.
+pub fn list(dir: &Path) -> Vec<(usize, PathBuf)> {
+    let mut out: Vec<(usize, PathBuf)> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().into_string().ok()?;
+            let step = name.strip_prefix("step-")?.strip_suffix(".safetensors")?;
+            Some((step.parse().ok()?, e.path()))
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+/// Save after `step` steps; keep the newest `keep`.
+pub fn save(
+    dir: &Path,
+    step: usize,
+    cfg: &Config,
+    model: &Model,
+    opt: &Optimizer,
+    keep: usize,
+    extra: &[(&str, String)],
+) -> Result<PathBuf> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::Config(format!("{}: {e}", dir.display())))?;
+    let mut tensors: Vec<(String, &Tensor)> = Vec::new();
+    for p in model.params() {
+        tensors.push((format!("online.{}", p.name), &p.value));
+    }
+    for (t, _) in model.teacher_pairs() {
+        tensors.push((format!("teacher.{}", t.name), &t.value));
+    }
+    for (p, (m, v)) in model.trainable().iter().zip(&opt.moments) {
+        tensors.push((format!("adam_m.{}", p.name), m));
+        tensors.push((format!("adam_v.{}", p.name), v));
+    }
+    let mut meta = HashMap::new();
+    meta.insert("format".to_string(), FORMAT.to_string());
+    meta.insert("step".to_string(), step.to_string());
+    meta.insert("adam_steps".to_string(), opt.steps.to_string());
+    meta.insert("arm".to_string(), cfg.train.arm.name().to_string());
+    meta.insert("config".to_string(), cfg.to_toml());
+    for (k, v) in extra {
+        meta.insert(k.to_string(), v.clone());
+    }
+    let path = path_of(dir, step);
+    let refs: Vec<(&str, &Tensor)> = tensors.iter().map(|(n, t)| (n.as_str(), *t)).collect();
+    checkpoint::save(&path, &refs, &meta)?;
+    let all = list(dir);
+    for (_, old) in all.iter().take(all.len().saturating_sub(keep.max(1))) {
+        let _ = std::fs::remove_file(old);
+    }
+    Ok(path)
+}
+
+/// The config stored in a training checkpoint.
+pub fn config_of(ck: &Checkpoint) -> Result<Config> {
+    let origin = ck.path.display().to_string();
+    match (ck.metadata.get("format"), ck.metadata.get("config")) {
+        (Some(f), Some(c)) if f == FORMAT => Config::from_toml(c, &origin),
+        _ => Err(Error::Config(format!(
+            "checkpoint {origin}: not an ntr training checkpoint (no `{FORMAT}` metadata)"
+        ))),
+    }
+}
+
+/// Restore model, teacher and moments; returns the step the checkpoint was taken after.
+pub fn load(ck: &Checkpoint, model: &Model, opt: &mut Optimizer) -> Result<usize> {
+    let meta = |k: &str| -> Result<usize> {
+        ck.metadata
+            .get(k)
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| Error::Config(format!("checkpoint {}: no `{k}`", ck.path.display())))
+    };
+    for p in model.params() {
+        ck.load_into(&format!("online.{}", p.name), &p.value)?;
+    }
+    for (t, _) in model.teacher_pairs() {
+        ck.load_into(&format!("teacher.{}", t.name), &t.value)?;
+    }
+    for (p, (m, v)) in model.trainable().iter().zip(&opt.moments) {
+        ck.load_into(&format!("adam_m.{}", p.name), m)?;
+        ck.load_into(&format!("adam_v.{}", p.name), v)?;
+    }
+    opt.steps = meta("adam_steps")? as u32;
+    meta("step")
+}
+
+/// Load only the online model's tensors (evaluation, planning).
+pub fn load_model(ck: &Checkpoint, model: &Model) -> Result<()> {
+    for p in model.params() {
+        ck.load_into(&format!("online.{}", p.name), &p.value)?;
+    }
+    Ok(())
+}
