@@ -11,6 +11,8 @@ pub mod error;
 pub mod kernels;
 pub mod metrics;
 pub mod nn;
+pub mod refine;
+pub mod report;
 pub mod rng;
 pub mod tensor;
 

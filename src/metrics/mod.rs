@@ -1,2 +1,5 @@
-//! Planning metrics computed on the host: the PDM-style proposal scorer (`pdm`).
+//! Planning metrics computed on the host: the PDM-style proposal scorer (`pdm`), the Waymo
+//! rater feedback score (`rfs`) and the scene-token diagnostics (`tokens`).
 pub mod pdm;
+pub mod rfs;
+pub mod tokens;
