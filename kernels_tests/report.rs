@@ -83,32 +83,29 @@ fn attention_overlay_blends_per_patch() {
     let dir = scratch("attn");
     let (w, h) = (28u32, 14u32);
     let rgb: Vec<u8> = (0..w * h).flat_map(|_| [100u8, 120, 140]).collect();
-    // 2 x 2 patches (row-major): only the bottom-right one attended.
+    // 2 x 2 patches (row-major): bottom-right most attended, top-right half-way.
     let out = dir.join("attn.png");
-    report::attention_overlay(&rgb, w, h, &[0.1, 0.1, 0.1, 0.9], 2, 2, &out).unwrap();
+    report::attention_overlay(&rgb, w, h, &[0.1, 0.5, 0.1, 0.9], 2, 2, &out).unwrap();
     let img = load(&out);
     assert_eq!(img.dimensions(), (w, h));
-    let heat = pictures::heat_colour(1.0);
-    assert_eq!(heat, [255, 0, 0]);
-    let a = pictures::OVERLAY_ALPHA;
-    let want: Vec<u8> = [100.0, 120.0, 140.0]
-        .iter()
-        .zip(heat)
-        .map(|(&c, hc)| ((1.0 - a) * c + a * hc as f32).round() as u8)
-        .collect();
+    assert_eq!(pictures::heat_colour(1.0), [255, 0, 0]);
+    let blend = |u: f32| -> Vec<u8> {
+        let a = pictures::OVERLAY_ALPHA * u;
+        [100.0, 120.0, 140.0]
+            .iter()
+            .zip(pictures::heat_colour(u))
+            .map(|(&c, hc)| ((1.0 - a) * c + a * hc as f32).round() as u8)
+            .collect()
+    };
+    let px = |x: u32, y: u32| img.get_pixel(x, y).0.to_vec();
     for (x, y) in [(14, 7), (27, 13), (20, 10)] {
-        assert_eq!(
-            img.get_pixel(x, y).0.to_vec(),
-            want,
-            "attended pixel ({x}, {y})"
-        );
+        assert_eq!(px(x, y), blend(1.0), "attended pixel ({x}, {y})");
     }
-    for (x, y) in [(0, 0), (13, 13), (27, 6), (13, 6)] {
-        assert_eq!(
-            img.get_pixel(x, y).0,
-            [100, 120, 140],
-            "unattended pixel ({x}, {y})"
-        );
+    for (x, y) in [(14, 0), (27, 6)] {
+        assert_eq!(px(x, y), blend(0.5), "half-attended pixel ({x}, {y})");
+    }
+    for (x, y) in [(0, 0), (13, 13), (13, 6), (0, 7)] {
+        assert_eq!(px(x, y), vec![100, 120, 140], "unattended pixel ({x}, {y})");
     }
     let err = report::attention_overlay(&rgb, w, h, &[0.0; 3], 2, 2, &out).unwrap_err();
     assert!(err.to_string().contains("2 x 2"), "{err}");

@@ -164,7 +164,7 @@ pub fn metric_bars(arms: &[&str], metrics: &[&str], values: &[Vec<f64>], out: &P
                 .margin(10)
                 .x_label_area_size(40)
                 .y_label_area_size(52)
-                .build_cartesian_2d((0..arms.len()).into_segmented(), lo.min(0.0)..hi + pad)
+                .build_cartesian_2d((0..arms.len() - 1).into_segmented(), lo.min(0.0)..hi + pad)
                 .map_err(draw_err(&what))?;
             chart
                 .configure_mesh()
