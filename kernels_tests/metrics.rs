@@ -466,3 +466,50 @@ fn refine_keeps_the_raw_trajectory_when_impossible() {
         s => panic!("expected failed, got {s:?}"),
     }
 }
+
+/// On the synthetic world (12 samples): the expert is rater 10, so its RFS is 10; refining
+/// the expert (comfortable by construction) moves it little, and refining a noisy copy of it
+/// (zigzag of +-0.3 m sideways and +-0.5 m along) makes it comfortable again.
+#[test]
+fn world_expert_scores_and_refines() {
+    use ntr::data::world::{generate_scene, WorldConfig};
+    let cfg = WorldConfig {
+        cameras: 1,
+        width: 32,
+        height: 16,
+        horizon: 10,
+        samples_per_scene: 2,
+        ..Default::default()
+    };
+    let mut worst = 0.0f32;
+    for seed in 0..6 {
+        for s in generate_scene(seed, &cfg).unwrap() {
+            let v0 = s.ego.velocity[0].hypot(s.ego.velocity[1]);
+            let rfs = rater_feedback_score(&s.expert, &s.raters, v0).unwrap();
+            assert!(!rfs.truncated());
+            close("expert RFS", rfs.score as f64, 10.0, 1e-4);
+            assert_eq!(pdm::comfort(&s.expert, &s.ego), 1.0, "scene {seed}");
+            let out = refine(&s.expert, &s.ego, &pdm::COMFORT);
+            match out.status {
+                RefineStatus::Refined { max_shift, .. } => worst = worst.max(max_shift),
+                st => panic!("scene {seed}: expert not refined: {st:?}"),
+            }
+            let mut noisy = s.expert.clone();
+            for (k, p) in noisy.poses.iter_mut().enumerate() {
+                let sign = if k % 2 == 0 { 1.0 } else { -1.0 };
+                let (sin, cos) = p.heading.sin_cos();
+                p.x += sign * (0.5 * cos - 0.3 * sin);
+                p.y += sign * (0.5 * sin + 0.3 * cos);
+            }
+            assert_eq!(pdm::comfort(&noisy, &s.ego), 0.0, "scene {seed}");
+            let out = refine(&noisy, &s.ego, &pdm::COMFORT);
+            assert!(
+                out.refined(),
+                "scene {seed}: noisy expert: {:?}",
+                out.status
+            );
+            assert_eq!(pdm::comfort(&out.trajectory, &s.ego), 1.0);
+        }
+    }
+    assert!(worst < 0.5, "refining the expert moved it {worst} m");
+}
