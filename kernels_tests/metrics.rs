@@ -351,6 +351,21 @@ fn tokens_known_two_value_spectrum() {
 }
 
 #[test]
+fn tokens_per_view_and_mean() {
+    // View 0 collapsed (similarity 1, rank 1), view 1 orthogonal (0, 2).
+    let t = [1.0, 0.0, 2.0, 0.0, 0.0, 3.0, 3.0, 0.0];
+    let (each, mean) = tokens::per_view_stats(&t, 2, 2, 2).unwrap();
+    close("view 0 similarity", each[0].similarity, 1.0, 1e-9);
+    close("view 0 rank", each[0].effective_rank, 1.0, 1e-6);
+    close("view 1 similarity", each[1].similarity, 0.0, 1e-9);
+    close("view 1 rank", each[1].effective_rank, 2.0, 1e-6);
+    close("mean similarity", mean.similarity, 0.5, 1e-9);
+    close("mean rank", mean.effective_rank, 1.5, 1e-6);
+    let err = tokens::per_view_stats(&[1.0, 2.0, 0.0, 0.0], 2, 2, 1).unwrap_err();
+    assert!(err.to_string().contains("view 1"), "{err}");
+}
+
+#[test]
 fn tokens_bad_input_is_named() {
     let err = tokens::effective_rank(&[1.0; 5], 2, 3).unwrap_err();
     assert!(err.to_string().contains("2 x 3"), "{err}");
@@ -484,8 +499,7 @@ fn world_expert_scores_and_refines() {
     let mut worst = 0.0f32;
     for seed in 0..6 {
         for s in generate_scene(seed, &cfg).unwrap() {
-            let v0 = s.ego.velocity[0].hypot(s.ego.velocity[1]);
-            let rfs = rater_feedback_score(&s.expert, &s.raters, v0).unwrap();
+            let rfs = rfs::sample_rfs(&s.expert, &s).unwrap();
             assert!(!rfs.truncated());
             close("expert RFS", rfs.score as f64, 10.0, 1e-4);
             assert_eq!(pdm::comfort(&s.expert, &s.ego), 1.0, "scene {seed}");

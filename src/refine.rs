@@ -13,6 +13,7 @@
 //!   over the first quarter step; the jerk vector of v_k as a second-order cone;
 //! - yaw rate (th_k - th_{k-1}) / dt and yaw accel (linear), lat. accel |s_k yaw_k| (linear
 //!   in the reference speed).
+//!
 //! Cost: squared distance to the raw positions plus `W_HEADING` times the squared heading
 //! difference. The result must pass `pdm::comfort`; otherwise, or when clarabel reports the
 //! problem infeasible or fails, the raw trajectory comes back with the reason.
@@ -183,7 +184,7 @@ fn keep(raw: &Trajectory, status: RefineStatus) -> Refinement {
 /// (normally `pdm::COMFORT`). Never fails: see `RefineStatus` for what came back.
 pub fn refine(raw: &Trajectory, ego: &EgoState, bounds: &ComfortBounds) -> Refinement {
     let n = raw.poses.len();
-    if n < 2 || !(raw.dt > 0.0) {
+    if n < 2 || raw.dt.is_nan() || raw.dt <= 0.0 {
         return keep(
             raw,
             RefineStatus::Failed(format!(
@@ -315,9 +316,8 @@ fn solve(
         .collect();
     let mut rows = Rows::default();
     let mut lon = vec![Lin::constant(ego.velocity[0] as f64)];
-    for k in 1..=n {
+    for (k, [vx, vy]) in vel.iter().enumerate().skip(1) {
         let (s, c) = r.phi[k - 1].sin_cos();
-        let [vx, vy] = &vel[k];
         let l = vx.scaled(c).add(vy, s);
         let side = vx.scaled(-s).add(vy, c);
         let mid = pos(k - 1, 2).add(&pos(k, 2), 1.0).scaled(0.5);

@@ -15,7 +15,7 @@
 //!
 //! Data shorter than 5 s: the score uses the horizons that the prediction and every rater
 //! reach (`RfsScore::horizons` says which); shorter than 3 s is an error.
-use crate::data::{RaterTrajectory, Trajectory};
+use crate::data::{RaterTrajectory, Sample, Trajectory};
 use crate::{Error, Result};
 
 /// The official horizons (s) and base thresholds (lateral, m) at each.
@@ -106,7 +106,7 @@ fn rater_directions(points: &[[f32; 2]]) -> Vec<[f32; 2]> {
 }
 
 fn check(what: &str, traj: &Trajectory) -> Result<()> {
-    if !(traj.dt > 0.0) || traj.poses.is_empty() {
+    if traj.dt.is_nan() || traj.dt <= 0.0 || traj.poses.is_empty() {
         return Err(Error::Data(format!(
             "RFS: {what} needs dt > 0 and poses (dt {}, {} poses)",
             traj.dt,
@@ -201,5 +201,16 @@ pub fn rater_feedback_score(
         horizons: hs.iter().map(|&h| HORIZONS[h]).collect(),
         per_horizon,
         inside_trust_region: inside,
+    })
+}
+
+/// RFS of `pred` against a sample's raters, with v0 the ego's speed |velocity|.
+pub fn sample_rfs(pred: &Trajectory, sample: &Sample) -> Result<RfsScore> {
+    let [vx, vy] = sample.ego.velocity;
+    rater_feedback_score(pred, &sample.raters, vx.hypot(vy)).map_err(|e| {
+        Error::Data(format!(
+            "sample {} at {} ns: {e}",
+            sample.scene, sample.timestamp_ns
+        ))
     })
 }

@@ -154,3 +154,33 @@ pub fn token_stats(tokens: &[f32], n: usize, d: usize) -> Result<TokenStats> {
         effective_rank: effective_rank(tokens, n, d)?,
     })
 }
+
+/// Stats of each of `views` views of a [views, n, d] token buffer, and their mean.
+pub fn per_view_stats(
+    tokens: &[f32],
+    views: usize,
+    n: usize,
+    d: usize,
+) -> Result<(Vec<TokenStats>, TokenStats)> {
+    if views == 0 || tokens.len() != views * n * d {
+        return Err(Error::Shape {
+            op: "token diagnostics",
+            detail: format!(
+                "need {views} views x {n} x {d} = {} values, got {}",
+                views * n * d,
+                tokens.len()
+            ),
+        });
+    }
+    let each = tokens
+        .chunks(n * d)
+        .enumerate()
+        .map(|(v, t)| token_stats(t, n, d).map_err(|e| Error::Data(format!("view {v}: {e}"))))
+        .collect::<Result<Vec<_>>>()?;
+    let k = views as f64;
+    let mean = TokenStats {
+        similarity: each.iter().map(|s| s.similarity).sum::<f64>() / k,
+        effective_rank: each.iter().map(|s| s.effective_rank).sum::<f64>() / k,
+    };
+    Ok((each, mean))
+}
