@@ -180,3 +180,30 @@ fn topdown_draws_scene_and_trajectories_in_place() {
     let (c1, r1) = view.to_px(Vec2::new(10.0, 5.0));
     assert!(r1 < r0 && c1 < c0);
 }
+
+/// A synthetic-world sample drawn with its raters as proposals: the expert's pixels carry
+/// its colour and the picture has road, agents and the ego.
+#[test]
+fn topdown_of_a_world_sample() {
+    use ntr::data::world::{generate_scene, WorldConfig};
+    let cfg = WorldConfig {
+        cameras: 1,
+        width: 32,
+        height: 16,
+        samples_per_scene: 1,
+        ..Default::default()
+    };
+    let s = generate_scene(3, &cfg).unwrap().remove(0);
+    let geom = s.geometry.as_ref().expect("world samples have geometry");
+    let raters: Vec<Trajectory> = s.raters.iter().map(|r| r.trajectory.clone()).collect();
+    let view = pictures::TopdownView::default();
+    let out = scratch("world").join("world.png");
+    report::topdown(geom, &raters, None, &s.expert, &view, &out).unwrap();
+    let img = load(&out);
+    let last = s.expert.poses.last().unwrap();
+    let (c, r) = view.to_px(Vec2::new(last.x, last.y));
+    let rgb = |c: plotters::style::RGBColor| [c.0, c.1, c.2];
+    assert_eq!(img.get_pixel(c as u32, r as u32).0, rgb(pictures::EXPERT));
+    assert!(count(&img, pictures::DRIVABLE) > 10_000);
+    assert!(count(&img, pictures::EGO) > 100);
+}
