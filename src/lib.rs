@@ -12,6 +12,8 @@ pub mod kernels;
 pub mod metrics;
 pub mod model;
 pub mod nn;
+pub mod refine;
+pub mod report;
 pub mod rng;
 pub mod tensor;
 pub mod train;
