@@ -133,6 +133,24 @@ impl Checkpoint {
         self.tensors.get(name).map(|(_, s, _)| s.as_slice())
     }
 
+    /// Dtype of tensor `name`, if present.
+    pub fn dtype(&self, name: &str) -> Option<DType> {
+        self.tensors.get(name).map(|(d, _, _)| *d)
+    }
+
+    /// Host copy of f32 tensor `name` (row-major), for loaders that transform weights
+    /// before they reach the GPU (e.g. a resized positional embedding).
+    pub fn f32_data(&self, name: &str) -> Result<Vec<f32>> {
+        match self.tensors.get(name) {
+            None => Err(err(&self.path, format!("has no tensor `{name}`"))),
+            Some((DType::F32, _, bytes)) => Ok(le_words(bytes).map(f32::from_bits).collect()),
+            Some((dtype, _, _)) => Err(err(
+                &self.path,
+                format!("tensor `{name}` is {dtype:?}, expected F32"),
+            )),
+        }
+    }
+
     /// Upload tensor `name` into `dst`, which must have its dtype and shape.
     pub fn load_into(&self, name: &str, dst: &Tensor) -> Result<()> {
         let (dtype, shape, bytes) = self

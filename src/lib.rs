@@ -10,6 +10,7 @@ pub mod device;
 pub mod error;
 pub mod kernels;
 pub mod metrics;
+pub mod model;
 pub mod nn;
 pub mod rng;
 pub mod tensor;
