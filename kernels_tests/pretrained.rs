@@ -5,7 +5,7 @@ mod common;
 
 use ntr::model::pretrained::{
     is_backbone, load_backbone, resize_pos_embed, resize_pos_embed_with, timm_vit_expected,
-    write_f32_safetensors, write_timm_backbone, Expected, Interpolation, LoadOptions,
+    write_f32_safetensors, write_timm_backbone, Expected, Interpolation, LoadOptions, Loaded,
     POS_EMBED_GRID_KEY,
 };
 use std::collections::HashMap;
@@ -173,7 +173,10 @@ fn bad_resize_input_is_an_error_naming_the_shapes() {
     assert!(resize_pos_embed(&[0.0; 6], (1, 3), (0, 4), 2).is_err());
 }
 
-const CASES: [((usize, usize), (usize, usize), usize); 4] = [
+/// (file grid, training grid, dim)
+type Case = ((usize, usize), (usize, usize), usize);
+
+const CASES: [Case; 4] = [
     ((7, 7), (4, 9), 3),
     ((4, 4), (9, 6), 2),
     ((37, 37), (48, 82), 2),
@@ -258,7 +261,7 @@ const REGS: usize = 4;
 const FILE_GRID: (usize, usize) = (5, 5);
 const TRAIN_GRID: (usize, usize) = (3, 4);
 
-type Written = Vec<(String, Vec<usize>, Vec<f32>)>;
+type Written = Vec<Loaded>;
 
 /// The model's expected list: the backbone at the training grid plus tensors of our own.
 fn model_expected() -> Vec<Expected> {
@@ -276,7 +279,7 @@ fn timm_file(dir: &Path, name: &str) -> (PathBuf, Written) {
 }
 
 fn tensor<'a>(list: &'a Written, name: &str) -> &'a [f32] {
-    &list.iter().find(|t| t.0 == name).unwrap().2
+    &list.iter().find(|t| t.0 == name).unwrap().1
 }
 
 fn rewrite(path: &Path, tensors: &Written) {
@@ -321,13 +324,13 @@ fn one_error_lists_every_missing_unexpected_and_misshaped_tensor() {
     let dir = scratch_dir("errors");
     let (path, mut written) = timm_file(&dir, "bad.safetensors");
     written.retain(|t| t.0 != "blocks.1.norm2.bias");
-    written.push(("extra.weight".into(), vec![2, 2], vec![0.0; 4]));
+    written.push(("extra.weight".into(), vec![0.0; 4], vec![2, 2]));
     let fc1 = written
         .iter_mut()
         .find(|t| t.0 == "blocks.0.mlp.fc1.weight")
         .unwrap();
-    fc1.1 = vec![3 * DIM, DIM];
-    fc1.2.truncate(3 * DIM * DIM);
+    fc1.2 = vec![3 * DIM, DIM];
+    fc1.1.truncate(3 * DIM * DIM);
     rewrite(&path, &written);
     let msg = load_backbone(&path, &model_expected(), TRAIN_GRID, &LoadOptions::timm())
         .unwrap_err()
@@ -364,10 +367,10 @@ fn one_error_lists_every_missing_unexpected_and_misshaped_tensor() {
 fn known_unused_timm_tensors_are_skipped() {
     let dir = scratch_dir("unused");
     let (path, mut written) = timm_file(&dir, "head.safetensors");
-    written.push(("head.weight".into(), vec![3, DIM], vec![0.5; 3 * DIM]));
-    written.push(("head.bias".into(), vec![3], vec![0.5; 3]));
+    written.push(("head.weight".into(), vec![0.5; 3 * DIM], vec![3, DIM]));
+    written.push(("head.bias".into(), vec![0.5; 3], vec![3]));
     // DINOv2's own mask token, (1, D): not NTR's (1, 1, D) parameter of the same name
-    written.push(("mask_token".into(), vec![1, DIM], vec![0.25; DIM]));
+    written.push(("mask_token".into(), vec![0.25; DIM], vec![1, DIM]));
     rewrite(&path, &written);
     let loaded = load_backbone(&path, &model_expected(), TRAIN_GRID, &LoadOptions::timm()).unwrap();
     assert!(loaded.iter().all(|t| is_backbone(&t.0)));
@@ -408,8 +411,8 @@ fn class_positions_in_pos_embed_fold_into_the_tokens() {
         let mut w = written.clone();
         let pos = w.iter_mut().find(|t| t.0 == "pos_embed").unwrap();
         let head: Vec<f32> = (0..prefix).flat_map(row).collect();
-        pos.2 = [head, patches.clone()].concat();
-        pos.1 = vec![1, prefix + 25, DIM];
+        pos.1 = [head, patches.clone()].concat();
+        pos.2 = vec![1, prefix + 25, DIM];
         rewrite(&path, &w);
         let loaded =
             load_backbone(&path, &model_expected(), TRAIN_GRID, &LoadOptions::timm()).unwrap();
@@ -445,21 +448,15 @@ fn own_checkpoint_round_trips_and_refuses_another_grid() {
         .into_iter()
         .map(|e| {
             let n = e.shape.iter().product();
-            (
-                e.name,
-                e.shape,
-                (0..n).map(|_| rng.range(-1.0, 1.0)).collect(),
-            )
+            let data = (0..n).map(|_| rng.range(-1.0, 1.0)).collect();
+            (e.name, data, e.shape)
         })
         .collect();
     let grid_meta = HashMap::from([(POS_EMBED_GRID_KEY.to_string(), "3x4".to_string())]);
     write_f32_safetensors(&path, &tensors, &grid_meta).unwrap();
     let opts = LoadOptions::own_checkpoint();
     let loaded = load_backbone(&path, &model_expected(), TRAIN_GRID, &opts).unwrap();
-    assert_eq!(loaded.len(), tensors.len());
-    for ((n, d, s), (wn, ws, wd)) in loaded.iter().zip(&tensors) {
-        assert_eq!((n, d, s), (wn, wd, ws));
-    }
+    assert_eq!(loaded, tensors);
     // a model of another grid with as many positions (2x6): the metadata tells them apart,
     // and resizing is off for our own checkpoints
     let mut other = timm_vit_expected(DIM, DEPTH, PATCH, (2, 6), REGS);
@@ -526,7 +523,7 @@ fn integer_tensor_where_f32_is_expected_is_named() {
     let (path, written) = timm_file(&dir, "u32.safetensors");
     let bytes: Vec<Vec<u8>> = written
         .iter()
-        .map(|t| t.2.iter().flat_map(|v| v.to_le_bytes()).collect())
+        .map(|t| t.1.iter().flat_map(|v| v.to_le_bytes()).collect())
         .collect();
     let views: Vec<_> = written
         .iter()
@@ -539,7 +536,7 @@ fn integer_tensor_where_f32_is_expected_is_named() {
             };
             (
                 t.0.as_str(),
-                safetensors::tensor::TensorView::new(dtype, t.1.clone(), b).unwrap(),
+                safetensors::tensor::TensorView::new(dtype, t.2.clone(), b).unwrap(),
             )
         })
         .collect();

@@ -304,7 +304,8 @@ impl LoadOptions {
     }
 }
 
-/// A tensor ready to write into the model: name, row-major f32 data, shape.
+/// A named host tensor: name, row-major f32 data, shape (what a load returns and a test
+/// file is written from).
 pub type Loaded = (String, Vec<f32>, Vec<usize>);
 
 /// How the file's `pos_embed` maps to the training grid.
@@ -502,21 +503,21 @@ pub fn load_backbone(
     load_tensors(&Checkpoint::load(path)?, expected, grid, opts)
 }
 
-/// Write f32 tensors (name, shape, data) as a safetensors file, atomically.
+/// Write f32 tensors (name, data, shape) as a safetensors file, atomically.
 pub fn write_f32_safetensors(
     path: &Path,
-    tensors: &[(String, Vec<usize>, Vec<f32>)],
+    tensors: &[Loaded],
     metadata: &HashMap<String, String>,
 ) -> Result<()> {
     let bad = |m: String| Error::Config(format!("safetensors {}: {m}", path.display()));
     let bytes: Vec<Vec<u8>> = tensors
         .iter()
-        .map(|(_, _, d)| d.iter().flat_map(|v| v.to_le_bytes()).collect())
+        .map(|(_, d, _)| d.iter().flat_map(|v| v.to_le_bytes()).collect())
         .collect();
     let views = tensors
         .iter()
         .zip(&bytes)
-        .map(|((name, shape, _), b)| {
+        .map(|((name, _, shape), b)| {
             TensorView::new(Dtype::F32, shape.clone(), b)
                 .map(|v| (name.as_str(), v))
                 .map_err(|e| bad(format!("tensor `{name}` {shape:?}: {e}")))
@@ -540,8 +541,8 @@ pub fn write_timm_backbone(
     grid: (usize, usize),
     registers: usize,
     seed: u64,
-) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>> {
-    if heads == 0 || dim % heads != 0 {
+) -> Result<Vec<Loaded>> {
+    if heads == 0 || !dim.is_multiple_of(heads) {
         return Err(Error::Config(format!(
             "write_timm_backbone: heads {heads} do not divide dim {dim}"
         )));
@@ -553,16 +554,12 @@ pub fn write_timm_backbone(
             let mut r = rng.fork(&e.name);
             let n = e.shape.iter().product();
             let data = (0..n).map(|_| r.range(-0.1, 0.1)).collect();
-            (e.name, e.shape, data)
+            (e.name, data, e.shape)
         })
         .collect();
-    let meta = HashMap::from([
-        ("format".to_string(), "pt".to_string()),
-        (
-            "ntr".to_string(),
-            format!("synthetic timm ViT: dim {dim}, depth {depth}, heads {heads}, seed {seed}"),
-        ),
-    ]);
+    // one metadata entry, as timm writes: several would be serialised in HashMap order, and
+    // the same seed would not give the same bytes
+    let meta = HashMap::from([("format".to_string(), "pt".to_string())]);
     write_f32_safetensors(path, &tensors, &meta)?;
     Ok(tensors)
 }
