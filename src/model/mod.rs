@@ -7,6 +7,7 @@ pub mod decoder;
 pub mod encoder;
 pub mod omega;
 pub mod planner;
+pub mod pretrained;
 pub mod recon;
 pub mod targets;
 
