@@ -1,33 +1,31 @@
-//! Loading the configured backbone (`model.backbone`, a safetensors file with timm names)
-//! into the online encoder, then re-copying the teacher from it.
-use crate::checkpoint::Checkpoint;
+//! Loading the configured backbone (`model.backbone`: a safetensors file with timm names,
+//! such as DINOv2 ViT-S/14-reg4 or the output of `ntr pretrain`) into the online encoder
+//! through `model::pretrained` (checked names and shapes, pos_embed resized to the training
+//! grid), then re-copying the teacher from it.
+use crate::model::pretrained::{load_backbone, Expected, LoadOptions};
 use crate::model::{Model, ModelConfig};
 use crate::nn::Module;
-use crate::{Error, Result};
+use crate::Result;
 use std::path::Path;
 
-/// Load `cfg.backbone` when set.
-pub fn load_configured(cfg: &ModelConfig, model: &Model) -> Result<()> {
+/// Load `cfg.backbone` when set; returns how many tensors were loaded.
+pub fn load_configured(cfg: &ModelConfig, model: &Model) -> Result<usize> {
     let Some(path) = &cfg.backbone else {
-        return Ok(());
+        return Ok(0);
     };
-    let ck = Checkpoint::load(Path::new(path))?;
-    let mut missing = Vec::new();
-    for p in model.encoder.params() {
-        if p.name == "scene_embeds" || p.name.contains("lora") {
-            continue; // ours, not the backbone's
-        }
-        match ck.shape(&p.name) {
-            Some(_) => ck.load_into(&p.name, &p.value)?,
-            None => missing.push(p.name.clone()),
-        }
+    let params = model.encoder.params();
+    let expected: Vec<Expected> = params
+        .iter()
+        .map(|p| Expected::new(p.name.clone(), p.value.shape()))
+        .collect();
+    let loaded = load_backbone(Path::new(path), &expected, cfg.grid(), &LoadOptions::timm())?;
+    for (name, data, _) in &loaded {
+        let p = params
+            .iter()
+            .find(|p| &p.name == name)
+            .expect("an expected name");
+        p.value.write(data)?;
     }
-    if !missing.is_empty() {
-        return Err(Error::Config(format!(
-            "backbone {path}: missing {} tensors: {}",
-            missing.len(),
-            missing.join(", ")
-        )));
-    }
-    model.reset_teacher()
+    model.reset_teacher()?;
+    Ok(loaded.len())
 }
