@@ -67,7 +67,13 @@ pub fn write_dump(cfg: &Config, model: &Model, arm: Arm, hb: &HostBatch, out: &P
     }
     let trainable = model.trainable();
     // a trainable tensor the loss does not reach (the intermediate trajectory heads: the
-    // loss is on the last head only) has gradient zero
+    // loss is on the last head only) has gradient zero; AdamW skips it as PyTorch does
+    // for a parameter whose .grad is None (listed in the metadata)
+    let skipped: Vec<&str> = trainable
+        .iter()
+        .filter(|p| grads.param(p).is_none())
+        .map(|p| p.name.as_str())
+        .collect();
     for p in &trainable {
         let gr = match grads.param(p) {
             Some(gr) => gr.clone(),
@@ -135,6 +141,7 @@ pub fn write_dump(cfg: &Config, model: &Model, arm: Arm, hb: &HostBatch, out: &P
         cfg.train.ema_momentum.to_string(),
     );
     meta.insert("format".to_string(), "ntr-grad-dump-1".to_string());
+    meta.insert("no_grad".to_string(), skipped.join(","));
     let refs: Vec<(&str, &Tensor)> = tensors.iter().map(|(n, t)| (n.as_str(), t)).collect();
     checkpoint::save(out, &refs, &meta)
 }

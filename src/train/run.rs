@@ -275,7 +275,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
             }
             if !gn.is_finite() {
                 return Err(Error::NonFinite(format!(
-                    "step {step}: the gradient norm is {gn} (the update was skipped); last good checkpoint: {}",
+                    "step {step}: the gradient norm is {gn} with finite losses {vals:?} (the update was skipped); last good checkpoint: {}",
                     latest_checkpoint(run_dir).map_or("none".into(), |p| p.display().to_string())
                 )));
             }
