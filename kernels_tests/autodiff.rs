@@ -169,3 +169,83 @@ fn token_pipeline_patch_embed_concat_mask_slice_gather() {
         &forward,
     );
 }
+
+#[test]
+fn second_backward_is_an_error() {
+    let mut rng = Rng::new(31);
+    let w = param(&mut rng, "w", &[3, 3], 0.5, true);
+    let target = upload(&rng.vec(6, 1.0), &[2, 3]);
+    let g = Graph::new();
+    let y = g
+        .linear(
+            &g.input(&upload(&rng.vec(6, 1.0), &[2, 3])),
+            &g.param(&w),
+            None,
+        )
+        .unwrap();
+    let l = loss_of(&g, &y, &target);
+    assert!(g.backward(&l).unwrap().param(&w).is_some());
+    let e = g.backward(&l).err().expect("second backward").to_string();
+    assert!(e.contains("already ran"), "{e}");
+}
+
+#[test]
+fn var_of_another_graph_is_an_error() {
+    let mut rng = Rng::new(32);
+    let w = param(&mut rng, "w", &[3, 3], 0.5, true);
+    let target = upload(&rng.vec(6, 1.0), &[2, 3]);
+    let other = Graph::new();
+    let x_other = other.input(&upload(&rng.vec(6, 1.0), &[2, 3]));
+    let g = Graph::new();
+    let y = g.linear(&x_other, &g.param(&w), None).unwrap();
+    let l = loss_of(&g, &y, &target);
+    let e = g.backward(&l).err().expect("foreign var").to_string();
+    assert!(e.contains("another graph") && e.contains("ops.rs"), "{e}");
+    // a loss of another graph, and gradients asked for another graph's var
+    let l_other = loss_of(&other, &x_other, &target);
+    let e = g
+        .backward(&l_other)
+        .err()
+        .expect("foreign loss")
+        .to_string();
+    assert!(e.contains("another graph"), "{e}");
+    let grads = other.backward(&l_other).unwrap();
+    assert!(grads.of(&y).is_none());
+}
+
+#[test]
+fn matmul_broadcast_weight_gradient_sums_the_batch() {
+    // a rank-3 input times a shared rank-2 weight, plain and both transposed: the weight's gradient
+    // has the weight's shape (summed over the batch) and matches finite differences
+    let mut rng = Rng::new(33);
+    let (b, m, k, n) = (3, 2, 4, 5);
+    for (ta, tb) in [(false, false), (true, true)] {
+        let a_shape = if ta { [b, k, m] } else { [b, m, k] };
+        let w_shape = if tb { [n, k] } else { [k, n] };
+        let x = param(&mut rng, "x", &a_shape, 1.0, true);
+        let w = param(&mut rng, "w", &w_shape, 0.5, true);
+        let target = upload(&rng.vec(b * m * n, 1.0), &[b, m, n]);
+        let forward = || {
+            let g = Graph::new();
+            let y = g.matmul(&g.param(&x), &g.param(&w), ta, tb).unwrap();
+            let l = loss_of(&g, &y, &target);
+            (g, l)
+        };
+        let (g, l) = forward();
+        let grads = g.backward(&l).unwrap();
+        assert_eq!(grads.param(&w).unwrap().shape(), &w_shape[..]);
+        check_params(&[&x, &w], &forward);
+        // and the other way round: a shared rank-2 left operand
+        let a2_shape = if ta { [k, m] } else { [m, k] };
+        let w3_shape = if tb { [b, n, k] } else { [b, k, n] };
+        let a2 = param(&mut rng, "a2", &a2_shape, 1.0, true);
+        let w3 = param(&mut rng, "w3", &w3_shape, 0.5, true);
+        let forward = || {
+            let g = Graph::new();
+            let y = g.matmul(&g.param(&a2), &g.param(&w3), ta, tb).unwrap();
+            let l = loss_of(&g, &y, &target);
+            (g, l)
+        };
+        check_params(&[&a2, &w3], &forward);
+    }
+}

@@ -14,7 +14,7 @@ pub use token_ops::DropSeed;
 use crate::kernels::elementwise;
 use crate::tensor::Tensor;
 use crate::Result;
-use std::cell::RefCell;
+use std::cell::{Cell, RefCell};
 use std::sync::atomic::{AtomicU64, Ordering};
 
 /// A named model parameter. Its value is updated in place by the optimizer, so every clone
@@ -46,6 +46,8 @@ pub struct Var {
     pub id: usize,
     pub value: Tensor,
     pub requires_grad: bool,
+    /// The graph whose tape holds it (`Graph::id`): a var of another graph is an error.
+    pub(crate) graph: u64,
 }
 
 impl Var {
@@ -60,11 +62,21 @@ pub(crate) type BackwardFn = Box<dyn FnOnce(&Tensor, &[bool]) -> Result<Vec<Opti
 struct Entry {
     inputs: Vec<usize>,
     backward: Option<BackwardFn>,
+    /// The value's shape, which its gradient must have.
+    shape: Vec<usize>,
+    /// Where the op that made it was recorded (for errors); None for leaves.
+    op: Option<&'static std::panic::Location<'static>>,
 }
 
-#[derive(Default)]
+static NEXT_GRAPH: AtomicU64 = AtomicU64::new(1);
+
 pub struct Graph {
+    id: u64,
     tape: RefCell<Vec<Entry>>,
+    /// Set by the first `backward`, which consumes the backward closures.
+    consumed: Cell<bool>,
+    /// The first op that was handed a var of another graph (reported by `backward`).
+    foreign: RefCell<Option<String>>,
     /// (param id, var id) of every parameter that entered this graph.
     params: RefCell<Vec<(u64, usize)>>,
     /// Their names, in the same order (for errors).
@@ -75,12 +87,17 @@ pub struct Graph {
 
 /// Gradients after `Graph::backward`, by var or by parameter.
 pub struct Gradients {
+    graph: u64,
     by_var: Vec<Option<Tensor>>,
     params: Vec<(u64, usize)>,
 }
 
 impl Gradients {
+    /// The gradient of `v`; None when it needs none or `v` belongs to another graph.
     pub fn of(&self, v: &Var) -> Option<&Tensor> {
+        if v.graph != self.graph {
+            return None;
+        }
         self.by_var.get(v.id).and_then(|g| g.as_ref())
     }
     pub fn param(&self, p: &Param) -> Option<&Tensor> {
@@ -91,24 +108,59 @@ impl Gradients {
     }
 }
 
+impl Default for Graph {
+    fn default() -> Self {
+        Graph {
+            id: NEXT_GRAPH.fetch_add(1, Ordering::Relaxed),
+            tape: RefCell::default(),
+            consumed: Cell::new(false),
+            foreign: RefCell::default(),
+            params: RefCell::default(),
+            param_names: RefCell::default(),
+            trainable: RefCell::default(),
+        }
+    }
+}
+
 impl Graph {
     pub fn new() -> Self {
         Self::default()
     }
 
-    fn push(&self, inputs: Vec<usize>, backward: Option<BackwardFn>) -> usize {
+    /// This graph's identity, which its vars carry.
+    pub fn id(&self) -> u64 {
+        self.id
+    }
+
+    fn push(
+        &self,
+        inputs: Vec<usize>,
+        backward: Option<BackwardFn>,
+        value: &Tensor,
+        op: Option<&'static std::panic::Location<'static>>,
+    ) -> usize {
         let mut tape = self.tape.borrow_mut();
-        tape.push(Entry { inputs, backward });
+        tape.push(Entry {
+            inputs,
+            backward,
+            shape: value.shape().to_vec(),
+            op,
+        });
         tape.len() - 1
+    }
+
+    fn leaf(&self, t: &Tensor, requires_grad: bool) -> Var {
+        Var {
+            id: self.push(vec![], None, t, None),
+            value: t.clone(),
+            requires_grad,
+            graph: self.id,
+        }
     }
 
     /// A value that needs no gradient (data, frozen weights).
     pub fn input(&self, t: &Tensor) -> Var {
-        Var {
-            id: self.push(vec![], None),
-            value: t.clone(),
-            requires_grad: false,
-        }
+        self.leaf(t, false)
     }
 
     /// A parameter leaf; a parameter entering twice gets the same var, so its gradients add.
@@ -119,19 +171,16 @@ impl Graph {
                 id: v,
                 value: p.value.clone(),
                 requires_grad: self.trainable.borrow().contains(&v),
+                graph: self.id,
             };
         }
-        let id = self.push(vec![], None);
-        self.params.borrow_mut().push((p.id, id));
+        let var = self.leaf(&p.value, p.trainable);
+        self.params.borrow_mut().push((p.id, var.id));
         self.param_names.borrow_mut().push(p.name.clone());
         if p.trainable {
-            self.trainable.borrow_mut().push(id);
+            self.trainable.borrow_mut().push(var.id);
         }
-        Var {
-            id,
-            value: p.value.clone(),
-            requires_grad: p.trainable,
-        }
+        var
     }
 
     /// Stop-gradient: the same value, cut from the tape.
@@ -140,14 +189,28 @@ impl Graph {
     }
 
     /// Record an op's output. When no input needs a gradient nothing is kept for backward.
+    /// An input of another graph poisons this one: `backward` reports the op (by the source
+    /// line that recorded it).
+    #[track_caller]
     pub(crate) fn record(&self, value: Tensor, inputs: &[&Var], backward: BackwardFn) -> Var {
+        let op = std::panic::Location::caller();
+        if let Some(k) = inputs.iter().position(|v| v.graph != self.id) {
+            let mut foreign = self.foreign.borrow_mut();
+            if foreign.is_none() {
+                *foreign = Some(format!(
+                    "the op recorded at {op} got input {k} (var {}) from another graph",
+                    inputs[k].id
+                ));
+            }
+        }
         let requires_grad = inputs.iter().any(|v| v.requires_grad);
         let ids = inputs.iter().map(|v| v.id).collect();
-        let id = self.push(ids, requires_grad.then_some(backward));
+        let id = self.push(ids, requires_grad.then_some(backward), &value, Some(op));
         Var {
             id,
             value,
             requires_grad,
+            graph: self.id,
         }
     }
 
@@ -246,6 +309,22 @@ impl Graph {
                 ),
             );
         }
+        if y.graph != self.id {
+            return Err(crate::Error::Config(format!(
+                "backward: var {} belongs to another graph",
+                y.id
+            )));
+        }
+        if let Some(e) = self.foreign.borrow().as_ref() {
+            return Err(crate::Error::Config(format!("backward: {e}")));
+        }
+        if self.consumed.replace(true) {
+            return Err(crate::Error::Config(
+                "backward: this graph's backward already ran (its tape is consumed); \
+                 build a new graph"
+                    .into(),
+            ));
+        }
         let loss = y;
         let mut tape = self.tape.borrow_mut();
         let mut grads: Vec<Option<Tensor>> = vec![None; tape.len()];
@@ -265,11 +344,23 @@ impl Graph {
             let inputs = tape[i].inputs.clone();
             let mask: Vec<bool> = inputs.iter().map(|&j| needs[j]).collect();
             let dxs = backward(&dy, &mask)?;
-            for (&j, dx) in inputs.iter().zip(dxs) {
+            for (k, (&j, dx)) in inputs.iter().zip(dxs).enumerate() {
                 // an op may compute a gradient it was not asked for (shared kernels)
                 let Some(dx) = dx.filter(|_| needs[j]) else {
                     continue;
                 };
+                if dx.shape() != tape[j].shape.as_slice() {
+                    let op = tape[i].op.map_or("?".into(), |l| l.to_string());
+                    return crate::error::shape_err(
+                        "backward",
+                        format!(
+                            "the op recorded at {op} gave input {k} a gradient of shape {:?}; \
+                             the input has shape {:?}",
+                            dx.shape(),
+                            tape[j].shape
+                        ),
+                    );
+                }
                 grads[j] = Some(match grads[j].take() {
                     None => dx,
                     // out of place: backward closures may hand the same buffer to two inputs
@@ -278,6 +369,7 @@ impl Graph {
             }
         }
         Ok(Gradients {
+            graph: self.id,
             by_var: grads,
             params: self.params.borrow().clone(),
         })

@@ -2,7 +2,7 @@
 //! closure that calls the matching backward wrappers.
 use super::{Graph, Var};
 use crate::kernels::matmul::{self, MatmulSpec};
-use crate::kernels::{elementwise as ew, layernorm as ln};
+use crate::kernels::{elementwise as ew, layernorm as ln, reduce};
 use crate::tensor::Tensor;
 use crate::Result;
 
@@ -15,17 +15,33 @@ pub struct LoraAdapter<'a> {
     pub col: usize,
 }
 
+/// The gradient of a rank-2 operand that a rank-3 product broadcast: `g` [B, R, C] summed
+/// over B to `shape` [R, C]; any other gradient is returned as it is.
+fn sum_to_shape(g: Tensor, shape: &[usize]) -> Result<Tensor> {
+    match (g.shape(), shape) {
+        ([b, r, c], [r2, c2]) if (r, c) == (r2, c2) => {
+            let (b, r, c) = (*b, *r, *c);
+            reduce::sum_cols(&g.reshape(&[b, r * c])?)?.reshape(&[r, c])
+        }
+        _ => Ok(g),
+    }
+}
+
 impl Graph {
-    /// op(a) op(b) for rank-2 operands.
+    /// op(a) op(b) for rank-2 or rank-3 operands; a rank-2 operand is shared across the
+    /// other's batch, and its gradient is summed over that batch.
     pub fn matmul(&self, a: &Var, b: &Var, ta: bool, tb: bool) -> Result<Var> {
         let y = matmul::matmul(&a.value, &b.value, ta, tb)?;
         let (av, bv) = (a.value.clone(), b.value.clone());
         Ok(self.record(
             y,
             &[a, b],
-            Box::new(move |dy, _need| {
-                let (da, db) = matmul::matmul_backward(&av, &bv, ta, tb, dy)?;
-                Ok(vec![Some(da), Some(db)])
+            Box::new(move |dy, need| {
+                let (da, db) = matmul::matmul_backward_needed(&av, &bv, ta, tb, dy, need)?;
+                Ok(vec![
+                    da.map(|d| sum_to_shape(d, av.shape())).transpose()?,
+                    db.map(|d| sum_to_shape(d, bv.shape())).transpose()?,
+                ])
             }),
         ))
     }

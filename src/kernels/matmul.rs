@@ -365,20 +365,50 @@ pub fn matmul_backward(
     trans_b: bool,
     dc: &Tensor,
 ) -> Result<(Tensor, Tensor)> {
+    for (what, t) in [("A", a), ("B", b)] {
+        if t.rank() != 2 {
+            return shape_err(
+                "matmul_backward",
+                format!("{what} must be rank 2, got {:?}", t.shape()),
+            );
+        }
+    }
+    let (da, db) = matmul_backward_needed(a, b, trans_a, trans_b, dc, &[true, true])?;
+    Ok((da.expect("asked for"), db.expect("asked for")))
+}
+
+/// The gradients of C = op(A) op(B) that `need` ([dA, dB]) asks for, in A's and B's stored
+/// layout; with a rank-3 C a rank-2 operand's gradient comes per batch entry ([B, .., ..]).
+pub fn matmul_backward_needed(
+    a: &Tensor,
+    b: &Tensor,
+    trans_a: bool,
+    trans_b: bool,
+    dc: &Tensor,
+    need: &[bool],
+) -> Result<(Option<Tensor>, Option<Tensor>)> {
     // C = A B:       dA = dC B^T,  dB = A^T dC
     // C = A^T B:     dA = B dC^T,  dB = A dC
     // C = A B^T:     dA = dC B,    dB = dC^T A
     // C = A^T B^T:   dA = B^T dC^T, dB = dC^T A^T
-    let da = if trans_a {
-        matmul(b, dc, trans_b, true)?
-    } else {
-        matmul(dc, b, false, !trans_b)?
-    };
-    let db = if trans_b {
-        matmul(dc, a, true, trans_a)?
-    } else {
-        matmul(a, dc, !trans_a, false)?
-    };
+    let da = need[0]
+        .then(|| {
+            if trans_a {
+                matmul(b, dc, trans_b, true)
+            } else {
+                matmul(dc, b, false, !trans_b)
+            }
+        })
+        .transpose()?;
+    let db = need[1]
+        .then(|| {
+            if trans_b {
+                matmul(dc, a, true, trans_a)
+            } else {
+                matmul(a, dc, !trans_a, false)
+            }
+        })
+        .transpose()?;
     Ok((da, db))
 }
 
