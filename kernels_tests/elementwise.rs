@@ -1,4 +1,4 @@
-//! elementwise.wgsl: GELU (tanh), ReLU, sigmoid, scale, add, axpy against f64 references;
+//! elementwise.wgsl: GELU (exact, erf), ReLU, sigmoid, scale, add, axpy against f64 references;
 //! backward against central finite differences and the analytic derivative.
 //! Tolerances: forward atol 1e-5 rtol 1e-5 (f32 rounding of O(1) values); backward atol 1e-4
 //! against FD with eps 1e-4 in f64 (FD error ~eps^2, GPU f32 error ~1e-6).
@@ -6,9 +6,16 @@ mod common;
 use common::*;
 use ntr::kernels::elementwise as ew;
 
+// the C library's erf (glibc's libm, which std links on Linux): a real erf, not the shader's
+// approximation
+extern "C" {
+    fn erf(x: f64) -> f64;
+}
+
+/// Exact GELU, x Phi(x) (PyTorch's default). The tanh approximation differs by up to ~5e-4,
+/// far outside the forward tolerance.
 fn gelu_ref(x: f64) -> f64 {
-    let c = (2.0 / std::f64::consts::PI).sqrt();
-    0.5 * x * (1.0 + (c * (x + 0.044715 * x * x * x)).tanh())
+    0.5 * x * (1.0 + unsafe { erf(x / std::f64::consts::SQRT_2) })
 }
 fn sigmoid_ref(x: f64) -> f64 {
     1.0 / (1.0 + (-x).exp())

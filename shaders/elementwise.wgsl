@@ -1,7 +1,7 @@
 // Elementwise ops, forward beside backward. One invocation per 4 elements (4 q .. 4 q + 3,
 // the tail guarded), so that inputs read as one texel on CPU adapters (`//@input`, see
 // device::unroll); the linear index spans x and y workgroups (device::split_groups).
-// GELU is the tanh approximation.
+// GELU is exact (erf, PyTorch's default): erf by Abramowitz-Stegun 7.1.26, |error| <= 1.5e-7.
 
 struct Params {
     n: u32,
@@ -26,22 +26,25 @@ fn put(q: u32, v: vec4<f32>) {
     }
 }
 
-const SQRT_2_OVER_PI: f32 = 0.7978845608028654;
-const GELU_C: f32 = 0.044715;
+const INV_SQRT_2: f32 = 0.7071067811865476;
+const INV_SQRT_2PI: f32 = 0.3989422804014327;
 
-fn tanh_safe(x: vec4<f32>) -> vec4<f32> {
-    // tanh(x) = 1 - 2 / (exp(2x) + 1), clamped so exp cannot overflow.
-    let e = exp(2.0 * clamp(x, vec4<f32>(-15.0), vec4<f32>(15.0)));
-    return 1.0 - 2.0 / (e + 1.0);
+// erf(x) by Abramowitz and Stegun 7.1.26 (absolute error <= 1.5e-7 in exact arithmetic), odd
+// extension; WGSL has no erf. exp(-x^2) underflows to 0 for large |x|, so no clamp is needed.
+fn erf4(x: vec4<f32>) -> vec4<f32> {
+    let z = abs(x);
+    let t = 1.0 / (1.0 + 0.3275911 * z);
+    let poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
+    return sign(x) * (1.0 - poly * exp(-z * z));
 }
 
+// GELU(x) = x Phi(x), Phi(x) = (1 + erf(x / sqrt 2)) / 2.
 @compute @workgroup_size(WG)
 fn gelu_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = quad(wg, lid, nwg);
     if (4u * q >= p.n) { return; }
     let x = a_quad(q, p.n);
-    let t = tanh_safe(SQRT_2_OVER_PI * (x + GELU_C * x * x * x));
-    put(q, 0.5 * x * (1.0 + t));
+    put(q, 0.5 * x * (1.0 + erf4(x * INV_SQRT_2)));
 }
 
 @compute @workgroup_size(WG)
@@ -113,10 +116,10 @@ fn gelu_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
     let q = quad(wg, lid, nwg);
     if (4u * q >= p.n) { return; }
     let x = a_quad(q, p.n);
-    let u = SQRT_2_OVER_PI * (x + GELU_C * x * x * x);
-    let t = tanh_safe(u);
-    let du = SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * x * x);
-    put2(q, b_quad(q, p.n) * (0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * du));
+    // d/dx x Phi(x) = Phi(x) + x phi(x), phi the standard normal density
+    let cdf = 0.5 * (1.0 + erf4(x * INV_SQRT_2));
+    let pdf = INV_SQRT_2PI * exp(-0.5 * x * x);
+    put2(q, b_quad(q, p.n) * (cdf + x * pdf));
 }
 
 @compute @workgroup_size(WG)

@@ -1,4 +1,4 @@
-//! GELU (tanh approximation), ReLU, sigmoid, add, scale, fill and in-place axpy.
+//! GELU (exact, with erf), ReLU, sigmoid, add, scale, fill and in-place axpy.
 use super::same_shape;
 use crate::device::Params;
 use crate::device::{split_groups, BufSlice};
