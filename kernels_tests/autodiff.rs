@@ -4,7 +4,7 @@
 //! gradient.
 mod common;
 use common::*;
-use ntr::autodiff::{Graph, LoraAdapter};
+use ntr::autodiff::{Graph, LoraAdapter, Var};
 
 #[test]
 fn mlp_with_lora_layernorm_residual() {
@@ -247,5 +247,124 @@ fn matmul_broadcast_weight_gradient_sums_the_batch() {
             (g, l)
         };
         check_params(&[&a2, &w3], &forward);
+    }
+}
+
+/// Backward of `f(inputs)` from a fixed upstream gradient with the inputs in `frozen` held
+/// fixed, and with all inputs trainable: each frozen set leaves the other inputs' gradients
+/// bit for bit the same and, where marked `true`, takes fewer dispatches (on this thread).
+/// (A frozen x of mask_tokens / layer_scale saves only the dx writes, not a dispatch.)
+fn check_frozen_skips(
+    inputs: &[ntr::Tensor],
+    frozen_sets: &[(&[usize], bool)],
+    f: &dyn Fn(&Graph, &[Var]) -> Var,
+) {
+    use ntr::autodiff::Param;
+    let run = |frozen: &[usize]| {
+        let g = Graph::new();
+        let params: Vec<Param> = inputs
+            .iter()
+            .enumerate()
+            .map(|(i, t)| Param::new(format!("in{i}"), t.clone(), !frozen.contains(&i)))
+            .collect();
+        let vars: Vec<Var> = params.iter().map(|p| g.param(p)).collect();
+        let y = f(&g, &vars);
+        let n = y.value.numel();
+        let dy = upload(&Rng::new(5).vec(n, 1.0), y.shape());
+        let before = ntr::device::gpu().thread_dispatches();
+        let grads = g.backward_from(&y, dy).unwrap();
+        let dispatches = ntr::device::gpu().thread_dispatches() - before;
+        let got: Vec<Option<Vec<f64>>> = vars.iter().map(|v| grads.of(v).map(download)).collect();
+        (got, dispatches)
+    };
+    let (all, n_all) = run(&[]);
+    assert!(all.iter().all(|g| g.is_some()));
+    for &(frozen, fewer) in frozen_sets {
+        let (some, n) = run(frozen);
+        assert!(
+            n < n_all || (!fewer && n == n_all),
+            "inputs {frozen:?} frozen: {n} backward dispatches, {n_all} with all trainable"
+        );
+        for (i, (g, want)) in some.iter().zip(&all).enumerate() {
+            if frozen.contains(&i) {
+                assert!(g.is_none(), "frozen input {i} got a gradient");
+            } else {
+                assert_eq!(
+                    g, want,
+                    "input {i}'s gradient changed with {frozen:?} frozen"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn frozen_inputs_skip_backward_work_matmul_tokens_patch_embed() {
+    let mut rng = Rng::new(41);
+    let mut t = |shape: &[usize]| upload(&rng.vec(shape.iter().product(), 1.0), shape);
+    let both: &[(&[usize], bool)] = &[(&[0], true), (&[1], true)];
+    check_frozen_skips(&[t(&[2, 3, 4]), t(&[4, 5])], both, &|g, v| {
+        g.matmul(&v[0], &v[1], false, false).unwrap()
+    });
+    check_frozen_skips(&[t(&[1, 2, 4]), t(&[2, 3, 4])], both, &|g, v| {
+        g.concat_tokens(&[&v[0], &v[1]]).unwrap()
+    });
+    // 80 rows: two row chunks, so the per-channel gradient takes a second dispatch
+    let x_only: &[(&[usize], bool)] = &[(&[0], false), (&[1], true)];
+    let bits: Vec<u32> = (0..80).map(|i| (i % 3 == 0) as u32).collect();
+    let mask = ntr::Tensor::from_u32(&bits, &[2, 40]).unwrap();
+    check_frozen_skips(&[t(&[2, 40, 4]), t(&[4])], x_only, &|g, v| {
+        g.mask_tokens(&v[0], &mask, &v[1]).unwrap()
+    });
+    check_frozen_skips(&[t(&[2, 40, 4]), t(&[4])], x_only, &|g, v| {
+        g.layer_scale(&v[0], &v[1]).unwrap()
+    });
+    // dx of add_pos_embed is dy itself: only a frozen table saves work
+    check_frozen_skips(&[t(&[2, 5, 4]), t(&[3, 4])], &[(&[1], true)], &|g, v| {
+        g.add_pos_embed(&v[0], &v[1], 1).unwrap()
+    });
+    let images = t(&[2, 3, 4, 4]);
+    check_frozen_skips(&[t(&[5, 3, 2, 2]), t(&[5])], both, &|g, v| {
+        g.patch_embed(&images, &v[0], &v[1]).unwrap()
+    });
+}
+
+#[test]
+fn frozen_inputs_skip_backward_work_attention() {
+    // Tk = 8 takes the scores path on CPU adapters, Tk = 5 the fused kernel (dK and dV come
+    // from one fused kernel there, so k and v are frozen together)
+    let mut rng = Rng::new(42);
+    for tk in [8, 5] {
+        let mut t = |shape: &[usize]| upload(&rng.vec(shape.iter().product(), 1.0), shape);
+        let inputs = [t(&[2, 3, 8]), t(&[2, tk, 8]), t(&[2, tk, 8])];
+        let bits: Vec<u32> = (0..2 * tk).map(|i| (i % 3 != 1) as u32).collect();
+        let mask = ntr::Tensor::from_u32(&bits, &[2, tk]).unwrap();
+        check_frozen_skips(&inputs, &[(&[0], true), (&[1, 2], true)], &|g, v| {
+            g.attention(&v[0], &v[1], &v[2], 2, Some(&mask)).unwrap()
+        });
+    }
+}
+
+#[test]
+fn cross_attention_with_a_key_mask_matches_finite_differences() {
+    // q, k, v gradients of Graph::attention; Tk = 8 takes the scores path on CPU adapters,
+    // Tk = 5 the fused kernel
+    let mut rng = Rng::new(43);
+    for tk in [8, 5] {
+        let q = param(&mut rng, "q", &[2, 3, 8], 1.0, true);
+        let k = param(&mut rng, "k", &[2, tk, 8], 1.0, true);
+        let v = param(&mut rng, "v", &[2, tk, 8], 1.0, true);
+        let bits: Vec<u32> = (0..2 * tk).map(|i| (i % 3 != 1) as u32).collect();
+        let mask = ntr::Tensor::from_u32(&bits, &[2, tk]).unwrap();
+        let target = upload(&rng.vec(2 * 3 * 8, 1.0), &[2, 3, 8]);
+        let forward = || {
+            let g = Graph::new();
+            let o = g
+                .attention(&g.param(&q), &g.param(&k), &g.param(&v), 2, Some(&mask))
+                .unwrap();
+            let l = loss_of(&g, &o, &target);
+            (g, l)
+        };
+        check_params(&[&q, &k, &v], &forward);
     }
 }

@@ -163,11 +163,13 @@ fn layer_scale_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invo
 // One invocation per (row chunk c, channel d): writes dx for the chunk's rows of column d and
 // partial[c, d] = that chunk's contribution to the per-channel gradient. The host sums the
 // partials over chunks with matmul's bias_backward (fixed order), so no atomics anywhere.
+// With want_dx = 0 (a frozen input) dx is not written (a small scratch is bound there).
 struct ReduceParams {
     n: u32, // chunks * D
     d: u32,
     rows: u32,
     chunk: u32,
+    want_dx: u32,
 }
 @group(0) @binding(0) var<uniform> redp: ReduceParams;
 // layer_scale_backward: x, gamma, dy -> dx, partial (x and gamma as in the forward)
@@ -187,7 +189,7 @@ fn layer_scale_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
     for (var r = c * redp.chunk; r < r1; r++) {
         let e = r * redp.d + d;
         let dy = lsb_dy(e);
-        lsb_dx[e] = dy * g;
+        if (redp.want_dx != 0u) { lsb_dx[e] = dy * g; }
         s += dy * ls_x(e);
     }
     lsb_partial[i] = s;
@@ -211,7 +213,7 @@ fn mask_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
         let e = r * redp.d + d;
         let dy = mb_dy(e);
         let masked = mb_mask[r] != 0u;
-        mb_dx[e] = select(dy, 0.0, masked);
+        if (redp.want_dx != 0u) { mb_dx[e] = select(dy, 0.0, masked); }
         s += select(0.0, dy, masked);
     }
     mb_partial[i] = s;

@@ -33,19 +33,24 @@ impl Graph {
         Ok(self.record(
             o,
             &[q, k, v],
-            Box::new(move |d_o, _| {
-                let (dq, dk, dv) = at::attention_backward(
+            Box::new(move |d_o, need| {
+                let saved = at::Saved {
+                    o: &ov,
+                    lse: &lse,
+                    d_o,
+                };
+                let need = [need[0], need[1], need[2]];
+                let grads = at::attention_backward_needed(
                     &qv,
                     &kv,
                     &vv,
-                    &ov,
-                    &lse,
-                    d_o,
+                    saved,
                     heads,
                     mask.as_ref(),
                     None,
+                    need,
                 )?;
-                Ok(vec![Some(dq), Some(dk), Some(dv)])
+                Ok(grads.into())
             }),
         ))
     }
@@ -63,7 +68,10 @@ impl Graph {
         Ok(self.record(
             o,
             &[qkv],
-            Box::new(move |d_o, _| {
+            Box::new(move |d_o, need| {
+                if !need[0] {
+                    return Ok(vec![None]);
+                }
                 Ok(vec![Some(at::attention_packed_backward(
                     &qkvv,
                     &ov,

@@ -1,7 +1,7 @@
 //! Differentiable token-axis ops (concat, slice, gather, mask token, positional embedding,
 //! LayerScale), dropout and drop-path, and patch embedding.
 use super::{Graph, Var};
-use crate::kernels::{dropout as dr, patch_embed as pe, tokens as tk};
+use crate::kernels::{dropout as dr, matmul as mm, patch_embed as pe, tokens as tk};
 use crate::tensor::Tensor;
 use crate::Result;
 
@@ -35,12 +35,7 @@ impl Graph {
         Ok(self.record(
             y,
             parts,
-            Box::new(move |dy, _| {
-                Ok(tk::concat_tokens_backward(dy, &dims)?
-                    .into_iter()
-                    .map(Some)
-                    .collect())
-            }),
+            Box::new(move |dy, need| tk::concat_tokens_backward_needed(dy, &dims, need)),
         ))
     }
 
@@ -71,9 +66,9 @@ impl Graph {
         Ok(self.record(
             tk::mask_tokens(&x.value, mask, &token.value)?,
             &[x, token],
-            Box::new(move |dy, _| {
-                let (dx, dt) = tk::mask_tokens_backward(dy, &mv)?;
-                Ok(vec![Some(dx), Some(dt)])
+            Box::new(move |dy, need| {
+                let (dx, dt) = tk::mask_tokens_backward_needed(dy, &mv, [need[0], need[1]])?;
+                Ok(vec![dx, dt])
             }),
         ))
     }
@@ -86,11 +81,15 @@ impl Graph {
             tk::add_pos_embed(&x.value, &pos.value, offset)?,
             &[x, pos],
             Box::new(move |dy, need| {
-                let (dx, dp) = tk::add_pos_embed_backward(dy, p, offset)?;
-                Ok(vec![
-                    Some(dx),
-                    need[1].then(|| dp.reshape(&pos_shape)).transpose()?,
-                ])
+                // dx is dy itself; dpos is a reduction, done only when pos trains
+                let dp = need[1]
+                    .then(|| {
+                        tk::add_pos_embed_backward(dy, p, offset)?
+                            .1
+                            .reshape(&pos_shape)
+                    })
+                    .transpose()?;
+                Ok(vec![need[0].then(|| dy.clone()), dp])
             }),
         ))
     }
@@ -101,9 +100,9 @@ impl Graph {
         Ok(self.record(
             tk::layer_scale(&x.value, &gamma.value)?,
             &[x, gamma],
-            Box::new(move |dy, _| {
-                let (dx, dg) = tk::layer_scale_backward(&xv, &gv, dy)?;
-                Ok(vec![Some(dx), Some(dg)])
+            Box::new(move |dy, need| {
+                let (dx, dg) = tk::layer_scale_backward_needed(&xv, &gv, dy, [need[0], need[1]])?;
+                Ok(vec![dx, dg])
             }),
         ))
     }
@@ -141,9 +140,20 @@ impl Graph {
         Ok(self.record(
             pe::patch_embed(images, &weight.value, Some(&bias.value))?,
             &[weight, bias],
-            Box::new(move |dy, _| {
-                let g = pe::patch_embed_backward(&iv, &wv, dy, false)?;
-                Ok(vec![Some(g.dweight), Some(g.dbias)])
+            Box::new(move |dy, need| {
+                // dweight = dY^T im2col(images), dbias = column sums of dY: each only if asked
+                let [d, c, p, _] = *wv.shape() else {
+                    return crate::error::shape_err("patch_embed", "weight must be [D, C, P, P]");
+                };
+                let dy2 = dy.reshape(&[dy.rows(), d])?;
+                let dw = need[0]
+                    .then(|| {
+                        let cols = pe::im2col(&iv, p)?;
+                        mm::matmul(&dy2, &cols, true, false)?.reshape(&[d, c, p, p])
+                    })
+                    .transpose()?;
+                let db = need[1].then(|| mm::bias_backward(&dy2, None)).transpose()?;
+                Ok(vec![dw, db])
             }),
         ))
     }

@@ -236,6 +236,10 @@ impl Recorder {
     }
 }
 
+thread_local! {
+    static THREAD_DISPATCHES: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+}
+
 /// Split `n` workgroups over x and y so that neither exceeds the per-dimension limit.
 /// Kernels recover the linear index as `wg.x + wg.y * num_workgroups.x`.
 pub fn split_groups(n: u32) -> [u32; 3] {
@@ -456,6 +460,7 @@ impl Gpu {
         }
         rec.pending += 1;
         rec.dispatches += 1;
+        THREAD_DISPATCHES.with(|c| c.set(c.get() + 1));
     }
 
     /// Record an arbitrary command (buffer copy, clear, timestamp pass) in order with dispatches.
@@ -555,6 +560,12 @@ impl Gpu {
             .unwrap_or_default();
         rows.sort_by(|a, b| b.2.total_cmp(&a.2));
         rows
+    }
+
+    /// Dispatches recorded by the calling thread since it started: unlike `counters`, other
+    /// threads' work (parallel tests) does not show up, so a test can count an op's kernels.
+    pub fn thread_dispatches(&self) -> u64 {
+        THREAD_DISPATCHES.with(|c| c.get())
     }
 
     /// (dispatches, submits) since start: a training step should add few submits.

@@ -2,7 +2,6 @@
 //! Each wrapper checks shapes (errors name the op and the shapes), allocates its output from
 //! the pool and records one or a few dispatches; nothing waits for the GPU.
 pub mod attention;
-mod attention_scores;
 pub mod dropout;
 pub mod elementwise;
 pub mod layernorm;

@@ -195,6 +195,19 @@ pub fn concat_tokens(parts: &[&Tensor]) -> Result<Tensor> {
 /// Gradients of `concat_tokens` for inputs of (batch, tokens) `parts`: dy [B, T, D] split along
 /// the tokens, each broadcast input's gradient summed over the samples that read it.
 pub fn concat_tokens_backward(dy: &Tensor, parts: &[(usize, usize)]) -> Result<Vec<Tensor>> {
+    let all = vec![true; parts.len()];
+    Ok(concat_tokens_backward_needed(dy, parts, &all)?
+        .into_iter()
+        .map(|g| g.expect("asked for"))
+        .collect())
+}
+
+/// `concat_tokens_backward` for only the inputs where `need` is set (None elsewhere).
+pub fn concat_tokens_backward_needed(
+    dy: &Tensor,
+    parts: &[(usize, usize)],
+    need: &[bool],
+) -> Result<Vec<Option<Tensor>>> {
     const OP: &str = "concat_tokens_backward";
     let (b, t, _) = btd(OP, "dy", dy)?;
     let total: usize = parts.iter().map(|p| p.1).sum();
@@ -210,8 +223,9 @@ pub fn concat_tokens_backward(dy: &Tensor, parts: &[(usize, usize)]) -> Result<V
     let mut offset = 0;
     Ok(parts
         .iter()
-        .map(|&(bk, tk)| {
-            let g = slice_sum(dy, offset, tk, bk);
+        .zip(need)
+        .map(|(&(bk, tk), &n)| {
+            let g = n.then(|| slice_sum(dy, offset, tk, bk));
             offset += tk;
             g
         })
@@ -340,10 +354,32 @@ pub fn mask_tokens(x: &Tensor, mask: &Tensor, token: &Tensor) -> Result<Tensor> 
 /// Gradients of `mask_tokens`: (dx = dy on kept rows and 0 on masked rows, dtoken [D] = dy
 /// summed over the masked rows).
 pub fn mask_tokens_backward(dy: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
+    let (dx, dt) = mask_tokens_backward_needed(dy, mask, [true, true])?;
+    Ok((dx.expect("asked for"), dt.expect("asked for")))
+}
+
+/// The gradients of `mask_tokens` that `need` ([dx, dtoken]) asks for: dx alone is the
+/// forward with a zero token, dtoken alone skips the dx writes.
+pub fn mask_tokens_backward_needed(
+    dy: &Tensor,
+    mask: &Tensor,
+    need: [bool; 2],
+) -> Result<(Option<Tensor>, Option<Tensor>)> {
     const OP: &str = "mask_tokens_backward";
     let (b, t, d) = btd(OP, "dy", dy)?;
     expect_u32(OP, "mask", mask, &[b, t])?;
-    fused_column_backward(&MASK_BWD, &[mask, dy], dy, d)
+    match need {
+        [true, true] => {
+            let (dx, dt) = fused_column_backward(&MASK_BWD, &[mask, dy], dy, d, true)?;
+            Ok((dx, Some(dt)))
+        }
+        [true, false] => Ok((Some(mask_tokens(dy, mask, &Tensor::zeros(&[d]))?), None)),
+        [false, true] => {
+            let (_, dt) = fused_column_backward(&MASK_BWD, &[mask, dy], dy, d, false)?;
+            Ok((None, Some(dt)))
+        }
+        [false, false] => Ok((None, None)),
+    }
 }
 
 /// y = x + pos on tokens offset..offset+P of every sample: x [B, T, D], pos [P, D] or [1, P, D]
@@ -419,12 +455,35 @@ pub fn layer_scale(x: &Tensor, gamma: &Tensor) -> Result<Tensor> {
 
 /// Gradients of `layer_scale`: (dx = dy * gamma, dgamma [D] = sum over rows of dy * x).
 pub fn layer_scale_backward(x: &Tensor, gamma: &Tensor, dy: &Tensor) -> Result<(Tensor, Tensor)> {
+    let (dx, dg) = layer_scale_backward_needed(x, gamma, dy, [true, true])?;
+    Ok((dx.expect("asked for"), dg.expect("asked for")))
+}
+
+/// The gradients of `layer_scale` that `need` ([dx, dgamma]) asks for: dx alone is the
+/// forward applied to dy, dgamma alone skips the dx writes.
+pub fn layer_scale_backward_needed(
+    x: &Tensor,
+    gamma: &Tensor,
+    dy: &Tensor,
+    need: [bool; 2],
+) -> Result<(Option<Tensor>, Option<Tensor>)> {
     const OP: &str = "layer_scale_backward";
     x.expect_dtype(OP, "x", DType::F32)?;
     dy.expect(OP, "dy", x.shape())?;
     let d = x.last_dim();
     expect_channels(OP, "gamma", gamma, d)?;
-    fused_column_backward(&LS_BWD, &[x, gamma, dy], dy, d)
+    match need {
+        [true, true] => {
+            let (dx, dg) = fused_column_backward(&LS_BWD, &[x, gamma, dy], dy, d, true)?;
+            Ok((dx, Some(dg)))
+        }
+        [true, false] => Ok((Some(layer_scale(dy, gamma)?), None)),
+        [false, true] => {
+            let (_, dg) = fused_column_backward(&LS_BWD, &[x, gamma, dy], dy, d, false)?;
+            Ok((None, Some(dg)))
+        }
+        [false, false] => Ok((None, None)),
+    }
 }
 
 /// Run a fused "dx plus per-channel partial sums" kernel (bindings: `inputs`, dx, partial)
@@ -434,16 +493,23 @@ fn fused_column_backward(
     inputs: &[&Tensor],
     dy: &Tensor,
     d: usize,
-) -> Result<(Tensor, Tensor)> {
+    want_dx: bool,
+) -> Result<(Option<Tensor>, Tensor)> {
     let rows = dy.numel().checked_div(d).unwrap_or(0);
     let chunks = rows.div_ceil(ROW_CHUNK).max(1);
-    let dx = Tensor::empty(dy.shape());
+    // without dx the kernel writes none; a small scratch fills its binding
+    let dx = Tensor::empty(if want_dx { dy.shape() } else { &[4] });
     let partial = Tensor::empty(&[chunks, d]);
     let n = chunks * d;
-    let params = Params::new().u(n).u(d).u(rows).u(ROW_CHUNK);
+    let params = Params::new()
+        .u(n)
+        .u(d)
+        .u(rows)
+        .u(ROW_CHUNK)
+        .u(want_dx as usize);
     let mut bufs = inputs.to_vec();
     bufs.push(&dx);
     bufs.push(&partial);
     launch_1d(k, n, params, &bufs);
-    Ok((dx, sum_partials(partial, d)?))
+    Ok((want_dx.then_some(dx), sum_partials(partial, d)?))
 }

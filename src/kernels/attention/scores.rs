@@ -5,11 +5,11 @@
 //! Chosen on CPU adapters (`Tuning::attn_scores`): there the texture-reading matmul is about
 //! ten times faster than the fused kernel's per-lane loads. The scores of one call are at
 //! most `Tuning::attn_score_bytes`; a larger batch is split into chunks of batch entries.
-use super::attention::{Dims, Operand};
-use super::matmul::{product, Product, View};
-use super::texture_copy;
+use super::{Dims, Operand};
 use crate::device::{gpu, split_groups, BufSlice, Params, PooledTexture, Resource, FLAT_TEXELS};
 use crate::kernel;
+use crate::kernels::matmul::{product, Product, View};
+use crate::kernels::texture_copy;
 use crate::tensor::Tensor;
 
 kernel!(
@@ -217,8 +217,8 @@ pub(crate) fn forward(
     }
 }
 
-/// dq, dk, dv (preallocated, possibly one packed buffer) from the saved stats
-/// [B*H*Tq, 2] = (LSE, rowsum(dO * O)) and dO.
+/// dq, dk, dv (preallocated, possibly one packed buffer; None: not computed) from the saved
+/// stats [B*H*Tq, 2] = (LSE, rowsum(dO * O)) and dO.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn backward(
     q: Operand,
@@ -229,7 +229,7 @@ pub(crate) fn backward(
     d: Dims,
     mask: Option<&Tensor>,
     scale: f32,
-    (dq, dk, dv): (Operand, Operand, Operand),
+    [dq, dk, dv]: [Option<Operand>; 3],
     chunk: usize,
 ) {
     let g = gpu();
@@ -299,34 +299,42 @@ pub(crate) fn backward(
         }
         // dQ = dS K, dK = dS^T Q, dV = P^T dO (scale is folded into dS)
         // dS feeds two products: one texture copy for both
-        let ds_tex = texture_copy(&dp);
+        let ds_tex = (dq.is_some() || dk.is_some())
+            .then(|| texture_copy(&dp))
+            .flatten();
         let dsv = (&dp, sv, ds_tex.as_ref());
-        per_head(
-            dsv,
-            (k.t, kv, tex.of(k)),
-            (dq.t, head_view(dq, d.tq, d.dh, b0)),
-            false,
-            false,
-            n,
-            d.heads,
-        );
-        per_head(
-            dsv,
-            (q.t, qv, tex.of(q)),
-            (dk.t, head_view(dk, d.tk, d.dh, b0)),
-            true,
-            false,
-            n,
-            d.heads,
-        );
-        per_head(
-            (&s, sv, None),
-            (d_o, dov, tex.of(do_op)),
-            (dv.t, head_view(dv, d.tk, d.dh, b0)),
-            true,
-            false,
-            n,
-            d.heads,
-        );
+        if let Some(dq) = dq {
+            per_head(
+                dsv,
+                (k.t, kv, tex.of(k)),
+                (dq.t, head_view(dq, d.tq, d.dh, b0)),
+                false,
+                false,
+                n,
+                d.heads,
+            );
+        }
+        if let Some(dk) = dk {
+            per_head(
+                dsv,
+                (q.t, qv, tex.of(q)),
+                (dk.t, head_view(dk, d.tk, d.dh, b0)),
+                true,
+                false,
+                n,
+                d.heads,
+            );
+        }
+        if let Some(dv) = dv {
+            per_head(
+                (&s, sv, None),
+                (d_o, dov, tex.of(do_op)),
+                (dv.t, head_view(dv, d.tk, d.dh, b0)),
+                true,
+                false,
+                n,
+                d.heads,
+            );
+        }
     }
 }

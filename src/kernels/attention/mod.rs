@@ -1,57 +1,20 @@
-//! Fused multi-head attention (FlashAttention style) and its backward; see
-//! shaders/attention.wgsl for the math and the work split. On CPU adapters the same calls
-//! run through materialized scores instead (`attention_scores`, `Tuning::attn_scores`).
+//! Multi-head attention and its backward, one op with two implementations side by side: the
+//! fused kernels (`fused`, FlashAttention style, shaders/attention.wgsl; used on GPUs) and,
+//! on CPU adapters (`Tuning::attn_scores`), matmuls through materialized scores (`scores`,
+//! shaders/attention_scores.wgsl). This module checks shapes and picks the path.
 //!
 //! Q [B, Tq, H*Dh], K and V [B, Tk, H*Dh], heads interleaved along the last axis; O like Q;
 //! LSE [B, H, Tq]. The packed variants read q, k, v as the column ranges 0, D, 2D of one
 //! [B, T, 3D] tensor (the ViT's qkv Linear) without copies.
-use super::attention_scores;
-use crate::device::{gpu, split_groups, AttentionTiles, Params};
+mod fused;
+mod scores;
+
 use crate::error::shape_err;
-use crate::kernel;
 use crate::tensor::{DType, Tensor};
 use crate::Result;
 
-kernel!(
-    ATTN_FWD,
-    "attention",
-    "attention_forward",
-    [Read, Read, Read, Read, ReadWrite, ReadWrite]
-);
-kernel!(
-    ATTN_BWD_STATS,
-    "attention",
-    "attention_backward_stats",
-    [Input, Input, Read, ReadWrite]
-);
-kernel!(
-    ATTN_BWD_DQ,
-    "attention",
-    "attention_backward_dq",
-    [Read, Read, Read, Read, Read, Read, ReadWrite]
-);
-kernel!(
-    ATTN_BWD_DKV,
-    "attention",
-    "attention_backward_dkv",
-    [Read, Read, Read, Read, Read, Read, ReadWrite, ReadWrite]
-);
-
 /// Largest supported head dim (per-invocation rows live in registers).
 pub const MAX_HEAD_DIM: usize = 256;
-
-/// The fused kernel's tiles for head dim `dh`: the adapter's `Tuning::attn_tiles`, with fewer
-/// rows per invocation for wide heads so the per-invocation arrays (rows x dh floats, 2-4 of
-/// them) stay the same size.
-fn tiles(dh: usize) -> AttentionTiles {
-    let base = gpu().tuning.attn_tiles;
-    let shrink = (dh.div_ceil(64)) as u32; // 1 up to 64, 4 at 256
-    AttentionTiles {
-        tq: (base.tq / shrink).max(1),
-        tk: (base.tk / shrink).max(1),
-        ..base
-    }
-}
 
 /// A column range of a [B, T, stride] tensor: head h of it at columns off + h*Dh.
 #[derive(Clone, Copy)]
@@ -172,61 +135,6 @@ fn check_mask(op: &'static str, mask: Option<&Tensor>, d: Dims) -> Result<()> {
     Ok(())
 }
 
-fn defines(d: Dims) -> [(&'static str, u32); 6] {
-    let t = tiles(d.dh);
-    [
-        ("DH", d.dh as u32),
-        ("WG", t.wg),
-        ("TQ", t.tq),
-        ("BK", t.bk),
-        ("TK", t.tk),
-        ("BQ", t.bq),
-    ]
-}
-
-/// The parameter words every attention kernel reads (the WGSL `Params` struct, in order).
-#[allow(clippy::too_many_arguments)]
-fn params(
-    d: Dims,
-    scale: f32,
-    has_mask: bool,
-    q: Operand,
-    k: Operand,
-    v: Operand,
-    ga: Option<Operand>,
-    gb: Option<Operand>,
-) -> Params {
-    let ga = ga.unwrap_or(q);
-    let gb = gb.unwrap_or(q);
-    Params::new()
-        .u(d.b)
-        .u(d.tq)
-        .u(d.tk)
-        .u(d.heads)
-        .f(scale)
-        .u(has_mask as usize)
-        .u(q.stride)
-        .u(q.off)
-        .u(k.stride)
-        .u(k.off)
-        .u(v.stride)
-        .u(v.off)
-        .u(d.heads * d.dh)
-        .u(ga.stride)
-        .u(ga.off)
-        .u(gb.stride)
-        .u(gb.off)
-}
-
-/// Workgroups over (row blocks of `rows_per_wg`, heads, batch).
-fn groups(rows: usize, rows_per_wg: u32, d: Dims) -> [u32; 3] {
-    [
-        (rows as u32).div_ceil(rows_per_wg),
-        d.heads as u32,
-        d.b as u32,
-    ]
-}
-
 fn forward_raw(
     q: Operand,
     k: Operand,
@@ -240,30 +148,15 @@ fn forward_raw(
     if o.numel() == 0 {
         return (o, lse);
     }
-    if let Some(chunk) = attention_scores::chunk(d) {
-        attention_scores::forward(q, k, v, d, mask, scale, &o, &lse, chunk);
-        return (o, lse);
+    match scores::chunk(d) {
+        Some(chunk) => scores::forward(q, k, v, d, mask, scale, &o, &lse, chunk),
+        None => fused::forward(q, k, v, d, mask, scale, &o, &lse),
     }
-    let defs = defines(d);
-    let t = tiles(d.dh);
-    gpu().dispatch(
-        &ATTN_FWD,
-        &defs,
-        &params(d, scale, mask.is_some(), q, k, v, None, None),
-        &[
-            q.t.slice(),
-            k.t.slice(),
-            v.t.slice(),
-            mask.unwrap_or(q.t).slice(),
-            o.slice(),
-            lse.slice(),
-        ],
-        groups(d.tq, t.wg * t.tq, d),
-    );
     (o, lse)
 }
 
-/// Gradients into dq (rows of q), dk and dv (rows of k), which may share one buffer.
+/// Gradients into dq (rows of q), dk and dv (rows of k), which may share one buffer; a
+/// gradient given as None is not computed.
 #[allow(clippy::too_many_arguments)]
 fn backward_raw(
     q: Operand,
@@ -275,66 +168,24 @@ fn backward_raw(
     d: Dims,
     mask: Option<&Tensor>,
     scale: f32,
-    dq: Operand,
-    dk: Operand,
-    dv: Operand,
+    grads: [Option<Operand>; 3],
 ) {
     let rows = d.b * d.heads * d.tq;
     if rows == 0 || d.tk == 0 {
         // no keys: the output was zero, so every gradient is zero
-        for g in [dq.t, dk.t, dv.t] {
-            g.fill_zero();
+        for g in grads.into_iter().flatten() {
+            g.t.fill_zero();
         }
         return;
     }
-    let g = gpu();
-    let defs = defines(d);
-    let t = tiles(d.dh);
-    let stats = Tensor::empty(&[rows, 2]);
-    super::launch(
-        &ATTN_BWD_STATS,
-        &defs,
-        &params(d, scale, false, q, k, v, None, None),
-        &[o, d_o, lse, &stats],
-        split_groups(rows.div_ceil(64) as u32),
-    );
-    if let Some(chunk) = attention_scores::chunk(d) {
-        let grads = (dq, dk, dv);
-        attention_scores::backward(q, k, v, d_o, &stats, d, mask, scale, grads, chunk);
+    if grads.iter().all(|g| g.is_none()) {
         return;
     }
-    let m = mask.unwrap_or(q.t).slice();
-    let ins = [
-        q.t.slice(),
-        k.t.slice(),
-        v.t.slice(),
-        m,
-        d_o.slice(),
-        stats.slice(),
-    ];
-    g.dispatch(
-        &ATTN_BWD_DQ,
-        &defs,
-        &params(d, scale, mask.is_some(), q, k, v, Some(dq), None),
-        &[ins[0], ins[1], ins[2], ins[3], ins[4], ins[5], dq.t.slice()],
-        groups(d.tq, t.wg * t.tq, d),
-    );
-    g.dispatch(
-        &ATTN_BWD_DKV,
-        &defs,
-        &params(d, scale, mask.is_some(), q, k, v, Some(dk), Some(dv)),
-        &[
-            ins[0],
-            ins[1],
-            ins[2],
-            ins[3],
-            ins[4],
-            ins[5],
-            dk.t.slice(),
-            dv.t.slice(),
-        ],
-        groups(d.tk, t.wg * t.tk, d),
-    );
+    let stats = fused::stats(q, k, v, o, lse, d_o, d, scale);
+    match scores::chunk(d) {
+        Some(chunk) => scores::backward(q, k, v, d_o, &stats, d, mask, scale, grads, chunk),
+        None => fused::backward(q, k, v, d_o, &stats, d, mask, scale, grads),
+    }
 }
 
 fn scale_or_default(scale: Option<f32>, dh: usize) -> f32 {
@@ -380,31 +231,62 @@ pub fn attention_backward(
     key_mask: Option<&Tensor>,
     scale: Option<f32>,
 ) -> Result<(Tensor, Tensor, Tensor)> {
+    let saved = Saved { o, lse, d_o };
+    let [dq, dk, dv] =
+        attention_backward_needed(q, k, v, saved, heads, key_mask, scale, [true; 3])?;
+    Ok((
+        dq.expect("asked for"),
+        dk.expect("asked for"),
+        dv.expect("asked for"),
+    ))
+}
+
+/// What the backward reads besides the inputs: the forward's O and LSE, and upstream dO.
+#[derive(Clone, Copy)]
+pub struct Saved<'a> {
+    pub o: &'a Tensor,
+    pub lse: &'a Tensor,
+    pub d_o: &'a Tensor,
+}
+
+/// The gradients [dQ, dK, dV] of `attention_forward` that `need` asks for (None elsewhere):
+/// a frozen input costs no gradient kernel of its own.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_backward_needed(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    saved: Saved,
+    heads: usize,
+    key_mask: Option<&Tensor>,
+    scale: Option<f32>,
+    need: [bool; 3],
+) -> Result<[Option<Tensor>; 3]> {
     const OP: &str = "attention_backward";
     let d = qkv_dims(OP, q, k, v, heads)?;
     check_mask(OP, key_mask, d)?;
-    check_saved(OP, o, lse, d_o, d)?;
+    check_saved(OP, saved.o, saved.lse, saved.d_o, d)?;
     let s = scale_or_default(scale, d.dh);
-    let (dq, dk, dv) = (
-        Tensor::empty(q.shape()),
-        Tensor::empty(k.shape()),
-        Tensor::empty(v.shape()),
-    );
+    let grads = [q, k, v]
+        .iter()
+        .zip(need)
+        .map(|(t, n)| n.then(|| Tensor::empty(t.shape())))
+        .collect::<Vec<_>>();
+    let ops = [0, 1, 2].map(|i| grads[i].as_ref().map(Operand::whole));
     backward_raw(
         Operand::whole(q),
         Operand::whole(k),
         Operand::whole(v),
-        o,
-        lse,
-        d_o,
+        saved.o,
+        saved.lse,
+        saved.d_o,
         d,
         key_mask,
         s,
-        Operand::whole(&dq),
-        Operand::whole(&dk),
-        Operand::whole(&dv),
+        ops,
     );
-    Ok((dq, dk, dv))
+    let mut it = grads.into_iter();
+    Ok([0, 1, 2].map(|_| it.next().expect("three")))
 }
 
 /// The three column ranges (q, k, v) of a packed [B, T, 3D] tensor.
@@ -465,9 +347,7 @@ pub fn attention_packed_backward(
         d,
         key_mask,
         scale_or_default(scale, d.dh),
-        dq,
-        dk,
-        dv,
+        [Some(dq), Some(dk), Some(dv)],
     );
     Ok(dqkv)
 }

@@ -1,0 +1,214 @@
+//! The fused kernels (FlashAttention style, shaders/attention.wgsl): the forward with online
+//! softmax, the backward's row statistics (used by the scores path too), dQ and dK/dV.
+use super::{Dims, Operand};
+use crate::device::{gpu, split_groups, AttentionTiles, Params};
+use crate::kernel;
+use crate::tensor::Tensor;
+
+kernel!(
+    ATTN_FWD,
+    "attention",
+    "attention_forward",
+    [Read, Read, Read, Read, ReadWrite, ReadWrite]
+);
+kernel!(
+    ATTN_BWD_STATS,
+    "attention",
+    "attention_backward_stats",
+    [Input, Input, Read, ReadWrite]
+);
+kernel!(
+    ATTN_BWD_DQ,
+    "attention",
+    "attention_backward_dq",
+    [Read, Read, Read, Read, Read, Read, ReadWrite]
+);
+kernel!(
+    ATTN_BWD_DKV,
+    "attention",
+    "attention_backward_dkv",
+    [Read, Read, Read, Read, Read, Read, ReadWrite, ReadWrite]
+);
+
+/// The fused kernel's tiles for head dim `dh`: the adapter's `Tuning::attn_tiles`, with fewer
+/// rows per invocation for wide heads so the per-invocation arrays (rows x dh floats, 2-4 of
+/// them) stay the same size.
+fn tiles(dh: usize) -> AttentionTiles {
+    let base = gpu().tuning.attn_tiles;
+    let shrink = (dh.div_ceil(64)) as u32; // 1 up to 64, 4 at 256
+    AttentionTiles {
+        tq: (base.tq / shrink).max(1),
+        tk: (base.tk / shrink).max(1),
+        ..base
+    }
+}
+
+fn defines(d: Dims) -> [(&'static str, u32); 6] {
+    let t = tiles(d.dh);
+    [
+        ("DH", d.dh as u32),
+        ("WG", t.wg),
+        ("TQ", t.tq),
+        ("BK", t.bk),
+        ("TK", t.tk),
+        ("BQ", t.bq),
+    ]
+}
+
+/// The parameter words every attention kernel reads (the WGSL `Params` struct, in order).
+#[allow(clippy::too_many_arguments)]
+fn params(
+    d: Dims,
+    scale: f32,
+    has_mask: bool,
+    q: Operand,
+    k: Operand,
+    v: Operand,
+    ga: Option<Operand>,
+    gb: Option<Operand>,
+) -> Params {
+    let ga = ga.unwrap_or(q);
+    let gb = gb.unwrap_or(q);
+    Params::new()
+        .u(d.b)
+        .u(d.tq)
+        .u(d.tk)
+        .u(d.heads)
+        .f(scale)
+        .u(has_mask as usize)
+        .u(q.stride)
+        .u(q.off)
+        .u(k.stride)
+        .u(k.off)
+        .u(v.stride)
+        .u(v.off)
+        .u(d.heads * d.dh)
+        .u(ga.stride)
+        .u(ga.off)
+        .u(gb.stride)
+        .u(gb.off)
+}
+
+/// Workgroups over (row blocks of `rows_per_wg`, heads, batch).
+fn groups(rows: usize, rows_per_wg: u32, d: Dims) -> [u32; 3] {
+    [
+        (rows as u32).div_ceil(rows_per_wg),
+        d.heads as u32,
+        d.b as u32,
+    ]
+}
+
+/// O and LSE (preallocated, non-empty) by the fused forward.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn forward(
+    q: Operand,
+    k: Operand,
+    v: Operand,
+    d: Dims,
+    mask: Option<&Tensor>,
+    scale: f32,
+    o: &Tensor,
+    lse: &Tensor,
+) {
+    let defs = defines(d);
+    let t = tiles(d.dh);
+    gpu().dispatch(
+        &ATTN_FWD,
+        &defs,
+        &params(d, scale, mask.is_some(), q, k, v, None, None),
+        &[
+            q.t.slice(),
+            k.t.slice(),
+            v.t.slice(),
+            mask.unwrap_or(q.t).slice(),
+            o.slice(),
+            lse.slice(),
+        ],
+        groups(d.tq, t.wg * t.tq, d),
+    );
+}
+
+/// The backward's row statistics [B*H*Tq, 2] = (LSE, rowsum(dO * O)).
+#[allow(clippy::too_many_arguments)]
+pub(super) fn stats(
+    q: Operand,
+    k: Operand,
+    v: Operand,
+    o: &Tensor,
+    lse: &Tensor,
+    d_o: &Tensor,
+    d: Dims,
+    scale: f32,
+) -> Tensor {
+    let rows = d.b * d.heads * d.tq;
+    let stats = Tensor::empty(&[rows, 2]);
+    crate::kernels::launch(
+        &ATTN_BWD_STATS,
+        &defines(d),
+        &params(d, scale, false, q, k, v, None, None),
+        &[o, d_o, lse, &stats],
+        split_groups(rows.div_ceil(64) as u32),
+    );
+    stats
+}
+
+/// The gradients that are Some, by the fused dQ and dK/dV kernels (dK and dV come from one
+/// kernel, so one of them alone still runs it, into a scratch for the other).
+#[allow(clippy::too_many_arguments)]
+pub(super) fn backward(
+    q: Operand,
+    k: Operand,
+    v: Operand,
+    d_o: &Tensor,
+    stats: &Tensor,
+    d: Dims,
+    mask: Option<&Tensor>,
+    scale: f32,
+    [dq, dk, dv]: [Option<Operand>; 3],
+) {
+    let g = gpu();
+    let defs = defines(d);
+    let t = tiles(d.dh);
+    let m = mask.unwrap_or(q.t).slice();
+    let ins = [
+        q.t.slice(),
+        k.t.slice(),
+        v.t.slice(),
+        m,
+        d_o.slice(),
+        stats.slice(),
+    ];
+    if let Some(dq) = dq {
+        g.dispatch(
+            &ATTN_BWD_DQ,
+            &defs,
+            &params(d, scale, mask.is_some(), q, k, v, Some(dq), None),
+            &[ins[0], ins[1], ins[2], ins[3], ins[4], ins[5], dq.t.slice()],
+            groups(d.tq, t.wg * t.tq, d),
+        );
+    }
+    if dk.is_none() && dv.is_none() {
+        return;
+    }
+    let scratch = Tensor::empty(&[d.b, d.tk, d.heads * d.dh]);
+    let (dk, dv) = (
+        dk.unwrap_or(Operand::whole(&scratch)),
+        dv.unwrap_or(Operand::whole(&scratch)),
+    );
+    g.dispatch(
+        &ATTN_BWD_DKV,
+        &defs,
+        &params(d, scale, mask.is_some(), q, k, v, Some(dk), Some(dv)),
+        &[
+            ins[0],
+            ins[1],
+            ins[2],
+            ins[3],
+            ins[4],
+            ins[5],
+            dk.t.slice(),
+            dv.t.slice(),
+        ],
+        groups(d.tk, t.wg * t.tk, d),
+    );
+}
