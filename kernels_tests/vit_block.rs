@@ -46,11 +46,13 @@ fn blocks(cfg: &VitConfig) -> Vec<Block> {
     blocks
 }
 
-fn check(train_base: bool) {
+/// `t` tokens: 7 runs the fused attention kernel, a multiple of 4 the scores path that CPU
+/// adapters use (`Tuning::attn_scores`; head dim 8).
+fn check(train_base: bool, t: usize) {
     let cfg = tiny(train_base);
     let blocks = blocks(&cfg);
     let mut rng = Rng::new(7);
-    let (b, t, d) = (2, 7, cfg.dim);
+    let (b, d) = (2, cfg.dim);
     let x = upload(&rng.vec(b * t * d, 1.0), &[b, t, d]);
     let target = upload(&rng.vec(b * t * d, 1.0), &[b, t, d]);
     let forward = || {
@@ -74,12 +76,17 @@ fn check(train_base: bool) {
 
 #[test]
 fn every_parameter_of_a_two_block_vit() {
-    check(true);
+    check(true, 7);
+}
+
+#[test]
+fn every_parameter_through_the_scores_attention_path() {
+    check(true, 8);
 }
 
 #[test]
 fn frozen_base_trains_only_lora() {
-    check(false);
+    check(false, 7);
 }
 
 /// Gradient checkpointing (`Graph::checkpoint`) per block, with drop-path on: the loss and
@@ -120,9 +127,13 @@ fn check_checkpointed(train_base: bool) {
         }
         out
     };
-    let (plain, ckpt) = (run(false), run(true));
+    assert_bitwise(&run(false), &run(true));
+}
+
+/// Values of the plain tape and the checkpointed one, equal bit for bit.
+fn assert_bitwise(plain: &[Vec<f32>], ckpt: &[Vec<f32>]) {
     assert_eq!(plain.len(), ckpt.len());
-    for (i, (a, c)) in plain.iter().zip(&ckpt).enumerate() {
+    for (i, (a, c)) in plain.iter().zip(ckpt).enumerate() {
         assert_eq!(a.len(), c.len());
         let diff = a
             .iter()
@@ -135,6 +146,67 @@ fn check_checkpointed(train_base: bool) {
             diff.map(|j| c[j])
         );
     }
+}
+
+/// `Graph::checkpoint_multi`: segments with two streams (h1, h2) -> (block(h1 + h2),
+/// h2 + block(h1 + h2)), the loss on both streams but the last h2 (so one output of the last
+/// segment gets no gradient), bit for bit against the plain tape.
+fn check_checkpointed_two_streams(train_base: bool) {
+    use ntr::autodiff::{DropSeed, Var};
+    let cfg = tiny(train_base);
+    let blocks = blocks(&cfg);
+    let mut rng = Rng::new(9);
+    let (b, t, d) = (2, 7, cfg.dim);
+    let x1 = Param::new("x1", upload(&rng.vec(b * t * d, 1.0), &[b, t, d]), true);
+    let x2 = Param::new("x2", upload(&rng.vec(b * t * d, 1.0), &[b, t, d]), true);
+    let target = upload(&rng.vec(b * t * d, 1.0), &[b, t, d]);
+    let drop = |i: usize| Some((0.5, DropSeed { seed: 4, step: 2 }.derive(i as u64)));
+    let run = |checkpointed: bool| {
+        let g = Graph::new();
+        let (mut h1, mut h2) = (g.param(&x1), g.param(&x2));
+        let mut losses = Vec::new();
+        for (i, blk) in blocks.iter().enumerate() {
+            let blk2 = blk.clone();
+            let layer = move |g: &Graph, xs: &[Var]| -> ntr::Result<Vec<Var>> {
+                let a = blk2.forward(g, &g.add(&xs[0], &xs[1])?, drop(i))?;
+                let b = g.add(&xs[1], &a)?;
+                Ok(vec![a, b])
+            };
+            let ys = if checkpointed {
+                g.checkpoint_multi(&[&h1, &h2], &blk.params(), layer)
+                    .unwrap()
+            } else {
+                layer(&g, &[h1.clone(), h2.clone()]).unwrap()
+            };
+            (h1, h2) = (ys[0].clone(), ys[1].clone());
+            losses.push(loss_of(&g, &h1, &target));
+            if i + 1 < blocks.len() {
+                losses.push(loss_of(&g, &h2, &target));
+            }
+        }
+        let l = losses
+            .iter()
+            .skip(1)
+            .fold(losses[0].clone(), |acc, x| g.add(&acc, x).unwrap());
+        let grads = g.backward(&l).unwrap();
+        let mut out = vec![l.value.to_vec()];
+        out.push(grads.param(&x1).unwrap().to_vec());
+        out.push(grads.param(&x2).unwrap().to_vec());
+        for p in blocks.iter().flat_map(|b| b.params()) {
+            assert_eq!(grads.param(p).is_some(), p.trainable, "{}", p.name);
+            if let Some(gp) = grads.param(p) {
+                out.push(gp.to_vec());
+            }
+        }
+        out
+    };
+    assert_bitwise(&run(false), &run(true));
+}
+
+#[test]
+fn checkpointed_two_stream_segments_give_the_same_gradients() {
+    check_checkpointed_two_streams(true);
+    check_checkpointed_two_streams(false);
 }
 
 #[test]

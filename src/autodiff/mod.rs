@@ -15,6 +15,7 @@ use crate::kernels::elementwise;
 use crate::tensor::Tensor;
 use crate::Result;
 use std::cell::{Cell, RefCell};
+use std::rc::Rc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 /// A named model parameter. Its value is updated in place by the optimizer, so every clone
@@ -224,14 +225,26 @@ impl Graph {
     where
         F: Fn(&Graph, &[Var]) -> Result<Var> + 'static,
     {
+        let mut ys = self.checkpoint_multi(inputs, params, move |g, xs| Ok(vec![f(g, xs)?]))?;
+        Ok(ys.pop().expect("one output"))
+    }
+
+    /// `checkpoint` for a segment with several outputs (a decoder layer's two streams). On
+    /// the tape the segment is one entry with a [1] placeholder value, and each output an
+    /// entry after it that hands its upstream gradient to the segment; the segment's backward
+    /// re-runs `f` and goes back from all the outputs that got a gradient at once.
+    pub fn checkpoint_multi<F>(&self, inputs: &[&Var], params: &[&Param], f: F) -> Result<Vec<Var>>
+    where
+        F: Fn(&Graph, &[Var]) -> Result<Vec<Var>> + 'static,
+    {
         let ps: Vec<Param> = params.iter().map(|p| (*p).clone()).collect();
         // forward with nothing requiring a gradient: no op keeps saved tensors
-        let y = {
+        let ys: Vec<Tensor> = {
             let g = Graph::new();
             let xs: Vec<Var> = inputs.iter().map(|v| g.input(&v.value)).collect();
             g.enter_params(&ps, |_| false);
             let declared = g.param_names.borrow().len();
-            let y = f(&g, &xs)?.value;
+            let ys = f(&g, &xs)?;
             // a parameter missing from `params` would silently get no gradient
             let missing: Vec<String> = g.param_names.borrow()[declared..].to_vec();
             if !missing.is_empty() {
@@ -240,16 +253,21 @@ impl Graph {
                     missing.join(", ")
                 )));
             }
-            y
+            ys.into_iter().map(|y| y.value).collect()
         };
         let mut vars: Vec<Var> = inputs.iter().map(|v| (*v).clone()).collect();
         vars.extend(params.iter().map(|p| self.param(p)));
         let refs: Vec<&Var> = vars.iter().collect();
         let xs: Vec<Tensor> = inputs.iter().map(|v| v.value.clone()).collect();
-        Ok(self.record(
-            y,
+        // upstream gradients of the outputs, filled by their entries before the segment's runs
+        let upstream: Rc<RefCell<Vec<Option<Tensor>>>> =
+            Rc::new(RefCell::new(vec![None; ys.len()]));
+        let slots = upstream.clone();
+        let placeholder = Tensor::zeros(&[1]);
+        let segment = self.record(
+            placeholder.clone(),
             &refs,
-            Box::new(move |dy, need| {
+            Box::new(move |_, need| {
                 let g = Graph::new();
                 // leaves that need a gradient enter as trainable stand-ins
                 let leaves: Vec<Option<Param>> = xs
@@ -263,8 +281,13 @@ impl Graph {
                     .map(|(x, l)| l.as_ref().map_or_else(|| g.input(x), |p| g.param(p)))
                     .collect();
                 g.enter_params(&ps, |i| need[xs.len() + i]);
-                let y = f(&g, &in_vars)?;
-                let grads = g.backward_from(&y, dy.clone())?;
+                let ys = f(&g, &in_vars)?;
+                let roots: Vec<(Var, Tensor)> = ys
+                    .into_iter()
+                    .zip(slots.borrow_mut().iter_mut())
+                    .filter_map(|(y, dy)| dy.take().map(|dy| (y, dy)))
+                    .collect();
+                let grads = g.backward_roots(&roots)?;
                 let mut out: Vec<Option<Tensor>> = leaves
                     .iter()
                     .map(|l| l.as_ref().and_then(|p| grads.param(p).cloned()))
@@ -272,7 +295,22 @@ impl Graph {
                 out.extend(ps.iter().map(|p| grads.param(p).cloned()));
                 Ok(out)
             }),
-        ))
+        );
+        Ok(ys
+            .into_iter()
+            .enumerate()
+            .map(|(k, y)| {
+                let (slots, token) = (upstream.clone(), placeholder.clone());
+                self.record(
+                    y,
+                    &[&segment],
+                    Box::new(move |dy, _| {
+                        slots.borrow_mut()[k] = Some(dy.clone());
+                        Ok(vec![Some(token)])
+                    }),
+                )
+            })
+            .collect())
     }
 
     /// Enter `params` first, parameter i trained here when `trainable(i)` (the first entry
@@ -299,21 +337,29 @@ impl Graph {
 
     /// Gradients given the upstream gradient `dy` of `y` (any shape; `dy` has y's shape).
     pub fn backward_from(&self, y: &Var, dy: Tensor) -> Result<Gradients> {
-        if dy.shape() != y.shape() {
-            return crate::error::shape_err(
-                "backward_from",
-                format!(
-                    "gradient {:?} for a value of shape {:?}",
-                    dy.shape(),
-                    y.shape()
-                ),
-            );
-        }
-        if y.graph != self.id {
-            return Err(crate::Error::Config(format!(
-                "backward: var {} belongs to another graph",
-                y.id
-            )));
+        self.backward_roots(&[(y.clone(), dy)])
+    }
+
+    /// Gradients given upstream gradients of several values at once (a checkpointed
+    /// segment's outputs); each `dy` has its value's shape.
+    pub fn backward_roots(&self, roots: &[(Var, Tensor)]) -> Result<Gradients> {
+        for (y, dy) in roots {
+            if dy.shape() != y.shape() {
+                return crate::error::shape_err(
+                    "backward_from",
+                    format!(
+                        "gradient {:?} for a value of shape {:?}",
+                        dy.shape(),
+                        y.shape()
+                    ),
+                );
+            }
+            if y.graph != self.id {
+                return Err(crate::Error::Config(format!(
+                    "backward: var {} belongs to another graph",
+                    y.id
+                )));
+            }
         }
         if let Some(e) = self.foreign.borrow().as_ref() {
             return Err(crate::Error::Config(format!("backward: {e}")));
@@ -325,7 +371,6 @@ impl Graph {
                     .into(),
             ));
         }
-        let loss = y;
         let mut tape = self.tape.borrow_mut();
         let mut grads: Vec<Option<Tensor>> = vec![None; tape.len()];
         // A var needs a gradient when it is a trainable leaf or an op output that depends on one.
@@ -333,8 +378,14 @@ impl Graph {
         for &v in self.trainable.borrow().iter() {
             needs[v] = true;
         }
-        grads[loss.id] = Some(dy);
-        for i in (0..=loss.id).rev() {
+        for (y, dy) in roots {
+            grads[y.id] = Some(match grads[y.id].take() {
+                None => dy.clone(),
+                Some(acc) => elementwise::add(&acc, dy)?,
+            });
+        }
+        let last = roots.iter().map(|(y, _)| y.id).max().unwrap_or(0);
+        for i in (0..=last).rev() {
             let Some(backward) = tape[i].backward.take() else {
                 continue;
             };
