@@ -29,6 +29,39 @@ fn unmatched_adapter_filter_lists_what_exists() {
 }
 
 #[test]
+fn invalid_tile_settings_name_the_accepted_form() {
+    use ntr::device::Tuning;
+    assert_eq!(Tuning::parse_mm_tile("16x8").unwrap(), (16, 8));
+    assert_eq!(Tuning::parse_mm_workgroup(" 8x4 ").unwrap(), (8, 4));
+    for bad in ["16", "16x6", "0x16", "axb", "16*16"] {
+        let e = Tuning::parse_mm_tile(bad).unwrap_err().to_string();
+        assert!(
+            e.contains("NTR_MM_TILE") && e.contains("multiples of 4"),
+            "{e}"
+        );
+    }
+    for bad in ["8x3", "32x16", "8"] {
+        let e = Tuning::parse_mm_workgroup(bad).unwrap_err().to_string();
+        assert!(
+            e.contains("NTR_MM_WORKGROUP") && e.contains("powers of two"),
+            "{e}"
+        );
+    }
+}
+
+#[test]
+fn enumerate_adapters_sees_the_chosen_one() {
+    let seen = ntr::device::enumerate_adapters(&DeviceOptions::from_env()).unwrap();
+    let g = gpu();
+    assert!(
+        seen.iter().any(|a| a.get_info().name == g.info.name),
+        "{} not among {:?}",
+        g.info.name,
+        seen.iter().map(|a| a.get_info().name).collect::<Vec<_>>()
+    );
+}
+
+#[test]
 fn oversized_buffer_is_a_clear_error() {
     let g = gpu();
     let too_big = g.limits.max_storage_buffer_binding_size as u64 + 16;
@@ -41,6 +74,13 @@ fn oversized_buffer_is_a_clear_error() {
         "{e}"
     );
     assert!(g.check_fits("small", 1024).is_ok());
+    // an allocation past the limit is an error, not a panic
+    let e = g.try_alloc(too_big).err().expect("too big").to_string();
+    assert!(
+        e.contains("a tensor") && e.contains("bytes per binding"),
+        "{e}"
+    );
+    assert!(g.try_alloc(1024).is_ok());
 }
 
 #[test]
@@ -79,4 +119,42 @@ fn many_dispatches_share_few_submits() {
     let (d1, s1) = g.counters();
     assert!(d1 - d0 >= 100);
     assert!(s1 - s0 <= 3, "{} submits for 100 dispatches", s1 - s0);
+}
+
+#[test]
+fn pool_stays_bounded_when_shapes_vary() {
+    let _guard = COUNTERS.lock().unwrap();
+    let g = gpu();
+    // steps whose tensors change size every time (a last batch, eval batches, chunks)
+    let step = |i: usize| {
+        let rows = 100 + (i * 37) % 200;
+        let a = Tensor::zeros(&[rows, 33]);
+        let b = ntr::kernels::elementwise::scale(&a, 2.0);
+        b.item()
+    };
+    for i in 0..8 {
+        step(i);
+    }
+    let before = g.pool_figures();
+    for i in 8..48 {
+        assert_eq!(step(i), 0.0);
+    }
+    let after = g.pool_figures();
+    // 13.2-39 KB tensors: a handful of size classes, all made in the first steps
+    assert!(
+        after.allocations - before.allocations <= 4,
+        "{} new buffers over 40 steps of varying shapes",
+        after.allocations - before.allocations
+    );
+    // a small idle bound frees buffers as tensors drop, and trim frees the rest
+    g.set_pool_idle_limit(64 << 10);
+    for i in 0..20 {
+        step(i);
+        assert!(g.pool_figures().idle_bytes <= 64 << 10);
+    }
+    g.trim_pool();
+    let trimmed = g.pool_figures();
+    assert_eq!(trimmed.idle_bytes, 0);
+    assert!(trimmed.freed_bytes > after.freed_bytes);
+    g.set_pool_idle_limit(ntr::device::DEFAULT_IDLE_LIMIT);
 }

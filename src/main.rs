@@ -46,11 +46,30 @@ fn run(cli: Cli) -> ntr::Result<i32> {
     let opts = device_options(&cli);
     match cli.command {
         Command::Info => {
+            // the listing ignores the name and software filters: it shows what there is
+            let opts_seen = DeviceOptions {
+                adapter: None,
+                force_software: false,
+                ..opts.clone()
+            };
             let gpu = device::init(&DeviceOptions {
                 quiet: true,
                 ..opts
             })?;
             println!("adapter: {}", gpu.describe());
+            // every adapter the same options can see, the chosen one marked
+            println!("adapters:");
+            for a in device::enumerate_adapters(&opts_seen)? {
+                let i = a.get_info();
+                let chosen = i.name == gpu.info.name && i.backend == gpu.info.backend;
+                println!(
+                    "  {} {} ({:?}, {:?})",
+                    if chosen { "*" } else { " " },
+                    i.name,
+                    i.backend,
+                    i.device_type
+                );
+            }
             println!("driver: {} {}", gpu.info.driver, gpu.info.driver_info);
             println!(
                 "limits: storage binding {} MiB, buffer {} MiB, workgroup storage {} KiB, {} invocations, views aligned to {} bytes",

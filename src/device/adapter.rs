@@ -59,8 +59,10 @@ fn rank(info: &wgpu::AdapterInfo) -> u32 {
     device * 2 + backend
 }
 
-/// Enumerate adapters and choose one according to `opts`.
-pub fn choose_adapter(opts: &DeviceOptions) -> Result<wgpu::Adapter> {
+/// The adapters `opts.backend` allows: native APIs first; GL only when asked for or when
+/// nothing else exists (it is slower to start and its EGL probing is noisy on headless
+/// machines).
+pub fn enumerate_adapters(opts: &DeviceOptions) -> Result<Vec<wgpu::Adapter>> {
     let backends = parse_backends(opts.backend.as_deref())?;
     let enumerate = |b: wgpu::Backends| {
         let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
@@ -68,8 +70,6 @@ pub fn choose_adapter(opts: &DeviceOptions) -> Result<wgpu::Adapter> {
         let instance = wgpu::Instance::new(desc);
         pollster::block_on(instance.enumerate_adapters(b))
     };
-    // Native APIs first; GL only when asked for or when nothing else exists (it is slower to
-    // start and its EGL probing is noisy on headless machines).
     let mut adapters = Vec::new();
     if backends != wgpu::Backends::GL {
         adapters = enumerate(backends - wgpu::Backends::GL);
@@ -77,6 +77,12 @@ pub fn choose_adapter(opts: &DeviceOptions) -> Result<wgpu::Adapter> {
     if adapters.is_empty() && backends.contains(wgpu::Backends::GL) {
         adapters = enumerate(wgpu::Backends::GL);
     }
+    Ok(adapters)
+}
+
+/// Enumerate adapters and choose one according to `opts`.
+pub fn choose_adapter(opts: &DeviceOptions) -> Result<wgpu::Adapter> {
+    let adapters = enumerate_adapters(opts)?;
     let listing = adapters
         .iter()
         .map(|a| {

@@ -10,8 +10,8 @@ mod recorder;
 mod timer;
 pub mod unroll;
 
-pub use adapter::{choose_adapter, parse_backends, DeviceOptions};
-pub use pool::{PooledBuffer, PooledTexture, FLAT_TEXELS};
+pub use adapter::{choose_adapter, enumerate_adapters, parse_backends, DeviceOptions};
+pub use pool::{PoolFigures, PooledBuffer, PooledTexture, DEFAULT_IDLE_LIMIT, FLAT_TEXELS};
 pub use recorder::{split_groups, Access, BufSlice, Kernel, Params, Resource};
 pub use timer::GpuTimer;
 
@@ -30,13 +30,13 @@ pub struct Tuning {
     /// texture copies: on llvmpipe a texel fetch costs ~1/6 of a storage-buffer load per
     /// float. `NTR_TEXTURES=0|1`.
     pub textures: bool,
-    /// Attention as matmuls through materialized scores (kernels::attention_scores) instead
+    /// Attention as matmuls through materialized scores (kernels::attention, the scores path) instead
     /// of the fused kernel: faster where the matmul reads textures. `NTR_ATTN_SCORES=0|1`.
     pub attn_scores: bool,
     /// Most bytes of transient scores one attention call holds on the scores path; a
     /// larger batch is split into chunks. `NTR_ATTN_SCORE_BYTES=N`.
     pub attn_score_bytes: usize,
-    /// Tiles of the fused attention kernel (kernels::attention).
+    /// Tiles of the fused attention kernel (kernels::attention, the fused path).
     pub attn_tiles: AttentionTiles,
 }
 
@@ -53,41 +53,64 @@ pub struct AttentionTiles {
     pub bq: u32,
 }
 
+/// "AxB" as two numbers.
+fn parse_pair(v: &str) -> Option<(u32, u32)> {
+    let (a, b) = v.trim().split_once('x')?;
+    Some((a.trim().parse().ok()?, b.trim().parse().ok()?))
+}
+
 impl Tuning {
     /// The defaults for this adapter class, overridable with `NTR_MM_TILE=RxC`,
-    /// `NTR_MM_WORKGROUP=XxY`, `NTR_TEXTURES` and `NTR_ATTN_SCORES` for tuning on new
-    /// hardware.
-    fn for_adapter(info: &wgpu::AdapterInfo) -> Self {
+    /// `NTR_MM_WORKGROUP=XxY`, `NTR_TEXTURES`, `NTR_ATTN_SCORES` and `NTR_ATTN_SCORE_BYTES`
+    /// for tuning on new hardware; a value that does not parse is an error naming the form.
+    fn for_adapter(info: &wgpu::AdapterInfo) -> Result<Self> {
         let mut t = Self::default_for(info);
-        let pair = |k: &str| -> Option<(u32, u32)> {
-            let v = std::env::var(k).ok()?;
-            let (a, b) = v.split_once('x')?;
-            Some((a.trim().parse().ok()?, b.trim().parse().ok()?))
-        };
-        if let Some((r, c)) =
-            pair("NTR_MM_TILE").filter(|(r, c)| r % 4 == 0 && c % 4 == 0 && *r > 0 && *c > 0)
-        {
-            t.mm_tile = (r, c);
+        let var = |k: &str| std::env::var(k).ok().filter(|v| !v.trim().is_empty());
+        if let Some(v) = var("NTR_MM_TILE") {
+            t.mm_tile = Self::parse_mm_tile(&v)?;
         }
-        if let Ok(v) = std::env::var("NTR_TEXTURES") {
+        if let Some(v) = var("NTR_MM_WORKGROUP") {
+            t.mm_workgroup = Self::parse_mm_workgroup(&v)?;
+        }
+        if let Some(v) = var("NTR_TEXTURES") {
             t.textures = v != "0";
         }
-        if let Ok(v) = std::env::var("NTR_ATTN_SCORES") {
+        if let Some(v) = var("NTR_ATTN_SCORES") {
             t.attn_scores = v != "0";
         }
-        if let Some(n) = std::env::var("NTR_ATTN_SCORE_BYTES")
-            .ok()
-            .and_then(|v| v.trim().parse().ok())
-        {
-            t.attn_score_bytes = n;
+        if let Some(v) = var("NTR_ATTN_SCORE_BYTES") {
+            t.attn_score_bytes = v.trim().parse().map_err(|_| {
+                Error::Config(format!(
+                    "NTR_ATTN_SCORE_BYTES={v:?}: expected a number of bytes, e.g. 134217728"
+                ))
+            })?;
         }
-        // powers of two, so that narrow products can regroup the lanes (see matmul.wgsl)
-        if let Some(wg) = pair("NTR_MM_WORKGROUP")
+        Ok(t)
+    }
+
+    /// `NTR_MM_TILE`: "RxC", outputs per invocation, both positive multiples of 4 (e.g. 16x16).
+    pub fn parse_mm_tile(v: &str) -> Result<(u32, u32)> {
+        parse_pair(v)
+            .filter(|(r, c)| r % 4 == 0 && c % 4 == 0 && *r > 0 && *c > 0)
+            .ok_or_else(|| {
+                Error::Config(format!(
+                    "NTR_MM_TILE={v:?}: expected RxC with R and C positive multiples of 4, \
+                     e.g. 16x16"
+                ))
+            })
+    }
+
+    /// `NTR_MM_WORKGROUP`: "XxY", powers of two with X * Y <= 256 (e.g. 8x4), so that narrow
+    /// products can regroup the lanes (see matmul.wgsl).
+    pub fn parse_mm_workgroup(v: &str) -> Result<(u32, u32)> {
+        parse_pair(v)
             .filter(|(x, y)| x.is_power_of_two() && y.is_power_of_two() && x * y <= 256)
-        {
-            t.mm_workgroup = wg;
-        }
-        t
+            .ok_or_else(|| {
+                Error::Config(format!(
+                    "NTR_MM_WORKGROUP={v:?}: expected XxY with X and Y powers of two and \
+                     X * Y <= 256, e.g. 8x4"
+                ))
+            })
     }
 
     fn default_for(info: &wgpu::AdapterInfo) -> Self {
@@ -187,16 +210,15 @@ pub fn init(opts: &DeviceOptions) -> Result<&'static Gpu> {
     Ok(GPU.get().expect("set above"))
 }
 
-/// The process-wide device, created from the environment on first use.
+/// The process-wide device, created from the environment on first use. Without a usable
+/// adapter it panics with the error (it never exits the process); call `try_gpu` or `init`
+/// first to handle that case as an error.
 pub fn gpu() -> &'static Gpu {
     match GPU.get() {
         Some(g) => g,
         None => match init(&DeviceOptions::from_env()) {
             Ok(g) => g,
-            Err(e) => {
-                eprintln!("ntr: {e}");
-                std::process::exit(2);
-            }
+            Err(e) => panic!("ntr: {e}"),
         },
     }
 }
@@ -241,7 +263,7 @@ impl Gpu {
         });
         Ok(Gpu {
             dummy,
-            tuning: Tuning::for_adapter(&info),
+            tuning: Tuning::for_adapter(&info)?,
             device,
             queue,
             info,

@@ -1,19 +1,49 @@
-//! Storage buffers recycled by exact size: a training step repeats the same shapes, so after
-//! the first step every tensor comes from the pool and nothing is allocated.
+//! Storage buffers recycled by size class: a training step repeats the same shapes, so after
+//! the first step every tensor comes from the pool and nothing is allocated. Sizes are
+//! rounded up a geometric ladder (four classes per octave, at most 25% over), so shapes that
+//! vary from step to step (a last batch, eval batches, attention chunks) share buffers, and
+//! idle buffers beyond `Gpu::set_pool_idle_limit` are freed, largest first, so the pool
+//! stays bounded (`Gpu::trim_pool` frees them all).
 //!
 //! A buffer returned while commands that use it are still only recorded is safe to hand out
 //! again: every later use is recorded after them, and wgpu orders dispatches in a queue.
+//! Dropping one is safe too: wgpu keeps it alive until the commands that use it complete.
+use crate::error::{Error, Result};
+use std::collections::BTreeMap;
 use std::collections::HashMap;
 
-#[derive(Default)]
+/// Idle bytes the pool keeps by default before it frees buffers.
+pub const DEFAULT_IDLE_LIMIT: u64 = 1 << 30;
+
 pub(crate) struct Pool {
-    free: HashMap<u64, Vec<wgpu::Buffer>>,
+    /// Idle buffers by size class (ordered, so trimming can take the largest).
+    free: BTreeMap<u64, Vec<wgpu::Buffer>>,
     textures: HashMap<(u32, u32), Vec<(wgpu::Texture, wgpu::TextureView)>>,
     pub(crate) allocated_bytes: u64,
     pub(crate) allocations: u64,
     /// Bytes of tensors alive now, and the most alive at once since `reset_peak_memory`.
     in_use: u64,
     peak: u64,
+    /// Bytes of idle buffers, their bound, and the bytes freed so far.
+    idle: u64,
+    idle_limit: u64,
+    freed_bytes: u64,
+}
+
+impl Default for Pool {
+    fn default() -> Self {
+        Pool {
+            free: BTreeMap::new(),
+            textures: HashMap::new(),
+            allocated_bytes: 0,
+            allocations: 0,
+            in_use: 0,
+            peak: 0,
+            idle: 0,
+            idle_limit: DEFAULT_IDLE_LIMIT,
+            freed_bytes: 0,
+        }
+    }
 }
 
 impl Pool {
@@ -21,6 +51,51 @@ impl Pool {
         self.in_use += bytes;
         self.peak = self.peak.max(self.in_use);
     }
+
+    /// Free idle buffers, largest first, until at most `keep` idle bytes remain.
+    fn trim_to(&mut self, keep: u64) -> u64 {
+        let before = self.idle;
+        while self.idle > keep {
+            let Some(mut entry) = self.free.last_entry() else {
+                break;
+            };
+            let class = *entry.key();
+            if entry.get_mut().pop().is_some() {
+                self.idle -= class;
+                self.freed_bytes += class;
+            }
+            if entry.get().is_empty() {
+                entry.remove();
+            }
+        }
+        before - self.idle
+    }
+}
+
+/// The size class of a request of `bytes`: 256 bytes at least, else the smallest of
+/// 2^k, 1.25 * 2^k, 1.5 * 2^k, 1.75 * 2^k (multiples of 16) that holds it.
+pub(crate) fn size_class(bytes: u64) -> u64 {
+    if bytes <= 256 {
+        return 256;
+    }
+    let octave = 1u64 << (63 - (bytes - 1).leading_zeros()); // largest power of two < bytes
+    let step = octave / 4;
+    bytes.div_ceil(step) * step
+}
+
+/// What the pool holds, for a step log.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct PoolFigures {
+    /// Bytes of buffers held by live tensors (their size classes).
+    pub live_bytes: u64,
+    /// Bytes of idle buffers waiting for reuse.
+    pub idle_bytes: u64,
+    /// Most live bytes at once since `reset_peak_memory`.
+    pub peak_bytes: u64,
+    /// Buffers and bytes ever created, and bytes freed by trimming.
+    pub allocations: u64,
+    pub allocated_bytes: u64,
+    pub freed_bytes: u64,
 }
 
 /// A storage buffer that goes back to the device's pool when dropped.
@@ -44,7 +119,13 @@ impl Drop for PooledBuffer {
             let gpu = super::gpu();
             let mut pool = gpu.pool.lock().unwrap();
             pool.in_use -= self.bytes;
+            pool.idle += self.bytes;
             pool.free.entry(self.bytes).or_default().push(b);
+            if pool.idle > pool.idle_limit {
+                // down to half the limit, so that trimming does not run on every drop
+                let keep = pool.idle_limit / 2;
+                pool.trim_to(keep);
+            }
         }
     }
 }
@@ -54,34 +135,72 @@ pub(crate) const STORAGE_USAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE
     .union(wgpu::BufferUsages::COPY_DST);
 
 impl super::Gpu {
-    /// A storage buffer of at least `bytes` (rounded up to 16), contents undefined.
+    /// A storage buffer of at least `bytes` (rounded up to its size class), contents undefined.
+    /// Panics with `try_alloc`'s message when the buffer cannot be had (tensor constructors
+    /// have no error path).
     pub fn alloc(&self, bytes: u64) -> PooledBuffer {
+        self.try_alloc(bytes).unwrap_or_else(|e| panic!("ntr: {e}"))
+    }
+
+    /// `alloc` that returns an error when the buffer passes the adapter's binding limit or
+    /// the device is out of memory (caught with a wgpu error scope, after one retry with the
+    /// pool's idle buffers freed).
+    pub fn try_alloc(&self, bytes: u64) -> Result<PooledBuffer> {
         let bytes = bytes.max(16).div_ceil(16) * 16;
-        if let Err(e) = self.check_fits("a tensor", bytes) {
-            panic!("ntr: {e}");
+        self.check_fits("a tensor", bytes)?;
+        // the class, unless it would pass the binding limit that the request fits
+        let class = size_class(bytes);
+        let bytes = if self.check_fits("a tensor", class).is_ok() {
+            class
+        } else {
+            bytes
+        };
+        {
+            let mut pool = self.pool.lock().unwrap();
+            if let Some(b) = pool.free.get_mut(&bytes).and_then(|v| v.pop()) {
+                pool.idle -= bytes;
+                pool.take(bytes);
+                return Ok(PooledBuffer {
+                    buffer: Some(b),
+                    bytes,
+                });
+            }
         }
+        let create = || {
+            let _api = self.api.hold();
+            let scope = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+            let b = self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("ntr.tensor"),
+                size: bytes,
+                usage: STORAGE_USAGE,
+                mapped_at_creation: false,
+            });
+            match pollster::block_on(scope.pop()) {
+                None => Ok(b),
+                Some(e) => Err(e),
+            }
+        };
+        let b = match create() {
+            Ok(b) => b,
+            Err(_) if self.trim_pool() > 0 => create().map_err(|e| self.oom(bytes, e))?,
+            Err(e) => return Err(self.oom(bytes, e)),
+        };
         let mut pool = self.pool.lock().unwrap();
         pool.take(bytes);
-        if let Some(b) = pool.free.get_mut(&bytes).and_then(|v| v.pop()) {
-            return PooledBuffer {
-                buffer: Some(b),
-                bytes,
-            };
-        }
         pool.allocated_bytes += bytes;
         pool.allocations += 1;
-        drop(pool);
-        let _api = self.api.hold();
-        let b = self.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("ntr.tensor"),
-            size: bytes,
-            usage: STORAGE_USAGE,
-            mapped_at_creation: false,
-        });
-        PooledBuffer {
+        Ok(PooledBuffer {
             buffer: Some(b),
             bytes,
-        }
+        })
+    }
+
+    fn oom(&self, bytes: u64, e: wgpu::Error) -> Error {
+        let f = self.pool_figures();
+        Error::Gpu(format!(
+            "out of GPU memory allocating a {bytes}-byte tensor ({} bytes live): {e}",
+            f.live_bytes
+        ))
     }
 
     /// (buffers ever created, bytes ever created): a step that allocates shows up here.
@@ -99,6 +218,37 @@ impl super::Gpu {
     pub fn reset_peak_memory(&self) {
         let mut p = self.pool.lock().unwrap();
         p.peak = p.in_use;
+    }
+
+    /// Live, idle and peak bytes and the allocation totals (for a step log).
+    pub fn pool_figures(&self) -> PoolFigures {
+        let p = self.pool.lock().unwrap();
+        PoolFigures {
+            live_bytes: p.in_use,
+            idle_bytes: p.idle,
+            peak_bytes: p.peak,
+            allocations: p.allocations,
+            allocated_bytes: p.allocated_bytes,
+            freed_bytes: p.freed_bytes,
+        }
+    }
+
+    /// Free every idle buffer and operand texture; returns the buffer bytes freed. Live
+    /// tensors are untouched.
+    pub fn trim_pool(&self) -> u64 {
+        let mut p = self.pool.lock().unwrap();
+        p.textures.clear();
+        p.trim_to(0)
+    }
+
+    /// Most idle bytes the pool keeps; past it, dropping a tensor frees idle buffers (largest
+    /// first) down to half of it. Default `DEFAULT_IDLE_LIMIT` (1 GiB).
+    pub fn set_pool_idle_limit(&self, bytes: u64) {
+        let mut p = self.pool.lock().unwrap();
+        p.idle_limit = bytes;
+        if p.idle > bytes {
+            p.trim_to(bytes / 2);
+        }
     }
 }
 

@@ -252,8 +252,9 @@ pub fn split_groups(n: u32) -> [u32; 3] {
     }
 }
 
+/// wgpu's per-access shader bounds checks: on unless `NTR_SHADER_CHECKS=0`.
 fn checks_enabled() -> bool {
-    std::env::var("NTR_SHADER_CHECKS").is_ok_and(|v| v != "0")
+    std::env::var("NTR_SHADER_CHECKS").map_or(true, |v| v != "0")
 }
 
 impl Gpu {
@@ -274,9 +275,10 @@ impl Gpu {
             label: Some(k.family),
             source: wgpu::ShaderSource::Wgsl(format!("{header}{body}").into()),
         };
-        // SAFETY: every kernel clamps its indices or guards its stores (verified by
-        // kernels_tests/), so wgpu's per-access bounds checks only cost time;
-        // NTR_SHADER_CHECKS=1 turns them back on for debugging.
+        // Bounds checks are on by default: on lavapipe they cost nothing measurable, and on a
+        // real GPU a host-side size bug would otherwise corrupt memory.
+        // SAFETY (NTR_SHADER_CHECKS=0): every kernel clamps its indices or guards its stores
+        // (verified by kernels_tests/), so without the checks they only cost time.
         let module = if checks_enabled() {
             self.device.create_shader_module(desc)
         } else {
