@@ -52,23 +52,25 @@ impl Pool {
         self.peak = self.peak.max(self.in_use);
     }
 
-    /// Free idle buffers, largest first, until at most `keep` idle bytes remain.
-    fn trim_to(&mut self, keep: u64) -> u64 {
-        let before = self.idle;
+    /// Take idle buffers out, largest first, until at most `keep` idle bytes remain. The
+    /// caller drops them after releasing the pool's lock, under the API lock (`release`).
+    fn trim_to(&mut self, keep: u64) -> Vec<wgpu::Buffer> {
+        let mut out = Vec::new();
         while self.idle > keep {
             let Some(mut entry) = self.free.last_entry() else {
                 break;
             };
             let class = *entry.key();
-            if entry.get_mut().pop().is_some() {
+            if let Some(b) = entry.get_mut().pop() {
                 self.idle -= class;
                 self.freed_bytes += class;
+                out.push(b);
             }
             if entry.get().is_empty() {
                 entry.remove();
             }
         }
-        before - self.idle
+        out
     }
 }
 
@@ -121,11 +123,15 @@ impl Drop for PooledBuffer {
             pool.in_use -= self.bytes;
             pool.idle += self.bytes;
             pool.free.entry(self.bytes).or_default().push(b);
-            if pool.idle > pool.idle_limit {
-                // down to half the limit, so that trimming does not run on every drop
-                let keep = pool.idle_limit / 2;
-                pool.trim_to(keep);
-            }
+            // past the bound, down to half of it, so that trimming does not run on every drop
+            let keep = pool.idle_limit / 2;
+            let evicted = if pool.idle > pool.idle_limit {
+                pool.trim_to(keep)
+            } else {
+                Vec::new()
+            };
+            drop(pool);
+            gpu.release(evicted);
         }
     }
 }
@@ -236,19 +242,38 @@ impl super::Gpu {
     /// Free every idle buffer and operand texture; returns the buffer bytes freed. Live
     /// tensors are untouched.
     pub fn trim_pool(&self) -> u64 {
-        let mut p = self.pool.lock().unwrap();
-        p.textures.clear();
-        p.trim_to(0)
+        let (buffers, textures) = {
+            let mut p = self.pool.lock().unwrap();
+            (p.trim_to(0), std::mem::take(&mut p.textures))
+        };
+        let bytes = buffers.iter().map(|b| b.size()).sum();
+        let _api = self.api.hold();
+        drop(textures);
+        drop(buffers);
+        bytes
+    }
+
+    /// Drop buffers taken out of the pool, under the API lock (GL frees them in its context).
+    fn release(&self, buffers: Vec<wgpu::Buffer>) {
+        if !buffers.is_empty() {
+            let _api = self.api.hold();
+            drop(buffers);
+        }
     }
 
     /// Most idle bytes the pool keeps; past it, dropping a tensor frees idle buffers (largest
     /// first) down to half of it. Default `DEFAULT_IDLE_LIMIT` (1 GiB).
     pub fn set_pool_idle_limit(&self, bytes: u64) {
-        let mut p = self.pool.lock().unwrap();
-        p.idle_limit = bytes;
-        if p.idle > bytes {
-            p.trim_to(bytes / 2);
-        }
+        let evicted = {
+            let mut p = self.pool.lock().unwrap();
+            p.idle_limit = bytes;
+            if p.idle > bytes {
+                p.trim_to(bytes / 2)
+            } else {
+                Vec::new()
+            }
+        };
+        self.release(evicted);
     }
 }
 
