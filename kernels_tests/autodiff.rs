@@ -4,7 +4,7 @@
 //! gradient.
 mod common;
 use common::*;
-use ntr::autodiff::{Graph, LoraAdapter};
+use ntr::autodiff::{Graph, LoraAdapter, Var};
 
 #[test]
 fn mlp_with_lora_layernorm_residual() {
@@ -168,4 +168,203 @@ fn token_pipeline_patch_embed_concat_mask_slice_gather() {
         ],
         &forward,
     );
+}
+
+#[test]
+fn second_backward_is_an_error() {
+    let mut rng = Rng::new(31);
+    let w = param(&mut rng, "w", &[3, 3], 0.5, true);
+    let target = upload(&rng.vec(6, 1.0), &[2, 3]);
+    let g = Graph::new();
+    let y = g
+        .linear(
+            &g.input(&upload(&rng.vec(6, 1.0), &[2, 3])),
+            &g.param(&w),
+            None,
+        )
+        .unwrap();
+    let l = loss_of(&g, &y, &target);
+    assert!(g.backward(&l).unwrap().param(&w).is_some());
+    let e = g.backward(&l).err().expect("second backward").to_string();
+    assert!(e.contains("already ran"), "{e}");
+}
+
+#[test]
+fn var_of_another_graph_is_an_error() {
+    let mut rng = Rng::new(32);
+    let w = param(&mut rng, "w", &[3, 3], 0.5, true);
+    let target = upload(&rng.vec(6, 1.0), &[2, 3]);
+    let other = Graph::new();
+    let x_other = other.input(&upload(&rng.vec(6, 1.0), &[2, 3]));
+    let g = Graph::new();
+    let y = g.linear(&x_other, &g.param(&w), None).unwrap();
+    let l = loss_of(&g, &y, &target);
+    let e = g.backward(&l).err().expect("foreign var").to_string();
+    assert!(e.contains("another graph") && e.contains("ops.rs"), "{e}");
+    // a loss of another graph, and gradients asked for another graph's var
+    let l_other = loss_of(&other, &x_other, &target);
+    let e = g
+        .backward(&l_other)
+        .err()
+        .expect("foreign loss")
+        .to_string();
+    assert!(e.contains("another graph"), "{e}");
+    let grads = other.backward(&l_other).unwrap();
+    assert!(grads.of(&y).is_none());
+}
+
+#[test]
+fn matmul_broadcast_weight_gradient_sums_the_batch() {
+    // a rank-3 input times a shared rank-2 weight, plain and both transposed: the weight's gradient
+    // has the weight's shape (summed over the batch) and matches finite differences
+    let mut rng = Rng::new(33);
+    let (b, m, k, n) = (3, 2, 4, 5);
+    for (ta, tb) in [(false, false), (true, true)] {
+        let a_shape = if ta { [b, k, m] } else { [b, m, k] };
+        let w_shape = if tb { [n, k] } else { [k, n] };
+        let x = param(&mut rng, "x", &a_shape, 1.0, true);
+        let w = param(&mut rng, "w", &w_shape, 0.5, true);
+        let target = upload(&rng.vec(b * m * n, 1.0), &[b, m, n]);
+        let forward = || {
+            let g = Graph::new();
+            let y = g.matmul(&g.param(&x), &g.param(&w), ta, tb).unwrap();
+            let l = loss_of(&g, &y, &target);
+            (g, l)
+        };
+        let (g, l) = forward();
+        let grads = g.backward(&l).unwrap();
+        assert_eq!(grads.param(&w).unwrap().shape(), &w_shape[..]);
+        check_params(&[&x, &w], &forward);
+        // and the other way round: a shared rank-2 left operand
+        let a2_shape = if ta { [k, m] } else { [m, k] };
+        let w3_shape = if tb { [b, n, k] } else { [b, k, n] };
+        let a2 = param(&mut rng, "a2", &a2_shape, 1.0, true);
+        let w3 = param(&mut rng, "w3", &w3_shape, 0.5, true);
+        let forward = || {
+            let g = Graph::new();
+            let y = g.matmul(&g.param(&a2), &g.param(&w3), ta, tb).unwrap();
+            let l = loss_of(&g, &y, &target);
+            (g, l)
+        };
+        check_params(&[&a2, &w3], &forward);
+    }
+}
+
+/// Backward of `f(inputs)` from a fixed upstream gradient with the inputs in `frozen` held
+/// fixed, and with all inputs trainable: each frozen set leaves the other inputs' gradients
+/// bit for bit the same and, where marked `true`, takes fewer dispatches (on this thread).
+/// (A frozen x of mask_tokens / layer_scale saves only the dx writes, not a dispatch.)
+fn check_frozen_skips(
+    inputs: &[ntr::Tensor],
+    frozen_sets: &[(&[usize], bool)],
+    f: &dyn Fn(&Graph, &[Var]) -> Var,
+) {
+    use ntr::autodiff::Param;
+    let run = |frozen: &[usize]| {
+        let g = Graph::new();
+        let params: Vec<Param> = inputs
+            .iter()
+            .enumerate()
+            .map(|(i, t)| Param::new(format!("in{i}"), t.clone(), !frozen.contains(&i)))
+            .collect();
+        let vars: Vec<Var> = params.iter().map(|p| g.param(p)).collect();
+        let y = f(&g, &vars);
+        let n = y.value.numel();
+        let dy = upload(&Rng::new(5).vec(n, 1.0), y.shape());
+        let before = ntr::device::gpu().thread_dispatches();
+        let grads = g.backward_from(&y, dy).unwrap();
+        let dispatches = ntr::device::gpu().thread_dispatches() - before;
+        let got: Vec<Option<Vec<f64>>> = vars.iter().map(|v| grads.of(v).map(download)).collect();
+        (got, dispatches)
+    };
+    let (all, n_all) = run(&[]);
+    assert!(all.iter().all(|g| g.is_some()));
+    for &(frozen, fewer) in frozen_sets {
+        let (some, n) = run(frozen);
+        assert!(
+            n < n_all || (!fewer && n == n_all),
+            "inputs {frozen:?} frozen: {n} backward dispatches, {n_all} with all trainable"
+        );
+        for (i, (g, want)) in some.iter().zip(&all).enumerate() {
+            if frozen.contains(&i) {
+                assert!(g.is_none(), "frozen input {i} got a gradient");
+            } else {
+                assert_eq!(
+                    g, want,
+                    "input {i}'s gradient changed with {frozen:?} frozen"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn frozen_inputs_skip_backward_work_matmul_tokens_patch_embed() {
+    let mut rng = Rng::new(41);
+    let mut t = |shape: &[usize]| upload(&rng.vec(shape.iter().product(), 1.0), shape);
+    let both: &[(&[usize], bool)] = &[(&[0], true), (&[1], true)];
+    check_frozen_skips(&[t(&[2, 3, 4]), t(&[4, 5])], both, &|g, v| {
+        g.matmul(&v[0], &v[1], false, false).unwrap()
+    });
+    check_frozen_skips(&[t(&[1, 2, 4]), t(&[2, 3, 4])], both, &|g, v| {
+        g.concat_tokens(&[&v[0], &v[1]]).unwrap()
+    });
+    // 80 rows: two row chunks, so the per-channel gradient takes a second dispatch
+    let x_only: &[(&[usize], bool)] = &[(&[0], false), (&[1], true)];
+    let bits: Vec<u32> = (0..80).map(|i| (i % 3 == 0) as u32).collect();
+    let mask = ntr::Tensor::from_u32(&bits, &[2, 40]).unwrap();
+    check_frozen_skips(&[t(&[2, 40, 4]), t(&[4])], x_only, &|g, v| {
+        g.mask_tokens(&v[0], &mask, &v[1]).unwrap()
+    });
+    check_frozen_skips(&[t(&[2, 40, 4]), t(&[4])], x_only, &|g, v| {
+        g.layer_scale(&v[0], &v[1]).unwrap()
+    });
+    // dx of add_pos_embed is dy itself: only a frozen table saves work
+    check_frozen_skips(&[t(&[2, 5, 4]), t(&[3, 4])], &[(&[1], true)], &|g, v| {
+        g.add_pos_embed(&v[0], &v[1], 1).unwrap()
+    });
+    let images = t(&[2, 3, 4, 4]);
+    check_frozen_skips(&[t(&[5, 3, 2, 2]), t(&[5])], both, &|g, v| {
+        g.patch_embed(&images, &v[0], &v[1]).unwrap()
+    });
+}
+
+#[test]
+fn frozen_inputs_skip_backward_work_attention() {
+    // Tk = 8 takes the scores path on CPU adapters, Tk = 5 the fused kernel (dK and dV come
+    // from one fused kernel there, so k and v are frozen together)
+    let mut rng = Rng::new(42);
+    for tk in [8, 5] {
+        let mut t = |shape: &[usize]| upload(&rng.vec(shape.iter().product(), 1.0), shape);
+        let inputs = [t(&[2, 3, 8]), t(&[2, tk, 8]), t(&[2, tk, 8])];
+        let bits: Vec<u32> = (0..2 * tk).map(|i| (i % 3 != 1) as u32).collect();
+        let mask = ntr::Tensor::from_u32(&bits, &[2, tk]).unwrap();
+        check_frozen_skips(&inputs, &[(&[0], true), (&[1, 2], true)], &|g, v| {
+            g.attention(&v[0], &v[1], &v[2], 2, Some(&mask)).unwrap()
+        });
+    }
+}
+
+#[test]
+fn cross_attention_with_a_key_mask_matches_finite_differences() {
+    // q, k, v gradients of Graph::attention; Tk = 8 takes the scores path on CPU adapters,
+    // Tk = 5 the fused kernel
+    let mut rng = Rng::new(43);
+    for tk in [8, 5] {
+        let q = param(&mut rng, "q", &[2, 3, 8], 1.0, true);
+        let k = param(&mut rng, "k", &[2, tk, 8], 1.0, true);
+        let v = param(&mut rng, "v", &[2, tk, 8], 1.0, true);
+        let bits: Vec<u32> = (0..2 * tk).map(|i| (i % 3 != 1) as u32).collect();
+        let mask = ntr::Tensor::from_u32(&bits, &[2, tk]).unwrap();
+        let target = upload(&rng.vec(2 * 3 * 8, 1.0), &[2, 3, 8]);
+        let forward = || {
+            let g = Graph::new();
+            let o = g
+                .attention(&g.param(&q), &g.param(&k), &g.param(&v), 2, Some(&mask))
+                .unwrap();
+            let l = loss_of(&g, &o, &target);
+            (g, l)
+        };
+        check_params(&[&q, &k, &v], &forward);
+    }
 }

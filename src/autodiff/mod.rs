@@ -15,7 +15,8 @@ pub use token_ops::DropSeed;
 use crate::kernels::elementwise;
 use crate::tensor::Tensor;
 use crate::Result;
-use std::cell::RefCell;
+use std::cell::{Cell, RefCell};
+use std::rc::Rc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 /// A named model parameter. Its value is updated in place by the optimizer, so every clone
@@ -47,6 +48,8 @@ pub struct Var {
     pub id: usize,
     pub value: Tensor,
     pub requires_grad: bool,
+    /// The graph whose tape holds it (`Graph::id`): a var of another graph is an error.
+    pub(crate) graph: u64,
 }
 
 impl Var {
@@ -61,11 +64,21 @@ pub(crate) type BackwardFn = Box<dyn FnOnce(&Tensor, &[bool]) -> Result<Vec<Opti
 struct Entry {
     inputs: Vec<usize>,
     backward: Option<BackwardFn>,
+    /// The value's shape, which its gradient must have.
+    shape: Vec<usize>,
+    /// Where the op that made it was recorded (for errors); None for leaves.
+    op: Option<&'static std::panic::Location<'static>>,
 }
 
-#[derive(Default)]
+static NEXT_GRAPH: AtomicU64 = AtomicU64::new(1);
+
 pub struct Graph {
+    id: u64,
     tape: RefCell<Vec<Entry>>,
+    /// Set by the first `backward`, which consumes the backward closures.
+    consumed: Cell<bool>,
+    /// The first op that was handed a var of another graph (reported by `backward`).
+    foreign: RefCell<Option<String>>,
     /// (param id, var id) of every parameter that entered this graph.
     params: RefCell<Vec<(u64, usize)>>,
     /// Their names, in the same order (for errors).
@@ -76,12 +89,17 @@ pub struct Graph {
 
 /// Gradients after `Graph::backward`, by var or by parameter.
 pub struct Gradients {
+    graph: u64,
     by_var: Vec<Option<Tensor>>,
     params: Vec<(u64, usize)>,
 }
 
 impl Gradients {
+    /// The gradient of `v`; None when it needs none or `v` belongs to another graph.
     pub fn of(&self, v: &Var) -> Option<&Tensor> {
+        if v.graph != self.graph {
+            return None;
+        }
         self.by_var.get(v.id).and_then(|g| g.as_ref())
     }
     pub fn param(&self, p: &Param) -> Option<&Tensor> {
@@ -92,24 +110,59 @@ impl Gradients {
     }
 }
 
+impl Default for Graph {
+    fn default() -> Self {
+        Graph {
+            id: NEXT_GRAPH.fetch_add(1, Ordering::Relaxed),
+            tape: RefCell::default(),
+            consumed: Cell::new(false),
+            foreign: RefCell::default(),
+            params: RefCell::default(),
+            param_names: RefCell::default(),
+            trainable: RefCell::default(),
+        }
+    }
+}
+
 impl Graph {
     pub fn new() -> Self {
         Self::default()
     }
 
-    fn push(&self, inputs: Vec<usize>, backward: Option<BackwardFn>) -> usize {
+    /// This graph's identity, which its vars carry.
+    pub fn id(&self) -> u64 {
+        self.id
+    }
+
+    fn push(
+        &self,
+        inputs: Vec<usize>,
+        backward: Option<BackwardFn>,
+        value: &Tensor,
+        op: Option<&'static std::panic::Location<'static>>,
+    ) -> usize {
         let mut tape = self.tape.borrow_mut();
-        tape.push(Entry { inputs, backward });
+        tape.push(Entry {
+            inputs,
+            backward,
+            shape: value.shape().to_vec(),
+            op,
+        });
         tape.len() - 1
+    }
+
+    fn leaf(&self, t: &Tensor, requires_grad: bool) -> Var {
+        Var {
+            id: self.push(vec![], None, t, None),
+            value: t.clone(),
+            requires_grad,
+            graph: self.id,
+        }
     }
 
     /// A value that needs no gradient (data, frozen weights).
     pub fn input(&self, t: &Tensor) -> Var {
-        Var {
-            id: self.push(vec![], None),
-            value: t.clone(),
-            requires_grad: false,
-        }
+        self.leaf(t, false)
     }
 
     /// A parameter leaf; a parameter entering twice gets the same var, so its gradients add.
@@ -120,19 +173,16 @@ impl Graph {
                 id: v,
                 value: p.value.clone(),
                 requires_grad: self.trainable.borrow().contains(&v),
+                graph: self.id,
             };
         }
-        let id = self.push(vec![], None);
-        self.params.borrow_mut().push((p.id, id));
+        let var = self.leaf(&p.value, p.trainable);
+        self.params.borrow_mut().push((p.id, var.id));
         self.param_names.borrow_mut().push(p.name.clone());
         if p.trainable {
-            self.trainable.borrow_mut().push(id);
+            self.trainable.borrow_mut().push(var.id);
         }
-        Var {
-            id,
-            value: p.value.clone(),
-            requires_grad: p.trainable,
-        }
+        var
     }
 
     /// Stop-gradient: the same value, cut from the tape.
@@ -141,14 +191,28 @@ impl Graph {
     }
 
     /// Record an op's output. When no input needs a gradient nothing is kept for backward.
+    /// An input of another graph poisons this one: `backward` reports the op (by the source
+    /// line that recorded it).
+    #[track_caller]
     pub(crate) fn record(&self, value: Tensor, inputs: &[&Var], backward: BackwardFn) -> Var {
+        let op = std::panic::Location::caller();
+        if let Some(k) = inputs.iter().position(|v| v.graph != self.id) {
+            let mut foreign = self.foreign.borrow_mut();
+            if foreign.is_none() {
+                *foreign = Some(format!(
+                    "the op recorded at {op} got input {k} (var {}) from another graph",
+                    inputs[k].id
+                ));
+            }
+        }
         let requires_grad = inputs.iter().any(|v| v.requires_grad);
         let ids = inputs.iter().map(|v| v.id).collect();
-        let id = self.push(ids, requires_grad.then_some(backward));
+        let id = self.push(ids, requires_grad.then_some(backward), &value, Some(op));
         Var {
             id,
             value,
             requires_grad,
+            graph: self.id,
         }
     }
 
@@ -162,14 +226,26 @@ impl Graph {
     where
         F: Fn(&Graph, &[Var]) -> Result<Var> + 'static,
     {
+        let mut ys = self.checkpoint_multi(inputs, params, move |g, xs| Ok(vec![f(g, xs)?]))?;
+        Ok(ys.pop().expect("one output"))
+    }
+
+    /// `checkpoint` for a segment with several outputs (a decoder layer's two streams). On
+    /// the tape the segment is one entry with a [1] placeholder value, and each output an
+    /// entry after it that hands its upstream gradient to the segment; the segment's backward
+    /// re-runs `f` and goes back from all the outputs that got a gradient at once.
+    pub fn checkpoint_multi<F>(&self, inputs: &[&Var], params: &[&Param], f: F) -> Result<Vec<Var>>
+    where
+        F: Fn(&Graph, &[Var]) -> Result<Vec<Var>> + 'static,
+    {
         let ps: Vec<Param> = params.iter().map(|p| (*p).clone()).collect();
         // forward with nothing requiring a gradient: no op keeps saved tensors
-        let y = {
+        let ys: Vec<Tensor> = {
             let g = Graph::new();
             let xs: Vec<Var> = inputs.iter().map(|v| g.input(&v.value)).collect();
             g.enter_params(&ps, |_| false);
             let declared = g.param_names.borrow().len();
-            let y = f(&g, &xs)?.value;
+            let ys = f(&g, &xs)?;
             // a parameter missing from `params` would silently get no gradient
             let missing: Vec<String> = g.param_names.borrow()[declared..].to_vec();
             if !missing.is_empty() {
@@ -178,16 +254,21 @@ impl Graph {
                     missing.join(", ")
                 )));
             }
-            y
+            ys.into_iter().map(|y| y.value).collect()
         };
         let mut vars: Vec<Var> = inputs.iter().map(|v| (*v).clone()).collect();
         vars.extend(params.iter().map(|p| self.param(p)));
         let refs: Vec<&Var> = vars.iter().collect();
         let xs: Vec<Tensor> = inputs.iter().map(|v| v.value.clone()).collect();
-        Ok(self.record(
-            y,
+        // upstream gradients of the outputs, filled by their entries before the segment's runs
+        let upstream: Rc<RefCell<Vec<Option<Tensor>>>> =
+            Rc::new(RefCell::new(vec![None; ys.len()]));
+        let slots = upstream.clone();
+        let placeholder = Tensor::zeros(&[1]);
+        let segment = self.record(
+            placeholder.clone(),
             &refs,
-            Box::new(move |dy, need| {
+            Box::new(move |_, need| {
                 let g = Graph::new();
                 // leaves that need a gradient enter as trainable stand-ins
                 let leaves: Vec<Option<Param>> = xs
@@ -201,8 +282,13 @@ impl Graph {
                     .map(|(x, l)| l.as_ref().map_or_else(|| g.input(x), |p| g.param(p)))
                     .collect();
                 g.enter_params(&ps, |i| need[xs.len() + i]);
-                let y = f(&g, &in_vars)?;
-                let grads = g.backward_from(&y, dy.clone())?;
+                let ys = f(&g, &in_vars)?;
+                let roots: Vec<(Var, Tensor)> = ys
+                    .into_iter()
+                    .zip(slots.borrow_mut().iter_mut())
+                    .filter_map(|(y, dy)| dy.take().map(|dy| (y, dy)))
+                    .collect();
+                let grads = g.backward_roots(&roots)?;
                 let mut out: Vec<Option<Tensor>> = leaves
                     .iter()
                     .map(|l| l.as_ref().and_then(|p| grads.param(p).cloned()))
@@ -210,7 +296,22 @@ impl Graph {
                 out.extend(ps.iter().map(|p| grads.param(p).cloned()));
                 Ok(out)
             }),
-        ))
+        );
+        Ok(ys
+            .into_iter()
+            .enumerate()
+            .map(|(k, y)| {
+                let (slots, token) = (upstream.clone(), placeholder.clone());
+                self.record(
+                    y,
+                    &[&segment],
+                    Box::new(move |dy, _| {
+                        slots.borrow_mut()[k] = Some(dy.clone());
+                        Ok(vec![Some(token)])
+                    }),
+                )
+            })
+            .collect())
     }
 
     /// Enter `params` first, parameter i trained here when `trainable(i)` (the first entry
@@ -237,17 +338,40 @@ impl Graph {
 
     /// Gradients given the upstream gradient `dy` of `y` (any shape; `dy` has y's shape).
     pub fn backward_from(&self, y: &Var, dy: Tensor) -> Result<Gradients> {
-        if dy.shape() != y.shape() {
-            return crate::error::shape_err(
-                "backward_from",
-                format!(
-                    "gradient {:?} for a value of shape {:?}",
-                    dy.shape(),
-                    y.shape()
-                ),
-            );
+        self.backward_roots(&[(y.clone(), dy)])
+    }
+
+    /// Gradients given upstream gradients of several values at once (a checkpointed
+    /// segment's outputs); each `dy` has its value's shape.
+    pub fn backward_roots(&self, roots: &[(Var, Tensor)]) -> Result<Gradients> {
+        for (y, dy) in roots {
+            if dy.shape() != y.shape() {
+                return crate::error::shape_err(
+                    "backward_from",
+                    format!(
+                        "gradient {:?} for a value of shape {:?}",
+                        dy.shape(),
+                        y.shape()
+                    ),
+                );
+            }
+            if y.graph != self.id {
+                return Err(crate::Error::Config(format!(
+                    "backward: var {} belongs to another graph",
+                    y.id
+                )));
+            }
         }
-        let loss = y;
+        if let Some(e) = self.foreign.borrow().as_ref() {
+            return Err(crate::Error::Config(format!("backward: {e}")));
+        }
+        if self.consumed.replace(true) {
+            return Err(crate::Error::Config(
+                "backward: this graph's backward already ran (its tape is consumed); \
+                 build a new graph"
+                    .into(),
+            ));
+        }
         let mut tape = self.tape.borrow_mut();
         let mut grads: Vec<Option<Tensor>> = vec![None; tape.len()];
         // A var needs a gradient when it is a trainable leaf or an op output that depends on one.
@@ -255,8 +379,14 @@ impl Graph {
         for &v in self.trainable.borrow().iter() {
             needs[v] = true;
         }
-        grads[loss.id] = Some(dy);
-        for i in (0..=loss.id).rev() {
+        for (y, dy) in roots {
+            grads[y.id] = Some(match grads[y.id].take() {
+                None => dy.clone(),
+                Some(acc) => elementwise::add(&acc, dy)?,
+            });
+        }
+        let last = roots.iter().map(|(y, _)| y.id).max().unwrap_or(0);
+        for i in (0..=last).rev() {
             let Some(backward) = tape[i].backward.take() else {
                 continue;
             };
@@ -266,11 +396,23 @@ impl Graph {
             let inputs = tape[i].inputs.clone();
             let mask: Vec<bool> = inputs.iter().map(|&j| needs[j]).collect();
             let dxs = backward(&dy, &mask)?;
-            for (&j, dx) in inputs.iter().zip(dxs) {
+            for (k, (&j, dx)) in inputs.iter().zip(dxs).enumerate() {
                 // an op may compute a gradient it was not asked for (shared kernels)
                 let Some(dx) = dx.filter(|_| needs[j]) else {
                     continue;
                 };
+                if dx.shape() != tape[j].shape.as_slice() {
+                    let op = tape[i].op.map_or("?".into(), |l| l.to_string());
+                    return crate::error::shape_err(
+                        "backward",
+                        format!(
+                            "the op recorded at {op} gave input {k} a gradient of shape {:?}; \
+                             the input has shape {:?}",
+                            dx.shape(),
+                            tape[j].shape
+                        ),
+                    );
+                }
                 grads[j] = Some(match grads[j].take() {
                     None => dx,
                     // out of place: backward closures may hand the same buffer to two inputs
@@ -279,6 +421,7 @@ impl Graph {
             }
         }
         Ok(Gradients {
+            graph: self.id,
             by_var: grads,
             params: self.params.borrow().clone(),
         })

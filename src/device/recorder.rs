@@ -236,6 +236,10 @@ impl Recorder {
     }
 }
 
+thread_local! {
+    static THREAD_DISPATCHES: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+}
+
 /// Split `n` workgroups over x and y so that neither exceeds the per-dimension limit.
 /// Kernels recover the linear index as `wg.x + wg.y * num_workgroups.x`.
 pub fn split_groups(n: u32) -> [u32; 3] {
@@ -248,8 +252,9 @@ pub fn split_groups(n: u32) -> [u32; 3] {
     }
 }
 
+/// wgpu's per-access shader bounds checks: on unless `NTR_SHADER_CHECKS=0`.
 fn checks_enabled() -> bool {
-    std::env::var("NTR_SHADER_CHECKS").is_ok_and(|v| v != "0")
+    std::env::var("NTR_SHADER_CHECKS").map_or(true, |v| v != "0")
 }
 
 impl Gpu {
@@ -270,9 +275,10 @@ impl Gpu {
             label: Some(k.family),
             source: wgpu::ShaderSource::Wgsl(format!("{header}{body}").into()),
         };
-        // SAFETY: every kernel clamps its indices or guards its stores (verified by
-        // kernels_tests/), so wgpu's per-access bounds checks only cost time;
-        // NTR_SHADER_CHECKS=1 turns them back on for debugging.
+        // Bounds checks are on by default: on lavapipe they cost nothing measurable, and on a
+        // real GPU a host-side size bug would otherwise corrupt memory.
+        // SAFETY (NTR_SHADER_CHECKS=0): every kernel clamps its indices or guards its stores
+        // (verified by kernels_tests/), so without the checks they only cost time.
         let module = if checks_enabled() {
             self.device.create_shader_module(desc)
         } else {
@@ -456,6 +462,7 @@ impl Gpu {
         }
         rec.pending += 1;
         rec.dispatches += 1;
+        THREAD_DISPATCHES.with(|c| c.set(c.get() + 1));
     }
 
     /// Record an arbitrary command (buffer copy, clear, timestamp pass) in order with dispatches.
@@ -555,6 +562,12 @@ impl Gpu {
             .unwrap_or_default();
         rows.sort_by(|a, b| b.2.total_cmp(&a.2));
         rows
+    }
+
+    /// Dispatches recorded by the calling thread since it started: unlike `counters`, other
+    /// threads' work (parallel tests) does not show up, so a test can count an op's kernels.
+    pub fn thread_dispatches(&self) -> u64 {
+        THREAD_DISPATCHES.with(|c| c.get())
     }
 
     /// (dispatches, submits) since start: a training step should add few submits.
