@@ -24,6 +24,8 @@
 //!   sample: lon. accel in [-4.05, 2.40], |lat. accel| <= 4.89, |jerk| <= 8.37,
 //!   |lon. jerk| <= 4.13, |yaw rate| <= 0.95, |yaw accel| <= 1.93.
 use crate::data::{AgentKind, AgentTrack, EgoState, LightState, Pose2, SceneGeometry, Trajectory};
+use crate::geom::{inside_polygon, pose_at, segments_cross, wrap};
+pub use crate::geom::{project_on_route, Obb};
 use glam::Vec2;
 
 pub const ONCOMING_OFFSET: f32 = 1.75;
@@ -63,68 +65,6 @@ pub struct PdmScores {
     pub red_light: bool,
 }
 
-/// An oriented box.
-#[derive(Clone, Copy, Debug)]
-pub struct Obb {
-    pub center: Vec2,
-    pub heading: f32,
-    pub half: Vec2,
-}
-
-impl Obb {
-    pub fn new(p: Pose2, length: f32, width: f32) -> Obb {
-        Obb {
-            center: Vec2::new(p.x, p.y),
-            heading: p.heading,
-            half: Vec2::new(length / 2.0, width / 2.0),
-        }
-    }
-    fn axes(&self) -> [Vec2; 2] {
-        let (s, c) = self.heading.sin_cos();
-        [Vec2::new(c, s), Vec2::new(-s, c)]
-    }
-    pub fn corners(&self) -> [Vec2; 4] {
-        let [u, v] = self.axes();
-        let (a, b) = (u * self.half.x, v * self.half.y);
-        let c = self.center;
-        [c + a + b, c - a + b, c - a - b, c + a - b]
-    }
-    /// Separating-axis test.
-    pub fn overlaps(&self, o: &Obb) -> bool {
-        let d = o.center - self.center;
-        for axis in self.axes().into_iter().chain(o.axes()) {
-            let r = |b: &Obb| {
-                let [u, v] = b.axes();
-                b.half.x * u.dot(axis).abs() + b.half.y * v.dot(axis).abs()
-            };
-            if d.dot(axis).abs() > r(self) + r(o) {
-                return false;
-            }
-        }
-        true
-    }
-}
-
-fn lerp_pose(a: Pose2, b: Pose2, u: f32) -> Pose2 {
-    let dh = crate::data::world::wrap(b.heading - a.heading);
-    Pose2 {
-        x: a.x + (b.x - a.x) * u,
-        y: a.y + (b.y - a.y) * u,
-        heading: a.heading + dh * u,
-    }
-}
-
-/// Pose of a track of poses `poses[i]` at time `i * dt`, at time `t` (extrapolated at
-/// constant velocity past the end).
-fn pose_at(poses: &[Pose2], dt: f32, t: f32) -> Pose2 {
-    if poses.len() == 1 {
-        return poses[0];
-    }
-    let f = (t / dt).max(0.0);
-    let i = (f.floor() as usize).min(poses.len() - 2);
-    lerp_pose(poses[i], poses[i + 1], f - i as f32)
-}
-
 /// Is a collision with `agent` at ego box `ego` (moving at `speed`) the ego's fault?
 fn at_fault(ego: &Obb, speed: f32, agent: &Obb) -> bool {
     if speed < 0.2 {
@@ -132,18 +72,6 @@ fn at_fault(ego: &Obb, speed: f32, agent: &Obb) -> bool {
     }
     let [u, _] = ego.axes();
     (agent.center - ego.center).dot(u) >= -ego.half.x
-}
-
-fn inside(poly: &[Vec2], p: Vec2) -> bool {
-    let mut odd = false;
-    let n = poly.len();
-    for i in 0..n {
-        let (a, b) = (poly[i], poly[(i + n - 1) % n]);
-        if (a.y > p.y) != (b.y > p.y) && p.x < a.x + (p.y - a.y) * (b.x - a.x) / (b.y - a.y) {
-            odd = !odd;
-        }
-    }
-    odd
 }
 
 struct Area<'a> {
@@ -165,48 +93,10 @@ impl<'a> Area<'a> {
     }
     fn contains(&self, p: Vec2) -> bool {
         self.polys.is_empty()
-            || self
-                .polys
-                .iter()
-                .any(|(poly, lo, hi)| p.cmpge(*lo).all() && p.cmple(*hi).all() && inside(poly, p))
+            || self.polys.iter().any(|(poly, lo, hi)| {
+                p.cmpge(*lo).all() && p.cmple(*hi).all() && inside_polygon(poly, p)
+            })
     }
-}
-
-/// Arc length of the projection of `p` onto the polyline and its signed lateral offset
-/// (positive left of the driving direction).
-pub fn project_on_route(route: &[Vec2], p: Vec2) -> (f32, f32) {
-    if route.len() < 2 {
-        return (p.x, p.y);
-    }
-    let (mut best_d2, mut best) = (f32::MAX, (0.0, 0.0));
-    let mut acc = 0.0;
-    for w in route.windows(2) {
-        let (a, b) = (w[0], w[1]);
-        let ab = b - a;
-        let len = ab.length().max(1e-6);
-        let t = ((p - a).dot(ab) / (len * len)).clamp(0.0, 1.0);
-        let q = a + ab * t;
-        let d2 = (p - q).length_squared();
-        if d2 < best_d2 {
-            best_d2 = d2;
-            let lat = (ab.x * (p - a).y - ab.y * (p - a).x) / len;
-            best = (acc + t * len, lat);
-        }
-        acc += len;
-    }
-    best
-}
-
-fn segments_cross(p0: Vec2, p1: Vec2, q0: Vec2, q1: Vec2) -> bool {
-    let cross = |a: Vec2, b: Vec2| a.x * b.y - a.y * b.x;
-    let (r, s) = (p1 - p0, q1 - q0);
-    let den = cross(r, s);
-    if den.abs() < 1e-9 {
-        return false;
-    }
-    let t = cross(q0 - p0, s) / den;
-    let u = cross(q0 - p0, r) / den;
-    (0.0..=1.0).contains(&t) && (0.0..=1.0).contains(&u)
 }
 
 /// Comfort of `traj` starting from `ego`'s current velocity: 1 inside all bounds, else 0.
@@ -222,14 +112,14 @@ pub fn comfort(traj: &Trajectory, ego: &EgoState) -> f32 {
         let (a, b) = (poses[i], poses[i + 1]);
         times.push((i as f32 + 0.5) * dt);
         vel.push(Vec2::new(b.x - a.x, b.y - a.y) / dt);
-        yaw_rate.push(crate::data::world::wrap(b.heading - a.heading) / dt);
+        yaw_rate.push(wrap(b.heading - a.heading) / dt);
     }
     let heading_at = |i: usize| {
         if i == 0 {
             0.0
         } else {
             let (a, b) = (poses[i - 1], poses[i]);
-            a.heading + crate::data::world::wrap(b.heading - a.heading) / 2.0
+            a.heading + wrap(b.heading - a.heading) / 2.0
         }
     };
     let lon: Vec<f32> = vel

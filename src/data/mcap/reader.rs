@@ -16,6 +16,7 @@ use super::msgs::{EgoStateMsg, ExtrinsicsMsg, GeometryMsg, RatersMsg, Trajectory
 use super::{data_err, topic};
 use crate::data::sample::*;
 use crate::error::{Error, Result};
+use crate::geom::wrap;
 use foxglove::messages as fm;
 use prost::Message as _;
 use std::collections::{BTreeMap, HashMap, VecDeque};
@@ -334,16 +335,6 @@ struct Pending {
 /// Time-sorted poses of one source, interpolated linearly (heading unwrapped).
 #[derive(Default)]
 struct PoseTrack(BTreeMap<u64, Pose2>);
-
-fn wrap(a: f32) -> f32 {
-    let tau = std::f32::consts::TAU;
-    let r = (a + std::f32::consts::PI).rem_euclid(tau) - std::f32::consts::PI;
-    if r <= -std::f32::consts::PI {
-        r + tau
-    } else {
-        r
-    }
-}
 
 fn lerp_pose(a: Pose2, b: Pose2, f: f64) -> Pose2 {
     let l = |x: f32, y: f32| (x as f64 + (y as f64 - x as f64) * f) as f32;

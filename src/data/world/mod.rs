@@ -1,9 +1,13 @@
 //! The built-in synthetic driving world: procedural scenes (`scene`), a CPU camera renderer
 //! with pixel-exact semantic masks (`render`), a QP expert (`expert`) and rater trajectories.
 //! `generate_scene(seed, cfg)` turns one seed into a short drive of several samples.
+pub mod agents;
+pub mod behaviour;
 pub mod expert;
+pub mod lights;
 pub mod path;
 pub mod render;
+pub mod roads;
 pub mod scene;
 
 use crate::data::{
@@ -149,26 +153,7 @@ pub fn camera_rig(cfg: &WorldConfig) -> Vec<CameraCalib> {
         .collect()
 }
 
-/// Express a world pose in the frame of `ego`.
-pub fn to_ego(ego: Pose2, p: Pose2) -> Pose2 {
-    let v = to_ego_pt(ego, Vec2::new(p.x, p.y));
-    Pose2 {
-        x: v.x,
-        y: v.y,
-        heading: wrap(p.heading - ego.heading),
-    }
-}
-
-pub fn to_ego_pt(ego: Pose2, p: Vec2) -> Vec2 {
-    let (s, c) = ego.heading.sin_cos();
-    let d = p - Vec2::new(ego.x, ego.y);
-    Vec2::new(c * d.x + s * d.y, -s * d.x + c * d.y)
-}
-
-pub fn wrap(a: f32) -> f32 {
-    let t = std::f32::consts::TAU;
-    a - t * ((a + std::f32::consts::PI) / t).floor()
-}
+pub use crate::geom::{to_ego, to_ego_pt, wrap};
 
 /// The scene geometry around the ego at fine step `k`, in its frame: agents within 100 m
 /// with poses every `dt` (sub = fine steps per dt) for `horizon` steps, road polygons within
