@@ -253,6 +253,52 @@ fn speed_qp_infeasible_world_uses_slack_and_bad_input_errors() {
     assert!(e.contains("speed QP") && e.contains("v_max 3"), "{e}");
 }
 
+/// Every seed plans (the seeds that once stopped `gen-data --seed 2` and `--seed 977` among
+/// them): a world whose QP fails or whose expert is unclean is re-drawn, never an error.
+#[test]
+fn many_seeds_always_plan() {
+    use ntr::data::gen;
+    let cfg = WorldConfig::default();
+    let extra = std::env::var("NTR_PLAN_SEEDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(PLAN_SEEDS);
+    // Scene 45 of `--seed 2` and scene 31 of `--seed 977` used to fail.
+    let seeds: Vec<u64> = [gen::scene_seed(2, 45), gen::scene_seed(977, 31)]
+        .into_iter()
+        .chain((0..extra).map(|i| 0xC0FFEE + i))
+        .collect();
+    let redrawn = std::sync::atomic::AtomicUsize::new(0);
+    std::thread::scope(|sc| {
+        for part in seeds.chunks(seeds.len().div_ceil(2)) {
+            let (redrawn, cfg) = (&redrawn, &cfg);
+            sc.spawn(move || {
+                for &seed in part {
+                    let info =
+                        world::plan_scene(seed, cfg).unwrap_or_else(|e| panic!("seed {seed}: {e}"));
+                    if info.attempt > 0 {
+                        redrawn.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    }
+                }
+            });
+        }
+    });
+    let redrawn = redrawn.into_inner();
+    eprintln!(
+        "{} seeds planned, {redrawn} re-drew their world",
+        seeds.len()
+    );
+    assert!(
+        redrawn * 4 < seeds.len(),
+        "{redrawn} of {} re-drawn",
+        seeds.len()
+    );
+}
+
+/// Extra seeds planned (about 0.1 s each in the test build): `NTR_PLAN_SEEDS=2000` for the
+/// long check.
+const PLAN_SEEDS: u64 = 40;
+
 /// Fine-grid comfort of a generated expert plan along its (curved) route.
 #[test]
 fn generated_experts_are_comfortable_and_clean() {

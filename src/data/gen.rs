@@ -11,7 +11,7 @@ use std::sync::Mutex;
 
 pub const SPLITS: [&str; 3] = ["train", "val", "test"];
 /// Bumped whenever generation changes what a seed produces.
-pub const DATASET_VERSION: u32 = 1;
+pub const DATASET_VERSION: u32 = 2;
 /// The embedded dataset: 24 scenes x 4 samples, 4 cameras at 224x128, 8 poses at 0.5 s.
 pub const DEFAULT_NAME: &str = "ntr-synth-v1";
 pub const DEFAULT_SCENES: usize = 24;
@@ -94,6 +94,9 @@ pub struct DatasetSummary {
     pub scenes: usize,
     pub samples: usize,
     pub per_split: [usize; 3],
+    /// Worlds re-drawn (infeasible or unclean expert) and scenes that needed any.
+    pub redraws: usize,
+    pub redrawn_scenes: usize,
     pub seconds: f64,
 }
 
@@ -133,7 +136,7 @@ pub fn generate_dataset(
     );
     bar.set_prefix("gen-data");
     let next = AtomicUsize::new(0);
-    let counts = Mutex::new(([0usize; 3], 0usize));
+    let counts = Mutex::new(([0usize; 3], 0usize, 0usize, 0usize));
     let first_err: Mutex<Option<Error>> = Mutex::new(None);
     std::thread::scope(|sc| {
         for _ in 0..threads {
@@ -144,16 +147,20 @@ pub fn generate_dataset(
                 }
                 let split = split_of(i, scenes);
                 let path = root.join(split).join(format!("scene_{i:05}.mcap"));
-                let r = world::generate_scene(scene_seed(seed, i), cfg)
-                    .and_then(|s| write(&path, &s).map(|_| s.len()));
+                let s_seed = scene_seed(seed, i);
+                let r = world::generate_scene_counted(s_seed, cfg)
+                    .and_then(|(s, redrawn)| write(&path, &s).map(|_| (s.len(), redrawn)));
                 match r {
-                    Ok(n) => {
+                    Ok((n, redrawn)) => {
                         let mut c = counts.lock().unwrap();
                         c.0[SPLITS.iter().position(|&s| s == split).unwrap()] += n;
                         c.1 += n;
+                        c.2 += redrawn;
+                        c.3 += (redrawn > 0) as usize;
                         bar.inc(1);
                     }
                     Err(e) => {
+                        let e = Error::Data(format!("scene {i} (seed {s_seed}): {e}"));
                         first_err.lock().unwrap().get_or_insert(e);
                     }
                 }
@@ -164,12 +171,14 @@ pub fn generate_dataset(
     if let Some(e) = first_err.into_inner().unwrap() {
         return Err(e);
     }
-    let (per_split, samples) = counts.into_inner().unwrap();
+    let (per_split, samples, redraws, redrawn_scenes) = counts.into_inner().unwrap();
     let summary = DatasetSummary {
         root: root.to_path_buf(),
         scenes,
         samples,
         per_split,
+        redraws,
+        redrawn_scenes,
         seconds: t0.elapsed().as_secs_f64(),
     };
     let manifest = serde_json::json!({
@@ -180,6 +189,8 @@ pub fn generate_dataset(
         "scenes": scenes,
         "samples": samples,
         "samples_per_split": { "train": per_split[0], "val": per_split[1], "test": per_split[2] },
+        "redrawn_worlds": redraws,
+        "redrawn_scenes": redrawn_scenes,
         "world": {
             "cameras": cfg.cameras, "width": cfg.width, "height": cfg.height,
             "horizon": cfg.horizon, "dt": cfg.dt, "samples_per_scene": cfg.samples_per_scene,
@@ -251,14 +262,16 @@ pub fn run(args: &GenArgs) -> Result<i32> {
         &write_scene,
     )?;
     println!(
-        "wrote {} scenes / {} samples (train {}, val {}, test {}) to {} in {:.1} s",
+        "wrote {} scenes / {} samples (train {}, val {}, test {}) to {} in {:.1} s; {} scenes re-drew their world ({} re-draws)",
         s.scenes,
         s.samples,
         s.per_split[0],
         s.per_split[1],
         s.per_split[2],
         s.root.display(),
-        s.seconds
+        s.seconds,
+        s.redrawn_scenes,
+        s.redraws
     );
     Ok(0)
 }

@@ -4,10 +4,10 @@
 //! Decision variables per fine step k = 0..=N: position s_k, speed v_k, acceleration a_k
 //! (piecewise-constant over a step, so the kinematics are exact):
 //!   s_{k+1} = s_k + h v_k + h^2/2 a_k,  v_{k+1} = v_k + h a_k,  s_0 = 0, v_0 = v0.
-//! Hard: v_k >= 0, a_min <= a_k <= a_max, |a_{k+1} - a_k| <= jerk h, |a_0 - a0| <= jerk h.
+//! Hard: v_k >= 0, a_min <= a_k <= a_max, |a_{k+1} - a_k| <= jerk h.
 //! Soft (slack, L1 + tiny L2 penalty, so the problem is always feasible and the slack says
-//! how far the world forced a violation): v_k <= v_max_k (curvature), s_k <= stop_k (red
-//! light, crosswalk, obstacle), s_k + headway v_k <= follow_k (lead agent).
+//! how far the world forced a violation): |a_0 - a0| <= jerk h, v_k <= v_max_k (curvature),
+//! s_k <= stop_k (red light, crosswalk, obstacle), s_k + headway v_k <= follow_k (lead agent).
 //! Cost: sum w_v (v_k - v_ref)^2 + w_a a_k^2 + w_j ((a_{k+1} - a_k)/h)^2 - pull s_k.
 use super::scene::{World, EGO_S0, EGO_SIZE};
 use crate::{Error, Result};
@@ -69,6 +69,7 @@ const W_ACCEL: f64 = 1.0;
 const W_JERK: f64 = 0.3;
 const SLACK_L1: f64 = 1e4;
 const SLACK_L2: f64 = 1.0;
+const SLACK_A0: f64 = 1e6;
 
 /// Solve the speed QP. Errors name the solver status when clarabel does not converge.
 pub fn solve_speed_profile(p: &SpeedProblem) -> Result<SpeedProfile> {
@@ -82,7 +83,7 @@ pub fn solve_speed_profile(p: &SpeedProblem) -> Result<SpeedProfile> {
     }
     let h = p.h as f64;
     let (is, iv, ia) = (0usize, n + 1, 2 * (n + 1));
-    let n_soft = (n + 1) + p.stops.len() + p.follow.len();
+    let n_soft = 1 + (n + 1) + p.stops.len() + p.follow.len();
     let islack = 3 * (n + 1);
     let nx = islack + n_soft;
 
@@ -122,6 +123,9 @@ pub fn solve_speed_profile(p: &SpeedProblem) -> Result<SpeedProfile> {
     for k in 0..=n {
         q[is + k] -= p.pull as f64;
     }
+    // The first slack (acceleration continuity) costs most: a jump in acceleration is the
+    // last resort, after running a stop or a speed limit.
+    q[islack] += SLACK_A0;
     for j in 0..n_soft {
         q[islack + j] += SLACK_L1;
         pm[(islack + j) * nx + islack + j] += 2.0 * SLACK_L2;
@@ -183,9 +187,22 @@ pub fn solve_speed_profile(p: &SpeedProblem) -> Result<SpeedProfile> {
             push(&[(ia + k + 1, -1.0), (ia + k, 1.0)], jh, &mut row, &mut b);
         }
     }
-    push(&[(ia, 1.0)], p.a0 as f64 + jh, &mut row, &mut b);
-    push(&[(ia, -1.0)], -(p.a0 as f64) + jh, &mut row, &mut b);
+    // Continuity with the current acceleration is soft too: a previous plan may end braking
+    // into a standstill that no jerk-limited continuation can follow exactly.
     let mut slack = islack;
+    push(
+        &[(ia, 1.0), (slack, -1.0)],
+        p.a0 as f64 + jh,
+        &mut row,
+        &mut b,
+    );
+    push(
+        &[(ia, -1.0), (slack, -1.0)],
+        -(p.a0 as f64) + jh,
+        &mut row,
+        &mut b,
+    );
+    slack += 1;
     for k in 0..=n {
         push(
             &[(iv + k, 1.0), (slack, -1.0)],
@@ -345,7 +362,7 @@ pub fn plan_expert(w: &World) -> Result<SpeedProfile> {
                 },
                 h,
                 steps: horizon,
-                v0: v[k0],
+                v0: v[k0].max(0.0),
                 a0: if k0 == 0 { 0.0 } else { a[k0 - 1] },
                 v_ref: w.v_cruise,
                 stops,

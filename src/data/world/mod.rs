@@ -303,22 +303,33 @@ pub struct SceneInfo {
     pub attempt: usize,
 }
 
-/// Build the world for `seed` and plan the expert; worlds whose expert had to break a soft
-/// constraint (slack > 5 cm) or whose expert collides / leaves the road are re-drawn
-/// (deterministically) up to 16 times.
+/// Worlds drawn per scene before generation gives up (each from a seed derived from the
+/// scene's seed).
+pub const MAX_ATTEMPTS: usize = 16;
+
+/// Build the world for `seed` and plan the expert. A world whose expert had to break a soft
+/// constraint (slack > 5 cm), collides or leaves the road, or whose QP did not solve, is
+/// re-drawn from a derived seed (deterministically); after `MAX_ATTEMPTS` the last world that
+/// planned is kept, and if none did, the error names the seed.
 pub fn plan_scene(seed: u64, cfg: &WorldConfig) -> Result<SceneInfo> {
     cfg.validate()?;
     let sub = cfg.substeps();
     let h = cfg.dt / sub as f32;
     let interval_steps = ((cfg.sample_interval / h).round() as usize).max(1);
     let steps = (cfg.samples_per_scene - 1) * interval_steps + cfg.horizon * sub;
-    let mut last = None;
-    for attempt in 0..16 {
+    let (mut last, mut last_err) = (None, None);
+    for attempt in 0..MAX_ATTEMPTS {
         let world_seed = seed
             .wrapping_mul(0x2545_F491_4F6C_DD1D)
             .wrapping_add(attempt as u64);
         let world = scene::build_world(world_seed, steps, h);
-        let plan = expert::plan_expert(&world)?;
+        let plan = match expert::plan_expert(&world) {
+            Ok(p) => p,
+            Err(e) => {
+                last_err = Some(e);
+                continue;
+            }
+        };
         let info = SceneInfo {
             world,
             plan,
@@ -331,7 +342,12 @@ pub fn plan_scene(seed: u64, cfg: &WorldConfig) -> Result<SceneInfo> {
         }
         last = Some(info);
     }
-    Ok(last.expect("16 attempts"))
+    last.ok_or_else(|| {
+        Error::Data(format!(
+            "scene seed {seed}: no world of {MAX_ATTEMPTS} planned an expert (last: {})",
+            last_err.map_or(String::new(), |e| e.to_string())
+        ))
+    })
 }
 
 fn expert_is_clean(info: &SceneInfo, cfg: &WorldConfig) -> bool {
@@ -377,6 +393,11 @@ fn sample_parts(
 /// A short synthetic drive: `cfg.samples_per_scene` samples `sample_interval` apart, each with
 /// `cfg.cameras` rendered images and masks, ego state, QP expert, three raters and geometry.
 pub fn generate_scene(seed: u64, cfg: &WorldConfig) -> Result<Vec<Sample>> {
+    generate_scene_counted(seed, cfg).map(|(samples, _)| samples)
+}
+
+/// `generate_scene` and how many worlds were re-drawn before one was accepted.
+pub fn generate_scene_counted(seed: u64, cfg: &WorldConfig) -> Result<(Vec<Sample>, usize)> {
     let info = plan_scene(seed, cfg)?;
     let w = &info.world;
     let rig = camera_rig(cfg);
@@ -422,5 +443,5 @@ pub fn generate_scene(seed: u64, cfg: &WorldConfig) -> Result<Vec<Sample>> {
             geometry: Some(geom),
         });
     }
-    Ok(out)
+    Ok((out, info.attempt))
 }
