@@ -491,6 +491,54 @@ fn masks_are_pixel_exact_and_calibration_projects() {
     assert_eq!(CATEGORIES[3], "drivable_area");
 }
 
+/// Commands as NAVSIM defines them: a sample whose expert turns within its horizon says
+/// which way, and left/right samples exist that turn within theirs. The ego state's
+/// acceleration and velocity come from the drive (also in each scene's first sample).
+#[test]
+fn commands_follow_the_route_and_ego_state_matches_the_motion() {
+    use ntr::data::DrivingCommand as C;
+    let cfg = WorldConfig {
+        cameras: 1,
+        width: 16,
+        height: 8,
+        ..Default::default()
+    };
+    let (mut turning, mut first_accel) = (0, 0.0f32);
+    for seed in 0..24u64 {
+        let samples = world::generate_scene(seed, &cfg).unwrap();
+        // Curves are not decision points: only turns at an intersection set the command.
+        let at_junction = world::plan_scene(seed, &cfg).unwrap().world.turn.is_some();
+        for (i, s) in samples.iter().enumerate() {
+            let last = s.expert.poses.last().unwrap();
+            let turn = last.heading.to_degrees();
+            if at_junction && turn.abs() > 30.0 {
+                let want = if turn > 0.0 { C::Left } else { C::Right };
+                assert_eq!(
+                    s.ego.command, want,
+                    "seed {seed} sample {i}: turns {turn} deg"
+                );
+                turning += 1;
+            }
+            // Speed from the motion: the first expert step at the ego's speed and acceleration.
+            let (v, a) = (s.ego.velocity[0], s.ego.acceleration[0]);
+            let d = s.expert.poses[0].x.hypot(s.expert.poses[0].y);
+            let dt = s.expert.dt;
+            assert!(
+                (d - (v * dt + a * dt * dt / 2.0).max(0.0)).abs() < 0.6,
+                "seed {seed} sample {i}: v {v} a {a} first step {d}"
+            );
+            if i == 0 {
+                first_accel += a.abs();
+            }
+        }
+    }
+    assert!(
+        turning >= 3,
+        "only {turning} samples turn within their horizon"
+    );
+    assert!(first_accel > 0.5, "first samples all at zero acceleration");
+}
+
 /// A light ahead shows its state: the lit lamp's colour appears only for that state.
 #[test]
 fn traffic_light_state_is_visible() {

@@ -49,7 +49,7 @@ impl Default for WorldConfig {
             cameras: 4,
             width: 224,
             height: 128,
-            horizon: 8,
+            horizon: 10,
             dt: 0.5,
             samples_per_scene: 4,
             sample_interval: 1.0,
@@ -303,6 +303,19 @@ pub struct SceneInfo {
     pub attempt: usize,
 }
 
+/// The expert drives this long before the first sample, so that every sample's ego state
+/// (speed, acceleration) comes from the drive itself rather than from the world's start.
+pub const WARM_UP_S: f32 = 2.0;
+
+fn warm_steps(h: f32) -> usize {
+    (WARM_UP_S / h).round() as usize
+}
+
+/// Fine step of sample `i`.
+fn sample_step(info: &SceneInfo, i: usize) -> usize {
+    warm_steps(info.world.h) + i * info.interval_steps
+}
+
 /// Worlds drawn per scene before generation gives up (each from a seed derived from the
 /// scene's seed).
 pub const MAX_ATTEMPTS: usize = 16;
@@ -316,7 +329,8 @@ pub fn plan_scene(seed: u64, cfg: &WorldConfig) -> Result<SceneInfo> {
     let sub = cfg.substeps();
     let h = cfg.dt / sub as f32;
     let interval_steps = ((cfg.sample_interval / h).round() as usize).max(1);
-    let steps = (cfg.samples_per_scene - 1) * interval_steps + cfg.horizon * sub;
+    let warm = warm_steps(h);
+    let steps = warm + (cfg.samples_per_scene - 1) * interval_steps + cfg.horizon * sub;
     let (mut last, mut last_err) = (None, None);
     for attempt in 0..MAX_ATTEMPTS {
         let world_seed = seed
@@ -365,16 +379,22 @@ fn sample_parts(
     i: usize,
 ) -> (EgoState, SceneGeometry, Trajectory, Trajectory, Pose2) {
     let (w, plan, sub) = (&info.world, &info.plan, info.substeps);
-    let k = i * info.interval_steps;
+    let k = sample_step(info, i);
     let s = plan.s[k];
     let pose = w.route.pose_at(EGO_S0 + s);
     let v = plan.v[k];
     let kappa = w.route.kappa_at(EGO_S0 + s);
+    // Velocity from the motion (central difference of world positions, in the ego frame).
+    let at = |k: usize| {
+        let p = w.route.pose_at(EGO_S0 + plan.s[k.min(w.steps)]);
+        glam::Vec2::new(p.x, p.y)
+    };
+    let vel = crate::geom::rotate_to_ego(pose.heading, (at(k + 1) - at(k - 1)) / (2.0 * w.h));
     let ego = EgoState {
         pose,
-        velocity: [v, 0.0],
-        acceleration: [if k == 0 { 0.0 } else { plan.a[k - 1] }, v * v * kappa],
-        command: w.command,
+        velocity: [vel.x, vel.y],
+        acceleration: [plan.a[k - 1], v * v * kappa],
+        command: w.command_at(EGO_S0 + s),
     };
     let future = |j: usize| plan.s[(k + j * sub).min(w.steps)];
     let expert = along_route(w, pose, (1..=cfg.horizon).map(future), cfg.dt);
@@ -413,7 +433,7 @@ pub fn generate_scene_counted(seed: u64, cfg: &WorldConfig) -> Result<(Vec<Sampl
     let mut out = vec![];
     for i in 0..cfg.samples_per_scene {
         let (ego, geom, expert, slow, pose) = sample_parts(&info, cfg, i);
-        let k = i * info.interval_steps;
+        let k = sample_step(&info, i);
         let parts = render::parts_at(w, k);
         let cameras = rig
             .iter()

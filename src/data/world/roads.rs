@@ -62,7 +62,7 @@ pub fn lay_out(rng: &mut Rng, w: &mut World) -> f32 {
             v0_cap = (3.0 * radius).sqrt();
         }
         Layout::Intersection => {
-            let nominal = rng.range(40.0, 65.0);
+            let nominal = rng.range(25.0, 60.0);
             let half = 8.0;
             let cmd = rng.below(3);
             let x_c;
@@ -91,13 +91,20 @@ pub fn lay_out(rng: &mut Rng, w: &mut World) -> f32 {
                 );
                 let end = *w.route.pts.last().unwrap();
                 x_c = end.x - sign * LANE / 2.0;
-                w.command = if cmd == 0 {
-                    DrivingCommand::Left
-                } else {
-                    DrivingCommand::Right
-                };
+                w.command = DrivingCommand::Straight;
+                w.turn = Some(Turn {
+                    s_start: lead_in,
+                    s_end: lead_in + 2.0 * ramp + arc,
+                    command: if cmd == 0 {
+                        DrivingCommand::Left
+                    } else {
+                        DrivingCommand::Right
+                    },
+                });
                 v0_cap = 9.0;
             }
+            // Slow enough on arrival to stop comfortably at the stop line.
+            v0_cap = v0_cap.min((5.0 * (nominal - half - 6.0).max(1.0)).sqrt());
             let half = half.max(x_c - (nominal - half + 0.5) + 0.5);
             w.junctions.push(Junction {
                 center: Vec2::new(x_c, 0.0),

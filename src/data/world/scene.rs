@@ -153,6 +153,32 @@ pub struct World {
     pub gates: Vec<Gate>,
     /// Lead agent index and its route arc length per step (the ego keeps a gap behind it).
     pub lead: Option<(usize, Vec<f32>)>,
+    /// The route's turn at the intersection, if it turns there.
+    pub turn: Option<Turn>,
+}
+
+/// A turn of the route at a decision point (intersection): route arc lengths (ego centre)
+/// where it starts and ends, and its command.
+#[derive(Clone, Copy, Debug)]
+pub struct Turn {
+    pub s_start: f32,
+    pub s_end: f32,
+    pub command: DrivingCommand,
+}
+
+/// The command is the next decision point's turn once it starts within this distance.
+pub const COMMAND_LOOKAHEAD: f32 = 40.0;
+
+impl World {
+    /// Driving command at route arc length `s` (ego centre), as NAVSIM defines it: the
+    /// direction the route takes at the next decision point ahead (`COMMAND_LOOKAHEAD`), until
+    /// the turn is done; otherwise the world's base command (straight, or unknown).
+    pub fn command_at(&self, s: f32) -> DrivingCommand {
+        match self.turn {
+            Some(t) if s < t.s_end && t.s_start - s <= COMMAND_LOOKAHEAD => t.command,
+            _ => self.command,
+        }
+    }
 }
 
 impl World {
@@ -189,6 +215,7 @@ impl World {
             command: DrivingCommand::Straight,
             gates: vec![],
             lead: None,
+            turn: None,
         }
     }
 
