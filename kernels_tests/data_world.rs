@@ -580,6 +580,43 @@ fn traffic_light_state_is_visible() {
     }
 }
 
+/// Raters as a person would rate them: never backwards, heading along the motion, the
+/// cautious alternative plausible (5-9) unless it breaks a rule, a full swerve unsafe (0-3).
+fn check_raters(s: &ntr::data::Sample, seed: u64) {
+    for (ri, r) in s.raters.iter().enumerate() {
+        let mut prev = Pose2::default();
+        for p in &r.trajectory.poses {
+            let (dx, dy) = (p.x - prev.x, p.y - prev.y);
+            let along = dx * p.heading.cos() + dy * p.heading.sin();
+            assert!(along > -0.05, "seed {seed} rater {ri} backwards by {along}");
+            if dx.hypot(dy) > 1.0 {
+                let off = world::wrap(dy.atan2(dx) - p.heading).abs().to_degrees();
+                assert!(
+                    off < 20.0,
+                    "seed {seed} rater {ri}: heading {off} deg off the motion"
+                );
+            }
+            prev = *p;
+        }
+    }
+    let g = s.geometry.as_ref().unwrap();
+    let sc = pdm::score_proposals(g, &s.ego, &[s.raters[1].trajectory.clone()])[0];
+    if sc.nc == 1.0 && sc.dac == 1.0 && sc.ddc == 1.0 && sc.ttc == 1.0 {
+        assert!(
+            (5.0..=9.0).contains(&s.raters[1].score),
+            "seed {seed}: {sc:?}"
+        );
+    }
+    let driven = s.expert.poses.last().map_or(0.0, |p| p.x.hypot(p.y));
+    if driven > 2.0 * world::raters::SWERVE_LENGTH {
+        assert!(
+            s.raters[2].score <= 3.0,
+            "seed {seed}: full swerve scores {}",
+            s.raters[2].score
+        );
+    }
+}
+
 /// The expert of every sample scores cleanly with the PDM scorer and raters rank below it.
 #[test]
 fn experts_score_high_and_raters_rank_below() {
@@ -596,6 +633,7 @@ fn experts_score_high_and_raters_rank_below() {
             total += sc.pdms;
             n += 1;
             assert!(s.raters[1].score < 10.0 && s.raters[2].score < 10.0);
+            check_raters(&s, seed);
         }
     }
     assert!(

@@ -6,13 +6,14 @@ pub mod behaviour;
 pub mod expert;
 pub mod lights;
 pub mod path;
+pub mod raters;
 pub mod render;
 pub mod roads;
 pub mod scene;
 
 use crate::data::{
-    AgentTrack, CameraCalib, CameraImage, EgoState, Pose2, RaterTrajectory, Sample, SceneGeometry,
-    TrafficLight, Trajectory, CAMERA_NAMES,
+    AgentTrack, CameraCalib, CameraImage, EgoState, Pose2, Sample, SceneGeometry, TrafficLight,
+    Trajectory, CAMERA_NAMES,
 };
 use crate::metrics::pdm;
 use crate::{Error, Result};
@@ -246,50 +247,7 @@ fn along_route(w: &World, ego: Pose2, s: impl Iterator<Item = f32>, dt: f32) -> 
     }
 }
 
-/// Rater trajectories: the expert (score 10), a too-slow one (progress scaled down to 60%
-/// by the end) and one drifting sideways by `drift_m` at the end (positive left). The alternatives are rated
-/// 10 * PDMS * DDC of the PDM scorer against this geometry, capped at 9.
-pub fn raters(
-    expert: &Trajectory,
-    slow: Trajectory,
-    drift_m: f32,
-    geom: &SceneGeometry,
-    ego: &EgoState,
-) -> Vec<RaterTrajectory> {
-    let n = expert.poses.len();
-    let drift = Trajectory {
-        dt: expert.dt,
-        poses: expert
-            .poses
-            .iter()
-            .enumerate()
-            .map(|(j, p)| {
-                let u = (j + 1) as f32 / n as f32;
-                let d = drift_m * u * u * (3.0 - 2.0 * u);
-                Pose2 {
-                    x: p.x - d * p.heading.sin(),
-                    y: p.y + d * p.heading.cos(),
-                    heading: p.heading,
-                }
-            })
-            .collect(),
-    };
-    let trajs = [expert.clone(), slow, drift];
-    let scores = pdm::score_proposals(geom, ego, &trajs);
-    trajs
-        .into_iter()
-        .zip(scores)
-        .enumerate()
-        .map(|(i, (trajectory, sc))| RaterTrajectory {
-            trajectory,
-            score: if i == 0 {
-                10.0
-            } else {
-                (10.0 * sc.pdms * sc.ddc).clamp(0.0, 9.0)
-            },
-        })
-        .collect()
-}
+pub use raters::raters;
 
 /// What `generate_scene` decided, for tests and diagnostics.
 #[derive(Clone, Debug)]
@@ -372,7 +330,7 @@ fn expert_is_clean(info: &SceneInfo, cfg: &WorldConfig) -> bool {
     })
 }
 
-/// Ego state, geometry, expert trajectory, slow alternative and ego world pose of sample `i`.
+/// Ego state, geometry, expert trajectory, cautious alternative and ego world pose of sample `i`.
 fn sample_parts(
     info: &SceneInfo,
     cfg: &WorldConfig,
@@ -398,16 +356,26 @@ fn sample_parts(
     };
     let future = |j: usize| plan.s[(k + j * sub).min(w.steps)];
     let expert = along_route(w, pose, (1..=cfg.horizon).map(future), cfg.dt);
-    // Too slow: the expert's progress scaled by a factor easing from 1 to 0.6.
-    let h = cfg.horizon as f32;
-    let slow = along_route(
+    // Cautious: the expert's own progress on a clock that runs slower and slower,
+    // t -> t - c t^2 / (2 T) (the same speed now, 30% slower at the end, never backwards).
+    let (t_end, c) = (cfg.horizon as f32 * cfg.dt, 0.3);
+    let s_at = |t: f32| {
+        let f = t / w.h;
+        let i = (f.floor() as usize).min(w.steps - k - 1);
+        let u = f - i as f32;
+        plan.s[k + i] + (plan.s[(k + i + 1).min(w.steps)] - plan.s[k + i]) * u
+    };
+    let cautious = along_route(
         w,
         pose,
-        (1..=cfg.horizon).map(|j| s + (1.0 - 0.4 * j as f32 / h) * (future(j) - s)),
+        (1..=cfg.horizon).map(|j| {
+            let t = j as f32 * cfg.dt;
+            s_at(t - c * t * t / (2.0 * t_end))
+        }),
         cfg.dt,
     );
     let geom = geometry_at(w, pose, k, EGO_S0 + s, sub, cfg.horizon, cfg.dt);
-    (ego, geom, expert, slow, pose)
+    (ego, geom, expert, cautious, pose)
 }
 
 /// A short synthetic drive: `cfg.samples_per_scene` samples `sample_interval` apart, each with
@@ -432,7 +400,7 @@ pub fn generate_scene_counted(seed: u64, cfg: &WorldConfig) -> Result<(Vec<Sampl
     let base_ns = 1_700_000_000_000_000_000u64 + (seed % 1_000_000) * 60_000_000_000;
     let mut out = vec![];
     for i in 0..cfg.samples_per_scene {
-        let (ego, geom, expert, slow, pose) = sample_parts(&info, cfg, i);
+        let (ego, geom, expert, cautious, pose) = sample_parts(&info, cfg, i);
         let k = sample_step(&info, i);
         let parts = render::parts_at(w, k);
         let cameras = rig
@@ -446,12 +414,13 @@ pub fn generate_scene_counted(seed: u64, cfg: &WorldConfig) -> Result<(Vec<Sampl
                 }
             })
             .collect();
-        let drift = if rng.below(2) == 0 {
-            rng.range(1.0, 2.5)
+        // Into the oncoming lane's centre or off the road's right edge.
+        let swerve = if rng.below(2) == 0 {
+            rng.range(3.0, 4.0)
         } else {
-            -rng.range(0.5, 1.2)
+            -rng.range(2.5, 3.5)
         };
-        let raters = raters(&expert, slow, drift, &geom, &ego);
+        let raters = raters(&expert, cautious, swerve, &geom, &ego);
         out.push(Sample {
             timestamp_ns: base_ns
                 + (k as f64 * (cfg.dt as f64 / info.substeps as f64) * 1e9).round() as u64,
