@@ -334,3 +334,44 @@ fn route_projection() {
     let (s, d) = pdm::project_on_route(&route, Vec2::new(11.0, 4.0));
     assert!((s - 14.0).abs() < 1e-5 && (d + 1.0).abs() < 1e-5);
 }
+
+#[test]
+fn ade_averages_the_poses_up_to_the_horizon() {
+    use ntr::metrics::ade::ade;
+    let p = |x: f32, y: f32| Pose2 { x, y, heading: 0.0 };
+    let gt = [p(1.0, 0.0), p(2.0, 0.0), p(3.0, 0.0), p(4.0, 0.0)];
+    let pred = [p(1.0, 0.0), p(2.0, 1.0), p(3.0, 3.0), p(4.0, 0.0)];
+    assert_eq!(ade(&pred, &gt, 0.5, 0.5), 0.0);
+    assert_eq!(ade(&pred, &gt, 0.5, 1.0), 0.5);
+    assert!((ade(&pred, &gt, 0.5, 1.5) - 4.0 / 3.0).abs() < 1e-6);
+    assert_eq!(ade(&pred, &gt, 0.5, 2.0), 1.0);
+    assert!(ade(&pred[..2], &gt, 0.5, 2.0).is_nan(), "too short");
+}
+
+/// Blind baselines on generated scenes: the expert has ADE 0 and the top PDMS, the ridge fit
+/// beats constant velocity on its own training data.
+#[test]
+fn baselines_rank_the_expert_first() {
+    use ntr::data::{baselines, world};
+    let cfg = world::WorldConfig {
+        cameras: 1,
+        width: 16,
+        height: 8,
+        ..Default::default()
+    };
+    let samples: Vec<_> = (0..12u64)
+        .flat_map(|seed| world::generate_scene(seed, &cfg).unwrap())
+        .collect();
+    let rows = baselines::evaluate(&samples, &samples).unwrap();
+    let [cv, ridge, expert] = [&rows[0], &rows[1], &rows[2]];
+    assert_eq!(expert.ade.len(), 5);
+    assert!(expert.ade.iter().all(|&a| a == 0.0));
+    assert!(
+        ridge.ade[4] < cv.ade[4],
+        "ridge {:?} cv {:?}",
+        ridge.ade,
+        cv.ade
+    );
+    assert!(cv.ade[4] > 0.5);
+    assert!(expert.pdms >= ridge.pdms && expert.pdms >= cv.pdms && expert.pdms > 0.9);
+}

@@ -12,7 +12,7 @@ use std::sync::Mutex;
 pub const SPLITS: [&str; 3] = ["train", "val", "test"];
 /// Bumped whenever generation changes what a seed produces.
 pub const DATASET_VERSION: u32 = 2;
-/// The embedded dataset: 24 scenes x 4 samples, 4 cameras at 224x128, 8 poses at 0.5 s.
+/// The embedded dataset: 24 scenes x 4 samples, 4 cameras at 224x128, 10 poses at 0.5 s.
 pub const DEFAULT_NAME: &str = "ntr-synth-v1";
 pub const DEFAULT_SCENES: usize = 24;
 pub const DEFAULT_SEED: u64 = 2024;
@@ -34,7 +34,7 @@ pub struct GenArgs {
     #[arg(long, default_value_t = 128)]
     pub height: u32,
     /// Expert poses per trajectory
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 10)]
     pub horizon: usize,
     /// Seconds between expert poses
     #[arg(long, default_value_t = 0.5)]
@@ -44,7 +44,20 @@ pub struct GenArgs {
     /// Worker threads (0: all cores)
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// A named dataset size; sets --scenes and --samples-per-scene (`benchmark`: 420 scenes x
+    /// 6 samples, 336 train / 42 val / 42 test scenes)
+    #[arg(long, value_enum)]
+    pub preset: Option<Preset>,
 }
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Preset {
+    Benchmark,
+}
+
+/// Scenes and samples per scene of the benchmark preset.
+pub const BENCHMARK_SCENES: usize = 420;
+pub const BENCHMARK_SAMPLES_PER_SCENE: usize = 6;
 
 impl GenArgs {
     pub fn world(&self) -> WorldConfig {
@@ -251,6 +264,11 @@ pub fn ensure_dataset_with(
 
 /// `ntr gen-data`.
 pub fn run(args: &GenArgs) -> Result<i32> {
+    let mut args = args.clone();
+    if args.preset == Some(Preset::Benchmark) {
+        args.scenes = BENCHMARK_SCENES;
+        args.samples_per_scene = BENCHMARK_SAMPLES_PER_SCENE;
+    }
     let cfg = args.world();
     let s = generate_dataset(
         &args.out,

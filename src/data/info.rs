@@ -15,7 +15,7 @@ pub struct DataInfoArgs {
     #[arg(long, default_value_t = 50.0)]
     pub tolerance_ms: f64,
     /// Expert trajectory poses (0: as stored)
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 0)]
     pub horizon: usize,
     /// Spacing of the expert trajectory poses in seconds
     #[arg(long, default_value_t = 0.5)]
@@ -23,6 +23,13 @@ pub struct DataInfoArgs {
     /// Only these cameras, in this order (comma separated)
     #[arg(long, value_delimiter = ',')]
     pub cameras: Vec<String>,
+    /// Instead of the summary: ADE and PDMS of blind baselines (constant velocity, ridge on
+    /// ego state + command) and of the expert on PATH, a split directory
+    #[arg(long)]
+    pub baselines: bool,
+    /// Training split the ridge baseline is fit on (default: PATH's sibling `train`)
+    #[arg(long)]
+    pub train: Option<PathBuf>,
 }
 
 /// What `inspect` found.
@@ -212,6 +219,14 @@ pub fn print(info: &DataInfo, args: &DataInfoArgs) {
 
 /// The subcommand: prints the summary; exit status 0 when usable, 1 otherwise.
 pub fn run(args: &DataInfoArgs) -> Result<i32> {
+    if args.baselines {
+        let train = args.train.clone().unwrap_or_else(|| {
+            args.path
+                .parent()
+                .map_or_else(|| PathBuf::from("train"), |p| p.join("train"))
+        });
+        return crate::data::baselines::run(&args.path, &train);
+    }
     let info = inspect(args)?;
     print(&info, args);
     Ok(if info.usable() { 0 } else { 1 })

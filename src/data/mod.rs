@@ -1,4 +1,5 @@
 //! Driving data: the sample type, MCAP reading and writing, the synthetic world and the loader.
+pub mod baselines;
 pub mod gen;
 pub mod sample;
 pub mod world;
