@@ -539,6 +539,58 @@ fn commands_follow_the_route_and_ego_state_matches_the_motion() {
     assert!(first_accel > 0.5, "first samples all at zero acceleration");
 }
 
+/// At the training resolution (224x128, front camera) the ego's light shows a lit lamp of
+/// its state over several pixels while the ego approaches or waits at its stop line (within
+/// 40 m); counted with the traffic-light mask bit.
+#[test]
+fn ego_light_is_visible_at_training_resolution() {
+    let cfg = WorldConfig {
+        cameras: 1,
+        ..Default::default()
+    };
+    let lit = |state: LightState, c: &[u8]| match state {
+        LightState::Red => c[0] > 200 && c[1] < 90,
+        LightState::Green => c[1] > 200 && c[0] < 90,
+        _ => c[0] > 200 && c[1] > 120 && c[2] < 90,
+    };
+    let (mut governed, mut visible, mut pixels) = (0, 0, vec![]);
+    for seed in 0..40u64 {
+        for s in world::generate_scene(seed, &cfg).unwrap() {
+            let g = s.geometry.as_ref().unwrap();
+            let Some(light) = g.traffic_lights.first() else {
+                continue;
+            };
+            let ahead = light.stop_line[0].x.min(light.stop_line[1].x);
+            if !(0.0..40.0).contains(&ahead) {
+                continue;
+            }
+            let cam = &s.cameras[0];
+            let n = cam
+                .mask_bits
+                .iter()
+                .enumerate()
+                .filter(|&(i, &m)| {
+                    m & render::BIT_TRAFFIC_LIGHT != 0
+                        && lit(light.states[0], &cam.rgb[i * 3..i * 3 + 3])
+                })
+                .count();
+            governed += 1;
+            visible += (n >= 3) as usize;
+            pixels.push(n);
+        }
+    }
+    pixels.sort();
+    eprintln!(
+        "ego light within 40 m in {governed} samples: lit lamp >= 3 px in {visible}, median {} px",
+        pixels.get(pixels.len() / 2).copied().unwrap_or(0)
+    );
+    assert!(governed >= 20, "only {governed} samples approach a light");
+    assert!(
+        visible * 10 >= governed * 9,
+        "{visible} of {governed} show the lit lamp"
+    );
+}
+
 /// A light ahead shows its state: the lit lamp's colour appears only for that state.
 #[test]
 fn traffic_light_state_is_visible() {

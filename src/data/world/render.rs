@@ -3,7 +3,7 @@
 //! pedestrians, cyclists, obstacles, lights, signs) are clipped, projected and z-buffered
 //! against it. The semantic bit mask is written by the same pass that writes the colour,
 //! so it is pixel-exact with the image.
-use super::scene::{CenterMarking, Lighting, World, LANE};
+use super::scene::{CenterMarking, Light, Lighting, World, LANE};
 use crate::data::{AgentKind, CameraCalib, LightState, Pose2};
 use glam::{Affine3A, Mat3A, Vec2, Vec3, Vec3A};
 
@@ -205,6 +205,62 @@ fn part(p: Pose2, dx: f32, z0: f32, l: f32, w: f32, h: f32, color: Vec3, bits: u
     }
 }
 
+/// Traffic-light heads are drawn this much larger than life (lamps 0.65 m) so that a lit lamp
+/// covers a few pixels at 224x128 (90 degree cameras) from 30-40 m, where it decides
+/// whether the expert brakes; a life-size 0.26 m lamp is under one pixel there.
+pub const LIGHT_SCALE: f32 = 2.5;
+
+/// Where a light's heads stand: the far-side head at `pos` and a near-side one beside the
+/// right end of its stop line (still in view of the front camera while the ego waits there).
+pub fn light_heads(light: &Light) -> [Vec3; 2] {
+    let [a, b] = light.stop_line;
+    let out = (a - b).normalize_or_zero() * 1.5;
+    [light.pos, Vec3::new(a.x + out.x, a.y + out.y, light.pos.z)]
+}
+
+fn light_head(out: &mut Vec<Part>, light: &Light, pos: Vec3, k: usize) {
+    let pole = Vec3::splat(0.35);
+    let sc = LIGHT_SCALE;
+    let p = Pose2 {
+        x: pos.x,
+        y: pos.y,
+        heading: light.yaw,
+    };
+    let z0 = pos.z - 0.5;
+    out.push(part(p, 0.0, 0.0, 0.15, 0.15, z0, pole, 0));
+    out.push(part(
+        p,
+        0.0,
+        z0,
+        0.35 * sc,
+        0.4 * sc,
+        1.1 * sc,
+        Vec3::splat(0.08),
+        BIT_TRAFFIC_LIGHT,
+    ));
+    let state = light.states[k.min(light.states.len() - 1)];
+    let lamps = [
+        (LightState::Red, Vec3::new(1.0, 0.1, 0.05), 0.85),
+        (LightState::Yellow, Vec3::new(1.0, 0.75, 0.05), 0.5),
+        (LightState::Green, Vec3::new(0.1, 1.0, 0.3), 0.15),
+    ];
+    for (s, col, dz) in lamps {
+        let on = s == state;
+        let mut lamp = part(
+            p,
+            0.2 * sc,
+            z0 + dz * sc,
+            0.06 * sc,
+            0.26 * sc,
+            0.22 * sc,
+            if on { col } else { col * 0.18 },
+            BIT_TRAFFIC_LIGHT,
+        );
+        lamp.emissive = on;
+        out.push(lamp);
+    }
+}
+
 /// The boxes that make up the world at fine step `k`.
 pub fn parts_at(w: &World, k: usize) -> Vec<Part> {
     let mut out = vec![];
@@ -308,42 +364,8 @@ pub fn parts_at(w: &World, k: usize) -> Vec<Part> {
     }
     let pole = Vec3::splat(0.35);
     for light in &w.lights {
-        let p = Pose2 {
-            x: light.pos.x,
-            y: light.pos.y,
-            heading: light.yaw,
-        };
-        out.push(part(p, 0.0, 0.0, 0.15, 0.15, light.pos.z - 0.5, pole, 0));
-        out.push(part(
-            p,
-            0.0,
-            light.pos.z - 0.5,
-            0.35,
-            0.4,
-            1.1,
-            Vec3::splat(0.08),
-            BIT_TRAFFIC_LIGHT,
-        ));
-        let state = light.states[k.min(light.states.len() - 1)];
-        let lamps = [
-            (LightState::Red, Vec3::new(1.0, 0.1, 0.05), 0.85),
-            (LightState::Yellow, Vec3::new(1.0, 0.75, 0.05), 0.5),
-            (LightState::Green, Vec3::new(0.1, 1.0, 0.3), 0.15),
-        ];
-        for (s, col, dz) in lamps {
-            let on = s == state;
-            let mut lamp = part(
-                p,
-                0.2,
-                light.pos.z - 0.5 + dz,
-                0.06,
-                0.26,
-                0.22,
-                if on { col } else { col * 0.18 },
-                BIT_TRAFFIC_LIGHT,
-            );
-            lamp.emissive = on;
-            out.push(lamp);
+        for pos in light_heads(light) {
+            light_head(&mut out, light, pos, k);
         }
     }
     for sign in &w.signs {
