@@ -493,7 +493,8 @@ fn masks_are_pixel_exact_and_calibration_projects() {
 
 /// Commands as NAVSIM defines them: a sample whose expert turns within its horizon says
 /// which way, and left/right samples exist that turn within theirs. The ego state's
-/// acceleration and velocity come from the drive (also in each scene's first sample).
+/// acceleration and velocity come from the drive (also in each scene's first sample); some
+/// samples start from standstill (waiting at a red light).
 #[test]
 fn commands_follow_the_route_and_ego_state_matches_the_motion() {
     use ntr::data::DrivingCommand as C;
@@ -503,7 +504,7 @@ fn commands_follow_the_route_and_ego_state_matches_the_motion() {
         height: 8,
         ..Default::default()
     };
-    let (mut turning, mut first_accel) = (0, 0.0f32);
+    let (mut turning, mut first_accel, mut starts) = (0, 0.0f32, 0);
     for seed in 0..24u64 {
         let samples = world::generate_scene(seed, &cfg).unwrap();
         // Curves are not decision points: only turns at an intersection set the command.
@@ -530,6 +531,9 @@ fn commands_follow_the_route_and_ego_state_matches_the_motion() {
             if i == 0 {
                 first_accel += a.abs();
             }
+            if v < 0.3 && s.expert.poses.last().unwrap().x > 2.0 {
+                starts += 1;
+            }
         }
     }
     assert!(
@@ -537,6 +541,7 @@ fn commands_follow_the_route_and_ego_state_matches_the_motion() {
         "only {turning} samples turn within their horizon"
     );
     assert!(first_accel > 0.5, "first samples all at zero acceleration");
+    assert!(starts >= 1, "no sample starts from standstill");
 }
 
 /// At the training resolution (224x128, front camera) the ego's light shows a lit lamp of

@@ -10,13 +10,18 @@ use glam::{Vec2, Vec3};
 use std::f32::consts::{FRAC_PI_2, PI};
 
 /// Ego light phase per step: `Green` always, red then green, or green-yellow-red.
-pub fn ego_phase(rng: &mut Rng, steps: usize, h: f32) -> Vec<LightState> {
+/// With `waiting` (the ego starts at the stop line) always red, then green after the warm-up.
+pub fn ego_phase(rng: &mut Rng, steps: usize, h: f32, waiting: bool) -> Vec<LightState> {
     let t_end = steps as f32 * h;
-    let r = rng.uniform();
+    let r = if waiting { 0.5 } else { rng.uniform() };
     let state_at: Box<dyn Fn(f32) -> LightState> = if r < 0.3 {
         Box::new(|_| LightState::Green)
     } else if r < 0.65 {
-        let t_g = rng.range(1.0, (t_end - 1.0).max(1.5));
+        let t_g = if waiting {
+            rng.range(super::WARM_UP_S + 0.5, (t_end - 2.0).max(3.0))
+        } else {
+            rng.range(1.0, (t_end - 1.0).max(1.5))
+        };
         Box::new(move |t| {
             if t < t_g {
                 LightState::Red
@@ -62,7 +67,7 @@ pub fn intersection_lights(rng: &mut Rng, w: &mut World) -> Vec<(f32, Vec<bool>)
     let (steps, h, step) = (w.steps, w.h, ROAD_STEP);
     let mut ego_gates: Vec<(f32, Vec<bool>)> = vec![];
     if let Some(j) = w.junctions.first().copied() {
-        let ego_states = ego_phase(rng, steps, h);
+        let ego_states = ego_phase(rng, steps, h, w.waiting_at_light);
         let cross_states = cross_phase(&ego_states, h);
         let (c, d) = (j.center, j.half + 0.5);
         let approaches = [

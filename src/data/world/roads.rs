@@ -62,7 +62,14 @@ pub fn lay_out(rng: &mut Rng, w: &mut World) -> f32 {
             v0_cap = (3.0 * radius).sqrt();
         }
         Layout::Intersection => {
-            let nominal = rng.range(25.0, 60.0);
+            // Three in ten intersection scenes start waiting at a red light a few metres before
+            // the stop line (a standstill at the first samples, then a start on green).
+            w.waiting_at_light = rng.uniform() < 0.3;
+            let nominal = if w.waiting_at_light {
+                rng.range(12.0, 16.0)
+            } else {
+                rng.range(25.0, 60.0)
+            };
             let half = 8.0;
             let cmd = rng.below(3);
             let x_c;

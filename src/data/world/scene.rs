@@ -155,6 +155,8 @@ pub struct World {
     pub lead: Option<(usize, Vec<f32>)>,
     /// The route's turn at the intersection, if it turns there.
     pub turn: Option<Turn>,
+    /// The ego starts close to its stop line, its light red until after the warm-up.
+    pub waiting_at_light: bool,
 }
 
 /// A turn of the route at a decision point (intersection): route arc lengths (ego centre)
@@ -216,6 +218,7 @@ impl World {
             gates: vec![],
             lead: None,
             turn: None,
+            waiting_at_light: false,
         }
     }
 
