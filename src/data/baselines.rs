@@ -117,16 +117,14 @@ impl Ridge {
         }
         // Solve ata w = aty (symmetric positive definite) by elimination.
         for c in 0..d {
-            let piv = ata[c][c];
-            for r in 0..d {
-                if r != c {
-                    let f = ata[r][c] / piv;
-                    for k in 0..d {
-                        ata[r][k] -= f * ata[c][k];
-                    }
-                    for k in 0..2 * horizon {
-                        aty[r][k] -= f * aty[c][k];
-                    }
+            let (pivot, pivot_y) = (ata[c].clone(), aty[c].clone());
+            for r in (0..d).filter(|&r| r != c) {
+                let f = ata[r][c] / pivot[c];
+                for (x, p) in ata[r].iter_mut().zip(&pivot) {
+                    *x -= f * p;
+                }
+                for (x, p) in aty[r].iter_mut().zip(&pivot_y) {
+                    *x -= f * p;
                 }
             }
         }
@@ -159,10 +157,13 @@ pub struct BaselineRow {
     pub ep: f32,
 }
 
+/// A named planner: sample -> proposal.
+type Planner<'a> = (&'a str, &'a dyn Fn(&Sample) -> Trajectory);
+
 /// Score the three planners on `eval` (ridge fit on `train`).
 pub fn evaluate(train: &[Sample], eval: &[Sample]) -> Result<Vec<BaselineRow>> {
     let ridge = Ridge::fit(train)?;
-    let planners: [(&str, &dyn Fn(&Sample) -> Trajectory); 3] = [
+    let planners: [Planner; 3] = [
         ("constant velocity", &constant_velocity),
         ("ridge (ego state + command)", &|s| ridge.predict(s)),
         ("expert", &|s| s.expert.clone()),
