@@ -253,6 +253,52 @@ fn speed_qp_infeasible_world_uses_slack_and_bad_input_errors() {
     assert!(e.contains("speed QP") && e.contains("v_max 3"), "{e}");
 }
 
+/// Every seed plans (the seeds that once stopped `gen-data --seed 2` and `--seed 977` among
+/// them): a world whose QP fails or whose expert is unclean is re-drawn, never an error.
+#[test]
+fn many_seeds_always_plan() {
+    use ntr::data::gen;
+    let cfg = WorldConfig::default();
+    let extra = std::env::var("NTR_PLAN_SEEDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(PLAN_SEEDS);
+    // Scene 45 of `--seed 2` and scene 31 of `--seed 977` used to fail.
+    let seeds: Vec<u64> = [gen::scene_seed(2, 45), gen::scene_seed(977, 31)]
+        .into_iter()
+        .chain((0..extra).map(|i| 0xC0FFEE + i))
+        .collect();
+    let redrawn = std::sync::atomic::AtomicUsize::new(0);
+    std::thread::scope(|sc| {
+        for part in seeds.chunks(seeds.len().div_ceil(2)) {
+            let (redrawn, cfg) = (&redrawn, &cfg);
+            sc.spawn(move || {
+                for &seed in part {
+                    let info =
+                        world::plan_scene(seed, cfg).unwrap_or_else(|e| panic!("seed {seed}: {e}"));
+                    if info.attempt > 0 {
+                        redrawn.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    }
+                }
+            });
+        }
+    });
+    let redrawn = redrawn.into_inner();
+    eprintln!(
+        "{} seeds planned, {redrawn} re-drew their world",
+        seeds.len()
+    );
+    assert!(
+        redrawn * 4 < seeds.len(),
+        "{redrawn} of {} re-drawn",
+        seeds.len()
+    );
+}
+
+/// Extra seeds planned (about 0.1 s each in the test build): `NTR_PLAN_SEEDS=2000` for the
+/// long check.
+const PLAN_SEEDS: u64 = 40;
+
 /// Fine-grid comfort of a generated expert plan along its (curved) route.
 #[test]
 fn generated_experts_are_comfortable_and_clean() {
@@ -445,6 +491,111 @@ fn masks_are_pixel_exact_and_calibration_projects() {
     assert_eq!(CATEGORIES[3], "drivable_area");
 }
 
+/// Commands as NAVSIM defines them: a sample whose expert turns within its horizon says
+/// which way, and left/right samples exist that turn within theirs. The ego state's
+/// acceleration and velocity come from the drive (also in each scene's first sample); some
+/// samples start from standstill (waiting at a red light).
+#[test]
+fn commands_follow_the_route_and_ego_state_matches_the_motion() {
+    use ntr::data::DrivingCommand as C;
+    let cfg = WorldConfig {
+        cameras: 1,
+        width: 16,
+        height: 8,
+        ..Default::default()
+    };
+    let (mut turning, mut first_accel, mut starts) = (0, 0.0f32, 0);
+    for seed in 0..24u64 {
+        let samples = world::generate_scene(seed, &cfg).unwrap();
+        // Curves are not decision points: only turns at an intersection set the command.
+        let at_junction = world::plan_scene(seed, &cfg).unwrap().world.turn.is_some();
+        for (i, s) in samples.iter().enumerate() {
+            let last = s.expert.poses.last().unwrap();
+            let turn = last.heading.to_degrees();
+            if at_junction && turn.abs() > 30.0 {
+                let want = if turn > 0.0 { C::Left } else { C::Right };
+                assert_eq!(
+                    s.ego.command, want,
+                    "seed {seed} sample {i}: turns {turn} deg"
+                );
+                turning += 1;
+            }
+            // Speed from the motion: the first expert step at the ego's speed and acceleration.
+            let (v, a) = (s.ego.velocity[0], s.ego.acceleration[0]);
+            let d = s.expert.poses[0].x.hypot(s.expert.poses[0].y);
+            let dt = s.expert.dt;
+            assert!(
+                (d - (v * dt + a * dt * dt / 2.0).max(0.0)).abs() < 0.6,
+                "seed {seed} sample {i}: v {v} a {a} first step {d}"
+            );
+            if i == 0 {
+                first_accel += a.abs();
+            }
+            if v < 0.3 && s.expert.poses.last().unwrap().x > 2.0 {
+                starts += 1;
+            }
+        }
+    }
+    assert!(
+        turning >= 3,
+        "only {turning} samples turn within their horizon"
+    );
+    assert!(first_accel > 0.5, "first samples all at zero acceleration");
+    assert!(starts >= 1, "no sample starts from standstill");
+}
+
+/// At the training resolution (224x128, front camera) the ego's light shows a lit lamp of
+/// its state over several pixels while the ego approaches or waits at its stop line (within
+/// 40 m); counted with the traffic-light mask bit.
+#[test]
+fn ego_light_is_visible_at_training_resolution() {
+    let cfg = WorldConfig {
+        cameras: 1,
+        ..Default::default()
+    };
+    let lit = |state: LightState, c: &[u8]| match state {
+        LightState::Red => c[0] > 200 && c[1] < 90,
+        LightState::Green => c[1] > 200 && c[0] < 90,
+        _ => c[0] > 200 && c[1] > 120 && c[2] < 90,
+    };
+    let (mut governed, mut visible, mut pixels) = (0, 0, vec![]);
+    for seed in 0..40u64 {
+        for s in world::generate_scene(seed, &cfg).unwrap() {
+            let g = s.geometry.as_ref().unwrap();
+            let Some(light) = g.traffic_lights.first() else {
+                continue;
+            };
+            let ahead = light.stop_line[0].x.min(light.stop_line[1].x);
+            if !(0.0..40.0).contains(&ahead) {
+                continue;
+            }
+            let cam = &s.cameras[0];
+            let n = cam
+                .mask_bits
+                .iter()
+                .enumerate()
+                .filter(|&(i, &m)| {
+                    m & render::BIT_TRAFFIC_LIGHT != 0
+                        && lit(light.states[0], &cam.rgb[i * 3..i * 3 + 3])
+                })
+                .count();
+            governed += 1;
+            visible += (n >= 3) as usize;
+            pixels.push(n);
+        }
+    }
+    pixels.sort();
+    eprintln!(
+        "ego light within 40 m in {governed} samples: lit lamp >= 3 px in {visible}, median {} px",
+        pixels.get(pixels.len() / 2).copied().unwrap_or(0)
+    );
+    assert!(governed >= 20, "only {governed} samples approach a light");
+    assert!(
+        visible * 10 >= governed * 9,
+        "{visible} of {governed} show the lit lamp"
+    );
+}
+
 /// A light ahead shows its state: the lit lamp's colour appears only for that state.
 #[test]
 fn traffic_light_state_is_visible() {
@@ -486,6 +637,43 @@ fn traffic_light_state_is_visible() {
     }
 }
 
+/// Raters as a person would rate them: never backwards, heading along the motion, the
+/// cautious alternative plausible (5-9) unless it breaks a rule, a full swerve unsafe (0-3).
+fn check_raters(s: &ntr::data::Sample, seed: u64) {
+    for (ri, r) in s.raters.iter().enumerate() {
+        let mut prev = Pose2::default();
+        for p in &r.trajectory.poses {
+            let (dx, dy) = (p.x - prev.x, p.y - prev.y);
+            let along = dx * p.heading.cos() + dy * p.heading.sin();
+            assert!(along > -0.05, "seed {seed} rater {ri} backwards by {along}");
+            if dx.hypot(dy) > 1.0 {
+                let off = world::wrap(dy.atan2(dx) - p.heading).abs().to_degrees();
+                assert!(
+                    off < 20.0,
+                    "seed {seed} rater {ri}: heading {off} deg off the motion"
+                );
+            }
+            prev = *p;
+        }
+    }
+    let g = s.geometry.as_ref().unwrap();
+    let sc = pdm::score_proposals(g, &s.ego, &[s.raters[1].trajectory.clone()])[0];
+    if sc.nc == 1.0 && sc.dac == 1.0 && sc.ddc == 1.0 && sc.ttc == 1.0 {
+        assert!(
+            (5.0..=9.0).contains(&s.raters[1].score),
+            "seed {seed}: {sc:?}"
+        );
+    }
+    let driven = s.expert.poses.last().map_or(0.0, |p| p.x.hypot(p.y));
+    if driven > 2.0 * world::raters::SWERVE_LENGTH {
+        assert!(
+            s.raters[2].score <= 3.0,
+            "seed {seed}: full swerve scores {}",
+            s.raters[2].score
+        );
+    }
+}
+
 /// The expert of every sample scores cleanly with the PDM scorer and raters rank below it.
 #[test]
 fn experts_score_high_and_raters_rank_below() {
@@ -502,6 +690,7 @@ fn experts_score_high_and_raters_rank_below() {
             total += sc.pdms;
             n += 1;
             assert!(s.raters[1].score < 10.0 && s.raters[2].score < 10.0);
+            check_raters(&s, seed);
         }
     }
     assert!(

@@ -1,14 +1,19 @@
 //! The built-in synthetic driving world: procedural scenes (`scene`), a CPU camera renderer
 //! with pixel-exact semantic masks (`render`), a QP expert (`expert`) and rater trajectories.
 //! `generate_scene(seed, cfg)` turns one seed into a short drive of several samples.
+pub mod agents;
+pub mod behaviour;
 pub mod expert;
+pub mod lights;
 pub mod path;
+pub mod raters;
 pub mod render;
+pub mod roads;
 pub mod scene;
 
 use crate::data::{
-    AgentTrack, CameraCalib, CameraImage, EgoState, Pose2, RaterTrajectory, Sample, SceneGeometry,
-    TrafficLight, Trajectory, CAMERA_NAMES,
+    AgentTrack, CameraCalib, CameraImage, EgoState, Pose2, Sample, SceneGeometry, TrafficLight,
+    Trajectory, CAMERA_NAMES,
 };
 use crate::metrics::pdm;
 use crate::{Error, Result};
@@ -45,7 +50,7 @@ impl Default for WorldConfig {
             cameras: 4,
             width: 224,
             height: 128,
-            horizon: 8,
+            horizon: 10,
             dt: 0.5,
             samples_per_scene: 4,
             sample_interval: 1.0,
@@ -149,26 +154,7 @@ pub fn camera_rig(cfg: &WorldConfig) -> Vec<CameraCalib> {
         .collect()
 }
 
-/// Express a world pose in the frame of `ego`.
-pub fn to_ego(ego: Pose2, p: Pose2) -> Pose2 {
-    let v = to_ego_pt(ego, Vec2::new(p.x, p.y));
-    Pose2 {
-        x: v.x,
-        y: v.y,
-        heading: wrap(p.heading - ego.heading),
-    }
-}
-
-pub fn to_ego_pt(ego: Pose2, p: Vec2) -> Vec2 {
-    let (s, c) = ego.heading.sin_cos();
-    let d = p - Vec2::new(ego.x, ego.y);
-    Vec2::new(c * d.x + s * d.y, -s * d.x + c * d.y)
-}
-
-pub fn wrap(a: f32) -> f32 {
-    let t = std::f32::consts::TAU;
-    a - t * ((a + std::f32::consts::PI) / t).floor()
-}
+pub use crate::geom::{to_ego, to_ego_pt, wrap};
 
 /// The scene geometry around the ego at fine step `k`, in its frame: agents within 100 m
 /// with poses every `dt` (sub = fine steps per dt) for `horizon` steps, road polygons within
@@ -261,50 +247,7 @@ fn along_route(w: &World, ego: Pose2, s: impl Iterator<Item = f32>, dt: f32) -> 
     }
 }
 
-/// Rater trajectories: the expert (score 10), a too-slow one (progress scaled down to 60%
-/// by the end) and one drifting sideways by `drift_m` at the end (positive left). The alternatives are rated
-/// 10 * PDMS * DDC of the PDM scorer against this geometry, capped at 9.
-pub fn raters(
-    expert: &Trajectory,
-    slow: Trajectory,
-    drift_m: f32,
-    geom: &SceneGeometry,
-    ego: &EgoState,
-) -> Vec<RaterTrajectory> {
-    let n = expert.poses.len();
-    let drift = Trajectory {
-        dt: expert.dt,
-        poses: expert
-            .poses
-            .iter()
-            .enumerate()
-            .map(|(j, p)| {
-                let u = (j + 1) as f32 / n as f32;
-                let d = drift_m * u * u * (3.0 - 2.0 * u);
-                Pose2 {
-                    x: p.x - d * p.heading.sin(),
-                    y: p.y + d * p.heading.cos(),
-                    heading: p.heading,
-                }
-            })
-            .collect(),
-    };
-    let trajs = [expert.clone(), slow, drift];
-    let scores = pdm::score_proposals(geom, ego, &trajs);
-    trajs
-        .into_iter()
-        .zip(scores)
-        .enumerate()
-        .map(|(i, (trajectory, sc))| RaterTrajectory {
-            trajectory,
-            score: if i == 0 {
-                10.0
-            } else {
-                (10.0 * sc.pdms * sc.ddc).clamp(0.0, 9.0)
-            },
-        })
-        .collect()
-}
+pub use raters::raters;
 
 /// What `generate_scene` decided, for tests and diagnostics.
 #[derive(Clone, Debug)]
@@ -318,22 +261,47 @@ pub struct SceneInfo {
     pub attempt: usize,
 }
 
-/// Build the world for `seed` and plan the expert; worlds whose expert had to break a soft
-/// constraint (slack > 5 cm) or whose expert collides / leaves the road are re-drawn
-/// (deterministically) up to 16 times.
+/// The expert drives this long before the first sample, so that every sample's ego state
+/// (speed, acceleration) comes from the drive itself rather than from the world's start.
+pub const WARM_UP_S: f32 = 2.0;
+
+fn warm_steps(h: f32) -> usize {
+    (WARM_UP_S / h).round() as usize
+}
+
+/// Fine step of sample `i`.
+fn sample_step(info: &SceneInfo, i: usize) -> usize {
+    warm_steps(info.world.h) + i * info.interval_steps
+}
+
+/// Worlds drawn per scene before generation gives up (each from a seed derived from the
+/// scene's seed).
+pub const MAX_ATTEMPTS: usize = 16;
+
+/// Build the world for `seed` and plan the expert. A world whose expert had to break a soft
+/// constraint (slack > 5 cm), collides or leaves the road, or whose QP did not solve, is
+/// re-drawn from a derived seed (deterministically); after `MAX_ATTEMPTS` the last world that
+/// planned is kept, and if none did, the error names the seed.
 pub fn plan_scene(seed: u64, cfg: &WorldConfig) -> Result<SceneInfo> {
     cfg.validate()?;
     let sub = cfg.substeps();
     let h = cfg.dt / sub as f32;
     let interval_steps = ((cfg.sample_interval / h).round() as usize).max(1);
-    let steps = (cfg.samples_per_scene - 1) * interval_steps + cfg.horizon * sub;
-    let mut last = None;
-    for attempt in 0..16 {
+    let warm = warm_steps(h);
+    let steps = warm + (cfg.samples_per_scene - 1) * interval_steps + cfg.horizon * sub;
+    let (mut last, mut last_err) = (None, None);
+    for attempt in 0..MAX_ATTEMPTS {
         let world_seed = seed
             .wrapping_mul(0x2545_F491_4F6C_DD1D)
             .wrapping_add(attempt as u64);
         let world = scene::build_world(world_seed, steps, h);
-        let plan = expert::plan_expert(&world)?;
+        let plan = match expert::plan_expert(&world) {
+            Ok(p) => p,
+            Err(e) => {
+                last_err = Some(e);
+                continue;
+            }
+        };
         let info = SceneInfo {
             world,
             plan,
@@ -346,7 +314,12 @@ pub fn plan_scene(seed: u64, cfg: &WorldConfig) -> Result<SceneInfo> {
         }
         last = Some(info);
     }
-    Ok(last.expect("16 attempts"))
+    last.ok_or_else(|| {
+        Error::Data(format!(
+            "scene seed {seed}: no world of {MAX_ATTEMPTS} planned an expert (last: {})",
+            last_err.map_or(String::new(), |e| e.to_string())
+        ))
+    })
 }
 
 fn expert_is_clean(info: &SceneInfo, cfg: &WorldConfig) -> bool {
@@ -357,41 +330,62 @@ fn expert_is_clean(info: &SceneInfo, cfg: &WorldConfig) -> bool {
     })
 }
 
-/// Ego state, geometry, expert trajectory, slow alternative and ego world pose of sample `i`.
+/// Ego state, geometry, expert trajectory, cautious alternative and ego world pose of sample `i`.
 fn sample_parts(
     info: &SceneInfo,
     cfg: &WorldConfig,
     i: usize,
 ) -> (EgoState, SceneGeometry, Trajectory, Trajectory, Pose2) {
     let (w, plan, sub) = (&info.world, &info.plan, info.substeps);
-    let k = i * info.interval_steps;
+    let k = sample_step(info, i);
     let s = plan.s[k];
     let pose = w.route.pose_at(EGO_S0 + s);
     let v = plan.v[k];
     let kappa = w.route.kappa_at(EGO_S0 + s);
+    // Velocity from the motion (central difference of world positions, in the ego frame).
+    let at = |k: usize| {
+        let p = w.route.pose_at(EGO_S0 + plan.s[k.min(w.steps)]);
+        glam::Vec2::new(p.x, p.y)
+    };
+    let vel = crate::geom::rotate_to_ego(pose.heading, (at(k + 1) - at(k - 1)) / (2.0 * w.h));
     let ego = EgoState {
         pose,
-        velocity: [v, 0.0],
-        acceleration: [if k == 0 { 0.0 } else { plan.a[k - 1] }, v * v * kappa],
-        command: w.command,
+        velocity: [vel.x, vel.y],
+        acceleration: [plan.a[k - 1], v * v * kappa],
+        command: w.command_at(EGO_S0 + s),
     };
     let future = |j: usize| plan.s[(k + j * sub).min(w.steps)];
     let expert = along_route(w, pose, (1..=cfg.horizon).map(future), cfg.dt);
-    // Too slow: the expert's progress scaled by a factor easing from 1 to 0.6.
-    let h = cfg.horizon as f32;
-    let slow = along_route(
+    // Cautious: the expert's own progress on a clock that runs slower and slower,
+    // t -> t - c t^2 / (2 T) (the same speed now, 30% slower at the end, never backwards).
+    let (t_end, c) = (cfg.horizon as f32 * cfg.dt, 0.3);
+    let s_at = |t: f32| {
+        let f = t / w.h;
+        let i = (f.floor() as usize).min(w.steps - k - 1);
+        let u = f - i as f32;
+        plan.s[k + i] + (plan.s[(k + i + 1).min(w.steps)] - plan.s[k + i]) * u
+    };
+    let cautious = along_route(
         w,
         pose,
-        (1..=cfg.horizon).map(|j| s + (1.0 - 0.4 * j as f32 / h) * (future(j) - s)),
+        (1..=cfg.horizon).map(|j| {
+            let t = j as f32 * cfg.dt;
+            s_at(t - c * t * t / (2.0 * t_end))
+        }),
         cfg.dt,
     );
     let geom = geometry_at(w, pose, k, EGO_S0 + s, sub, cfg.horizon, cfg.dt);
-    (ego, geom, expert, slow, pose)
+    (ego, geom, expert, cautious, pose)
 }
 
 /// A short synthetic drive: `cfg.samples_per_scene` samples `sample_interval` apart, each with
 /// `cfg.cameras` rendered images and masks, ego state, QP expert, three raters and geometry.
 pub fn generate_scene(seed: u64, cfg: &WorldConfig) -> Result<Vec<Sample>> {
+    generate_scene_counted(seed, cfg).map(|(samples, _)| samples)
+}
+
+/// `generate_scene` and how many worlds were re-drawn before one was accepted.
+pub fn generate_scene_counted(seed: u64, cfg: &WorldConfig) -> Result<(Vec<Sample>, usize)> {
     let info = plan_scene(seed, cfg)?;
     let w = &info.world;
     let rig = camera_rig(cfg);
@@ -406,8 +400,8 @@ pub fn generate_scene(seed: u64, cfg: &WorldConfig) -> Result<Vec<Sample>> {
     let base_ns = 1_700_000_000_000_000_000u64 + (seed % 1_000_000) * 60_000_000_000;
     let mut out = vec![];
     for i in 0..cfg.samples_per_scene {
-        let (ego, geom, expert, slow, pose) = sample_parts(&info, cfg, i);
-        let k = i * info.interval_steps;
+        let (ego, geom, expert, cautious, pose) = sample_parts(&info, cfg, i);
+        let k = sample_step(&info, i);
         let parts = render::parts_at(w, k);
         let cameras = rig
             .iter()
@@ -420,12 +414,13 @@ pub fn generate_scene(seed: u64, cfg: &WorldConfig) -> Result<Vec<Sample>> {
                 }
             })
             .collect();
-        let drift = if rng.below(2) == 0 {
-            rng.range(1.0, 2.5)
+        // Into the oncoming lane's centre or off the road's right edge.
+        let swerve = if rng.below(2) == 0 {
+            rng.range(3.0, 4.0)
         } else {
-            -rng.range(0.5, 1.2)
+            -rng.range(2.5, 3.5)
         };
-        let raters = raters(&expert, slow, drift, &geom, &ego);
+        let raters = raters(&expert, cautious, swerve, &geom, &ego);
         out.push(Sample {
             timestamp_ns: base_ns
                 + (k as f64 * (cfg.dt as f64 / info.substeps as f64) * 1e9).round() as u64,
@@ -437,5 +432,5 @@ pub fn generate_scene(seed: u64, cfg: &WorldConfig) -> Result<Vec<Sample>> {
             geometry: Some(geom),
         });
     }
-    Ok(out)
+    Ok((out, info.attempt))
 }
