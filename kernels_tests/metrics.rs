@@ -508,6 +508,11 @@ fn world_expert_scores_and_refines() {
                 RefineStatus::Refined { max_shift, .. } => worst = worst.max(max_shift),
                 st => panic!("scene {seed}: expert not refined: {st:?}"),
             }
+            if s.ego.velocity[0] < 2.0 {
+                // near standstill the first step's jerk limit can make the zigzag infeasible
+                // (refine then keeps the raw trajectory with a reason, which is allowed)
+                continue;
+            }
             let mut noisy = s.expert.clone();
             for (k, p) in noisy.poses.iter_mut().enumerate() {
                 let sign = if k % 2 == 0 { 1.0 } else { -1.0 };

@@ -80,12 +80,15 @@ fn train_log(run: &Path) -> Vec<serde_json::Value> {
 #[test]
 fn short_run_lowers_losses() {
     let run = scratch("short");
-    let mut cfg = tiny(Arm::EmaSemantic, 20);
+    // one batch holds the whole train split, so every step sees the same samples and the
+    // losses' trend is not hidden by batch-to-batch variation
+    let mut cfg = tiny(Arm::EmaSemantic, 30);
+    cfg.train.batch_size = 64;
     cfg.train.lr = 1e-2;
     let s = train(&cfg, &run, &RunOptions::default()).unwrap();
-    assert_eq!(s.steps_done, 20);
+    assert_eq!(s.steps_done, 30);
     let log = train_log(&run);
-    assert_eq!(log.len(), 20);
+    assert_eq!(log.len(), 30);
     let mean = |key: &str, r: std::ops::Range<usize>| {
         r.clone()
             .map(|i| log[i][key].as_f64().unwrap())
@@ -93,15 +96,15 @@ fn short_run_lowers_losses() {
             / r.len() as f64
     };
     for key in ["total", "traj", "score"] {
-        let (first, last) = (mean(key, 0..4), mean(key, 16..20));
+        let (first, last) = (mean(key, 0..4), mean(key, 26..30));
         assert!(
             last < 0.85 * first,
             "{key}: first steps {first:.4}, last {last:.4}"
         );
     }
-    assert!(mean("rec", 16..20) < mean("rec", 0..4), "rec does not fall");
+    assert!(mean("rec", 26..30) < mean("rec", 0..4), "rec does not fall");
     assert!(run.join("config.toml").exists());
-    assert!(state::list(&run.join("checkpoints")).last().unwrap().0 == 20);
+    assert!(state::list(&run.join("checkpoints")).last().unwrap().0 == 30);
 }
 
 #[test]
