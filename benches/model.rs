@@ -1,0 +1,132 @@
+//! The whole model: `cargo bench --bench model [-- FILTER]`. For the `small` preset and
+//! `vit-s14` at a reduced resolution, on synthetic inputs: the eval-mode forward, the
+//! teacher forward, and a full training step (NTR arm) with the host's time split, the sum of
+//! the step's kernel times from GPU timestamps (so the host's share of the step shows), and
+//! the peak tensor memory. One JSON line per case goes to target/bench/model.jsonl.
+use ntr::autodiff::Graph;
+use ntr::data::loader::HostBatch;
+use ntr::device::gpu;
+use ntr::model::{Arm, Config, Model};
+use ntr::train::optimizer::Optimizer;
+use ntr::train::run::train_step;
+use std::io::Write;
+use std::time::Instant;
+
+/// A host batch of random pixels, masks and a straight expert, no scene geometry (the score
+/// targets then cost nothing: the scorer's host time is measured in `ntr train`'s log).
+fn batch(cfg: &Config, b: usize) -> HostBatch {
+    let m = &cfg.model;
+    let (v, k) = (m.views(), ntr::data::CATEGORIES.len());
+    let (hp, wp) = m.grid();
+    let mut rng = ntr::rng::Rng::new(1);
+    HostBatch {
+        batch: b,
+        views: v,
+        height: m.image_height,
+        width: m.image_width,
+        categories: k,
+        hp,
+        wp,
+        horizon: m.poses,
+        images: (0..b * v * 3 * m.image_height * m.image_width).map(|_| rng.uniform()).collect(),
+        masks: (0..b * v * k * hp * wp).map(|_| rng.uniform()).collect(),
+        mask_valid: vec![1.0; b * v],
+        ego: (0..b * 11).map(|i| if i % 11 == 3 { 8.0 } else { 0.0 }).collect(),
+        expert: (0..b * m.poses)
+            .flat_map(|i| [4.0 * ((i % m.poses) + 1) as f32 * m.pose_dt, 0.0, 0.0])
+            .collect(),
+        samples: Vec::new(),
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn main() {
+    let filter = std::env::args().skip(1).find(|a| !a.starts_with('-'));
+    let g = gpu();
+    println!("adapter: {}", g.describe());
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/bench");
+    std::fs::create_dir_all(&dir).expect("target/bench");
+    let mut out = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(dir.join("model.jsonl"))
+        .expect("model.jsonl");
+    let mut reduced = Config::load("vit-s14").expect("preset");
+    // a reduced resolution: 224 x 126 -> 9 x 16 patches per camera
+    reduced.model.image_width = 224;
+    reduced.model.image_height = 126;
+    let cases = [
+        ("small", Config::load("small").expect("preset"), 8),
+        ("vit-s14 224x126", reduced, 1),
+    ];
+    println!(
+        "{:<18} {:>5} {:>10} {:>10} {:>10} {:>10} {:>8} {:>9}  host split (fwd/targets/bwd/opt ms)",
+        "case", "batch", "eval ms", "teacher ms", "step ms", "kernels ms", "host %", "peak MiB"
+    );
+    for (name, cfg, b) in cases {
+        if filter.as_ref().is_some_and(|f| !name.contains(f.as_str())) {
+            continue;
+        }
+        let model = Model::new(&cfg.model, Arm::EmaSemantic, 0).expect("model");
+        let mut opt = Optimizer::new(&cfg.train, &model.trainable());
+        let hb = batch(&cfg, b);
+        let gb = hb.upload().expect("upload");
+        let time = |f: &mut dyn FnMut()| {
+            f(); // warm-up (pipeline compilation)
+            let v: Vec<f64> = (0..3)
+                .map(|_| {
+                    g.sync();
+                    let t = Instant::now();
+                    f();
+                    g.sync();
+                    t.elapsed().as_secs_f64() * 1e3
+                })
+                .collect();
+            median(v)
+        };
+        let eval_ms = time(&mut || {
+            let out = model.plan(&Graph::new(), &gb.images, &gb.ego).expect("plan");
+            let _ = model.select(&out);
+        });
+        let teacher = model.teacher.as_ref().expect("teacher");
+        let teacher_ms = time(&mut || {
+            let z = teacher.forward(&Graph::new(), &gb.images, None).expect("teacher");
+            drop(z);
+        });
+        let mut split = (0.0, 0.0, 0.0, 0.0);
+        let mut step = 0;
+        g.reset_peak_memory();
+        let step_ms = time(&mut || {
+            let (terms, gn, s) = train_step(&cfg, &model, &mut opt, &hb, step, 1e-4).expect("step");
+            let _ = (terms[0].1.item(), gn.item());
+            split = s;
+            step += 1;
+        });
+        let (_, peak) = g.tensor_memory();
+        // one more step with per-kernel GPU timestamps: the kernels' share of the step
+        let kernels_ms = if g.start_profile() {
+            let (terms, _, _) = train_step(&cfg, &model, &mut opt, &hb, step, 1e-4).expect("step");
+            let _ = terms[0].1.item();
+            g.take_profile().iter().map(|r| r.2).sum::<f64>()
+        } else {
+            f64::NAN
+        };
+        let host_pct = 100.0 * (step_ms - kernels_ms).max(0.0) / kernels_ms;
+        let peak_mib = peak as f64 / (1 << 20) as f64;
+        println!(
+            "{name:<18} {b:>5} {eval_ms:>10.1} {teacher_ms:>10.1} {step_ms:>10.1} {kernels_ms:>10.1} {host_pct:>7.1}% {peak_mib:>9.1}  {:.0}/{:.1}/{:.0}/{:.0}",
+            split.0, split.1, split.2, split.3
+        );
+        let line = serde_json::json!({
+            "name": name, "batch": b, "adapter": g.describe(), "eval_ms": eval_ms,
+            "teacher_ms": teacher_ms, "step_ms": step_ms, "kernels_ms": kernels_ms,
+            "host_percent": host_pct, "peak_tensor_mib": peak_mib,
+            "forward_ms": split.0, "targets_ms": split.1, "backward_ms": split.2, "optimizer_ms": split.3,
+        });
+        writeln!(out, "{line}").expect("model.jsonl");
+    }
+}
