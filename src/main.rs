@@ -35,6 +35,9 @@ enum Command {
     GradDump(ntr::train::dump::GradDumpArgs),
     /// Train a model (an arm of the ablation) with progress, a JSONL log and checkpoints.
     Train(ntr::train::run::TrainArgs),
+    /// Evaluate a training checkpoint's planner on a split (ADE, FDE, RFS, PDMS) next to a
+    /// constant-velocity baseline and the expert; prints a table and writes a JSON report.
+    Eval(ntr::eval::EvalArgs),
 }
 
 fn device_options(cli: &Cli) -> DeviceOptions {
@@ -78,6 +81,10 @@ fn run(cli: Cli) -> ntr::Result<i32> {
         Command::Train(args) => {
             device::init(&opts)?;
             ntr::train::run::run(&args)
+        }
+        Command::Eval(args) => {
+            device::init(&opts)?;
+            ntr::eval::run(&args)
         }
     }
 }

@@ -1,0 +1,143 @@
+//! `ntr eval` end to end on a tiny untrained checkpoint and one synthetic scene: the expert
+//! row scores ADE 0 and RFS 10, every row is in the table and the JSON, and bad inputs
+//! (not a training checkpoint, a config that does not fit the data, an empty split) are
+//! errors that name what is wrong.
+use ntr::data::world::{self, WorldConfig};
+use ntr::data::{gen, Sample};
+use ntr::eval::{evaluate, render, EvalReport};
+use ntr::model::{Arm, Config, Model, ModelConfig};
+use ntr::train::{optimizer::Optimizer, state};
+use std::path::{Path, PathBuf};
+
+/// 2 cameras, 6 poses at 0.5 s (3 s: RFS at its first horizon only).
+fn tiny() -> ModelConfig {
+    ModelConfig {
+        cameras: vec!["front".into(), "left".into()],
+        image_width: 32,
+        image_height: 16,
+        patch: 8,
+        dim: 16,
+        depth: 2,
+        heads: 2,
+        mlp_hidden: 32,
+        registers: 4,
+        scene_tokens: 4,
+        lora_rank: 2,
+        layerscale_init: 0.5,
+        planner_dim: 16,
+        planner_heads: 2,
+        planner_mlp: 24,
+        head_hidden: 16,
+        proposals: 4,
+        poses: 6,
+        pose_dt: 0.5,
+        dec_layers: 2,
+        scorer_layers: 1,
+        rec_layers: 2,
+        rec_heads: 2,
+        rec_mlp: 24,
+        ..ModelConfig::default()
+    }
+}
+
+fn scene() -> Vec<Sample> {
+    let wc = WorldConfig {
+        cameras: 2,
+        width: 64,
+        height: 32,
+        horizon: 6,
+        dt: 0.5,
+        samples_per_scene: 3,
+        ..WorldConfig::default()
+    };
+    world::generate_scene(5, &wc).unwrap()
+}
+
+/// A data root with one scene in `test/` and an empty `val/`, and a checkpoint of `model`.
+fn fixture(name: &str, model_cfg: ModelConfig) -> (PathBuf, PathBuf) {
+    let dir = std::env::temp_dir().join(format!("ntr_eval_{name}_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    for split in ["test", "val"] {
+        std::fs::create_dir_all(dir.join("data").join(split)).unwrap();
+    }
+    gen::write_scene(&dir.join("data/test/scene-0.mcap"), &scene()).unwrap();
+    let mut cfg = Config::load("small").unwrap();
+    cfg.model = model_cfg;
+    cfg.validate().unwrap();
+    let model = Model::new(&cfg.model, Arm::EmaSemantic, 3).unwrap();
+    let opt = Optimizer::new(&cfg.train, &model.trainable());
+    let ck = state::save(&dir.join("run"), 0, &cfg, &model, &opt, 1, &[]).unwrap();
+    (dir, ck)
+}
+
+fn data(dir: &Path) -> PathBuf {
+    dir.join("data")
+}
+
+#[test]
+fn eval_scores_model_baseline_and_expert() {
+    ntr::device::gpu();
+    let (dir, ck) = fixture("ok", tiny());
+    let r: EvalReport = evaluate(&ck, Some(&data(&dir)), "test", true, 2).unwrap();
+    assert_eq!(r.samples, 3);
+    let names: Vec<&str> = r.rows.iter().map(|r| r.name.as_str()).collect();
+    assert_eq!(names, ["model", "model+qp", "constant-velocity", "expert"]);
+    let e = r.row("expert").unwrap();
+    assert_eq!(
+        e.ade.iter().map(|a| a.0).collect::<Vec<_>>(),
+        [1.0, 2.0, 3.0]
+    );
+    assert!(e.ade.iter().all(|a| a.1 == 0.0) && e.fde == 0.0, "{e:?}");
+    assert_eq!(e.rfs_samples, 3);
+    assert!((e.rfs - 10.0).abs() < 1e-4, "expert RFS {}", e.rfs);
+    assert_eq!(e.pdm_samples, 3);
+    assert!(r.rfs_truncated() && r.rfs_horizons == [3.0]);
+    let m = r.row("model").unwrap();
+    assert!(m.fde > 0.0 && m.rfs >= 0.0 && m.rfs <= 10.0, "{m:?}");
+    let c = r.refine.as_ref().unwrap();
+    assert_eq!(c.refined + c.infeasible + c.failed, 3);
+    assert!(r.samples_per_s > 0.0);
+
+    let table = render(&r);
+    for row in &names {
+        assert!(table.contains(row), "{row} missing:\n{table}");
+    }
+    assert!(table.contains("RFS truncated"), "{table}");
+    let json: serde_json::Value = serde_json::to_value(&r).unwrap();
+    assert_eq!(json["rows"].as_array().unwrap().len(), 4);
+    assert_eq!(json["rows"][3]["fde"].as_f64(), Some(0.0));
+
+    // Same checkpoint and data: the same numbers (samples/s aside).
+    let again = evaluate(&ck, Some(&data(&dir)), "test", true, 3).unwrap();
+    assert_eq!(again.rows, r.rows);
+
+    let err = evaluate(&ck, Some(&data(&dir)), "val", false, 2)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("no samples") || err.contains("val"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn eval_errors_name_what_is_wrong() {
+    ntr::device::gpu();
+    // A checkpoint whose config has other cameras and horizon than the data.
+    let (dir, ck) = fixture("misfit", ModelConfig { poses: 8, ..tiny() });
+    let err = evaluate(&ck, Some(&data(&dir)), "test", false, 2)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("horizon") || err.contains("poses"), "{err}");
+
+    // A safetensors file that is not a training checkpoint.
+    let bad = dir.join("plain.safetensors");
+    let t = ntr::Tensor::from_slice(&[1.0, 2.0], &[2]).unwrap();
+    ntr::checkpoint::save(&bad, &[("w", &t)], &Default::default()).unwrap();
+    let err = evaluate(&bad, Some(&data(&dir)), "test", false, 2)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("plain.safetensors") && err.contains("not an ntr training"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -1,0 +1,62 @@
+//! The plain-text table `ntr eval` prints.
+use super::EvalReport;
+use std::fmt::Write;
+
+/// One line per row (model, model+qp, constant-velocity, expert), then the notes.
+pub fn render(r: &EvalReport) -> String {
+    let mut head: Vec<String> = vec![format!("{:<18}", "planner")];
+    if let Some(row) = r.rows.first() {
+        head.extend(
+            row.ade
+                .iter()
+                .map(|(s, _)| format!("{:>8}", format!("ADE@{s}s"))),
+        );
+    }
+    for h in [
+        "ADE", "FDE", "RFS", "PDMS", "NC", "DAC", "DDC", "TTC", "EP", "C",
+    ] {
+        head.push(format!("{h:>7}"));
+    }
+    let mut out = head.join(" ") + "\n";
+    for row in &r.rows {
+        let p = &row.pdm;
+        let mut cells = vec![format!("{:<18}", row.name)];
+        cells.extend(row.ade.iter().map(|(_, a)| format!("{a:>8.3}")));
+        for v in [
+            row.ade_all,
+            row.fde,
+            row.rfs,
+            p.pdms,
+            p.nc,
+            p.dac,
+            p.ddc,
+            p.ttc,
+            p.ep,
+            p.comfort,
+        ] {
+            cells.push(format!("{v:>7.3}"));
+        }
+        out += &(cells.join(" ") + "\n");
+    }
+    let _ = writeln!(
+        out,
+        "{} samples of {} ({}), {} poses at {} s; model inference {:.2} samples/s",
+        r.samples, r.split, r.data, r.poses, r.pose_dt, r.samples_per_s
+    );
+    if r.rfs_truncated() {
+        let _ = writeln!(
+            out,
+            "RFS truncated: the data reaches {} s, so it averages the horizons {:?} s only (official: 3 s and 5 s)",
+            r.poses as f32 * r.pose_dt,
+            r.rfs_horizons
+        );
+    }
+    if let Some(c) = &r.refine {
+        let _ = writeln!(
+            out,
+            "QP refinement: {} refined, {} infeasible, {} failed (raw trajectory kept)",
+            c.refined, c.infeasible, c.failed
+        );
+    }
+    out
+}
