@@ -114,7 +114,10 @@ fn eval_scores_model_baseline_and_expert() {
     let err = evaluate(&ck, Some(&data(&dir)), "val", false, 2)
         .unwrap_err()
         .to_string();
-    assert!(err.contains("no samples") || err.contains("val"), "{err}");
+    assert!(
+        err.contains("val") && err.contains("no .mcap files"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -126,7 +129,21 @@ fn eval_errors_name_what_is_wrong() {
     let err = evaluate(&ck, Some(&data(&dir)), "test", false, 2)
         .unwrap_err()
         .to_string();
-    assert!(err.contains("horizon") || err.contains("poses"), "{err}");
+    assert!(
+        err.contains("scene-0.mcap") && err.contains("shorter than the requested 8 poses"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+    // Cameras the data does not have.
+    let cameras = vec!["front".into(), "back".into()];
+    let (dir, ck) = fixture("cams", ModelConfig { cameras, ..tiny() });
+    let err = evaluate(&ck, Some(&data(&dir)), "test", false, 2)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("/cam/back/image") && err.contains("missing"),
+        "{err}"
+    );
 
     // A safetensors file that is not a training checkpoint.
     let bad = dir.join("plain.safetensors");

@@ -79,6 +79,8 @@ pub struct RefineCounts {
     pub refined: usize,
     pub infeasible: usize,
     pub failed: usize,
+    /// The first infeasible or failed sample's reason (scene, time and `RefineStatus` text).
+    pub first_reason: Option<String>,
 }
 
 #[derive(Clone, Debug, Serialize, PartialEq)]
@@ -315,10 +317,23 @@ pub fn evaluate(
             let mut trajs = vec![raw.clone()];
             if refine_qp {
                 let r = refine(&raw, &s.ego, &pdm::COMFORT);
-                match r.status {
-                    RefineStatus::Refined { .. } => counts.refined += 1,
-                    RefineStatus::Infeasible(_) => counts.infeasible += 1,
-                    RefineStatus::Failed(_) => counts.failed += 1,
+                let why = match &r.status {
+                    RefineStatus::Refined { .. } => {
+                        counts.refined += 1;
+                        None
+                    }
+                    RefineStatus::Infeasible(w) => {
+                        counts.infeasible += 1;
+                        Some(w)
+                    }
+                    RefineStatus::Failed(w) => {
+                        counts.failed += 1;
+                        Some(w)
+                    }
+                };
+                if let (None, Some(w)) = (&counts.first_reason, why) {
+                    counts.first_reason =
+                        Some(format!("{} at {} ns: {w}", s.scene, s.timestamp_ns));
                 }
                 trajs.push(r.trajectory);
             }

@@ -57,6 +57,9 @@ pub fn render(r: &EvalReport) -> String {
             "QP refinement: {} refined, {} infeasible, {} failed (raw trajectory kept)",
             c.refined, c.infeasible, c.failed
         );
+        if let Some(w) = &c.first_reason {
+            let _ = writeln!(out, "  first not refined: {w}");
+        }
     }
     out
 }
