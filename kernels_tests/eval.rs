@@ -4,7 +4,7 @@
 //! errors that name what is wrong.
 use ntr::data::world::{self, WorldConfig};
 use ntr::data::{gen, Sample};
-use ntr::eval::{evaluate, render, EvalReport};
+use ntr::eval::{evaluate, render, EvalArgs, EvalReport};
 use ntr::model::{Arm, Config, Model, ModelConfig};
 use ntr::train::{optimizer::Optimizer, state};
 use std::path::{Path, PathBuf};
@@ -106,6 +106,23 @@ fn eval_scores_model_baseline_and_expert() {
     let json: serde_json::Value = serde_json::to_value(&r).unwrap();
     assert_eq!(json["rows"].as_array().unwrap().len(), 4);
     assert_eq!(json["rows"][3]["fde"].as_f64(), Some(0.0));
+
+    // The command writes the same report as JSON.
+    let out = dir.join("report.json");
+    let args = EvalArgs {
+        checkpoint: ck.clone(),
+        data: Some(data(&dir)),
+        split: "test".into(),
+        refine: false,
+        batch: 2,
+        out: out.clone(),
+    };
+    assert_eq!(ntr::eval::run(&args).unwrap(), 0);
+    let file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!(file["samples"].as_u64(), Some(3));
+    assert_eq!(file["rows"][2]["name"].as_str(), Some("expert"));
+    assert_eq!(file["rows"][2]["rfs"].as_f64(), Some(10.0));
 
     // Same checkpoint and data: the same numbers (samples/s aside).
     let again = evaluate(&ck, Some(&data(&dir)), "test", true, 3).unwrap();

@@ -43,7 +43,9 @@ pub fn render(r: &EvalReport) -> String {
         "{} samples of {} ({}), {} poses at {} s; model inference {:.2} samples/s",
         r.samples, r.split, r.data, r.poses, r.pose_dt, r.samples_per_s
     );
-    if r.rfs_truncated() {
+    if r.rows.first().is_some_and(|row| row.rfs_samples == 0) {
+        let _ = writeln!(out, "RFS: no rater trajectories in the data (shown as 0)");
+    } else if r.rfs_truncated() {
         let _ = writeln!(
             out,
             "RFS truncated: the data reaches {} s, so it averages the horizons {:?} s only (official: 3 s and 5 s)",
