@@ -35,6 +35,9 @@ enum Command {
     GradDump(ntr::train::dump::GradDumpArgs),
     /// Train a model (an arm of the ablation) with progress, a JSONL log and checkpoints.
     Train(ntr::train::run::TrainArgs),
+    /// Pretrain the config's ViT backbone on the synthetic images (per-patch semantic mask
+    /// fractions) and write it with timm names for `backbone = "..."` in `[model]`.
+    Pretrain(ntr::train::pretrain::PretrainArgs),
 }
 
 fn device_options(cli: &Cli) -> DeviceOptions {
@@ -78,6 +81,10 @@ fn run(cli: Cli) -> ntr::Result<i32> {
         Command::Train(args) => {
             device::init(&opts)?;
             ntr::train::run::run(&args)
+        }
+        Command::Pretrain(args) => {
+            device::init(&opts)?;
+            ntr::train::pretrain::run(&args)
         }
     }
 }

@@ -1,9 +1,11 @@
 //! Training: the optimizer step and schedule, checkpoints of a run, the training loop
-//! (`ntr train`), validation, backbone loading and the gradient dump.
+//! (`ntr train`), validation, backbone loading, backbone pretraining (`ntr pretrain`) and the
+//! gradient dump.
 pub mod backbone;
 pub mod data;
 pub mod dump;
 pub mod optimizer;
+pub mod pretrain;
 pub mod run;
 pub mod state;
 pub mod validate;

@@ -1,0 +1,368 @@
+//! `ntr pretrain`: a backbone for presets without downloadable weights. Every ViT tensor of
+//! the config's encoder (built with `train_base = true`, no LoRA) is trained on the synthetic
+//! images with a dense per-patch target: a Linear D -> K head on the patch outputs predicts
+//! the K semantic mask fractions of each patch, BCE-with-logits against the fractions.
+//! The backbone tensors (timm names, `is_backbone`) are then written as a safetensors file
+//! that `ntr train` loads through `model.backbone` like DINOv2 weights.
+use super::data::{data_root, loader};
+use super::optimizer::{lr_at, Optimizer};
+use crate::autodiff::{Graph, Param, Var};
+use crate::data::loader::{HostBatch, Loader};
+use crate::model::encoder::Encoder;
+use crate::model::pretrained::{is_backbone, write_f32_safetensors, Loaded, POS_EMBED_GRID_KEY};
+use crate::model::{Config, ModelConfig};
+use crate::nn::{Linear, Module};
+use crate::rng::Rng;
+use crate::tensor::Tensor;
+use crate::{Error, Result};
+use serde_json::json;
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Steps of `ntr pretrain` when `--steps` is not given (a few minutes of the small preset
+/// on 2 CPU cores; see the README).
+pub const DEFAULT_STEPS: usize = 150;
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct PretrainArgs {
+    /// A preset (`small`, `vit-s14`) or a TOML file.
+    #[arg(long, default_value = "small")]
+    pub config: String,
+    /// Where the backbone is written (safetensors, timm names); the log goes beside it.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Optimizer steps.
+    #[arg(long, default_value_t = DEFAULT_STEPS)]
+    pub steps: usize,
+    /// Data directory with train/val splits (default: the config's, else the embedded dataset).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Samples per batch (overrides the config).
+    #[arg(long)]
+    pub batch: Option<usize>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct PretrainSummary {
+    pub steps: usize,
+    /// Training loss (mean BCE per patch and category) of the first and last step.
+    pub first_loss: f32,
+    pub last_loss: f32,
+    /// Validation loss of the pretrained predictor and of the constant predictor that says
+    /// every category's mean training fraction everywhere (None without a val split).
+    pub val_loss: Option<f32>,
+    pub baseline_val_loss: Option<f32>,
+    pub ms_per_step: f64,
+    /// Backbone tensors written.
+    pub tensors: usize,
+    pub log: PathBuf,
+}
+
+/// The encoder being pretrained and its per-patch head.
+struct Pretrainer {
+    encoder: Encoder,
+    head: Linear,
+}
+
+impl Pretrainer {
+    fn new(cfg: &ModelConfig, seed: u64) -> Pretrainer {
+        let mc = ModelConfig {
+            train_base: true,
+            lora_rank: 0,
+            ..cfg.clone()
+        };
+        let rng = Rng::new(seed);
+        let categories = crate::data::CATEGORIES.len();
+        Pretrainer {
+            encoder: Encoder::new(&mc, &rng),
+            head: Linear::new(
+                "pretrain_head",
+                mc.dim,
+                categories,
+                true,
+                &rng.fork("pretrain"),
+                true,
+            ),
+        }
+    }
+
+    fn params(&self) -> Vec<&Param> {
+        let mut p = self.encoder.params();
+        p.extend(self.head.params());
+        p
+    }
+
+    /// Logits [B*V, Np, K] of a batch's images.
+    fn logits(&self, g: &Graph, images: &Tensor) -> Result<Var> {
+        let out = self.encoder.forward(g, images, None)?;
+        self.head.forward(g, &out.patches)
+    }
+
+    /// The mean BCE of a batch against its mask fractions (cameras without masks weigh 0).
+    fn loss(&self, g: &Graph, hb: &HostBatch) -> Result<Var> {
+        let gb = hb.upload()?;
+        let logits = self.logits(g, &gb.images)?;
+        let (targets, weight) = patch_targets(hb)?;
+        g.bce_with_logits(&logits, &targets, weight.as_ref())
+    }
+}
+
+/// The batch's mask fractions as [B*V, Np, K] (from [B, V, K, Hp, Wp]) and, when some camera
+/// has no mask, a weight of the same shape that is 0 on those cameras.
+fn patch_targets(hb: &HostBatch) -> Result<(Tensor, Option<Tensor>)> {
+    let (n, k, np) = (hb.batch * hb.views, hb.categories, hb.hp * hb.wp);
+    let mut t = vec![0f32; n * np * k];
+    for s in 0..n {
+        for c in 0..k {
+            for p in 0..np {
+                t[(s * np + p) * k + c] = hb.masks[(s * k + c) * np + p];
+            }
+        }
+    }
+    let shape = [n, np, k];
+    let weight = if hb.mask_valid.iter().all(|&v| v == 1.0) {
+        None
+    } else {
+        let w: Vec<f32> = (0..n * np * k)
+            .map(|i| hb.mask_valid[i / (np * k)])
+            .collect();
+        Some(Tensor::from_slice(&w, &shape)?)
+    };
+    Ok((Tensor::from_slice(&t, &shape)?, weight))
+}
+
+/// BCE of probability `p` (clamped away from 0 and 1) against fraction `y`.
+fn bce(p: f64, y: f64) -> f64 {
+    let p = p.clamp(1e-7, 1.0 - 1e-7);
+    -(y * p.ln() + (1.0 - y) * (1.0 - p).ln())
+}
+
+/// Mean fraction of each category over the patches of the cameras with masks.
+#[derive(Default)]
+struct MeanFractions {
+    sums: Vec<f64>,
+    count: f64,
+}
+
+impl MeanFractions {
+    fn add(&mut self, hb: &HostBatch) {
+        let (n, k, np) = (hb.batch * hb.views, hb.categories, hb.hp * hb.wp);
+        self.sums.resize(k, 0.0);
+        for s in (0..n).filter(|&s| hb.mask_valid[s] == 1.0) {
+            for c in 0..k {
+                self.sums[c] += hb.masks[(s * k + c) * np..][..np]
+                    .iter()
+                    .map(|&v| v as f64)
+                    .sum::<f64>();
+            }
+            self.count += np as f64;
+        }
+    }
+    fn means(&self) -> Vec<f64> {
+        self.sums.iter().map(|s| s / self.count.max(1.0)).collect()
+    }
+}
+
+/// (pretrained, constant-baseline) mean BCE over a split, per patch and category of the
+/// cameras with masks.
+fn validate(pt: &Pretrainer, vl: &Loader, means: &[f64]) -> Result<(f32, f32)> {
+    let (mut ours, mut base, mut count) = (0f64, 0f64, 0f64);
+    for hb in vl.epoch(0) {
+        let hb = hb?;
+        let g = Graph::new();
+        let loss = pt.loss(&g, &hb)?.value.item() as f64;
+        let (n, k, np) = (hb.batch * hb.views, hb.categories, hb.hp * hb.wp);
+        let elems = (n * np * k) as f64;
+        ours += loss * elems;
+        for s in (0..n).filter(|&s| hb.mask_valid[s] == 1.0) {
+            for c in 0..k {
+                for &y in &hb.masks[(s * k + c) * np..][..np] {
+                    base += bce(means[c], y as f64);
+                }
+            }
+            count += (np * k) as f64;
+        }
+    }
+    let count = count.max(1.0);
+    Ok(((ours / count) as f32, (base / count) as f32))
+}
+
+/// The backbone tensors (timm names) of the encoder, as host data.
+fn backbone_tensors(encoder: &Encoder) -> Vec<Loaded> {
+    encoder
+        .params()
+        .into_iter()
+        .filter(|p| is_backbone(&p.name))
+        .map(|p| (p.name.clone(), p.value.to_vec(), p.value.shape().to_vec()))
+        .collect()
+}
+
+/// The JSONL log written beside a backbone file: `BACKBONE.log.jsonl`.
+pub fn log_path(out: &Path) -> PathBuf {
+    out.with_extension("log.jsonl")
+}
+
+/// Pretrain `cfg`'s backbone for `steps` steps (batch `cfg.train.batch_size`, AdamW with
+/// `cfg.train`'s hyper-parameters and warm-up + cosine schedule, seed `cfg.train.seed`) on
+/// the train split of `data` (else the config's, else the embedded dataset) and write it to
+/// `out`.
+pub fn pretrain(
+    cfg: &Config,
+    out: &Path,
+    steps: usize,
+    data: Option<&Path>,
+    progress: bool,
+) -> Result<PretrainSummary> {
+    if steps == 0 {
+        return Err(Error::Config("pretrain: --steps must be at least 1".into()));
+    }
+    cfg.model.validate()?;
+    let root = data_root(cfg, data)?;
+    let train = loader(cfg, &root, "train", cfg.train.batch_size, true)?;
+    let val = loader(cfg, &root, "val", cfg.train.batch_size, false).ok();
+    let pt = Pretrainer::new(&cfg.model, cfg.train.seed);
+    let params: Vec<&Param> = pt.params().into_iter().filter(|p| p.trainable).collect();
+    let mut opt = Optimizer::new(&cfg.train, &params);
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| Error::Config(format!("{}: {e}", dir.display())))?;
+    }
+    let log_file = log_path(out);
+    let mut log = std::fs::File::create(&log_file)
+        .map_err(|e| Error::Config(format!("{}: {e}", log_file.display())))?;
+    let bar = progress.then(|| progress_bar(steps));
+    let mut means = MeanFractions::default();
+    let (mut first_loss, mut last_loss) = (f32::NAN, f32::NAN);
+    let (mut step, mut epoch, mut samples) = (0, 0, 0usize);
+    let started = Instant::now();
+    while step < steps {
+        let mut any = false;
+        for hb in train.epoch(epoch) {
+            if step >= steps {
+                break;
+            }
+            let hb = hb?;
+            any = true;
+            if hb.mask_valid.iter().all(|&v| v == 0.0) {
+                return Err(Error::Config(format!(
+                    "pretrain: the data under {} has no semantic masks (scene {}); the per-patch target needs them",
+                    root.display(),
+                    hb.samples[0].scene
+                )));
+            }
+            means.add(&hb);
+            let t0 = Instant::now();
+            let g = Graph::new();
+            let loss = pt.loss(&g, &hb)?;
+            let grads = g.backward(&loss)?;
+            let lr = lr_at(cfg.train.lr, step, steps);
+            let report = opt.step(&params, &grads, lr)?;
+            let l = loss.value.item();
+            let gn = report.grad_norm.item();
+            if !l.is_finite() || !gn.is_finite() {
+                return Err(Error::NonFinite(format!(
+                    "pretrain step {step}: loss {l}, gradient norm {gn}"
+                )));
+            }
+            let step_ms = t0.elapsed().as_secs_f64() * 1e3;
+            if step == 0 {
+                first_loss = l;
+            }
+            last_loss = l;
+            step += 1;
+            samples += hb.batch;
+            writeln!(
+                log,
+                "{}",
+                json!({"kind": "train", "step": step, "epoch": epoch, "loss": l, "lr": lr,
+                       "grad_norm": gn, "samples": hb.batch, "step_ms": step_ms})
+            )
+            .map_err(Error::Io)?;
+            if let Some(b) = &bar {
+                let rate = samples as f64 / started.elapsed().as_secs_f64();
+                b.set_position(step as u64);
+                b.set_message(format!("loss {l:.4} lr {lr:.2e} {rate:.2} samples/s"));
+            }
+        }
+        if !any {
+            return Err(Error::Data(format!(
+                "pretrain: the train split under {} has no samples",
+                root.display()
+            )));
+        }
+        epoch += 1;
+    }
+    let ms_per_step = started.elapsed().as_secs_f64() * 1e3 / steps as f64;
+    let (val_loss, baseline_val_loss) = match &val {
+        Some(vl) => {
+            let (o, b) = validate(&pt, vl, &means.means())?;
+            writeln!(
+                log,
+                "{}",
+                json!({"kind": "val", "step": step, "loss": o, "baseline_loss": b})
+            )
+            .map_err(Error::Io)?;
+            (Some(o), Some(b))
+        }
+        None => (None, None),
+    };
+    let tensors = backbone_tensors(&pt.encoder);
+    let (hp, wp) = cfg.model.grid();
+    // one metadata entry, so the same seed writes the same bytes
+    let meta = HashMap::from([(POS_EMBED_GRID_KEY.to_string(), format!("{hp}x{wp}"))]);
+    write_f32_safetensors(out, &tensors, &meta)?;
+    if let Some(b) = &bar {
+        b.finish_with_message(format!("done: loss {first_loss:.4} -> {last_loss:.4}"));
+    }
+    Ok(PretrainSummary {
+        steps,
+        first_loss,
+        last_loss,
+        val_loss,
+        baseline_val_loss,
+        ms_per_step,
+        tensors: tensors.len(),
+        log: log_file,
+    })
+}
+
+fn progress_bar(total: usize) -> indicatif::ProgressBar {
+    let b = indicatif::ProgressBar::new(total as u64);
+    b.set_style(
+        indicatif::ProgressStyle::with_template(
+            "pretrain {pos}/{len} [{bar:30}] {elapsed_precise} ETA {eta_precise} {msg}",
+        )
+        .expect("template")
+        .progress_chars("=> "),
+    );
+    b
+}
+
+/// `ntr pretrain`.
+pub fn run(args: &PretrainArgs) -> Result<i32> {
+    let mut cfg = Config::load(&args.config)?;
+    if let Some(b) = args.batch {
+        cfg.train.batch_size = b;
+    }
+    cfg.validate()?;
+    let s = pretrain(&cfg, &args.out, args.steps, args.data.as_deref(), true)?;
+    let val = match (s.val_loss, s.baseline_val_loss) {
+        (Some(o), Some(b)) => {
+            format!("; val loss {o:.4} (constant mean-fraction predictor {b:.4})")
+        }
+        _ => String::new(),
+    };
+    println!(
+        "pretrain: {} steps, {:.0} ms/step, train loss {:.4} -> {:.4}{val}; wrote {} backbone tensors to {} (log {})",
+        s.steps,
+        s.ms_per_step,
+        s.first_loss,
+        s.last_loss,
+        s.tensors,
+        args.out.display(),
+        s.log.display()
+    );
+    Ok(0)
+}
