@@ -42,6 +42,9 @@ pub struct PretrainArgs {
     /// Samples per batch (overrides the config).
     #[arg(long)]
     pub batch: Option<usize>,
+    /// Peak learning rate (overrides the config's `train.lr`).
+    #[arg(long)]
+    pub lr: Option<f32>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -92,6 +95,22 @@ impl Pretrainer {
         let mut p = self.encoder.params();
         p.extend(self.head.params());
         p
+    }
+
+    /// Start the head at the constant predictor: bias = logit of each category's mean
+    /// fraction (of the first batch), so training starts at the baseline it has to beat.
+    fn start_at_means(&self, means: &[f64]) -> Result<()> {
+        let Some(b) = &self.head.bias else {
+            return Ok(());
+        };
+        let logits: Vec<f32> = means
+            .iter()
+            .map(|&m| {
+                let m = m.clamp(1e-4, 1.0 - 1e-4);
+                (m / (1.0 - m)).ln() as f32
+            })
+            .collect();
+        b.value.write(&logits)
     }
 
     /// Logits [B*V, Np, K] of a batch's images.
@@ -253,6 +272,9 @@ pub fn pretrain(
                 )));
             }
             means.add(&hb);
+            if step == 0 {
+                pt.start_at_means(&means.means())?;
+            }
             let t0 = Instant::now();
             let g = Graph::new();
             let loss = pt.loss(&g, &hb)?;
@@ -345,6 +367,9 @@ pub fn run(args: &PretrainArgs) -> Result<i32> {
     let mut cfg = Config::load(&args.config)?;
     if let Some(b) = args.batch {
         cfg.train.batch_size = b;
+    }
+    if let Some(lr) = args.lr {
+        cfg.train.lr = lr;
     }
     cfg.validate()?;
     let s = pretrain(&cfg, &args.out, args.steps, args.data.as_deref(), true)?;
