@@ -21,9 +21,12 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// Steps of `ntr pretrain` when `--steps` is not given (a few minutes of the small preset
+/// Steps of `ntr pretrain` when `--steps` is not given (about 4 minutes of the small preset
 /// on 2 CPU cores; see the README).
-pub const DEFAULT_STEPS: usize = 150;
+pub const DEFAULT_STEPS: usize = 60;
+/// Peak learning rate of `ntr pretrain` when `--lr` is not given: every tensor trains from
+/// scratch here, faster than the config's `train.lr` (meant for LoRA adaptation) allows.
+pub const DEFAULT_LR: f32 = 2e-3;
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct PretrainArgs {
@@ -42,9 +45,9 @@ pub struct PretrainArgs {
     /// Samples per batch (overrides the config).
     #[arg(long)]
     pub batch: Option<usize>,
-    /// Peak learning rate (overrides the config's `train.lr`).
-    #[arg(long)]
-    pub lr: Option<f32>,
+    /// Peak learning rate (replaces the config's `train.lr`, which is for adaptation).
+    #[arg(long, default_value_t = DEFAULT_LR)]
+    pub lr: f32,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -368,9 +371,7 @@ pub fn run(args: &PretrainArgs) -> Result<i32> {
     if let Some(b) = args.batch {
         cfg.train.batch_size = b;
     }
-    if let Some(lr) = args.lr {
-        cfg.train.lr = lr;
-    }
+    cfg.train.lr = args.lr;
     cfg.validate()?;
     let s = pretrain(&cfg, &args.out, args.steps, args.data.as_deref(), true)?;
     let val = match (s.val_loss, s.baseline_val_loss) {
