@@ -138,8 +138,7 @@ fn pretraining_lowers_the_loss_and_loads_through_the_backbone_path() {
     wide.backbone = mc.backbone.clone();
     let other = Model::new(&wide, Arm::None, 1).unwrap();
     let msg = ntr::train::backbone::load_configured(&wide, &other)
-        .err()
-        .expect("another width must not load")
+        .expect_err("another width must not load")
         .to_string();
     assert!(
         msg.contains("pos_embed") && msg.contains("24") && msg.contains("16"),

@@ -199,9 +199,9 @@ fn validate(pt: &Pretrainer, vl: &Loader, means: &[f64]) -> Result<(f32, f32)> {
         let elems = (n * np * k) as f64;
         ours += loss * elems;
         for s in (0..n).filter(|&s| hb.mask_valid[s] == 1.0) {
-            for c in 0..k {
+            for (c, &m) in means.iter().enumerate().take(k) {
                 for &y in &hb.masks[(s * k + c) * np..][..np] {
-                    base += bce(means[c], y as f64);
+                    base += bce(m, y as f64);
                 }
             }
             count += (np * k) as f64;
