@@ -38,6 +38,9 @@ enum Command {
     /// Evaluate a training checkpoint's planner on a split (ADE, FDE, RFS, PDMS) next to a
     /// constant-velocity baseline and the expert; prints a table and writes a JSON report.
     Eval(ntr::eval::EvalArgs),
+    /// Pretrain the config's ViT backbone on the synthetic images (per-patch semantic mask
+    /// fractions) and write it with timm names for `backbone = "..."` in `[model]`.
+    Pretrain(ntr::train::pretrain::PretrainArgs),
 }
 
 fn device_options(cli: &Cli) -> DeviceOptions {
@@ -104,6 +107,10 @@ fn run(cli: Cli) -> ntr::Result<i32> {
         Command::Eval(args) => {
             device::init(&opts)?;
             ntr::eval::run(&args)
+        }
+        Command::Pretrain(args) => {
+            device::init(&opts)?;
+            ntr::train::pretrain::run(&args)
         }
     }
 }
