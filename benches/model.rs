@@ -28,10 +28,14 @@ fn batch(cfg: &Config, b: usize) -> HostBatch {
         hp,
         wp,
         horizon: m.poses,
-        images: (0..b * v * 3 * m.image_height * m.image_width).map(|_| rng.uniform()).collect(),
+        images: (0..b * v * 3 * m.image_height * m.image_width)
+            .map(|_| rng.uniform())
+            .collect(),
         masks: (0..b * v * k * hp * wp).map(|_| rng.uniform()).collect(),
         mask_valid: vec![1.0; b * v],
-        ego: (0..b * 11).map(|i| if i % 11 == 3 { 8.0 } else { 0.0 }).collect(),
+        ego: (0..b * 11)
+            .map(|i| if i % 11 == 3 { 8.0 } else { 0.0 })
+            .collect(),
         expert: (0..b * m.poses)
             .flat_map(|i| [4.0 * ((i % m.poses) + 1) as f32 * m.pose_dt, 0.0, 0.0])
             .collect(),
@@ -89,12 +93,16 @@ fn main() {
             median(v)
         };
         let eval_ms = time(&mut || {
-            let out = model.plan(&Graph::new(), &gb.images, &gb.ego).expect("plan");
+            let out = model
+                .plan(&Graph::new(), &gb.images, &gb.ego)
+                .expect("plan");
             let _ = model.select(&out);
         });
         let teacher = model.teacher.as_ref().expect("teacher");
         let teacher_ms = time(&mut || {
-            let z = teacher.forward(&Graph::new(), &gb.images, None).expect("teacher");
+            let z = teacher
+                .forward(&Graph::new(), &gb.images, None)
+                .expect("teacher");
             drop(z);
         });
         let mut split = (0.0, 0.0, 0.0, 0.0);

@@ -2,6 +2,7 @@
 //! row scores ADE 0 and RFS 10, every row is in the table and the JSON, and bad inputs
 //! (not a training checkpoint, a config that does not fit the data, an empty split) are
 //! errors that name what is wrong.
+mod common;
 use ntr::data::world::{self, WorldConfig};
 use ntr::data::{gen, Sample};
 use ntr::eval::{evaluate, render, EvalArgs, EvalReport};
@@ -11,33 +12,7 @@ use std::path::{Path, PathBuf};
 
 /// 2 cameras, 6 poses at 0.5 s (3 s: RFS at its first horizon only).
 fn tiny() -> ModelConfig {
-    ModelConfig {
-        cameras: vec!["front".into(), "left".into()],
-        image_width: 32,
-        image_height: 16,
-        patch: 8,
-        dim: 16,
-        depth: 2,
-        heads: 2,
-        mlp_hidden: 32,
-        registers: 4,
-        scene_tokens: 4,
-        lora_rank: 2,
-        layerscale_init: 0.5,
-        planner_dim: 16,
-        planner_heads: 2,
-        planner_mlp: 24,
-        head_hidden: 16,
-        proposals: 4,
-        poses: 6,
-        pose_dt: 0.5,
-        dec_layers: 2,
-        scorer_layers: 1,
-        rec_layers: 2,
-        rec_heads: 2,
-        rec_mlp: 24,
-        ..ModelConfig::default()
-    }
+    common::tiny_model(&["front", "left"], 6)
 }
 
 fn scene() -> Vec<Sample> {

@@ -15,32 +15,7 @@ use ntr::model::{Arm, Config, Model, ModelBatch, ModelConfig, OmegaTensors, Scor
 use ntr::Tensor;
 
 fn tiny() -> ModelConfig {
-    ModelConfig {
-        cameras: vec!["front".into(), "back".into()],
-        image_width: 32,
-        image_height: 16,
-        patch: 8,
-        dim: 16,
-        depth: 2,
-        heads: 2,
-        mlp_hidden: 32,
-        registers: 4,
-        scene_tokens: 4,
-        lora_rank: 2,
-        layerscale_init: 0.5,
-        planner_dim: 16,
-        planner_heads: 2,
-        planner_mlp: 24,
-        head_hidden: 16,
-        proposals: 4,
-        poses: 3,
-        dec_layers: 2,
-        scorer_layers: 1,
-        rec_layers: 2,
-        rec_heads: 2,
-        rec_mlp: 24,
-        ..ModelConfig::default()
-    }
+    common::tiny_model(&["front", "back"], 3)
 }
 
 struct Fixture {

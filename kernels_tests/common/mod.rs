@@ -201,3 +201,37 @@ pub fn run_python(
     );
     Some(stdout)
 }
+
+/// A model config small enough that a whole forward and backward take milliseconds on
+/// lavapipe: `cameras` at 32x16 in 8-pixel patches (a 2x4 grid), D 16 in 2 blocks, a 2-head
+/// planner of width 16 with 4 proposals of `poses` poses, and LayerScale 0.5 so the backbone
+/// carries signal.
+pub fn tiny_model(cameras: &[&str], poses: usize) -> ntr::model::ModelConfig {
+    ntr::model::ModelConfig {
+        cameras: cameras.iter().map(|c| c.to_string()).collect(),
+        image_width: 32,
+        image_height: 16,
+        patch: 8,
+        dim: 16,
+        depth: 2,
+        heads: 2,
+        mlp_hidden: 32,
+        registers: 4,
+        scene_tokens: 4,
+        lora_rank: 2,
+        layerscale_init: 0.5,
+        planner_dim: 16,
+        planner_heads: 2,
+        planner_mlp: 24,
+        head_hidden: 16,
+        proposals: 4,
+        poses,
+        pose_dt: 0.5,
+        dec_layers: 2,
+        scorer_layers: 1,
+        rec_layers: 2,
+        rec_heads: 2,
+        rec_mlp: 24,
+        ..ntr::model::ModelConfig::default()
+    }
+}
