@@ -63,15 +63,27 @@ fn main() {
     // a reduced resolution: 224 x 126 -> 9 x 16 patches per camera
     reduced.model.image_width = 224;
     reduced.model.image_height = 126;
+    let small = Config::load("small").expect("preset");
+    let views = |v: usize| {
+        let mut c = small.clone();
+        c.model.cameras.truncate(v);
+        c
+    };
+    // the presets, then how the step grows with the batch and with the cameras
     let cases = [
-        ("small", Config::load("small").expect("preset"), 8),
-        ("vit-s14 224x126", reduced, 1),
+        ("small".to_string(), small.clone(), 8),
+        ("vit-s14 224x126".to_string(), reduced, 1),
+        ("small".to_string(), small.clone(), 2),
+        ("small".to_string(), small.clone(), 4),
+        ("small 1 camera".to_string(), views(1), 8),
+        ("small 2 cameras".to_string(), views(2), 8),
     ];
     println!(
         "{:<18} {:>5} {:>10} {:>10} {:>10} {:>10} {:>8} {:>9}  host split (fwd/targets/bwd/opt ms)",
         "case", "batch", "eval ms", "teacher ms", "step ms", "kernels ms", "host %", "peak MiB"
     );
     for (name, cfg, b) in cases {
+        let name = name.as_str();
         if filter.as_ref().is_some_and(|f| !name.contains(f.as_str())) {
             continue;
         }

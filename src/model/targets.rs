@@ -7,7 +7,7 @@ use crate::metrics::pdm::score_proposals;
 use std::sync::Arc;
 
 /// `proposals` [B, N, T, 3] (ego frame) for `samples` (B); a sample without scene geometry
-/// gets weight 0 on all its targets.
+/// (or missing from `samples`) gets weight 0 on all its targets.
 pub fn pdm_targets(
     samples: &[Arc<Sample>],
     proposals: &[f32],
@@ -16,8 +16,10 @@ pub fn pdm_targets(
     dt: f32,
 ) -> ScoreTargets {
     let per_sample = n * 6;
-    let mut targets = vec![0.0; samples.len() * per_sample];
-    let mut weights = vec![0.0; samples.len() * per_sample];
+    let b = proposals.len() / (n * t * 3).max(1);
+    let samples = &samples[..samples.len().min(b)];
+    let mut targets = vec![0.0; b * per_sample];
+    let mut weights = vec![0.0; b * per_sample];
     let threads = std::thread::available_parallelism()
         .map_or(1, |c| c.get())
         .clamp(1, samples.len().max(1));
