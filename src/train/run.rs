@@ -101,7 +101,7 @@ fn check_fits(cfg: &Config, hb: &HostBatch, arm: Arm) -> Result<()> {
             m.poses, hb.horizon
         )));
     }
-    if first.expert.dt != m.pose_dt && (first.expert.dt - m.pose_dt).abs() > 1e-4 {
+    if (first.expert.dt - m.pose_dt).abs() > 1e-4 {
         return Err(Error::Config(format!(
             "config model.pose_dt = {} but the data's poses are {} s apart",
             m.pose_dt, first.expert.dt
@@ -217,7 +217,6 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
         )
     };
     let mut last_losses = Vec::new();
-    let mut checkpoint = None;
     let mut done_here = 0;
     let started = Instant::now();
     let mut checked = false;
@@ -312,13 +311,12 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
                 && step % cfg.train.checkpoint_every == 0
                 && step < total
             {
-                checkpoint = Some(save(step, (epoch, index), &opt)?);
+                save(step, (epoch, index), &opt)?;
             }
         }
         position = (epoch + 1, 0);
     }
-    let p = save(step, position, &opt)?;
-    checkpoint = Some(p).or(checkpoint);
+    let checkpoint = Some(save(step, position, &opt)?);
     if let Some(b) = &bar {
         b.finish_with_message(format!("done: {step} steps"));
     }
