@@ -207,3 +207,41 @@ fn topdown_of_a_world_sample() {
     assert!(count(&img, pictures::DRIVABLE) > 10_000);
     assert!(count(&img, pictures::EGO) > 100);
 }
+
+/// Scored proposals take the heat ramp of their min-max normalised score (blue lowest, red
+/// highest); a score count that does not match the proposals is an error naming the picture.
+#[test]
+fn topdown_scored_colours_proposals_by_score() {
+    let dir = scratch("scored");
+    let geom = SceneGeometry {
+        dt: 0.5,
+        agents: vec![],
+        drivable_area: vec![],
+        route: vec![],
+        traffic_lights: vec![],
+        ego_size: [4.6, 2.0],
+    };
+    let expert = line(0.5, 8, |t| (10.0 * t, 0.0));
+    let proposals: Vec<Trajectory> = (0..5)
+        .map(|i| line(0.5, 8, move |t| (8.0 * t, -4.0 - i as f32)))
+        .collect();
+    let scores = [-3.0, -1.0, 1.0, 3.0, 5.0];
+    let view = pictures::TopdownView::default();
+    let out = dir.join("scored.png");
+    report::topdown_scored(&geom, &proposals, &scores, None, &expert, &view, &out).unwrap();
+    let img = load(&out);
+    let at = |x: f32, y: f32| {
+        let (c, r) = view.to_px(Vec2::new(x, y));
+        img.get_pixel(c as u32, r as u32).0
+    };
+    assert_eq!(at(20.0, -4.0), pictures::heat_colour(0.0), "lowest score");
+    assert_eq!(at(20.0, -6.0), pictures::heat_colour(0.5), "middle score");
+    assert_eq!(at(20.0, -8.0), pictures::heat_colour(1.0), "highest score");
+    let err = report::topdown_scored(&geom, &proposals, &scores[..2], None, &expert, &view, &out)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("scored.png") && err.contains("2 scores for 5"),
+        "{err}"
+    );
+}

@@ -38,6 +38,10 @@ enum Command {
     /// Evaluate a training checkpoint's planner on a split (ADE, FDE, RFS, PDMS) next to a
     /// constant-velocity baseline and the expert; prints a table and writes a JSON report.
     Eval(ntr::eval::EvalArgs),
+    /// Scene-token diagnostics of a training checkpoint on a split (similarity and effective
+    /// rank per camera), the scene tokens' last-block attention over the image patches and
+    /// top-down views of the proposals; prints a table, writes diagnose.json and PNGs.
+    Diagnose(ntr::diagnose::DiagnoseArgs),
     /// Pretrain the config's ViT backbone on the synthetic images (per-patch semantic mask
     /// fractions) and write it with timm names for `backbone = "..."` in `[model]`.
     Pretrain(ntr::train::pretrain::PretrainArgs),
@@ -107,6 +111,10 @@ fn run(cli: Cli) -> ntr::Result<i32> {
         Command::Eval(args) => {
             device::init(&opts)?;
             ntr::eval::run(&args)
+        }
+        Command::Diagnose(args) => {
+            device::init(&opts)?;
+            ntr::diagnose::run(&args)
         }
         Command::Pretrain(args) => {
             device::init(&opts)?;

@@ -236,7 +236,7 @@ fn constant_velocity(s: &Sample, poses: usize, dt: f32) -> Trajectory {
     }
 }
 
-fn from_flat(flat: &[f32], dt: f32) -> Trajectory {
+pub(crate) fn from_flat(flat: &[f32], dt: f32) -> Trajectory {
     Trajectory {
         dt,
         poses: flat
@@ -251,7 +251,7 @@ fn from_flat(flat: &[f32], dt: f32) -> Trajectory {
 }
 
 /// A sample the model cannot be scored on, named with what differs from the config.
-fn check_fits(s: &Sample, cfg: &Config, origin: &str) -> Result<()> {
+pub(crate) fn check_fits(s: &Sample, cfg: &Config, origin: &str) -> Result<()> {
     let m = &cfg.model;
     let cams: Vec<&str> = s.cameras.iter().map(|c| c.calib.name.as_str()).collect();
     let differs = |what: String| {
@@ -275,6 +275,36 @@ fn check_fits(s: &Sample, cfg: &Config, origin: &str) -> Result<()> {
     Ok(())
 }
 
+/// A training checkpoint's planner-only model and an unshuffled loader over a split.
+pub(crate) struct Opened {
+    pub cfg: Config,
+    pub model: Model,
+    pub root: PathBuf,
+    pub loader: crate::data::loader::Loader,
+}
+
+/// Load the planner-only model of the checkpoint at `ck_path` and a loader over `split` of
+/// `data` (default: the config's data, else the embedded dataset).
+pub(crate) fn open(
+    ck_path: &Path,
+    data: Option<&Path>,
+    split: &str,
+    batch: usize,
+) -> Result<Opened> {
+    let ck = Checkpoint::load(ck_path)?;
+    let cfg = state::config_of(&ck)?;
+    let model = Model::planner_only(&cfg.model, cfg.train.seed)?;
+    state::load_model(&ck, &model)?;
+    let root = data::data_root(&cfg, data)?;
+    let loader = data::loader(&cfg, &root, split, batch.max(1), false)?;
+    Ok(Opened {
+        cfg,
+        model,
+        root,
+        loader,
+    })
+}
+
 /// Evaluate the checkpoint at `ck_path` on `split` of `data` (default: the config's data,
 /// else the embedded dataset).
 pub fn evaluate(
@@ -284,12 +314,12 @@ pub fn evaluate(
     refine_qp: bool,
     batch: usize,
 ) -> Result<EvalReport> {
-    let ck = Checkpoint::load(ck_path)?;
-    let cfg = state::config_of(&ck)?;
-    let model = Model::planner_only(&cfg.model, cfg.train.seed)?;
-    state::load_model(&ck, &model)?;
-    let root = data::data_root(&cfg, data)?;
-    let loader = data::loader(&cfg, &root, split, batch.max(1), false)?;
+    let Opened {
+        cfg,
+        model,
+        root,
+        loader,
+    } = open(ck_path, data, split, batch)?;
     let (t, dt) = (cfg.model.poses, cfg.model.pose_dt);
     let (second_idx, seconds) = whole_seconds(t, dt);
     let origin = format!("{} ({split})", root.display());

@@ -142,7 +142,7 @@ pub fn mean_cosine_similarity(tokens: &[f32], n: usize, d: usize) -> Result<f64>
 }
 
 /// Both diagnostics of one view.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct TokenStats {
     pub similarity: f64,
     pub effective_rank: f64,

@@ -109,8 +109,20 @@ impl Encoder {
         self.scene_tokens + 1 + self.registers + self.patches
     }
 
-    fn padding(&self) -> usize {
+    /// Masked padding tokens after the real ones (to a multiple of 4).
+    pub fn padding(&self) -> usize {
         (4 - self.tokens() % 4) % 4
+    }
+
+    /// One sequence's key mask, T + pad entries (u32, 1 = attend): the real tokens only.
+    pub fn key_mask_row(&self) -> Vec<u32> {
+        let t = self.tokens();
+        (0..t + self.padding()).map(|i| (i < t) as u32).collect()
+    }
+
+    /// Index of the first patch token in a sequence (after scene, CLS and registers).
+    pub fn first_patch(&self) -> usize {
+        self.scene_tokens + 1 + self.registers
     }
 
     /// The key mask [sequences, T + pad] and the zero padding [1, pad, D].
@@ -119,9 +131,7 @@ impl Encoder {
             return Ok(p.clone());
         }
         let (t, pad) = (self.tokens(), self.padding());
-        let mask: Vec<u32> = (0..sequences * (t + pad))
-            .map(|i| (i % (t + pad) < t) as u32)
-            .collect();
+        let mask = self.key_mask_row().repeat(sequences);
         let mask = Tensor::from_u32(&mask, &[sequences, t + pad])?;
         let zeros = Tensor::zeros(&[1, pad.max(1), self.dim]);
         let entry = (mask, zeros);
@@ -137,6 +147,17 @@ impl Encoder {
         images: &Tensor,
         mask: Option<(&Tensor, &Param)>,
     ) -> Result<EncoderOut> {
+        Ok(self.forward_traced(g, images, mask)?.0)
+    }
+
+    /// `forward`, also returning the last block's input [B*V, T + pad, D] (padding
+    /// included), from which `diagnose` computes that block's attention probabilities.
+    pub fn forward_traced(
+        &self,
+        g: &Graph,
+        images: &Tensor,
+        mask: Option<(&Tensor, &Param)>,
+    ) -> Result<(EncoderOut, Var)> {
         let [b, v, 3, h, w] = *images.shape() else {
             return crate::error::shape_err(
                 "encoder",
@@ -183,15 +204,18 @@ impl Encoder {
         }
         let mut x = g.concat_tokens(&parts)?;
         let km = (pad > 0).then_some(&key_mask);
+        let mut last_input = x.clone();
         for blk in &self.blocks {
+            last_input = x.clone();
             x = blk.forward_masked(g, &x, None, km)?;
         }
         let x = self.norm.forward(g, &x)?;
-        let first = self.scene_tokens + 1 + self.registers;
-        Ok(EncoderOut {
+        let first = self.first_patch();
+        let out = EncoderOut {
             scene: g.slice_tokens(&x, 0, self.scene_tokens)?,
             patches: g.slice_tokens(&x, first, first + self.patches)?,
-        })
+        };
+        Ok((out, last_input))
     }
 }
 

@@ -186,8 +186,20 @@ impl Model {
 
     /// Eval-mode planner on a batch: proposals of every head and the score logits.
     pub fn plan(&self, g: &Graph, images: &Tensor, ego: &Tensor) -> Result<planner::PlannerOut> {
-        let enc = self.encoder.forward(g, images, None)?;
-        self.planner.forward(g, &enc.scene, ego, None, None)
+        Ok(self.plan_traced(g, images, ego)?.0)
+    }
+
+    /// `plan`, also returning the encoder's outputs and the last ViT block's input
+    /// (`Encoder::forward_traced`) for diagnostics.
+    pub fn plan_traced(
+        &self,
+        g: &Graph,
+        images: &Tensor,
+        ego: &Tensor,
+    ) -> Result<(planner::PlannerOut, encoder::EncoderOut, Var)> {
+        let (enc, last_input) = self.encoder.forward_traced(g, images, None)?;
+        let out = self.planner.forward(g, &enc.scene, ego, None, None)?;
+        Ok((out, enc, last_input))
     }
 
     /// Selected proposal per sample and its trajectory [T, 3], from an eval-mode forward.

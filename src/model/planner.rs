@@ -204,18 +204,28 @@ impl Module for Planner {
 /// s_ddc + log(w_ttc s_ttc + w_ep s_ep + w_c s_c), s = sigmoid(logit), log(max(., 1e-7)).
 /// `logits` [N * 6] of one sample; ties go to the lowest index.
 pub fn select(logits: &[f32], w: &[f32; 6]) -> usize {
-    let lg = |x: f32| x.max(1e-7).ln();
-    let sig = |x: f32| 1.0 / (1.0 + (-x).exp());
     let mut best = (0, f32::NEG_INFINITY);
-    for (i, l) in logits.chunks_exact(6).enumerate() {
-        let s: Vec<f32> = l.iter().map(|&x| sig(x)).collect();
-        let v = w[0] * lg(s[0])
-            + w[1] * lg(s[1])
-            + w[2] * lg(s[2])
-            + lg(w[3] * s[3] + w[4] * s[4] + w[5] * s[5]);
+    for (i, v) in selection_scores(logits, w).into_iter().enumerate() {
         if v > best.1 {
             best = (i, v);
         }
     }
     best.0
+}
+
+/// The selection score of each proposal of one sample (logits [N, 6]), the quantity
+/// `select` maximises.
+pub fn selection_scores(logits: &[f32], w: &[f32; 6]) -> Vec<f32> {
+    let lg = |x: f32| x.max(1e-7).ln();
+    let sig = |x: f32| 1.0 / (1.0 + (-x).exp());
+    logits
+        .chunks_exact(6)
+        .map(|l| {
+            let s: Vec<f32> = l.iter().map(|&x| sig(x)).collect();
+            w[0] * lg(s[0])
+                + w[1] * lg(s[1])
+                + w[2] * lg(s[2])
+                + lg(w[3] * s[3] + w[4] * s[4] + w[5] * s[5])
+        })
+        .collect()
 }

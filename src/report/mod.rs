@@ -7,7 +7,7 @@
 pub mod pictures;
 pub mod plots;
 
-pub use pictures::{attention_overlay, topdown, TopdownView};
+pub use pictures::{attention_overlay, overlay_rgb, topdown, topdown_scored, TopdownView};
 pub use plots::{loss_curves, metric_bars, PLOT_SIZE};
 
 use crate::{Error, Result};

@@ -40,6 +40,21 @@ pub fn attention_overlay(
     wp: usize,
     out: &Path,
 ) -> Result<()> {
+    let img = overlay_rgb(rgb, w, h, attn, hp, wp, out)?;
+    save_png(img, w, h, out)
+}
+
+/// `attention_overlay`'s blended RGB8 buffer, for composing several into one picture;
+/// `out` only names the picture in errors.
+pub fn overlay_rgb(
+    rgb: &[u8],
+    w: u32,
+    h: u32,
+    attn: &[f32],
+    hp: usize,
+    wp: usize,
+    out: &Path,
+) -> Result<Vec<u8>> {
     if rgb.len() != (w * h * 3) as usize || w == 0 || h == 0 {
         return Err(Error::Data(format!(
             "attention overlay {}: image needs {w} x {h} x 3 bytes, got {}",
@@ -76,7 +91,7 @@ pub fn attention_overlay(
             }
         }
     }
-    save_png(img, w, h, out)
+    Ok(img)
 }
 
 /// The top-down view's pixel grid: x (forward) points up, y (left) points left.
@@ -144,6 +159,50 @@ pub fn topdown(
     view: &TopdownView,
     out: &Path,
 ) -> Result<()> {
+    topdown_scored(geom, proposals, &[], selected, expert, view, out)
+}
+
+/// `topdown` with each proposal coloured by its score (`heat_colour` of the score
+/// min-max normalised over the proposals: blue lowest, red highest), drawn lowest first;
+/// empty `scores` draws them all in `PROPOSAL`.
+pub fn topdown_scored(
+    geom: &SceneGeometry,
+    proposals: &[Trajectory],
+    scores: &[f32],
+    selected: Option<&Trajectory>,
+    expert: &Trajectory,
+    view: &TopdownView,
+    out: &Path,
+) -> Result<()> {
+    if !scores.is_empty() && scores.len() != proposals.len() {
+        return Err(Error::Data(format!(
+            "top-down view {}: {} scores for {} proposals",
+            out.display(),
+            scores.len(),
+            proposals.len()
+        )));
+    }
+    if let Some(i) = scores.iter().position(|s| !s.is_finite()) {
+        return Err(Error::NonFinite(format!(
+            "top-down view {}: score of proposal {i} is {}",
+            out.display(),
+            scores[i]
+        )));
+    }
+    let lo = scores.iter().copied().fold(f32::INFINITY, f32::min);
+    let hi = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let colour = |i: usize| match scores.get(i) {
+        None => PROPOSAL,
+        Some(&s) => {
+            let [r, g, b] = heat_colour(if hi > lo { (s - lo) / (hi - lo) } else { 1.0 });
+            RGBColor(r, g, b)
+        }
+    };
+    let mut order: Vec<usize> = (0..proposals.len()).collect();
+    order.sort_by(|&a, &b| {
+        let s = |i: usize| scores.get(i).copied().unwrap_or(0.0);
+        s(a).total_cmp(&s(b))
+    });
     let (w, h) = (view.width, view.height);
     let mut buf = vec![0u8; (w * h * 3) as usize];
     let what = out.display().to_string();
@@ -183,10 +242,10 @@ pub fn topdown(
         let ego = boxed(Pose2::default(), len, wid);
         root.draw(&Polygon::new(ego, EGO.filled()))
             .map_err(draw_err(&what))?;
-        for t in proposals {
+        for &i in &order {
             root.draw(&PathElement::new(
-                path(t),
-                PROPOSAL.stroke_width(PROPOSAL_WIDTH),
+                path(&proposals[i]),
+                colour(i).stroke_width(PROPOSAL_WIDTH),
             ))
             .map_err(draw_err(&what))?;
         }
