@@ -14,6 +14,7 @@ pub mod kernels;
 pub mod metrics;
 pub mod model;
 pub mod nn;
+pub mod plan;
 pub mod refine;
 pub mod report;
 pub mod rng;

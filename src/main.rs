@@ -38,6 +38,10 @@ enum Command {
     /// Evaluate a training checkpoint's planner on a split (ADE, FDE, RFS, PDMS) next to a
     /// constant-velocity baseline and the expert; prints a table and writes a JSON report.
     Eval(ntr::eval::EvalArgs),
+    /// Run a training checkpoint's planner over every sample of an MCAP log and write a copy
+    /// of the log with the plans added as Foxglove topics (/ntr/plan/selected, /ntr/plan/proposals,
+    /// /ntr/plan/scores).
+    Plan(ntr::plan::PlanArgs),
     /// Pretrain the config's ViT backbone on the synthetic images (per-patch semantic mask
     /// fractions) and write it with timm names for `backbone = "..."` in `[model]`.
     Pretrain(ntr::train::pretrain::PretrainArgs),
@@ -107,6 +111,10 @@ fn run(cli: Cli) -> ntr::Result<i32> {
         Command::Eval(args) => {
             device::init(&opts)?;
             ntr::eval::run(&args)
+        }
+        Command::Plan(args) => {
+            device::init(&opts)?;
+            ntr::plan::run(&args)
         }
         Command::Pretrain(args) => {
             device::init(&opts)?;

@@ -236,7 +236,7 @@ fn constant_velocity(s: &Sample, poses: usize, dt: f32) -> Trajectory {
     }
 }
 
-fn from_flat(flat: &[f32], dt: f32) -> Trajectory {
+pub(crate) fn from_flat(flat: &[f32], dt: f32) -> Trajectory {
     Trajectory {
         dt,
         poses: flat
@@ -251,7 +251,7 @@ fn from_flat(flat: &[f32], dt: f32) -> Trajectory {
 }
 
 /// A sample the model cannot be scored on, named with what differs from the config.
-fn check_fits(s: &Sample, cfg: &Config, origin: &str) -> Result<()> {
+pub(crate) fn check_fits(s: &Sample, cfg: &Config, origin: &str) -> Result<()> {
     let m = &cfg.model;
     let cams: Vec<&str> = s.cameras.iter().map(|c| c.calib.name.as_str()).collect();
     let differs = |what: String| {
@@ -275,6 +275,15 @@ fn check_fits(s: &Sample, cfg: &Config, origin: &str) -> Result<()> {
     Ok(())
 }
 
+/// The training checkpoint's config and its planner-only model with the checkpoint's weights.
+pub fn load_planner(ck_path: &Path) -> Result<(Config, Model)> {
+    let ck = Checkpoint::load(ck_path)?;
+    let cfg = state::config_of(&ck)?;
+    let model = Model::planner_only(&cfg.model, cfg.train.seed)?;
+    state::load_model(&ck, &model)?;
+    Ok((cfg, model))
+}
+
 /// Evaluate the checkpoint at `ck_path` on `split` of `data` (default: the config's data,
 /// else the embedded dataset).
 pub fn evaluate(
@@ -284,10 +293,7 @@ pub fn evaluate(
     refine_qp: bool,
     batch: usize,
 ) -> Result<EvalReport> {
-    let ck = Checkpoint::load(ck_path)?;
-    let cfg = state::config_of(&ck)?;
-    let model = Model::planner_only(&cfg.model, cfg.train.seed)?;
-    state::load_model(&ck, &model)?;
+    let (cfg, model) = load_planner(ck_path)?;
     let root = data::data_root(&cfg, data)?;
     let loader = data::loader(&cfg, &root, split, batch.max(1), false)?;
     let (t, dt) = (cfg.model.poses, cfg.model.pose_dt);

@@ -200,19 +200,28 @@ impl Module for Planner {
     }
 }
 
-/// The selection rule: argmax over proposals of w_nc log s_nc + w_dac log s_dac + w_ddc log
-/// s_ddc + log(w_ttc s_ttc + w_ep s_ep + w_c s_c), s = sigmoid(logit), log(max(., 1e-7)).
+/// The selection score of one proposal, `logits` [6] in `SUBSCORES` order: w_nc log s_nc +
+/// w_dac log s_dac + w_ddc log s_ddc + log(w_ttc s_ttc + w_ep s_ep + w_c s_c),
+/// s = sigmoid(logit), log(max(., 1e-7)).
+pub fn selection_score(logits: &[f32], w: &[f32; 6]) -> f32 {
+    let lg = |x: f32| x.max(1e-7).ln();
+    let s: Vec<f32> = logits.iter().map(|&x| sigmoid(x)).collect();
+    w[0] * lg(s[0])
+        + w[1] * lg(s[1])
+        + w[2] * lg(s[2])
+        + lg(w[3] * s[3] + w[4] * s[4] + w[5] * s[5])
+}
+
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// The selection rule: argmax over proposals of `selection_score`.
 /// `logits` [N * 6] of one sample; ties go to the lowest index.
 pub fn select(logits: &[f32], w: &[f32; 6]) -> usize {
-    let lg = |x: f32| x.max(1e-7).ln();
-    let sig = |x: f32| 1.0 / (1.0 + (-x).exp());
     let mut best = (0, f32::NEG_INFINITY);
     for (i, l) in logits.chunks_exact(6).enumerate() {
-        let s: Vec<f32> = l.iter().map(|&x| sig(x)).collect();
-        let v = w[0] * lg(s[0])
-            + w[1] * lg(s[1])
-            + w[2] * lg(s[2])
-            + lg(w[3] * s[3] + w[4] * s[4] + w[5] * s[5]);
+        let v = selection_score(l, w);
         if v > best.1 {
             best = (i, v);
         }

@@ -45,7 +45,16 @@ pub fn loader(
     } else {
         root.to_path_buf()
     };
-    let lc = LoaderConfig {
+    Loader::from_mcap(
+        &path,
+        &read_options(cfg),
+        &loader_config(cfg, batch, shuffle),
+    )
+}
+
+/// Batches of `batch` samples at the model's image size and patch grid.
+pub fn loader_config(cfg: &Config, batch: usize, shuffle: bool) -> LoaderConfig {
+    LoaderConfig {
         batch_size: batch,
         width: cfg.model.image_width as u32,
         height: cfg.model.image_height as u32,
@@ -54,6 +63,5 @@ pub fn loader(
         seed: cfg.train.seed,
         drop_last: false,
         ..LoaderConfig::default()
-    };
-    Loader::from_mcap(&path, &read_options(cfg), &lc)
+    }
 }

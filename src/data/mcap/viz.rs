@@ -247,3 +247,54 @@ pub fn poses_in_frame(tr: &Trajectory, ts: fm::Timestamp) -> fm::PosesInFrame {
             .collect(),
     }
 }
+
+/// Trajectory proposals in the ego frame, one line strip per proposal (entity `proposal/<i>`,
+/// metadata `score` and `selected`): the others in orange with opacity `0.15 + 0.85 *
+/// brightness[i]` (brightness in [0, 1], 1 for the best), the selected one in green, thicker
+/// and opaque. It first deletes every entity of the previous update.
+pub fn proposals_update(
+    proposals: &[Trajectory],
+    scores: &[f32],
+    brightness: &[f64],
+    selected: usize,
+    ts: fm::Timestamp,
+) -> fm::SceneUpdate {
+    use fm::line_primitive::Type;
+    let entities = proposals
+        .iter()
+        .zip(scores.iter().zip(brightness))
+        .enumerate()
+        .map(|(i, (tr, (score, b)))| {
+            let chosen = i == selected;
+            let (thickness, color) = if chosen {
+                (0.4, rgba(0.1, 1.0, 0.3, 1.0))
+            } else {
+                (0.15, rgba(1.0, 0.6, 0.1, 0.15 + 0.85 * b.clamp(0.0, 1.0)))
+            };
+            // from the ego origin, the trajectory's start
+            let points = std::iter::once(glam::Vec2::ZERO)
+                .chain(tr.poses.iter().map(|p| glam::Vec2::new(p.x, p.y)))
+                .map(|p| point(p, if chosen { 0.12 } else { 0.1 }))
+                .collect();
+            fm::SceneEntity {
+                timestamp: Some(ts),
+                frame_id: "ego".into(),
+                id: format!("proposal/{i}"),
+                metadata: meta(&[
+                    ("score", score.to_string()),
+                    ("selected", chosen.to_string()),
+                ]),
+                lines: vec![line(Type::LineStrip, points, thickness, color)],
+                ..Default::default()
+            }
+        })
+        .collect();
+    fm::SceneUpdate {
+        deletions: vec![fm::SceneEntityDeletion {
+            timestamp: Some(ts),
+            r#type: fm::scene_entity_deletion::Type::All as i32,
+            id: String::new(),
+        }],
+        entities,
+    }
+}

@@ -45,11 +45,11 @@ pub struct SampleWriter {
     last_time: Option<u64>,
 }
 
-fn proto_schema<T: foxglove::Encode>() -> foxglove::Schema {
+pub(crate) fn proto_schema<T: foxglove::Encode>() -> foxglove::Schema {
     T::get_schema().expect("foxglove message types carry their schema")
 }
 
-fn timestamp(ns: u64) -> fm::Timestamp {
+pub(crate) fn timestamp(ns: u64) -> fm::Timestamp {
     fm::Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32)
 }
 
@@ -58,20 +58,26 @@ fn finite_poses(p: &[Pose2]) -> bool {
         .all(|p| p.x.is_finite() && p.y.is_finite() && p.heading.is_finite())
 }
 
+/// The mcap writer settings of `opts`: chunked and compressed, the file's `profile`, ntr as
+/// the library.
+pub(crate) fn mcap_options(opts: &WriterOptions, profile: &str) -> mcap::WriteOptions {
+    let compression = match opts.compression {
+        Compression::None => None,
+        Compression::Zstd => Some(mcap::Compression::Zstd),
+        Compression::Lz4 => Some(mcap::Compression::Lz4),
+    };
+    mcap::WriteOptions::new()
+        .compression(compression)
+        .chunk_size(Some(opts.chunk_size.max(1024)))
+        .profile(profile)
+        .library(concat!("ntr ", env!("CARGO_PKG_VERSION")))
+}
+
 impl SampleWriter {
     pub fn create(path: &Path, opts: &WriterOptions) -> Result<Self> {
         let file = File::create(path)
             .map_err(|e| data_err(format!("{}: cannot create: {e}", path.display())))?;
-        let compression = match opts.compression {
-            Compression::None => None,
-            Compression::Zstd => Some(mcap::Compression::Zstd),
-            Compression::Lz4 => Some(mcap::Compression::Lz4),
-        };
-        let mcap = mcap::WriteOptions::new()
-            .compression(compression)
-            .chunk_size(Some(opts.chunk_size.max(1024)))
-            .profile("ntr")
-            .library(concat!("ntr ", env!("CARGO_PKG_VERSION")))
+        let mcap = mcap_options(opts, "ntr")
             .create(BufWriter::new(file))
             .map_err(|e| data_err(format!("{}: {e}", path.display())))?;
         Ok(SampleWriter {

@@ -1,0 +1,149 @@
+//! `ntr plan`: a checkpoint's planner over every sample of a log, written back into a copy
+//! of the log (every input record copied through) as Foxglove topics at the sample times:
+//! the selected trajectory, every proposal coloured by its score, and the scores as JSON.
+mod copy;
+mod infer;
+pub mod topics;
+
+pub use copy::CopyCounts;
+pub use infer::SamplePlan;
+
+use crate::data::loader::make_batch;
+use crate::data::mcap::open_samples;
+use crate::eval::{check_fits, load_planner};
+use crate::train::data;
+use crate::{Error, Result};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+#[derive(clap::Args, Debug)]
+pub struct PlanArgs {
+    /// Training checkpoint (`step-*.safetensors` of `ntr train`).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// The log: an MCAP file of `ntr gen-data`, or a nuScenes-style one `ntr data-info` reads.
+    #[arg(long)]
+    pub mcap: PathBuf,
+    /// Output MCAP [default: the log with `.plan.mcap`].
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Inference batch size.
+    #[arg(long, default_value_t = 8)]
+    pub batch: usize,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct PlanSummary {
+    pub out: PathBuf,
+    pub samples: usize,
+    pub copied: CopyCounts,
+}
+
+/// `in.mcap` -> `in.plan.mcap`.
+pub fn default_out(input: &Path) -> PathBuf {
+    input.with_extension("plan.mcap")
+}
+
+fn progress_bar() -> indicatif::ProgressBar {
+    if crate::device::DeviceOptions::from_env().quiet {
+        return indicatif::ProgressBar::hidden();
+    }
+    let b = indicatif::ProgressBar::no_length();
+    b.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} plan {pos} samples {elapsed_precise} ({per_sec}) {msg}",
+        )
+        .expect("template"),
+    );
+    b
+}
+
+/// Plan every sample of `input` (log-time order, batches of `batch`) with the checkpoint's
+/// planner, in memory.
+pub fn plan_samples(
+    ck_path: &Path,
+    input: &Path,
+    batch: usize,
+    bar: &indicatif::ProgressBar,
+) -> Result<Vec<SamplePlan>> {
+    let (cfg, model) = load_planner(ck_path)?;
+    let lc = data::loader_config(&cfg, batch.max(1), false);
+    let origin = input.display().to_string();
+    let mut plans = Vec::new();
+    let mut pending = Vec::with_capacity(lc.batch_size);
+    let mut samples = open_samples(input, &data::read_options(&cfg))?.peekable();
+    while let Some(s) = samples.next() {
+        let s = s?;
+        check_fits(&s, &cfg, &origin)?;
+        pending.push(Arc::new(s));
+        if pending.len() == lc.batch_size || samples.peek().is_none() {
+            let hb = make_batch(std::mem::take(&mut pending), &lc)?;
+            plans.extend(infer::plan_batch(&model, &hb)?);
+            bar.set_position(plans.len() as u64);
+        }
+    }
+    if plans.is_empty() {
+        return Err(Error::Data(format!("{origin}: no samples to plan")));
+    }
+    Ok(plans)
+}
+
+/// Plan `input` and write `out` (default `default_out`): the log with the `topics` added.
+pub fn plan_log(
+    ck_path: &Path,
+    input: &Path,
+    out: Option<&Path>,
+    batch: usize,
+) -> Result<PlanSummary> {
+    let out = out.map_or_else(|| default_out(input), Path::to_path_buf);
+    if !input.is_file() {
+        return Err(Error::Data(format!(
+            "{}: not an MCAP file",
+            input.display()
+        )));
+    }
+    if out.canonicalize().ok() == input.canonicalize().ok() {
+        return Err(Error::Data(format!(
+            "{}: the output would replace the log",
+            out.display()
+        )));
+    }
+    let bar = progress_bar();
+    let plans = plan_samples(ck_path, input, batch, &bar)?;
+    bar.set_message(format!("writing {}", out.display()));
+    let mut added = Vec::with_capacity(plans.len() * 3);
+    for p in &plans {
+        added.extend(topics::messages(p)?);
+    }
+    let bytes = std::fs::read(input)
+        .map_err(|e| Error::Data(format!("{}: cannot read: {e}", input.display())))?;
+    let copied = copy::copy_with(input, &bytes, &out, &topics::channels(), &added)?;
+    bar.finish_and_clear();
+    Ok(PlanSummary {
+        out,
+        samples: plans.len(),
+        copied,
+    })
+}
+
+/// `ntr plan`: plan the log, print a one-line summary.
+pub fn run(args: &PlanArgs) -> Result<i32> {
+    let s = plan_log(
+        &args.checkpoint,
+        &args.mcap,
+        args.out.as_deref(),
+        args.batch,
+    )?;
+    let c = &s.copied;
+    println!(
+        "planned {} samples: {} messages copied, {} added on {}, {}, {} -> {}",
+        s.samples,
+        c.messages,
+        c.added,
+        topics::SELECTED,
+        topics::PROPOSALS,
+        topics::SCORES,
+        s.out.display()
+    );
+    Ok(0)
+}
