@@ -372,3 +372,142 @@ fn plan_errors_name_the_file() {
     assert!(err.contains("junk.mcap"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A nuScenes-to-MCAP style log of `seconds`: `/tf` map -> base_link at 20 Hz (driving along
+/// x at 5 m/s), one camera `/CAM_FRONT/...` at 2 Hz with its calibration and extrinsics.
+fn write_nuscenes_like(path: &Path, seconds: u64) {
+    let mut w = mcap::Writer::new(std::io::BufWriter::new(
+        std::fs::File::create(path).unwrap(),
+    ))
+    .unwrap();
+    let mut chans: BTreeMap<String, u16> = BTreeMap::new();
+    let mut log = |topic: &str, t: u64, s: foxglove::Schema, data: Vec<u8>| {
+        let id = *chans.entry(topic.into()).or_insert_with(|| {
+            let sid = w.add_schema(&s.name, "protobuf", &s.data).unwrap();
+            w.add_channel(sid, topic, "protobuf", &BTreeMap::new())
+                .unwrap()
+        });
+        let header = mcap::records::MessageHeader {
+            channel_id: id,
+            sequence: 0,
+            log_time: t,
+            publish_time: t,
+        };
+        w.write_to_known_channel(&header, &data).unwrap();
+    };
+    use foxglove::Encode as _;
+    let (t0, ms) = (1_600_000_000_000_000_000u64, 1_000_000u64);
+    let q = |z: f64, w: f64| {
+        Some(fm::Quaternion {
+            x: 0.0,
+            y: 0.0,
+            z,
+            w,
+        })
+    };
+    let tf = |parent: &str, child: &str, x: f64, ts| fm::FrameTransform {
+        timestamp: ts,
+        parent_frame_id: parent.into(),
+        child_frame_id: child.into(),
+        translation: Some(fm::Vector3 { x, y: 0.0, z: 0.0 }),
+        rotation: q(0.0, 1.0),
+    };
+    let mut png = Vec::new();
+    image::RgbImage::from_pixel(32, 16, image::Rgb([90, 120, 200]))
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .unwrap();
+    for i in 0..=seconds * 20 {
+        let t = t0 + i * 50 * ms;
+        let ts = Some(fm::Timestamp::new(
+            (t / 1_000_000_000) as u32,
+            (t % 1_000_000_000) as u32,
+        ));
+        let pose = tf("map", "base_link", 5.0 * (i as f64 * 0.05), ts);
+        log(
+            "/tf",
+            t,
+            fm::FrameTransform::get_schema().unwrap(),
+            pose.encode_to_vec(),
+        );
+        if i % 10 != 0 || i == seconds * 20 {
+            continue;
+        }
+        let cam = tf("base_link", "cam_front", 1.5, ts);
+        log(
+            "/tf",
+            t,
+            fm::FrameTransform::get_schema().unwrap(),
+            cam.encode_to_vec(),
+        );
+        let img = fm::CompressedImage {
+            timestamp: ts,
+            frame_id: "cam_front".into(),
+            data: png.clone().into(),
+            format: "png".into(),
+        };
+        log(
+            "/CAM_FRONT/image_rect_compressed",
+            t,
+            fm::CompressedImage::get_schema().unwrap(),
+            img.encode_to_vec(),
+        );
+        let calib = fm::CameraCalibration {
+            timestamp: ts,
+            frame_id: "cam_front".into(),
+            width: 32,
+            height: 16,
+            k: vec![20.0, 0.0, 16.0, 0.0, 20.0, 8.0, 0.0, 0.0, 1.0],
+            ..Default::default()
+        };
+        log(
+            "/CAM_FRONT/camera_info",
+            t,
+            fm::CameraCalibration::get_schema().unwrap(),
+            calib.encode_to_vec(),
+        );
+    }
+    drop(log);
+    w.finish().unwrap();
+}
+
+/// A nuScenes-style log: one plan per sample the reader derives (those with 2 s of future).
+#[test]
+fn plan_reads_nuscenes_style_logs() {
+    ntr::device::gpu();
+    let (dir, ck, _) = fixture("nusc", common::tiny_model(&["front"], 4));
+    let log = dir.join("NuScenes-v1.0-mini-scene-0061.mcap");
+    write_nuscenes_like(&log, 4);
+    let picks = selections(&ck, &log, 3);
+    assert_eq!(
+        picks.len(),
+        5,
+        "camera frames at 0, 0.5, .. 3.5 s; 2 s of future up to 2 s"
+    );
+    let s = plan_log(&ck, &log, None, 3).unwrap();
+    assert_eq!(s.samples, 5);
+    let (input, output) = (topics_of(&log), topics_of(&s.out));
+    for (topic, want) in &input {
+        assert_eq!(
+            output.get(topic),
+            Some(want),
+            "{topic} differs in the output"
+        );
+    }
+    assert_eq!(output.len(), input.len() + 3);
+    let sel = &output[topics::SELECTED].4;
+    assert_eq!(
+        sel.iter().map(|m| m.1).collect::<Vec<_>>(),
+        picks.iter().map(|p| p.0).collect::<Vec<_>>()
+    );
+    for (m, (_, _, poses)) in sel.iter().zip(&picks) {
+        let m = fm::PosesInFrame::decode(&m.3[..]).unwrap();
+        let got: Vec<f32> = m
+            .poses
+            .iter()
+            .map(|p| p.position.unwrap().x as f32)
+            .collect();
+        let want: Vec<f32> = poses.chunks_exact(3).map(|p| p[0]).collect();
+        assert_eq!(got, want);
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
