@@ -286,8 +286,11 @@ fn plan_keeps_attachments_and_metadata() {
             .profile("custom")
             .create(f)
             .unwrap();
-        for m in mcap::MessageStream::new(&bytes).unwrap() {
-            w.write(&m.unwrap()).unwrap();
+        // publish times and sequence numbers of their own, to be kept
+        for (k, m) in mcap::MessageStream::new(&bytes).unwrap().enumerate() {
+            let m = m.unwrap();
+            let publish_time = m.log_time + 1 + k as u64;
+            w.write(&mcap::Message { sequence: 1000 + k as u32, publish_time, ..m }).unwrap();
         }
         w.attach(&mcap::Attachment {
             log_time: 7,
@@ -309,6 +312,10 @@ fn plan_keeps_attachments_and_metadata() {
     }
     let s = plan_log(&ck, &extra, None, 3).unwrap();
     assert_eq!((s.copied.attachments, s.copied.metadata), (1, 1));
+    let (input, output) = (topics_of(&extra), topics_of(&s.out));
+    for (topic, want) in &input {
+        assert_eq!(output.get(topic), Some(want), "{topic} differs in the output");
+    }
     let bytes = std::fs::read(&s.out).unwrap();
     let (mut attachments, mut metadata, mut channels, mut profile) = (vec![], vec![], vec![], None);
     for r in mcap::read::ChunkFlattener::new(&bytes).unwrap() {
