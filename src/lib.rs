@@ -16,6 +16,7 @@ pub mod metrics;
 pub mod model;
 pub mod nn;
 pub mod progress;
+pub mod plan;
 pub mod refine;
 pub mod report;
 pub mod rng;

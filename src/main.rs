@@ -42,6 +42,10 @@ enum Command {
     /// rank per camera), the scene tokens' last-block attention over the image patches and
     /// top-down views of the proposals; prints a table, writes diagnose.json and PNGs.
     Diagnose(ntr::diagnose::DiagnoseArgs),
+    /// Run a training checkpoint's planner over every sample of an MCAP log and write a copy
+    /// of the log with the plans added as Foxglove topics (/ntr/plan/selected, /ntr/plan/proposals,
+    /// /ntr/plan/scores).
+    Plan(ntr::plan::PlanArgs),
     /// Pretrain the config's ViT backbone on the synthetic images (per-patch semantic mask
     /// fractions) and write it with timm names for `backbone = "..."` in `[model]`.
     Pretrain(ntr::train::pretrain::PretrainArgs),
@@ -115,6 +119,10 @@ fn run(cli: Cli) -> ntr::Result<i32> {
         Command::Diagnose(args) => {
             device::init(&opts)?;
             ntr::diagnose::run(&args)
+        }
+        Command::Plan(args) => {
+            device::init(&opts)?;
+            ntr::plan::run(&args)
         }
         Command::Pretrain(args) => {
             device::init(&opts)?;

@@ -9,11 +9,11 @@ pub fn bar(len: Option<u64>, what: &str) -> indicatif::ProgressBar {
     let (b, template) = match len {
         Some(n) => (
             indicatif::ProgressBar::new(n),
-            format!("{what} {{pos}}/{{len}} [{{bar:30}}] {{elapsed_precise}} ETA {{eta_precise}} {{msg}}"),
+            format!("{what} {{pos}}/{{len}} [{{bar:30}}] {{elapsed_precise}} ({{per_sec}}) ETA {{eta_precise}} {{msg}}"),
         ),
         None => (
             indicatif::ProgressBar::new_spinner(),
-            format!("{{spinner}} {what} {{pos}} {{elapsed_precise}} {{msg}}"),
+            format!("{{spinner}} {what} {{pos}} {{elapsed_precise}} ({{per_sec}}) {{msg}}"),
         ),
     };
     b.set_style(

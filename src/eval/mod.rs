@@ -275,6 +275,15 @@ pub(crate) fn check_fits(s: &Sample, cfg: &Config, origin: &str) -> Result<()> {
     Ok(())
 }
 
+/// The training checkpoint's config and its planner-only model with the checkpoint's weights.
+pub fn load_planner(ck_path: &Path) -> Result<(Config, Model)> {
+    let ck = Checkpoint::load(ck_path)?;
+    let cfg = state::config_of(&ck)?;
+    let model = Model::planner_only(&cfg.model, cfg.train.seed)?;
+    state::load_model(&ck, &model)?;
+    Ok((cfg, model))
+}
+
 /// A training checkpoint's planner-only model and an unshuffled loader over a split.
 pub(crate) struct Opened {
     pub cfg: Config,
@@ -291,10 +300,7 @@ pub(crate) fn open(
     split: &str,
     batch: usize,
 ) -> Result<Opened> {
-    let ck = Checkpoint::load(ck_path)?;
-    let cfg = state::config_of(&ck)?;
-    let model = Model::planner_only(&cfg.model, cfg.train.seed)?;
-    state::load_model(&ck, &model)?;
+    let (cfg, model) = load_planner(ck_path)?;
     let root = data::data_root(&cfg, data)?;
     let loader = data::loader(&cfg, &root, split, batch.max(1), false)?;
     Ok(Opened {

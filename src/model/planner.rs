@@ -200,8 +200,23 @@ impl Module for Planner {
     }
 }
 
-/// The selection rule: argmax over proposals of w_nc log s_nc + w_dac log s_dac + w_ddc log
-/// s_ddc + log(w_ttc s_ttc + w_ep s_ep + w_c s_c), s = sigmoid(logit), log(max(., 1e-7)).
+/// The selection score of one proposal, `logits` [6] in `SUBSCORES` order: w_nc log s_nc +
+/// w_dac log s_dac + w_ddc log s_ddc + log(w_ttc s_ttc + w_ep s_ep + w_c s_c),
+/// s = sigmoid(logit), log(max(., 1e-7)).
+pub fn selection_score(logits: &[f32], w: &[f32; 6]) -> f32 {
+    let lg = |x: f32| x.max(1e-7).ln();
+    let s: Vec<f32> = logits.iter().map(|&x| sigmoid(x)).collect();
+    w[0] * lg(s[0])
+        + w[1] * lg(s[1])
+        + w[2] * lg(s[2])
+        + lg(w[3] * s[3] + w[4] * s[4] + w[5] * s[5])
+}
+
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// The selection rule: argmax over proposals of `selection_score`.
 /// `logits` [N * 6] of one sample; ties go to the lowest index.
 pub fn select(logits: &[f32], w: &[f32; 6]) -> usize {
     let mut best = (0, f32::NEG_INFINITY);
@@ -216,16 +231,5 @@ pub fn select(logits: &[f32], w: &[f32; 6]) -> usize {
 /// The selection score of each proposal of one sample (logits [N, 6]), the quantity
 /// `select` maximises.
 pub fn selection_scores(logits: &[f32], w: &[f32; 6]) -> Vec<f32> {
-    let lg = |x: f32| x.max(1e-7).ln();
-    let sig = |x: f32| 1.0 / (1.0 + (-x).exp());
-    logits
-        .chunks_exact(6)
-        .map(|l| {
-            let s: Vec<f32> = l.iter().map(|&x| sig(x)).collect();
-            w[0] * lg(s[0])
-                + w[1] * lg(s[1])
-                + w[2] * lg(s[2])
-                + lg(w[3] * s[3] + w[4] * s[4] + w[5] * s[5])
-        })
-        .collect()
+    logits.chunks_exact(6).map(|l| selection_score(l, w)).collect()
 }

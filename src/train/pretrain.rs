@@ -254,7 +254,7 @@ pub fn pretrain(
     let log_file = log_path(out);
     let mut log = std::fs::File::create(&log_file)
         .map_err(|e| Error::Config(format!("{}: {e}", log_file.display())))?;
-    let bar = progress.then(|| progress_bar(steps));
+    let bar = progress.then(|| crate::progress::bar(Some(steps as u64), "pretrain"));
     let mut means = MeanFractions::default();
     let (mut first_loss, mut last_loss) = (f32::NAN, f32::NAN);
     let (mut step, mut epoch, mut samples) = (0, 0, 0usize);
@@ -351,18 +351,6 @@ pub fn pretrain(
         tensors: tensors.len(),
         log: log_file,
     })
-}
-
-fn progress_bar(total: usize) -> indicatif::ProgressBar {
-    let b = indicatif::ProgressBar::new(total as u64);
-    b.set_style(
-        indicatif::ProgressStyle::with_template(
-            "pretrain {pos}/{len} [{bar:30}] {elapsed_precise} ETA {eta_precise} {msg}",
-        )
-        .expect("template")
-        .progress_chars("=> "),
-    );
-    b
 }
 
 /// `ntr pretrain`.
