@@ -3,6 +3,7 @@
 //!
 //! Layers, bottom up: `device` (adapter, pool, recorder), `tensor`, `kernels` (host wrappers
 //! over `shaders/*.wgsl`), `autodiff`, `nn`, then the model, `data`, training and the CLI.
+pub mod ablate;
 pub mod autodiff;
 pub mod checkpoint;
 pub mod data;

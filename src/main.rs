@@ -41,6 +41,10 @@ enum Command {
     /// Pretrain the config's ViT backbone on the synthetic images (per-patch semantic mask
     /// fractions) and write it with timm names for `backbone = "..."` in `[model]`.
     Pretrain(ntr::train::pretrain::PretrainArgs),
+    /// The paper's core ablation: train the five arms (same seed, data and budget; resumable),
+    /// evaluate each (RFS, ADE, PDMS, scene-token rank and similarity) and write the table,
+    /// its JSON and the loss and metric plots.
+    Ablate(ntr::ablate::AblateArgs),
 }
 
 fn device_options(cli: &Cli) -> DeviceOptions {
@@ -111,6 +115,10 @@ fn run(cli: Cli) -> ntr::Result<i32> {
         Command::Pretrain(args) => {
             device::init(&opts)?;
             ntr::train::pretrain::run(&args)
+        }
+        Command::Ablate(args) => {
+            device::init(&opts)?;
+            ntr::ablate::run(&args)
         }
     }
 }

@@ -1,0 +1,313 @@
+//! `ntr ablate`: the paper's core ablation (Table 4) on this engine. The arms train one after
+//! another with the same config, data and budget, for seeds `train.seed + 0..K`, each in
+//! `OUT/<arm>/seed-<s>/` through `train::run::train`; a rerun skips finished arms and resumes
+//! partial ones. Every finished arm is then evaluated on a split (RFS, ADE at the last whole
+//! second, PDMS: `eval::evaluate`) with the scene-token diagnostics
+//! (`diagnose::token_diagnostics`), and the table, its JSON and the plots go to OUT.
+mod runs;
+mod table;
+
+pub use runs::{run_arm, ArmRun, RunStatus};
+pub use table::{render, ArmRow, Stat};
+
+use crate::checkpoint::write_atomic;
+use crate::model::{Arm, Config};
+use crate::train::data::data_root;
+use crate::train::run::RunOptions;
+use crate::{Error, Result};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct AblateArgs {
+    /// A preset (`small`, `vit-s14`) or a TOML file; its arm and seed are set per run.
+    #[arg(long, default_value = "small")]
+    pub config: String,
+    /// Optimizer steps per arm and seed (overrides the config).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Seeds per arm: train.seed, train.seed + 1, ...
+    #[arg(long, default_value_t = 1)]
+    pub seeds: usize,
+    /// Data directory with train/val/test splits (default: the config's, else the embedded dataset).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Output directory: one run directory per arm and seed, the table and the plots.
+    #[arg(long, default_value = "runs/ablate")]
+    pub out: PathBuf,
+    /// Comma-separated arms (default: all five, in the paper's order).
+    #[arg(long, value_delimiter = ',')]
+    pub arms: Vec<String>,
+    /// Split folder the finished arms are evaluated on.
+    #[arg(long, default_value = "test")]
+    pub split: String,
+    /// Inference batch size of the evaluation and the token diagnostics.
+    #[arg(long, default_value_t = 8)]
+    pub eval_batch: usize,
+    /// Token diagnostics on at most this many samples of the split (default: all).
+    #[arg(long)]
+    pub token_samples: Option<usize>,
+}
+
+/// How an ablation is driven (the CLI and tests).
+#[derive(Clone, Debug)]
+pub struct AblateOptions {
+    /// How the config was named (for the table's budget line).
+    pub config_name: String,
+    pub data: Option<PathBuf>,
+    pub out: PathBuf,
+    pub arms: Vec<Arm>,
+    pub seeds: usize,
+    pub split: String,
+    pub eval_batch: usize,
+    pub token_samples: Option<usize>,
+    pub progress: bool,
+    /// Ctrl-C: the current arm saves and stops; nothing after it runs.
+    pub stop: Option<Arc<AtomicBool>>,
+}
+
+/// One finished run's scores on the split.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct SeedMetrics {
+    pub rfs: f64,
+    /// ADE at `Budget::ade_horizon_s`.
+    pub ade: f64,
+    pub pdms: f64,
+    pub effective_rank: f64,
+    pub similarity: f64,
+}
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Budget {
+    pub config: String,
+    pub steps: usize,
+    pub batch: usize,
+    pub data: String,
+    pub seeds: Vec<u64>,
+    pub split: String,
+    pub eval_samples: usize,
+    pub rfs_samples: usize,
+    pub pdm_samples: usize,
+    pub rfs_horizons: Vec<f32>,
+    pub ade_horizon_s: f32,
+    pub token_samples: usize,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct SeedResult {
+    #[serde(flatten)]
+    pub run: ArmRun,
+    pub metrics: Option<SeedMetrics>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Ablation {
+    pub budget: Budget,
+    pub runs: Vec<SeedResult>,
+    pub rows: Vec<ArmRow>,
+    /// Ctrl-C stopped an arm: nothing was evaluated or written.
+    pub interrupted: bool,
+    /// The table (`ablation.md`, `ablation.json`) and the plots written.
+    pub files: Vec<PathBuf>,
+}
+
+/// Loss terms plotted, one PNG each.
+pub const LOSS_KEYS: [&str; 4] = ["total", "traj", "score", "rec"];
+
+fn say(opts: &AblateOptions, msg: String) {
+    if opts.progress {
+        eprintln!("ablate: {msg}");
+    }
+}
+
+/// Train, evaluate and tabulate the arms of `opts` with `cfg`'s model, data and budget.
+pub fn ablate(cfg: &Config, opts: &AblateOptions) -> Result<Ablation> {
+    if opts.arms.is_empty() || opts.seeds == 0 {
+        return Err(Error::Config("ablate: needs at least one arm and one seed".into()));
+    }
+    let mut cfg = cfg.clone();
+    let root = data_root(&cfg, opts.data.as_deref())?;
+    // the data is part of what a run directory must match
+    cfg.train.data = Some(root.display().to_string());
+    let seeds: Vec<u64> = (0..opts.seeds as u64).map(|k| cfg.train.seed + k).collect();
+    let mut budget = Budget {
+        config: opts.config_name.clone(),
+        steps: cfg.train.steps,
+        batch: cfg.train.batch_size,
+        data: root.display().to_string(),
+        seeds: seeds.clone(),
+        split: opts.split.clone(),
+        ..Budget::default()
+    };
+    let train_opts = RunOptions {
+        progress: opts.progress,
+        stop: opts.stop.clone(),
+        ..RunOptions::default()
+    };
+    let total = seeds.len() * opts.arms.len();
+    let mut trained = vec![];
+    for &seed in &seeds {
+        for &arm in &opts.arms {
+            let mut c = cfg.clone();
+            c.train.arm = arm;
+            c.train.seed = seed;
+            let dir = opts.out.join(arm.name()).join(format!("seed-{seed}"));
+            say(opts, format!("[{}/{total}] {} seed {seed} in {}", trained.len() + 1, arm.name(), dir.display()));
+            let run = run_arm(&c, &dir, &train_opts)?;
+            if run.status == RunStatus::Skipped {
+                say(opts, format!("{} already has its step-{} checkpoint: skipped", dir.display(), run.steps_done));
+            }
+            let stopped = run.status == RunStatus::Interrupted;
+            trained.push(run);
+            if stopped || opts.stop.as_ref().is_some_and(|s| s.load(Ordering::SeqCst)) {
+                let runs = trained.into_iter().map(|run| SeedResult { run, metrics: None }).collect();
+                return Ok(Ablation { budget, runs, rows: vec![], interrupted: true, files: vec![] });
+            }
+        }
+    }
+    let mut runs = vec![];
+    let mut per_seed = vec![];
+    for run in trained {
+        let ck = run.checkpoint.clone().ok_or_else(|| {
+            Error::Config(format!("ablate: {} has no checkpoint", run.run_dir.display()))
+        })?;
+        say(opts, format!("evaluating {} on {}", ck.display(), opts.split));
+        let m = measure(&ck, &root, opts, &mut budget)?;
+        per_seed.push((run.arm, m, run.train_wall_s));
+        runs.push(SeedResult { run, metrics: Some(m) });
+    }
+    let rows = table::rows(&opts.arms, &per_seed);
+    let mut a = Ablation { budget, runs, rows, interrupted: false, files: vec![] };
+    a.files = write_outputs(&a, &opts.out)?;
+    Ok(a)
+}
+
+/// Scores of one checkpoint on the split; fills the budget's sample counts and horizons.
+fn measure(ck: &Path, root: &Path, opts: &AblateOptions, budget: &mut Budget) -> Result<SeedMetrics> {
+    let r = crate::eval::evaluate(ck, Some(root), &opts.split, false, opts.eval_batch)?;
+    let m = r.row("model").ok_or_else(|| Error::Data(format!("{}: eval has no model row", ck.display())))?;
+    // ADE at the last whole second; all poses when the horizon is under a second
+    let (horizon, ade) = m
+        .ade
+        .last()
+        .map(|&(s, a)| (s, a))
+        .unwrap_or((r.poses as f32 * r.pose_dt, m.ade_all));
+    let t = crate::diagnose::token_diagnostics(ck, Some(root), &opts.split, opts.eval_batch, opts.token_samples)?;
+    budget.eval_samples = r.samples;
+    budget.rfs_samples = m.rfs_samples;
+    budget.pdm_samples = m.pdm_samples;
+    budget.rfs_horizons = r.rfs_horizons.clone();
+    budget.ade_horizon_s = horizon;
+    budget.token_samples = t.samples;
+    Ok(SeedMetrics {
+        rfs: m.rfs,
+        ade,
+        pdms: m.pdm.pdms,
+        effective_rank: t.mean.effective_rank,
+        similarity: t.mean.similarity,
+    })
+}
+
+/// `ablation.md`, `ablation.json`, `loss-<term>.png` and `metrics.png` in `out`.
+fn write_outputs(a: &Ablation, out: &Path) -> Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(out)?;
+    let md = out.join("ablation.md");
+    write_atomic(&md, render(a).as_bytes())?;
+    let json = out.join("ablation.json");
+    let text = serde_json::to_string_pretty(a).map_err(|e| Error::Config(format!("ablation json: {e}")))?;
+    write_atomic(&json, text.as_bytes())?;
+    let mut files = vec![md, json];
+    let several = a.budget.seeds.len() > 1;
+    let labels: Vec<(String, PathBuf)> = a
+        .runs
+        .iter()
+        .map(|r| {
+            let label = if several {
+                format!("{} s{}", r.run.arm.name(), r.run.seed)
+            } else {
+                r.run.arm.name().to_string()
+            };
+            (label, r.run.run_dir.join("log.jsonl"))
+        })
+        .collect();
+    let logs: Vec<(&str, &Path)> = labels.iter().map(|(l, p)| (l.as_str(), p.as_path())).collect();
+    for key in LOSS_KEYS {
+        let png = out.join(format!("loss-{key}.png"));
+        crate::report::loss_curves(&logs, &[key], &png)?;
+        files.push(png);
+    }
+    let names: Vec<&str> = a.rows.iter().map(|r| r.arm.name()).collect();
+    let ade = format!("ADE@{}s", a.budget.ade_horizon_s);
+    let metrics = ["RFS", ade.as_str(), "PDMS", "eff. rank", "similarity"];
+    let values: Vec<Vec<f64>> = a
+        .rows
+        .iter()
+        .map(|r| vec![r.rfs.mean, r.ade.mean, r.pdms.mean, r.effective_rank.mean, r.similarity.mean])
+        .collect();
+    let png = out.join("metrics.png");
+    crate::report::metric_bars(&names, &metrics, &values, &png)?;
+    files.push(png);
+    Ok(files)
+}
+
+/// `ntr ablate`.
+pub fn run(args: &AblateArgs) -> Result<i32> {
+    let mut cfg = Config::load(&args.config)?;
+    if let Some(s) = args.steps {
+        cfg.train.steps = s;
+    }
+    cfg.validate()?;
+    let mut arms = vec![];
+    for name in &args.arms {
+        let arm = Arm::parse(name.trim())?;
+        if arms.contains(&arm) {
+            return Err(Error::Config(format!("ablate --arms: {name} is listed twice")));
+        }
+        arms.push(arm);
+    }
+    if arms.is_empty() {
+        arms = Arm::ALL.to_vec();
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    // Ctrl-C: the current arm finishes its step and saves; a second Ctrl-C kills as usual
+    let _ = ctrlc::set_handler(move || {
+        if flag.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!("\nntr: Ctrl-C: saving a checkpoint after this step; rerun the same command to continue");
+    });
+    let opts = AblateOptions {
+        config_name: args.config.clone(),
+        data: args.data.clone(),
+        out: args.out.clone(),
+        arms,
+        seeds: args.seeds,
+        split: args.split.clone(),
+        eval_batch: args.eval_batch,
+        token_samples: args.token_samples,
+        progress: !crate::device::DeviceOptions::from_env().quiet,
+        stop: Some(stop),
+    };
+    let a = ablate(&cfg, &opts)?;
+    if a.interrupted {
+        let last = a.runs.last().map(|r| r.run.run_dir.display().to_string()).unwrap_or_default();
+        println!("ablate: interrupted in {last}; rerun the same command to continue");
+        return Ok(130);
+    }
+    print!("{}", render(&a));
+    for r in &a.runs {
+        let what = match &r.run.status {
+            RunStatus::Trained => "trained".to_string(),
+            RunStatus::Resumed { from_step } => format!("resumed from step {from_step}"),
+            RunStatus::Skipped => "already trained".to_string(),
+            RunStatus::Interrupted => "interrupted".to_string(),
+        };
+        println!("{} seed {}: {what}, {}", r.run.arm.name(), r.run.seed, r.run.run_dir.display());
+    }
+    let files: Vec<String> = a.files.iter().map(|f| f.display().to_string()).collect();
+    println!("wrote {}", files.join(", "));
+    Ok(0)
+}
