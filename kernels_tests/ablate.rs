@@ -82,14 +82,26 @@ fn five_arms_then_a_rerun_trains_nothing() {
     let a = ablate(&cfg, &opts).unwrap();
     assert!(!a.interrupted);
     assert_eq!(a.runs.len(), 5);
-    assert!(a.runs.iter().all(|r| r.run.status == RunStatus::Trained && r.run.steps_done == 2));
+    assert!(a
+        .runs
+        .iter()
+        .all(|r| r.run.status == RunStatus::Trained && r.run.steps_done == 2));
     let names: Vec<&str> = a.rows.iter().map(|r| r.arm.name()).collect();
     assert_eq!(names, Arm::ALL.map(|a| a.name()));
     for r in &a.rows {
         let stats = [r.rfs, r.ade, r.pdms, r.effective_rank, r.similarity];
-        assert!(stats.iter().all(|s| s.mean.is_finite() && s.std.is_none()), "{r:?}");
-        assert!(r.ade.mean > 0.0 && (0.0..=10.0).contains(&r.rfs.mean), "{r:?}");
-        assert!(r.effective_rank.mean >= 1.0 && r.train_wall_s.mean > 0.0, "{r:?}");
+        assert!(
+            stats.iter().all(|s| s.mean.is_finite() && s.std.is_none()),
+            "{r:?}"
+        );
+        assert!(
+            r.ade.mean > 0.0 && (0.0..=10.0).contains(&r.rfs.mean),
+            "{r:?}"
+        );
+        assert!(
+            r.effective_rank.mean >= 1.0 && r.train_wall_s.mean > 0.0,
+            "{r:?}"
+        );
     }
     assert_eq!(a.budget.ade_horizon_s, 3.0);
     assert_eq!(a.budget.eval_samples, 3);
@@ -97,7 +109,10 @@ fn five_arms_then_a_rerun_trains_nothing() {
     let md = std::fs::read_to_string(opts.out.join("ablation.md")).unwrap();
     let table: Vec<&str> = md.lines().filter(|l| l.starts_with("| ")).collect();
     assert_eq!(table.len(), 6, "header and five rows:\n{md}");
-    assert!(table[0].contains("RFS") && table[0].contains("ADE@3s"), "{md}");
+    assert!(
+        table[0].contains("RFS") && table[0].contains("ADE@3s"),
+        "{md}"
+    );
     for (row, arm) in table[1..].iter().zip(Arm::ALL) {
         assert!(row.starts_with(&format!("| {} |", arm.name())), "{md}");
     }
@@ -108,7 +123,13 @@ fn five_arms_then_a_rerun_trains_nothing() {
     assert_eq!(json["rows"].as_array().unwrap().len(), 5);
     assert_eq!(json["rows"][4]["arm"], "ema-semantic");
     assert_eq!(json["budget"]["steps"], 2);
-    for name in ["loss-total", "loss-traj", "loss-score", "loss-rec", "metrics"] {
+    for name in [
+        "loss-total",
+        "loss-traj",
+        "loss-score",
+        "loss-rec",
+        "metrics",
+    ] {
         let png = opts.out.join(format!("{name}.png"));
         let img = image::open(&png).unwrap_or_else(|e| panic!("{}: {e}", png.display()));
         assert_eq!((img.width(), img.height()), ntr::report::PLOT_SIZE);
@@ -117,10 +138,19 @@ fn five_arms_then_a_rerun_trains_nothing() {
     // the rerun trains nothing (checkpoints untouched) and scores the same
     let before = mtimes(&a);
     let b = ablate(&cfg, &opts).unwrap();
-    assert!(b.runs.iter().all(|r| r.run.status == RunStatus::Skipped), "{:?}", b.runs);
+    assert!(
+        b.runs.iter().all(|r| r.run.status == RunStatus::Skipped),
+        "{:?}",
+        b.runs
+    );
     assert_eq!(mtimes(&b), before);
     for (x, y) in a.rows.iter().zip(&b.rows) {
-        assert_eq!((x.rfs, x.ade, x.pdms), (y.rfs, y.ade, y.pdms), "{}", x.arm.name());
+        assert_eq!(
+            (x.rfs, x.ade, x.pdms),
+            (y.rfs, y.ade, y.pdms),
+            "{}",
+            x.arm.name()
+        );
     }
     let log = std::fs::read_to_string(a.runs[0].run.run_dir.join("log.jsonl")).unwrap();
     assert_eq!(log.lines().count(), 2);
@@ -156,7 +186,11 @@ fn seeds_spread_and_another_budget_is_an_error() {
     assert_eq!(a.budget.seeds, [3, 4]);
     assert_eq!(a.rows.len(), 1);
     assert_eq!(a.rows[0].seeds, 2);
-    assert!(a.rows[0].ade.std.is_some_and(|s| s.is_finite()), "{:?}", a.rows[0]);
+    assert!(
+        a.rows[0].ade.std.is_some_and(|s| s.is_finite()),
+        "{:?}",
+        a.rows[0]
+    );
     assert!(opts.out.join("none/seed-4/checkpoints").is_dir());
     let md = std::fs::read_to_string(opts.out.join("ablation.md")).unwrap();
     assert!(md.contains(" ± ") && md.contains("over 2 seeds"), "{md}");

@@ -125,7 +125,9 @@ fn say(opts: &AblateOptions, msg: String) {
 /// Train, evaluate and tabulate the arms of `opts` with `cfg`'s model, data and budget.
 pub fn ablate(cfg: &Config, opts: &AblateOptions) -> Result<Ablation> {
     if opts.arms.is_empty() || opts.seeds == 0 {
-        return Err(Error::Config("ablate: needs at least one arm and one seed".into()));
+        return Err(Error::Config(
+            "ablate: needs at least one arm and one seed".into(),
+        ));
     }
     let mut cfg = cfg.clone();
     let root = data_root(&cfg, opts.data.as_deref())?;
@@ -154,16 +156,40 @@ pub fn ablate(cfg: &Config, opts: &AblateOptions) -> Result<Ablation> {
             c.train.arm = arm;
             c.train.seed = seed;
             let dir = opts.out.join(arm.name()).join(format!("seed-{seed}"));
-            say(opts, format!("[{}/{total}] {} seed {seed} in {}", trained.len() + 1, arm.name(), dir.display()));
+            say(
+                opts,
+                format!(
+                    "[{}/{total}] {} seed {seed} in {}",
+                    trained.len() + 1,
+                    arm.name(),
+                    dir.display()
+                ),
+            );
             let run = run_arm(&c, &dir, &train_opts)?;
             if run.status == RunStatus::Skipped {
-                say(opts, format!("{} already has its step-{} checkpoint: skipped", dir.display(), run.steps_done));
+                say(
+                    opts,
+                    format!(
+                        "{} already has its step-{} checkpoint: skipped",
+                        dir.display(),
+                        run.steps_done
+                    ),
+                );
             }
             let stopped = run.status == RunStatus::Interrupted;
             trained.push(run);
             if stopped || opts.stop.as_ref().is_some_and(|s| s.load(Ordering::SeqCst)) {
-                let runs = trained.into_iter().map(|run| SeedResult { run, metrics: None }).collect();
-                return Ok(Ablation { budget, runs, rows: vec![], interrupted: true, files: vec![] });
+                let runs = trained
+                    .into_iter()
+                    .map(|run| SeedResult { run, metrics: None })
+                    .collect();
+                return Ok(Ablation {
+                    budget,
+                    runs,
+                    rows: vec![],
+                    interrupted: true,
+                    files: vec![],
+                });
             }
         }
     }
@@ -171,30 +197,58 @@ pub fn ablate(cfg: &Config, opts: &AblateOptions) -> Result<Ablation> {
     let mut per_seed = vec![];
     for run in trained {
         let ck = run.checkpoint.clone().ok_or_else(|| {
-            Error::Config(format!("ablate: {} has no checkpoint", run.run_dir.display()))
+            Error::Config(format!(
+                "ablate: {} has no checkpoint",
+                run.run_dir.display()
+            ))
         })?;
-        say(opts, format!("evaluating {} on {}", ck.display(), opts.split));
+        say(
+            opts,
+            format!("evaluating {} on {}", ck.display(), opts.split),
+        );
         let m = measure(&ck, &root, opts, &mut budget)?;
         per_seed.push((run.arm, m, run.train_wall_s));
-        runs.push(SeedResult { run, metrics: Some(m) });
+        runs.push(SeedResult {
+            run,
+            metrics: Some(m),
+        });
     }
     let rows = table::rows(&opts.arms, &per_seed);
-    let mut a = Ablation { budget, runs, rows, interrupted: false, files: vec![] };
+    let mut a = Ablation {
+        budget,
+        runs,
+        rows,
+        interrupted: false,
+        files: vec![],
+    };
     a.files = write_outputs(&a, &opts.out)?;
     Ok(a)
 }
 
 /// Scores of one checkpoint on the split; fills the budget's sample counts and horizons.
-fn measure(ck: &Path, root: &Path, opts: &AblateOptions, budget: &mut Budget) -> Result<SeedMetrics> {
+fn measure(
+    ck: &Path,
+    root: &Path,
+    opts: &AblateOptions,
+    budget: &mut Budget,
+) -> Result<SeedMetrics> {
     let r = crate::eval::evaluate(ck, Some(root), &opts.split, false, opts.eval_batch)?;
-    let m = r.row("model").ok_or_else(|| Error::Data(format!("{}: eval has no model row", ck.display())))?;
+    let m = r
+        .row("model")
+        .ok_or_else(|| Error::Data(format!("{}: eval has no model row", ck.display())))?;
     // ADE at the last whole second; all poses when the horizon is under a second
     let (horizon, ade) = m
         .ade
         .last()
         .map(|&(s, a)| (s, a))
         .unwrap_or((r.poses as f32 * r.pose_dt, m.ade_all));
-    let t = crate::diagnose::token_diagnostics(ck, Some(root), &opts.split, opts.eval_batch, opts.token_samples)?;
+    let t = crate::diagnose::token_diagnostics(
+        ck,
+        Some(root),
+        &opts.split,
+        opts.eval_batch,
+        opts.token_samples,
+    )?;
     budget.eval_samples = r.samples;
     budget.rfs_samples = m.rfs_samples;
     budget.pdm_samples = m.pdm_samples;
@@ -216,7 +270,8 @@ fn write_outputs(a: &Ablation, out: &Path) -> Result<Vec<PathBuf>> {
     let md = out.join("ablation.md");
     write_atomic(&md, render(a).as_bytes())?;
     let json = out.join("ablation.json");
-    let text = serde_json::to_string_pretty(a).map_err(|e| Error::Config(format!("ablation json: {e}")))?;
+    let text = serde_json::to_string_pretty(a)
+        .map_err(|e| Error::Config(format!("ablation json: {e}")))?;
     write_atomic(&json, text.as_bytes())?;
     let mut files = vec![md, json];
     let several = a.budget.seeds.len() > 1;
@@ -232,7 +287,10 @@ fn write_outputs(a: &Ablation, out: &Path) -> Result<Vec<PathBuf>> {
             (label, r.run.run_dir.join("log.jsonl"))
         })
         .collect();
-    let logs: Vec<(&str, &Path)> = labels.iter().map(|(l, p)| (l.as_str(), p.as_path())).collect();
+    let logs: Vec<(&str, &Path)> = labels
+        .iter()
+        .map(|(l, p)| (l.as_str(), p.as_path()))
+        .collect();
     for key in LOSS_KEYS {
         let png = out.join(format!("loss-{key}.png"));
         crate::report::loss_curves(&logs, &[key], &png)?;
@@ -244,7 +302,15 @@ fn write_outputs(a: &Ablation, out: &Path) -> Result<Vec<PathBuf>> {
     let values: Vec<Vec<f64>> = a
         .rows
         .iter()
-        .map(|r| vec![r.rfs.mean, r.ade.mean, r.pdms.mean, r.effective_rank.mean, r.similarity.mean])
+        .map(|r| {
+            vec![
+                r.rfs.mean,
+                r.ade.mean,
+                r.pdms.mean,
+                r.effective_rank.mean,
+                r.similarity.mean,
+            ]
+        })
         .collect();
     let png = out.join("metrics.png");
     crate::report::metric_bars(&names, &metrics, &values, &png)?;
@@ -263,7 +329,9 @@ pub fn run(args: &AblateArgs) -> Result<i32> {
     for name in &args.arms {
         let arm = Arm::parse(name.trim())?;
         if arms.contains(&arm) {
-            return Err(Error::Config(format!("ablate --arms: {name} is listed twice")));
+            return Err(Error::Config(format!(
+                "ablate --arms: {name} is listed twice"
+            )));
         }
         arms.push(arm);
     }
@@ -293,7 +361,11 @@ pub fn run(args: &AblateArgs) -> Result<i32> {
     };
     let a = ablate(&cfg, &opts)?;
     if a.interrupted {
-        let last = a.runs.last().map(|r| r.run.run_dir.display().to_string()).unwrap_or_default();
+        let last = a
+            .runs
+            .last()
+            .map(|r| r.run.run_dir.display().to_string())
+            .unwrap_or_default();
         println!("ablate: interrupted in {last}; rerun the same command to continue");
         return Ok(130);
     }
@@ -305,7 +377,12 @@ pub fn run(args: &AblateArgs) -> Result<i32> {
             RunStatus::Skipped => "already trained".to_string(),
             RunStatus::Interrupted => "interrupted".to_string(),
         };
-        println!("{} seed {}: {what}, {}", r.run.arm.name(), r.run.seed, r.run.run_dir.display());
+        println!(
+            "{} seed {}: {what}, {}",
+            r.run.arm.name(),
+            r.run.seed,
+            r.run.run_dir.display()
+        );
     }
     let files: Vec<String> = a.files.iter().map(|f| f.display().to_string()).collect();
     println!("wrote {}", files.join(", "));

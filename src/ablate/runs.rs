@@ -16,7 +16,9 @@ use std::time::Instant;
 #[serde(rename_all = "kebab-case", tag = "kind")]
 pub enum RunStatus {
     Trained,
-    Resumed { from_step: usize },
+    Resumed {
+        from_step: usize,
+    },
     /// The final checkpoint was already there: nothing trained.
     Skipped,
     /// Ctrl-C: saved at `steps_done`; a rerun continues.
@@ -49,7 +51,12 @@ fn differing_keys(a: &Config, b: &Config) -> Vec<String> {
                 for k in keys {
                     let (va, vb) = (x.get(k), y.get(k));
                     let path = format!("{prefix}{}{k}", if prefix.is_empty() { "" } else { "." });
-                    walk(&path, va.unwrap_or(&Value::Null), vb.unwrap_or(&Value::Null), out);
+                    walk(
+                        &path,
+                        va.unwrap_or(&Value::Null),
+                        vb.unwrap_or(&Value::Null),
+                        out,
+                    );
                 }
             }
             _ if a != b => out.push(format!("{prefix} = {a} there, {b} asked")),
@@ -77,7 +84,10 @@ fn stored_config(run_dir: &Path, ck: Option<&Path>) -> Result<Option<Config>> {
 
 fn step_of(ck: &Path) -> Option<usize> {
     let name = ck.file_name()?.to_str()?;
-    name.strip_prefix("step-")?.strip_suffix(".safetensors")?.parse().ok()
+    name.strip_prefix("step-")?
+        .strip_suffix(".safetensors")?
+        .parse()
+        .ok()
 }
 
 /// Drop log lines past `step` (steps trained after the checkpoint a resume starts from), so

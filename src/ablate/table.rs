@@ -16,9 +16,8 @@ impl Stat {
     pub fn of(values: &[f64]) -> Stat {
         let n = values.len() as f64;
         let mean = values.iter().sum::<f64>() / n;
-        let std = (values.len() > 1).then(|| {
-            (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
-        });
+        let std = (values.len() > 1)
+            .then(|| (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt());
         Stat { mean, std }
     }
 
