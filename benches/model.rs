@@ -1,4 +1,5 @@
-//! The whole model: `cargo bench --bench model [-- FILTER]`. For the `small` preset and
+//! The whole model: `cargo bench --bench model [-- FILTER]` (FILTER: a substring of
+//! "NAME bBATCH", e.g. "small b8"). For the `small` preset and
 //! `vit-s14` at a reduced resolution, on synthetic inputs: the eval-mode forward, the
 //! teacher forward, and a full training step (NTR arm) with the host's time split, the sum of
 //! the step's kernel times from GPU timestamps (so the host's share of the step shows), and
@@ -84,7 +85,9 @@ fn main() {
     );
     for (name, cfg, b) in cases {
         let name = name.as_str();
-        if filter.as_ref().is_some_and(|f| !name.contains(f.as_str())) {
+        // the filter matches "NAME bBATCH": `-- "small b8"` selects the preset's step alone
+        let label = format!("{name} b{b}");
+        if filter.as_ref().is_some_and(|f| !label.contains(f.as_str())) {
             continue;
         }
         let model = Model::new(&cfg.model, Arm::EmaSemantic, 0).expect("model");

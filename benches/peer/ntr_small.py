@@ -433,7 +433,7 @@ def check(args):
             findings.append("batch.omega: indices not distinct or out of range")
 
     # forward and autograd
-    P = {k: t.to(dtype).requires_grad_(k in grads) for k, t in params.items()}
+    P = {k: t.to(dtype).clone().requires_grad_(k in grads) for k, t in params.items()}
     bt = {k: t.to(dtype) if t.is_floating_point() else t for k, t in batch.items()}
     bsz, v = bt["images"].shape[:2]
     rows = []
