@@ -363,14 +363,16 @@ ARMS = {"none": (False, False, False), "frozen-random": (True, False, False),
 # ---------------------------------------------------------------- check
 
 def report(rows, name, got, ref, tol_rel, tol_abs):
-    """One group's max abs error and max rel error (abs error / max |ref| of that tensor)."""
+    """One group's max abs error and max rel error (abs error / max |ref| of that tensor);
+    an error under tol_abs (a number, or a function of the tensor's name) always passes."""
     worst_abs, worst_rel, worst = 0.0, 0.0, ""
     for key in ref:
         g, r = got[key].detach().double(), ref[key].double()
         if g.shape != r.shape:
             raise SystemExit(f"check: {name} {key}: shape {tuple(g.shape)} vs the dump's {tuple(r.shape)}")
         err = (g - r).abs().max().item() if r.numel() else 0.0
-        rel = err / max(r.abs().max().item(), tol_abs / tol_rel)
+        floor = tol_abs(key) if callable(tol_abs) else tol_abs
+        rel = err / max(r.abs().max().item(), floor / tol_rel)
         if rel >= worst_rel:
             worst_rel, worst = rel, key
         worst_abs = max(worst_abs, err)
@@ -471,6 +473,13 @@ def check(args):
     clip_grads(opt_params, tr.get("grad_clip"))
     opt.step()
     report(rows, "AdamW step (next.*)", Q, nxt, args.tol_step, 1e-6)
+    # the update itself (next - param, in f64): a wrong lr or bias correction shows here
+    # although it hides under next.*'s magnitude; the f32 rounding of next.* bounds it, so
+    # 2 ulp of the tensor's largest value always pass (a decay-only update is below that)
+    upd = {k: Q[k].double() - params[k].double() for k in grads}
+    upd_ref = {k: nxt[k].double() - params[k].double() for k in grads}
+    ulp2 = lambda k: 2 * 2.0 ** -23 * max(params[k].abs().max().item(), 1e-30)  # noqa: E731
+    report(rows, "AdamW update", upd, upd_ref, args.tol_update, ulp2)
     if reconstructs:
         mu = float(meta["ema_momentum"])
         ema_got = {k: (mu * t.to(dtype) + (1 - mu) * Q[k]) if ema else t for k, t in teacher.items()}
@@ -584,9 +593,10 @@ def main():
     c.add_argument("dump")
     c.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     c.add_argument("--threads", type=int, default=2)
-    c.add_argument("--tol-forward", type=float, default=1e-4, help="teacher latents, proposals, losses")
-    c.add_argument("--tol-grad", type=float, default=1e-3, help="gradients")
-    c.add_argument("--tol-step", type=float, default=1e-5, help="AdamW step and EMA")
+    c.add_argument("--tol-forward", type=float, default=2e-5, help="teacher latents, proposals, losses")
+    c.add_argument("--tol-grad", type=float, default=1e-4, help="gradients")
+    c.add_argument("--tol-step", type=float, default=1e-6, help="AdamW step and EMA")
+    c.add_argument("--tol-update", type=float, default=2e-2, help="AdamW update (next - param)")
     bn = sub.add_parser("bench", help="time the small-preset training step")
     bn.add_argument("--steps", type=int, default=10)
     bn.add_argument("--warmup", type=int, default=2)
