@@ -385,6 +385,8 @@ def report(rows, name, got, ref, tol_rel, tol_abs):
 def check(args):
     dtype = getattr(torch, args.dtype)
     torch.set_num_threads(args.threads)
+    if not os.path.isfile(args.dump):
+        raise SystemExit(f"check: {args.dump}: no such file (write one with `ntr grad-dump`)")
     with safe_open(args.dump, "np") as f:
         meta = f.metadata() or {}
     if meta.get("format") != "ntr-grad-dump-1":
@@ -400,6 +402,14 @@ def check(args):
     batch, loss_ref = group("batch."), group("loss.")
     nxt, teacher_next = group("next."), group("teacher_next.")
     no_grad = set(filter(None, meta.get("no_grad", "").split(",")))
+    need = ["images", "ego", "traj_gt", "score_targets", "scorer_input"]
+    need += ["omega", "teacher_z"] if reconstructs else []
+    missing = [f"batch.{k}" for k in need if k not in batch]
+    missing += [f"loss.{k}" for k in LOSS_TERMS[:-1] + ["rec"] * reconstructs if k not in loss_ref]
+    if missing or not grads or not nxt:
+        raise SystemExit(f"check: {args.dump}: missing {', '.join(missing) or 'grad.* or next.*'}")
+    # the weights are ntr's extra (0 for a sample without scene geometry); the spec has none
+    batch.setdefault("score_weights", torch.ones_like(batch["score_targets"]))
     print(f"dump {args.dump}: arm {arm}, batch {batch['images'].shape[0]}, "
           f"{len(params)} tensors ({len(grads)} trainable), lr {meta['lr']}, torch {torch.__version__}, "
           f"{args.dtype}")
