@@ -30,7 +30,7 @@ import time
 
 def ensure_packages():
     """pip-install what is missing: torch from the CPU wheel index when it is reachable
-    (~200 MB), else PyPI's default wheel (which pulls the CUDA libraries, ~3 GB)."""
+    (CPU code only), else PyPI's default wheel (it pulls the CUDA libraries: ~3 GB here)."""
     missing = []
     for mod in ("numpy", "safetensors", "torch"):
         try:
