@@ -7,7 +7,7 @@
 mod common;
 use common::Rng as TestRng;
 use ntr::data::world::expert::{self, SpeedProblem, QP_COMFORT};
-use ntr::data::world::scene::{Agent, Gate, Light};
+use ntr::data::world::scene::{Agent, Gate, GateKind, Lead, Light};
 use ntr::data::world::{self as world, render, World, WorldConfig, EGO_S0};
 use ntr::data::{AgentKind, LightState, Pose2, CATEGORIES};
 use ntr::metrics::pdm;
@@ -359,6 +359,7 @@ fn expert_stops_for_red_light_and_passes_green() {
             s: World::gate_before(line),
             blocked: blocked.clone(),
             conditional: true,
+            kind: GateKind::Light,
         });
         let p = expert::plan_expert(&w).unwrap();
         let k_green = (red_until / h) as usize;
@@ -384,6 +385,7 @@ fn expert_stops_for_red_light_and_passes_green() {
         s: World::gate_before(EGO_S0 + 10.0),
         blocked: (0..=steps).map(|k| k as f32 * h > 3.0).collect(),
         conditional: true,
+        kind: GateKind::Light,
     });
     let p = expert::plan_expert(&w).unwrap();
     assert!(p.s[steps] > 60.0, "stopped for a light it had passed");
@@ -404,7 +406,11 @@ fn expert_follows_a_slower_lead() {
         color: glam::Vec3::X,
         poses: s_lead.iter().map(|&s| w.route.pose_at(s)).collect(),
     });
-    w.lead = Some((0, s_lead.clone()));
+    w.leads = vec![Lead {
+        agent: 0,
+        s: s_lead.clone(),
+        from: 0,
+    }];
     let p = expert::plan_expert(&w).unwrap();
     assert!(p.max_slack < 0.05, "slack {}", p.max_slack);
     let gap = 4.5 / 2.0 + 2.3 + expert::FOLLOW_GAP;
@@ -807,4 +813,144 @@ fn ensure_dataset_generates_once() {
         "regenerated"
     );
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Cut-ins and nudges: among 40 seeds some scenes have a vehicle that overtakes and merges in
+/// front of the ego within a sample's horizon, and some a partial lane blockage the expert
+/// eases around; in both the expert is collision-free, in the drivable area and in its own
+/// lane by the PDM scorer, keeps its gap behind the cut-in once it enters the lane, passes
+/// the blockage with clearance, and the cut-in vehicle is in a camera before it merges.
+#[test]
+fn cut_ins_and_nudges_are_driven_safely() {
+    let cfg = small();
+    let (mut cut_ins, mut nudges, mut seen_before) = (0, 0, 0);
+    for seed in 0..40u64 {
+        let info = world::plan_scene(seed, &cfg).unwrap();
+        let (w, p) = (&info.world, &info.plan);
+        let cut_in = w.leads.iter().find(|l| l.from > 0);
+        if cut_in.is_none() && w.nudges.is_empty() {
+            continue;
+        }
+        let samples = world::generate_scene(seed, &cfg).unwrap();
+        let mut shows = world::shares::Behaviours::default();
+        for (i, s) in samples.iter().enumerate() {
+            let k = world::sample_step(&info, i);
+            shows.add(&world::shares::of_sample(&info, k, &cfg, &s.expert));
+            let g = s.geometry.as_ref().unwrap();
+            let sc = pdm::score_proposals(g, &s.ego, std::slice::from_ref(&s.expert))[0];
+            assert_eq!(
+                (sc.nc, sc.dac, sc.ddc),
+                (1.0, 1.0, 1.0),
+                "seed {seed} sample {i}: expert {sc:?}"
+            );
+        }
+        if let Some(l) = cut_in {
+            let a = &w.agents[l.agent];
+            let gap = (a.length + 4.6) / 2.0 + expert::FOLLOW_GAP - 0.1;
+            for k in l.from..=w.steps {
+                assert!(
+                    l.s[k] - EGO_S0 - p.s[k] >= gap,
+                    "seed {seed}: {} m behind the cut-in at step {k}",
+                    l.s[k] - EGO_S0 - p.s[k]
+                );
+            }
+            // The last sample before it enters the lane sees it (centre projected onto a
+            // vehicle pixel of some camera).
+            if let Some(i) = (0..samples.len())
+                .rev()
+                .find(|&i| world::sample_step(&info, i) < l.from)
+            {
+                let s = &samples[i];
+                let c = world::to_ego(s.ego.pose, a.poses[world::sample_step(&info, i)]);
+                let visible = s.cameras.iter().any(|cam| {
+                    let pc = cam
+                        .calib
+                        .cam_to_ego
+                        .inverse()
+                        .transform_point3(glam::Vec3::new(c.x, c.y, a.height / 2.0));
+                    let (u, v) = (
+                        cam.calib.fx * pc.x / pc.z + cam.calib.cx,
+                        cam.calib.fy * pc.y / pc.z + cam.calib.cy,
+                    );
+                    pc.z > 0.0
+                        && (0.0..cam.calib.width as f32).contains(&u)
+                        && (0.0..cam.calib.height as f32).contains(&v)
+                        && cam.mask_bits[v as usize * cam.calib.width as usize + u as usize]
+                            & render::BIT_VEHICLE
+                            != 0
+                });
+                seen_before += visible as usize;
+            }
+            cut_ins += (shows.cut_in > 0) as usize;
+        }
+        if let Some(n) = w.nudges.first() {
+            // The ego drives past the blockage, its side 0.4 m or more clear of it.
+            let end = EGO_S0 + p.s[w.steps];
+            if end > n.s_out {
+                let mid = w.route.pose_at((n.s_in + n.len_in + n.s_out) / 2.0);
+                let obstacle = w
+                    .agents
+                    .iter()
+                    .map(|a| (a, world::to_ego(mid, a.poses[0])))
+                    .find(|(a, q)| {
+                        a.poses.iter().all(|&r| r == a.poses[0])
+                            && q.x.abs() < 4.0
+                            && q.y.abs() < 3.0
+                    })
+                    .expect("nudge without its obstacle");
+                let left = obstacle.1.y + obstacle.0.width / 2.0;
+                assert!(
+                    n.offset - 1.0 - left >= 0.4,
+                    "seed {seed}: {} m clear of the blockage",
+                    n.offset - 1.0 - left
+                );
+            }
+            nudges += (shows.nudge > 0) as usize;
+        }
+    }
+    eprintln!(
+        "cut-in scenes {cut_ins}, nudge scenes {nudges}, cut-ins seen before merging {seen_before}"
+    );
+    assert!(cut_ins >= 2, "only {cut_ins} cut-in scenes of 40");
+    assert!(nudges >= 2, "only {nudges} nudge scenes of 40");
+    assert!(
+        seen_before >= 1,
+        "no cut-in vehicle visible before it merges"
+    );
+}
+
+/// A 20 s log at 2 Hz (the benchmark preset's layout): 40 samples 0.5 s apart, each with the
+/// usual 10-pose horizon, the expert clean in every one, and the world's events spread along
+/// the whole drive rather than only its first stretch.
+#[test]
+fn long_logs_keep_the_horizon_and_spread_events() {
+    let cfg = WorldConfig {
+        cameras: 1,
+        width: 16,
+        height: 8,
+        samples_per_scene: ntr::data::gen::BENCHMARK_SAMPLES_PER_SCENE,
+        sample_interval: ntr::data::gen::BENCHMARK_SAMPLE_INTERVAL,
+        ..Default::default()
+    };
+    let mut late_events = 0;
+    for seed in 0..4u64 {
+        let info = world::plan_scene(seed, &cfg).unwrap();
+        let w = &info.world;
+        let samples = world::generate_scene(seed, &cfg).unwrap();
+        assert_eq!(samples.len(), 40);
+        let span = (samples[39].timestamp_ns - samples[0].timestamp_ns) as f64 * 1e-9;
+        assert!((span - 19.5).abs() < 1e-3, "seed {seed}: log spans {span} s");
+        for (i, s) in samples.iter().enumerate() {
+            assert_eq!((s.expert.poses.len(), s.expert.dt), (10, 0.5));
+            let g = s.geometry.as_ref().unwrap();
+            let sc = pdm::score_proposals(g, &s.ego, std::slice::from_ref(&s.expert))[0];
+            assert_eq!((sc.nc, sc.dac), (1.0, 1.0), "seed {seed} sample {i}: {sc:?}");
+        }
+        // Events (gates, nudges, crosswalks) placed beyond the first 90 m stretch.
+        let far = EGO_S0 + world::scene::SEGMENT;
+        late_events += w.gates.iter().filter(|g| g.s > far).count()
+            + w.nudges.iter().filter(|n| n.s_in > far).count()
+            + w.crosswalks.iter().filter(|c| c.s > far).count();
+    }
+    assert!(late_events >= 1, "no event beyond the first stretch in 4 long logs");
 }

@@ -12,14 +12,22 @@ use std::path::Path;
 /// Ridge penalty per sample (features are O(1..100)).
 const RIDGE_LAMBDA: f64 = 1e-3;
 
-/// All samples under `path` with their stored trajectories.
+/// All samples under `path` with their stored trajectories, without their images (blind
+/// baselines do not need them; a 20 s-log benchmark split would not fit in memory with them).
 pub fn read_split(path: &Path) -> Result<Vec<Sample>> {
     let opts = ReadOptions {
         horizon: 0,
         quiet: true,
         ..Default::default()
     };
-    let out: Result<Vec<Sample>> = open_samples(path, &opts)?.collect();
+    let out: Result<Vec<Sample>> = open_samples(path, &opts)?
+        .map(|s| {
+            s.map(|mut s| {
+                s.cameras.clear();
+                s
+            })
+        })
+        .collect();
     let out = out?;
     if out.is_empty() {
         return Err(Error::Data(format!("{}: no samples", path.display())));

@@ -11,7 +11,7 @@ use std::sync::Mutex;
 
 pub const SPLITS: [&str; 3] = ["train", "val", "test"];
 /// Bumped whenever generation changes what a seed produces.
-pub const DATASET_VERSION: u32 = 2;
+pub const DATASET_VERSION: u32 = 3;
 /// The embedded dataset: 24 scenes x 4 samples, 4 cameras at 224x128, 10 poses at 0.5 s.
 pub const DEFAULT_NAME: &str = "ntr-synth-v1";
 pub const DEFAULT_SCENES: usize = 24;
@@ -41,11 +41,15 @@ pub struct GenArgs {
     pub dt: f32,
     #[arg(long, default_value_t = 4)]
     pub samples_per_scene: usize,
+    /// Seconds between a scene's samples (rounded to the 0.1 s planning grid)
+    #[arg(long, default_value_t = 1.0)]
+    pub sample_interval: f32,
     /// Worker threads (0: all cores)
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
-    /// A named dataset size; sets --scenes and --samples-per-scene (`benchmark`: 420 scenes x
-    /// 6 samples, 336 train / 42 val / 42 test scenes)
+    /// A named dataset size; sets --scenes, --samples-per-scene and --sample-interval
+    /// (`benchmark`: 420 logs of 20 s with samples at 2 Hz, 40 per scene; 336 train / 42 val /
+    /// 42 test scenes)
     #[arg(long, value_enum)]
     pub preset: Option<Preset>,
 }
@@ -55,9 +59,10 @@ pub enum Preset {
     Benchmark,
 }
 
-/// Scenes and samples per scene of the benchmark preset.
+/// Scenes, samples per scene and their spacing (s) of the benchmark preset: 20 s logs at 2 Hz.
 pub const BENCHMARK_SCENES: usize = 420;
-pub const BENCHMARK_SAMPLES_PER_SCENE: usize = 6;
+pub const BENCHMARK_SAMPLES_PER_SCENE: usize = 40;
+pub const BENCHMARK_SAMPLE_INTERVAL: f32 = 0.5;
 
 impl GenArgs {
     pub fn world(&self) -> WorldConfig {
@@ -68,6 +73,7 @@ impl GenArgs {
             horizon: self.horizon,
             dt: self.dt,
             samples_per_scene: self.samples_per_scene,
+            sample_interval: self.sample_interval,
             ..WorldConfig::default()
         }
     }
@@ -110,6 +116,8 @@ pub struct DatasetSummary {
     /// Worlds re-drawn (infeasible or unclean expert) and scenes that needed any.
     pub redraws: usize,
     pub redrawn_scenes: usize,
+    /// What the samples show (`world::shares`).
+    pub behaviours: world::shares::Behaviours,
     pub seconds: f64,
 }
 
@@ -149,7 +157,13 @@ pub fn generate_dataset(
     );
     bar.set_prefix("gen-data");
     let next = AtomicUsize::new(0);
-    let counts = Mutex::new(([0usize; 3], 0usize, 0usize, 0usize));
+    let counts = Mutex::new((
+        [0usize; 3],
+        0usize,
+        0usize,
+        0usize,
+        world::shares::Behaviours::default(),
+    ));
     let first_err: Mutex<Option<Error>> = Mutex::new(None);
     std::thread::scope(|sc| {
         for _ in 0..threads {
@@ -161,11 +175,14 @@ pub fn generate_dataset(
                 let split = split_of(i, scenes);
                 let path = root.join(split).join(format!("scene_{i:05}.mcap"));
                 let s_seed = scene_seed(seed, i);
-                let r = world::generate_scene_counted(s_seed, cfg)
-                    .and_then(|(s, redrawn)| write(&path, &s).map(|_| (s.len(), redrawn)));
+                let r =
+                    world::generate_scene_counted(s_seed, cfg).and_then(|(s, redrawn, seen)| {
+                        write(&path, &s).map(|_| (s.len(), redrawn, seen))
+                    });
                 match r {
-                    Ok((n, redrawn)) => {
+                    Ok((n, redrawn, seen)) => {
                         let mut c = counts.lock().unwrap();
+                        c.4.add(&seen);
                         c.0[SPLITS.iter().position(|&s| s == split).unwrap()] += n;
                         c.1 += n;
                         c.2 += redrawn;
@@ -184,7 +201,7 @@ pub fn generate_dataset(
     if let Some(e) = first_err.into_inner().unwrap() {
         return Err(e);
     }
-    let (per_split, samples, redraws, redrawn_scenes) = counts.into_inner().unwrap();
+    let (per_split, samples, redraws, redrawn_scenes, behaviours) = counts.into_inner().unwrap();
     let summary = DatasetSummary {
         root: root.to_path_buf(),
         scenes,
@@ -192,6 +209,7 @@ pub fn generate_dataset(
         per_split,
         redraws,
         redrawn_scenes,
+        behaviours,
         seconds: t0.elapsed().as_secs_f64(),
     };
     let manifest = serde_json::json!({
@@ -204,6 +222,7 @@ pub fn generate_dataset(
         "samples_per_split": { "train": per_split[0], "val": per_split[1], "test": per_split[2] },
         "redrawn_worlds": redraws,
         "redrawn_scenes": redrawn_scenes,
+        "behaviour_samples": behaviours.to_json(),
         "world": {
             "cameras": cfg.cameras, "width": cfg.width, "height": cfg.height,
             "horizon": cfg.horizon, "dt": cfg.dt, "samples_per_scene": cfg.samples_per_scene,
@@ -268,6 +287,7 @@ pub fn run(args: &GenArgs) -> Result<i32> {
     if args.preset == Some(Preset::Benchmark) {
         args.scenes = BENCHMARK_SCENES;
         args.samples_per_scene = BENCHMARK_SAMPLES_PER_SCENE;
+        args.sample_interval = BENCHMARK_SAMPLE_INTERVAL;
     }
     let cfg = args.world();
     let s = generate_dataset(
@@ -291,5 +311,17 @@ pub fn run(args: &GenArgs) -> Result<i32> {
         s.redrawn_scenes,
         s.redraws
     );
+    let b = &s.behaviours;
+    let shares: Vec<String> = b
+        .named()
+        .iter()
+        .map(|(name, n)| {
+            format!(
+                "{name} {n} ({:.1}%)",
+                100.0 * *n as f64 / b.samples.max(1) as f64
+            )
+        })
+        .collect();
+    println!("samples showing: {}", shares.join(", "));
     Ok(0)
 }

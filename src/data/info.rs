@@ -131,6 +131,32 @@ pub fn inspect(args: &DataInfoArgs) -> Result<DataInfo> {
     Ok(info)
 }
 
+/// The behaviour shares `gen-data` counted into `dataset.json` (at PATH, or its parent for a
+/// split directory), as "name n (p%), ..." over the whole dataset.
+fn behaviour_line(path: &std::path::Path) -> Option<String> {
+    let manifest = [
+        path.join("dataset.json"),
+        path.parent()?.join("dataset.json"),
+    ]
+    .into_iter()
+    .find_map(|p| std::fs::read_to_string(p).ok())?;
+    let m: serde_json::Value = serde_json::from_str(&manifest).ok()?;
+    let b = m.get("behaviour_samples")?.as_object()?;
+    let total = b.get("samples")?.as_f64()?.max(1.0);
+    let parts: Vec<String> = b
+        .iter()
+        .filter(|(k, _)| *k != "samples")
+        .filter_map(|(k, v)| {
+            v.as_f64()
+                .map(|n| format!("{k} {n} ({:.1}%)", 100.0 * n / total))
+        })
+        .collect();
+    Some(format!(
+        "{} (of {total} samples in dataset.json)",
+        parts.join(", ")
+    ))
+}
+
 fn fmt_time(ns: u64) -> String {
     format!("{}.{:09}", ns / 1_000_000_000, ns % 1_000_000_000)
 }
@@ -196,6 +222,9 @@ pub fn print(info: &DataInfo, args: &DataInfoArgs) {
         for w in &r.warnings {
             println!("  {w}");
         }
+    }
+    if let Some(line) = behaviour_line(&args.path) {
+        println!("behaviour: {line}");
     }
     if info.problems.is_empty() {
         println!("problems:  none");

@@ -12,20 +12,21 @@ pub fn still(p: Pose2, n: usize) -> Vec<Pose2> {
     vec![p; n]
 }
 
-/// Longitudinal motion of a non-ego agent along a path: relaxes to `v_des`, brakes for
-/// blocked gates (its stop lines) and never passes a blocked gate. Returns s per step.
+/// Longitudinal motion of a non-ego agent along a path from speed `v0`: relaxes to `v_des`,
+/// brakes for blocked gates (its stop lines) and never passes a blocked gate. Returns s per step.
 pub fn drive_along(
     s0: f32,
+    v0: f32,
     v_des: f32,
     gates: &[(f32, &[bool])],
     steps: usize,
     h: f32,
 ) -> Vec<f32> {
-    let (mut s, mut v) = (s0, v_des);
+    let (mut s, mut v) = (s0, v0);
     let mut out = vec![s];
     for k in 0..steps {
         let mut a = if v_des > 0.0 {
-            1.5 * (1.0 - (v / v_des).powi(4))
+            (1.5 * (1.0 - (v / v_des).powi(4))).max(-2.0)
         } else {
             -3.0
         };
@@ -119,10 +120,12 @@ pub fn pedestrian(rng: &mut Rng, poses: Vec<Pose2>) -> Agent {
     }
 }
 
-/// Oncoming vehicles and cyclists in the opposite lane.
+/// Oncoming vehicles and cyclists in the opposite lane (more, spread further, on a long log).
 pub fn oncoming(rng: &mut Rng, w: &mut World) {
     let (n, h, step) = (w.steps + 1, w.h, ROAD_STEP);
-    let n_oncoming = rng.below(3);
+    let extra = segments(w).len() - 1;
+    let far = 140.0 + 2.0 * extra as f32 * SEGMENT;
+    let n_oncoming = rng.below(3) + extra;
     for _ in 0..n_oncoming {
         let is_cyclist = rng.uniform() < 0.2;
         let v = if is_cyclist {
@@ -144,7 +147,7 @@ pub fn oncoming(rng: &mut Rng, w: &mut World) {
             (path, 300.0 - x)
         } else {
             let opp = w.route.shifted(LANE).reversed();
-            let s0 = opp.length() - (EGO_S0 + rng.range(15.0, 140.0));
+            let s0 = opp.length() - (EGO_S0 + rng.range(15.0, far));
             (opp, s0)
         };
         let s: Vec<f32> = (0..n).map(|k| s0 + v * k as f32 * h).collect();
@@ -158,8 +161,8 @@ pub fn oncoming(rng: &mut Rng, w: &mut World) {
     }
 }
 
-/// Pedestrians walking along the sidewalks, kept away from the junction.
-pub fn sidewalk_pedestrians(rng: &mut Rng, w: &mut World) {
+/// Pedestrians walking along the sidewalks from `base` metres ahead, kept away from the junction.
+pub fn sidewalk_pedestrians(rng: &mut Rng, w: &mut World, base: f32) {
     let (n, h) = (w.steps + 1, w.h);
     let main = w.roads[0].center.clone();
     let s_ego_on_main = if w.layout == Layout::Intersection {
@@ -171,7 +174,7 @@ pub fn sidewalk_pedestrians(rng: &mut Rng, w: &mut World) {
         let side = if rng.below(2) == 0 { 1.0 } else { -1.0 };
         let walk = main.shifted(side * (LANE + 2.0));
         let speed = rng.range(0.8, 1.6) * if rng.below(2) == 0 { 1.0 } else { -1.0 };
-        let s0 = s_ego_on_main + rng.range(-10.0, 80.0);
+        let s0 = s_ego_on_main + base + rng.range(-10.0, 80.0);
         let s: Vec<f32> = (0..n).map(|k| s0 + speed * k as f32 * h).collect();
         let poses = poses_on(&walk, &s, speed < 0.0);
         if poses
@@ -185,11 +188,11 @@ pub fn sidewalk_pedestrians(rng: &mut Rng, w: &mut World) {
     }
 }
 
-/// Roadside obstacles and parked cars right of the ego lane, and signs.
-pub fn roadside(rng: &mut Rng, w: &mut World) {
+/// Roadside obstacles and parked cars right of the ego lane, and signs, from `base` metres ahead.
+pub fn roadside(rng: &mut Rng, w: &mut World, base: f32) {
     let n = w.steps + 1;
     for _ in 0..(1 + rng.below(4)) {
-        let s = EGO_S0 + rng.range(5.0, 90.0);
+        let s = EGO_S0 + base + rng.range(5.0, 90.0);
         let kind = rng.below(3);
         let (length, width, height, color, agent_kind) = match kind {
             0 => (
@@ -211,7 +214,11 @@ pub fn roadside(rng: &mut Rng, w: &mut World) {
         let d = -(LANE / 2.0 + width / 2.0 + rng.range(0.2, 1.4));
         let mut p = w.route.pose_at(s);
         let c = w.route.offset(s, d);
-        if w.near_junction(c, 6.0) {
+        let by_nudge = w
+            .nudges
+            .iter()
+            .any(|nd| s > nd.s_in + nd.len_in - 8.0 && s < nd.s_out + 8.0);
+        if w.near_junction(c, 6.0) || by_nudge {
             continue;
         }
         (p.x, p.y) = (c.x, c.y);
@@ -225,7 +232,7 @@ pub fn roadside(rng: &mut Rng, w: &mut World) {
         });
     }
     for _ in 0..(1 + rng.below(3)) {
-        let s = EGO_S0 + rng.range(10.0, 100.0);
+        let s = EGO_S0 + base + rng.range(10.0, 100.0);
         let d = if rng.below(2) == 0 {
             -(LANE / 2.0 + 3.0)
         } else {

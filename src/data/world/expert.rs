@@ -263,15 +263,15 @@ pub fn solve_speed_profile(p: &SpeedProblem) -> Result<SpeedProfile> {
     })
 }
 
-/// Speed limit at route arc length `s` from the curvature nearby (lateral acceleration,
-/// yaw rate and the curvature rate's contribution to yaw acceleration).
+/// Speed limit at route arc length `s` from the curvature of the drive line nearby (lateral
+/// acceleration, yaw rate and the curvature rate's contribution to yaw acceleration).
 fn curve_speed_limit(w: &World, s: f32) -> f32 {
     let mut v = w.v_cruise + 2.0;
-    let step = w.route.step;
+    let step = w.drive.step;
     let mut x = s - 4.0;
     while x <= s + 6.0 {
-        let k = w.route.kappa_at(x).abs();
-        let dk = (w.route.kappa_at(x + step) - w.route.kappa_at(x)).abs() / step;
+        let k = w.drive.kappa_at(x).abs();
+        let dk = (w.drive.kappa_at(x + step) - w.drive.kappa_at(x)).abs() / step;
         if k > 1e-4 {
             v = v.min((LAT_ACCEL / k).sqrt()).min(YAW_RATE / k);
         }
@@ -293,11 +293,14 @@ pub const STOP_PULL: f32 = 1.0;
 pub const REPLAN_S: f32 = 0.5;
 /// Shortest horizon a replan looks ahead (s), also past the end of the scene.
 pub const MIN_HORIZON_S: f32 = 4.0;
+/// Longest horizon a replan looks ahead (s): to the end of a short scene, 10 s in a long log.
+pub const MAX_HORIZON_S: f32 = 10.0;
 
 /// Plan the ego's drive through `w` as a receding-horizon expert: every `REPLAN_S` it solves
 /// the speed QP from its current state (s, v, a) and executes the first part. It knows the
-/// lead agent's motion, but not the future of lights and crosswalks: a gate blocked now is
-/// assumed blocked for the whole horizon, a gate open now is ignored until it blocks. A
+/// leads' motion (a cut-in's too, from the moment it enters the ego lane), but not the
+/// future of lights and crosswalks: a gate blocked now is assumed blocked for the whole
+/// horizon, a gate open now is ignored until it blocks. A
 /// conditional gate (light, crosswalk) the ego cannot stop for comfortably (the stop would
 /// need slack) is committed to and passed, as a driver does on a late yellow.
 /// Returns route arc length relative to `EGO_S0`, speed and acceleration per fine step.
@@ -306,6 +309,7 @@ pub fn plan_expert(w: &World) -> Result<SpeedProfile> {
     let h = w.h;
     let replan = ((REPLAN_S / h).round() as usize).max(1);
     let min_h = ((MIN_HORIZON_S / h).round() as usize).max(2);
+    let max_h = ((MAX_HORIZON_S / h).round() as usize).max(min_h);
     let (mut s, mut v, mut a) = (vec![0.0f32], vec![w.ego_v0], vec![]);
     let mut predicted: Vec<f32> = (0..=n).map(|k| w.ego_v0 * k as f32 * h).collect();
     let mut go = vec![false; w.gates.len()];
@@ -317,7 +321,7 @@ pub fn plan_expert(w: &World) -> Result<SpeedProfile> {
     };
     let mut k0 = 0;
     while k0 < n {
-        let horizon = (n - k0).max(min_h);
+        let horizon = (n - k0).clamp(min_h, max_h);
         let here = s[k0];
         let pred = |j: usize| {
             let k = k0 + j;
@@ -328,10 +332,10 @@ pub fn plan_expert(w: &World) -> Result<SpeedProfile> {
             }
         };
         let mut follow = vec![];
-        if let Some((i, s_lead)) = &w.lead {
-            let gap = w.agents[*i].length / 2.0 + EGO_SIZE[0] / 2.0 + FOLLOW_GAP;
-            for j in 1..=horizon {
-                follow.push((j, lead_at(s_lead, k0 + j) - EGO_S0 - here - gap));
+        for lead in &w.leads {
+            let gap = w.agents[lead.agent].length / 2.0 + EGO_SIZE[0] / 2.0 + FOLLOW_GAP;
+            for j in (1..=horizon).filter(|&j| k0 + j >= lead.from) {
+                follow.push((j, lead_at(&lead.s, k0 + j) - EGO_S0 - here - gap));
             }
         }
         let mut v_max: Vec<f32> = (0..=horizon)

@@ -122,6 +122,7 @@ pub fn intersection_lights(rng: &mut Rng, w: &mut World) -> Vec<(f32, Vec<bool>)
             s: World::gate_before(s_line),
             blocked,
             conditional: true,
+            kind: GateKind::Light,
         });
         // Crossing traffic, one per direction at most, stopping at its own line.
         let cross_blocked: Vec<bool> = cross_states
@@ -142,13 +143,8 @@ pub fn intersection_lights(rng: &mut Rng, w: &mut World) -> Vec<(f32, Vec<bool>)
                 let mut a = vehicle(rng, vec![]);
                 let s_gate = 140.0 - d - a.length / 2.0 - 0.5;
                 let s0 = s_gate - rng.range(5.0, 50.0);
-                let s = drive_along(
-                    s0,
-                    rng.range(6.0, 11.0),
-                    &[(s_gate, &cross_blocked)],
-                    steps,
-                    h,
-                );
+                let v = rng.range(6.0, 11.0);
+                let s = drive_along(s0, v, v, &[(s_gate, &cross_blocked)], steps, h);
                 a.poses = poses_on(&path, &s, false);
                 w.agents.push(a);
             }

@@ -1,6 +1,7 @@
 //! The built-in synthetic driving world: procedural scenes (`scene`), a CPU camera renderer
 //! with pixel-exact semantic masks (`render`), a QP expert (`expert`) and rater trajectories.
-//! `generate_scene(seed, cfg)` turns one seed into a short drive of several samples.
+//! `generate_scene(seed, cfg)` turns one seed into a drive of several samples (a few seconds
+//! by default, a 20 s log in the benchmark preset).
 pub mod agents;
 pub mod behaviour;
 pub mod expert;
@@ -10,6 +11,7 @@ pub mod raters;
 pub mod render;
 pub mod roads;
 pub mod scene;
+pub mod shares;
 
 use crate::data::{
     AgentTrack, CameraCalib, CameraImage, EgoState, Pose2, Sample, SceneGeometry, TrafficLight,
@@ -237,12 +239,12 @@ pub fn geometry_at(
     }
 }
 
-/// Poses of the route at relative arc lengths `s` (ego centre), in the frame of `ego`.
-fn along_route(w: &World, ego: Pose2, s: impl Iterator<Item = f32>, dt: f32) -> Trajectory {
+/// Poses of the drive line at relative arc lengths `s` (ego centre), in the frame of `ego`.
+fn along_drive(w: &World, ego: Pose2, s: impl Iterator<Item = f32>, dt: f32) -> Trajectory {
     Trajectory {
         dt,
         poses: s
-            .map(|s| to_ego(ego, w.route.pose_at(EGO_S0 + s)))
+            .map(|s| to_ego(ego, w.drive.pose_at(EGO_S0 + s)))
             .collect(),
     }
 }
@@ -270,7 +272,7 @@ fn warm_steps(h: f32) -> usize {
 }
 
 /// Fine step of sample `i`.
-fn sample_step(info: &SceneInfo, i: usize) -> usize {
+pub fn sample_step(info: &SceneInfo, i: usize) -> usize {
     warm_steps(info.world.h) + i * info.interval_steps
 }
 
@@ -339,12 +341,12 @@ fn sample_parts(
     let (w, plan, sub) = (&info.world, &info.plan, info.substeps);
     let k = sample_step(info, i);
     let s = plan.s[k];
-    let pose = w.route.pose_at(EGO_S0 + s);
+    let pose = w.drive.pose_at(EGO_S0 + s);
     let v = plan.v[k];
-    let kappa = w.route.kappa_at(EGO_S0 + s);
+    let kappa = w.drive.kappa_at(EGO_S0 + s);
     // Velocity from the motion (central difference of world positions, in the ego frame).
     let at = |k: usize| {
-        let p = w.route.pose_at(EGO_S0 + plan.s[k.min(w.steps)]);
+        let p = w.drive.pose_at(EGO_S0 + plan.s[k.min(w.steps)]);
         glam::Vec2::new(p.x, p.y)
     };
     let vel = crate::geom::rotate_to_ego(pose.heading, (at(k + 1) - at(k - 1)) / (2.0 * w.h));
@@ -355,7 +357,7 @@ fn sample_parts(
         command: w.command_at(EGO_S0 + s),
     };
     let future = |j: usize| plan.s[(k + j * sub).min(w.steps)];
-    let expert = along_route(w, pose, (1..=cfg.horizon).map(future), cfg.dt);
+    let expert = along_drive(w, pose, (1..=cfg.horizon).map(future), cfg.dt);
     // Cautious: the expert's own progress on a clock that runs slower and slower,
     // t -> t - c t^2 / (2 T) (the same speed now, 30% slower at the end, never backwards).
     let (t_end, c) = (cfg.horizon as f32 * cfg.dt, 0.3);
@@ -365,7 +367,7 @@ fn sample_parts(
         let u = f - i as f32;
         plan.s[k + i] + (plan.s[(k + i + 1).min(w.steps)] - plan.s[k + i]) * u
     };
-    let cautious = along_route(
+    let cautious = along_drive(
         w,
         pose,
         (1..=cfg.horizon).map(|j| {
@@ -381,19 +383,24 @@ fn sample_parts(
 /// A short synthetic drive: `cfg.samples_per_scene` samples `sample_interval` apart, each with
 /// `cfg.cameras` rendered images and masks, ego state, QP expert, three raters and geometry.
 pub fn generate_scene(seed: u64, cfg: &WorldConfig) -> Result<Vec<Sample>> {
-    generate_scene_counted(seed, cfg).map(|(samples, _)| samples)
+    generate_scene_counted(seed, cfg).map(|(samples, _, _)| samples)
 }
 
-/// `generate_scene` and how many worlds were re-drawn before one was accepted.
-pub fn generate_scene_counted(seed: u64, cfg: &WorldConfig) -> Result<(Vec<Sample>, usize)> {
+/// `generate_scene`, how many worlds were re-drawn before one was accepted, and what the
+/// samples show (`shares`).
+pub fn generate_scene_counted(
+    seed: u64,
+    cfg: &WorldConfig,
+) -> Result<(Vec<Sample>, usize, shares::Behaviours)> {
     let info = plan_scene(seed, cfg)?;
+    let mut seen = shares::Behaviours::default();
     let w = &info.world;
     let rig = camera_rig(cfg);
     let ego_path: Vec<Pose2> = info
         .plan
         .s
         .iter()
-        .map(|&s| w.route.pose_at(EGO_S0 + s))
+        .map(|&s| w.drive.pose_at(EGO_S0 + s))
         .collect();
     let map = render::GroundMap::build(w, &ego_path, 170.0);
     let mut rng = world_rng(seed ^ 0xA5A5);
@@ -421,6 +428,7 @@ pub fn generate_scene_counted(seed: u64, cfg: &WorldConfig) -> Result<(Vec<Sampl
             -rng.range(2.5, 3.5)
         };
         let raters = raters(&expert, cautious, swerve, &geom, &ego);
+        seen.add(&shares::of_sample(&info, k, cfg, &expert));
         out.push(Sample {
             timestamp_ns: base_ns
                 + (k as f64 * (cfg.dt as f64 / info.substeps as f64) * 1e9).round() as u64,
@@ -432,5 +440,5 @@ pub fn generate_scene_counted(seed: u64, cfg: &WorldConfig) -> Result<(Vec<Sampl
             geometry: Some(geom),
         });
     }
-    Ok((out, info.attempt))
+    Ok((out, info.attempt, seen))
 }

@@ -128,6 +128,38 @@ impl Path {
         }
     }
 
+    /// A copy whose points are shifted left by the nudges' lateral offset profiles (quintic
+    /// ease-in and ease-out, so heading and curvature stay continuous), with heading and
+    /// curvature of the shifted line. The arc-length parameter stays the route's: nudges lie
+    /// on straight stretches, where the shifted line is at most 0.7% longer.
+    pub fn with_lateral(&self, nudges: &[super::scene::Nudge]) -> Path {
+        let mut out = self.clone();
+        for (i, p) in out.pts.iter_mut().enumerate() {
+            let s = i as f32 * self.step;
+            let (mut d, mut d1, mut d2) = (0.0f32, 0.0f32, 0.0f32);
+            for n in nudges {
+                let (e, e1, e2) = if s >= n.s_in && s < n.s_in + n.len_in {
+                    ease((s - n.s_in) / n.len_in, n.len_in)
+                } else if s >= n.s_in + n.len_in && s < n.s_out {
+                    (1.0, 0.0, 0.0)
+                } else if s >= n.s_out && s < n.s_out + n.len_out {
+                    let (e, e1, e2) = ease((s - n.s_out) / n.len_out, n.len_out);
+                    (1.0 - e, -e1, -e2)
+                } else {
+                    (0.0, 0.0, 0.0)
+                };
+                (d, d1, d2) = (d + n.offset * e, d1 + n.offset * e1, d2 + n.offset * e2);
+            }
+            if d == 0.0 && d1 == 0.0 {
+                continue;
+            }
+            *p = self.offset(s, d);
+            out.heading[i] = self.heading[i] + d1.atan();
+            out.kappa[i] = self.kappa[i] + d2 / (1.0 + d1 * d1).powf(1.5);
+        }
+        out
+    }
+
     /// The same curve driven the other way.
     pub fn reversed(&self) -> Path {
         let pts = self.pts.iter().rev().copied().collect();
@@ -168,4 +200,13 @@ impl Path {
         poly.extend(ss.iter().rev().map(|&s| self.offset(s, d_left)));
         poly
     }
+}
+
+/// Quintic smoothstep at `u` in [0, 1] over `len` metres: value and its first and second
+/// derivatives in arc length.
+fn ease(u: f32, len: f32) -> (f32, f32, f32) {
+    let e = u * u * u * (10.0 - 15.0 * u + 6.0 * u * u);
+    let e1 = 30.0 * u * u * (1.0 - u) * (1.0 - u) / len;
+    let e2 = 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u) / (len * len);
+    (e, e1, e2)
 }

@@ -31,6 +31,8 @@ pub fn lay_out(rng: &mut Rng, w: &mut World) -> f32 {
     };
     let step = ROAD_STEP;
     let mut v0_cap = 12.0f32;
+    // Route length a drive of this duration needs (long logs go further).
+    let reach = route_reach(w.steps, w.h);
     // Route and roads.
     match w.layout {
         Layout::Straight => {
@@ -54,7 +56,7 @@ pub fn lay_out(rng: &mut Rng, w: &mut World) -> f32 {
                     Piece::ramp(ramp, 0.0, k),
                     Piece::ramp(arc, k, k),
                     Piece::ramp(ramp, k, 0.0),
-                    Piece::straight(120.0),
+                    Piece::straight((reach - lead_in - 2.0 * ramp - arc).max(120.0)),
                 ],
                 step,
             );
@@ -92,7 +94,7 @@ pub fn lay_out(rng: &mut Rng, w: &mut World) -> f32 {
                         Piece::ramp(ramp, 0.0, k),
                         Piece::ramp(arc, k, k),
                         Piece::ramp(ramp, k, 0.0),
-                        Piece::straight(140.0),
+                        Piece::straight((reach - lead_in - arc - 2.0 * ramp).max(140.0)),
                     ],
                     step,
                 );
@@ -117,14 +119,15 @@ pub fn lay_out(rng: &mut Rng, w: &mut World) -> f32 {
                 center: Vec2::new(x_c, 0.0),
                 half,
             });
+            let cross = (reach - nominal).max(140.0);
             w.roads.push(Road {
                 center: Path::straight(
                     Pose2 {
                         x: x_c,
-                        y: -140.0,
+                        y: -cross,
                         heading: FRAC_PI_2,
                     },
-                    280.0,
+                    2.0 * cross,
                     step,
                 ),
                 marking: CenterMarking::DoubleYellow,
@@ -148,7 +151,7 @@ pub fn lay_out(rng: &mut Rng, w: &mut World) -> f32 {
                     y: 0.0,
                     heading: 0.0,
                 },
-                300.0,
+                (reach + 20.0).max(300.0),
                 step,
             ),
             marking: CenterMarking::DoubleYellow,

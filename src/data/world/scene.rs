@@ -79,6 +79,14 @@ pub struct Sign {
     pub color: Vec3,
 }
 
+/// What a gate stops the ego for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GateKind {
+    Light,
+    Crosswalk,
+    Obstacle,
+}
+
 /// The expert may not pass route arc length `s` (ego centre) at the steps where `blocked`.
 /// A conditional gate (light, crosswalk) only binds when the plan would cross it while blocked.
 #[derive(Clone, Debug)]
@@ -86,6 +94,28 @@ pub struct Gate {
     pub s: f32,
     pub blocked: Vec<bool>,
     pub conditional: bool,
+    pub kind: GateKind,
+}
+
+/// An agent the ego keeps a gap behind: its route arc length per step, binding from step
+/// `from` on (0 for a lead in the ego lane from the start; a cut-in's merge step otherwise).
+#[derive(Clone, Debug)]
+pub struct Lead {
+    pub agent: usize,
+    pub s: Vec<f32>,
+    pub from: usize,
+}
+
+/// The ego's drive line leaves its lane centre to pass an obstacle that blocks part of the
+/// lane: over route arc lengths [s_in, s_in + len_in] it eases `offset` metres left, holds
+/// it, and from `s_out` eases back over `len_out`.
+#[derive(Clone, Copy, Debug)]
+pub struct Nudge {
+    pub s_in: f32,
+    pub len_in: f32,
+    pub s_out: f32,
+    pub len_out: f32,
+    pub offset: f32,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -146,13 +176,16 @@ pub struct World {
     pub lighting: Lighting,
     /// Ego lane centreline, ego centre starts at `EGO_S0`.
     pub route: Path,
+    /// The line the ego centre drives: the route, shifted around `nudges` (same arc lengths).
+    pub drive: Path,
+    pub nudges: Vec<Nudge>,
     pub ego_v0: f32,
     /// Desired cruise speed (m/s).
     pub v_cruise: f32,
     pub command: DrivingCommand,
     pub gates: Vec<Gate>,
-    /// Lead agent index and its route arc length per step (the ego keeps a gap behind it).
-    pub lead: Option<(usize, Vec<f32>)>,
+    /// Agents the ego keeps a gap behind (a lead, a cut-in).
+    pub leads: Vec<Lead>,
     /// The route's turn at the intersection, if it turns there.
     pub turn: Option<Turn>,
     /// The ego starts close to its stop line, its light red until after the warm-up.
@@ -193,7 +226,7 @@ impl World {
                 y: -LANE / 2.0,
                 heading: 0.0,
             },
-            260.0,
+            route_reach(steps, h),
             0.5,
         );
         World {
@@ -211,12 +244,14 @@ impl World {
             agents: vec![],
             signs: vec![],
             lighting: Lighting::SUN,
+            drive: route.clone(),
+            nudges: vec![],
             route,
             ego_v0: 8.0,
             v_cruise: 10.0,
             command: DrivingCommand::Straight,
             gates: vec![],
-            lead: None,
+            leads: vec![],
             turn: None,
             waiting_at_light: false,
         }
@@ -227,6 +262,31 @@ impl World {
         s_line - EGO_SIZE[0] / 2.0 - 1.0
     }
 }
+
+/// Route length from its start that a drive of `steps` x `h` seconds needs: the ego's start,
+/// its travel at up to 13 m/s, and the 150 m it looks and sees ahead (at least 260 m).
+pub fn route_reach(steps: usize, h: f32) -> f32 {
+    (EGO_S0 + 13.0 * steps as f32 * h + 150.0).max(260.0)
+}
+
+/// Distance the ego may cover before its last sample's horizon ends (cruise speed): the world
+/// places its events (crosswalks, obstacles, roadside objects) along this stretch.
+pub fn event_span(w: &World) -> f32 {
+    (w.v_cruise * w.steps as f32 * w.h).max(60.0)
+}
+
+/// Starts (arc length beyond `EGO_S0`) of the stretches of `SEGMENT` metres that each get
+/// their own draw of events; one for a short drive, more for a long log.
+pub fn segments(w: &World) -> Vec<f32> {
+    let span = event_span(w);
+    (0..)
+        .map(|i| i as f32 * SEGMENT)
+        .take_while(|&b| b == 0.0 || b + 20.0 < span)
+        .collect()
+}
+
+/// Length of one stretch of events along the route (m).
+pub const SEGMENT: f32 = 90.0;
 
 impl World {
     /// Is `p` within `margin` of a junction square?
@@ -242,16 +302,29 @@ pub fn build_world(seed: u64, steps: usize, h: f32) -> World {
     let mut rng = super::world_rng(seed);
     let mut w = World::empty(steps, h);
     let v0_cap = roads::lay_out(&mut rng, &mut w);
-    let has_lead = rng.uniform() < 0.5;
+    let has_lead = rng.uniform() < 0.45;
     w.ego_v0 = rng.range(2.0, 11.0).min(v0_cap);
     let mut ego_gates = lights::intersection_lights(&mut rng, &mut w);
-    behaviour::crosswalk(&mut rng, &mut w, &mut ego_gates);
+    for base in segments(&w) {
+        behaviour::crosswalk(&mut rng, &mut w, &mut ego_gates, base);
+    }
     let in_lane_obstacle = behaviour::blocking_obstacle(&mut rng, &mut w, has_lead);
+    for base in segments(&w) {
+        behaviour::nudge_obstacle(&mut rng, &mut w, base);
+    }
+    w.drive = w.route.with_lateral(&w.nudges);
     if has_lead && !in_lane_obstacle {
         behaviour::lead(&mut rng, &mut w, &ego_gates);
+    } else if !in_lane_obstacle && w.nudges.is_empty() {
+        behaviour::cut_in(&mut rng, &mut w, &ego_gates);
     }
-    agents::oncoming(&mut rng, &mut w);
-    agents::sidewalk_pedestrians(&mut rng, &mut w);
-    agents::roadside(&mut rng, &mut w);
+    // The oncoming lane is free while the ego nudges into it or a vehicle overtakes to cut in.
+    if w.nudges.is_empty() && w.leads.iter().all(|l| l.from == 0) {
+        agents::oncoming(&mut rng, &mut w);
+    }
+    for base in segments(&w) {
+        agents::sidewalk_pedestrians(&mut rng, &mut w, base);
+        agents::roadside(&mut rng, &mut w, base);
+    }
     w
 }
