@@ -919,17 +919,17 @@ fn cut_ins_and_nudges_are_driven_safely() {
     );
 }
 
-/// A 20 s log at 2 Hz (the benchmark preset's layout): 40 samples 0.5 s apart, each with the
-/// usual 10-pose horizon, the expert clean in every one, and the world's events spread along
-/// the whole drive rather than only its first stretch.
+/// A 20 s log at 2 Hz (the benchmark preset's log length, at twice its sample rate): 40
+/// samples 0.5 s apart, each with the usual 10-pose horizon, the expert clean in every one,
+/// and the world's events spread along the whole drive rather than only its first stretch.
 #[test]
 fn long_logs_keep_the_horizon_and_spread_events() {
     let cfg = WorldConfig {
         cameras: 1,
         width: 16,
         height: 8,
-        samples_per_scene: ntr::data::gen::BENCHMARK_SAMPLES_PER_SCENE,
-        sample_interval: ntr::data::gen::BENCHMARK_SAMPLE_INTERVAL,
+        samples_per_scene: 40,
+        sample_interval: 0.5,
         ..Default::default()
     };
     let mut late_events = 0;

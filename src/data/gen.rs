@@ -48,8 +48,7 @@ pub struct GenArgs {
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
     /// A named dataset size; sets --scenes, --samples-per-scene and --sample-interval
-    /// (`benchmark`: 420 logs of 20 s with samples at 2 Hz, 40 per scene; 336 train / 42 val /
-    /// 42 test scenes)
+    /// (`benchmark`: 420 logs of 20 samples 1 s apart; 336 train / 42 val / 42 test scenes)
     #[arg(long, value_enum)]
     pub preset: Option<Preset>,
 }
@@ -59,10 +58,11 @@ pub enum Preset {
     Benchmark,
 }
 
-/// Scenes, samples per scene and their spacing (s) of the benchmark preset: 20 s logs at 2 Hz.
+/// Scenes, samples per scene and their spacing (s) of the benchmark preset: 20 s logs at 1 Hz
+/// (2 Hz, `--samples-per-scene 40 --sample-interval 0.5`, doubles the generation time).
 pub const BENCHMARK_SCENES: usize = 420;
-pub const BENCHMARK_SAMPLES_PER_SCENE: usize = 40;
-pub const BENCHMARK_SAMPLE_INTERVAL: f32 = 0.5;
+pub const BENCHMARK_SAMPLES_PER_SCENE: usize = 20;
+pub const BENCHMARK_SAMPLE_INTERVAL: f32 = 1.0;
 
 impl GenArgs {
     pub fn world(&self) -> WorldConfig {
