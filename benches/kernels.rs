@@ -108,7 +108,7 @@ impl Bench {
         // NTR_PROFILE=1: one more iteration with a timestamp around every dispatch.
         if std::env::var("NTR_PROFILE").is_ok_and(|v| v != "0") && g.start_profile() {
             f();
-            let rows = g.take_profile();
+            let rows = g.take_profile().rows;
             let total: f64 = rows.iter().map(|r| r.2).sum();
             for (kernel, n, ms) in rows {
                 println!(
@@ -278,7 +278,7 @@ fn bench_block(b: &mut Bench) {
 fn mean_loss(g: &Graph, y: &ntr::autodiff::Var, d: usize) -> ntr::autodiff::Var {
     let (rows, cols) = (y.value.numel() / d, d);
     let y2 = g.reshape(y, &[rows, cols]).unwrap();
-    let full = |r: usize, c: usize, v: f32| g.input(&ntr::kernels::elementwise::full(&[r, c], v));
+    let full = |r: usize, c: usize, v: f32| g.input(&ntr::kernels::elementwise::full(&[r, c], v).unwrap());
     let z = g.matmul(
         &y2,
         &full(cols, 4, 0.25 / (rows * cols) as f32),
@@ -390,7 +390,7 @@ fn bench_training_ops(b: &mut Bench) {
     b.run(case("grad norm", "64 tensors x 16K", 1), || {
         optim::grad_norm(&refs, 1e9).unwrap();
     });
-    let one = ntr::kernels::elementwise::full(&[1], 1.0);
+    let one = ntr::kernels::elementwise::full(&[1], 1.0).unwrap();
     b.run(case("L1 loss forward + backward", "1M", 5), || {
         loss::l1_loss(&x, &y, None).unwrap();
         loss::l1_loss_backward(&x, &y, None, &one).unwrap();
@@ -442,10 +442,10 @@ fn bench_optimizer_step(b: &mut Bench) {
     let refs: Vec<&[usize]> = shapes.iter().map(|s| s.as_slice()).collect();
     let pp = Packed::zeros(&refs).unwrap();
     let (gp, mp, vp, tp) = (
-        pp.zeros_like(),
-        pp.zeros_like(),
-        pp.zeros_like(),
-        pp.zeros_like(),
+        pp.zeros_like().unwrap(),
+        pp.zeros_like().unwrap(),
+        pp.zeros_like().unwrap(),
+        pp.zeros_like().unwrap(),
     );
     let sources: Vec<Option<&Tensor>> = g.iter().map(Some).collect();
     b.run(case("optimizer step, packed"), || {

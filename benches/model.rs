@@ -2,7 +2,10 @@
 //! `vit-s14` at a reduced resolution, on synthetic inputs: the eval-mode forward, the
 //! teacher forward, and a full training step (NTR arm) with the host's time split, the sum of
 //! the step's kernel times from GPU timestamps (so the host's share of the step shows), and
-//! the peak tensor memory. One JSON line per case goes to target/bench/model.jsonl.
+//! the peak tensor memory. The host's share splits into the GPU's own gaps between kernels
+//! (busy span minus kernels: texture copies, barriers, per-dispatch setup), the host's
+//! submits (encoder finish + queue submit) and the rest (recording while the GPU idles, the
+//! score targets, waits). One JSON line per case goes to target/bench/model.jsonl.
 use ntr::autodiff::Graph;
 use ntr::data::loader::HostBatch;
 use ntr::device::gpu;
@@ -79,8 +82,9 @@ fn main() {
         ("small 2 cameras".to_string(), views(2), 8),
     ];
     println!(
-        "{:<18} {:>5} {:>10} {:>10} {:>10} {:>10} {:>8} {:>9}  host split (fwd/targets/bwd/opt ms)",
-        "case", "batch", "eval ms", "teacher ms", "step ms", "kernels ms", "host %", "peak MiB"
+        "{:<18} {:>5} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>7} {:>8}  fwd/targets/bwd/opt ms",
+        "case", "batch", "eval ms", "teach ms", "step ms", "kernels", "span ms", "host %", "gaps %",
+        "submit", "peak MiB"
     );
     for (name, cfg, b) in cases {
         let name = name.as_str();
@@ -88,7 +92,7 @@ fn main() {
             continue;
         }
         let model = Model::new(&cfg.model, Arm::EmaSemantic, 0).expect("model");
-        let mut opt = Optimizer::new(&cfg.train, &model.trainable());
+        let mut opt = Optimizer::new(&cfg.train, &model.trainable()).expect("optimizer");
         let hb = batch(&cfg, b);
         let gb = hb.upload().expect("upload");
         let time = |f: &mut dyn FnMut()| {
@@ -118,33 +122,41 @@ fn main() {
             drop(z);
         });
         let mut split = (0.0, 0.0, 0.0, 0.0);
+        let mut clock = Default::default();
         let mut step = 0;
         g.reset_peak_memory();
         let step_ms = time(&mut || {
+            let before = g.host_clock();
             let (terms, gn, s) = train_step(&cfg, &model, &mut opt, &hb, step, 1e-4).expect("step");
             let _ = (terms[0].1.item(), gn.item());
+            clock = g.host_clock().since(&before);
             split = s;
             step += 1;
         });
         let (_, peak) = g.tensor_memory();
         // one more step with per-kernel GPU timestamps: the kernels' share of the step
-        let kernels_ms = if g.start_profile() {
+        let (kernels_ms, span_ms) = if g.start_profile() {
             let (terms, _, _) = train_step(&cfg, &model, &mut opt, &hb, step, 1e-4).expect("step");
             let _ = terms[0].1.item();
-            g.take_profile().iter().map(|r| r.2).sum::<f64>()
+            let p = g.take_profile();
+            (p.kernels_ms(), p.span_ms)
         } else {
-            f64::NAN
+            (f64::NAN, f64::NAN)
         };
         let host_pct = 100.0 * (step_ms - kernels_ms).max(0.0) / kernels_ms;
+        let gaps_pct = 100.0 * (span_ms - kernels_ms).max(0.0) / kernels_ms;
+        let submit_ms = clock.submit_s * 1e3;
         let peak_mib = peak as f64 / (1 << 20) as f64;
         println!(
-            "{name:<18} {b:>5} {eval_ms:>10.1} {teacher_ms:>10.1} {step_ms:>10.1} {kernels_ms:>10.1} {host_pct:>7.1}% {peak_mib:>9.1}  {:.0}/{:.1}/{:.0}/{:.0}",
-            split.0, split.1, split.2, split.3
+            "{name:<18} {b:>5} {eval_ms:>8.1} {teacher_ms:>8.1} {step_ms:>8.1} {kernels_ms:>8.1} {span_ms:>8.1} {host_pct:>6.1}% {gaps_pct:>6.1}% {submit_ms:>7.1} {peak_mib:>8.1}  {:.0}/{:.1}/{:.0}/{:.0} ({} submits)",
+            split.0, split.1, split.2, split.3, clock.submits
         );
         let line = serde_json::json!({
             "name": name, "batch": b, "adapter": g.describe(), "eval_ms": eval_ms,
             "teacher_ms": teacher_ms, "step_ms": step_ms, "kernels_ms": kernels_ms,
-            "host_percent": host_pct, "peak_tensor_mib": peak_mib,
+            "gpu_span_ms": span_ms, "host_percent": host_pct, "gpu_gaps_percent": gaps_pct,
+            "submit_ms": submit_ms, "wait_ms": clock.wait_s * 1e3, "submits": clock.submits,
+            "peak_tensor_mib": peak_mib,
             "forward_ms": split.0, "targets_ms": split.1, "backward_ms": split.2, "optimizer_ms": split.3,
         });
         writeln!(out, "{line}").expect("model.jsonl");

@@ -413,7 +413,7 @@ fn deterministic() {
 
 #[test]
 fn shape_errors_name_op_and_shapes() {
-    let t = |s: &[usize]| Tensor::zeros(s);
+    let t = |s: &[usize]| Tensor::zeros(s).unwrap();
     let err = |r: ntr::Result<(Tensor, Tensor)>| r.unwrap_err().to_string();
     let (q, k) = (t(&[2, 5, 12]), t(&[2, 7, 12]));
     let e = err(attention_forward(&q, &k, &k, 5, None, None));

@@ -61,7 +61,7 @@ fn round_trip_is_exact() {
     assert_eq!(ck.shape("scene_tokens"), Some(&[2usize, 9][..]));
     for (name, t) in tensors {
         let back = match t.dtype() {
-            ntr::tensor::DType::F32 => Tensor::zeros(t.shape()),
+            ntr::tensor::DType::F32 => Tensor::zeros(t.shape()).unwrap(),
             ntr::tensor::DType::U32 => Tensor::from_u32(&vec![0; t.numel()], t.shape()).unwrap(),
         };
         ck.load_into(name, &back).unwrap();
@@ -130,7 +130,7 @@ fn saves_replace_atomically_and_failures_keep_the_old_file() {
     assert!(checkpoint::save(&blocked, &[("p", &a)], &meta(4)).is_err());
     let ck = Checkpoint::load(&path).unwrap();
     assert_eq!(ck.metadata["step"], "2");
-    let p = Tensor::zeros(&[2]);
+    let p = Tensor::zeros(&[2]).unwrap();
     ck.load_into("p", &p).unwrap();
     assert_eq!(p.to_vec(), [3.0, 4.0]);
     let names: Vec<String> = std::fs::read_dir(&dir)
@@ -145,7 +145,7 @@ fn saves_replace_atomically_and_failures_keep_the_old_file() {
 fn errors_name_the_file_and_tensor() {
     let dir = scratch_dir("errors");
     let path = dir.join("c.safetensors");
-    let t = Tensor::zeros(&[2, 3]);
+    let t = Tensor::zeros(&[2, 3]).unwrap();
     checkpoint::save(&path, &[("w", &t)], &HashMap::new()).unwrap();
     let ck = Checkpoint::load(&path).unwrap();
     let msg = ck.load_into("v", &t).unwrap_err().to_string();
@@ -154,7 +154,7 @@ fn errors_name_the_file_and_tensor() {
         "{msg}"
     );
     let msg = ck
-        .load_into("w", &Tensor::zeros(&[3, 2]))
+        .load_into("w", &Tensor::zeros(&[3, 2]).unwrap())
         .unwrap_err()
         .to_string();
     assert!(

@@ -88,8 +88,8 @@ fn pool_reuses_buffers_of_a_repeated_step() {
     let _guard = COUNTERS.lock().unwrap();
     let g = gpu();
     let step = || {
-        let a = Tensor::zeros(&[333, 7]);
-        let b = ntr::kernels::elementwise::scale(&a, 2.0);
+        let a = Tensor::zeros(&[333, 7]).unwrap();
+        let b = ntr::kernels::elementwise::scale(&a, 2.0).unwrap();
         b.item()
     };
     step();
@@ -108,12 +108,12 @@ fn pool_reuses_buffers_of_a_repeated_step() {
 fn many_dispatches_share_few_submits() {
     let _guard = COUNTERS.lock().unwrap();
     let g = gpu();
-    let x = Tensor::zeros(&[64]);
+    let x = Tensor::zeros(&[64]).unwrap();
     g.sync();
     let (d0, s0) = g.counters();
     let mut y = x.clone();
     for _ in 0..100 {
-        y = ntr::kernels::elementwise::scale(&y, 1.0);
+        y = ntr::kernels::elementwise::scale(&y, 1.0).unwrap();
     }
     assert_eq!(y.to_vec(), vec![0.0; 64]);
     let (d1, s1) = g.counters();
@@ -128,8 +128,8 @@ fn pool_stays_bounded_when_shapes_vary() {
     // steps whose tensors change size every time (a last batch, eval batches, chunks)
     let step = |i: usize| {
         let rows = 100 + (i * 37) % 200;
-        let a = Tensor::zeros(&[rows, 33]);
-        let b = ntr::kernels::elementwise::scale(&a, 2.0);
+        let a = Tensor::zeros(&[rows, 33]).unwrap();
+        let b = ntr::kernels::elementwise::scale(&a, 2.0).unwrap();
         b.item()
     };
     for i in 0..8 {

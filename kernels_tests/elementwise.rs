@@ -30,7 +30,7 @@ const SIZES: [usize; 4] = [1, 7, 256, 1000];
 fn check_unary(
     name: &str,
     f: fn(f64) -> f64,
-    fwd: fn(&ntr::Tensor) -> ntr::Tensor,
+    fwd: fn(&ntr::Tensor) -> ntr::Result<ntr::Tensor>,
     bwd: fn(&ntr::Tensor, &ntr::Tensor) -> ntr::Result<ntr::Tensor>,
     saved_is_output: bool,
 ) {
@@ -47,7 +47,7 @@ fn check_unary(
         }
         let g = rng.vec(n, 1.0);
         let tx = upload(&x, &[n]);
-        let ty = fwd(&tx);
+        let ty = fwd(&tx).unwrap();
         let want: Vec<f64> = x.iter().map(|&v| f(v)).collect();
         assert_close(
             &format!("{name} forward n={n}"),
@@ -94,7 +94,7 @@ fn sigmoid_forward_backward() {
 
 #[test]
 fn sigmoid_saturates_without_nan() {
-    let t = ew::sigmoid(&upload(&[-1e4, 1e4, 0.0], &[3]));
+    let t = ew::sigmoid(&upload(&[-1e4, 1e4, 0.0], &[3])).unwrap();
     assert_close(
         "sigmoid saturation",
         &download(&t),
@@ -106,7 +106,7 @@ fn sigmoid_saturates_without_nan() {
 
 #[test]
 fn gelu_is_finite_for_large_inputs() {
-    let t = download(&ew::gelu(&upload(&[-1e4, 1e4], &[2])));
+    let t = download(&ew::gelu(&upload(&[-1e4, 1e4], &[2])).unwrap());
     assert_close("gelu large", &t, &[0.0, 1e4], 1e-3, 1e-6);
 }
 
@@ -126,7 +126,7 @@ fn add_scale_axpy() {
             1e-6,
         );
         let sc: Vec<f64> = a.iter().map(|x| -2.5 * x).collect();
-        assert_close("scale", &download(&ew::scale(&ta, -2.5)), &sc, 1e-6, 1e-6);
+        assert_close("scale", &download(&ew::scale(&ta, -2.5).unwrap()), &sc, 1e-6, 1e-6);
         ew::axpy_inplace(&ta, 0.5, &tb).unwrap();
         let ax: Vec<f64> = a.iter().zip(&b).map(|(x, y)| x + 0.5 * y).collect();
         assert_close("axpy", &download(&ta), &ax, 1e-6, 1e-6);

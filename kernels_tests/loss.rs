@@ -419,8 +419,8 @@ fn wta_non_finite_proposal_poisons_its_sample() {
 
 #[test]
 fn errors_name_the_op_and_shapes() {
-    let a = Tensor::zeros(&[2, 3]);
-    let b = Tensor::zeros(&[3, 2]);
+    let a = Tensor::zeros(&[2, 3]).unwrap();
+    let b = Tensor::zeros(&[3, 2]).unwrap();
     let e = loss::l1_loss(&a, &b, None).unwrap_err().to_string();
     assert!(
         e.contains("l1_loss") && e.contains("[3, 2]") && e.contains("[2, 3]"),
@@ -440,22 +440,22 @@ fn errors_name_the_op_and_shapes() {
         e.contains("l1_loss_backward") && e.contains("[2, 3]") && e.contains("[1]"),
         "{e}"
     );
-    let e = loss::l1_loss(&Tensor::zeros(&[0]), &Tensor::zeros(&[0]), None).unwrap_err();
+    let e = loss::l1_loss(&Tensor::zeros(&[0]).unwrap(), &Tensor::zeros(&[0]).unwrap(), None).unwrap_err();
     assert!(e.to_string().contains("empty"), "{e}");
 
-    let pred = Tensor::zeros(&[2, 4, 8, 3]);
-    let e = loss::wta_l1_loss(&pred, &Tensor::zeros(&[2, 8, 2]))
+    let pred = Tensor::zeros(&[2, 4, 8, 3]).unwrap();
+    let e = loss::wta_l1_loss(&pred, &Tensor::zeros(&[2, 8, 2]).unwrap())
         .unwrap_err()
         .to_string();
     assert!(
         e.contains("wta_l1_loss") && e.contains("[2, 8, 2]") && e.contains("[2, 8, 3]"),
         "{e}"
     );
-    let e = loss::wta_l1_loss(&Tensor::zeros(&[2, 8, 3]), &Tensor::zeros(&[2, 8, 3]));
+    let e = loss::wta_l1_loss(&Tensor::zeros(&[2, 8, 3]).unwrap(), &Tensor::zeros(&[2, 8, 3]).unwrap());
     let e = e.unwrap_err().to_string();
     assert!(e.contains("[B, M, T, C]") && e.contains("[2, 8, 3]"), "{e}");
-    let target = Tensor::zeros(&[2, 8, 3]);
-    let bad_winner = Tensor::zeros(&[2]); // f32, not u32
+    let target = Tensor::zeros(&[2, 8, 3]).unwrap();
+    let bad_winner = Tensor::zeros(&[2]).unwrap(); // f32, not u32
     let e = loss::wta_l1_loss_backward(&pred, &target, &bad_winner, &scalar(1.0)).unwrap_err();
     assert!(e.to_string().contains("winner"), "{e}");
     let winner = Tensor::from_u32(&[0, 0, 0], &[3]).unwrap();

@@ -320,8 +320,8 @@ fn grad_norm_is_bit_identical_on_rerun() {
 
 #[test]
 fn errors_name_the_op_and_shapes() {
-    let p = Tensor::zeros(&[3, 4]);
-    let g = Tensor::zeros(&[4, 3]);
+    let p = Tensor::zeros(&[3, 4]).unwrap();
+    let g = Tensor::zeros(&[4, 3]).unwrap();
     let e = AdamW::default()
         .step(1, &[(&p, &g, &p, &p)], None)
         .unwrap_err()

@@ -363,41 +363,41 @@ fn assert_names(e: &str, parts: &[&str]) {
 
 #[test]
 fn shape_errors_name_op_and_shapes() {
-    let w14 = Tensor::zeros(&[7, 3, 14, 14]);
-    let img = Tensor::zeros(&[1, 3, 28, 41]);
+    let w14 = Tensor::zeros(&[7, 3, 14, 14]).unwrap();
+    let img = Tensor::zeros(&[1, 3, 28, 41]).unwrap();
     assert_names(
         &err(pe::patch_embed(&img, &w14, None)),
         &["patch_embed", "[1, 3, 28, 41]", "14"],
     );
-    let img_ok = Tensor::zeros(&[1, 3, 28, 42]);
-    let w_c4 = Tensor::zeros(&[7, 4, 14, 14]);
+    let img_ok = Tensor::zeros(&[1, 3, 28, 42]).unwrap();
+    let w_c4 = Tensor::zeros(&[7, 4, 14, 14]).unwrap();
     assert_names(
         &err(pe::patch_embed(&img_ok, &w_c4, None)),
         &["patch_embed", "[1, 3, 28, 42]", "[7, 4, 14, 14]"],
     );
-    let w_rect = Tensor::zeros(&[7, 3, 14, 7]);
+    let w_rect = Tensor::zeros(&[7, 3, 14, 7]).unwrap();
     assert_names(
         &err(pe::patch_embed(&img_ok, &w_rect, None)),
         &["patch_embed", "[7, 3, 14, 7]"],
     );
-    let bias = Tensor::zeros(&[6]);
+    let bias = Tensor::zeros(&[6]).unwrap();
     assert_names(
         &err(pe::patch_embed(&img_ok, &w14, Some(&bias))),
         &["matmul", "bias", "[6]", "[7]"],
     );
-    let hwc = Tensor::zeros(&[1, 28, 42, 3]);
+    let hwc = Tensor::zeros(&[1, 28, 42, 3]).unwrap();
     assert_names(
         &err(pe::patch_embed(&hwc, &w14, None)),
         &["patch_embed", "[1, 28, 42, 3]"],
     );
-    let dtok = Tensor::zeros(&[1, 5, 7]);
+    let dtok = Tensor::zeros(&[1, 5, 7]).unwrap();
     assert_names(
         &err(pe::patch_embed_backward(&img_ok, &w14, &dtok, true)),
         &["patch_embed_backward", "[1, 5, 7]", "[1, 6, 7]"],
     );
     assert_names(&err(pe::im2col(&img, 14)), &["im2col", "[1, 3, 28, 41]"]);
     assert_names(
-        &err(pe::col2im(&Tensor::zeros(&[6, 10]), &[1, 3, 28, 42], 14)),
+        &err(pe::col2im(&Tensor::zeros(&[6, 10]).unwrap(), &[1, 3, 28, 42], 14)),
         &["col2im", "[6, 10]", "[6, 588]"],
     );
     assert_names(
@@ -406,7 +406,7 @@ fn shape_errors_name_op_and_shapes() {
     );
     assert_names(
         &err(pe::normalize_hwc(
-            &Tensor::zeros(&[1, 3, 4, 4]),
+            &Tensor::zeros(&[1, 3, 4, 4]).unwrap(),
             &pe::IMAGENET,
         )),
         &["normalize_hwc", "[1, 3, 4, 4]"],

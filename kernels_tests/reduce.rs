@@ -43,7 +43,7 @@ fn rank_and_empty_edges() {
     let s = reduce::sum(&upload(&x, &[2, 3])).unwrap();
     assert_eq!(download(&s), vec![21.5]);
     // an empty tensor sums to 0; its mean is an error naming the op and the shape
-    let e = Tensor::zeros(&[0, 3]);
+    let e = Tensor::zeros(&[0, 3]).unwrap();
     assert_eq!(download(&reduce::sum(&e).unwrap()), vec![0.0]);
     let msg = reduce::mean(&e).unwrap_err().to_string();
     assert!(msg.contains("mean") && msg.contains("[0, 3]"), "{msg}");
@@ -169,7 +169,7 @@ fn errors_name_the_op_and_shapes() {
     let u = Tensor::from_u32(&[1, 2, 3], &[3]).unwrap();
     let e = reduce::sum(&u).unwrap_err().to_string();
     assert!(e.contains("sum") && e.contains("U32"), "{e}");
-    let z = Tensor::zeros(&[4, 0]);
+    let z = Tensor::zeros(&[4, 0]).unwrap();
     let e = reduce::sum_rows(&z).unwrap_err().to_string();
     assert!(e.contains("sum_rows") && e.contains("[4, 0]"), "{e}");
     let e = reduce::sum_cols(&z).unwrap_err().to_string();

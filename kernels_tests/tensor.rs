@@ -45,7 +45,7 @@ fn views_read_write_fill_and_copy_only_their_elements() {
 #[test]
 fn bad_views_and_copies_are_clear_errors() {
     let a = align();
-    let t = Tensor::zeros(&[2 * a]);
+    let t = Tensor::zeros(&[2 * a]).unwrap();
     let msg = t.view(1, &[4]).unwrap_err().to_string();
     assert!(
         msg.contains("Tensor::view") && msg.contains("multiples of"),
@@ -56,7 +56,7 @@ fn bad_views_and_copies_are_clear_errors() {
         msg.contains("Tensor::view") && msg.contains(&format!("[{}]", a + 1)),
         "{msg}"
     );
-    let msg = t.copy_from(&Tensor::zeros(&[3])).unwrap_err().to_string();
+    let msg = t.copy_from(&Tensor::zeros(&[3]).unwrap()).unwrap_err().to_string();
     assert!(
         msg.contains("Tensor::copy_from") && msg.contains("[3]"),
         "{msg}"
@@ -85,8 +85,8 @@ fn kernels_read_and_write_views_in_place() {
     for (part, d) in p.parts.iter().zip(&data) {
         let alone = upload(d, part.shape());
         assert_eq!(
-            download(&elementwise::gelu(part)),
-            download(&elementwise::gelu(&alone))
+            download(&elementwise::gelu(part).unwrap()),
+            download(&elementwise::gelu(&alone).unwrap())
         );
     }
     // in-place into the middle part leaves its neighbours alone
@@ -126,15 +126,15 @@ fn packed_optimizer_steps_equal_per_tensor_steps() {
     let mut rng = Rng::new(13);
     let shapes: [&[usize]; 4] = [&[1], &[7, 3], &[1000], &[5, 65]];
     let params = Packed::zeros(&shapes).unwrap();
-    let (m, v) = (params.zeros_like(), params.zeros_like());
-    let grads_packed = params.zeros_like();
+    let (m, v) = (params.zeros_like().unwrap(), params.zeros_like().unwrap());
+    let grads_packed = params.zeros_like().unwrap();
     let mut alone = Vec::new();
     let mut grads = Vec::new();
     for (i, s) in shapes.iter().enumerate() {
         let n: usize = s.iter().product();
         let (x, g) = (rng.vec(n, 1.0), rng.vec(n, 0.1));
         params.parts[i].write(&common::to_f32(&x)).unwrap();
-        alone.push((upload(&x, s), Tensor::zeros(s), Tensor::zeros(s)));
+        alone.push((upload(&x, s), Tensor::zeros(s).unwrap(), Tensor::zeros(s).unwrap()));
         grads.push(upload(&g, s));
     }
     // the last parameter got no gradient: its packed slot is zeroed
@@ -144,7 +144,7 @@ fn packed_optimizer_steps_equal_per_tensor_steps() {
         .map(|(i, g)| (i < 3).then_some(g))
         .collect();
     grads_packed.gather(&sources).unwrap();
-    let zero_grad = Tensor::zeros(shapes[3]);
+    let zero_grad = Tensor::zeros(shapes[3]).unwrap();
 
     let opt = optim::AdamW {
         lr: 0.01,
@@ -175,7 +175,7 @@ fn packed_optimizer_steps_equal_per_tensor_steps() {
             .collect();
         opt.step(t, &list, Some(&norm_packed.scale)).unwrap();
     }
-    let teacher = params.zeros_like();
+    let teacher = params.zeros_like().unwrap();
     optim::ema_update(&[&teacher.whole], &[&params.whole], 0.9).unwrap();
     for (i, (p, _, _)) in alone.iter().enumerate() {
         assert_eq!(download(&params.parts[i]), download(p), "param {i}");
@@ -201,4 +201,43 @@ fn packed_optimizer_steps_equal_per_tensor_steps() {
         nonzero <= live,
         "{nonzero} non-zero elements for {live} live ones"
     );
+}
+
+#[test]
+fn packed_of_finds_tiled_views_and_refuses_the_rest() {
+    let shapes: [&[usize]; 3] = [&[5, 7], &[33], &[4, 16]];
+    let p = Packed::zeros(&shapes).unwrap();
+    let parts: Vec<&Tensor> = p.parts.iter().collect();
+    let found = Packed::of(&parts).expect("a Packed's own parts");
+    assert!(found.same_layout(&p) && found.whole.same_storage(&p.whole));
+    // any order: the layout is found by offset, the parts keep the order given
+    let shuffled = [parts[2], parts[0], parts[1]];
+    let found = Packed::of(&shuffled).expect("shuffled parts");
+    assert_eq!(found.whole.numel(), p.whole.numel());
+    assert!(found.parts[0].same_storage(parts[2]));
+    // a contiguous run of parts is a Packed of its own (the trainable tail of a model)
+    let tail = Packed::of(&parts[1..]).expect("the last two parts");
+    assert!(tail.same_layout(&Packed::zeros(&shapes[1..]).unwrap()));
+    // a gap (the middle part missing), a repeat, separate buffers: no
+    assert!(Packed::of(&[parts[0], parts[2]]).is_none());
+    assert!(Packed::of(&[parts[0], parts[0]]).is_none());
+    let (a, b) = (Tensor::zeros(&[4]).unwrap(), Tensor::zeros(&[4]).unwrap());
+    assert!(Packed::of(&[&a, &b]).is_none());
+    assert!(Packed::of(&[]).is_none());
+    // zeros_like keeps a found layout (its parts need not start at element 0)
+    let z = tail.zeros_like().unwrap();
+    assert!(z.same_layout(&tail) && !z.whole.same_storage(&tail.whole));
+}
+
+#[test]
+fn an_impossible_tensor_is_an_error_naming_its_shape() {
+    let too_big = gpu().limits.max_storage_buffer_binding_size as usize / 4 + 1024;
+    for e in [
+        Tensor::empty(&[too_big]).unwrap_err(),
+        Tensor::zeros(&[too_big]).unwrap_err(),
+        Tensor::empty_u32(&[too_big]).unwrap_err(),
+    ] {
+        let msg = e.to_string();
+        assert!(msg.contains(&format!("[{too_big}]")) && msg.contains("binding"), "{msg}");
+    }
 }

@@ -538,9 +538,9 @@ fn assert_names(e: &str, parts: &[&str]) {
 
 #[test]
 fn shape_errors_name_op_and_shapes() {
-    let a = Tensor::zeros(&[2, 3, 4]);
-    let b = Tensor::zeros(&[2, 3, 5]);
-    let c = Tensor::zeros(&[3, 1, 4]);
+    let a = Tensor::zeros(&[2, 3, 4]).unwrap();
+    let b = Tensor::zeros(&[2, 3, 5]).unwrap();
+    let c = Tensor::zeros(&[3, 1, 4]).unwrap();
     assert_names(
         &err(tk::concat_tokens(&[&a, &b])),
         &["concat_tokens", "[2, 3, 4]", "[2, 3, 5]"],
@@ -550,7 +550,7 @@ fn shape_errors_name_op_and_shapes() {
         &["concat_tokens", "[3, 1, 4]"],
     );
     assert_names(&err(tk::concat_tokens(&[])), &["concat_tokens"]);
-    let flat = Tensor::zeros(&[6, 4]);
+    let flat = Tensor::zeros(&[6, 4]).unwrap();
     assert_names(
         &err(tk::concat_tokens(&[&a, &flat])),
         &["concat_tokens", "[6, 4]"],
@@ -573,7 +573,7 @@ fn shape_errors_name_op_and_shapes() {
         &err(tk::gather_tokens(&a, &idx)),
         &["gather_tokens", "[3, 2]", "[2, 3, 4]"],
     );
-    let fidx = Tensor::zeros(&[2, 2]);
+    let fidx = Tensor::zeros(&[2, 2]).unwrap();
     assert_names(
         &err(tk::gather_tokens(&a, &fidx)),
         &["gather_tokens", "idx", "U32"],
@@ -585,14 +585,14 @@ fn shape_errors_name_op_and_shapes() {
     );
 
     let mask = Tensor::from_u32(&[0; 4], &[2, 2]).unwrap();
-    let tok = Tensor::zeros(&[4]);
+    let tok = Tensor::zeros(&[4]).unwrap();
     assert_names(
         &err(tk::mask_tokens(&a, &mask, &tok)),
         &["mask_tokens", "[2, 2]", "[2, 3]"],
     );
     let mask_ok = Tensor::from_u32(&[0; 6], &[2, 3]).unwrap();
     assert_names(
-        &err(tk::mask_tokens(&a, &mask_ok, &Tensor::zeros(&[5]))),
+        &err(tk::mask_tokens(&a, &mask_ok, &Tensor::zeros(&[5]).unwrap())),
         &["mask_tokens", "[5]", "[4]"],
     );
     assert_names(
@@ -600,13 +600,13 @@ fn shape_errors_name_op_and_shapes() {
         &["mask_tokens_backward", "[2, 2]"],
     );
 
-    let pos = Tensor::zeros(&[2, 4]);
+    let pos = Tensor::zeros(&[2, 4]).unwrap();
     assert_names(
         &err(tk::add_pos_embed(&a, &pos, 2)),
         &["add_pos_embed", "[2, 4]", "[2, 3, 4]"],
     );
     assert_names(
-        &err(tk::add_pos_embed(&a, &Tensor::zeros(&[2, 5]), 0)),
+        &err(tk::add_pos_embed(&a, &Tensor::zeros(&[2, 5]).unwrap(), 0)),
         &["add_pos_embed", "[2, 5]"],
     );
     assert_names(
@@ -615,7 +615,7 @@ fn shape_errors_name_op_and_shapes() {
     );
 
     assert_names(
-        &err(tk::layer_scale(&a, &Tensor::zeros(&[3]))),
+        &err(tk::layer_scale(&a, &Tensor::zeros(&[3]).unwrap())),
         &["layer_scale", "[3]", "[4]"],
     );
     assert_names(

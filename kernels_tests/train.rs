@@ -157,7 +157,7 @@ fn nan_stops_naming_the_step_and_keeps_the_checkpoint() {
     // the last good checkpoint loads
     let c = Checkpoint::load(&ck.last().unwrap().1).unwrap();
     let model = Model::new(&cfg.model, Arm::None, 0).unwrap();
-    let mut opt = ntr::train::optimizer::Optimizer::new(&cfg.train, &model.trainable());
+    let mut opt = ntr::train::optimizer::Optimizer::new(&cfg.train, &model.trainable()).unwrap();
     assert_eq!(state::load(&c, &model, &mut opt).unwrap(), 2);
     assert!(model
         .params()
@@ -302,4 +302,67 @@ fn dump_step_matches_f64_adamw_and_ema() {
         d.shape("batch.omega").unwrap(),
         &[2, 4, cfg.model.masked_patches()]
     );
+}
+
+/// sum over `params` of mean |p - 0.5|: a gradient for every tensor.
+fn step_on(params: &[&ntr::autodiff::Param], opt: &mut ntr::train::optimizer::Optimizer) {
+    let g = ntr::autodiff::Graph::new();
+    let half: Vec<ntr::Tensor> = params
+        .iter()
+        .map(|p| {
+            let n = p.value.numel();
+            ntr::Tensor::from_slice(&vec![0.5; n], p.value.shape()).unwrap()
+        })
+        .collect();
+    let terms: Vec<_> = params
+        .iter()
+        .zip(&half)
+        .map(|(p, h)| g.l1_loss(&g.param(p), h, None).unwrap())
+        .collect();
+    let weighted: Vec<(f32, &ntr::autodiff::Var)> = terms.iter().map(|t| (1.0, t)).collect();
+    let grads = g.backward(&g.weighted_sum(&weighted).unwrap()).unwrap();
+    opt.step(params, &grads, 1e-2).unwrap();
+}
+
+#[test]
+fn packed_model_updates_take_one_dispatch_and_equal_per_tensor_updates() {
+    use ntr::tensor::Packed;
+    let mut cfg = tiny(Arm::EmaSemantic, 1);
+    cfg.train.grad_clip = None; // the clip factor is then exactly 1 on both paths
+    let model = Model::new(&cfg.model, Arm::EmaSemantic, 0).unwrap();
+    let trainable = model.trainable();
+    let values: Vec<&ntr::Tensor> = trainable.iter().map(|p| &p.value).collect();
+    assert!(Packed::of(&values).is_some(), "trainable tensors not packed");
+    let pairs = model.teacher_pairs();
+    let t: Vec<&ntr::Tensor> = pairs.iter().map(|p| &p.0.value).collect();
+    let o: Vec<&ntr::Tensor> = pairs.iter().map(|p| &p.1.value).collect();
+    let (tp, op) = (Packed::of(&t).unwrap(), Packed::of(&o).unwrap());
+    assert!(tp.same_layout(&op), "teacher and encoder laid out differently");
+
+    // the same values in separate buffers: the per-tensor path
+    let alone: Vec<ntr::autodiff::Param> = trainable
+        .iter()
+        .map(|p| ntr::model::copy_param(p, true).unwrap())
+        .collect();
+    let alone_refs: Vec<&ntr::autodiff::Param> = alone.iter().collect();
+    let mut opt_packed = ntr::train::optimizer::Optimizer::new(&cfg.train, &trainable).unwrap();
+    let mut opt_alone = ntr::train::optimizer::Optimizer::new(&cfg.train, &alone_refs).unwrap();
+    let gpu = ntr::device::gpu();
+    for _ in 0..2 {
+        let before = gpu.thread_dispatches();
+        step_on(&trainable, &mut opt_packed);
+        let packed = gpu.thread_dispatches() - before;
+        let before = gpu.thread_dispatches();
+        step_on(&alone_refs, &mut opt_alone);
+        let separate = gpu.thread_dispatches() - before;
+        // the forward and backward cost the same on both; the optimizer is 3 dispatches
+        // (partials, norm, AdamW) against 2 + one per tensor
+        assert_eq!(separate - packed, trainable.len() as u64 - 1, "{packed} vs {separate}");
+    }
+    for (p, a) in trainable.iter().zip(&alone) {
+        assert_eq!(p.value.to_vec(), a.value.to_vec(), "{}", p.name);
+    }
+    let before = gpu.thread_dispatches();
+    ntr::train::optimizer::ema(&pairs, 0.9).unwrap();
+    assert_eq!(gpu.thread_dispatches() - before, 1, "EMA dispatches");
 }

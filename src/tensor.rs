@@ -5,7 +5,7 @@
 //! `Packed` lays many tensors out in one buffer (each part a view) so that one dispatch can
 //! update all of them: a model's parameters, their gradients and optimizer moments.
 use crate::device::{gpu, BufSlice, PooledBuffer};
-use crate::error::{shape_err, Result};
+use crate::error::{shape_err, Error, Result};
 use std::sync::Arc;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -34,30 +34,37 @@ pub fn numel(shape: &[usize]) -> usize {
 }
 
 impl Tensor {
-    fn alloc(shape: &[usize], dtype: DType) -> Tensor {
+    /// A pooled buffer for `shape`; an error names the shape when the adapter's binding
+    /// limit or its memory cannot hold it.
+    fn alloc(shape: &[usize], dtype: DType) -> Result<Tensor> {
         let bytes = (numel(shape) * 4) as u64;
-        Tensor {
-            buf: Arc::new(gpu().alloc(bytes)),
+        let buf = gpu().try_alloc(bytes).map_err(|e| match e {
+            Error::Limits(m) => Error::Limits(format!("{dtype:?} tensor {shape:?}: {m}")),
+            Error::Gpu(m) => Error::Gpu(format!("{dtype:?} tensor {shape:?}: {m}")),
+            e => e,
+        })?;
+        Ok(Tensor {
+            buf: Arc::new(buf),
             offset: 0,
             shape: shape.to_vec(),
             dtype,
-        }
+        })
     }
 
     /// Uninitialised f32 tensor (from the pool): for outputs a kernel writes completely.
-    pub fn empty(shape: &[usize]) -> Tensor {
+    pub fn empty(shape: &[usize]) -> Result<Tensor> {
         Self::alloc(shape, DType::F32)
     }
 
     /// Uninitialised u32 tensor (indices, flags, winners) without an upload.
-    pub fn empty_u32(shape: &[usize]) -> Tensor {
+    pub fn empty_u32(shape: &[usize]) -> Result<Tensor> {
         Self::alloc(shape, DType::U32)
     }
 
-    pub fn zeros(shape: &[usize]) -> Tensor {
-        let t = Self::empty(shape);
+    pub fn zeros(shape: &[usize]) -> Result<Tensor> {
+        let t = Self::empty(shape)?;
         t.fill_zero();
-        t
+        Ok(t)
     }
 
     /// Zero every element, ordered with recorded dispatches.
@@ -98,7 +105,7 @@ impl Tensor {
                 format!("{} values for shape {shape:?}", data.len()),
             );
         }
-        let t = Self::empty(shape);
+        let t = Self::empty(shape)?;
         t.write(data)?;
         Ok(t)
     }
@@ -110,7 +117,7 @@ impl Tensor {
                 format!("{} values for shape {shape:?}", data.len()),
             );
         }
-        let t = Self::alloc(shape, DType::U32);
+        let t = Self::alloc(shape, DType::U32)?;
         t.write_u32(data)?;
         Ok(t)
     }
@@ -277,19 +284,79 @@ impl Packed {
             starts.push(total);
             total += numel(s).max(1).div_ceil(align) * align;
         }
-        let whole = Tensor::zeros(&[total.max(align)]);
+        Self::zeros_at(total.max(align), shapes, &starts)
+    }
+
+    /// A zeroed buffer of `total` elements with parts of `shapes` at element `starts`.
+    fn zeros_at(total: usize, shapes: &[&[usize]], starts: &[usize]) -> Result<Packed> {
+        let whole = Tensor::zeros(&[total])?;
         let parts = shapes
             .iter()
             .zip(starts)
-            .map(|(s, start)| whole.view(start, s))
+            .map(|(s, &start)| whole.view(start, s))
             .collect::<Result<_>>()?;
         Ok(Packed { whole, parts })
     }
 
-    /// A zeroed `Packed` with the same parts (gradients, moments).
-    pub fn zeros_like(&self) -> Packed {
+    /// Each part's first element within `whole`.
+    fn starts(&self) -> Vec<usize> {
+        let o = self.whole.offset;
+        self.parts
+            .iter()
+            .map(|p| ((p.offset - o) / 4) as usize)
+            .collect()
+    }
+
+    /// A zeroed `Packed` with the same layout (gradients, moments).
+    pub fn zeros_like(&self) -> Result<Packed> {
         let shapes: Vec<&[usize]> = self.parts.iter().map(|p| p.shape()).collect();
-        Packed::zeros(&shapes).expect("same layout as an existing Packed")
+        Self::zeros_at(self.whole.numel(), &shapes, &self.starts())
+    }
+
+    /// True when `other` has the same parts (shapes) at the same places.
+    pub fn same_layout(&self, other: &Packed) -> bool {
+        self.whole.numel() == other.whole.numel()
+            && self.parts.len() == other.parts.len()
+            && self.parts.iter().zip(&other.parts).all(|(a, b)| a.shape == b.shape)
+            && self.starts() == other.starts()
+    }
+
+    /// `parts` as a `Packed` when they already tile one range of one buffer the way
+    /// `Packed::zeros` lays tensors out (in any order): f32 views, each aligned part followed
+    /// only by its padding, nothing else in the range. None otherwise (separate buffers,
+    /// gaps, overlaps), so callers fall back to one dispatch per tensor.
+    pub fn of(parts: &[&Tensor]) -> Option<Packed> {
+        let first = parts.first()?;
+        let align = (gpu().view_align() / 4) as usize;
+        if parts
+            .iter()
+            .any(|p| p.dtype != DType::F32 || !Arc::ptr_eq(&p.buf, &first.buf))
+        {
+            return None;
+        }
+        let mut order: Vec<&Tensor> = parts.to_vec();
+        order.sort_by_key(|p| p.offset);
+        let base = order[0].offset;
+        let mut total = 0usize;
+        for p in &order {
+            if p.offset != base + (total * 4) as u64 {
+                return None;
+            }
+            total += p.numel().max(1).div_ceil(align) * align;
+        }
+        if base + (total * 4) as u64 > first.buf.bytes() {
+            return None;
+        }
+        let whole = Tensor {
+            buf: first.buf.clone(),
+            offset: base,
+            shape: vec![total],
+            dtype: DType::F32,
+        };
+        Some(Packed {
+            whole,
+            parts: parts.iter().map(|&p| p.clone()).collect(),
+        })
     }
 
     /// Copy each source into its part; `None` zeroes the part (a parameter that got no

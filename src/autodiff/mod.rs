@@ -264,7 +264,7 @@ impl Graph {
         let upstream: Rc<RefCell<Vec<Option<Tensor>>>> =
             Rc::new(RefCell::new(vec![None; ys.len()]));
         let slots = upstream.clone();
-        let placeholder = Tensor::zeros(&[1]);
+        let placeholder = Tensor::zeros(&[1])?;
         let segment = self.record(
             placeholder.clone(),
             &refs,
@@ -333,7 +333,7 @@ impl Graph {
                 format!("loss must have one element, got {:?}", loss.shape()),
             );
         }
-        self.backward_from(loss, elementwise::full(loss.shape(), 1.0))
+        self.backward_from(loss, elementwise::full(loss.shape(), 1.0)?)
     }
 
     /// Gradients given the upstream gradient `dy` of `y` (any shape; `dy` has y's shape).

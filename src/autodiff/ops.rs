@@ -239,7 +239,7 @@ impl Graph {
     pub fn gelu(&self, x: &Var) -> Result<Var> {
         let xv = x.value.clone();
         Ok(self.record(
-            ew::gelu(&x.value),
+            ew::gelu(&x.value)?,
             &[x],
             Box::new(move |dy, _| Ok(vec![Some(ew::gelu_backward(&xv, dy)?)])),
         ))
@@ -248,14 +248,14 @@ impl Graph {
     pub fn relu(&self, x: &Var) -> Result<Var> {
         let xv = x.value.clone();
         Ok(self.record(
-            ew::relu(&x.value),
+            ew::relu(&x.value)?,
             &[x],
             Box::new(move |dy, _| Ok(vec![Some(ew::relu_backward(&xv, dy)?)])),
         ))
     }
 
     pub fn sigmoid(&self, x: &Var) -> Result<Var> {
-        let y = ew::sigmoid(&x.value);
+        let y = ew::sigmoid(&x.value)?;
         let yv = y.clone();
         Ok(self.record(
             y,
@@ -276,9 +276,9 @@ impl Graph {
 
     pub fn scale(&self, x: &Var, s: f32) -> Result<Var> {
         Ok(self.record(
-            ew::scale(&x.value, s),
+            ew::scale(&x.value, s)?,
             &[x],
-            Box::new(move |dy, _| Ok(vec![Some(ew::scale(dy, s))])),
+            Box::new(move |dy, _| Ok(vec![Some(ew::scale(dy, s)?)])),
         ))
     }
 

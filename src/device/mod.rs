@@ -12,7 +12,9 @@ pub mod unroll;
 
 pub use adapter::{choose_adapter, enumerate_adapters, parse_backends, DeviceOptions};
 pub use pool::{PoolFigures, PooledBuffer, PooledTexture, DEFAULT_IDLE_LIMIT, FLAT_TEXELS};
-pub use recorder::{split_groups, Access, BufSlice, Kernel, Params, Resource};
+pub use recorder::{
+    split_groups, Access, BufSlice, HostClock, Kernel, KernelProfile, Params, Resource,
+};
 pub use timer::GpuTimer;
 
 use crate::error::{Error, Result};
@@ -38,6 +40,10 @@ pub struct Tuning {
     pub attn_score_bytes: usize,
     /// Tiles of the fused attention kernel (kernels::attention, the fused path).
     pub attn_tiles: AttentionTiles,
+    /// Submit after this many recorded commands, so the GPU starts on a step's first
+    /// kernels while the host still records the rest (0: only when a readback, an upload
+    /// or the parameter arena forces it). `NTR_SUBMIT_EVERY=N`.
+    pub submit_every: usize,
 }
 
 /// Tile sizes of the fused attention kernel, prepended to its shader as constants.
@@ -52,6 +58,9 @@ pub struct AttentionTiles {
     pub tk: u32,
     pub bq: u32,
 }
+
+/// Recorded commands per submit by default (`Tuning::submit_every`).
+const SUBMIT_EVERY: usize = 256;
 
 /// "AxB" as two numbers.
 fn parse_pair(v: &str) -> Option<(u32, u32)> {
@@ -77,6 +86,13 @@ impl Tuning {
         }
         if let Some(v) = var("NTR_ATTN_SCORES") {
             t.attn_scores = v != "0";
+        }
+        if let Some(v) = var("NTR_SUBMIT_EVERY") {
+            t.submit_every = v.trim().parse().map_err(|_| {
+                Error::Config(format!(
+                    "NTR_SUBMIT_EVERY={v:?}: expected a number of commands per submit, e.g. 256 (0: none)"
+                ))
+            })?;
         }
         if let Some(v) = var("NTR_ATTN_SCORE_BYTES") {
             t.attn_score_bytes = v.trim().parse().map_err(|_| {
@@ -134,6 +150,7 @@ impl Tuning {
                     tk: 8,
                     bq: 8,
                 },
+                submit_every: SUBMIT_EVERY,
             },
             _ => Tuning {
                 mm_tile: (4, 8),
@@ -148,6 +165,7 @@ impl Tuning {
                     tk: 2,
                     bq: 8,
                 },
+                submit_every: SUBMIT_EVERY,
             },
         }
     }
@@ -254,7 +272,8 @@ impl Gpu {
         }))
         .map_err(|e| Error::Gpu(format!("request_device on {}: {e}", info.name)))?;
         let api = ApiLock::for_backend(info.backend);
-        let rec = recorder::Recorder::new(&device, &limits, api.clone());
+        let tuning = Tuning::for_adapter(&info)?;
+        let rec = recorder::Recorder::new(&device, &limits, api.clone(), tuning.submit_every);
         let dummy = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("ntr.dummy"),
             size: 16,
@@ -263,7 +282,7 @@ impl Gpu {
         });
         Ok(Gpu {
             dummy,
-            tuning: Tuning::for_adapter(&info)?,
+            tuning,
             device,
             queue,
             info,

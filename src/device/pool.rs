@@ -141,16 +141,10 @@ pub(crate) const STORAGE_USAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE
     .union(wgpu::BufferUsages::COPY_DST);
 
 impl super::Gpu {
-    /// A storage buffer of at least `bytes` (rounded up to its size class), contents undefined.
-    /// Panics with `try_alloc`'s message when the buffer cannot be had (tensor constructors
-    /// have no error path).
-    pub fn alloc(&self, bytes: u64) -> PooledBuffer {
-        self.try_alloc(bytes).unwrap_or_else(|e| panic!("ntr: {e}"))
-    }
-
-    /// `alloc` that returns an error when the buffer passes the adapter's binding limit or
-    /// the device is out of memory (caught with a wgpu error scope, after one retry with the
-    /// pool's idle buffers freed).
+    /// A storage buffer of at least `bytes` (rounded up to its size class), contents
+    /// undefined; an error when the buffer passes the adapter's binding limit or the device
+    /// is out of memory (caught with a wgpu error scope, after one retry with the pool's idle
+    /// buffers freed).
     pub fn try_alloc(&self, bytes: u64) -> Result<PooledBuffer> {
         let bytes = bytes.max(16).div_ceil(16) * 16;
         self.check_fits("a tensor", bytes)?;

@@ -107,14 +107,40 @@ pub(crate) struct Recorder {
     stride: u64,
     capacity: u64,
     pending: usize,
+    /// Submit once this many commands are pending (0: never early; `Tuning::submit_every`).
+    submit_every: usize,
     pub(crate) dispatches: u64,
     pub(crate) submits: u64,
+    /// Host time spent finishing and submitting encoders, and blocked on the GPU.
+    clock: HostClock,
     /// Per-kernel GPU times when `NTR_PROFILE=1` and the adapter has timestamps.
     profile: Option<Profile>,
     api: super::ApiLock,
 }
 
 const ARENA_BYTES: u64 = 4 << 20;
+
+/// Where the host's time goes outside recording (`Gpu::host_clock`), in seconds.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct HostClock {
+    /// Finishing command encoders and `queue.submit` (wgpu validation, barriers, the
+    /// driver's command building).
+    pub submit_s: f64,
+    /// Blocked until the GPU finished (readbacks, `sync`).
+    pub wait_s: f64,
+    pub submits: u64,
+}
+
+impl HostClock {
+    /// `self - earlier`: the time of the work in between.
+    pub fn since(&self, earlier: &HostClock) -> HostClock {
+        HostClock {
+            submit_s: self.submit_s - earlier.submit_s,
+            wait_s: self.wait_s - earlier.wait_s,
+            submits: self.submits - earlier.submits,
+        }
+    }
+}
 
 /// Timestamps around every dispatch, summed per kernel (`NTR_PROFILE=1`): a pass per dispatch
 /// gets begin/end writes; each submit resolves them and waits, so profiling costs time.
@@ -125,10 +151,29 @@ struct Profile {
     /// Kernel of each pass recorded since the last submit.
     labels: Vec<String>,
     totals: std::collections::BTreeMap<String, (u64, f64)>,
+    /// Sum over submits of first pass begin to last pass end: the GPU's busy time, gaps
+    /// between kernels (copies, barriers, the driver's per-dispatch work) included.
+    span_ms: f64,
     period_ns: f64,
 }
 
 const PROFILE_PASSES: u32 = 2048;
+
+/// What `Gpu::take_profile` returns.
+pub struct KernelProfile {
+    /// (kernel, dispatches, total ms), by descending time.
+    pub rows: Vec<(String, u64, f64)>,
+    /// Sum over submits of first kernel start to last kernel end: the rows' sum plus the
+    /// GPU-side gaps between kernels (texture copies, clears, barriers, per-dispatch setup).
+    pub span_ms: f64,
+}
+
+impl KernelProfile {
+    /// The kernels' summed GPU time.
+    pub fn kernels_ms(&self) -> f64 {
+        self.rows.iter().map(|r| r.2).sum()
+    }
+}
 
 impl Profile {
     fn new(device: &wgpu::Device, queue: &wgpu::Queue) -> Self {
@@ -157,6 +202,7 @@ impl Profile {
             ),
             labels: Vec::new(),
             totals: Default::default(),
+            span_ms: 0.0,
             period_ns: queue.get_timestamp_period() as f64,
         }
     }
@@ -170,6 +216,9 @@ impl Profile {
         {
             let data = slice.get_mapped_range().expect("profile readback");
             let ticks: &[u64] = bytemuck::cast_slice(&data);
+            if let (Some(first), Some(last)) = (ticks.first(), ticks.last()) {
+                self.span_ms += last.saturating_sub(*first) as f64 * self.period_ns / 1e6;
+            }
             for (label, t) in self.labels.drain(..).zip(ticks.chunks(2)) {
                 let e = self.totals.entry(label).or_default();
                 e.0 += 1;
@@ -181,7 +230,12 @@ impl Profile {
 }
 
 impl Recorder {
-    pub(crate) fn new(device: &wgpu::Device, limits: &wgpu::Limits, api: super::ApiLock) -> Self {
+    pub(crate) fn new(
+        device: &wgpu::Device,
+        limits: &wgpu::Limits,
+        api: super::ApiLock,
+        submit_every: usize,
+    ) -> Self {
         let stride = PARAM_BYTES.max(limits.min_uniform_buffer_offset_alignment as u64);
         let arena = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("ntr.params"),
@@ -197,8 +251,10 @@ impl Recorder {
             stride,
             capacity: ARENA_BYTES / stride,
             pending: 0,
+            submit_every,
             dispatches: 0,
             submits: 0,
+            clock: HostClock::default(),
             api,
         }
     }
@@ -213,6 +269,7 @@ impl Recorder {
         let api = self.api.clone();
         let _api = api.hold();
         if let Some(mut enc) = self.encoder.take() {
+            let t = std::time::Instant::now();
             if !self.params.is_empty() {
                 queue.write_buffer(&self.arena, 0, &self.params);
                 self.params.clear();
@@ -229,6 +286,8 @@ impl Recorder {
             queue.submit(Some(enc.finish()));
             self.submits += 1;
             self.pending = 0;
+            self.clock.submit_s += t.elapsed().as_secs_f64();
+            self.clock.submits += 1;
             if profiled {
                 self.profile.as_mut().unwrap().collect(device);
             }
@@ -463,6 +522,10 @@ impl Gpu {
         rec.pending += 1;
         rec.dispatches += 1;
         THREAD_DISPATCHES.with(|c| c.set(c.get() + 1));
+        // the GPU starts on what is recorded while the host records the rest
+        if rec.submit_every > 0 && rec.pending >= rec.submit_every {
+            rec.submit(&self.device, &self.queue);
+        }
     }
 
     /// Record an arbitrary command (buffer copy, clear, timestamp pass) in order with dispatches.
@@ -480,8 +543,17 @@ impl Gpu {
     /// Submit and wait until the GPU is idle.
     pub fn sync(&self) {
         self.flush();
-        let _api = self.api.hold();
-        let _ = self.device.poll(wgpu::PollType::wait_indefinitely());
+        let t = std::time::Instant::now();
+        {
+            let _api = self.api.hold();
+            let _ = self.device.poll(wgpu::PollType::wait_indefinitely());
+        }
+        self.rec.lock().unwrap().clock.wait_s += t.elapsed().as_secs_f64();
+    }
+
+    /// Host time in submits and in waits on the GPU since start (take two and `since`).
+    pub fn host_clock(&self) -> HostClock {
+        self.rec.lock().unwrap().clock
     }
 
     /// Write bytes into a buffer, ordered after everything recorded so far.
@@ -523,13 +595,16 @@ impl Gpu {
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
+        let t = std::time::Instant::now();
         let _ = self.device.poll(wgpu::PollType::wait_indefinitely());
+        let waited = t.elapsed().as_secs_f64();
         rx.recv()
             .expect("map callback")
             .expect("mapping a readback buffer");
         let out = slice.get_mapped_range().expect("mapped")[..bytes as usize].to_vec();
         staging.unmap();
         drop(api);
+        self.rec.lock().unwrap().clock.wait_s += waited;
         self.staging.lock().unwrap().insert(cap, staging);
         out
     }
@@ -548,10 +623,11 @@ impl Gpu {
         true
     }
 
-    /// Stop profiling: (kernel, dispatches, total ms) by descending time.
-    pub fn take_profile(&self) -> Vec<(String, u64, f64)> {
+    /// Stop profiling: per-kernel times by descending time, and the GPU's busy span.
+    pub fn take_profile(&self) -> KernelProfile {
         self.sync();
         let prof = self.rec.lock().unwrap().profile.take();
+        let span_ms = prof.as_ref().map_or(0.0, |p| p.span_ms);
         let mut rows: Vec<_> = prof
             .map(|p| {
                 p.totals
@@ -561,7 +637,7 @@ impl Gpu {
             })
             .unwrap_or_default();
         rows.sort_by(|a, b| b.2.total_cmp(&a.2));
-        rows
+        KernelProfile { rows, span_ms }
     }
 
     /// Dispatches recorded by the calling thread since it started: unlike `counters`, other

@@ -45,7 +45,7 @@ fn apply(
     if p == 0.0 {
         return Ok(x.clone());
     }
-    let y = Tensor::empty(x.shape());
+    let y = Tensor::empty(x.shape())?;
     let n = x.numel();
     let params = Params::new()
         .u(n)

@@ -52,10 +52,10 @@ fn launch_quads(k: &'static crate::device::Kernel, n: usize, s: f32, tensors: &[
     super::launch_quads(k, n, Params::new().u(n).f(s), tensors);
 }
 
-fn unary(k: &'static crate::device::Kernel, x: &Tensor, s: f32) -> Tensor {
-    let y = Tensor::empty(x.shape());
+fn unary(k: &'static crate::device::Kernel, x: &Tensor, s: f32) -> Result<Tensor> {
+    let y = Tensor::empty(x.shape())?;
     launch_quads(k, x.numel(), s, &[x, &y]);
-    y
+    Ok(y)
 }
 
 fn binary(
@@ -65,14 +65,14 @@ fn binary(
     b: &Tensor,
 ) -> Result<Tensor> {
     same_shape(op, a, b)?;
-    let y = Tensor::empty(a.shape());
+    let y = Tensor::empty(a.shape())?;
     launch_quads(k, a.numel(), 0.0, &[a, b, &y]);
     Ok(y)
 }
 
 /// A tensor filled with `value`, without a host upload (no flush mid-step).
-pub fn full(shape: &[usize], value: f32) -> Tensor {
-    let y = Tensor::empty(shape);
+pub fn full(shape: &[usize], value: f32) -> Result<Tensor> {
+    let y = Tensor::empty(shape)?;
     let n = y.numel();
     let g = crate::device::gpu();
     g.dispatch(
@@ -82,19 +82,19 @@ pub fn full(shape: &[usize], value: f32) -> Tensor {
         &[BufSlice::whole(&g.dummy), y.slice()],
         split_groups(n.div_ceil(4 * 256) as u32),
     );
-    y
+    Ok(y)
 }
 
-pub fn gelu(x: &Tensor) -> Tensor {
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
     unary(&GELU_FWD, x, 0.0)
 }
-pub fn relu(x: &Tensor) -> Tensor {
+pub fn relu(x: &Tensor) -> Result<Tensor> {
     unary(&RELU_FWD, x, 0.0)
 }
-pub fn sigmoid(x: &Tensor) -> Tensor {
+pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
     unary(&SIGMOID_FWD, x, 0.0)
 }
-pub fn scale(x: &Tensor, s: f32) -> Tensor {
+pub fn scale(x: &Tensor, s: f32) -> Result<Tensor> {
     unary(&SCALE_FWD, x, s)
 }
 pub fn add(a: &Tensor, b: &Tensor) -> Result<Tensor> {

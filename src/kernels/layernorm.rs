@@ -55,10 +55,10 @@ pub fn layernorm(
     gamma.expect("layernorm", "gamma", &[d])?;
     beta.expect("layernorm", "beta", &[d])?;
     let rows = x.rows();
-    let y = Tensor::empty(x.shape());
+    let y = Tensor::empty(x.shape())?;
     let saved = LayerNormSaved {
-        mean: Tensor::empty(&[rows]),
-        rstd: Tensor::empty(&[rows]),
+        mean: Tensor::empty(&[rows])?,
+        rstd: Tensor::empty(&[rows])?,
     };
     launch(
         &LN_FWD,
@@ -79,7 +79,7 @@ pub fn layernorm_backward_input(
 ) -> Result<Tensor> {
     dy.expect("layernorm_backward", "dy", x.shape())?;
     let (rows, d) = (x.rows(), x.last_dim());
-    let dx = Tensor::empty(x.shape());
+    let dx = Tensor::empty(x.shape())?;
     launch(
         &LN_BWD_X,
         &[],
@@ -100,7 +100,7 @@ pub fn layernorm_backward_params(
     dy.expect("layernorm_backward", "dy", x.shape())?;
     let (rows, d) = (x.rows(), x.last_dim());
     let chunks = rows.div_ceil(CHUNK).max(1);
-    let partial = Tensor::empty(&[chunks, 2, d]);
+    let partial = Tensor::empty(&[chunks, 2, d])?;
     let g = gpu();
     launch(
         &LN_BWD_P1,
@@ -115,7 +115,7 @@ pub fn layernorm_backward_params(
             b.expect("layernorm_backward", "dbeta accumulator", &[d])?;
             (a.clone(), b.clone())
         }
-        None => (Tensor::empty(&[d]), Tensor::empty(&[d])),
+        None => (Tensor::empty(&[d])?, Tensor::empty(&[d])?),
     };
     g.dispatch(
         &LN_BWD_P2,

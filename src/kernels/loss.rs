@@ -84,13 +84,9 @@ fn elementwise_forward(
     let n = check_elementwise(op, pred, target, weight, None)?;
     let w = weight.unwrap_or(target); // not read when has_weight = 0
     let has_weight = weight.is_some() as usize;
-    Ok(reduce_to_scalar(
-        k,
-        &[pred, target, w],
-        n,
-        inv(n),
-        |chunk, s| Params::new().u(n).u(chunk).f(s).u(has_weight),
-    ))
+    reduce_to_scalar(k, &[pred, target, w], n, inv(n), |chunk, s| {
+        Params::new().u(n).u(chunk).f(s).u(has_weight)
+    })
 }
 
 fn elementwise_backward(
@@ -103,7 +99,7 @@ fn elementwise_backward(
 ) -> Result<Tensor> {
     let n = check_elementwise(op, pred, target, weight, Some(dloss))?;
     let w = weight.unwrap_or(target);
-    let grad = Tensor::empty(pred.shape());
+    let grad = Tensor::empty(pred.shape())?;
     let p = Params::new()
         .u(n)
         .u(0)
@@ -181,12 +177,12 @@ fn wta_dims(op: &'static str, pred: &Tensor, target: &Tensor) -> Result<(usize, 
 /// The winner tensor is created with an upload, which submits the commands recorded so far.
 pub fn wta_l1_loss(pred: &Tensor, target: &Tensor) -> Result<WtaLoss> {
     let (b, m, per_mode) = wta_dims("wta_l1_loss", pred, target)?;
-    let winner = Tensor::empty_u32(&[b]);
+    let winner = Tensor::empty_u32(&[b])?;
     winner.fill_zero();
-    let per_sample = Tensor::empty(&[b]);
+    let per_sample = Tensor::empty(&[b])?;
     let p = Params::new().u(b).u(m).u(per_mode).f(inv(per_mode));
     dispatch_groups(&WTA_FWD, &p, &[pred, target, &winner, &per_sample], b);
-    let loss = Tensor::empty(&[1]);
+    let loss = Tensor::empty(&[1])?;
     sum_partials_into(&per_sample, b, inv(b), &loss);
     Ok(WtaLoss {
         loss,
@@ -213,7 +209,7 @@ pub fn wta_l1_loss_backward(
         );
     }
     dloss.expect(OP, "upstream gradient", &[1])?;
-    let grad = Tensor::empty(pred.shape());
+    let grad = Tensor::empty(pred.shape())?;
     let p = Params::new().u(b).u(m).u(per_mode).f(inv(b * per_mode));
     launch_1d(
         &WTA_BWD,

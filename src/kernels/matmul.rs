@@ -202,7 +202,7 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
             } else {
                 vec![m, n]
             };
-            let c = Tensor::empty(&shape);
+            let c = Tensor::empty(&shape)?;
             let (_, cv) = stored(OP, "C", &c, None)?;
             (c, cv)
         }
@@ -420,7 +420,7 @@ pub fn bias_backward(dc: &Tensor, acc: Option<&Tensor>) -> Result<Tensor> {
             t.expect("bias_backward", "accumulator", &[n])?;
             t.clone()
         }
-        None => Tensor::empty(&[n]),
+        None => Tensor::empty(&[n])?,
     };
     super::launch(
         &BIAS_BWD,

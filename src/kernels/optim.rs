@@ -182,7 +182,7 @@ pub fn grad_norm(grads: &[&Tensor], max_norm: f32) -> Result<GradNorm> {
     let groups: Vec<usize> = grads.iter().map(|g| g.numel().div_ceil(CHUNK)).collect();
     let total: usize = groups.iter().sum();
     // [sums of squares | flags], one slot each per chunk
-    let partials = Tensor::empty(&[2 * total.max(1)]);
+    let partials = Tensor::empty(&[2 * total.max(1)])?;
     let mut offset = 0;
     for (g, &count) in grads.iter().zip(&groups) {
         if count == 0 {
@@ -194,10 +194,10 @@ pub fn grad_norm(grads: &[&Tensor], max_norm: f32) -> Result<GradNorm> {
         dispatch_groups(&SUMSQ_PARTIAL, &p.params(), &[g, &partials], count);
         offset += count;
     }
-    let norm = Tensor::empty(&[1]);
-    let scale = Tensor::empty(&[1]);
+    let norm = Tensor::empty(&[1])?;
+    let scale = Tensor::empty(&[1])?;
     // zeroed in order with the recorded work: an upload would force a submit mid-step
-    let nonfinite = Tensor::empty_u32(&[1]);
+    let nonfinite = Tensor::empty_u32(&[1])?;
     nonfinite.fill_zero();
     let mut p = ChunkParams::new(total, total, 1.0);
     p.flag_offset = total;

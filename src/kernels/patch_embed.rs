@@ -64,7 +64,7 @@ fn weight_dims(op: &'static str, weight: &Tensor) -> Result<(usize, usize, usize
 pub fn im2col(images: &Tensor, p: usize) -> Result<Tensor> {
     images.expect_dtype("im2col", "images", DType::F32)?;
     let g = Geometry::of("im2col", images.shape(), p)?;
-    let cols = Tensor::empty(&g.cols());
+    let cols = Tensor::empty(&g.cols())?;
     launch_1d(&IM2COL, images.numel(), g.params(), &[images, &cols]);
     Ok(cols)
 }
@@ -73,7 +73,7 @@ pub fn im2col(images: &Tensor, p: usize) -> Result<Tensor> {
 pub fn col2im(cols: &Tensor, image_shape: &[usize], p: usize) -> Result<Tensor> {
     let g = Geometry::of("col2im", image_shape, p)?;
     cols.expect("col2im", "cols", &g.cols())?;
-    let images = Tensor::empty(image_shape);
+    let images = Tensor::empty(image_shape)?;
     launch_1d(&COL2IM, images.numel(), g.params(), &[cols, &images]);
     Ok(images)
 }
@@ -174,15 +174,15 @@ fn normalize(
     w: usize,
     layout: usize,
     norm: &ImageNorm,
-) -> Tensor {
-    let out = Tensor::empty(&[b, 3, h, w]);
+) -> Result<Tensor> {
+    let out = Tensor::empty(&[b, 3, h, w])?;
     let n = out.numel();
     let mut params = Params::new().u(n).u(h).u(w).u(layout);
     for v in norm.mean.iter().chain(&norm.std) {
         params = params.f(*v);
     }
     launch_1d(&NORMALIZE, n, params, &[raw, &out]);
-    out
+    Ok(out)
 }
 
 /// Upload `b` RGB u8 images stored HWC (`bytes` = b * h * w * 3, as decoded by the `image`
@@ -215,7 +215,7 @@ pub fn normalize_u8_hwc(
         .collect();
     let len = words.len();
     let raw = Tensor::from_u32(&words, &[len])?;
-    Ok(normalize(&raw, b, h, w, 1, norm))
+    normalize(&raw, b, h, w, 1, norm)
 }
 
 /// Normalise f32 RGB images [B, H, W, 3] with values in [0, 1] to [B, 3, H, W].
@@ -223,7 +223,7 @@ pub fn normalize_hwc(x: &Tensor, norm: &ImageNorm) -> Result<Tensor> {
     const OP: &str = "normalize_hwc";
     x.expect_dtype(OP, "images", DType::F32)?;
     match *x.shape() {
-        [b, h, w, 3] => Ok(normalize(x, b, h, w, 0, norm)),
+        [b, h, w, 3] => normalize(x, b, h, w, 0, norm),
         ref s => shape_err(OP, format!("images must be [B, H, W, 3], got {s:?}")),
     }
 }
@@ -233,7 +233,7 @@ pub fn normalize_chw(x: &Tensor, norm: &ImageNorm) -> Result<Tensor> {
     const OP: &str = "normalize_chw";
     x.expect_dtype(OP, "images", DType::F32)?;
     match *x.shape() {
-        [b, 3, h, w] => Ok(normalize(x, b, h, w, 2, norm)),
+        [b, 3, h, w] => normalize(x, b, h, w, 2, norm),
         ref s => shape_err(OP, format!("images must be [B, 3, H, W], got {s:?}")),
     }
 }

@@ -84,24 +84,24 @@ pub(crate) fn reduce_to_scalar(
     n: usize,
     scale: f32,
     params: impl Fn(usize, f32) -> Params,
-) -> Tensor {
-    let out = Tensor::empty(&[1]);
+) -> Result<Tensor> {
+    let out = Tensor::empty(&[1])?;
     if n == 0 {
         out.fill_zero();
-        return out;
+        return Ok(out);
     }
     let mut bufs = inputs.to_vec();
     if n <= CHUNK {
         bufs.push(&out);
         dispatch_groups(k, &params(n, scale), &bufs, 1);
-        return out;
+        return Ok(out);
     }
     let groups = n.div_ceil(CHUNK);
-    let partials = Tensor::empty(&[groups]);
+    let partials = Tensor::empty(&[groups])?;
     bufs.push(&partials);
     dispatch_groups(k, &params(CHUNK, 1.0), &bufs, groups);
     sum_partials_into(&partials, groups, scale, &out);
-    out
+    Ok(out)
 }
 
 /// out[0] = scale * sum(partials[0..count]), one workgroup, fixed order.
@@ -110,7 +110,7 @@ pub(crate) fn sum_partials_into(partials: &Tensor, count: usize, scale: f32, out
     dispatch_groups(&SUM_PARTIAL, &p, &[partials, out], 1);
 }
 
-fn whole(x: &Tensor, square: bool, scale: f32) -> Tensor {
+fn whole(x: &Tensor, square: bool, scale: f32) -> Result<Tensor> {
     let n = x.numel();
     reduce_to_scalar(&SUM_PARTIAL, &[x], n, scale, |chunk, s| {
         let mut p = ChunkParams::new(n, chunk, s);
@@ -126,7 +126,7 @@ fn check_f32(op: &'static str, x: &Tensor) -> Result<()> {
 /// Sum of all elements, as a [1] tensor (0 for an empty tensor).
 pub fn sum(x: &Tensor) -> Result<Tensor> {
     check_f32("sum", x)?;
-    Ok(whole(x, false, 1.0))
+    whole(x, false, 1.0)
 }
 
 /// Mean of all elements, as a [1] tensor.
@@ -136,13 +136,13 @@ pub fn mean(x: &Tensor) -> Result<Tensor> {
         return shape_err("mean", format!("mean of an empty tensor {:?}", x.shape()));
     }
     let inv = (1.0 / x.numel() as f64) as f32;
-    Ok(whole(x, false, inv))
+    whole(x, false, inv)
 }
 
 /// Sum of squares of all elements, as a [1] tensor.
 pub fn sum_squares(x: &Tensor) -> Result<Tensor> {
     check_f32("sum_squares", x)?;
-    Ok(whole(x, true, 1.0))
+    whole(x, true, 1.0)
 }
 
 /// Shape without the last axis ([1] for a rank-1 input).
@@ -164,7 +164,7 @@ fn rows_reduce(op: &'static str, x: &Tensor, mean: bool) -> Result<Tensor> {
         );
     }
     let rows = x.rows();
-    let out = Tensor::empty(&without_last(x.shape()));
+    let out = Tensor::empty(&without_last(x.shape()))?;
     if rows == 0 {
         return Ok(out);
     }
@@ -213,7 +213,7 @@ pub fn sum_cols(x: &Tensor) -> Result<Tensor> {
         );
     }
     let rows = x.rows();
-    let out = Tensor::empty(&[cols]);
+    let out = Tensor::empty(&[cols])?;
     if rows == 0 {
         out.fill_zero();
     } else if rows <= SERIAL_ROWS {
@@ -222,7 +222,7 @@ pub fn sum_cols(x: &Tensor) -> Result<Tensor> {
         // about sqrt(rows) blocks of about sqrt(rows) rows: both passes stay short.
         let per_block = (rows as f64).sqrt().ceil() as usize;
         let blocks = rows.div_ceil(per_block);
-        let partials = Tensor::empty(&[blocks, cols]);
+        let partials = Tensor::empty(&[blocks, cols])?;
         cols_pass(x, rows, cols, per_block, &partials);
         cols_pass(&partials, blocks, cols, blocks, &out);
     }

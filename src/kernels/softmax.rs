@@ -30,7 +30,7 @@ pub fn softmax(x: &Tensor) -> Result<Tensor> {
         return shape_err("softmax", "input must have at least one axis, got []");
     }
     x.expect("softmax", "input", x.shape())?;
-    let y = Tensor::empty(x.shape());
+    let y = Tensor::empty(x.shape())?;
     if x.numel() > 0 {
         launch(&SOFTMAX_FWD, x.rows(), x.last_dim(), &[x, &y]);
     }
@@ -47,7 +47,7 @@ pub fn softmax_backward(y: &Tensor, dy: &Tensor) -> Result<Tensor> {
     }
     y.expect("softmax_backward", "saved output", y.shape())?;
     same_shape("softmax_backward", y, dy)?;
-    let dx = Tensor::empty(y.shape());
+    let dx = Tensor::empty(y.shape())?;
     if y.numel() > 0 {
         launch(&SOFTMAX_BWD, y.rows(), y.last_dim(), &[y, dy, &dx]);
     }

@@ -110,9 +110,9 @@ fn sum_partials(partial: Tensor, d: usize) -> Result<Tensor> {
 }
 
 /// out[bo, t, :] = sum_j src[j * b_out + bo, offset + t, :] for t < t_out, j < B / b_out.
-fn slice_sum(src: &Tensor, offset: usize, t_out: usize, b_out: usize) -> Tensor {
+fn slice_sum(src: &Tensor, offset: usize, t_out: usize, b_out: usize) -> Result<Tensor> {
     let (b, t_in, d) = (src.shape()[0], src.shape()[1], src.shape()[2]);
-    let out = Tensor::empty(&[b_out, t_out, d]);
+    let out = Tensor::empty(&[b_out, t_out, d])?;
     let n = out.numel();
     let params = Params::new()
         .u(n)
@@ -123,7 +123,7 @@ fn slice_sum(src: &Tensor, offset: usize, t_out: usize, b_out: usize) -> Tensor 
         .u(b_out)
         .u(b / b_out.max(1));
     launch_1d(&SLICE_SUM, n, params, &[src, &out]);
-    out
+    Ok(out)
 }
 
 /// Copy `parts` (each [Bp, Tk, D], Bp dividing B) into `out` [B, T, D] from token `t_begin` on.
@@ -184,7 +184,7 @@ pub fn concat_tokens(parts: &[&Tensor]) -> Result<Tensor> {
         }
     }
     let t: usize = dims.iter().map(|x| x.1).sum();
-    let out = Tensor::empty(&[b, t, d]);
+    let out = Tensor::empty(&[b, t, d])?;
     let nonempty: Vec<&Tensor> = parts.iter().copied().filter(|p| p.numel() > 0).collect();
     if !nonempty.is_empty() && out.numel() > 0 {
         place(&out, 0, &nonempty);
@@ -221,15 +221,15 @@ pub fn concat_tokens_backward_needed(
         );
     }
     let mut offset = 0;
-    Ok(parts
+    parts
         .iter()
         .zip(need)
         .map(|(&(bk, tk), &n)| {
-            let g = n.then(|| slice_sum(dy, offset, tk, bk));
+            let g = n.then(|| slice_sum(dy, offset, tk, bk)).transpose();
             offset += tk;
             g
         })
-        .collect())
+        .collect()
 }
 
 /// x[:, start..end, :] as a new [B, end - start, D] tensor.
@@ -242,7 +242,7 @@ pub fn slice_tokens(x: &Tensor, start: usize, end: usize) -> Result<Tensor> {
             format!("range {start}..{end} out of bounds for x {:?}", x.shape()),
         );
     }
-    Ok(slice_sum(x, start, end - start, b))
+    slice_sum(x, start, end - start, b)
 }
 
 /// Gradient of `slice_tokens` on an input of `tokens` tokens: dy [B, S, D] placed at `start`
@@ -259,7 +259,7 @@ pub fn slice_tokens_backward(dy: &Tensor, tokens: usize, start: usize) -> Result
             ),
         );
     }
-    let dx = Tensor::zeros(&[b, tokens, d]);
+    let dx = Tensor::zeros(&[b, tokens, d])?;
     if dy.numel() > 0 {
         place(&dx, start, &[dy]);
     }
@@ -273,7 +273,7 @@ pub fn gather_tokens(x: &Tensor, idx: &Tensor) -> Result<Tensor> {
     const OP: &str = "gather_tokens";
     let (bx, t, d) = btd(OP, "x", x)?;
     let (b, m) = gather_dims(OP, idx, bx, x.shape())?;
-    let out = Tensor::empty(&[b, m, d]);
+    let out = Tensor::empty(&[b, m, d])?;
     let n = out.numel();
     let params = Params::new().u(n).u(d).u(m).u(t).u(bx);
     launch_1d(&GATHER_FWD, n, params, &[x, idx, &out]);
@@ -317,10 +317,10 @@ pub fn gather_tokens_backward(
         );
     }
     // Scratch u32 links (the kernel writes every entry; the f32 tag of `empty` is unused).
-    let link = Tensor::empty(&[b, m]);
+    let link = Tensor::empty(&[b, m])?;
     let params = |n: usize| Params::new().u(n).u(d).u(m).u(tokens).u(x_batch);
     launch_1d(&GATHER_LINK, b * m, params(b * m), &[idx, &link]);
-    let dx = Tensor::zeros(&[b, tokens, d]);
+    let dx = Tensor::zeros(&[b, tokens, d])?;
     launch_1d(
         &GATHER_SCATTER,
         dy.numel(),
@@ -330,7 +330,7 @@ pub fn gather_tokens_backward(
     if x_batch == b {
         Ok(dx)
     } else {
-        Ok(slice_sum(&dx, 0, tokens, 1))
+        slice_sum(&dx, 0, tokens, 1)
     }
 }
 
@@ -341,7 +341,7 @@ pub fn mask_tokens(x: &Tensor, mask: &Tensor, token: &Tensor) -> Result<Tensor> 
     let (b, t, d) = btd(OP, "x", x)?;
     expect_u32(OP, "mask", mask, &[b, t])?;
     expect_channels(OP, "token", token, d)?;
-    let y = Tensor::empty(x.shape());
+    let y = Tensor::empty(x.shape())?;
     launch_1d(
         &MASK_FWD,
         y.numel(),
@@ -373,7 +373,7 @@ pub fn mask_tokens_backward_needed(
             let (dx, dt) = fused_column_backward(&MASK_BWD, &[mask, dy], dy, d, true)?;
             Ok((dx, Some(dt)))
         }
-        [true, false] => Ok((Some(mask_tokens(dy, mask, &Tensor::zeros(&[d]))?), None)),
+        [true, false] => Ok((Some(mask_tokens(dy, mask, &Tensor::zeros(&[d])?)?), None)),
         [false, true] => {
             let (_, dt) = fused_column_backward(&MASK_BWD, &[mask, dy], dy, d, false)?;
             Ok((None, Some(dt)))
@@ -398,7 +398,7 @@ pub fn add_pos_embed(x: &Tensor, pos: &Tensor, offset: usize) -> Result<Tensor> 
             ),
         );
     }
-    let y = Tensor::empty(x.shape());
+    let y = Tensor::empty(x.shape())?;
     let n = y.numel();
     let params = Params::new().u(n).u(d).u(t).u(offset).u(p);
     launch_1d(&ADD_POS, n, params, &[x, pos, &y]);
@@ -432,7 +432,7 @@ pub fn add_pos_embed_backward(
             ),
         );
     }
-    let dpos = slice_sum(dy, offset, pos_len, 1).reshape(&[pos_len, d])?;
+    let dpos = slice_sum(dy, offset, pos_len, 1)?.reshape(&[pos_len, d])?;
     Ok((dy.clone(), dpos))
 }
 
@@ -442,7 +442,7 @@ pub fn layer_scale(x: &Tensor, gamma: &Tensor) -> Result<Tensor> {
     x.expect_dtype(OP, "x", DType::F32)?;
     let d = x.last_dim();
     expect_channels(OP, "gamma", gamma, d)?;
-    let y = Tensor::empty(x.shape());
+    let y = Tensor::empty(x.shape())?;
     // one invocation per 4 elements
     launch_1d(
         &LS_FWD,
@@ -498,8 +498,8 @@ fn fused_column_backward(
     let rows = dy.numel().checked_div(d).unwrap_or(0);
     let chunks = rows.div_ceil(ROW_CHUNK).max(1);
     // without dx the kernel writes none; a small scratch fills its binding
-    let dx = Tensor::empty(if want_dx { dy.shape() } else { &[4] });
-    let partial = Tensor::empty(&[chunks, d]);
+    let dx = Tensor::empty(if want_dx { dy.shape() } else { &[4] })?;
+    let partial = Tensor::empty(&[chunks, d])?;
     let n = chunks * d;
     let params = Params::new()
         .u(n)

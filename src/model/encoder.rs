@@ -123,7 +123,7 @@ impl Encoder {
             .map(|i| (i % (t + pad) < t) as u32)
             .collect();
         let mask = Tensor::from_u32(&mask, &[sequences, t + pad])?;
-        let zeros = Tensor::zeros(&[1, pad.max(1), self.dim]);
+        let zeros = Tensor::zeros(&[1, pad.max(1), self.dim])?;
         let entry = (mask, zeros);
         self.pad_cache.borrow_mut().insert(sequences, entry.clone());
         Ok(entry)
@@ -228,21 +228,8 @@ impl Encoder {
     }
 
     /// Every parameter, mutably, in `params()` order.
-    fn visit_params_mut(&mut self, f: &mut dyn FnMut(&mut Param)) {
-        fn linear(l: &mut crate::nn::Linear, f: &mut dyn FnMut(&mut Param)) {
-            f(&mut l.weight);
-            if let Some(b) = &mut l.bias {
-                f(b);
-            }
-            for a in &mut l.lora {
-                f(&mut a.a);
-                f(&mut a.b);
-            }
-        }
-        fn norm(n: &mut LayerNorm, f: &mut dyn FnMut(&mut Param)) {
-            f(&mut n.weight);
-            f(&mut n.bias);
-        }
+    pub(crate) fn visit_params_mut(&mut self, f: &mut dyn FnMut(&mut Param)) {
+        use super::pack::{linear, mlp, norm};
         f(&mut self.cls_token);
         f(&mut self.reg_token);
         f(&mut self.pos_embed);
@@ -254,8 +241,7 @@ impl Encoder {
             linear(&mut b.proj, f);
             f(&mut b.ls1);
             norm(&mut b.norm2, f);
-            linear(&mut b.mlp.fc1, f);
-            linear(&mut b.mlp.fc2, f);
+            mlp(&mut b.mlp, f);
             f(&mut b.ls2);
         }
         norm(&mut self.norm, f);

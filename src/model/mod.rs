@@ -6,6 +6,7 @@ pub mod config;
 pub mod decoder;
 pub mod encoder;
 pub mod omega;
+mod pack;
 pub mod planner;
 pub mod pretrained;
 pub mod recon;
@@ -108,7 +109,7 @@ pub const LOSS_TERMS: [&str; 11] = [
 
 /// A deep copy of `p` (new buffer), trainable or not.
 pub fn copy_param(p: &Param, trainable: bool) -> Result<Param> {
-    let t = Tensor::empty(p.value.shape());
+    let t = Tensor::empty(p.value.shape())?;
     t.copy_from(&p.value)?;
     Ok(Param::new(p.name.clone(), t, trainable))
 }
@@ -125,6 +126,7 @@ impl Model {
             m.rec = Some(Reconstruction::new(cfg, &rng));
             m.teacher = Some(m.encoder.frozen_copy()?);
         }
+        m.pack_params()?;
         Ok(m)
     }
 

@@ -58,7 +58,7 @@ pub fn write_dump(cfg: &Config, model: &Model, arm: Arm, hb: &HostBatch, out: &P
     // everything before the step, read now (the step updates parameters in place)
     let mut tensors: Vec<(String, Tensor)> = Vec::new();
     let snapshot = |t: &Tensor| -> Result<Tensor> {
-        let c = Tensor::empty(t.shape());
+        let c = Tensor::empty(t.shape())?;
         c.copy_from(t)?;
         Ok(c)
     };
@@ -77,7 +77,7 @@ pub fn write_dump(cfg: &Config, model: &Model, arm: Arm, hb: &HostBatch, out: &P
     for p in &trainable {
         let gr = match grads.param(p) {
             Some(gr) => gr.clone(),
-            None => Tensor::zeros(p.value.shape()),
+            None => Tensor::zeros(p.value.shape())?,
         };
         tensors.push((format!("grad.{}", p.name), gr));
     }
@@ -117,7 +117,7 @@ pub fn write_dump(cfg: &Config, model: &Model, arm: Arm, hb: &HostBatch, out: &P
 
     // one optimizer step (step 0 of the configured schedule) and the EMA
     let lr = lr_at(cfg.train.lr, 0, cfg.train.steps);
-    let mut opt = Optimizer::new(&cfg.train, &trainable);
+    let mut opt = Optimizer::new(&cfg.train, &trainable)?;
     opt.step(&trainable, &grads, lr)?;
     if arm.ema() {
         ema(&model.teacher_pairs(), cfg.train.ema_momentum)?;

@@ -246,7 +246,7 @@ pub fn pretrain(
     let val = loader(cfg, &root, "val", cfg.train.batch_size, false).ok();
     let pt = Pretrainer::new(&cfg.model, cfg.train.seed);
     let params: Vec<&Param> = pt.params().into_iter().filter(|p| p.trainable).collect();
-    let mut opt = Optimizer::new(&cfg.train, &params);
+    let mut opt = Optimizer::new(&cfg.train, &params)?;
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)
             .map_err(|e| Error::Config(format!("{}: {e}", dir.display())))?;

@@ -167,7 +167,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
         .map_err(|e| Error::Config(format!("{}: {e}", run_dir.display())))?;
     let model = Model::new(&cfg.model, arm, cfg.train.seed)?;
     super::backbone::load_configured(&cfg.model, &model)?;
-    let mut opt = Optimizer::new(&cfg.train, &model.trainable());
+    let mut opt = Optimizer::new(&cfg.train, &model.trainable())?;
     let mut step = 0;
     let mut position = (0usize, 0usize); // (epoch, batch within the epoch)
     if opts.resume {

@@ -4,6 +4,7 @@ use super::{Dims, Operand};
 use crate::device::{gpu, split_groups, AttentionTiles, Params};
 use crate::kernel;
 use crate::tensor::Tensor;
+use crate::Result;
 
 kernel!(
     ATTN_FWD,
@@ -139,9 +140,9 @@ pub(super) fn stats(
     d_o: &Tensor,
     d: Dims,
     scale: f32,
-) -> Tensor {
+) -> Result<Tensor> {
     let rows = d.b * d.heads * d.tq;
-    let stats = Tensor::empty(&[rows, 2]);
+    let stats = Tensor::empty(&[rows, 2])?;
     crate::kernels::launch(
         &ATTN_BWD_STATS,
         &defines(d),
@@ -149,7 +150,7 @@ pub(super) fn stats(
         &[o, d_o, lse, &stats],
         split_groups(rows.div_ceil(64) as u32),
     );
-    stats
+    Ok(stats)
 }
 
 /// The gradients that are Some, by the fused dQ and dK/dV kernels (dK and dV come from one
@@ -165,7 +166,7 @@ pub(super) fn backward(
     mask: Option<&Tensor>,
     scale: f32,
     [dq, dk, dv]: [Option<Operand>; 3],
-) {
+) -> Result<()> {
     let g = gpu();
     let defs = defines(d);
     let t = tiles(d.dh);
@@ -188,9 +189,9 @@ pub(super) fn backward(
         );
     }
     if dk.is_none() && dv.is_none() {
-        return;
+        return Ok(());
     }
-    let scratch = Tensor::empty(&[d.b, d.tk, d.heads * d.dh]);
+    let scratch = Tensor::empty(&[d.b, d.tk, d.heads * d.dh])?;
     let (dk, dv) = (
         dk.unwrap_or(Operand::whole(&scratch)),
         dv.unwrap_or(Operand::whole(&scratch)),
@@ -211,4 +212,5 @@ pub(super) fn backward(
         ],
         groups(d.tk, t.wg * t.tk, d),
     );
+    Ok(())
 }

@@ -142,17 +142,17 @@ fn forward_raw(
     d: Dims,
     mask: Option<&Tensor>,
     scale: f32,
-) -> (Tensor, Tensor) {
-    let o = Tensor::empty(&[d.b, d.tq, d.heads * d.dh]);
-    let lse = Tensor::empty(&[d.b, d.heads, d.tq]);
+) -> Result<(Tensor, Tensor)> {
+    let o = Tensor::empty(&[d.b, d.tq, d.heads * d.dh])?;
+    let lse = Tensor::empty(&[d.b, d.heads, d.tq])?;
     if o.numel() == 0 {
-        return (o, lse);
+        return Ok((o, lse));
     }
     match scores::chunk(d) {
-        Some(chunk) => scores::forward(q, k, v, d, mask, scale, &o, &lse, chunk),
+        Some(chunk) => scores::forward(q, k, v, d, mask, scale, &o, &lse, chunk)?,
         None => fused::forward(q, k, v, d, mask, scale, &o, &lse),
     }
-    (o, lse)
+    Ok((o, lse))
 }
 
 /// Gradients into dq (rows of q), dk and dv (rows of k), which may share one buffer; a
@@ -169,19 +169,19 @@ fn backward_raw(
     mask: Option<&Tensor>,
     scale: f32,
     grads: [Option<Operand>; 3],
-) {
+) -> Result<()> {
     let rows = d.b * d.heads * d.tq;
     if rows == 0 || d.tk == 0 {
         // no keys: the output was zero, so every gradient is zero
         for g in grads.into_iter().flatten() {
             g.t.fill_zero();
         }
-        return;
+        return Ok(());
     }
     if grads.iter().all(|g| g.is_none()) {
-        return;
+        return Ok(());
     }
-    let stats = fused::stats(q, k, v, o, lse, d_o, d, scale);
+    let stats = fused::stats(q, k, v, o, lse, d_o, d, scale)?;
     match scores::chunk(d) {
         Some(chunk) => scores::backward(q, k, v, d_o, &stats, d, mask, scale, grads, chunk),
         None => fused::backward(q, k, v, d_o, &stats, d, mask, scale, grads),
@@ -208,7 +208,7 @@ pub fn attention_forward(
     check_mask(OP, key_mask, d)?;
     let s = scale_or_default(scale, d.dh);
     let (q, k, v) = (Operand::whole(q), Operand::whole(k), Operand::whole(v));
-    Ok(forward_raw(q, k, v, d, key_mask, s))
+    forward_raw(q, k, v, d, key_mask, s)
 }
 
 fn check_saved(op: &'static str, o: &Tensor, lse: &Tensor, d_o: &Tensor, d: Dims) -> Result<()> {
@@ -270,8 +270,8 @@ pub fn attention_backward_needed(
     let grads = [q, k, v]
         .iter()
         .zip(need)
-        .map(|(t, n)| n.then(|| Tensor::empty(t.shape())))
-        .collect::<Vec<_>>();
+        .map(|(t, n)| n.then(|| Tensor::empty(t.shape())).transpose())
+        .collect::<Result<Vec<_>>>()?;
     let ops = [0, 1, 2].map(|i| grads[i].as_ref().map(Operand::whole));
     backward_raw(
         Operand::whole(q),
@@ -284,7 +284,7 @@ pub fn attention_backward_needed(
         key_mask,
         s,
         ops,
-    );
+    )?;
     let mut it = grads.into_iter();
     Ok([0, 1, 2].map(|_| it.next().expect("three")))
 }
@@ -310,14 +310,7 @@ pub fn attention_packed_forward(
     let (d, width) = packed_dims(OP, qkv, heads)?;
     check_mask(OP, key_mask, d)?;
     let [q, k, v] = packed(qkv, width);
-    Ok(forward_raw(
-        q,
-        k,
-        v,
-        d,
-        key_mask,
-        scale_or_default(scale, d.dh),
-    ))
+    forward_raw(q, k, v, d, key_mask, scale_or_default(scale, d.dh))
 }
 
 /// Backward of `attention_packed_forward`: dqkv [B, T, 3D] in the packed layout.
@@ -334,7 +327,7 @@ pub fn attention_packed_backward(
     let (d, width) = packed_dims(OP, qkv, heads)?;
     check_mask(OP, key_mask, d)?;
     check_saved(OP, o, lse, d_o, d)?;
-    let dqkv = Tensor::empty(qkv.shape());
+    let dqkv = Tensor::empty(qkv.shape())?;
     let [q, k, v] = packed(qkv, width);
     let [dq, dk, dv] = packed(&dqkv, width);
     backward_raw(
@@ -348,6 +341,6 @@ pub fn attention_packed_backward(
         key_mask,
         scale_or_default(scale, d.dh),
         [Some(dq), Some(dk), Some(dv)],
-    );
+    )?;
     Ok(dqkv)
 }

@@ -11,6 +11,7 @@ use crate::kernel;
 use crate::kernels::matmul::{product, Product, View};
 use crate::kernels::texture_copy;
 use crate::tensor::Tensor;
+use crate::Result;
 
 kernel!(
     SOFTMAX,
@@ -158,7 +159,7 @@ pub(crate) fn forward(
     o: &Tensor,
     lse: &Tensor,
     chunk: usize,
-) {
+) -> Result<()> {
     let g = gpu();
     let tex = Textures::new(&[q, k, v]);
     let o_op = Operand::whole(o);
@@ -166,7 +167,7 @@ pub(crate) fn forward(
     for b0 in (0..d.b).step_by(chunk) {
         let n = chunk.min(d.b - b0);
         let rows = n * d.heads * d.tq;
-        let s = Tensor::empty(&[rows, d.tk]);
+        let s = Tensor::empty(&[rows, d.tk])?;
         let sv = score_view(d);
         per_head(
             (q.t, head_view(q, d.tq, d.dh, b0), tex.of(q)),
@@ -215,6 +216,7 @@ pub(crate) fn forward(
             d.heads,
         );
     }
+    Ok(())
 }
 
 /// dq, dk, dv (preallocated, possibly one packed buffer; None: not computed) from the saved
@@ -231,7 +233,7 @@ pub(crate) fn backward(
     scale: f32,
     [dq, dk, dv]: [Option<Operand>; 3],
     chunk: usize,
-) {
+) -> Result<()> {
     let g = gpu();
     let do_op = Operand::whole(d_o);
     let tex = Textures::new(&[q, k, v, do_op]);
@@ -247,8 +249,8 @@ pub(crate) fn backward(
         );
         let dov = head_view(do_op, d.tq, d.dh, b0);
         // S = Q K^T, dP = dO V^T
-        let s = Tensor::empty(&[rows, d.tk]);
-        let dp = Tensor::empty(&[rows, d.tk]);
+        let s = Tensor::empty(&[rows, d.tk])?;
+        let dp = Tensor::empty(&[rows, d.tk])?;
         per_head(
             (q.t, qv, tex.of(q)),
             (k.t, kv, tex.of(k)),
@@ -337,4 +339,5 @@ pub(crate) fn backward(
             );
         }
     }
+    Ok(())
 }
