@@ -1,4 +1,4 @@
-//! The whole model: `cargo bench --bench model [-- FILTER]`. For the `small` preset and
+//! The whole model: `cargo bench --bench model [-- FILTER]` (FILTER matches "NAME bBATCH"). For the `small` preset and
 //! `vit-s14` at a reduced resolution, on synthetic inputs: the eval-mode forward, the
 //! teacher forward, and a full training step (NTR arm) with the host's time split, the sum of
 //! the step's kernel times from GPU timestamps (so the host's share of the step shows), and
@@ -88,7 +88,9 @@ fn main() {
     );
     for (name, cfg, b) in cases {
         let name = name.as_str();
-        if filter.as_ref().is_some_and(|f| !name.contains(f.as_str())) {
+        // the filter matches "NAME bBATCH", e.g. "small b8"
+        let key = format!("{name} b{b}");
+        if filter.as_ref().is_some_and(|f| !key.contains(f.as_str())) {
             continue;
         }
         let model = Model::new(&cfg.model, Arm::EmaSemantic, 0).expect("model");
