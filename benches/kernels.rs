@@ -278,7 +278,8 @@ fn bench_block(b: &mut Bench) {
 fn mean_loss(g: &Graph, y: &ntr::autodiff::Var, d: usize) -> ntr::autodiff::Var {
     let (rows, cols) = (y.value.numel() / d, d);
     let y2 = g.reshape(y, &[rows, cols]).unwrap();
-    let full = |r: usize, c: usize, v: f32| g.input(&ntr::kernels::elementwise::full(&[r, c], v).unwrap());
+    let full =
+        |r: usize, c: usize, v: f32| g.input(&ntr::kernels::elementwise::full(&[r, c], v).unwrap());
     let z = g.matmul(
         &y2,
         &full(cols, 4, 0.25 / (rows * cols) as f32),

@@ -126,7 +126,13 @@ fn add_scale_axpy() {
             1e-6,
         );
         let sc: Vec<f64> = a.iter().map(|x| -2.5 * x).collect();
-        assert_close("scale", &download(&ew::scale(&ta, -2.5).unwrap()), &sc, 1e-6, 1e-6);
+        assert_close(
+            "scale",
+            &download(&ew::scale(&ta, -2.5).unwrap()),
+            &sc,
+            1e-6,
+            1e-6,
+        );
         ew::axpy_inplace(&ta, 0.5, &tb).unwrap();
         let ax: Vec<f64> = a.iter().zip(&b).map(|(x, y)| x + 0.5 * y).collect();
         assert_close("axpy", &download(&ta), &ax, 1e-6, 1e-6);

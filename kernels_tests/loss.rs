@@ -440,7 +440,12 @@ fn errors_name_the_op_and_shapes() {
         e.contains("l1_loss_backward") && e.contains("[2, 3]") && e.contains("[1]"),
         "{e}"
     );
-    let e = loss::l1_loss(&Tensor::zeros(&[0]).unwrap(), &Tensor::zeros(&[0]).unwrap(), None).unwrap_err();
+    let e = loss::l1_loss(
+        &Tensor::zeros(&[0]).unwrap(),
+        &Tensor::zeros(&[0]).unwrap(),
+        None,
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("empty"), "{e}");
 
     let pred = Tensor::zeros(&[2, 4, 8, 3]).unwrap();
@@ -451,7 +456,10 @@ fn errors_name_the_op_and_shapes() {
         e.contains("wta_l1_loss") && e.contains("[2, 8, 2]") && e.contains("[2, 8, 3]"),
         "{e}"
     );
-    let e = loss::wta_l1_loss(&Tensor::zeros(&[2, 8, 3]).unwrap(), &Tensor::zeros(&[2, 8, 3]).unwrap());
+    let e = loss::wta_l1_loss(
+        &Tensor::zeros(&[2, 8, 3]).unwrap(),
+        &Tensor::zeros(&[2, 8, 3]).unwrap(),
+    );
     let e = e.unwrap_err().to_string();
     assert!(e.contains("[B, M, T, C]") && e.contains("[2, 8, 3]"), "{e}");
     let target = Tensor::zeros(&[2, 8, 3]).unwrap();

@@ -397,7 +397,11 @@ fn shape_errors_name_op_and_shapes() {
     );
     assert_names(&err(pe::im2col(&img, 14)), &["im2col", "[1, 3, 28, 41]"]);
     assert_names(
-        &err(pe::col2im(&Tensor::zeros(&[6, 10]).unwrap(), &[1, 3, 28, 42], 14)),
+        &err(pe::col2im(
+            &Tensor::zeros(&[6, 10]).unwrap(),
+            &[1, 3, 28, 42],
+            14,
+        )),
         &["col2im", "[6, 10]", "[6, 588]"],
     );
     assert_names(

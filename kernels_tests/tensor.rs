@@ -56,7 +56,10 @@ fn bad_views_and_copies_are_clear_errors() {
         msg.contains("Tensor::view") && msg.contains(&format!("[{}]", a + 1)),
         "{msg}"
     );
-    let msg = t.copy_from(&Tensor::zeros(&[3]).unwrap()).unwrap_err().to_string();
+    let msg = t
+        .copy_from(&Tensor::zeros(&[3]).unwrap())
+        .unwrap_err()
+        .to_string();
     assert!(
         msg.contains("Tensor::copy_from") && msg.contains("[3]"),
         "{msg}"
@@ -134,7 +137,11 @@ fn packed_optimizer_steps_equal_per_tensor_steps() {
         let n: usize = s.iter().product();
         let (x, g) = (rng.vec(n, 1.0), rng.vec(n, 0.1));
         params.parts[i].write(&common::to_f32(&x)).unwrap();
-        alone.push((upload(&x, s), Tensor::zeros(s).unwrap(), Tensor::zeros(s).unwrap()));
+        alone.push((
+            upload(&x, s),
+            Tensor::zeros(s).unwrap(),
+            Tensor::zeros(s).unwrap(),
+        ));
         grads.push(upload(&g, s));
     }
     // the last parameter got no gradient: its packed slot is zeroed
@@ -238,6 +245,9 @@ fn an_impossible_tensor_is_an_error_naming_its_shape() {
         Tensor::empty_u32(&[too_big]).unwrap_err(),
     ] {
         let msg = e.to_string();
-        assert!(msg.contains(&format!("[{too_big}]")) && msg.contains("binding"), "{msg}");
+        assert!(
+            msg.contains(&format!("[{too_big}]")) && msg.contains("binding"),
+            "{msg}"
+        );
     }
 }

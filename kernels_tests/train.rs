@@ -332,12 +332,18 @@ fn packed_model_updates_take_one_dispatch_and_equal_per_tensor_updates() {
     let model = Model::new(&cfg.model, Arm::EmaSemantic, 0).unwrap();
     let trainable = model.trainable();
     let values: Vec<&ntr::Tensor> = trainable.iter().map(|p| &p.value).collect();
-    assert!(Packed::of(&values).is_some(), "trainable tensors not packed");
+    assert!(
+        Packed::of(&values).is_some(),
+        "trainable tensors not packed"
+    );
     let pairs = model.teacher_pairs();
     let t: Vec<&ntr::Tensor> = pairs.iter().map(|p| &p.0.value).collect();
     let o: Vec<&ntr::Tensor> = pairs.iter().map(|p| &p.1.value).collect();
     let (tp, op) = (Packed::of(&t).unwrap(), Packed::of(&o).unwrap());
-    assert!(tp.same_layout(&op), "teacher and encoder laid out differently");
+    assert!(
+        tp.same_layout(&op),
+        "teacher and encoder laid out differently"
+    );
 
     // the same values in separate buffers: the per-tensor path
     let alone: Vec<ntr::autodiff::Param> = trainable
@@ -357,7 +363,11 @@ fn packed_model_updates_take_one_dispatch_and_equal_per_tensor_updates() {
         let separate = gpu.thread_dispatches() - before;
         // the forward and backward cost the same on both; the optimizer is 3 dispatches
         // (partials, norm, AdamW) against 2 + one per tensor
-        assert_eq!(separate - packed, trainable.len() as u64 - 1, "{packed} vs {separate}");
+        assert_eq!(
+            separate - packed,
+            trainable.len() as u64 - 1,
+            "{packed} vs {separate}"
+        );
     }
     for (p, a) in trainable.iter().zip(&alone) {
         assert_eq!(p.value.to_vec(), a.value.to_vec(), "{}", p.name);

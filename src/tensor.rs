@@ -317,7 +317,11 @@ impl Packed {
     pub fn same_layout(&self, other: &Packed) -> bool {
         self.whole.numel() == other.whole.numel()
             && self.parts.len() == other.parts.len()
-            && self.parts.iter().zip(&other.parts).all(|(a, b)| a.shape == b.shape)
+            && self
+                .parts
+                .iter()
+                .zip(&other.parts)
+                .all(|(a, b)| a.shape == b.shape)
             && self.starts() == other.starts()
     }
 

@@ -86,7 +86,11 @@ fn pack(order: &[&Param]) -> Result<Option<HashMap<u64, Tensor>>> {
         .iter()
         .map(|s| crate::tensor::numel(s).max(1).div_ceil(align) * align)
         .sum();
-    if order.is_empty() || crate::device::gpu().check_fits("packed parameters", floats as u64 * 4).is_err() {
+    if order.is_empty()
+        || crate::device::gpu()
+            .check_fits("packed parameters", floats as u64 * 4)
+            .is_err()
+    {
         return Ok(None);
     }
     let packed = Packed::zeros(&shapes)?;
@@ -116,7 +120,10 @@ impl Model {
             others.extend(r.params());
         }
         let split = |v: &[&Param], trainable: bool| -> Vec<u64> {
-            v.iter().filter(|p| p.trainable == trainable).map(|p| p.id).collect()
+            v.iter()
+                .filter(|p| p.trainable == trainable)
+                .map(|p| p.id)
+                .collect()
         };
         let ids: Vec<u64> = [
             split(&enc, false),
@@ -132,7 +139,9 @@ impl Model {
             Some(t) => {
                 let by_online: HashMap<u64, &Param> =
                     enc.iter().zip(t.params()).map(|(o, t)| (o.id, t)).collect();
-                ids.iter().filter_map(|id| by_online.get(id).copied()).collect()
+                ids.iter()
+                    .filter_map(|id| by_online.get(id).copied())
+                    .collect()
             }
             None => Vec::new(),
         };

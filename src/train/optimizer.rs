@@ -51,7 +51,11 @@ impl Optimizer {
             Some(p) => p,
             None => Packed::zeros(&shapes)?,
         };
-        let (m, v, grads) = (layout.zeros_like()?, layout.zeros_like()?, layout.zeros_like()?);
+        let (m, v, grads) = (
+            layout.zeros_like()?,
+            layout.zeros_like()?,
+            layout.zeros_like()?,
+        );
         Ok(Optimizer {
             hyper: AdamW {
                 lr: train.lr,
@@ -61,7 +65,12 @@ impl Optimizer {
                 weight_decay: train.weight_decay,
             },
             clip: train.grad_clip,
-            moments: m.parts.iter().cloned().zip(v.parts.iter().cloned()).collect(),
+            moments: m
+                .parts
+                .iter()
+                .cloned()
+                .zip(v.parts.iter().cloned())
+                .collect(),
             steps: 0,
             m,
             v,
