@@ -203,7 +203,7 @@ fn fixture(name: &str) -> (PathBuf, PathBuf) {
     cfg.validate().unwrap();
     let model = Model::new(&cfg.model, Arm::EmaSemantic, 3).unwrap();
     randomise(&model, 8);
-    let opt = Optimizer::new(&cfg.train, &model.trainable());
+    let opt = Optimizer::new(&cfg.train, &model.trainable()).unwrap();
     let ck = state::save(&dir.join("run/checkpoints"), 0, &cfg, &model, &opt, 1, &[]).unwrap();
     (dir, ck)
 }

@@ -48,7 +48,7 @@ fn fixture(name: &str, model_cfg: ModelConfig) -> (PathBuf, PathBuf, PathBuf) {
     cfg.model = model_cfg;
     cfg.validate().unwrap();
     let model = Model::new(&cfg.model, Arm::EmaSemantic, 3).unwrap();
-    let opt = Optimizer::new(&cfg.train, &model.trainable());
+    let opt = Optimizer::new(&cfg.train, &model.trainable()).unwrap();
     let ck = state::save(&dir.join("run"), 0, &cfg, &model, &opt, 1, &[]).unwrap();
     (dir, ck, log)
 }

@@ -74,6 +74,7 @@ pub struct SeedMetrics {
     pub rfs: f64,
     /// ADE at `Budget::ade_horizon_s`.
     pub ade: f64,
+    /// 0-100, as NAVSIM reports it.
     pub pdms: f64,
     pub effective_rank: f64,
     pub similarity: f64,
@@ -258,7 +259,7 @@ fn measure(
     Ok(SeedMetrics {
         rfs: m.rfs,
         ade,
-        pdms: m.pdm.pdms,
+        pdms: 100.0 * m.pdm.pdms,
         effective_rank: t.mean.effective_rank,
         similarity: t.mean.similarity,
     })

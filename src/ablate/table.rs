@@ -102,7 +102,7 @@ pub fn render(a: &Ablation) -> String {
             r.arm.name(),
             r.rfs.cell(3),
             r.ade.cell(3),
-            r.pdms.cell(3),
+            r.pdms.cell(1),
             r.effective_rank.cell(2),
             r.similarity.cell(3),
             wall(r.train_wall_s.mean)

@@ -144,18 +144,10 @@ pub fn generate_dataset(
     }
     .min(scenes.max(1));
     let bar = if progress {
-        indicatif::ProgressBar::new(scenes as u64)
+        crate::progress::bar(Some(scenes as u64), "gen-data scenes")
     } else {
         indicatif::ProgressBar::hidden()
     };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{prefix} [{bar:30}] {pos}/{len} scenes {elapsed} (eta {eta})",
-        )
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-        .progress_chars("=> "),
-    );
-    bar.set_prefix("gen-data");
     let next = AtomicUsize::new(0);
     let counts = Mutex::new((
         [0usize; 3],

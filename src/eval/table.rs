@@ -26,7 +26,7 @@ pub fn render(r: &EvalReport) -> String {
             row.ade_all,
             row.fde,
             row.rfs,
-            p.pdms,
+            100.0 * p.pdms,
             p.nc,
             p.dac,
             p.ddc,
@@ -38,6 +38,10 @@ pub fn render(r: &EvalReport) -> String {
         }
         out += &(cells.join(" ") + "\n");
     }
+    let _ = writeln!(
+        out,
+        "PDMS 0-100 (as NAVSIM reports it; the JSON keeps 0-1), its sub-scores 0-1; ADE/FDE in m; RFS 0-10"
+    );
     let _ = writeln!(
         out,
         "{} samples of {} ({}), {} poses at {} s; model inference {:.2} samples/s",

@@ -382,14 +382,7 @@ pub fn train_step(
 }
 
 fn progress_bar(total: usize, at: usize) -> indicatif::ProgressBar {
-    let b = indicatif::ProgressBar::new(total as u64);
-    b.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{spinner} step {pos}/{len} [{bar:30}] {elapsed_precise} ETA {eta_precise} {msg}",
-        )
-        .expect("template")
-        .progress_chars("=> "),
-    );
+    let b = crate::progress::bar(Some(total as u64), "step");
     b.set_position(at as u64);
     b.reset_eta();
     b
