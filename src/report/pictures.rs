@@ -69,15 +69,7 @@ pub fn overlay_rgb(
             attn.len()
         )));
     }
-    if let Some(i) = attn.iter().position(|a| !a.is_finite()) {
-        return Err(Error::NonFinite(format!(
-            "attention overlay {}: patch {i} is {}",
-            out.display(),
-            attn[i]
-        )));
-    }
-    let lo = attn.iter().copied().fold(f32::INFINITY, f32::min);
-    let hi = attn.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let (lo, hi) = finite_range(attn, || format!("attention overlay {}: patch", out.display()))?;
     let norm = |a: f32| if hi > lo { (a - lo) / (hi - lo) } else { 0.0 };
     let mut img = rgb.to_vec();
     for y in 0..h as usize {
@@ -182,15 +174,9 @@ pub fn topdown_scored(
             proposals.len()
         )));
     }
-    if let Some(i) = scores.iter().position(|s| !s.is_finite()) {
-        return Err(Error::NonFinite(format!(
-            "top-down view {}: score of proposal {i} is {}",
-            out.display(),
-            scores[i]
-        )));
-    }
-    let lo = scores.iter().copied().fold(f32::INFINITY, f32::min);
-    let hi = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let (lo, hi) = finite_range(scores, || {
+        format!("top-down view {}: score of proposal", out.display())
+    })?;
     let colour = |i: usize| match scores.get(i) {
         None => PROPOSAL,
         Some(&s) => {
@@ -264,4 +250,15 @@ pub fn topdown_scored(
         root.present().map_err(draw_err(&what))?;
     }
     save_png(buf, w, h, out)
+}
+
+/// The smallest and largest of `v`, or an error naming the first non-finite entry
+/// (`what()` followed by its index).
+fn finite_range(v: &[f32], what: impl Fn() -> String) -> Result<(f32, f32)> {
+    if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+        return Err(Error::NonFinite(format!("{} {i} is {}", what(), v[i])));
+    }
+    let lo = v.iter().copied().fold(f32::INFINITY, f32::min);
+    let hi = v.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    Ok((lo, hi))
 }

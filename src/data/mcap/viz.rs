@@ -225,14 +225,7 @@ pub fn scene_update(g: &SceneGeometry, ts: fm::Timestamp) -> fm::SceneUpdate {
         color: rgba(0.95, 0.95, 0.95, 0.6),
     });
     entities.push(ego);
-    fm::SceneUpdate {
-        deletions: vec![fm::SceneEntityDeletion {
-            timestamp: Some(ts),
-            r#type: fm::scene_entity_deletion::Type::All as i32,
-            id: String::new(),
-        }],
-        entities,
-    }
+    replace_all(entities, ts)
 }
 
 /// A trajectory's poses (at `dt, 2dt, ...`, as stored) in the ego frame.
@@ -289,6 +282,11 @@ pub fn proposals_update(
             }
         })
         .collect();
+    replace_all(entities, ts)
+}
+
+/// A scene update that deletes every earlier entity at `ts` and shows `entities`.
+fn replace_all(entities: Vec<fm::SceneEntity>, ts: fm::Timestamp) -> fm::SceneUpdate {
     fm::SceneUpdate {
         deletions: vec![fm::SceneEntityDeletion {
             timestamp: Some(ts),
