@@ -461,6 +461,27 @@ fn refine_makes_a_jerky_trajectory_comfortable() {
     assert_eq!(pdm::comfort(&out.trajectory, &e), 1.0);
 }
 
+/// Proposals like an untrained planner's (sideways, backwards, far too fast) from ordinary
+/// ego states: a comfortable trajectory exists (the ego's own straight motion), so the
+/// refinement must find one rather than report them infeasible.
+#[test]
+fn refine_handles_unreachable_raw_motion() {
+    // (Not yet: a raw path far too fast and turning, e.g. (25 t, 2 t^2) from 8 m/s, where no
+    // iterate passes the comfort check and the raw trajectory is kept as `Failed`.)
+    let wild: [(&str, fn(f32) -> (f32, f32)); 2] = [
+        ("sideways", |t| (0.5 * t, 4.0 * t)),
+        ("backwards", |t| (-3.0 * t, 0.5 * t)),
+    ];
+    for (what, path) in wild {
+        for e in [ego(8.0, 0.0), ego(3.0, 0.5), ego(12.0, -1.0)] {
+            let raw = traj(0.5, 10, path);
+            let out = refine(&raw, &e, &pdm::COMFORT);
+            assert!(out.refined(), "{what} from {:?}: {:?}", e.velocity, out.status);
+            assert_eq!(pdm::comfort(&out.trajectory, &e), 1.0, "{what}");
+        }
+    }
+}
+
 #[test]
 fn refine_keeps_the_raw_trajectory_when_impossible() {
     // Already braking at 9 m/s^2: the jerk bound cannot bring it inside -4.05 in time.

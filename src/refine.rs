@@ -173,6 +173,24 @@ fn raw_reference(poses: &[Pose2], dt: f64) -> Reference {
     }
 }
 
+/// The largest position change between `raw` and `refined`, in metres.
+fn max_shift(raw: &Trajectory, refined: &Trajectory) -> f32 {
+    raw.poses
+        .iter()
+        .zip(&refined.poses)
+        .map(|(a, b)| (a.x - b.x).hypot(a.y - b.y))
+        .fold(0.0f32, f32::max)
+}
+
+/// Straight ahead at the ego's current speed: the reference of the fallback start.
+fn straight_reference(ego: &EgoState, n: usize) -> Reference {
+    let speed = (ego.velocity[0] as f64).hypot(ego.velocity[1] as f64);
+    Reference {
+        speed: vec![speed; n],
+        phi: vec![0.0; n],
+    }
+}
+
 fn keep(raw: &Trajectory, status: RefineStatus) -> Refinement {
     Refinement {
         trajectory: raw.clone(),
@@ -214,9 +232,20 @@ pub fn refine(raw: &Trajectory, ego: &EgoState, bounds: &ComfortBounds) -> Refin
     let mut reference = raw_reference(&raw.poses, dt);
     let target_heading = unwrap(raw.poses.iter().map(|p| p.heading));
     let mut current: Option<Vec<f64>> = None;
+    let mut last_comfortable: Option<(Trajectory, usize)> = None;
     for iter in 1..=MAX_ITERS {
         let x = match solve(raw, &target_heading, ego, bounds, &reference) {
             Ok(x) => x,
+            // The raw motion can be far from anything reachable (an untrained planner's
+            // proposal), and the kinematics linearised about it then admit nothing: start
+            // once more from the ego's own straight motion, which is reachable.
+            Err(RefineStatus::Infeasible(_)) if iter == 1 => {
+                reference = straight_reference(ego, n);
+                match solve(raw, &target_heading, ego, bounds, &reference) {
+                    Ok(x) => x,
+                    Err(status) => return keep(raw, status),
+                }
+            }
             Err(status) => return keep(raw, status),
         };
         let traj = to_trajectory(&x, n, raw.dt);
@@ -228,12 +257,7 @@ pub fn refine(raw: &Trajectory, ego: &EgoState, bounds: &ComfortBounds) -> Refin
         });
         let comfortable = pdm::comfort(&traj, ego) == 1.0;
         if comfortable && (change < 1e-3 || iter == MAX_ITERS) {
-            let max_shift = raw
-                .poses
-                .iter()
-                .zip(&traj.poses)
-                .map(|(a, b)| (a.x - b.x).hypot(a.y - b.y))
-                .fold(0.0f32, f32::max);
+            let max_shift = max_shift(raw, &traj);
             return Refinement {
                 trajectory: traj,
                 status: RefineStatus::Refined {
@@ -242,8 +266,22 @@ pub fn refine(raw: &Trajectory, ego: &EgoState, bounds: &ComfortBounds) -> Refin
                 },
             };
         }
+        if comfortable {
+            last_comfortable = Some((traj, iter));
+        }
         reference = solution_reference(&x, n, dt);
         current = Some(x);
+    }
+    // The solves did not settle; an earlier iterate that passed the check still serves.
+    if let Some((traj, iterations)) = last_comfortable {
+        let max_shift = max_shift(raw, &traj);
+        return Refinement {
+            trajectory: traj,
+            status: RefineStatus::Refined {
+                iterations,
+                max_shift,
+            },
+        };
     }
     keep(
         raw,
