@@ -73,29 +73,72 @@ fn pretrain_train_eval_diagnose_plan() {
     let data = dir.join("data");
     let horizon = POSES.to_string();
     ntr(&[
-        "gen-data", "--out", s(&data), "--scenes", "10", "--seed", "3", "--cameras", "2",
-        "--width", "32", "--height", "16", "--horizon", &horizon, "--samples-per-scene", "2",
+        "gen-data",
+        "--out",
+        s(&data),
+        "--scenes",
+        "10",
+        "--seed",
+        "3",
+        "--cameras",
+        "2",
+        "--width",
+        "32",
+        "--height",
+        "16",
+        "--horizon",
+        &horizon,
+        "--samples-per-scene",
+        "2",
     ]);
 
     let pre_cfg = dir.join("pre.toml");
     write_config(&pre_cfg, None);
     let backbone = dir.join("backbone.safetensors");
     ntr(&[
-        "pretrain", "--config", s(&pre_cfg), "--data", s(&data), "--out", s(&backbone),
-        "--steps", "2",
+        "pretrain",
+        "--config",
+        s(&pre_cfg),
+        "--data",
+        s(&data),
+        "--out",
+        s(&backbone),
+        "--steps",
+        "2",
     ]);
     assert!(backbone.is_file());
 
     let cfg = dir.join("ntr.toml");
     write_config(&cfg, Some(&backbone));
     let run = dir.join("run");
-    ntr(&["train", "--config", s(&cfg), "--data", s(&data), "--out", s(&run), "--steps", "2"]);
+    ntr(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--data",
+        s(&data),
+        "--out",
+        s(&run),
+        "--steps",
+        "2",
+    ]);
     let ck = run.join("checkpoints/step-0000002.safetensors");
     assert!(ck.is_file(), "no final checkpoint in {}", run.display());
 
     let eval_json = dir.join("eval.json");
-    let table = ntr(&["eval", "--checkpoint", s(&ck), "--data", s(&data), "--out", s(&eval_json)]);
-    assert!(table.contains("constant-velocity") && table.contains("expert"), "{table}");
+    let table = ntr(&[
+        "eval",
+        "--checkpoint",
+        s(&ck),
+        "--data",
+        s(&data),
+        "--out",
+        s(&eval_json),
+    ]);
+    assert!(
+        table.contains("constant-velocity") && table.contains("expert"),
+        "{table}"
+    );
     let report = json(&eval_json);
     let rows = report["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 3, "{report}");
@@ -107,7 +150,14 @@ fn pretrain_train_eval_diagnose_plan() {
 
     let diag = dir.join("diagnose");
     ntr(&[
-        "diagnose", "--checkpoint", s(&ck), "--data", s(&data), "--out", s(&diag), "--samples",
+        "diagnose",
+        "--checkpoint",
+        s(&ck),
+        "--data",
+        s(&data),
+        "--out",
+        s(&diag),
+        "--samples",
         "1",
     ]);
     let d = json(&diag.join("diagnose.json"));
@@ -130,14 +180,26 @@ fn pretrain_train_eval_diagnose_plan() {
         .find(|p| p.extension().is_some_and(|e| e == "mcap"))
         .expect("a test log");
     let planned = dir.join("planned.mcap");
-    ntr(&["plan", "--checkpoint", s(&ck), "--mcap", s(&log), "--out", s(&planned)]);
+    ntr(&[
+        "plan",
+        "--checkpoint",
+        s(&ck),
+        "--mcap",
+        s(&log),
+        "--out",
+        s(&planned),
+    ]);
     let before = topic_counts(&log);
     let after = topic_counts(&planned);
     for (topic, n) in &before {
         assert_eq!(after.get(topic), Some(n), "input topic {topic}");
     }
     let samples = before["/ego/state"];
-    for topic in ["/ntr/plan/selected", "/ntr/plan/proposals", "/ntr/plan/scores"] {
+    for topic in [
+        "/ntr/plan/selected",
+        "/ntr/plan/proposals",
+        "/ntr/plan/scores",
+    ] {
         assert_eq!(after.get(topic), Some(&samples), "{topic} in {after:?}");
     }
     let _ = std::fs::remove_dir_all(&dir);

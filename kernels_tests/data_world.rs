@@ -939,12 +939,19 @@ fn long_logs_keep_the_horizon_and_spread_events() {
         let samples = world::generate_scene(seed, &cfg).unwrap();
         assert_eq!(samples.len(), 40);
         let span = (samples[39].timestamp_ns - samples[0].timestamp_ns) as f64 * 1e-9;
-        assert!((span - 19.5).abs() < 1e-3, "seed {seed}: log spans {span} s");
+        assert!(
+            (span - 19.5).abs() < 1e-3,
+            "seed {seed}: log spans {span} s"
+        );
         for (i, s) in samples.iter().enumerate() {
             assert_eq!((s.expert.poses.len(), s.expert.dt), (10, 0.5));
             let g = s.geometry.as_ref().unwrap();
             let sc = pdm::score_proposals(g, &s.ego, std::slice::from_ref(&s.expert))[0];
-            assert_eq!((sc.nc, sc.dac), (1.0, 1.0), "seed {seed} sample {i}: {sc:?}");
+            assert_eq!(
+                (sc.nc, sc.dac),
+                (1.0, 1.0),
+                "seed {seed} sample {i}: {sc:?}"
+            );
         }
         // Events (gates, nudges, crosswalks) placed beyond the first 90 m stretch.
         let far = EGO_S0 + world::scene::SEGMENT;
@@ -952,5 +959,8 @@ fn long_logs_keep_the_horizon_and_spread_events() {
             + w.nudges.iter().filter(|n| n.s_in > far).count()
             + w.crosswalks.iter().filter(|c| c.s > far).count();
     }
-    assert!(late_events >= 1, "no event beyond the first stretch in 4 long logs");
+    assert!(
+        late_events >= 1,
+        "no event beyond the first stretch in 4 long logs"
+    );
 }

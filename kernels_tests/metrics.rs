@@ -476,7 +476,12 @@ fn refine_handles_unreachable_raw_motion() {
         for e in [ego(8.0, 0.0), ego(3.0, 0.5), ego(12.0, -1.0)] {
             let raw = traj(0.5, 10, path);
             let out = refine(&raw, &e, &pdm::COMFORT);
-            assert!(out.refined(), "{what} from {:?}: {:?}", e.velocity, out.status);
+            assert!(
+                out.refined(),
+                "{what} from {:?}: {:?}",
+                e.velocity,
+                out.status
+            );
             assert_eq!(pdm::comfort(&out.trajectory, &e), 1.0, "{what}");
         }
     }

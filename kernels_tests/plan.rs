@@ -290,7 +290,12 @@ fn plan_keeps_attachments_and_metadata() {
         for (k, m) in mcap::MessageStream::new(&bytes).unwrap().enumerate() {
             let m = m.unwrap();
             let publish_time = m.log_time + 1 + k as u64;
-            w.write(&mcap::Message { sequence: 1000 + k as u32, publish_time, ..m }).unwrap();
+            w.write(&mcap::Message {
+                sequence: 1000 + k as u32,
+                publish_time,
+                ..m
+            })
+            .unwrap();
         }
         w.attach(&mcap::Attachment {
             log_time: 7,
@@ -314,7 +319,11 @@ fn plan_keeps_attachments_and_metadata() {
     assert_eq!((s.copied.attachments, s.copied.metadata), (1, 1));
     let (input, output) = (topics_of(&extra), topics_of(&s.out));
     for (topic, want) in &input {
-        assert_eq!(output.get(topic), Some(want), "{topic} differs in the output");
+        assert_eq!(
+            output.get(topic),
+            Some(want),
+            "{topic} differs in the output"
+        );
     }
     let bytes = std::fs::read(&s.out).unwrap();
     let (mut attachments, mut metadata, mut channels, mut profile) = (vec![], vec![], vec![], None);

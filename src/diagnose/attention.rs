@@ -55,13 +55,15 @@ pub fn scene_attention(
     let (keys, d) = (mask.len(), encoder.dim);
     match *last_input.shape() {
         [s, t, dd] if t == keys && dd == d && seqs.end <= s && !seqs.is_empty() => {}
-        ref shape => return shape_err(
-            "scene attention",
-            format!(
+        ref shape => {
+            return shape_err(
+                "scene attention",
+                format!(
                 "last block input {shape:?}: need [S >= {}, {keys}, {d}] for sequences {seqs:?}",
                 seqs.end
             ),
-        ),
+            )
+        }
     }
     // the block's own norm1 and qkv (with LoRA), on a graph of their own
     let g = Graph::new();

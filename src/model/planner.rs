@@ -231,5 +231,8 @@ pub fn select(logits: &[f32], w: &[f32; 6]) -> usize {
 /// The selection score of each proposal of one sample (logits [N, 6]), the quantity
 /// `select` maximises.
 pub fn selection_scores(logits: &[f32], w: &[f32; 6]) -> Vec<f32> {
-    logits.chunks_exact(6).map(|l| selection_score(l, w)).collect()
+    logits
+        .chunks_exact(6)
+        .map(|l| selection_score(l, w))
+        .collect()
 }

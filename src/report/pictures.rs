@@ -69,7 +69,9 @@ pub fn overlay_rgb(
             attn.len()
         )));
     }
-    let (lo, hi) = finite_range(attn, || format!("attention overlay {}: patch", out.display()))?;
+    let (lo, hi) = finite_range(attn, || {
+        format!("attention overlay {}: patch", out.display())
+    })?;
     let norm = |a: f32| if hi > lo { (a - lo) / (hi - lo) } else { 0.0 };
     let mut img = rgb.to_vec();
     for y in 0..h as usize {
