@@ -11,6 +11,7 @@ use ntr::autodiff::Graph;
 use ntr::data::world::{self, WorldConfig};
 use ntr::data::{gen, Sample};
 use ntr::diagnose::{self, pictures::grid_size, scene_attention, DiagnoseArgs};
+use ntr::eval::CheckpointSplit;
 use ntr::metrics::tokens::per_view_stats;
 use ntr::model::{Arm, Config, Model, ModelConfig};
 use ntr::train::{optimizer::Optimizer, state};
@@ -280,9 +281,11 @@ fn command_writes_the_report_and_pictures() {
     ntr::device::gpu();
     let (dir, ck) = fixture("run");
     let args = DiagnoseArgs {
-        checkpoint: ck.clone(),
-        data: Some(data(&dir)),
-        split: "test".into(),
+        on: CheckpointSplit {
+            checkpoint: ck.clone(),
+            data: Some(data(&dir)),
+            split: "test".into(),
+        },
         out: None,
         samples: 2,
         batch: 2,

@@ -5,7 +5,7 @@
 mod common;
 use ntr::data::world::{self, WorldConfig};
 use ntr::data::{gen, Sample};
-use ntr::eval::{evaluate, render, EvalArgs, EvalReport};
+use ntr::eval::{evaluate, render, CheckpointSplit, EvalArgs, EvalReport};
 use ntr::model::{Arm, Config, Model, ModelConfig};
 use ntr::train::{optimizer::Optimizer, state};
 use std::path::{Path, PathBuf};
@@ -85,9 +85,11 @@ fn eval_scores_model_baseline_and_expert() {
     // The command writes the same report as JSON.
     let out = dir.join("report.json");
     let args = EvalArgs {
-        checkpoint: ck.clone(),
-        data: Some(data(&dir)),
-        split: "test".into(),
+        on: CheckpointSplit {
+            checkpoint: ck.clone(),
+            data: Some(data(&dir)),
+            split: "test".into(),
+        },
         refine: false,
         batch: 2,
         out: out.clone(),

@@ -20,15 +20,8 @@ use tokens::TokenAcc;
 
 #[derive(clap::Args, Debug)]
 pub struct DiagnoseArgs {
-    /// Training checkpoint (`step-*.safetensors` of `ntr train`).
-    #[arg(long)]
-    pub checkpoint: PathBuf,
-    /// Dataset root (default: the checkpoint config's data, else the embedded dataset).
-    #[arg(long)]
-    pub data: Option<PathBuf>,
-    /// Split folder under the data root.
-    #[arg(long, default_value = "test")]
-    pub split: String,
+    #[command(flatten)]
+    pub on: crate::eval::CheckpointSplit,
     /// Output folder (default: `diagnose/` in the checkpoint's run directory when the
     /// checkpoint is in `<run>/checkpoints/`, else `./diagnose`).
     #[arg(long)]
@@ -190,12 +183,12 @@ pub fn run(args: &DiagnoseArgs) -> Result<i32> {
     let out = args
         .out
         .clone()
-        .unwrap_or_else(|| default_out(&args.checkpoint));
+        .unwrap_or_else(|| default_out(&args.on.checkpoint));
     std::fs::create_dir_all(&out).map_err(|e| Error::Data(format!("{}: {e}", out.display())))?;
     let report = diagnose(
-        &args.checkpoint,
-        args.data.as_deref(),
-        &args.split,
+        &args.on.checkpoint,
+        args.on.data.as_deref(),
+        &args.on.split,
         args.batch,
         args.max_samples,
         Some((args.samples, &out)),

@@ -22,8 +22,9 @@ use std::time::Instant;
 
 pub use table::render;
 
-#[derive(clap::Args, Debug)]
-pub struct EvalArgs {
+/// A training checkpoint and the split it runs on: the arguments `eval` and `diagnose` share.
+#[derive(clap::Args, Clone, Debug)]
+pub struct CheckpointSplit {
     /// Training checkpoint (`step-*.safetensors` of `ntr train`).
     #[arg(long)]
     pub checkpoint: PathBuf,
@@ -33,6 +34,12 @@ pub struct EvalArgs {
     /// Split folder under the data root.
     #[arg(long, default_value = "test")]
     pub split: String,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    pub on: CheckpointSplit,
     /// Refine the selected trajectory with the comfort QP and report before and after.
     #[arg(long)]
     pub refine: bool,
@@ -404,9 +411,9 @@ pub fn evaluate(
 /// `ntr eval`: evaluate, print the table, write the JSON report.
 pub fn run(args: &EvalArgs) -> Result<i32> {
     let report = evaluate(
-        &args.checkpoint,
-        args.data.as_deref(),
-        &args.split,
+        &args.on.checkpoint,
+        args.on.data.as_deref(),
+        &args.on.split,
         args.refine,
         args.batch,
     )?;
