@@ -47,6 +47,15 @@ fn batch(cfg: &Config, b: usize) -> HostBatch {
     }
 }
 
+/// CPU time of the calling thread (Linux's schedstat; NaN elsewhere): the host's own work,
+/// not the time it waits on the GPU.
+fn thread_cpu_ms() -> f64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse::<f64>().ok())
+        .map_or(f64::NAN, |ns| ns / 1e6)
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
@@ -83,9 +92,9 @@ fn main() {
         ("small 2 cameras".to_string(), views(2), 8),
     ];
     println!(
-        "{:<18} {:>5} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>7} {:>8}  fwd/targets/bwd/opt ms",
-        "case", "batch", "eval ms", "teach ms", "step ms", "kernels", "span ms", "host %", "gaps %",
-        "submit", "peak MiB"
+        "{:<18} {:>5} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>8} {:>7} {:>7} {:>8}  fwd/targets/bwd/opt ms",
+        "case", "batch", "eval ms", "teach ms", "step ms", "busy ms", "idle %", "host %", "kernels",
+        "gaps %", "submit", "peak MiB"
     );
     for (name, cfg, b) in cases {
         let name = name.as_str();
@@ -128,36 +137,66 @@ fn main() {
         let mut clock = Default::default();
         let mut step = 0;
         g.reset_peak_memory();
-        let step_ms = time(&mut || {
+        let mut one_step = || {
             let before = g.host_clock();
             let (terms, gn, s) = train_step(&cfg, &model, &mut opt, &hb, step, 1e-4).expect("step");
             let _ = (terms[0].1.item(), gn.item());
             clock = g.host_clock().since(&before);
             split = s;
             step += 1;
-        });
+        };
+        one_step(); // warm-up (pipeline compilation)
+        // (wall, GPU busy, host thread CPU) ms of each timed step, busy from per-submit
+        // timestamps of that same step
+        let runs: Vec<(f64, f64, f64)> = (0..3)
+            .map(|_| {
+                g.sync();
+                let spans = g.start_spans();
+                let cpu = thread_cpu_ms();
+                let t = Instant::now();
+                one_step();
+                g.sync();
+                let wall = t.elapsed().as_secs_f64() * 1e3;
+                let cpu = thread_cpu_ms() - cpu;
+                let busy = g.take_spans().filter(|_| spans).map_or(f64::NAN, |b| b.0);
+                (wall, busy, cpu)
+            })
+            .collect();
+        let step_ms = median(runs.iter().map(|r| r.0).collect());
+        let busy_ms = median(runs.iter().map(|r| r.1).collect());
+        // what the host adds to the GPU's work: the step's wall time the GPU was idle
+        let idle_pct = median(runs.iter().map(|r| 100.0 * (r.0 - r.1).max(0.0) / r.1).collect());
+        let cpu_pct = median(runs.iter().map(|r| 100.0 * r.2 / r.1).collect());
         let (_, peak) = g.tensor_memory();
         // one more step with per-kernel GPU timestamps: the kernels' share of the step
         let (kernels_ms, span_ms) = if g.start_profile() {
             let (terms, _, _) = train_step(&cfg, &model, &mut opt, &hb, step, 1e-4).expect("step");
             let _ = terms[0].1.item();
             let p = g.take_profile();
+            // NTR_PROFILE=1: the profiled step's kernels, by descending time
+            if std::env::var("NTR_PROFILE").is_ok_and(|v| v != "0") {
+                let (n, ms): (u64, f64) = p.rows.iter().fold((0, 0.0), |a, r| (a.0 + r.1, a.1 + r.2));
+                println!("    {n} dispatches, {ms:.1} ms");
+                for (kernel, n, t) in &p.rows {
+                    println!("    {kernel:<60} {n:>5} x {:>8.3} ms {t:>9.1} ms {:>5.1}%", t / *n as f64, 100.0 * t / ms);
+                }
+            }
             (p.kernels_ms(), p.span_ms)
         } else {
             (f64::NAN, f64::NAN)
         };
-        let host_pct = 100.0 * (step_ms - kernels_ms).max(0.0) / kernels_ms;
         let gaps_pct = 100.0 * (span_ms - kernels_ms).max(0.0) / kernels_ms;
         let submit_ms = clock.submit_s * 1e3;
         let peak_mib = peak as f64 / (1 << 20) as f64;
         println!(
-            "{name:<18} {b:>5} {eval_ms:>8.1} {teacher_ms:>8.1} {step_ms:>8.1} {kernels_ms:>8.1} {span_ms:>8.1} {host_pct:>6.1}% {gaps_pct:>6.1}% {submit_ms:>7.1} {peak_mib:>8.1}  {:.0}/{:.1}/{:.0}/{:.0} ({} submits)",
+            "{name:<18} {b:>5} {eval_ms:>8.1} {teacher_ms:>8.1} {step_ms:>8.1} {busy_ms:>8.1} {idle_pct:>6.1}% {cpu_pct:>6.1}% {kernels_ms:>8.1} {gaps_pct:>6.1}% {submit_ms:>7.1} {peak_mib:>8.1}  {:.0}/{:.1}/{:.0}/{:.0} ({} submits)",
             split.0, split.1, split.2, split.3, clock.submits
         );
         let line = serde_json::json!({
             "name": name, "batch": b, "adapter": g.describe(), "eval_ms": eval_ms,
             "teacher_ms": teacher_ms, "step_ms": step_ms, "kernels_ms": kernels_ms,
-            "gpu_span_ms": span_ms, "host_percent": host_pct, "gpu_gaps_percent": gaps_pct,
+            "gpu_span_ms": span_ms, "gpu_busy_ms": busy_ms, "gpu_idle_percent": idle_pct,
+            "host_cpu_percent": cpu_pct, "gpu_gaps_percent": gaps_pct,
             "submit_ms": submit_ms, "wait_ms": clock.wait_s * 1e3, "submits": clock.submits,
             "peak_tensor_mib": peak_mib,
             "forward_ms": split.0, "targets_ms": split.1, "backward_ms": split.2, "optimizer_ms": split.3,

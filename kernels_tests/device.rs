@@ -158,3 +158,32 @@ fn pool_stays_bounded_when_shapes_vary() {
     assert!(trimmed.freed_bytes > after.freed_bytes);
     g.set_pool_idle_limit(ntr::device::DEFAULT_IDLE_LIMIT);
 }
+
+#[test]
+fn spans_measure_the_gpu_busy_time_of_each_submit() {
+    let _guard = COUNTERS.lock().unwrap();
+    let g = gpu();
+    if !g.has_timestamps() {
+        return; // nothing to measure on this adapter
+    }
+    assert!(g.take_spans().is_none(), "spans reported without start_spans");
+    // a 192^3 matmul a few times: milliseconds of GPU work in two submits
+    let a = Tensor::from_slice(&vec![0.5; 192 * 192], &[192, 192]).unwrap();
+    assert!(g.start_spans());
+    let t = std::time::Instant::now();
+    let mut y = a.clone();
+    for i in 0..6 {
+        y = ntr::kernels::matmul::matmul(&y, &a, false, false).unwrap();
+        y = ntr::kernels::elementwise::scale(&y, 1.0 / 96.0).unwrap();
+        if i == 2 {
+            g.flush();
+        }
+    }
+    let (busy, submits) = g.take_spans().expect("spans were on");
+    let wall = t.elapsed().as_secs_f64() * 1e3;
+    assert_eq!(submits, 2, "one span per submit");
+    assert!(busy > 0.0 && busy <= wall, "busy {busy} ms of {wall} ms");
+    assert_eq!(y.to_vec()[0], 0.5); // (0.5 * 0.5 * 192) / 96 = 0.5 each round
+    // off again: later submits add nothing
+    assert!(g.take_spans().is_none());
+}

@@ -325,6 +325,66 @@ fn step_on(params: &[&ntr::autodiff::Param], opt: &mut ntr::train::optimizer::Op
 }
 
 #[test]
+fn adamw_takes_one_dispatch_per_packed_run_with_gradients() {
+    // two packed buffers (a model past the binding limit gets two) of three parameters; the
+    // middle one of the first gets no gradient, so that buffer takes two AdamW runs
+    use ntr::autodiff::Param;
+    use ntr::tensor::Packed;
+    let shapes: [&[usize]; 3] = [&[5, 3], &[7], &[2, 4]];
+    let mut params = Vec::new();
+    for buffer in 0..2 {
+        let packed = Packed::zeros(&shapes).unwrap();
+        for (i, part) in packed.parts.iter().enumerate() {
+            let v: Vec<f32> = (0..part.numel())
+                .map(|j| ((buffer * 31 + i * 7 + j) as f32 * 0.37).sin())
+                .collect();
+            part.copy_from(&ntr::Tensor::from_slice(&v, part.shape()).unwrap())
+                .unwrap();
+            params.push(Param::new(format!("p{buffer}.{i}"), part.clone(), true));
+        }
+    }
+    let packed: Vec<&Param> = params.iter().collect();
+    let alone: Vec<Param> = params
+        .iter()
+        .map(|p| ntr::model::copy_param(p, true).unwrap())
+        .collect();
+    let alone: Vec<&Param> = alone.iter().collect();
+    let initial: Vec<Vec<f32>> = params.iter().map(|p| p.value.to_vec()).collect();
+    let cfg = tiny(Arm::None, 1);
+    let gpu = ntr::device::gpu();
+    let mut dispatches = Vec::new();
+    let mut values = Vec::new();
+    for list in [&packed, &alone] {
+        let mut opt = ntr::train::optimizer::Optimizer::new(&cfg.train, list).unwrap();
+        let mut with_grad = list.clone();
+        with_grad.remove(1);
+        let before = gpu.thread_dispatches();
+        for _ in 0..2 {
+            let g = ntr::autodiff::Graph::new();
+            let terms: Vec<_> = with_grad
+                .iter()
+                .map(|p| {
+                    let half = ntr::Tensor::from_slice(&vec![0.5; p.value.numel()], p.value.shape());
+                    g.l1_loss(&g.param(p), &half.unwrap(), None).unwrap()
+                })
+                .collect();
+            let weighted: Vec<(f32, &ntr::autodiff::Var)> = terms.iter().map(|t| (1.0, t)).collect();
+            let grads = g.backward(&g.weighted_sum(&weighted).unwrap()).unwrap();
+            opt.step(list, &grads, 1e-2).unwrap();
+        }
+        dispatches.push(gpu.thread_dispatches() - before);
+        values.push(list.iter().map(|p| p.value.to_vec()).collect::<Vec<_>>());
+    }
+    assert_eq!(values[0], values[1], "packed runs and per-tensor updates differ");
+    assert_eq!(values[0][1], initial[1], "a parameter without a gradient was updated");
+    for i in [0, 2, 3, 4, 5] {
+        assert_ne!(values[0][i], initial[i], "parameter {i} not updated");
+    }
+    // per step: 3 AdamW runs and 2 + 1 norm dispatches against 5 AdamW and 1 + 1
+    assert_eq!(dispatches[1] - dispatches[0], 2, "{dispatches:?}");
+}
+
+#[test]
 fn packed_model_updates_take_one_dispatch_and_equal_per_tensor_updates() {
     use ntr::tensor::Packed;
     let mut cfg = tiny(Arm::EmaSemantic, 1);

@@ -299,7 +299,7 @@ impl Packed {
     }
 
     /// Each part's first element within `whole`.
-    fn starts(&self) -> Vec<usize> {
+    pub fn starts(&self) -> Vec<usize> {
         let o = self.whole.offset;
         self.parts
             .iter()
@@ -361,6 +361,51 @@ impl Packed {
             whole,
             parts: parts.iter().map(|&p| p.clone()).collect(),
         })
+    }
+
+    /// `parts` cut into runs of consecutive tensors that share a buffer, each with its index
+    /// range in `parts` and, where the run is packed (`Packed::of`), its `Packed`: a model too
+    /// big for one binding keeps its parameters in a few packed buffers.
+    pub fn segments(parts: &[&Tensor]) -> Vec<(std::ops::Range<usize>, Option<Packed>)> {
+        let mut out = Vec::new();
+        let mut start = 0;
+        for i in 1..=parts.len() {
+            if i == parts.len() || !Arc::ptr_eq(&parts[i].buf, &parts[start].buf) {
+                out.push((start..i, Packed::of(&parts[start..i])));
+                start = i;
+            }
+        }
+        out
+    }
+
+    /// Maximal element ranges of `whole` covering the parts where `live[i]` and the padding
+    /// between them (zero, so an elementwise update leaves it zero): one dispatch per range
+    /// updates every live part and no other part. A range ends where its last part ends, not
+    /// after that part's padding, which a view of someone else's buffer may not own.
+    pub fn live_ranges(&self, live: &[bool]) -> Vec<std::ops::Range<usize>> {
+        let align = (gpu().view_align() / 4) as usize;
+        let mut parts: Vec<(usize, usize, bool)> = self
+            .starts()
+            .into_iter()
+            .zip(&self.parts)
+            .zip(live)
+            .map(|((s, p), &l)| (s, p.numel(), l))
+            .collect();
+        parts.sort_by_key(|p| p.0);
+        let mut ranges: Vec<std::ops::Range<usize>> = Vec::new();
+        for (start, n, live) in parts {
+            let end = start + n;
+            match ranges.last_mut() {
+                // the previous live part ends in the padding just before this one
+                Some(r) if live && r.end.div_ceil(align) * align == start => {
+                    r.end = end
+                }
+                _ if live => ranges.push(start..end),
+                _ => {}
+            }
+        }
+        ranges.retain(|r| !r.is_empty());
+        ranges
     }
 
     /// Copy each source into its part; `None` zeroes the part (a parameter that got no

@@ -115,6 +115,8 @@ pub(crate) struct Recorder {
     clock: HostClock,
     /// Per-kernel GPU times when `NTR_PROFILE=1` and the adapter has timestamps.
     profile: Option<Profile>,
+    /// GPU busy time per submit (`Gpu::start_spans`).
+    spans: Option<Spans>,
     api: super::ApiLock,
 }
 
@@ -229,6 +231,52 @@ impl Profile {
     }
 }
 
+/// A timestamp at the start and the end of every submit (two empty passes, no wait), so a
+/// measured piece of work yields the GPU's busy time in the same run: the wall time minus it
+/// is what the host added. Up to `SPAN_SUBMITS` submits are measured.
+struct Spans {
+    set: wgpu::QuerySet,
+    resolve: wgpu::Buffer,
+    /// Submits measured so far (slot i's two timestamps resolve at byte 256 i).
+    n: u32,
+    /// The open encoder's first timestamp was written.
+    open: bool,
+    period_ns: f64,
+}
+
+const SPAN_SUBMITS: u32 = 1024;
+/// wgpu's QUERY_RESOLVE_BUFFER_ALIGNMENT.
+const SPAN_STRIDE: u64 = 256;
+
+impl Spans {
+    fn timestamp_pass(&self, enc: &mut wgpu::CommandEncoder, index: u32, begin: bool) {
+        let _ = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some("ntr.span"),
+            timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
+                query_set: &self.set,
+                beginning_of_pass_write_index: begin.then_some(index),
+                end_of_pass_write_index: (!begin).then_some(index),
+            }),
+        });
+    }
+}
+
+/// The open encoder, created (with the span's first timestamp when measuring) if none is.
+fn open_encoder<'a>(
+    encoder: &'a mut Option<wgpu::CommandEncoder>,
+    spans: &mut Option<Spans>,
+    device: &wgpu::Device,
+) -> &'a mut wgpu::CommandEncoder {
+    let enc = encoder.get_or_insert_with(|| {
+        device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("ntr") })
+    });
+    if let Some(sp) = spans.as_mut().filter(|sp| !sp.open && sp.n < SPAN_SUBMITS) {
+        sp.timestamp_pass(enc, 2 * sp.n, true);
+        sp.open = true;
+    }
+    enc
+}
+
 impl Recorder {
     pub(crate) fn new(
         device: &wgpu::Device,
@@ -245,6 +293,7 @@ impl Recorder {
         });
         Recorder {
             profile: None,
+            spans: None,
             encoder: None,
             params: Vec::new(),
             arena,
@@ -260,9 +309,7 @@ impl Recorder {
     }
 
     fn encoder(&mut self, device: &wgpu::Device) -> &mut wgpu::CommandEncoder {
-        self.encoder.get_or_insert_with(|| {
-            device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("ntr") })
-        })
+        open_encoder(&mut self.encoder, &mut self.spans, device)
     }
 
     fn submit(&mut self, device: &wgpu::Device, queue: &wgpu::Queue) {
@@ -283,6 +330,13 @@ impl Recorder {
                 }
                 _ => false,
             };
+            if let Some(sp) = self.spans.as_mut().filter(|sp| sp.open) {
+                let i = 2 * sp.n;
+                sp.timestamp_pass(&mut enc, i + 1, false);
+                enc.resolve_query_set(&sp.set, i..i + 2, &sp.resolve, sp.n as u64 * SPAN_STRIDE);
+                sp.n += 1;
+                sp.open = false;
+            }
             queue.submit(Some(enc.finish()));
             self.submits += 1;
             self.pending = 0;
@@ -497,12 +551,12 @@ impl Gpu {
             i
         });
         let Recorder {
-            encoder, profile, ..
+            encoder,
+            profile,
+            spans,
+            ..
         } = &mut *rec;
-        let enc = encoder.get_or_insert_with(|| {
-            self.device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("ntr") })
-        });
+        let enc = open_encoder(encoder, spans, &self.device);
         {
             let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some(k.entry),
@@ -621,6 +675,55 @@ impl Gpu {
         };
         self.rec.lock().unwrap().profile = Some(profile);
         true
+    }
+
+    /// Start measuring the GPU's busy time per submit (needs timestamp queries; false
+    /// without them or while `start_profile` is on). Costs two empty passes per submit.
+    pub fn start_spans(&self) -> bool {
+        if !self.has_timestamps() || self.rec.lock().unwrap().profile.is_some() {
+            return false;
+        }
+        self.sync();
+        let _api = self.api.hold();
+        let spans = Spans {
+            set: self.device.create_query_set(&wgpu::QuerySetDescriptor {
+                label: Some("ntr.spans"),
+                ty: wgpu::QueryType::Timestamp,
+                count: 2 * SPAN_SUBMITS,
+            }),
+            resolve: self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("ntr.spans.resolve"),
+                size: SPAN_SUBMITS as u64 * SPAN_STRIDE,
+                usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+                mapped_at_creation: false,
+            }),
+            n: 0,
+            open: false,
+            period_ns: self.queue.get_timestamp_period() as f64,
+        };
+        self.rec.lock().unwrap().spans = Some(spans);
+        true
+    }
+
+    /// Stop measuring: the GPU's busy time in ms (the sum over submits of first to last
+    /// timestamp) and the number of submits, None when `start_spans` was not on.
+    pub fn take_spans(&self) -> Option<(f64, u32)> {
+        self.flush();
+        let sp = self.rec.lock().unwrap().spans.take()?;
+        if sp.n == 0 {
+            return Some((0.0, 0));
+        }
+        let bytes = sp.n as u64 * SPAN_STRIDE;
+        let raw = self.read(BufSlice { buffer: &sp.resolve, offset: 0, size: bytes }, bytes);
+        let tick = |i: usize| u64::from_le_bytes(raw[8 * i..8 * i + 8].try_into().unwrap());
+        let per_slot = (SPAN_STRIDE / 8) as usize;
+        let busy: f64 = (0..sp.n as usize)
+            .map(|i| {
+                let (a, b) = (tick(i * per_slot), tick(i * per_slot + 1));
+                b.saturating_sub(a) as f64 * sp.period_ns / 1e6
+            })
+            .sum();
+        Some((busy, sp.n))
     }
 
     /// Stop profiling: per-kernel times by descending time, and the GPU's busy span.

@@ -3,6 +3,7 @@
 //! `Packed::of`). One buffer holds the online model as [encoder frozen | encoder trainable |
 //! other trainable | other frozen]: the encoder is one range (the EMA's) and the trainable
 //! tensors are the next (AdamW's); the teacher gets a buffer laid out like the encoder range.
+//! A model past the adapter's binding limit gets two buffers, the encoder's range and the rest.
 //! A parameter a visitor here misses stays in its own buffer, and the optimizer then falls
 //! back to one dispatch per tensor: the numbers are the same either way.
 use super::decoder::{DecoderBlock, Mha};
@@ -145,7 +146,18 @@ impl Model {
             }
             None => Vec::new(),
         };
-        let online = pack(&order)?;
+        // one buffer, or two when that passes the binding limit (vit-s14): the encoder (the
+        // EMA's range) and the rest, so AdamW takes a dispatch per buffer
+        let encoder_len = enc.len();
+        let online = match pack(&order)? {
+            Some(parts) => Some(parts),
+            None => {
+                let (e, rest) = order.split_at(encoder_len);
+                let mut parts = pack(e)?.unwrap_or_default();
+                parts.extend(pack(rest)?.unwrap_or_default());
+                Some(parts)
+            }
+        };
         let teacher = pack(&teacher_order)?;
         if let Some(parts) = online {
             let mut f = adopt(&parts);

@@ -21,18 +21,26 @@ pub fn lr_at(base: f32, step: usize, total: usize) -> f32 {
 }
 
 /// AdamW moments of the trainable parameters, in their order, laid out like the parameters
-/// where those share one `Packed` buffer (a `Model`'s do), so that the gradient norm, AdamW
-/// and the EMA take one dispatch each per step.
+/// where those sit in `Packed` buffers (a `Model`'s do: one, or a few when the model passes
+/// the adapter's binding limit), so that the gradient norm and AdamW take a dispatch or two
+/// per buffer per step instead of one per tensor.
 pub struct Optimizer {
     pub hyper: AdamW,
     pub clip: Option<f32>,
-    /// (m, v) per trainable parameter: views of `m` and `v`.
+    /// (m, v) per trainable parameter: views of the segments' buffers.
     pub moments: Vec<(Tensor, Tensor)>,
     /// Steps taken (AdamW's t after the next step is `steps + 1`).
     pub steps: u32,
+    segments: Vec<Segment>,
+}
+
+/// The moments and gathered gradients of the parameters `range` (one packed buffer of
+/// parameters, or all of them in their own buffers).
+struct Segment {
+    range: std::ops::Range<usize>,
     m: Packed,
     v: Packed,
-    /// The step's gradients, gathered into the moments' layout (padding stays zero).
+    /// The step's gradients in the moments' layout (padding stays zero).
     grads: Packed,
 }
 
@@ -46,16 +54,42 @@ pub struct StepReport {
 impl Optimizer {
     pub fn new(train: &TrainConfig, params: &[&Param]) -> Result<Optimizer> {
         let values: Vec<&Tensor> = params.iter().map(|p| &p.value).collect();
-        let shapes: Vec<&[usize]> = values.iter().map(|t| t.shape()).collect();
-        let layout = match Packed::of(&values) {
-            Some(p) => p,
-            None => Packed::zeros(&shapes)?,
-        };
-        let (m, v, grads) = (
-            layout.zeros_like()?,
-            layout.zeros_like()?,
-            layout.zeros_like()?,
-        );
+        // a run of parameters in one packed buffer keeps its layout; neighbouring unpacked
+        // parameters (a tensor alone in its buffer counts as one) share a new one
+        let mut runs: Vec<(std::ops::Range<usize>, Option<Packed>)> = Vec::new();
+        for (range, packed) in Packed::segments(&values) {
+            let packed = packed.filter(|_| range.len() > 1);
+            match (runs.last_mut(), packed) {
+                (Some((r, None)), None) => r.end = range.end,
+                (_, p) => runs.push((range, p)),
+            }
+        }
+        if runs.is_empty() {
+            runs.push((0..0, None));
+        }
+        let mut layouts = Vec::new();
+        for (range, packed) in runs {
+            let layout = match packed {
+                Some(p) => p,
+                None => {
+                    let shapes: Vec<&[usize]> =
+                        values[range.clone()].iter().map(|t| t.shape()).collect();
+                    Packed::zeros(&shapes)?
+                }
+            };
+            layouts.push((range, layout));
+        }
+        let mut segments = Vec::new();
+        let mut moments = Vec::new();
+        for (range, layout) in layouts {
+            let (m, v, grads) = (
+                layout.zeros_like()?,
+                layout.zeros_like()?,
+                layout.zeros_like()?,
+            );
+            moments.extend(m.parts.iter().cloned().zip(v.parts.iter().cloned()));
+            segments.push(Segment { range, m, v, grads });
+        }
         Ok(Optimizer {
             hyper: AdamW {
                 lr: train.lr,
@@ -65,24 +99,17 @@ impl Optimizer {
                 weight_decay: train.weight_decay,
             },
             clip: train.grad_clip,
-            moments: m
-                .parts
-                .iter()
-                .cloned()
-                .zip(v.parts.iter().cloned())
-                .collect(),
+            moments,
             steps: 0,
-            m,
-            v,
-            grads,
+            segments,
         })
     }
 
     /// One AdamW step at learning rate `lr` over `params` (the trainable list this
     /// optimizer was made for). As in PyTorch, a parameter without a gradient this step is
     /// skipped (no decay, no moment update). A non-finite gradient norm skips the whole
-    /// update on the GPU. Packed parameters with every gradient present take one AdamW
-    /// dispatch; otherwise one per parameter that has a gradient.
+    /// update on the GPU. Packed parameters take one AdamW dispatch per run of neighbours
+    /// that have a gradient; unpacked ones one per parameter that has one.
     pub fn step(&mut self, params: &[&Param], grads: &Gradients, lr: f32) -> Result<StepReport> {
         if params.len() != self.moments.len() {
             return Err(Error::Config(format!(
@@ -92,28 +119,45 @@ impl Optimizer {
             )));
         }
         let sources: Vec<Option<&Tensor>> = params.iter().map(|p| grads.param(p)).collect();
-        self.grads.gather(&sources)?;
-        let gn = optim::grad_norm(&[&self.grads.whole], self.clip.unwrap_or(f32::MAX))?;
+        for s in &self.segments {
+            s.grads.gather(&sources[s.range.clone()])?;
+        }
+        let wholes: Vec<&Tensor> = self.segments.iter().map(|s| &s.grads.whole).collect();
+        let gn = optim::grad_norm(&wholes, self.clip.unwrap_or(f32::MAX))?;
         self.steps += 1;
         let adam = AdamW { lr, ..self.hyper };
         let values: Vec<&Tensor> = params.iter().map(|p| &p.value).collect();
-        let packed = Packed::of(&values).filter(|p| p.same_layout(&self.m));
-        match packed {
-            Some(p) if sources.iter().all(Option::is_some) => {
-                let (g, m, v) = (&self.grads.whole, &self.m.whole, &self.v.whole);
-                adam.step(self.steps, &[(&p.whole, g, m, v)], Some(&gn.scale))?
-            }
-            _ => {
-                let live: Vec<_> = (0..params.len())
-                    .filter(|&i| sources[i].is_some())
-                    .map(|i| {
-                        let (m, v) = &self.moments[i];
-                        (values[i], &self.grads.parts[i], m, v)
-                    })
-                    .collect();
-                adam.step(self.steps, &live, Some(&gn.scale))?
+        // (param, grad, m, v) per dispatch: packed runs as views, or single tensors
+        let mut updates: Vec<[Tensor; 4]> = Vec::new();
+        for s in &self.segments {
+            let r = s.range.clone();
+            let live: Vec<bool> = sources[r.clone()].iter().map(Option::is_some).collect();
+            match Packed::of(&values[r.clone()]).filter(|p| p.same_layout(&s.m)) {
+                Some(p) => {
+                    for run in p.live_ranges(&live) {
+                        let view = |t: &Tensor| t.view(run.start, &[run.len()]);
+                        updates.push([
+                            view(&p.whole)?,
+                            view(&s.grads.whole)?,
+                            view(&s.m.whole)?,
+                            view(&s.v.whole)?,
+                        ]);
+                    }
+                }
+                None => {
+                    for (j, i) in r.enumerate().filter(|(j, _)| live[*j]) {
+                        updates.push([
+                            values[i].clone(),
+                            s.grads.parts[j].clone(),
+                            s.m.parts[j].clone(),
+                            s.v.parts[j].clone(),
+                        ]);
+                    }
+                }
             }
         }
+        let refs: Vec<_> = updates.iter().map(|[p, g, m, v]| (p, g, m, v)).collect();
+        adam.step(self.steps, &refs, Some(&gn.scale))?;
         Ok(StepReport {
             grad_norm: gn.norm,
             nonfinite: gn.nonfinite,
