@@ -146,8 +146,8 @@ fn main() {
             step += 1;
         };
         one_step(); // warm-up (pipeline compilation)
-        // (wall, GPU busy, host thread CPU) ms of each timed step, busy from per-submit
-        // timestamps of that same step
+                    // (wall, GPU busy, host thread CPU) ms of each timed step, busy from per-submit
+                    // timestamps of that same step
         let runs: Vec<(f64, f64, f64)> = (0..3)
             .map(|_| {
                 g.sync();
@@ -165,22 +165,33 @@ fn main() {
         let step_ms = median(runs.iter().map(|r| r.0).collect());
         let busy_ms = median(runs.iter().map(|r| r.1).collect());
         // what the host adds to the GPU's work: the step's wall time the GPU was idle
-        let idle_pct = median(runs.iter().map(|r| 100.0 * (r.0 - r.1).max(0.0) / r.1).collect());
+        let idle_pct = median(
+            runs.iter()
+                .map(|r| 100.0 * (r.0 - r.1).max(0.0) / r.1)
+                .collect(),
+        );
         let cpu_pct = median(runs.iter().map(|r| 100.0 * r.2 / r.1).collect());
         let (_, peak) = g.tensor_memory();
         // one more step with per-kernel GPU timestamps: the kernels' share of the step
+        let mut phases: Vec<(&'static str, f64)> = Vec::new();
         let (kernels_ms, span_ms) = if g.start_profile() {
             let (terms, _, _) = train_step(&cfg, &model, &mut opt, &hb, step, 1e-4).expect("step");
             let _ = terms[0].1.item();
             let p = g.take_profile();
             // NTR_PROFILE=1: the profiled step's kernels, by descending time
             if std::env::var("NTR_PROFILE").is_ok_and(|v| v != "0") {
-                let (n, ms): (u64, f64) = p.rows.iter().fold((0, 0.0), |a, r| (a.0 + r.1, a.1 + r.2));
+                let (n, ms): (u64, f64) =
+                    p.rows.iter().fold((0, 0.0), |a, r| (a.0 + r.1, a.1 + r.2));
                 println!("    {n} dispatches, {ms:.1} ms");
                 for (kernel, n, t) in &p.rows {
-                    println!("    {kernel:<60} {n:>5} x {:>8.3} ms {t:>9.1} ms {:>5.1}%", t / *n as f64, 100.0 * t / ms);
+                    println!(
+                        "    {kernel:<60} {n:>5} x {:>8.3} ms {t:>9.1} ms {:>5.1}%",
+                        t / *n as f64,
+                        100.0 * t / ms
+                    );
                 }
             }
+            phases = p.phases.clone();
             (p.kernels_ms(), p.span_ms)
         } else {
             (f64::NAN, f64::NAN)
@@ -201,6 +212,22 @@ fn main() {
             "peak_tensor_mib": peak_mib,
             "forward_ms": split.0, "targets_ms": split.1, "backward_ms": split.2, "optimizer_ms": split.3,
         });
+        // the profiled step's kernel time by part, and the host's score targets
+        let parts: Vec<String> = phases
+            .iter()
+            .map(|(k, ms)| format!("{k} {ms:.0}"))
+            .collect();
+        println!(
+            "{:<18} GPU ms by part: {}; score targets (host) {:.1}",
+            "",
+            parts.join(", "),
+            split.1
+        );
+        let mut line = line;
+        line["phases_ms"] = serde_json::json!(phases
+            .iter()
+            .map(|(k, v)| (k.to_string(), *v))
+            .collect::<std::collections::BTreeMap<_, _>>());
         writeln!(out, "{line}").expect("model.jsonl");
     }
 }

@@ -166,7 +166,10 @@ fn spans_measure_the_gpu_busy_time_of_each_submit() {
     if !g.has_timestamps() {
         return; // nothing to measure on this adapter
     }
-    assert!(g.take_spans().is_none(), "spans reported without start_spans");
+    assert!(
+        g.take_spans().is_none(),
+        "spans reported without start_spans"
+    );
     // a 192^3 matmul a few times: milliseconds of GPU work in two submits
     let a = Tensor::from_slice(&vec![0.5; 192 * 192], &[192, 192]).unwrap();
     assert!(g.start_spans());
@@ -184,6 +187,36 @@ fn spans_measure_the_gpu_busy_time_of_each_submit() {
     assert_eq!(submits, 2, "one span per submit");
     assert!(busy > 0.0 && busy <= wall, "busy {busy} ms of {wall} ms");
     assert_eq!(y.to_vec()[0], 0.5); // (0.5 * 0.5 * 192) / 96 = 0.5 each round
-    // off again: later submits add nothing
+                                    // off again: later submits add nothing
     assert!(g.take_spans().is_none());
+}
+
+#[test]
+fn profiles_sum_gpu_time_per_phase() {
+    let _guard = COUNTERS.lock().unwrap();
+    let g = gpu();
+    if !g.start_profile() {
+        return; // no timestamps on this adapter
+    }
+    let a = Tensor::from_slice(&vec![0.5; 64 * 64], &[64, 64]).unwrap();
+    {
+        let _p = g.phase("first");
+        let _ = ntr::kernels::matmul::matmul(&a, &a, false, false).unwrap();
+        {
+            let _q = g.phase("second");
+            let _ = ntr::kernels::elementwise::scale(&a, 2.0).unwrap();
+        }
+        // back to "first" once the inner guard is gone
+        let _ = ntr::kernels::elementwise::scale(&a, 3.0).unwrap();
+    }
+    let _ = ntr::kernels::elementwise::scale(&a, 4.0).unwrap();
+    let p = g.take_profile();
+    let names: Vec<&str> = p.phases.iter().map(|(k, _)| *k).collect();
+    assert_eq!(names, ["first", "other", "second"], "{:?}", p.phases);
+    let sum: f64 = p.phases.iter().map(|(_, ms)| ms).sum();
+    assert!(
+        (sum - p.kernels_ms()).abs() < 1e-6 * sum.max(1.0),
+        "{sum} vs {}",
+        p.kernels_ms()
+    );
 }

@@ -364,19 +364,27 @@ fn adamw_takes_one_dispatch_per_packed_run_with_gradients() {
             let terms: Vec<_> = with_grad
                 .iter()
                 .map(|p| {
-                    let half = ntr::Tensor::from_slice(&vec![0.5; p.value.numel()], p.value.shape());
+                    let half =
+                        ntr::Tensor::from_slice(&vec![0.5; p.value.numel()], p.value.shape());
                     g.l1_loss(&g.param(p), &half.unwrap(), None).unwrap()
                 })
                 .collect();
-            let weighted: Vec<(f32, &ntr::autodiff::Var)> = terms.iter().map(|t| (1.0, t)).collect();
+            let weighted: Vec<(f32, &ntr::autodiff::Var)> =
+                terms.iter().map(|t| (1.0, t)).collect();
             let grads = g.backward(&g.weighted_sum(&weighted).unwrap()).unwrap();
             opt.step(list, &grads, 1e-2).unwrap();
         }
         dispatches.push(gpu.thread_dispatches() - before);
         values.push(list.iter().map(|p| p.value.to_vec()).collect::<Vec<_>>());
     }
-    assert_eq!(values[0], values[1], "packed runs and per-tensor updates differ");
-    assert_eq!(values[0][1], initial[1], "a parameter without a gradient was updated");
+    assert_eq!(
+        values[0], values[1],
+        "packed runs and per-tensor updates differ"
+    );
+    assert_eq!(
+        values[0][1], initial[1],
+        "a parameter without a gradient was updated"
+    );
     for i in [0, 2, 3, 4, 5] {
         assert_ne!(values[0][i], initial[i], "parameter {i} not updated");
     }

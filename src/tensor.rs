@@ -397,9 +397,7 @@ impl Packed {
             let end = start + n;
             match ranges.last_mut() {
                 // the previous live part ends in the padding just before this one
-                Some(r) if live && r.end.div_ceil(align) * align == start => {
-                    r.end = end
-                }
+                Some(r) if live && r.end.div_ceil(align) * align == start => r.end = end,
                 _ if live => ranges.push(start..end),
                 _ => {}
             }

@@ -117,6 +117,8 @@ pub(crate) struct Recorder {
     profile: Option<Profile>,
     /// GPU busy time per submit (`Gpu::start_spans`).
     spans: Option<Spans>,
+    /// The part of the work being recorded (`Gpu::phase`), for profiles.
+    phase: &'static str,
     api: super::ApiLock,
 }
 
@@ -150,9 +152,11 @@ struct Profile {
     set: wgpu::QuerySet,
     resolve: wgpu::Buffer,
     readback: wgpu::Buffer,
-    /// Kernel of each pass recorded since the last submit.
-    labels: Vec<String>,
+    /// Kernel and phase of each pass recorded since the last submit.
+    labels: Vec<(String, &'static str)>,
     totals: std::collections::BTreeMap<String, (u64, f64)>,
+    /// GPU ms per phase (`Gpu::phase`).
+    phases: std::collections::BTreeMap<&'static str, f64>,
     /// Sum over submits of first pass begin to last pass end: the GPU's busy time, gaps
     /// between kernels (copies, barriers, the driver's per-dispatch work) included.
     span_ms: f64,
@@ -165,6 +169,8 @@ const PROFILE_PASSES: u32 = 2048;
 pub struct KernelProfile {
     /// (kernel, dispatches, total ms), by descending time.
     pub rows: Vec<(String, u64, f64)>,
+    /// (phase, total ms) of the kernels recorded under each `Gpu::phase`, in name order.
+    pub phases: Vec<(&'static str, f64)>,
     /// Sum over submits of first kernel start to last kernel end: the rows' sum plus the
     /// GPU-side gaps between kernels (texture copies, clears, barriers, per-dispatch setup).
     pub span_ms: f64,
@@ -204,6 +210,7 @@ impl Profile {
             ),
             labels: Vec::new(),
             totals: Default::default(),
+            phases: Default::default(),
             span_ms: 0.0,
             period_ns: queue.get_timestamp_period() as f64,
         }
@@ -221,10 +228,12 @@ impl Profile {
             if let (Some(first), Some(last)) = (ticks.first(), ticks.last()) {
                 self.span_ms += last.saturating_sub(*first) as f64 * self.period_ns / 1e6;
             }
-            for (label, t) in self.labels.drain(..).zip(ticks.chunks(2)) {
+            for ((label, phase), t) in self.labels.drain(..).zip(ticks.chunks(2)) {
+                let ms = t[1].saturating_sub(t[0]) as f64 * self.period_ns / 1e6;
                 let e = self.totals.entry(label).or_default();
                 e.0 += 1;
-                e.1 += t[1].saturating_sub(t[0]) as f64 * self.period_ns / 1e6;
+                e.1 += ms;
+                *self.phases.entry(phase).or_default() += ms;
             }
         }
         self.readback.unmap();
@@ -294,6 +303,7 @@ impl Recorder {
         Recorder {
             profile: None,
             spans: None,
+            phase: "other",
             encoder: None,
             params: Vec::new(),
             arena,
@@ -346,6 +356,18 @@ impl Recorder {
                 self.profile.as_mut().unwrap().collect(device);
             }
         }
+    }
+}
+
+/// Restores the previous phase on drop (`Gpu::phase`).
+pub struct PhaseGuard<'a> {
+    gpu: &'a Gpu,
+    previous: &'static str,
+}
+
+impl Drop for PhaseGuard<'_> {
+    fn drop(&mut self) {
+        self.gpu.rec.lock().unwrap().phase = self.previous;
     }
 }
 
@@ -538,6 +560,7 @@ impl Gpu {
             layout: &p.layout,
             entries: &entries,
         });
+        let phase = rec.phase;
         let timestamps = rec.profile.as_mut().map(|prof| {
             let i = prof.labels.len() as u32 * 2;
             // variants apart (layouts, textures), tile sizes aside
@@ -547,7 +570,7 @@ impl Gpu {
                 .map(|(n, v)| format!(" {n}={v}"))
                 .collect();
             prof.labels
-                .push(format!("{}.{}{variant}", k.family, k.entry));
+                .push((format!("{}.{}{variant}", k.family, k.entry), phase));
             i
         });
         let Recorder {
@@ -603,6 +626,16 @@ impl Gpu {
             let _ = self.device.poll(wgpu::PollType::wait_indefinitely());
         }
         self.rec.lock().unwrap().clock.wait_s += t.elapsed().as_secs_f64();
+    }
+
+    /// Name the part of the work recorded from now until the guard drops (then the previous
+    /// name is back): profiles (`start_profile`) sum GPU time per phase.
+    pub fn phase(&self, name: &'static str) -> PhaseGuard<'_> {
+        let previous = std::mem::replace(&mut self.rec.lock().unwrap().phase, name);
+        PhaseGuard {
+            gpu: self,
+            previous,
+        }
     }
 
     /// Host time in submits and in waits on the GPU since start (take two and `since`).
@@ -714,7 +747,14 @@ impl Gpu {
             return Some((0.0, 0));
         }
         let bytes = sp.n as u64 * SPAN_STRIDE;
-        let raw = self.read(BufSlice { buffer: &sp.resolve, offset: 0, size: bytes }, bytes);
+        let raw = self.read(
+            BufSlice {
+                buffer: &sp.resolve,
+                offset: 0,
+                size: bytes,
+            },
+            bytes,
+        );
         let tick = |i: usize| u64::from_le_bytes(raw[8 * i..8 * i + 8].try_into().unwrap());
         let per_slot = (SPAN_STRIDE / 8) as usize;
         let busy: f64 = (0..sp.n as usize)
@@ -731,6 +771,10 @@ impl Gpu {
         self.sync();
         let prof = self.rec.lock().unwrap().profile.take();
         let span_ms = prof.as_ref().map_or(0.0, |p| p.span_ms);
+        let phases = prof
+            .as_ref()
+            .map(|p| p.phases.iter().map(|(k, v)| (*k, *v)).collect())
+            .unwrap_or_default();
         let mut rows: Vec<_> = prof
             .map(|p| {
                 p.totals
@@ -740,7 +784,11 @@ impl Gpu {
             })
             .unwrap_or_default();
         rows.sort_by(|a, b| b.2.total_cmp(&a.2));
-        KernelProfile { rows, span_ms }
+        KernelProfile {
+            rows,
+            phases,
+            span_ms,
+        }
     }
 
     /// Dispatches recorded by the calling thread since it started: unlike `counters`, other

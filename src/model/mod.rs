@@ -17,6 +17,7 @@ pub use omega::Omega;
 pub use planner::SUBSCORES;
 
 use crate::autodiff::{DropSeed, Graph, Param, Var};
+use crate::device::gpu;
 use crate::kernels::{loss, tokens};
 use crate::nn::{Init, Module};
 use crate::rng::Rng;
@@ -243,7 +244,10 @@ impl Model {
                     arm.name()
                 )))
             }
-            (true, Some(t)) => Some(t.forward(&Graph::new(), batch.images, None)?.patches.value),
+            (true, Some(t)) => {
+                let _phase = gpu().phase("teacher");
+                Some(t.forward(&Graph::new(), batch.images, None)?.patches.value)
+            }
         };
         let omega = match (reconstructs, omega) {
             (true, Some(o)) => Some(o),
@@ -256,10 +260,16 @@ impl Model {
             (false, _) => None,
         };
         let mask = omega.map(|o| (&o.mask, self.mask_token.as_ref().expect("training model")));
-        let enc = self.encoder.forward(g, batch.images, mask)?;
-        let out = self
-            .planner
-            .forward(g, &enc.scene, batch.ego, drop, batch.scorer_input)?;
+        let enc = {
+            let _phase = gpu().phase("encoder");
+            self.encoder.forward(g, batch.images, mask)?
+        };
+        let out = {
+            let _phase = gpu().phase("planner");
+            self.planner
+                .forward(g, &enc.scene, batch.ego, drop, batch.scorer_input)?
+        };
+        let _phase = gpu().phase("losses");
         let last = out.proposals.last().expect("heads");
         let (traj, _winner) = g.wta_l1_loss(last, batch.traj_gt)?;
         // the scorer's targets need the proposals on the host: the step's one readback
@@ -304,6 +314,7 @@ impl Model {
         }
         let (total, rec) = match (&self.rec, omega, &teacher_z) {
             (Some(r), Some(o), Some(z)) => {
+                let _phase = gpu().phase("reconstruction");
                 let pos = g.param(&self.encoder.pos_embed);
                 let zeros = self.rec_zeros_for(b * v, o.indices.shape()[1])?;
                 let z_hat = r.forward(g, &enc.scene, &pos, &o.indices, &zeros)?;

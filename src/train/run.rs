@@ -13,6 +13,7 @@ use super::state;
 use crate::autodiff::{DropSeed, Graph};
 use crate::checkpoint::Checkpoint;
 use crate::data::loader::HostBatch;
+use crate::device::gpu;
 use crate::model::{targets, Arm, Config, Model, ModelBatch, OmegaTensors, LOSS_TERMS};
 use crate::rng::Rng;
 use crate::tensor::{Packed, Tensor};
@@ -366,11 +367,18 @@ pub fn train_step(
     })?;
     let forward_ms = t0.elapsed().as_secs_f64() * 1e3 - targets_ms;
     let t1 = Instant::now();
-    let grads = g.backward(&losses.total)?;
+    let grads = {
+        let _phase = gpu().phase("backward");
+        g.backward(&losses.total)?
+    };
     let backward_ms = t1.elapsed().as_secs_f64() * 1e3;
     let t2 = Instant::now();
-    let report = opt.step(&model.trainable(), &grads, lr)?;
+    let report = {
+        let _phase = gpu().phase("optimizer");
+        opt.step(&model.trainable(), &grads, lr)?
+    };
     if arm.ema() {
+        let _phase = gpu().phase("ema");
         ema(&model.teacher_pairs(), cfg.train.ema_momentum)?;
     }
     let optimizer_ms = t2.elapsed().as_secs_f64() * 1e3;
