@@ -1,12 +1,12 @@
 //! The whole model: `cargo bench --bench model [-- FILTER]` (FILTER: a substring of
-//! "NAME bBATCH", e.g. "small b8"). For the `small` preset and
-//! `vit-s14` at a reduced resolution, on synthetic inputs: the eval-mode forward, the
-//! teacher forward, and a full training step (NTR arm) with the host's time split, the sum of
-//! the step's kernel times from GPU timestamps (so the host's share of the step shows), and
-//! the peak tensor memory. The host's share splits into the GPU's own gaps between kernels
-//! (busy span minus kernels: texture copies, barriers, per-dispatch setup), the host's
-//! submits (encoder finish + queue submit) and the rest (recording while the GPU idles, the
-//! score targets, waits). One JSON line per case goes to target/bench/model.jsonl.
+//! "NAME bBATCH", e.g. "small b8"). For the `small` preset and `vit-s14` at a reduced
+//! resolution, on synthetic inputs: the eval-mode forward, the teacher forward, and a full
+//! training step (NTR arm). For the timed steps themselves: the GPU's busy time (a timestamp
+//! at each submit's start and end), how long the GPU waited for the host ("idle") and the
+//! host thread's own CPU time; then one profiled step (a timestamp around every dispatch):
+//! the kernels' sum, the GPU-side gaps between them, and the GPU time per part of the step
+//! (`Gpu::phase`); and the peak tensor memory. One JSON line per case goes to
+//! target/bench/model.jsonl; NTR_PROFILE=1 also prints the profiled step's kernels.
 use ntr::autodiff::Graph;
 use ntr::data::loader::HostBatch;
 use ntr::device::gpu;
