@@ -211,3 +211,23 @@ fn python_safetensors_reads_our_checkpoints() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn the_same_tensors_and_metadata_give_the_same_bytes() {
+    let d = scratch_dir("bytes");
+    let mut rng = Rng::new(9);
+    let (a, b) = (random(&mut rng, &[3, 5]), random(&mut rng, &[7]));
+    // two maps built apart hash their 16 keys in different orders
+    let build = || -> HashMap<String, String> {
+        (0..16).map(|i| (format!("key{i}"), format!("value {i}"))).collect()
+    };
+    let (p1, p2) = (d.join("one.safetensors"), d.join("two.safetensors"));
+    checkpoint::save(&p1, &[("a", &a), ("b", &b)], &build()).unwrap();
+    checkpoint::save(&p2, &[("b", &b), ("a", &a)], &build()).unwrap();
+    let (f1, f2) = (std::fs::read(&p1).unwrap(), std::fs::read(&p2).unwrap());
+    assert_eq!(f1, f2, "same content, different bytes");
+    let back = Checkpoint::load(&p1).unwrap();
+    assert_eq!(back.metadata, build());
+    assert_eq!(back.f32_data("a").unwrap(), a.to_vec());
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -54,7 +54,33 @@ pub fn save(
         .collect::<std::result::Result<Vec<_>, _>>()
         .map_err(|e| err(path, e))?;
     let bytes = safetensors::serialize(views, Some(metadata.clone())).map_err(|e| err(path, e))?;
-    write_atomic(path, &bytes)
+    write_atomic(path, &sorted_header(bytes))
+}
+
+/// The file with its JSON header's keys in sorted order, so that the same tensors and
+/// metadata give the same bytes: safetensors writes the metadata map in its random hash
+/// order (safetensors issue #584). The header keeps its length (same entries, compact JSON,
+/// padded with spaces as before), so the data offsets stand.
+fn sorted_header(mut bytes: Vec<u8>) -> Vec<u8> {
+    let Some(n) = bytes
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().unwrap()) as usize)
+    else {
+        return bytes;
+    };
+    let Some(header) = bytes.get(8..8 + n) else {
+        return bytes;
+    };
+    // serde_json's maps are sorted (no preserve_order feature)
+    let sorted = match serde_json::from_slice::<serde_json::Value>(header) {
+        Ok(v) => v.to_string(),
+        Err(_) => return bytes,
+    };
+    if sorted.len() <= n {
+        let padded = format!("{sorted:<n$}");
+        bytes[8..8 + n].copy_from_slice(padded.as_bytes());
+    }
+    bytes
 }
 
 /// Write `bytes` to `path` through a synced temporary file in the same directory.
