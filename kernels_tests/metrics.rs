@@ -558,3 +558,21 @@ fn world_expert_scores_and_refines() {
     }
     assert!(worst < 0.5, "refining the expert moved it {worst} m");
 }
+
+#[test]
+fn comfort_and_refine_use_the_bounds_they_are_given() {
+    // a gentle arc: comfortable under the PDM bounds, not under a 0.01 rad/s yaw-rate bound
+    let e = ego(10.0, 0.0);
+    let raw = arc(10.0, 0.1, 10);
+    let tight = pdm::ComfortBounds {
+        yaw_rate: 0.01,
+        ..pdm::COMFORT
+    };
+    assert_eq!(pdm::comfort_within(&raw, &e, &pdm::COMFORT), 1.0);
+    assert_eq!(pdm::comfort_within(&raw, &e, &tight), 0.0);
+    // refine under the tight bounds must not call the untouched arc comfortable
+    let out = refine(&raw, &e, &tight);
+    if out.refined() {
+        assert_eq!(pdm::comfort_within(&out.trajectory, &e, &tight), 1.0);
+    }
+}

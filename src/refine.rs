@@ -255,7 +255,7 @@ pub fn refine(raw: &Trajectory, ego: &EgoState, bounds: &ComfortBounds) -> Refin
                 .map(|(a, b)| (a - b).abs())
                 .fold(0.0, f64::max)
         });
-        let comfortable = pdm::comfort(&traj, ego) == 1.0;
+        let comfortable = pdm::comfort_within(&traj, ego, bounds) == 1.0;
         if comfortable && (change < 1e-3 || iter == MAX_ITERS) {
             let max_shift = max_shift(raw, &traj);
             return Refinement {

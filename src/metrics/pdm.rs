@@ -101,6 +101,11 @@ impl<'a> Area<'a> {
 
 /// Comfort of `traj` starting from `ego`'s current velocity: 1 inside all bounds, else 0.
 pub fn comfort(traj: &Trajectory, ego: &EgoState) -> f32 {
+    comfort_within(traj, ego, &COMFORT)
+}
+
+/// `comfort` under other bounds (`refine` takes them from its caller).
+pub fn comfort_within(traj: &Trajectory, ego: &EgoState, bounds: &ComfortBounds) -> f32 {
     let dt = traj.dt;
     let mut poses = vec![Pose2::default()];
     poses.extend_from_slice(&traj.poses);
@@ -130,7 +135,7 @@ pub fn comfort(traj: &Trajectory, ego: &EgoState) -> f32 {
             v.dot(Vec2::new(h.cos(), h.sin()))
         })
         .collect();
-    let b = COMFORT;
+    let b = bounds;
     let mut ok = true;
     let (mut acc_t, mut acc_lon, mut acc_vec) = (vec![], vec![], vec![]);
     for i in 0..vel.len() - 1 {
