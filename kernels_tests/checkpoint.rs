@@ -219,7 +219,9 @@ fn the_same_tensors_and_metadata_give_the_same_bytes() {
     let (a, b) = (random(&mut rng, &[3, 5]), random(&mut rng, &[7]));
     // two maps built apart hash their 16 keys in different orders
     let build = || -> HashMap<String, String> {
-        (0..16).map(|i| (format!("key{i}"), format!("value {i}"))).collect()
+        (0..16)
+            .map(|i| (format!("key{i}"), format!("value {i}")))
+            .collect()
     };
     let (p1, p2) = (d.join("one.safetensors"), d.join("two.safetensors"));
     checkpoint::save(&p1, &[("a", &a), ("b", &b)], &build()).unwrap();

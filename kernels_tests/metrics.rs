@@ -468,7 +468,8 @@ fn refine_makes_a_jerky_trajectory_comfortable() {
 fn refine_handles_unreachable_raw_motion() {
     // (Not yet: a raw path far too fast and turning, e.g. (25 t, 2 t^2) from 8 m/s, where no
     // iterate passes the comfort check and the raw trajectory is kept as `Failed`.)
-    let wild: [(&str, fn(f32) -> (f32, f32)); 2] = [
+    type Path = fn(f32) -> (f32, f32);
+    let wild: [(&str, Path); 2] = [
         ("sideways", |t| (0.5 * t, 4.0 * t)),
         ("backwards", |t| (-3.0 * t, 0.5 * t)),
     ];

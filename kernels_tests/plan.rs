@@ -482,7 +482,7 @@ fn write_nuscenes_like(path: &Path, seconds: u64) {
             calib.encode_to_vec(),
         );
     }
-    drop(log);
+    let _ = log; // ends the closure's borrow of the writer
     w.finish().unwrap();
 }
 

@@ -255,7 +255,7 @@ impl Config {
             return bad("train.ema_momentum", "must lie in [0, 1]");
         }
         if let Some(c) = t.grad_clip {
-            if !(c > 0.0) {
+            if c.is_nan() || c <= 0.0 {
                 return bad("train.grad_clip", format!("{c} must be positive"));
             }
         }
@@ -332,7 +332,7 @@ impl ModelConfig {
             );
         }
         let divides = |key: &str, heads: usize, width: usize| {
-            if width % heads != 0 {
+            if !width.is_multiple_of(heads) {
                 bad(key, format!("{heads} heads do not divide width {width}"))
             } else if width / heads > crate::kernels::attention::MAX_HEAD_DIM {
                 bad(
@@ -356,7 +356,7 @@ impl ModelConfig {
                 format!("{} exceeds dim {}", self.lora_rank, self.dim),
             );
         }
-        if !(self.pose_dt > 0.0) {
+        if self.pose_dt.is_nan() || self.pose_dt <= 0.0 {
             return bad("model.pose_dt", "must be positive");
         }
         for (k, p) in [
@@ -378,7 +378,7 @@ impl ModelConfig {
                 ),
             );
         }
-        if !(self.lambda_rec >= 0.0) {
+        if self.lambda_rec.is_nan() || self.lambda_rec < 0.0 {
             return bad("model.lambda_rec", "must be >= 0");
         }
         if self.prior_alpha.len() != CATEGORIES.len() {

@@ -329,6 +329,14 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
     })
 }
 
+/// Host ms of a step until the proposals' readback, in the score targets, recording the
+/// backward and recording the optimizer (`train_step`'s split; with periodic submits on
+/// lavapipe they include waits for the GPU).
+pub type StepTimes = (f64, f64, f64, f64);
+
+/// The loss terms by name, the gradient norm (GPU scalars) and the host time split.
+pub type StepOutput = (Vec<(&'static str, Tensor)>, Tensor, StepTimes);
+
 /// One training step; returns the loss terms, the gradient norm (GPU scalars) and the
 /// host-side time split (forward, scorer targets, backward, optimizer) in ms.
 pub fn train_step(
@@ -338,7 +346,7 @@ pub fn train_step(
     hb: &HostBatch,
     step: usize,
     lr: f32,
-) -> Result<(Vec<(&'static str, Tensor)>, Tensor, (f64, f64, f64, f64))> {
+) -> Result<StepOutput> {
     let arm = cfg.train.arm;
     let mc = &model.cfg;
     let mut rng = Rng::new(cfg.train.seed).fork(&format!("omega/{step}"));
