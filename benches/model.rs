@@ -105,6 +105,9 @@ fn main() {
         }
         let model = Model::new(&cfg.model, Arm::EmaSemantic, 0).expect("model");
         let mut opt = Optimizer::new(&cfg.train, &model.trainable()).expect("optimizer");
+        let count =
+            |ps: Vec<&ntr::autodiff::Param>| ps.iter().map(|p| p.value.numel()).sum::<usize>();
+        let (params, trainable) = (count(model.params()), count(model.trainable()));
         let hb = batch(&cfg, b);
         let gb = hb.upload().expect("upload");
         let time = |f: &mut dyn FnMut()| {
@@ -209,7 +212,7 @@ fn main() {
             "gpu_span_ms": span_ms, "gpu_busy_ms": busy_ms, "gpu_idle_percent": idle_pct,
             "host_cpu_percent": cpu_pct, "gpu_gaps_percent": gaps_pct,
             "submit_ms": submit_ms, "wait_ms": clock.wait_s * 1e3, "submits": clock.submits,
-            "peak_tensor_mib": peak_mib,
+            "peak_tensor_mib": peak_mib, "parameters": params, "trainable": trainable,
             "forward_ms": split.0, "targets_ms": split.1, "backward_ms": split.2, "optimizer_ms": split.3,
         });
         // the profiled step's kernel time by part, and the host's score targets
@@ -222,6 +225,10 @@ fn main() {
             "",
             parts.join(", "),
             split.1
+        );
+        println!(
+            "{:<18} parameters: {params} online, {trainable} trainable",
+            ""
         );
         let mut line = line;
         line["phases_ms"] = serde_json::json!(phases
