@@ -218,10 +218,13 @@ fn the_same_tensors_and_metadata_give_the_same_bytes() {
     let mut rng = Rng::new(9);
     let (a, b) = (random(&mut rng, &[3, 5]), random(&mut rng, &[7]));
     // two maps built apart hash their 16 keys in different orders
+    // (and one value long enough that the header passes 64 KiB, as a model's does)
     let build = || -> HashMap<String, String> {
-        (0..16)
+        let mut m: HashMap<String, String> = (0..16)
             .map(|i| (format!("key{i}"), format!("value {i}")))
-            .collect()
+            .collect();
+        m.insert("config".into(), "x = 1\n".repeat(12_000));
+        m
     };
     let (p1, p2) = (d.join("one.safetensors"), d.join("two.safetensors"));
     checkpoint::save(&p1, &[("a", &a), ("b", &b)], &build()).unwrap();

@@ -77,8 +77,9 @@ fn sorted_header(mut bytes: Vec<u8>) -> Vec<u8> {
         Err(_) => return bytes,
     };
     if sorted.len() <= n {
-        let padded = format!("{sorted:<n$}");
-        bytes[8..8 + n].copy_from_slice(padded.as_bytes());
+        let mut padded = sorted.into_bytes();
+        padded.resize(n, b' ');
+        bytes[8..8 + n].copy_from_slice(&padded);
     }
     bytes
 }
