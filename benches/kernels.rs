@@ -108,16 +108,7 @@ impl Bench {
         // NTR_PROFILE=1: one more iteration with a timestamp around every dispatch.
         if std::env::var("NTR_PROFILE").is_ok_and(|v| v != "0") && g.start_profile() {
             f();
-            let rows = g.take_profile().rows;
-            let total: f64 = rows.iter().map(|r| r.2).sum();
-            for (kernel, n, ms) in rows {
-                println!(
-                    "    {kernel:<56} {n:>5} x {:>9.3} ms {:>9.3} ms {:>5.1}%",
-                    ms / n as f64,
-                    ms,
-                    100.0 * ms / total
-                );
-            }
+            g.take_profile().print_rows();
         }
     }
 }

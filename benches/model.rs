@@ -148,9 +148,9 @@ fn main() {
             split = s;
             step += 1;
         };
-        one_step(); // warm-up (pipeline compilation)
-                    // (wall, GPU busy, host thread CPU) ms of each timed step, busy from per-submit
-                    // timestamps of that same step
+        // a warm-up (pipeline compilation), then (wall, GPU busy, host thread CPU) ms of
+        // each timed step, busy from per-submit timestamps of that same step
+        one_step();
         let runs: Vec<(f64, f64, f64)> = (0..3)
             .map(|_| {
                 g.sync();
@@ -183,16 +183,9 @@ fn main() {
             let p = g.take_profile();
             // NTR_PROFILE=1: the profiled step's kernels, by descending time
             if std::env::var("NTR_PROFILE").is_ok_and(|v| v != "0") {
-                let (n, ms): (u64, f64) =
-                    p.rows.iter().fold((0, 0.0), |a, r| (a.0 + r.1, a.1 + r.2));
-                println!("    {n} dispatches, {ms:.1} ms");
-                for (kernel, n, t) in &p.rows {
-                    println!(
-                        "    {kernel:<60} {n:>5} x {:>8.3} ms {t:>9.1} ms {:>5.1}%",
-                        t / *n as f64,
-                        100.0 * t / ms
-                    );
-                }
+                let n: u64 = p.rows.iter().map(|r| r.1).sum();
+                println!("    {n} dispatches, {:.1} ms", p.kernels_ms());
+                p.print_rows();
             }
             phases = p.phases.clone();
             (p.kernels_ms(), p.span_ms)
@@ -214,6 +207,7 @@ fn main() {
             "submit_ms": submit_ms, "wait_ms": clock.wait_s * 1e3, "submits": clock.submits,
             "peak_tensor_mib": peak_mib, "parameters": params, "trainable": trainable,
             "forward_ms": split.0, "targets_ms": split.1, "backward_ms": split.2, "optimizer_ms": split.3,
+            "phases_ms": phases.iter().map(|(k, v)| (k.to_string(), *v)).collect::<std::collections::BTreeMap<_, _>>(),
         });
         // the profiled step's kernel time by part, and the host's score targets
         let parts: Vec<String> = phases
@@ -230,11 +224,6 @@ fn main() {
             "{:<18} parameters: {params} online, {trainable} trainable",
             ""
         );
-        let mut line = line;
-        line["phases_ms"] = serde_json::json!(phases
-            .iter()
-            .map(|(k, v)| (k.to_string(), *v))
-            .collect::<std::collections::BTreeMap<_, _>>());
         writeln!(out, "{line}").expect("model.jsonl");
     }
 }

@@ -299,7 +299,7 @@ impl Packed {
     }
 
     /// Each part's first element within `whole`.
-    pub fn starts(&self) -> Vec<usize> {
+    fn starts(&self) -> Vec<usize> {
         let o = self.whole.offset;
         self.parts
             .iter()

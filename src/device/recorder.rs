@@ -181,6 +181,18 @@ impl KernelProfile {
     pub fn kernels_ms(&self) -> f64 {
         self.rows.iter().map(|r| r.2).sum()
     }
+
+    /// Print the rows (kernel, dispatches x ms each, total, share), indented, for benches.
+    pub fn print_rows(&self) {
+        let total = self.kernels_ms();
+        for (kernel, n, ms) in &self.rows {
+            println!(
+                "    {kernel:<60} {n:>5} x {:>9.3} ms {ms:>9.3} ms {:>5.1}%",
+                ms / *n as f64,
+                100.0 * ms / total
+            );
+        }
+    }
 }
 
 impl Profile {

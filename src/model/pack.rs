@@ -150,30 +150,28 @@ impl Model {
         // EMA's range) and the rest, so AdamW takes a dispatch per buffer
         let encoder_len = enc.len();
         let online = match pack(&order)? {
-            Some(parts) => Some(parts),
+            Some(parts) => parts,
             None => {
                 let (e, rest) = order.split_at(encoder_len);
                 let mut parts = pack(e)?.unwrap_or_default();
                 parts.extend(pack(rest)?.unwrap_or_default());
-                Some(parts)
+                parts
             }
         };
         let teacher = pack(&teacher_order)?;
-        if let Some(parts) = online {
-            let mut f = adopt(&parts);
-            self.encoder.visit_params_mut(&mut f);
-            if let Some(m) = &mut self.mask_token {
-                f(m);
+        let mut f = adopt(&online);
+        self.encoder.visit_params_mut(&mut f);
+        if let Some(m) = &mut self.mask_token {
+            f(m);
+        }
+        planner(&mut self.planner, &mut f);
+        if let Some(r) = &mut self.rec {
+            f(&mut r.query);
+            for b in &mut r.layers {
+                block(b, &mut f);
             }
-            planner(&mut self.planner, &mut f);
-            if let Some(r) = &mut self.rec {
-                f(&mut r.query);
-                for b in &mut r.layers {
-                    block(b, &mut f);
-                }
-                norm(&mut r.norm, &mut f);
-                linear(&mut r.out, &mut f);
-            }
+            norm(&mut r.norm, &mut f);
+            linear(&mut r.out, &mut f);
         }
         if let (Some(parts), Some(t)) = (teacher, &mut self.teacher) {
             t.visit_params_mut(&mut adopt(&parts));

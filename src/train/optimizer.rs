@@ -67,7 +67,8 @@ impl Optimizer {
         if runs.is_empty() {
             runs.push((0..0, None));
         }
-        let mut layouts = Vec::new();
+        let mut segments = Vec::new();
+        let mut moments = Vec::new();
         for (range, packed) in runs {
             let layout = match packed {
                 Some(p) => p,
@@ -77,11 +78,6 @@ impl Optimizer {
                     Packed::zeros(&shapes)?
                 }
             };
-            layouts.push((range, layout));
-        }
-        let mut segments = Vec::new();
-        let mut moments = Vec::new();
-        for (range, layout) in layouts {
             let (m, v, grads) = (
                 layout.zeros_like()?,
                 layout.zeros_like()?,
