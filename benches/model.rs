@@ -136,16 +136,16 @@ fn main() {
                 .expect("teacher");
             drop(z);
         });
-        let mut split = (0.0, 0.0, 0.0, 0.0);
+        let mut split = Default::default();
         let mut clock = Default::default();
         let mut step = 0;
         g.reset_peak_memory();
         let mut one_step = || {
             let before = g.host_clock();
-            let (terms, gn, s) = train_step(&cfg, &model, &mut opt, &hb, step, 1e-4).expect("step");
-            let _ = (terms[0].1.item(), gn.item());
+            let out = train_step(&cfg, &model, &mut opt, &hb, step, 1e-4).expect("step");
+            let _ = (out.terms[0].1.item(), out.grad_norm.item());
             clock = g.host_clock().since(&before);
-            split = s;
+            split = out.times;
             step += 1;
         };
         // a warm-up (pipeline compilation), then (wall, GPU busy, host thread CPU) ms of
@@ -178,8 +178,8 @@ fn main() {
         // one more step with per-kernel GPU timestamps: the kernels' share of the step
         let mut phases: Vec<(&'static str, f64)> = Vec::new();
         let (kernels_ms, span_ms) = if g.start_profile() {
-            let (terms, _, _) = train_step(&cfg, &model, &mut opt, &hb, step, 1e-4).expect("step");
-            let _ = terms[0].1.item();
+            let out = train_step(&cfg, &model, &mut opt, &hb, step, 1e-4).expect("step");
+            let _ = out.terms[0].1.item();
             let p = g.take_profile();
             // NTR_PROFILE=1: the profiled step's kernels, by descending time
             if std::env::var("NTR_PROFILE").is_ok_and(|v| v != "0") {
@@ -197,7 +197,7 @@ fn main() {
         let peak_mib = peak as f64 / (1 << 20) as f64;
         println!(
             "{name:<18} {b:>5} {eval_ms:>8.1} {teacher_ms:>8.1} {step_ms:>8.1} {busy_ms:>8.1} {idle_pct:>6.1}% {cpu_pct:>6.1}% {kernels_ms:>8.1} {gaps_pct:>6.1}% {submit_ms:>7.1} {peak_mib:>8.1}  {:.0}/{:.1}/{:.0}/{:.0} ({} submits)",
-            split.0, split.1, split.2, split.3, clock.submits
+            split.forward_ms, split.targets_ms, split.backward_ms, split.optimizer_ms, clock.submits
         );
         let line = serde_json::json!({
             "name": name, "batch": b, "adapter": g.describe(), "eval_ms": eval_ms,
@@ -206,7 +206,7 @@ fn main() {
             "host_cpu_percent": cpu_pct, "gpu_gaps_percent": gaps_pct,
             "submit_ms": submit_ms, "wait_ms": clock.wait_s * 1e3, "submits": clock.submits,
             "peak_tensor_mib": peak_mib, "parameters": params, "trainable": trainable,
-            "forward_ms": split.0, "targets_ms": split.1, "backward_ms": split.2, "optimizer_ms": split.3,
+            "forward_ms": split.forward_ms, "targets_ms": split.targets_ms, "backward_ms": split.backward_ms, "optimizer_ms": split.optimizer_ms,
             "phases_ms": phases.iter().map(|(k, v)| (k.to_string(), *v)).collect::<std::collections::BTreeMap<_, _>>(),
         });
         // the profiled step's kernel time by part, and the host's score targets
@@ -218,7 +218,7 @@ fn main() {
             "{:<18} GPU ms by part: {}; score targets (host) {:.1}",
             "",
             parts.join(", "),
-            split.1
+            split.targets_ms
         );
         println!(
             "{:<18} parameters: {params} online, {trainable} trainable",

@@ -3,6 +3,8 @@
 //! (DAC 0), oncoming-lane driving (DDC), time-to-collision, progress normalised by the best
 //! valid proposal, comfort, and the PDMS formula; plus the oriented-box test against a
 //! brute-force reference. Scores are exact (0, 0.5, 1) except EP, checked to 1e-4.
+//! NAVSIM's scorer (simulated courses): progress against the expert's, whatever the other
+//! proposals, no credit for invalid proposals, full credit in a standing scene.
 mod common;
 use common::Rng;
 use glam::Vec2;
@@ -352,7 +354,8 @@ fn ade_averages_the_poses_up_to_the_horizon() {
 /// beats constant velocity on its own training data.
 #[test]
 fn baselines_rank_the_expert_first() {
-    use ntr::data::{baselines, world};
+    use ntr::data::world;
+    use ntr::eval::baselines;
     let cfg = world::WorldConfig {
         cameras: 1,
         width: 16,
@@ -374,4 +377,91 @@ fn baselines_rank_the_expert_first() {
     );
     assert!(cv.ade[4] > 0.5);
     assert!(expert.pdms >= ridge.pdms && expert.pdms >= cv.pdms && expert.pdms > 0.9);
+}
+
+// ---- NAVSIM's scorer: simulated courses, progress against the expert ----
+
+fn navsim(g: &SceneGeometry, e: &EgoState, expert: &Trajectory, t: &Trajectory) -> pdm::PdmScores {
+    pdm::Scorer::new(g, e, expert).score(t)
+}
+
+#[test]
+fn navsim_scorer_normalises_progress_against_the_expert() {
+    let (g, e) = (road(), ego(10.0));
+    let expert = cruise(10.0);
+    let own = navsim(&g, &e, &expert, &expert);
+    assert_eq!(
+        (own.nc, own.dac, own.ttc, own.ep, own.c),
+        (1.0, 1.0, 1.0, 1.0, 1.0)
+    );
+    assert!((own.pdms - 1.0).abs() < 1e-6);
+    // ~40 m of the expert's progress
+    let r = pdm::Scorer::new(&g, &e, &expert).reference_progress();
+    assert!((r - 40.0).abs() < 0.5, "reference progress {r}");
+    // slower: the share of the expert's progress (the car first brakes from 10 m/s)
+    let slow = navsim(&g, &e, &expert, &cruise(5.0));
+    assert!(slow.ep > 0.5 && slow.ep < 0.65, "EP {}", slow.ep);
+    assert!((slow.ep - slow.progress / r).abs() < 1e-5);
+    // faster than the expert: 1, not more
+    assert_eq!(navsim(&g, &e, &expert, &cruise(12.0)).ep, 1.0);
+    // off the road: DAC 0 and no progress credit
+    let off = navsim(&g, &e, &expert, &traj(|t| (10.0 * t, -1.5 * t * t)));
+    assert_eq!((off.dac, off.ep, off.pdms), (0.0, 0.0, 0.0));
+}
+
+#[test]
+fn navsim_progress_does_not_depend_on_the_other_proposals() {
+    use ntr::data::Sample;
+    use ntr::model::targets::pdm_targets;
+    use std::sync::Arc;
+    let sample = Arc::new(Sample {
+        timestamp_ns: 0,
+        scene: "hand".into(),
+        cameras: vec![],
+        ego: ego(10.0),
+        expert: cruise(10.0),
+        raters: vec![],
+        geometry: Some(road()),
+    });
+    let flat = |ts: &[Trajectory]| -> Vec<f32> {
+        ts.iter()
+            .flat_map(|t| t.poses.iter().flat_map(|p| [p.x, p.y, p.heading]))
+            .collect()
+    };
+    let off = traj(|t| (10.0 * t, -1.5 * t * t));
+    let set = [cruise(5.0), off.clone(), cruise(10.0)];
+    let st = pdm_targets(&[sample.clone()], &flat(&set), 3, 8, 0.5);
+    let ep: Vec<f32> = (0..3).map(|j| st.targets[j * 6 + 4]).collect();
+    assert!(
+        ep[0] > 0.5 && ep[0] < 0.65 && ep[1] == 0.0 && ep[2] == 1.0,
+        "{ep:?}"
+    );
+    // no proposal valid: EP is 0 for all (it was 1 for all when normalised by the set's
+    // best valid proposal), and the slow proposal scored alone keeps its EP
+    let st = pdm_targets(&[sample.clone()], &flat(&[off.clone(), off]), 2, 8, 0.5);
+    assert_eq!((st.targets[4], st.targets[10]), (0.0, 0.0));
+    let alone = pdm_targets(&[sample], &flat(&[cruise(5.0)]), 1, 8, 0.5);
+    assert_eq!(alone.targets[4], ep[0]);
+    assert!(st.weights.iter().all(|&w| w == 1.0));
+}
+
+#[test]
+fn navsim_gives_valid_proposals_full_progress_when_the_expert_stands() {
+    let (g, e) = (road(), ego(0.0));
+    let stand = traj(|_| (0.0, 0.0));
+    assert_eq!(navsim(&g, &e, &stand, &stand).ep, 1.0);
+    let creep = traj(|t| (0.5 * t, 0.0));
+    assert_eq!(
+        navsim(&g, &e, &stand, &creep).ep,
+        1.0,
+        "2 m: under 5 m, valid"
+    );
+    let mut g = road();
+    g.agents.push(agent(AgentKind::Vehicle, 7.0, 0.0, 0.0, 0.0));
+    let into = navsim(&g, &e, &stand, &traj(|t| (0.5 * t * t, 0.0)));
+    assert_eq!(
+        (into.nc, into.ep),
+        (0.0, 0.0),
+        "at fault: no progress credit"
+    );
 }

@@ -1,5 +1,7 @@
 //! `ntr eval` end to end on a tiny untrained checkpoint and one synthetic scene: the expert
-//! row scores ADE 0 and RFS 10, every row is in the table and the JSON, and bad inputs
+//! row scores ADE 0 and RFS 10, the best-proposal rows bound the selected one, the scorer's
+//! AUC and the selection histogram cover every proposal and sample, every row is in the
+//! table and the JSON, and bad inputs
 //! (not a training checkpoint, a config that does not fit the data, an empty split) are
 //! errors that name what is wrong.
 mod common;
@@ -53,10 +55,20 @@ fn data(dir: &Path) -> PathBuf {
 fn eval_scores_model_baseline_and_expert() {
     ntr::device::gpu();
     let (dir, ck) = fixture("ok", tiny());
-    let r: EvalReport = evaluate(&ck, Some(&data(&dir)), "test", true, 2).unwrap();
+    let r: EvalReport = evaluate(&ck, Some(&data(&dir)), "test", true, 2, 0).unwrap();
     assert_eq!(r.samples, 3);
     let names: Vec<&str> = r.rows.iter().map(|r| r.name.as_str()).collect();
-    assert_eq!(names, ["model", "model+qp", "constant-velocity", "expert"]);
+    assert_eq!(
+        names,
+        [
+            "model",
+            "model+qp",
+            "min-ADE proposal",
+            "max-PDMS proposal",
+            "constant-velocity",
+            "expert"
+        ]
+    );
     let e = r.row("expert").unwrap();
     assert_eq!(
         e.ade.iter().map(|a| a.0).collect::<Vec<_>>(),
@@ -69,6 +81,25 @@ fn eval_scores_model_baseline_and_expert() {
     assert!(r.rfs_truncated() && r.rfs_horizons == [3.0]);
     let m = r.row("model").unwrap();
     assert!(m.fde > 0.0 && m.rfs >= 0.0 && m.rfs <= 10.0, "{m:?}");
+    // the best proposals bound what a perfect selection would reach
+    let (best, top) = (
+        r.row("min-ADE proposal").unwrap(),
+        r.row("max-PDMS proposal").unwrap(),
+    );
+    assert!(best.ade_all <= m.ade_all + 1e-9, "{best:?} vs {m:?}");
+    assert!(top.pdm.pdms >= m.pdm.pdms - 1e-9, "{top:?} vs {m:?}");
+    assert!(
+        (r.row("expert").unwrap().pdm.ep - 1.0).abs() < 1e-9,
+        "EP of the reference"
+    );
+    assert_eq!(r.selection.counts.iter().sum::<usize>(), 3);
+    assert_eq!(r.selection.counts.len(), 4, "one count per proposal");
+    assert_eq!(
+        r.scorer.proposals,
+        3 * 4,
+        "every proposal of every sample scored"
+    );
+    assert_eq!(r.scorer.auc.len(), 6);
     let c = r.refine.as_ref().unwrap();
     assert_eq!(c.refined + c.infeasible + c.failed, 3);
     assert!(r.samples_per_s > 0.0);
@@ -79,8 +110,12 @@ fn eval_scores_model_baseline_and_expert() {
     }
     assert!(table.contains("RFS truncated"), "{table}");
     let json: serde_json::Value = serde_json::to_value(&r).unwrap();
-    assert_eq!(json["rows"].as_array().unwrap().len(), 4);
-    assert_eq!(json["rows"][3]["fde"].as_f64(), Some(0.0));
+    assert!(
+        table.contains("scorer AUC") && table.contains("selected:"),
+        "{table}"
+    );
+    assert_eq!(json["rows"].as_array().unwrap().len(), 6);
+    assert_eq!(json["rows"][5]["fde"].as_f64(), Some(0.0));
 
     // The command writes the same report as JSON.
     let out = dir.join("report.json");
@@ -92,20 +127,21 @@ fn eval_scores_model_baseline_and_expert() {
         },
         refine: false,
         batch: 2,
+        samples: 0,
         out: out.clone(),
     };
     assert_eq!(ntr::eval::run(&args).unwrap(), 0);
     let file: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
     assert_eq!(file["samples"].as_u64(), Some(3));
-    assert_eq!(file["rows"][2]["name"].as_str(), Some("expert"));
-    assert_eq!(file["rows"][2]["rfs"].as_f64(), Some(10.0));
+    assert_eq!(file["rows"][4]["name"].as_str(), Some("expert"));
+    assert_eq!(file["rows"][4]["rfs"].as_f64(), Some(10.0));
 
     // Same checkpoint and data: the same numbers (samples/s aside).
-    let again = evaluate(&ck, Some(&data(&dir)), "test", true, 3).unwrap();
+    let again = evaluate(&ck, Some(&data(&dir)), "test", true, 3, 0).unwrap();
     assert_eq!(again.rows, r.rows);
 
-    let err = evaluate(&ck, Some(&data(&dir)), "val", false, 2)
+    let err = evaluate(&ck, Some(&data(&dir)), "val", false, 2, 0)
         .unwrap_err()
         .to_string();
     assert!(
@@ -120,7 +156,7 @@ fn eval_errors_name_what_is_wrong() {
     ntr::device::gpu();
     // A checkpoint whose config has other cameras and horizon than the data.
     let (dir, ck) = fixture("misfit", ModelConfig { poses: 8, ..tiny() });
-    let err = evaluate(&ck, Some(&data(&dir)), "test", false, 2)
+    let err = evaluate(&ck, Some(&data(&dir)), "test", false, 2, 0)
         .unwrap_err()
         .to_string();
     assert!(
@@ -131,7 +167,7 @@ fn eval_errors_name_what_is_wrong() {
     // Cameras the data does not have.
     let cameras = vec!["front".into(), "back".into()];
     let (dir, ck) = fixture("cams", ModelConfig { cameras, ..tiny() });
-    let err = evaluate(&ck, Some(&data(&dir)), "test", false, 2)
+    let err = evaluate(&ck, Some(&data(&dir)), "test", false, 2, 0)
         .unwrap_err()
         .to_string();
     assert!(
@@ -143,7 +179,7 @@ fn eval_errors_name_what_is_wrong() {
     let bad = dir.join("plain.safetensors");
     let t = ntr::Tensor::from_slice(&[1.0, 2.0], &[2]).unwrap();
     ntr::checkpoint::save(&bad, &[("w", &t)], &Default::default()).unwrap();
-    let err = evaluate(&bad, Some(&data(&dir)), "test", false, 2)
+    let err = evaluate(&bad, Some(&data(&dir)), "test", false, 2, 0)
         .unwrap_err()
         .to_string();
     assert!(

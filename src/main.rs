@@ -107,6 +107,9 @@ fn run(cli: Cli) -> ntr::Result<i32> {
             Ok(0)
         }
         Command::GenData(args) => ntr::data::gen::run(&args),
+        Command::DataInfo(args) if args.baselines => {
+            ntr::eval::baselines::run(&args.path, &args.baseline_train())
+        }
         Command::DataInfo(args) => ntr::data::info::run(&args),
         Command::GradDump(args) => {
             device::init(&opts)?;

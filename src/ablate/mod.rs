@@ -233,7 +233,7 @@ fn measure(
     opts: &AblateOptions,
     budget: &mut Budget,
 ) -> Result<SeedMetrics> {
-    let r = crate::eval::evaluate(ck, Some(root), &opts.split, false, opts.eval_batch)?;
+    let r = crate::eval::evaluate(ck, Some(root), &opts.split, false, opts.eval_batch, 0)?;
     let m = r
         .row("model")
         .ok_or_else(|| Error::Data(format!("{}: eval has no model row", ck.display())))?;

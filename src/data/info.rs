@@ -32,6 +32,17 @@ pub struct DataInfoArgs {
     pub train: Option<PathBuf>,
 }
 
+impl DataInfoArgs {
+    /// The split the ridge baseline is fit on: `--train`, else PATH's sibling `train`.
+    pub fn baseline_train(&self) -> PathBuf {
+        self.train.clone().unwrap_or_else(|| {
+            self.path
+                .parent()
+                .map_or_else(|| PathBuf::from("train"), |p| p.join("train"))
+        })
+    }
+}
+
 /// What `inspect` found.
 #[derive(Debug, Default)]
 pub struct DataInfo {
@@ -249,12 +260,9 @@ pub fn print(info: &DataInfo, args: &DataInfoArgs) {
 /// The subcommand: prints the summary; exit status 0 when usable, 1 otherwise.
 pub fn run(args: &DataInfoArgs) -> Result<i32> {
     if args.baselines {
-        let train = args.train.clone().unwrap_or_else(|| {
-            args.path
-                .parent()
-                .map_or_else(|| PathBuf::from("train"), |p| p.join("train"))
-        });
-        return crate::data::baselines::run(&args.path, &train);
+        return Err(crate::Error::Config(
+            "data-info --baselines is run by the binary (eval::baselines)".into(),
+        ));
     }
     let info = inspect(args)?;
     print(&info, args);

@@ -1,5 +1,4 @@
 //! Driving data: the sample type, MCAP reading and writing, the synthetic world and the loader.
-pub mod baselines;
 pub mod gen;
 pub mod sample;
 pub mod world;

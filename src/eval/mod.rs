@@ -1,18 +1,22 @@
 //! `ntr eval`: planner-only inference of a training checkpoint over a split, scored against
-//! the expert (ADE/FDE), the raters (RFS) and the scene geometry (PDMS), next to a
-//! constant-velocity baseline and the expert itself on the same samples.
+//! the expert (ADE/FDE), the raters (RFS) and the scene geometry (PDMS), next to the
+//! model's own best proposals, a constant-velocity baseline and the expert itself on the
+//! same samples, with the scorer's AUC per sub-score and the selected proposal indices.
 //!
-//! PDMS: each trajectory is scored in one `score_proposals` call together with the expert,
-//! and its own scores are kept. EP is relative to the best valid progress of that call, so
-//! the expert plays the part of NAVSIM's PDM-Closed reference; scored alone, EP would be 1
-//! for any valid trajectory that moves 5 m.
+//! PDMS is NAVSIM's (`pdm::Scorer`): every trajectory simulated, EP against the expert's
+//! simulated progress (the part NAVSIM's PDM-Closed reference plays). ADE, FDE and RFS are on
+//! the trajectory as drawn.
+pub mod baselines;
 mod table;
 
 use crate::autodiff::Graph;
 use crate::checkpoint::Checkpoint;
+use crate::data::loader::HostBatch;
 use crate::data::{Pose2, Sample, Trajectory};
-use crate::metrics::{pdm, rfs};
-use crate::model::{Config, Model};
+use crate::metrics::auc::auc;
+use crate::metrics::pdm::{self, PdmScores};
+use crate::metrics::rfs;
+use crate::model::{planner, targets, Config, Model, SUBSCORES};
 use crate::refine::{refine, RefineStatus};
 use crate::train::{data, state};
 use crate::{Error, Result};
@@ -46,6 +50,9 @@ pub struct EvalArgs {
     /// Inference batch size.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
+    /// Evaluate only the first this many samples of the split (0: all).
+    #[arg(long, default_value_t = 0)]
+    pub samples: usize,
     /// Where to write the JSON report.
     #[arg(long, default_value = "report.json")]
     pub out: PathBuf,
@@ -90,6 +97,43 @@ pub struct RefineCounts {
     pub first_reason: Option<String>,
 }
 
+/// How the scorer's predictions for every proposal compare with the PDM targets of those
+/// proposals (`model::targets`), per sub-score in `SUBSCORES` order.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct ScorerReport {
+    /// AUC of sigmoid(logit) against target >= 0.5 over all proposals of all samples
+    /// (`None` where the targets are all one class).
+    pub auc: Vec<Option<f64>>,
+    /// Share of proposals whose target is >= 0.5.
+    pub positive: Vec<f64>,
+    /// Mean |sigmoid(logit) - target|.
+    pub mae: Vec<f64>,
+    pub proposals: usize,
+}
+
+/// Which proposal index the selection picked, over the evaluated samples.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct SelectionReport {
+    /// Samples per proposal index.
+    pub counts: Vec<usize>,
+    /// Indices picked at least once.
+    pub distinct: usize,
+}
+
+impl SelectionReport {
+    /// The most picked indices with their share of samples, most picked first.
+    pub fn top(&self, k: usize) -> Vec<(usize, f64)> {
+        let total = self.counts.iter().sum::<usize>().max(1) as f64;
+        let mut idx: Vec<usize> = (0..self.counts.len()).collect();
+        idx.sort_by(|&a, &b| self.counts[b].cmp(&self.counts[a]).then(a.cmp(&b)));
+        idx.into_iter()
+            .take(k)
+            .filter(|&i| self.counts[i] > 0)
+            .map(|i| (i, self.counts[i] as f64 / total))
+            .collect()
+    }
+}
+
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct EvalReport {
     pub checkpoint: String,
@@ -100,9 +144,13 @@ pub struct EvalReport {
     pub poses: usize,
     /// Horizons (s) the RFS averages: `[3, 5]`, fewer when the data is shorter than 5 s.
     pub rfs_horizons: Vec<f32>,
-    /// Rows: `model`, `model+qp` (with `--refine`), `constant-velocity`, `expert`.
+    /// Rows: `model` (the selected proposal), `model+qp` (with `--refine`), `min-ADE
+    /// proposal` and `max-PDMS proposal` (the model's best proposal by each: what a perfect
+    /// selection would reach), `constant-velocity`, `expert`.
     pub rows: Vec<Row>,
     pub refine: Option<RefineCounts>,
+    pub scorer: ScorerReport,
+    pub selection: SelectionReport,
     /// Model inference (forward and selection) samples per second of wall time.
     pub samples_per_s: f64,
 }
@@ -145,8 +193,15 @@ impl Acc {
         }
     }
 
-    /// Score `traj` on `s`; returns the RFS horizons used (when the sample has raters).
-    fn add(&mut self, traj: &Trajectory, s: &Sample, second_idx: &[usize]) -> Result<Vec<f32>> {
+    /// Add `traj` on `s` with its PDM scores (when the sample has geometry); returns the RFS
+    /// horizons used (when the sample has raters).
+    fn add(
+        &mut self,
+        traj: &Trajectory,
+        s: &Sample,
+        sc: Option<&PdmScores>,
+        second_idx: &[usize],
+    ) -> Result<Vec<f32>> {
         let d = displacements(traj, &s.expert);
         for (acc, &k) in self.ade_at.iter_mut().zip(second_idx) {
             *acc += mean(&d[..=k]);
@@ -161,8 +216,7 @@ impl Acc {
             self.rfs_n += 1;
             horizons = r.horizons;
         }
-        if let Some(g) = &s.geometry {
-            let sc = pdm::score_proposals(g, &s.ego, &[traj.clone(), s.expert.clone()])[0];
+        if let Some(sc) = sc {
             let p = &mut self.pdm;
             p.nc += sc.nc as f64;
             p.dac += sc.dac as f64;
@@ -228,21 +282,6 @@ fn whole_seconds(poses: usize, dt: f32) -> (Vec<usize>, Vec<f32>) {
         .unzip()
 }
 
-/// Ego speed held, straight along the current heading.
-fn constant_velocity(s: &Sample, poses: usize, dt: f32) -> Trajectory {
-    let v = s.ego.velocity[0].hypot(s.ego.velocity[1]);
-    Trajectory {
-        dt,
-        poses: (1..=poses)
-            .map(|k| Pose2 {
-                x: v * k as f32 * dt,
-                y: 0.0,
-                heading: 0.0,
-            })
-            .collect(),
-    }
-}
-
 pub(crate) fn from_flat(flat: &[f32], dt: f32) -> Trajectory {
     Trajectory {
         dt,
@@ -254,6 +293,175 @@ pub(crate) fn from_flat(flat: &[f32], dt: f32) -> Trajectory {
                 heading: p[2],
             })
             .collect(),
+    }
+}
+
+/// The running sums of an evaluation: `add` one batch at a time, then `report` (`ntr eval`
+/// over a split, the validation of `ntr train` over its first samples).
+pub struct Evaluation {
+    poses: usize,
+    dt: f32,
+    second_idx: Vec<usize>,
+    seconds: Vec<f32>,
+    refine: Option<RefineCounts>,
+    accs: Vec<Acc>,
+    /// Per sub-score: (sigmoid(logit), target) of every scored proposal.
+    scorer: Vec<Vec<(f32, f32)>>,
+    selected: Vec<usize>,
+    rfs_horizons: Vec<f32>,
+    infer_s: f64,
+    pub samples: usize,
+}
+
+impl Evaluation {
+    pub fn new(cfg: &crate::model::ModelConfig, refine_qp: bool) -> Evaluation {
+        let (poses, dt) = (cfg.poses, cfg.pose_dt);
+        let (second_idx, seconds) = whole_seconds(poses, dt);
+        let mut names = vec!["model"];
+        if refine_qp {
+            names.push("model+qp");
+        }
+        names.extend([
+            "min-ADE proposal",
+            "max-PDMS proposal",
+            "constant-velocity",
+            "expert",
+        ]);
+        Evaluation {
+            poses,
+            dt,
+            accs: names.iter().map(|n| Acc::new(n, seconds.len())).collect(),
+            second_idx,
+            seconds,
+            refine: refine_qp.then(RefineCounts::default),
+            scorer: vec![Vec::new(); SUBSCORES.len()],
+            selected: vec![0; cfg.proposals],
+            rfs_horizons: vec![],
+            infer_s: 0.0,
+            samples: 0,
+        }
+    }
+
+    /// Plan `hb` with the eval-mode `model` and score every sample of it.
+    pub fn add(&mut self, model: &Model, hb: &HostBatch) -> Result<()> {
+        let gb = hb.upload()?;
+        let t0 = Instant::now();
+        let out = model.plan(&Graph::new(), &gb.images, &gb.ego)?;
+        let selected = model.select(&out);
+        self.infer_s += t0.elapsed().as_secs_f64();
+        let logits = out.logits.value.to_vec();
+        let props = out.proposals.last().expect("heads").value.to_vec();
+        let (n, t, dt) = (model.cfg.proposals, self.poses, self.dt);
+        let scores = targets::score_all(&hb.samples, &props, n, t, dt);
+        for (b, (s, (sel, flat))) in hb.samples.iter().zip(&selected).enumerate() {
+            let all = targets::trajectories(&props[b * n * t * 3..(b + 1) * n * t * 3], t, dt);
+            let sc = scores[b].as_deref();
+            if let Some(sc) = sc {
+                for (j, p) in sc.iter().enumerate() {
+                    let row = targets::target_row(p);
+                    let l = &logits[(b * n + j) * 6..(b * n + j + 1) * 6];
+                    for k in 0..SUBSCORES.len() {
+                        self.scorer[k].push((planner::sigmoid(l[k]), row[k]));
+                    }
+                }
+            }
+            self.selected[*sel] += 1;
+            let raw = from_flat(flat, dt);
+            let min_ade = (0..n)
+                .min_by(|&a, &b| {
+                    mean(&displacements(&all[a], &s.expert))
+                        .total_cmp(&mean(&displacements(&all[b], &s.expert)))
+                })
+                .unwrap_or(0);
+            let max_pdms = sc.map_or(*sel, |sc| {
+                (0..n)
+                    .max_by(|&a, &b| sc[a].pdms.total_cmp(&sc[b].pdms).then(b.cmp(&a)))
+                    .unwrap_or(0)
+            });
+            let scorer = s
+                .geometry
+                .as_ref()
+                .map(|g| pdm::Scorer::new(g, &s.ego, &s.expert));
+            let cv = baselines::constant_velocity(s);
+            let mut rows: Vec<(Trajectory, Option<PdmScores>)> =
+                vec![(raw.clone(), sc.map(|sc| sc[*sel]))];
+            if let Some(counts) = &mut self.refine {
+                let r = refine(&raw, &s.ego, &pdm::COMFORT);
+                let why = match &r.status {
+                    RefineStatus::Refined { .. } => {
+                        counts.refined += 1;
+                        None
+                    }
+                    RefineStatus::Infeasible(w) => {
+                        counts.infeasible += 1;
+                        Some(w)
+                    }
+                    RefineStatus::Failed(w) => {
+                        counts.failed += 1;
+                        Some(w)
+                    }
+                };
+                if let (None, Some(w)) = (&counts.first_reason, why) {
+                    counts.first_reason =
+                        Some(format!("{} at {} ns: {w}", s.scene, s.timestamp_ns));
+                }
+                let score = scorer.as_ref().map(|sc| sc.score(&r.trajectory));
+                rows.push((r.trajectory, score));
+            }
+            rows.push((all[min_ade].clone(), sc.map(|sc| sc[min_ade])));
+            rows.push((all[max_pdms].clone(), sc.map(|sc| sc[max_pdms])));
+            let cv_score = scorer.as_ref().map(|sc| sc.score(&cv));
+            rows.push((cv, cv_score));
+            let expert_score = scorer.as_ref().map(|sc| sc.score(&s.expert));
+            rows.push((s.expert.clone(), expert_score));
+            for (acc, (traj, score)) in self.accs.iter_mut().zip(&rows) {
+                let h = acc.add(traj, s, score.as_ref(), &self.second_idx)?;
+                if !h.is_empty() {
+                    self.rfs_horizons = h;
+                }
+            }
+            self.samples += 1;
+        }
+        Ok(())
+    }
+
+    /// The scorer's predictions against the targets, per sub-score.
+    pub fn scorer_report(&self) -> ScorerReport {
+        let mut r = ScorerReport {
+            proposals: self.scorer[0].len(),
+            ..Default::default()
+        };
+        for pairs in &self.scorer {
+            let scores: Vec<f32> = pairs.iter().map(|p| p.0).collect();
+            let labels: Vec<bool> = pairs.iter().map(|p| p.1 >= 0.5).collect();
+            let k = pairs.len().max(1) as f64;
+            r.auc.push(auc(&scores, &labels));
+            r.positive
+                .push(labels.iter().filter(|&&l| l).count() as f64 / k);
+            r.mae
+                .push(pairs.iter().map(|p| (p.0 - p.1).abs() as f64).sum::<f64>() / k);
+        }
+        r
+    }
+
+    pub fn report(&self, checkpoint: &str, data: &str, split: &str) -> EvalReport {
+        EvalReport {
+            checkpoint: checkpoint.to_string(),
+            data: data.to_string(),
+            split: split.to_string(),
+            samples: self.samples,
+            pose_dt: self.dt,
+            poses: self.poses,
+            rfs_horizons: self.rfs_horizons.clone(),
+            rows: self.accs.iter().map(|a| a.row(&self.seconds)).collect(),
+            refine: self.refine.clone(),
+            scorer: self.scorer_report(),
+            selection: SelectionReport {
+                distinct: self.selected.iter().filter(|&&c| c > 0).count(),
+                counts: self.selected.clone(),
+            },
+            samples_per_s: self.samples as f64 / self.infer_s.max(1e-9),
+        }
     }
 }
 
@@ -326,6 +534,7 @@ pub fn evaluate(
     split: &str,
     refine_qp: bool,
     batch: usize,
+    max_samples: usize,
 ) -> Result<EvalReport> {
     let Opened {
         cfg,
@@ -333,79 +542,26 @@ pub fn evaluate(
         root,
         loader,
     } = open(ck_path, data, split, batch)?;
-    let (t, dt) = (cfg.model.poses, cfg.model.pose_dt);
-    let (second_idx, seconds) = whole_seconds(t, dt);
     let origin = format!("{} ({split})", root.display());
-
-    let mut accs = vec![Acc::new("model", seconds.len())];
-    if refine_qp {
-        accs.push(Acc::new("model+qp", seconds.len()));
-    }
-    accs.push(Acc::new("constant-velocity", seconds.len()));
-    accs.push(Acc::new("expert", seconds.len()));
-    let mut counts = RefineCounts::default();
-    let (mut rfs_horizons, mut infer_s, mut n) = (vec![], 0.0f64, 0usize);
+    let mut ev = Evaluation::new(&cfg.model, refine_qp);
     for hb in loader.epoch(0) {
         let hb = hb?;
         for s in &hb.samples {
             check_fits(s, &cfg, &origin)?;
         }
-        let gb = hb.upload()?;
-        let t0 = Instant::now();
-        let out = model.plan(&Graph::new(), &gb.images, &gb.ego)?;
-        let selected = model.select(&out);
-        infer_s += t0.elapsed().as_secs_f64();
-        for (s, (_, flat)) in hb.samples.iter().zip(&selected) {
-            let raw = from_flat(flat, dt);
-            let mut trajs = vec![raw.clone()];
-            if refine_qp {
-                let r = refine(&raw, &s.ego, &pdm::COMFORT);
-                let why = match &r.status {
-                    RefineStatus::Refined { .. } => {
-                        counts.refined += 1;
-                        None
-                    }
-                    RefineStatus::Infeasible(w) => {
-                        counts.infeasible += 1;
-                        Some(w)
-                    }
-                    RefineStatus::Failed(w) => {
-                        counts.failed += 1;
-                        Some(w)
-                    }
-                };
-                if let (None, Some(w)) = (&counts.first_reason, why) {
-                    counts.first_reason =
-                        Some(format!("{} at {} ns: {w}", s.scene, s.timestamp_ns));
-                }
-                trajs.push(r.trajectory);
-            }
-            trajs.push(constant_velocity(s, t, dt));
-            trajs.push(s.expert.clone());
-            for (acc, traj) in accs.iter_mut().zip(&trajs) {
-                let h = acc.add(traj, s, &second_idx)?;
-                if !h.is_empty() {
-                    rfs_horizons = h;
-                }
-            }
-            n += 1;
+        ev.add(&model, &hb)?;
+        if max_samples > 0 && ev.samples >= max_samples {
+            break;
         }
     }
-    if n == 0 {
+    if ev.samples == 0 {
         return Err(Error::Data(format!("{origin}: no samples to evaluate")));
     }
-    Ok(EvalReport {
-        checkpoint: ck_path.display().to_string(),
-        data: root.display().to_string(),
-        split: split.to_string(),
-        samples: n,
-        pose_dt: dt,
-        poses: t,
-        rfs_horizons,
-        rows: accs.iter().map(|a| a.row(&seconds)).collect(),
-        refine: refine_qp.then_some(counts),
-        samples_per_s: n as f64 / infer_s.max(1e-9),
-    })
+    Ok(ev.report(
+        &ck_path.display().to_string(),
+        &root.display().to_string(),
+        split,
+    ))
 }
 
 /// `ntr eval`: evaluate, print the table, write the JSON report.
@@ -416,6 +572,7 @@ pub fn run(args: &EvalArgs) -> Result<i32> {
         &args.on.split,
         args.refine,
         args.batch,
+        args.samples,
     )?;
     print!("{}", render(&report));
     let json = serde_json::to_string_pretty(&report)

@@ -1,8 +1,10 @@
 //! The plain-text table `ntr eval` prints.
-use super::EvalReport;
+use super::{EvalReport, ScorerReport, SelectionReport};
+use crate::model::SUBSCORES;
 use std::fmt::Write;
 
-/// One line per row (model, model+qp, constant-velocity, expert), then the notes.
+/// One line per row (model, model+qp, the best proposals, constant-velocity, expert), the
+/// scorer's AUC per sub-score and the selected indices, then the notes.
 pub fn render(r: &EvalReport) -> String {
     let mut head: Vec<String> = vec![format!("{:<18}", "planner")];
     if let Some(row) = r.rows.first() {
@@ -40,8 +42,9 @@ pub fn render(r: &EvalReport) -> String {
     }
     let _ = writeln!(
         out,
-        "PDMS 0-100 (as NAVSIM reports it; the JSON keeps 0-1), its sub-scores 0-1; ADE/FDE in m; RFS 0-10"
+        "PDMS 0-100 (as NAVSIM reports it, on simulated courses; the JSON keeps 0-1), its sub-scores 0-1; ADE/FDE in m; RFS 0-10"
     );
+    out += &scorer_lines(&r.scorer, &r.selection);
     let _ = writeln!(
         out,
         "{} samples of {} ({}), {} poses at {} s; model inference {:.2} samples/s",
@@ -67,5 +70,38 @@ pub fn render(r: &EvalReport) -> String {
             let _ = writeln!(out, "  first not refined: {w}");
         }
     }
+    out
+}
+
+/// The scorer's AUC (and target share) per sub-score, and which proposals it selects.
+pub fn scorer_lines(sc: &ScorerReport, sel: &SelectionReport) -> String {
+    let mut out = String::new();
+    let cells: Vec<String> = SUBSCORES
+        .iter()
+        .zip(&sc.auc)
+        .zip(&sc.positive)
+        .map(|((name, a), p)| match a {
+            Some(a) => format!("{name} {a:.2} ({:.0}%)", 100.0 * p),
+            None => format!("{name} - ({:.0}%)", 100.0 * p),
+        })
+        .collect();
+    let _ = writeln!(
+        out,
+        "scorer AUC per sub-score over {} proposals (share of targets >= 0.5): {}",
+        sc.proposals,
+        cells.join(", ")
+    );
+    let top: Vec<String> = sel
+        .top(3)
+        .iter()
+        .map(|(i, f)| format!("#{i} {:.0}%", 100.0 * f))
+        .collect();
+    let _ = writeln!(
+        out,
+        "selected: {} of {} proposal indices; most selected {}",
+        sel.distinct,
+        sel.counts.len(),
+        top.join(", ")
+    );
     out
 }

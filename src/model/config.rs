@@ -174,7 +174,10 @@ pub struct TrainConfig {
     pub log_every: usize,
     pub checkpoint_every: usize,
     pub keep_checkpoints: usize,
+    /// Validate every this many steps (0: never).
     pub val_every: usize,
+    /// Samples of the val split a validation evaluates (0: all).
+    pub val_samples: usize,
 }
 
 impl Default for TrainConfig {
@@ -196,6 +199,7 @@ impl Default for TrainConfig {
             checkpoint_every: 100,
             keep_checkpoints: 3,
             val_every: 100,
+            val_samples: 0,
         }
     }
 }

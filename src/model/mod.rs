@@ -86,6 +86,8 @@ pub struct Losses {
     pub terms: Vec<(&'static str, Tensor)>,
     /// The detached proposals the scorer saw, [B, N, T, 3] on the host.
     pub scorer_input: Vec<f32>,
+    /// The score logits [B, N, 6] on the host (the training log's diagnostics).
+    pub logits: Vec<f32>,
     pub targets: ScoreTargets,
     /// Teacher patch outputs [B*V, Np, D] (arms with reconstruction).
     pub teacher_z: Option<Tensor>,
@@ -274,6 +276,7 @@ impl Model {
         let (traj, _winner) = g.wta_l1_loss(last, batch.traj_gt)?;
         // the scorer's targets need the proposals on the host: the step's one readback
         let scorer_input = last.value.to_vec();
+        let logits = out.logits.value.to_vec();
         let st = score_targets(&scorer_input)?;
         let k = SUBSCORES.len();
         let n_scores = b * self.cfg.proposals * k;
@@ -339,6 +342,7 @@ impl Model {
             total,
             terms,
             scorer_input,
+            logits,
             targets: st,
             teacher_z,
             proposals: out.proposals,

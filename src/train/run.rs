@@ -14,7 +14,9 @@ use crate::autodiff::{DropSeed, Graph};
 use crate::checkpoint::Checkpoint;
 use crate::data::loader::HostBatch;
 use crate::device::gpu;
-use crate::model::{targets, Arm, Config, Model, ModelBatch, OmegaTensors, LOSS_TERMS};
+use crate::model::{
+    planner, targets, Arm, Config, Model, ModelBatch, OmegaTensors, LOSS_TERMS, SUBSCORES,
+};
 use crate::rng::Rng;
 use crate::tensor::{Packed, Tensor};
 use crate::{Error, Result};
@@ -261,8 +263,8 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
             let t0 = Instant::now();
             crate::device::gpu().reset_peak_memory();
             let lr = lr_at(cfg.train.lr, step, total);
-            let (terms, grad_norm, split) = train_step(cfg, &model, &mut opt, &hb, step, lr)?;
-            let (vals, gn) = scalars.read(&terms, Some(&grad_norm))?;
+            let out = train_step(cfg, &model, &mut opt, &hb, step, lr)?;
+            let (vals, gn) = scalars.read(&out.terms, Some(&out.grad_norm))?;
             let step_ms = t0.elapsed().as_secs_f64() * 1e3;
             if let Some(i) = vals.iter().position(|v| !v.is_finite()) {
                 let last = latest_checkpoint(run_dir);
@@ -282,14 +284,20 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
             step += 1;
             done_here += 1;
             let (_, peak) = crate::device::gpu().tensor_memory();
+            let (tm, pl) = (&out.times, &out.planning);
             let mut line = json!({
                 "kind": "train", "step": step, "epoch": epoch, "lr": lr, "grad_norm": gn,
                 "samples": hb.batch, "step_ms": step_ms, "data_ms": data_ms,
-                "forward_ms": split.0, "targets_ms": split.1, "backward_ms": split.2, "optimizer_ms": split.3,
+                "forward_ms": tm.forward_ms, "targets_ms": tm.targets_ms,
+                "backward_ms": tm.backward_ms, "optimizer_ms": tm.optimizer_ms,
                 "peak_tensor_mib": peak as f64 / (1 << 20) as f64,
+                "selected_ade": pl.selected_ade, "min_ade": pl.min_ade,
             });
             for (n, v) in LOSS_TERMS.iter().zip(&vals) {
                 line[*n] = json!(v);
+            }
+            for (n, a) in SUBSCORES.iter().zip(&pl.auc) {
+                line[format!("auc_{n}")] = json!(a);
             }
             writeln!(log, "{line}").map_err(Error::Io)?;
             if let Some(b) = &bar {
@@ -303,9 +311,8 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
             last_losses = vals;
             if cfg.train.val_every > 0 && step % cfg.train.val_every == 0 {
                 if let Some(vl) = &val_loader {
-                    let v = super::validate::validate(&model, vl)?;
-                    writeln!(log, "{}", json!({"kind": "val", "step": step, "ade": v.ade, "fde": v.fde, "samples": v.samples}))
-                        .map_err(Error::Io)?;
+                    let v = super::validate::validate(&model, vl, cfg.train.val_samples)?;
+                    writeln!(log, "{}", super::validate::log_line(&v, step)).map_err(Error::Io)?;
                 }
             }
             if cfg.train.checkpoint_every > 0
@@ -330,15 +337,77 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
 }
 
 /// Host ms of a step until the proposals' readback, in the score targets, recording the
-/// backward and recording the optimizer (`train_step`'s split; with periodic submits on
-/// lavapipe they include waits for the GPU).
-pub type StepTimes = (f64, f64, f64, f64);
+/// backward and recording the optimizer (with periodic submits on lavapipe they include
+/// waits for the GPU).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StepTimes {
+    pub forward_ms: f64,
+    pub targets_ms: f64,
+    pub backward_ms: f64,
+    pub optimizer_ms: f64,
+}
 
-/// The loss terms by name, the gradient norm (GPU scalars) and the host time split.
-pub type StepOutput = (Vec<(&'static str, Tensor)>, Tensor, StepTimes);
+/// How the step's planner did on its own batch (train mode): the selected proposal's and
+/// the best proposal's ADE against the expert (m, all poses), and the scorer's AUC per
+/// sub-score against the step's targets.
+#[derive(Clone, Debug, Default)]
+pub struct StepPlanning {
+    pub selected_ade: f64,
+    pub min_ade: f64,
+    pub auc: Vec<Option<f64>>,
+}
 
-/// One training step; returns the loss terms, the gradient norm (GPU scalars) and the
-/// host-side time split (forward, scorer targets, backward, optimizer) in ms.
+impl StepPlanning {
+    fn of(cfg: &crate::model::ModelConfig, hb: &HostBatch, l: &crate::model::Losses) -> Self {
+        let (n, t) = (cfg.proposals, cfg.poses);
+        let ade = |b: usize, j: usize| {
+            let p = &l.scorer_input[(b * n + j) * t * 3..(b * n + j + 1) * t * 3];
+            let gt = &hb.expert[b * t * 3..(b + 1) * t * 3];
+            (0..t)
+                .map(|i| {
+                    ((p[i * 3] - gt[i * 3]) as f64).hypot((p[i * 3 + 1] - gt[i * 3 + 1]) as f64)
+                })
+                .sum::<f64>()
+                / t as f64
+        };
+        let batch = hb.batch.max(1);
+        let (mut selected_ade, mut min_ade) = (0.0, 0.0);
+        for b in 0..hb.batch {
+            let sel = planner::select(&l.logits[b * n * 6..(b + 1) * n * 6], &cfg.select_weights);
+            selected_ade += ade(b, sel);
+            min_ade += (0..n).map(|j| ade(b, j)).fold(f64::INFINITY, f64::min);
+        }
+        let k = crate::model::SUBSCORES.len();
+        let auc = (0..k)
+            .map(|j| {
+                let (mut s, mut y) = (vec![], vec![]);
+                for (i, w) in l.targets.weights.iter().enumerate().skip(j).step_by(k) {
+                    if *w > 0.0 {
+                        s.push(l.logits[i]);
+                        y.push(l.targets.targets[i] >= 0.5);
+                    }
+                }
+                crate::metrics::auc::auc(&s, &y)
+            })
+            .collect();
+        StepPlanning {
+            selected_ade: selected_ade / batch as f64,
+            min_ade: min_ade / batch as f64,
+            auc,
+        }
+    }
+}
+
+/// What `train_step` returns: the loss terms by name and the gradient norm (GPU scalars),
+/// the host time split and the planner's diagnostics.
+pub struct StepOutput {
+    pub terms: Vec<(&'static str, Tensor)>,
+    pub grad_norm: Tensor,
+    pub times: StepTimes,
+    pub planning: StepPlanning,
+}
+
+/// One training step.
 pub fn train_step(
     cfg: &Config,
     model: &Model,
@@ -374,6 +443,7 @@ pub fn train_step(
         Ok(st)
     })?;
     let forward_ms = t0.elapsed().as_secs_f64() * 1e3 - targets_ms;
+    let planning = StepPlanning::of(mc, hb, &losses);
     let t1 = Instant::now();
     let grads = {
         let _phase = gpu().phase("backward");
@@ -390,11 +460,17 @@ pub fn train_step(
         ema(&model.teacher_pairs(), cfg.train.ema_momentum)?;
     }
     let optimizer_ms = t2.elapsed().as_secs_f64() * 1e3;
-    Ok((
-        losses.terms,
-        report.grad_norm,
-        (forward_ms, targets_ms, backward_ms, optimizer_ms),
-    ))
+    Ok(StepOutput {
+        terms: losses.terms,
+        grad_norm: report.grad_norm,
+        times: StepTimes {
+            forward_ms,
+            targets_ms,
+            backward_ms,
+            optimizer_ms,
+        },
+        planning,
+    })
 }
 
 fn progress_bar(total: usize, at: usize) -> indicatif::ProgressBar {

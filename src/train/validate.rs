@@ -1,41 +1,37 @@
-//! Validation during training: the eval-mode planner over a split, the selected trajectory
-//! against the expert (ADE over all poses, FDE at the last).
-use crate::autodiff::Graph;
+//! Validation during training: `eval`'s evaluation of the eval-mode planner over the first
+//! `val_samples` samples of the val split (all with 0): the selected proposal and the best
+//! proposal against the expert, the selected proposal's PDMS and the scorer's AUC per
+//! sub-score, one JSON line in the run's log.
 use crate::data::loader::Loader;
-use crate::model::Model;
+use crate::eval::Evaluation;
+use crate::model::{Model, SUBSCORES};
 use crate::Result;
+use serde_json::{json, Value};
 
-#[derive(Clone, Copy, Debug, Default)]
-pub struct Validation {
-    pub ade: f64,
-    pub fde: f64,
-    pub samples: usize,
-}
-
-pub fn validate(model: &Model, loader: &Loader) -> Result<Validation> {
-    let (mut ade, mut fde, mut n) = (0.0, 0.0, 0usize);
+/// Evaluate `model` on up to `max_samples` samples of `loader` (0: all).
+pub fn validate(model: &Model, loader: &Loader, max_samples: usize) -> Result<Evaluation> {
+    let mut ev = Evaluation::new(&model.cfg, false);
     for hb in loader.epoch(0) {
-        let hb = hb?;
-        let gb = hb.upload()?;
-        let out = model.plan(&Graph::new(), &gb.images, &gb.ego)?;
-        let t = model.cfg.poses;
-        for (b, (_, traj)) in model.select(&out).iter().enumerate() {
-            let gt = &hb.expert[b * t * 3..(b + 1) * t * 3];
-            let d: Vec<f64> = (0..t)
-                .map(|i| {
-                    let (dx, dy) = (traj[i * 3] - gt[i * 3], traj[i * 3 + 1] - gt[i * 3 + 1]);
-                    ((dx * dx + dy * dy) as f64).sqrt()
-                })
-                .collect();
-            ade += d.iter().sum::<f64>() / t as f64;
-            fde += d[t - 1];
-            n += 1;
+        ev.add(model, &hb?)?;
+        if max_samples > 0 && ev.samples >= max_samples {
+            break;
         }
     }
-    let k = n.max(1) as f64;
-    Ok(Validation {
-        ade: ade / k,
-        fde: fde / k,
-        samples: n,
-    })
+    Ok(ev)
+}
+
+/// The log line of a validation at `step`.
+pub fn log_line(ev: &Evaluation, step: usize) -> Value {
+    let r = ev.report("", "", "val");
+    let model = r.row("model").expect("model row");
+    let best = r.row("min-ADE proposal").expect("min-ADE row");
+    let mut line = json!({
+        "kind": "val", "step": step, "samples": r.samples,
+        "ade": model.ade_all, "fde": model.fde, "min_ade": best.ade_all,
+        "pdms": model.pdm.pdms, "selected_distinct": r.selection.distinct,
+    });
+    for (n, a) in SUBSCORES.iter().zip(&r.scorer.auc) {
+        line[format!("auc_{n}")] = json!(a);
+    }
+    line
 }

@@ -1,8 +1,7 @@
 //! `ntr data-info --baselines`: how far planners that do not look at the cameras get on a
 //! split. Constant velocity, a ridge regression from the ego state and command to the future
 //! positions (fit on the train split), and the expert itself, each scored with ADE at every
-//! whole second and the PDM scorer (each proposal scored together with the expert, so EP is
-//! relative to the better valid of the two).
+//! whole second and NAVSIM's PDM score (`pdm::Scorer`: simulated, EP against the expert).
 use crate::data::mcap::{open_samples, ReadOptions};
 use crate::data::{Pose2, Sample, Trajectory};
 use crate::metrics::{ade::ade, pdm};
@@ -163,6 +162,7 @@ pub struct BaselineRow {
     pub nc: f32,
     pub dac: f32,
     pub ep: f32,
+    pub c: f32,
 }
 
 /// A named planner: sample -> proposal.
@@ -192,20 +192,51 @@ pub fn evaluate(train: &[Sample], eval: &[Sample]) -> Result<Vec<BaselineRow>> {
             let g = s.geometry.as_ref().ok_or_else(|| {
                 Error::Data(format!("sample of {} has no scene geometry", s.scene))
             })?;
-            let sc = pdm::score_proposals(g, &s.ego, &[t, s.expert.clone()])[0];
-            (row.pdms, row.nc, row.dac, row.ep) = (
-                row.pdms + sc.pdms,
-                row.nc + sc.nc,
-                row.dac + sc.dac,
-                row.ep + sc.ep,
-            );
+            let sc = pdm::Scorer::new(g, &s.ego, &s.expert).score(&t);
+            row.pdms += sc.pdms;
+            row.nc += sc.nc;
+            row.dac += sc.dac;
+            row.ep += sc.ep;
+            row.c += sc.c;
         }
         let n = eval.len() as f32;
         row.ade.iter_mut().for_each(|a| *a /= n);
-        (row.pdms, row.nc, row.dac, row.ep) = (row.pdms / n, row.nc / n, row.dac / n, row.ep / n);
+        for v in [
+            &mut row.pdms,
+            &mut row.nc,
+            &mut row.dac,
+            &mut row.ep,
+            &mut row.c,
+        ] {
+            *v /= n;
+        }
         rows.push(row);
     }
     Ok(rows)
+}
+
+/// How far the simulator's course of the expert strays from the expert's poses: mean over
+/// samples of the mean distance at the poses, and of the distance at the last pose (m).
+pub fn tracking(samples: &[Sample]) -> (f64, f64) {
+    let (mut mean, mut last) = (0.0f64, 0.0f64);
+    for s in samples {
+        let states = crate::metrics::sim::simulate(&s.expert, &s.ego);
+        let per = (s.expert.dt / crate::metrics::sim::SIM_DT).round() as usize;
+        let d: Vec<f64> = s
+            .expert
+            .poses
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let q = states[((i + 1) * per).min(states.len() - 1)].pose;
+                ((p.x - q.x) as f64).hypot((p.y - q.y) as f64)
+            })
+            .collect();
+        mean += d.iter().sum::<f64>() / d.len().max(1) as f64;
+        last += d.last().copied().unwrap_or(0.0);
+    }
+    let n = samples.len().max(1) as f64;
+    (mean / n, last / n)
 }
 
 /// Print the table for split `eval_path` with the ridge fit on `train_path`.
@@ -224,7 +255,7 @@ pub fn run(eval_path: &Path, train_path: &Path) -> Result<i32> {
         .map(|k| format!("ADE@{k}s"))
         .collect();
     println!(
-        "{:<28} {}   PDMS    NC   DAC    EP",
+        "{:<28} {}   PDMS    NC   DAC    EP     C",
         "planner",
         head.iter()
             .map(|h| format!("{h:>7}"))
@@ -234,13 +265,19 @@ pub fn run(eval_path: &Path, train_path: &Path) -> Result<i32> {
     for r in &rows {
         let ades: String = r.ade.iter().map(|a| format!("{a:>7.2}")).collect();
         println!(
-            "{:<28} {ades}  {:>5.1} {:>5.2} {:>5.2} {:>5.2}",
+            "{:<28} {ades}  {:>5.1} {:>5.2} {:>5.2} {:>5.2} {:>5.2}",
             r.name,
             100.0 * r.pdms,
             r.nc,
             r.dac,
-            r.ep
+            r.ep,
+            r.c
         );
     }
+    let t = tracking(&eval);
+    println!(
+        "PDMS 0-100 on simulated courses (LQR + kinematic bicycle, 10 Hz); the expert's course is {:.2} m from its poses on average, {:.2} m at the last pose",
+        t.0, t.1
+    );
     Ok(0)
 }
