@@ -54,8 +54,7 @@ fn options(name: &str, arms: &[Arm], seeds: usize) -> AblateOptions {
         config_name: "tiny".into(),
         data: Some(dataset().to_path_buf()),
         out,
-        arms: arms.to_vec(),
-        seeds,
+        arms: arms.iter().map(|&a| (a, seeds)).collect(),
         split: "test".into(),
         eval_batch: 2,
         token_samples: None,
@@ -193,10 +192,38 @@ fn seeds_spread_and_another_budget_is_an_error() {
     );
     assert!(opts.out.join("none/seed-4/checkpoints").is_dir());
     let md = std::fs::read_to_string(opts.out.join("ablation.md")).unwrap();
-    assert!(md.contains(" ± ") && md.contains("over 2 seeds"), "{md}");
+    assert!(md.contains(" ± ") && md.contains("over seeds"), "{md}");
 
     let e = ablate(&tiny(3), &opts).unwrap_err().to_string();
     let dir = opts.out.join("none/seed-3");
     assert!(e.contains(&dir.display().to_string()), "{e}");
     assert!(e.contains("train.steps = 2 there, 3 asked"), "{e}");
+}
+
+#[test]
+fn arms_take_their_own_seed_counts() {
+    use ntr::ablate::parse_arms;
+    let names = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+    assert_eq!(
+        parse_arms(&names(&["none:3", "frozen-random"]), 1).unwrap(),
+        [(Arm::None, 3), (Arm::FrozenRandom, 1)]
+    );
+    assert_eq!(parse_arms(&[], 2).unwrap().len(), 5);
+    let e = parse_arms(&names(&["none:x"]), 1).unwrap_err().to_string();
+    assert!(e.contains("none:x"), "{e}");
+    ntr::device::gpu();
+    let mut opts = options("per-arm", &[], 1);
+    opts.arms = vec![(Arm::None, 2), (Arm::EmaSemantic, 1)];
+    let a = ablate(&tiny(2), &opts).unwrap();
+    let seeds: Vec<(Arm, u64)> = a.runs.iter().map(|r| (r.run.arm, r.run.seed)).collect();
+    assert_eq!(
+        seeds,
+        [(Arm::None, 3), (Arm::EmaSemantic, 3), (Arm::None, 4)],
+        "seed-major"
+    );
+    assert_eq!((a.rows[0].seeds, a.rows[1].seeds), (2, 1));
+    assert!(a.rows.iter().all(|r| r.min_ade.mean <= r.ade.mean + 1e-9));
+    let md = std::fs::read_to_string(opts.out.join("ablation.md")).unwrap();
+    assert!(md.contains("minADE@") && md.contains("| seeds |"), "{md}");
+    assert!(opts.out.join("loss-min_ade.png").is_file());
 }

@@ -141,7 +141,11 @@ fn pretrain_train_eval_diagnose_plan() {
     );
     let report = json(&eval_json);
     let rows = report["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 3, "{report}");
+    assert_eq!(rows.len(), 5, "{report}");
+    assert!(
+        table.contains("min-ADE proposal") && table.contains("scorer AUC"),
+        "{table}"
+    );
     assert!(report["samples"].as_u64().unwrap() > 0);
     for row in rows {
         let pdms = row["pdm"]["pdms"].as_f64().unwrap();

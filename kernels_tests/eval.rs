@@ -55,7 +55,7 @@ fn data(dir: &Path) -> PathBuf {
 fn eval_scores_model_baseline_and_expert() {
     ntr::device::gpu();
     let (dir, ck) = fixture("ok", tiny());
-    let r: EvalReport = evaluate(&ck, Some(&data(&dir)), "test", true, 2, 0).unwrap();
+    let r: EvalReport = evaluate(&ck, Some(&data(&dir)), "test", true, 2, None).unwrap();
     assert_eq!(r.samples, 3);
     let names: Vec<&str> = r.rows.iter().map(|r| r.name.as_str()).collect();
     assert_eq!(
@@ -127,7 +127,7 @@ fn eval_scores_model_baseline_and_expert() {
         },
         refine: false,
         batch: 2,
-        samples: 0,
+        max_samples: None,
         out: out.clone(),
     };
     assert_eq!(ntr::eval::run(&args).unwrap(), 0);
@@ -138,10 +138,10 @@ fn eval_scores_model_baseline_and_expert() {
     assert_eq!(file["rows"][4]["rfs"].as_f64(), Some(10.0));
 
     // Same checkpoint and data: the same numbers (samples/s aside).
-    let again = evaluate(&ck, Some(&data(&dir)), "test", true, 3, 0).unwrap();
+    let again = evaluate(&ck, Some(&data(&dir)), "test", true, 3, None).unwrap();
     assert_eq!(again.rows, r.rows);
 
-    let err = evaluate(&ck, Some(&data(&dir)), "val", false, 2, 0)
+    let err = evaluate(&ck, Some(&data(&dir)), "val", false, 2, None)
         .unwrap_err()
         .to_string();
     assert!(
@@ -156,7 +156,7 @@ fn eval_errors_name_what_is_wrong() {
     ntr::device::gpu();
     // A checkpoint whose config has other cameras and horizon than the data.
     let (dir, ck) = fixture("misfit", ModelConfig { poses: 8, ..tiny() });
-    let err = evaluate(&ck, Some(&data(&dir)), "test", false, 2, 0)
+    let err = evaluate(&ck, Some(&data(&dir)), "test", false, 2, None)
         .unwrap_err()
         .to_string();
     assert!(
@@ -167,7 +167,7 @@ fn eval_errors_name_what_is_wrong() {
     // Cameras the data does not have.
     let cameras = vec!["front".into(), "back".into()];
     let (dir, ck) = fixture("cams", ModelConfig { cameras, ..tiny() });
-    let err = evaluate(&ck, Some(&data(&dir)), "test", false, 2, 0)
+    let err = evaluate(&ck, Some(&data(&dir)), "test", false, 2, None)
         .unwrap_err()
         .to_string();
     assert!(
@@ -179,7 +179,7 @@ fn eval_errors_name_what_is_wrong() {
     let bad = dir.join("plain.safetensors");
     let t = ntr::Tensor::from_slice(&[1.0, 2.0], &[2]).unwrap();
     ntr::checkpoint::save(&bad, &[("w", &t)], &Default::default()).unwrap();
-    let err = evaluate(&bad, Some(&data(&dir)), "test", false, 2, 0)
+    let err = evaluate(&bad, Some(&data(&dir)), "test", false, 2, None)
         .unwrap_err()
         .to_string();
     assert!(

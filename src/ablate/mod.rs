@@ -28,7 +28,7 @@ pub struct AblateArgs {
     /// Optimizer steps per arm and seed (overrides the config).
     #[arg(long)]
     pub steps: Option<usize>,
-    /// Seeds per arm: train.seed, train.seed + 1, ...
+    /// Seeds per arm (train.seed, train.seed + 1, ...) where `--arms` gives no count.
     #[arg(long, default_value_t = 1)]
     pub seeds: usize,
     /// Data directory with train/val/test splits (default: the config's, else the embedded dataset).
@@ -37,7 +37,8 @@ pub struct AblateArgs {
     /// Output directory: one run directory per arm and seed, the table and the plots.
     #[arg(long, default_value = "runs/ablate")]
     pub out: PathBuf,
-    /// Comma-separated arms (default: all five, in the paper's order).
+    /// Comma-separated arms, each with an optional seed count (`none:3,frozen-random`;
+    /// default: all five in the paper's order, `--seeds` each).
     #[arg(long, value_delimiter = ',')]
     pub arms: Vec<String>,
     /// Split folder the finished arms are evaluated on.
@@ -58,8 +59,8 @@ pub struct AblateOptions {
     pub config_name: String,
     pub data: Option<PathBuf>,
     pub out: PathBuf,
-    pub arms: Vec<Arm>,
-    pub seeds: usize,
+    /// The arms in table order, each with its number of seeds.
+    pub arms: Vec<(Arm, usize)>,
     pub split: String,
     pub eval_batch: usize,
     pub token_samples: Option<usize>,
@@ -72,8 +73,10 @@ pub struct AblateOptions {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct SeedMetrics {
     pub rfs: f64,
-    /// ADE at `Budget::ade_horizon_s`.
+    /// ADE at `Budget::ade_horizon_s` of the selected proposal, and of the proposal closest
+    /// to the expert (what a perfect selection would reach).
     pub ade: f64,
+    pub min_ade: f64,
     /// 0-100, as NAVSIM reports it.
     pub pdms: f64,
     pub effective_rank: f64,
@@ -86,6 +89,7 @@ pub struct Budget {
     pub steps: usize,
     pub batch: usize,
     pub data: String,
+    /// The seeds of the arm with the most (each arm takes the first of them).
     pub seeds: Vec<u64>,
     pub split: String,
     pub eval_samples: usize,
@@ -114,8 +118,9 @@ pub struct Ablation {
     pub files: Vec<PathBuf>,
 }
 
-/// Loss terms plotted, one PNG each.
-pub const LOSS_KEYS: [&str; 4] = ["total", "traj", "score", "rec"];
+/// Training-log curves plotted, one PNG each: the loss terms, then the selected and the
+/// best proposal's ADE on the training batches.
+pub const LOSS_KEYS: [&str; 6] = ["total", "traj", "score", "rec", "selected_ade", "min_ade"];
 
 fn say(opts: &AblateOptions, msg: String) {
     if opts.progress {
@@ -125,16 +130,17 @@ fn say(opts: &AblateOptions, msg: String) {
 
 /// Train, evaluate and tabulate the arms of `opts` with `cfg`'s model, data and budget.
 pub fn ablate(cfg: &Config, opts: &AblateOptions) -> Result<Ablation> {
-    if opts.arms.is_empty() || opts.seeds == 0 {
+    if opts.arms.is_empty() || opts.arms.iter().any(|a| a.1 == 0) {
         return Err(Error::Config(
-            "ablate: needs at least one arm and one seed".into(),
+            "ablate: needs at least one arm and one seed per arm".into(),
         ));
     }
     let mut cfg = cfg.clone();
     let root = data_root(&cfg, opts.data.as_deref())?;
     // the data is part of what a run directory must match
     cfg.train.data = Some(root.display().to_string());
-    let seeds: Vec<u64> = (0..opts.seeds as u64).map(|k| cfg.train.seed + k).collect();
+    let most = opts.arms.iter().map(|a| a.1).max().unwrap_or(1);
+    let seeds: Vec<u64> = (0..most as u64).map(|k| cfg.train.seed + k).collect();
     let mut budget = Budget {
         config: opts.config_name.clone(),
         steps: cfg.train.steps,
@@ -149,10 +155,14 @@ pub fn ablate(cfg: &Config, opts: &AblateOptions) -> Result<Ablation> {
         stop: opts.stop.clone(),
         ..RunOptions::default()
     };
-    let total = seeds.len() * opts.arms.len();
+    let total: usize = opts.arms.iter().map(|a| a.1).sum();
     let mut trained = vec![];
-    for &seed in &seeds {
-        for &arm in &opts.arms {
+    // seed-major: every arm's first seed before any second one
+    for (k, &seed) in seeds.iter().enumerate() {
+        for &(arm, n) in &opts.arms {
+            if k >= n {
+                continue;
+            }
             let mut c = cfg.clone();
             c.train.arm = arm;
             c.train.seed = seed;
@@ -214,7 +224,8 @@ pub fn ablate(cfg: &Config, opts: &AblateOptions) -> Result<Ablation> {
             metrics: Some(m),
         });
     }
-    let rows = table::rows(&opts.arms, &per_seed);
+    let arms: Vec<Arm> = opts.arms.iter().map(|a| a.0).collect();
+    let rows = table::rows(&arms, &per_seed);
     let mut a = Ablation {
         budget,
         runs,
@@ -233,16 +244,21 @@ fn measure(
     opts: &AblateOptions,
     budget: &mut Budget,
 ) -> Result<SeedMetrics> {
-    let r = crate::eval::evaluate(ck, Some(root), &opts.split, false, opts.eval_batch, 0)?;
+    let r = crate::eval::evaluate(ck, Some(root), &opts.split, false, opts.eval_batch, None)?;
     let m = r
         .row("model")
         .ok_or_else(|| Error::Data(format!("{}: eval has no model row", ck.display())))?;
     // ADE at the last whole second; all poses when the horizon is under a second
-    let (horizon, ade) = m
-        .ade
-        .last()
-        .map(|&(s, a)| (s, a))
-        .unwrap_or((r.poses as f32 * r.pose_dt, m.ade_all));
+    let at_horizon = |row: &crate::eval::Row| {
+        row.ade
+            .last()
+            .map(|&(s, a)| (s, a))
+            .unwrap_or((r.poses as f32 * r.pose_dt, row.ade_all))
+    };
+    let (horizon, ade) = at_horizon(m);
+    let min_ade = r
+        .row("min-ADE proposal")
+        .map_or(f64::NAN, |b| at_horizon(b).1);
     let t = crate::diagnose::token_diagnostics(
         ck,
         Some(root),
@@ -259,6 +275,7 @@ fn measure(
     Ok(SeedMetrics {
         rfs: m.rfs,
         ade,
+        min_ade,
         pdms: 100.0 * m.pdm.pdms,
         effective_rank: t.mean.effective_rank,
         similarity: t.mean.similarity,
@@ -275,7 +292,7 @@ fn write_outputs(a: &Ablation, out: &Path) -> Result<Vec<PathBuf>> {
         .map_err(|e| Error::Config(format!("ablation json: {e}")))?;
     write_atomic(&json, text.as_bytes())?;
     let mut files = vec![md, json];
-    let several = a.budget.seeds.len() > 1;
+    let several = a.rows.iter().any(|r| r.seeds > 1);
     let labels: Vec<(String, PathBuf)> = a
         .runs
         .iter()
@@ -299,7 +316,15 @@ fn write_outputs(a: &Ablation, out: &Path) -> Result<Vec<PathBuf>> {
     }
     let names: Vec<&str> = a.rows.iter().map(|r| r.arm.name()).collect();
     let ade = format!("ADE@{}s", a.budget.ade_horizon_s);
-    let metrics = ["RFS", ade.as_str(), "PDMS", "eff. rank", "similarity"];
+    let min_ade = format!("minADE@{}s", a.budget.ade_horizon_s);
+    let metrics = [
+        "RFS",
+        ade.as_str(),
+        min_ade.as_str(),
+        "PDMS",
+        "eff. rank",
+        "similarity",
+    ];
     let values: Vec<Vec<f64>> = a
         .rows
         .iter()
@@ -307,6 +332,7 @@ fn write_outputs(a: &Ablation, out: &Path) -> Result<Vec<PathBuf>> {
             vec![
                 r.rfs.mean,
                 r.ade.mean,
+                r.min_ade.mean,
                 r.pdms.mean,
                 r.effective_rank.mean,
                 r.similarity.mean,
@@ -319,6 +345,35 @@ fn write_outputs(a: &Ablation, out: &Path) -> Result<Vec<PathBuf>> {
     Ok(files)
 }
 
+/// `--arms` entries `arm[:seeds]` (default: all five arms), `seeds` where no count is given.
+pub fn parse_arms(names: &[String], seeds: usize) -> Result<Vec<(Arm, usize)>> {
+    let mut arms: Vec<(Arm, usize)> = vec![];
+    for entry in names {
+        let (name, count) = match entry.trim().split_once(':') {
+            Some((n, c)) => (
+                n,
+                c.parse::<usize>().map_err(|_| {
+                    Error::Config(format!(
+                        "ablate --arms: {entry}: the seed count after ':' must be a number"
+                    ))
+                })?,
+            ),
+            None => (entry.trim(), seeds),
+        };
+        let arm = Arm::parse(name)?;
+        if arms.iter().any(|a| a.0 == arm) {
+            return Err(Error::Config(format!(
+                "ablate --arms: {name} is listed twice"
+            )));
+        }
+        arms.push((arm, count));
+    }
+    if arms.is_empty() {
+        arms = Arm::ALL.iter().map(|&a| (a, seeds)).collect();
+    }
+    Ok(arms)
+}
+
 /// `ntr ablate`.
 pub fn run(args: &AblateArgs) -> Result<i32> {
     let mut cfg = Config::load(&args.config)?;
@@ -326,19 +381,7 @@ pub fn run(args: &AblateArgs) -> Result<i32> {
         cfg.train.steps = s;
     }
     cfg.validate()?;
-    let mut arms = vec![];
-    for name in &args.arms {
-        let arm = Arm::parse(name.trim())?;
-        if arms.contains(&arm) {
-            return Err(Error::Config(format!(
-                "ablate --arms: {name} is listed twice"
-            )));
-        }
-        arms.push(arm);
-    }
-    if arms.is_empty() {
-        arms = Arm::ALL.to_vec();
-    }
+    let arms = parse_arms(&args.arms, args.seeds)?;
     let stop = Arc::new(AtomicBool::new(false));
     let flag = stop.clone();
     // Ctrl-C: the current arm finishes its step and saves; a second Ctrl-C kills as usual
@@ -353,7 +396,6 @@ pub fn run(args: &AblateArgs) -> Result<i32> {
         data: args.data.clone(),
         out: args.out.clone(),
         arms,
-        seeds: args.seeds,
         split: args.split.clone(),
         eval_batch: args.eval_batch,
         token_samples: args.token_samples,

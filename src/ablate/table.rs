@@ -35,6 +35,7 @@ pub struct ArmRow {
     pub seeds: usize,
     pub rfs: Stat,
     pub ade: Stat,
+    pub min_ade: Stat,
     pub pdms: Stat,
     pub effective_rank: Stat,
     pub similarity: Stat,
@@ -59,6 +60,7 @@ pub fn rows(arms: &[Arm], per_seed: &[(Arm, SeedMetrics, f64)]) -> Vec<ArmRow> {
                 seeds: mine.len(),
                 rfs: stat(&|m| m.rfs),
                 ade: stat(&|m| m.ade),
+                min_ade: stat(&|m| m.min_ade),
                 pdms: stat(&|m| m.pdms),
                 effective_rank: stat(&|m| m.effective_rank),
                 similarity: stat(&|m| m.similarity),
@@ -83,31 +85,36 @@ pub fn render(a: &Ablation) -> String {
         b.split, b.eval_samples, b.rfs_samples, b.pdm_samples, b.token_samples
     );
     let _ = writeln!(out);
-    let seeds = a.rows.first().map_or(1, |r| r.seeds);
-    let spread = if seeds > 1 {
-        format!(" (mean ± std over {seeds} seeds)")
+    let spread = if a.rows.iter().any(|r| r.seeds > 1) {
+        " (mean ± std over seeds)"
     } else {
-        String::new()
+        ""
     };
+    let h = fmt_s(b.ade_horizon_s);
     let _ = writeln!(
         out,
-        "| arm{spread} | RFS ↑ | ADE@{}s ↓ | PDMS ↑ | eff. rank ↑ | similarity ↓ | train wall |",
-        fmt_s(b.ade_horizon_s)
+        "| arm{spread} | seeds | RFS ↑ | ADE@{h}s ↓ | minADE@{h}s ↓ | PDMS ↑ | eff. rank ↑ | similarity ↓ | train wall |"
     );
-    let _ = writeln!(out, "|---|---:|---:|---:|---:|---:|---:|");
+    let _ = writeln!(out, "|---|---:|---:|---:|---:|---:|---:|---:|---:|");
     for r in &a.rows {
         let _ = writeln!(
             out,
-            "| {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
             r.arm.name(),
+            r.seeds,
             r.rfs.cell(3),
             r.ade.cell(3),
+            r.min_ade.cell(3),
             r.pdms.cell(1),
             r.effective_rank.cell(2),
             r.similarity.cell(3),
             wall(r.train_wall_s.mean)
         );
     }
+    let _ = writeln!(
+        out,
+        "\nminADE: the proposal closest to the expert (what a perfect selection would reach); PDMS 0-100 on simulated courses."
+    );
     if b.rfs_horizons.len() < crate::metrics::rfs::HORIZONS.len() {
         let _ = writeln!(
             out,

@@ -50,9 +50,9 @@ pub struct EvalArgs {
     /// Inference batch size.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
-    /// Evaluate only the first this many samples of the split (0: all).
-    #[arg(long, default_value_t = 0)]
-    pub samples: usize,
+    /// Evaluate at most this many samples (the split's first; default: the whole split).
+    #[arg(long)]
+    pub max_samples: Option<usize>,
     /// Where to write the JSON report.
     #[arg(long, default_value = "report.json")]
     pub out: PathBuf,
@@ -352,41 +352,12 @@ impl Evaluation {
         let logits = out.logits.value.to_vec();
         let props = out.proposals.last().expect("heads").value.to_vec();
         let (n, t, dt) = (model.cfg.proposals, self.poses, self.dt);
-        let scores = targets::score_all(&hb.samples, &props, n, t, dt);
-        for (b, (s, (sel, flat))) in hb.samples.iter().zip(&selected).enumerate() {
-            let all = targets::trajectories(&props[b * n * t * 3..(b + 1) * n * t * 3], t, dt);
-            let sc = scores[b].as_deref();
-            if let Some(sc) = sc {
-                for (j, p) in sc.iter().enumerate() {
-                    let row = targets::target_row(p);
-                    let l = &logits[(b * n + j) * 6..(b * n + j + 1) * 6];
-                    for k in 0..SUBSCORES.len() {
-                        self.scorer[k].push((planner::sigmoid(l[k]), row[k]));
-                    }
-                }
-            }
-            self.selected[*sel] += 1;
-            let raw = from_flat(flat, dt);
-            let min_ade = (0..n)
-                .min_by(|&a, &b| {
-                    mean(&displacements(&all[a], &s.expert))
-                        .total_cmp(&mean(&displacements(&all[b], &s.expert)))
-                })
-                .unwrap_or(0);
-            let max_pdms = sc.map_or(*sel, |sc| {
-                (0..n)
-                    .max_by(|&a, &b| sc[a].pdms.total_cmp(&sc[b].pdms).then(b.cmp(&a)))
-                    .unwrap_or(0)
-            });
-            let scorer = s
-                .geometry
-                .as_ref()
-                .map(|g| pdm::Scorer::new(g, &s.ego, &s.expert));
-            let cv = baselines::constant_velocity(s);
-            let mut rows: Vec<(Trajectory, Option<PdmScores>)> =
-                vec![(raw.clone(), sc.map(|sc| sc[*sel]))];
+        // per sample: its proposals, then the refined selection (with --refine), constant
+        // velocity and the expert, all scored in one parallel pass
+        let mut sets = targets::proposal_sets(&props, n, t, dt);
+        for (set, (s, (_, flat))) in sets.iter_mut().zip(hb.samples.iter().zip(&selected)) {
             if let Some(counts) = &mut self.refine {
-                let r = refine(&raw, &s.ego, &pdm::COMFORT);
+                let r = refine(&from_flat(flat, dt), &s.ego, &pdm::COMFORT);
                 let why = match &r.status {
                     RefineStatus::Refined { .. } => {
                         counts.refined += 1;
@@ -405,17 +376,41 @@ impl Evaluation {
                     counts.first_reason =
                         Some(format!("{} at {} ns: {w}", s.scene, s.timestamp_ns));
                 }
-                let score = scorer.as_ref().map(|sc| sc.score(&r.trajectory));
-                rows.push((r.trajectory, score));
+                set.push(r.trajectory);
             }
-            rows.push((all[min_ade].clone(), sc.map(|sc| sc[min_ade])));
-            rows.push((all[max_pdms].clone(), sc.map(|sc| sc[max_pdms])));
-            let cv_score = scorer.as_ref().map(|sc| sc.score(&cv));
-            rows.push((cv, cv_score));
-            let expert_score = scorer.as_ref().map(|sc| sc.score(&s.expert));
-            rows.push((s.expert.clone(), expert_score));
-            for (acc, (traj, score)) in self.accs.iter_mut().zip(&rows) {
-                let h = acc.add(traj, s, score.as_ref(), &self.second_idx)?;
+            set.push(baselines::constant_velocity(s));
+            set.push(s.expert.clone());
+        }
+        let scores = targets::score_sets(&hb.samples, &sets);
+        for (b, (s, (sel, _))) in hb.samples.iter().zip(&selected).enumerate() {
+            let (set, sc) = (&sets[b], scores[b].as_deref());
+            if let Some(sc) = sc {
+                for (j, p) in sc[..n].iter().enumerate() {
+                    let row = targets::target_row(p);
+                    let l = &logits[(b * n + j) * 6..(b * n + j + 1) * 6];
+                    for k in 0..SUBSCORES.len() {
+                        self.scorer[k].push((planner::sigmoid(l[k]), row[k]));
+                    }
+                }
+            }
+            self.selected[*sel] += 1;
+            let ade = |j: usize| mean(&displacements(&set[j], &s.expert));
+            let min_ade = (0..n)
+                .min_by(|&a, &b| ade(a).total_cmp(&ade(b)))
+                .unwrap_or(0);
+            let max_pdms = sc.map_or(*sel, |sc| {
+                (0..n)
+                    .max_by(|&a, &b| sc[a].pdms.total_cmp(&sc[b].pdms).then(b.cmp(&a)))
+                    .unwrap_or(0)
+            });
+            // rows in `Evaluation::new`'s order: model, [model+qp], min-ADE, max-PDMS, cv, expert
+            let mut rows: Vec<usize> = vec![*sel];
+            if self.refine.is_some() {
+                rows.push(n);
+            }
+            rows.extend([min_ade, max_pdms, set.len() - 2, set.len() - 1]);
+            for (acc, &j) in self.accs.iter_mut().zip(&rows) {
+                let h = acc.add(&set[j], s, sc.map(|sc| &sc[j]), &self.second_idx)?;
                 if !h.is_empty() {
                     self.rfs_horizons = h;
                 }
@@ -534,7 +529,7 @@ pub fn evaluate(
     split: &str,
     refine_qp: bool,
     batch: usize,
-    max_samples: usize,
+    max_samples: Option<usize>,
 ) -> Result<EvalReport> {
     let Opened {
         cfg,
@@ -550,7 +545,7 @@ pub fn evaluate(
             check_fits(s, &cfg, &origin)?;
         }
         ev.add(&model, &hb)?;
-        if max_samples > 0 && ev.samples >= max_samples {
+        if max_samples.is_some_and(|m| ev.samples >= m) {
             break;
         }
     }
@@ -572,7 +567,7 @@ pub fn run(args: &EvalArgs) -> Result<i32> {
         &args.on.split,
         args.refine,
         args.batch,
-        args.samples,
+        args.max_samples,
     )?;
     print!("{}", render(&report));
     let json = serde_json::to_string_pretty(&report)

@@ -23,39 +23,42 @@ pub fn trajectories(flat: &[f32], t: usize, dt: f32) -> Vec<Trajectory> {
         .collect()
 }
 
-/// The PDM scores of `proposals` [B, N, T, 3] (ego frame) for `samples` (B), per sample;
-/// `None` for a sample without scene geometry (or missing from `samples`).
-pub fn score_all(
+/// The PDM scores of each sample's trajectories (`sets[b]` for `samples[b]`), one thread
+/// per chunk of samples; `None` for a sample without scene geometry (or without a set).
+pub fn score_sets(
     samples: &[Arc<Sample>],
-    proposals: &[f32],
-    n: usize,
-    t: usize,
-    dt: f32,
+    sets: &[Vec<Trajectory>],
 ) -> Vec<Option<Vec<PdmScores>>> {
-    let b = proposals.len() / (n * t * 3).max(1);
-    let mut out: Vec<Option<Vec<PdmScores>>> = vec![None; b];
-    let samples = &samples[..samples.len().min(b)];
+    let b = samples.len().min(sets.len());
+    let mut out: Vec<Option<Vec<PdmScores>>> = vec![None; sets.len()];
     let threads = std::thread::available_parallelism()
         .map_or(1, |c| c.get())
-        .clamp(1, samples.len().max(1));
-    let chunk = samples.len().div_ceil(threads).max(1);
+        .clamp(1, b.max(1));
+    let chunk = b.div_ceil(threads).max(1);
     std::thread::scope(|scope| {
-        for ((ss, res), props) in samples
+        for ((ss, res), trajs) in samples[..b]
             .chunks(chunk)
             .zip(out.chunks_mut(chunk))
-            .zip(proposals.chunks(chunk * n * t * 3))
+            .zip(sets.chunks(chunk))
         {
             scope.spawn(move || {
-                for (i, (s, r)) in ss.iter().zip(res.iter_mut()).enumerate() {
+                for ((s, r), set) in ss.iter().zip(res.iter_mut()).zip(trajs) {
                     let Some(geom) = &s.geometry else { continue };
                     let scorer = Scorer::new(geom, &s.ego, &s.expert);
-                    let trajs = trajectories(&props[i * n * t * 3..(i + 1) * n * t * 3], t, dt);
-                    *r = Some(trajs.iter().map(|tr| scorer.score(tr)).collect());
+                    *r = Some(set.iter().map(|tr| scorer.score(tr)).collect());
                 }
             });
         }
     });
     out
+}
+
+/// Proposals [B, N, T, 3] (ego frame) as one set of N trajectories per sample.
+pub fn proposal_sets(proposals: &[f32], n: usize, t: usize, dt: f32) -> Vec<Vec<Trajectory>> {
+    proposals
+        .chunks_exact((n * t * 3).max(1))
+        .map(|p| trajectories(p, t, dt))
+        .collect()
 }
 
 /// A proposal's six targets in sub-score order (nc, dac, ddc, ttc, ep, c).
@@ -88,5 +91,5 @@ pub fn pdm_targets(
     t: usize,
     dt: f32,
 ) -> ScoreTargets {
-    targets_of(&score_all(samples, proposals, n, t, dt), n)
+    targets_of(&score_sets(samples, &proposal_sets(proposals, n, t, dt)), n)
 }

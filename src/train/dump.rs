@@ -164,10 +164,23 @@ pub struct GradDumpArgs {
     /// Samples in the batch.
     #[arg(long, default_value_t = 2)]
     pub batch: usize,
+    /// Dump from a training checkpoint (`step-*.safetensors`): its config, online parameters
+    /// and teacher (a trained state, LoRA B no longer zero) instead of a fresh model of
+    /// `--config`. The dump's AdamW step still starts from zero moments (t = 1).
+    #[arg(long, conflicts_with = "config")]
+    pub checkpoint: Option<std::path::PathBuf>,
 }
 
 pub fn run(args: &GradDumpArgs) -> Result<i32> {
-    let cfg = Config::load(&args.config)?;
+    let ck = args
+        .checkpoint
+        .as_deref()
+        .map(checkpoint::Checkpoint::load)
+        .transpose()?;
+    let cfg = match &ck {
+        Some(ck) => super::state::config_of(ck)?,
+        None => Config::load(&args.config)?,
+    };
     let arm = match &args.arm {
         Some(a) => Arm::parse(a)?,
         None => cfg.train.arm,
@@ -178,6 +191,18 @@ pub fn run(args: &GradDumpArgs) -> Result<i32> {
         crate::Error::Data(format!("grad-dump: no samples under {}", root.display()))
     })??;
     let model = Model::new(&cfg.model, arm, cfg.train.seed)?;
+    if let Some(ck) = &ck {
+        super::state::load_model(ck, &model)?;
+        // the checkpoint's teacher where it has one (an arm with reconstruction), else a
+        // copy of its online encoder
+        model.reset_teacher()?;
+        for (t, _) in model.teacher_pairs() {
+            let name = format!("teacher.{}", t.name);
+            if ck.shape(&name).is_some() {
+                ck.load_into(&name, &t.value)?;
+            }
+        }
+    }
     write_dump(&cfg, &model, arm, &hb, &args.out)?;
     println!(
         "grad-dump: arm {}, {} samples, {} trainable tensors -> {}",
