@@ -550,6 +550,94 @@ fn commands_follow_the_route_and_ego_state_matches_the_motion() {
     assert!(starts >= 1, "no sample starts from standstill");
 }
 
+/// Intersection turns on both sides. The route leaves its turn at exactly +-90 degrees and
+/// stays in the right lane of the cross road (half a lane right of its centre) to its end;
+/// scenes turning either way are accepted as often as each other (a right turn whose route
+/// drifted off the cross road used to be re-drawn almost always, so right-turn commands were
+/// rare and the few accepted ones seldom reached their turn); and every sample whose expert
+/// turns more than 30 degrees at the intersection within its horizon says which way, with the
+/// expert on the drivable area.
+#[test]
+fn turns_at_intersections_get_their_command_on_both_sides() {
+    use ntr::data::world::scene::{self, Layout};
+    use ntr::data::DrivingCommand as C;
+    use std::f32::consts::FRAC_PI_2;
+    // 12 s logs: long enough to drive well past the turn (the benchmark's are 20 s).
+    let cfg = WorldConfig {
+        cameras: 1,
+        width: 16,
+        height: 8,
+        samples_per_scene: 12,
+        ..Default::default()
+    };
+    // The layout alone (no QP): the route after the turn and the cross road agree.
+    let mut drawn = [0usize; 2];
+    for seed in 0..400u64 {
+        let w = scene::build_world(seed, 120, 0.1);
+        let Some(t) = w.turn else { continue };
+        let (i, sign) = if t.command == C::Left {
+            (0, 1.0)
+        } else {
+            (1, -1.0)
+        };
+        drawn[i] += 1;
+        let x_c = w.junctions[0].center.x;
+        let mut s = t.s_end;
+        while s <= w.route.length() {
+            let p = w.route.pose_at(s);
+            assert!(
+                (p.heading - sign * FRAC_PI_2).abs() < 1e-4
+                    && (p.x - (x_c + sign * scene::LANE / 2.0)).abs() < 0.05,
+                "seed {seed} {:?} turn: route at s {s} is {p:?}, cross road centre x {x_c}",
+                t.command
+            );
+            s += 5.0;
+        }
+        if drawn.iter().all(|&n| n >= 6) {
+            break;
+        }
+    }
+    assert!(drawn.iter().all(|&n| n >= 6), "turn worlds drawn {drawn:?}");
+    // Accepted scenes: both sides, the command against the expert's turn.
+    let (mut scenes, mut turning) = ([0usize; 2], [0usize; 2]);
+    for seed in 0..20u64 {
+        let info = world::plan_scene(seed, &cfg).unwrap();
+        let Some(t) = info.world.turn else { continue };
+        assert_eq!(info.world.layout, Layout::Intersection);
+        scenes[(t.command == C::Right) as usize] += 1;
+        for (i, s) in world::generate_scene(seed, &cfg)
+            .unwrap()
+            .iter()
+            .enumerate()
+        {
+            let turn = s.expert.poses.last().unwrap().heading.to_degrees();
+            if turn.abs() <= 30.0 {
+                continue;
+            }
+            let want = if turn > 0.0 { C::Left } else { C::Right };
+            assert_eq!(
+                s.ego.command, want,
+                "seed {seed} sample {i}: the expert turns {turn} deg"
+            );
+            let sc =
+                pdm::score_proposals(s.geometry.as_ref().unwrap(), &s.ego, &[s.expert.clone()]);
+            assert_eq!(
+                (sc[0].nc, sc[0].dac, sc[0].ddc),
+                (1.0, 1.0, 1.0),
+                "seed {seed} sample {i}: turning expert not clean"
+            );
+            turning[(want == C::Right) as usize] += 1;
+        }
+    }
+    assert!(
+        scenes.iter().all(|&n| n >= 2) && turning.iter().all(|&n| n >= 4),
+        "left / right: {scenes:?} turn scenes, {turning:?} samples turning more than 30 deg"
+    );
+    eprintln!("left / right: {scenes:?} turn scenes, {turning:?} turning samples; drawn {drawn:?}");
+    let (lo, hi) = (scenes[0].min(scenes[1]), scenes[0].max(scenes[1]));
+    assert!(hi <= 3 * lo, "left / right turn scenes {scenes:?}");
+}
+
 /// At the training resolution (224x128, front camera) the ego's light shows a lit lamp of
 /// its state over several pixels while the ego approaches or waits at its stop line (within
 /// 40 m); counted with the traffic-light mask bit.

@@ -11,7 +11,7 @@ use std::sync::Mutex;
 
 pub const SPLITS: [&str; 3] = ["train", "val", "test"];
 /// Bumped whenever generation changes what a seed produces.
-pub const DATASET_VERSION: u32 = 3;
+pub const DATASET_VERSION: u32 = 4;
 /// The embedded dataset: 24 scenes x 4 samples, 4 cameras at 224x128, 10 poses at 0.5 s.
 pub const DEFAULT_NAME: &str = "ntr-synth-v1";
 pub const DEFAULT_SCENES: usize = 24;

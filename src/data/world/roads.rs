@@ -84,9 +84,15 @@ pub fn lay_out(rng: &mut Rng, w: &mut World) -> f32 {
                 w.command = DrivingCommand::Straight;
                 x_c = nominal;
             } else {
-                let k = sign / radius;
-                let arc = FRAC_PI_2 * radius - ramp;
-                let lead_in = nominal - half + 0.5 + EGO_S0;
+                // `Path::from_pieces` takes whole steps per piece, so the pieces are whole
+                // steps here and the curvature turns exactly 90 degrees over them: a turn a
+                // fraction of a degree short (the right turn's arc was 0.07 m short) drifts
+                // the long leg after it metres off the cross road, and the expert off the
+                // drivable area.
+                let whole = |len: f32| (len / step).round() * step;
+                let arc = whole(FRAC_PI_2 * radius - ramp);
+                let k = sign * FRAC_PI_2 / (ramp + arc);
+                let lead_in = whole(nominal - half + 0.5 + EGO_S0);
                 w.route = Path::from_pieces(
                     start,
                     &[
@@ -98,12 +104,14 @@ pub fn lay_out(rng: &mut Rng, w: &mut World) -> f32 {
                     ],
                     step,
                 );
-                let end = *w.route.pts.last().unwrap();
-                x_c = end.x - sign * LANE / 2.0;
+                let s_end = lead_in + 2.0 * ramp + arc;
+                // The cross road's centre is half a lane left of the route where it leaves
+                // the turn.
+                x_c = w.route.pose_at(s_end).x - sign * LANE / 2.0;
                 w.command = DrivingCommand::Straight;
                 w.turn = Some(Turn {
                     s_start: lead_in,
-                    s_end: lead_in + 2.0 * ramp + arc,
+                    s_end,
                     command: if cmd == 0 {
                         DrivingCommand::Left
                     } else {
