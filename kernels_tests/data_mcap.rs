@@ -1,6 +1,7 @@
 //! MCAP layout, writer and streaming reader: exact PNG round trip, JPEG round trip within a
 //! tolerance, summary/index present, directory reading, other tools' foxglove layout (poses
-//! from /tf, derived trajectory / velocity / acceleration), log-time order for files written
+//! from /tf, or only a /pose in `map` at another rate than the cameras'; derived trajectory /
+//! velocity / acceleration), log-time order for files written
 //! out of order (topic by topic, chunks reversed), damaged or missing summaries, the Foxglove
 //! viewing topics, and one test per kind of bad input, each checking the error names the
 //! file, the topic and the log time.
@@ -891,6 +892,169 @@ fn reads_nuscenes_style_layout() {
     assert!(got.iter().all(|s| s.expert.poses.len() == 20
         && s.cameras.len() == 1
         && s.cameras[0].calib.name == "back"));
+}
+
+/// A log whose ego pose is only a `foxglove.PoseInFrame` on `/pose` in frame `map` (no `/tf`),
+/// the motion of `world_pose`: poses at `pose_hz` from t0 to t0 + `seconds`, the front camera
+/// (PNG, its calibration beside it) at `cam_hz` from t0 + 3 ms on. In log-time order, or topic
+/// by topic (every image and calibration, then every pose). Returns the image times and the
+/// last pose time.
+fn write_pose_only(
+    path: &Path,
+    seconds: f64,
+    cam_hz: f64,
+    pose_hz: f64,
+    by_topic: bool,
+) -> (Vec<u64>, u64) {
+    use foxglove::messages as fm;
+    let t0 = 1_600_000_000_000_000_000u64;
+    let at = |i: u64, hz: f64, off: u64| t0 + off + (i as f64 * 1e9 / hz).round() as u64;
+    let poses: Vec<u64> = (0..)
+        .map(|i| at(i, pose_hz, 0))
+        .take_while(|&t| t <= t0 + (seconds * 1e9) as u64)
+        .collect();
+    let images: Vec<u64> = (0..)
+        .map(|i| at(i, cam_hz, 3_000_000))
+        .take_while(|&t| t <= t0 + (seconds * 1e9) as u64)
+        .collect();
+    // (time, topic order, is pose)
+    let mut events: Vec<(u64, u8, bool)> = images.iter().map(|&t| (t, 0, false)).collect();
+    events.extend(poses.iter().map(|&t| (t, 1, true)));
+    if by_topic {
+        events.sort_by_key(|e| (e.1, e.0));
+    } else {
+        events.sort();
+    }
+    let mut png = Vec::new();
+    image::RgbImage::from_pixel(8, 6, image::Rgb([40, 80, 120]))
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .unwrap();
+    let mut w = FxWriter::new(path);
+    for (t, _, is_pose) in events {
+        let ts = Some(fm::Timestamp::new(
+            (t / 1_000_000_000) as u32,
+            (t % 1_000_000_000) as u32,
+        ));
+        if is_pose {
+            let (x, y, h) = world_pose((t - t0) as f64 * 1e-9);
+            w.log(
+                "/pose",
+                t,
+                &fm::PoseInFrame {
+                    timestamp: ts,
+                    frame_id: "map".into(),
+                    pose: Some(fm::Pose {
+                        position: Some(fm::Vector3 { x, y, z: 0.0 }),
+                        orientation: Some(q_yaw(h)),
+                    }),
+                },
+            );
+        } else {
+            w.log(
+                "/CAM_FRONT/image_rect_compressed",
+                t,
+                &fm::CompressedImage {
+                    timestamp: ts,
+                    frame_id: "cam_front".into(),
+                    data: png.clone().into(),
+                    format: "png".into(),
+                },
+            );
+            w.log(
+                "/CAM_FRONT/camera_info",
+                t,
+                &fm::CameraCalibration {
+                    timestamp: ts,
+                    frame_id: "cam_front".into(),
+                    width: 8,
+                    height: 6,
+                    k: vec![10.0, 0.0, 4.0, 0.0, 10.0, 3.0, 0.0, 0.0, 1.0],
+                    ..Default::default()
+                },
+            );
+        }
+    }
+    w.finish();
+    (images, *poses.last().unwrap())
+}
+
+/// Pose-only logs (`/pose` in `map`, no `/tf`) at pose rates other than the camera's 12 Hz, in
+/// log-time order and written topic by topic: every camera frame with 5 s of future poses is a
+/// sample, its ego state and expert from the interpolated poses; `ntr data-info` (stored
+/// horizon, i.e. derived at 5 s) counts the same samples.
+#[test]
+fn reads_pose_only_logs_at_other_rates() {
+    let d = tmp("pose_only");
+    let t0 = 1_600_000_000_000_000_000u64;
+    for (pose_hz, by_topic) in [(10.0, false), (10.0, true), (5.0, false), (20.0, true)] {
+        let name = format!("pose{pose_hz}hz{}", if by_topic { "-by-topic" } else { "" });
+        let path = d.join(format!("{name}.mcap"));
+        let (images, last_pose) = write_pose_only(&path, 12.0, 12.0, pose_hz, by_topic);
+        let want: Vec<u64> = images
+            .iter()
+            .copied()
+            .filter(|&t| t + 5_000_000_000 <= last_pose)
+            .collect();
+        assert!(want.len() > 70, "{name}: {} frames", want.len());
+        let opts = ReadOptions {
+            horizon: 10,
+            dt: 0.5,
+            ..Default::default()
+        };
+        let mut st = open_samples(&path, &opts).unwrap();
+        let got: Vec<Sample> = st.by_ref().map(|s| s.unwrap()).collect();
+        let times: Vec<u64> = got.iter().map(|s| s.timestamp_ns).collect();
+        assert_eq!(times, want, "{name}: {:?}", st.report().dropped);
+        // Linear interpolation between poses `step` apart is off by up to a step^2 / 8 (a = 2).
+        let step = 1.0 / pose_hz;
+        for s in &got {
+            let tt = (s.timestamp_ns - t0) as f64 * 1e-9;
+            let (x, y, h) = world_pose(tt);
+            let p = s.ego.pose;
+            assert!(
+                (p.x as f64 - x).hypot(p.y as f64 - y) < step * step / 4.0 + 1e-3
+                    && (p.heading as f64 - h).abs() < 1e-6,
+                "{name} at {tt}: pose {p:?}"
+            );
+            assert!(
+                (s.ego.velocity[0] as f64 - (5.0 + 2.0 * tt)).abs() < 2e-2
+                    && s.ego.velocity[1].abs() < 1e-2,
+                "{name} at {tt}: velocity {:?}",
+                s.ego.velocity
+            );
+            assert!(
+                (s.ego.acceleration[0] as f64 - 2.0).abs() < 0.1,
+                "{name} at {tt}: acceleration {:?}",
+                s.ego.acceleration
+            );
+            assert_eq!(s.expert.poses.len(), 10);
+            let s0 = 5.0 * tt + tt * tt;
+            for (k, q) in s.expert.poses.iter().enumerate() {
+                let tk = tt + 0.5 * (k + 1) as f64;
+                let ds = 5.0 * tk + tk * tk - s0;
+                assert!(
+                    (q.x as f64 - ds).abs() < step * step / 4.0 + 1e-3 && q.y.abs() < 1e-3,
+                    "{name} at {tt}, pose {k}: {q:?} vs {ds}"
+                );
+            }
+            assert_eq!(s.cameras.len(), 1);
+            assert_eq!(s.cameras[0].calib.name, "front");
+        }
+        // ntr data-info with its defaults: every sample that has 5 s of future poses.
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_ntr"))
+            .arg("data-info")
+            .arg(&path)
+            .env("NTR_QUIET", "1")
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            text.contains(&format!("samples:   {}\n", want.len()))
+                && text.contains("10 poses at 0.5 s"),
+            "{name}: want {} samples:\n{text}",
+            want.len()
+        );
+    }
 }
 
 #[test]

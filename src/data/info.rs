@@ -14,7 +14,7 @@ pub struct DataInfoArgs {
     /// Messages within this many milliseconds belong to one sample
     #[arg(long, default_value_t = 50.0)]
     pub tolerance_ms: f64,
-    /// Expert trajectory poses (0: as stored)
+    /// Expert trajectory poses (0: as stored; a log without stored ones derives 5 s)
     #[arg(long, default_value_t = 0)]
     pub horizon: usize,
     /// Spacing of the expert trajectory poses in seconds

@@ -31,7 +31,7 @@ pub struct ReadOptions {
     pub skip_bad_files: bool,
     /// Expert trajectory poses and their spacing in seconds (stored trajectories are
     /// resampled; derived ones are interpolated from the pose stream). `horizon = 0` keeps
-    /// stored trajectories as they are.
+    /// stored trajectories as they are and derives `DERIVED_HORIZON_S` (5 s) at `dt`.
     pub horizon: usize,
     pub dt: f32,
     /// Cameras to read, in this order (names as in `/cam/<name>/image`, or `front_left` for
@@ -363,6 +363,16 @@ impl PoseTrack {
     fn first(&self) -> Option<u64> {
         self.0.keys().next().copied()
     }
+    /// The gap between the poses around `t` (the one at or before it and the next), or the
+    /// last gap when `t` is at or past the last pose.
+    fn spacing_at(&self, t: u64) -> Option<u64> {
+        use std::ops::Bound::{Excluded, Unbounded};
+        let (&ta, _) = self.0.range(..=t).next_back()?;
+        match self.0.range((Excluded(ta), Unbounded)).next() {
+            Some((&tb, _)) => Some(tb - ta),
+            None => self.0.range(..ta).next_back().map(|(&tp, _)| ta - tp),
+        }
+    }
     fn last(&self) -> Option<u64> {
         self.0.keys().next_back().copied()
     }
@@ -390,6 +400,22 @@ struct FileReader {
     eof: bool,
     /// The error that ended the message stream early, handed out after the samples before it.
     cut: Option<Error>,
+}
+
+/// Seconds a derived expert trajectory covers when `ReadOptions::horizon` is 0 ("as
+/// stored": a log without `/plan/expert` stores none): the model's 5 s (10 poses at 0.5 s).
+pub const DERIVED_HORIZON_S: f32 = 5.0;
+
+/// Poses of a derived expert trajectory: `horizon`, or with `horizon = 0` those covering
+/// `DERIVED_HORIZON_S` at `dt`. Waiting for the poses (`need`) and deriving use the same
+/// count; they used to differ at `horizon = 0` (one pose waited for, eight needed), which
+/// dropped every sample of a foreign log in `ntr data-info`.
+fn derived_horizon(opts: &ReadOptions) -> usize {
+    if opts.horizon > 0 {
+        opts.horizon
+    } else {
+        ((DERIVED_HORIZON_S / opts.dt) - 1e-4).ceil().max(1.0) as usize
+    }
 }
 
 fn ns(s: f32) -> u64 {
@@ -499,7 +525,7 @@ impl FileReader {
     /// Seconds of poses a derived sample needs before (`back`) and after (`ahead`) its time.
     fn need(opts: &ReadOptions) -> (u64, u64) {
         let back = ns(opts.diff_dt);
-        let ahead = ns(opts.dt * opts.horizon.max(1) as f32).max(2 * back);
+        let ahead = ns(opts.dt * derived_horizon(opts) as f32).max(2 * back);
         (back, ahead)
     }
 
@@ -509,7 +535,10 @@ impl FileReader {
         }
         let (_, ahead) = Self::need(opts);
         let latest = self.last.as_ref().map_or(0, |l| l.0);
-        let pose_end = self.poses().and_then(|p| p.last()).unwrap_or(0);
+        let poses = self.poses();
+        let pose_end = poses.and_then(|p| p.last()).unwrap_or(0);
+        // The differences may step over coarse poses (`derive`).
+        let ahead = ahead.max(2 * poses.and_then(|tr| tr.spacing_at(p.time)).unwrap_or(0));
         // Also give up waiting 2 s past the need, so memory stays bounded without poses.
         let t = p.time + opts.tolerance_ns;
         pose_end >= t + ahead || latest > t + ahead + 2_000_000_000
@@ -1005,7 +1034,12 @@ impl FileReader {
     ) -> std::result::Result<(EgoState, Trajectory), String> {
         let track = self.poses().ok_or("no ego pose")?;
         let p0 = track.at(t).ok_or("no ego pose at the sample time")?;
-        let h = ns(opts.diff_dt).max(1);
+        // Differences over the pose spacing where poses are coarser than `diff_dt`: over
+        // linearly interpolated poses a finer step sees one segment's slope, a step of the
+        // spacing sees the interpolation error cancel (exact for constant acceleration).
+        let h = ns(opts.diff_dt)
+            .max(1)
+            .max(track.spacing_at(t).unwrap_or(0));
         let hs = h as f64 * 1e-9;
         let at = |tt: u64| {
             track
@@ -1039,7 +1073,7 @@ impl FileReader {
                 (-s * w[0] + co * w[1]) as f32,
             ]
         };
-        let horizon = if opts.horizon == 0 { 8 } else { opts.horizon };
+        let horizon = derived_horizon(opts);
         let mut poses = Vec::with_capacity(horizon);
         for k in 1..=horizon {
             let q = at(t + ns(opts.dt * k as f32))?;
