@@ -28,6 +28,31 @@ fn unmatched_adapter_filter_lists_what_exists() {
     );
 }
 
+/// On a headless machine (no `XDG_RUNTIME_DIR`) a command prints nothing from probing the
+/// adapters: Mesa's device-select Vulkan layer made libwayland print `error: XDG_RUNTIME_DIR
+/// is invalid or not set in the environment.` once per instance (three times for `ntr info`).
+#[test]
+fn headless_start_prints_no_display_errors() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_ntr"))
+        .arg("info")
+        .env_remove("XDG_RUNTIME_DIR")
+        .env_remove("WAYLAND_DISPLAY")
+        .env_remove("NODEVICE_SELECT")
+        .env_remove("NTR_BACKEND")
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "{stdout}{stderr}");
+    assert!(stdout.contains("adapter"), "{stdout}");
+    assert!(
+        !stderr.contains("XDG_RUNTIME_DIR"),
+        "stderr of a headless `ntr info`:\n{stderr}"
+    );
+}
+
 #[test]
 fn invalid_tile_settings_name_the_accepted_form() {
     use ntr::device::Tuning;

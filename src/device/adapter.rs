@@ -72,12 +72,42 @@ pub fn enumerate_adapters(opts: &DeviceOptions) -> Result<Vec<wgpu::Adapter>> {
     };
     let mut adapters = Vec::new();
     if backends != wgpu::Backends::GL {
+        if backends.contains(wgpu::Backends::VULKAN) {
+            quiet_headless_vulkan();
+        }
         adapters = enumerate(backends - wgpu::Backends::GL);
     }
     if adapters.is_empty() && backends.contains(wgpu::Backends::GL) {
         adapters = enumerate(wgpu::Backends::GL);
     }
     Ok(adapters)
+}
+
+/// Mesa's device-select Vulkan layer (implicit wherever Mesa's Vulkan drivers are installed)
+/// looks for a Wayland compositor when an instance enables the Wayland surface extension, as
+/// wgpu's instances do; without `XDG_RUNTIME_DIR` (CI, containers, training servers)
+/// libwayland then prints `error: XDG_RUNTIME_DIR is invalid or not set in the environment.`
+/// once per instance, though nothing failed. The layer only orders the devices (ntr ranks
+/// them itself) or picks one the user named, so on such a machine it is turned off
+/// (`NODEVICE_SELECT=1`, once, before the first Vulkan instance) unless the user set
+/// `NODEVICE_SELECT`, `MESA_VK_DEVICE_SELECT`, `DRI_PRIME` or `WAYLAND_DISPLAY`. GL's EGL
+/// probing prints the same line; GL is tried only when asked for or when nothing else exists.
+fn quiet_headless_vulkan() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let set = |k: &str| std::env::var_os(k).is_some_and(|v| !v.is_empty());
+        // libwayland's own test: a runtime directory is an absolute path
+        let runtime_dir = std::env::var("XDG_RUNTIME_DIR").is_ok_and(|d| d.starts_with('/'));
+        let chosen = [
+            "NODEVICE_SELECT",
+            "MESA_VK_DEVICE_SELECT",
+            "DRI_PRIME",
+            "WAYLAND_DISPLAY",
+        ];
+        if !runtime_dir && !chosen.iter().any(|k| set(k)) {
+            std::env::set_var("NODEVICE_SELECT", "1");
+        }
+    });
 }
 
 /// Enumerate adapters and choose one according to `opts`.
