@@ -137,6 +137,60 @@ fn resume_matches_the_uninterrupted_run() {
     }
 }
 
+/// `--resume` over a damaged newest checkpoint (cut short: the file truncated, in its data
+/// or in its header) resumes from the newest one that loads, with a warning naming each bad
+/// one, and continues with the losses of the uninterrupted run.
+#[test]
+fn resume_falls_back_over_a_truncated_checkpoint() {
+    let mut cfg = tiny(Arm::None, 6);
+    cfg.train.checkpoint_every = 2;
+    let straight = scratch("trunc-straight");
+    train(&cfg, &straight, &RunOptions::default()).unwrap();
+    let run = scratch("trunc");
+    let first = RunOptions {
+        stop_after: Some(4),
+        ..RunOptions::default()
+    };
+    train(&cfg, &run, &first).unwrap();
+    let dir = run.join("checkpoints");
+    let ck = state::list(&dir);
+    assert_eq!(ck.iter().map(|c| c.0).collect::<Vec<_>>(), [2, 4]);
+    let (good, bad) = (ck[0].1.clone(), ck[1].1.clone());
+    let bytes = std::fs::read(&bad).unwrap();
+    std::fs::write(&bad, &bytes[..bytes.len() / 2]).unwrap();
+    // a newer one cut inside its header
+    let stub = state::path_of(&dir, 5);
+    std::fs::write(&stub, &bytes[..5]).unwrap();
+    let (found, warnings) = state::newest_loadable_report(&dir);
+    assert_eq!(found.as_ref(), Some(&good), "{warnings:?}");
+    assert_eq!(warnings.len(), 2, "{warnings:?}");
+    for (w, f) in warnings.iter().zip([&stub, &bad]) {
+        assert!(
+            w.contains(&f.display().to_string()) && w.contains("does not load"),
+            "{w}"
+        );
+    }
+    std::fs::remove_file(&stub).unwrap();
+    let second = RunOptions {
+        resume: true,
+        ..RunOptions::default()
+    };
+    let s = train(&cfg, &run, &second).unwrap();
+    assert_eq!(s.steps_done, 6);
+    assert!(
+        state::unloadable(&state::path_of(&dir, 4)).is_none(),
+        "step 4 saved again"
+    );
+    // the resumed steps 3..6 are those of the uninterrupted run
+    let (a, b) = (train_log(&straight), train_log(&run));
+    assert_eq!(b.len(), 4 + 4);
+    for (x, y) in a[2..].iter().zip(&b[4..]) {
+        for key in ["step", "total", "traj", "score", "grad_norm", "lr"] {
+            assert_eq!(x[key], y[key], "step {}: {key} differs", x["step"]);
+        }
+    }
+}
+
 #[test]
 fn nan_stops_naming_the_step_and_keeps_the_checkpoint() {
     let mut cfg = tiny(Arm::None, 8);

@@ -76,9 +76,9 @@ pub struct RunSummary {
     pub checkpoint: Option<PathBuf>,
 }
 
-/// The newest checkpoint of a run directory.
+/// The newest checkpoint of a run directory that loads (warning about newer ones that do not).
 pub fn latest_checkpoint(run_dir: &Path) -> Option<PathBuf> {
-    state::list(&run_dir.join("checkpoints")).pop().map(|c| c.1)
+    state::newest_loadable(&run_dir.join("checkpoints"))
 }
 
 /// Check the data against the config before the first step.

@@ -33,6 +33,41 @@ pub fn list(dir: &Path) -> Vec<(usize, PathBuf)> {
     out
 }
 
+/// Why the training checkpoint at `path` cannot be resumed from (it does not load, or is not
+/// an ntr training checkpoint), or None when it can.
+pub fn unloadable(path: &Path) -> Option<String> {
+    match Checkpoint::load(path).and_then(|ck| config_of(&ck)) {
+        Ok(_) => None,
+        Err(e) => Some(e.to_string()),
+    }
+}
+
+/// The newest checkpoint in `dir` that loads, and a warning naming each newer one that does
+/// not (a save cut short by a crash or a full disk before saves were atomic, a file damaged
+/// or truncated since) and why.
+pub fn newest_loadable_report(dir: &Path) -> (Option<PathBuf>, Vec<String>) {
+    let mut warnings = Vec::new();
+    for (_, path) in list(dir).into_iter().rev() {
+        match unloadable(&path) {
+            None => return (Some(path), warnings),
+            Some(why) => warnings.push(format!(
+                "checkpoint {} does not load, skipped ({why})",
+                path.display()
+            )),
+        }
+    }
+    (None, warnings)
+}
+
+/// `newest_loadable_report`, its warnings on stderr.
+pub fn newest_loadable(dir: &Path) -> Option<PathBuf> {
+    let (path, warnings) = newest_loadable_report(dir);
+    for w in warnings {
+        eprintln!("ntr: warning: {w}");
+    }
+    path
+}
+
 /// Save after `step` steps; keep the newest `keep`.
 pub fn save(
     dir: &Path,
