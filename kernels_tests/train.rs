@@ -201,11 +201,8 @@ fn nan_stops_naming_the_step_and_keeps_the_checkpoint() {
         ..RunOptions::default()
     };
     let e = train(&cfg, &run, &opts).unwrap_err().to_string();
-    // a NaN pixel reaches the loss or (when a kernel's max/min drops it) only the gradient
-    assert!(
-        e.contains("step 3") && (e.contains("`total`") || e.contains("gradient norm")),
-        "{e}"
-    );
+    // a NaN pixel reaches the loss (every forward kernel propagates NaN), not only the gradient
+    assert!(e.contains("step 3") && e.contains("`total`"), "{e}");
     let ck = state::list(&run.join("checkpoints"));
     assert_eq!(ck.last().unwrap().0, 2, "{ck:?}");
     // the last good checkpoint loads

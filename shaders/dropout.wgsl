@@ -43,5 +43,8 @@ fn dropout_apply(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
     let i = (wg.x + wg.y * nwg.x) * WG + lid.x;
     if (i >= p.n) { return; }
     let h = pcg4d(vec4<u32>(i / p.per, p.step, p.key0, p.key1)).x;
-    y[i] = select(0.0, x(i) * p.scale, h >= p.threshold);
+    let v = x(i);
+    // a dropped NaN stays NaN (x * 0 in PyTorch), so it still reaches the loss
+    let nan = (bitcast<u32>(v) & 0x7fffffffu) > 0x7f800000u;
+    y[i] = select(0.0, v * p.scale, h >= p.threshold || nan);
 }

@@ -47,18 +47,26 @@ fn gelu_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
     put(q, 0.5 * x * (1.0 + erf4(x * INV_SQRT_2)));
 }
 
+// NaN lanes, by their bits (float compares may be folded as if NaN did not exist). ReLU's max
+// and the sigmoid's clamp would turn a NaN into a number; they keep it, as PyTorch does.
+fn is_nan4(x: vec4<f32>) -> vec4<bool> {
+    return (bitcast<vec4<u32>>(x) & vec4<u32>(0x7fffffffu)) > vec4<u32>(0x7f800000u);
+}
+
 @compute @workgroup_size(WG)
 fn relu_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = quad(wg, lid, nwg);
     if (4u * q >= p.n) { return; }
-    put(q, max(a_quad(q, p.n), vec4<f32>(0.0)));
+    let x = a_quad(q, p.n);
+    put(q, select(max(x, vec4<f32>(0.0)), x, is_nan4(x)));
 }
 
 @compute @workgroup_size(WG)
 fn sigmoid_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = quad(wg, lid, nwg);
     if (4u * q >= p.n) { return; }
-    put(q, 1.0 / (1.0 + exp(-clamp(a_quad(q, p.n), vec4<f32>(-80.0), vec4<f32>(80.0)))));
+    let x = a_quad(q, p.n);
+    put(q, select(1.0 / (1.0 + exp(-clamp(x, vec4<f32>(-80.0), vec4<f32>(80.0)))), x, is_nan4(x)));
 }
 
 @compute @workgroup_size(WG)
