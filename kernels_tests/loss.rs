@@ -1,4 +1,5 @@
-//! loss.wgsl: L1, BCE-with-logits (optionally weighted) and winner-takes-all min-L1, forward
+//! loss.wgsl: L1, BCE-with-logits (optionally weighted: sum w term / sum w) and
+//! winner-takes-all min-L1, forward
 //! against f64 references and backward against the references' analytic gradients and
 //! central finite differences (eps 1e-4, f64) of the reference losses.
 //! Tolerances: forward atol 1e-7 + rtol 1e-5 (fixed-order f32 sum of O(1) terms, error
@@ -28,13 +29,17 @@ fn shapes() -> Vec<Vec<usize>> {
     s
 }
 
+/// The mean's divisor: n, or the weight sum of a weighted mean.
+fn divisor(n: usize, w: Option<&[f64]>) -> f64 {
+    w.map_or(n as f64, |w| w.iter().sum())
+}
+
 fn l1_ref(p: &[f64], t: &[f64], w: Option<&[f64]>) -> f64 {
-    let n = p.len() as f64;
     let wi = |i: usize| w.map_or(1.0, |w| w[i]);
     (0..p.len())
         .map(|i| wi(i) * (p[i] - t[i]).abs())
         .sum::<f64>()
-        / n
+        / divisor(p.len(), w)
 }
 
 fn bce_term(x: f64, t: f64) -> f64 {
@@ -42,12 +47,11 @@ fn bce_term(x: f64, t: f64) -> f64 {
 }
 
 fn bce_ref(x: &[f64], t: &[f64], w: Option<&[f64]>) -> f64 {
-    let n = x.len() as f64;
     let wi = |i: usize| w.map_or(1.0, |w| w[i]);
     (0..x.len())
         .map(|i| wi(i) * bce_term(x[i], t[i]))
         .sum::<f64>()
-        / n
+        / divisor(x.len(), w)
 }
 
 fn sigmoid(x: f64) -> f64 {
@@ -111,10 +115,11 @@ fn check_elementwise(
             );
 
             let dp = download(&bwd(&tp, &tt, tw.as_ref(), &scalar(DLOSS)).unwrap());
+            let div = divisor(n, w.as_deref());
             let exact: Vec<f64> = (0..n)
                 .map(|i| {
                     let wi = w.as_ref().map_or(1.0, |w| w[i]);
-                    DLOSS * wi * analytic(p[i], t[i]) / n as f64
+                    DLOSS * wi * analytic(p[i], t[i]) / div
                 })
                 .collect();
             let what_a = format!("{what} backward vs analytic");
@@ -168,6 +173,55 @@ fn l1_gradient_is_zero_where_pred_equals_target() {
         download(&loss::l1_loss(&tp, &tt, None).unwrap()),
         vec![0.25]
     );
+}
+
+/// A weighted mean divides by the weight sum: elements of weight 0 are left out (they do not
+/// lower the loss), weights scaled by a constant give the same mean, and with every weight 0
+/// the loss and its gradient are 0.
+#[test]
+fn weighted_means_divide_by_the_weight_sum() {
+    type Pair = (LossFwd, LossBwd);
+    let l1: Pair = (loss::l1_loss, loss::l1_loss_backward);
+    let bce: Pair = (loss::bce_with_logits, loss::bce_with_logits_backward);
+    let mut rng = Rng::new(99);
+    for (name, (fwd, bwd)) in [("l1", l1), ("bce", bce)] {
+        for n in [10usize, 9000] {
+            let (p, t) = bce_inputs(&mut rng, n);
+            let keep = |i: usize| i % 3 != 1;
+            let kept: Vec<usize> = (0..n).filter(|&i| keep(i)).collect();
+            let sub = |v: &[f64]| kept.iter().map(|&i| v[i]).collect::<Vec<f64>>();
+            let (ps, ts) = (sub(&p), sub(&t));
+            let subset =
+                download(&fwd(&upload(&ps, &[ps.len()]), &upload(&ts, &[ts.len()]), None).unwrap());
+            let (tp, tt) = (upload(&p, &[n]), upload(&t, &[n]));
+            for c in [1.0, 6.0, 0.25] {
+                let w: Vec<f64> = (0..n).map(|i| if keep(i) { c } else { 0.0 }).collect();
+                let tw = upload(&w, &[n]);
+                let what = format!("{name} n {n} weights {c} / 0");
+                let got = download(&fwd(&tp, &tt, Some(&tw)).unwrap());
+                assert_close(&what, &got, &subset, 1e-7, 1e-5);
+                let g = download(&bwd(&tp, &tt, Some(&tw), &scalar(DLOSS)).unwrap());
+                let gs = download(
+                    &bwd(
+                        &upload(&ps, &[ps.len()]),
+                        &upload(&ts, &[ts.len()]),
+                        None,
+                        &scalar(DLOSS),
+                    )
+                    .unwrap(),
+                );
+                assert_close(&format!("{what} grad (kept)"), &sub(&g), &gs, 1e-9, 1e-5);
+                assert!(
+                    (0..n).filter(|&i| !keep(i)).all(|i| g[i] == 0.0),
+                    "{what}: an element of weight 0 got a gradient"
+                );
+            }
+            let zero = upload(&vec![0.0; n], &[n]);
+            assert_eq!(download(&fwd(&tp, &tt, Some(&zero)).unwrap()), [0.0]);
+            let g = download(&bwd(&tp, &tt, Some(&zero), &scalar(DLOSS)).unwrap());
+            assert!(g.iter().all(|&v| v == 0.0), "{name}: every weight 0");
+        }
+    }
 }
 
 fn bce_inputs(rng: &mut Rng, n: usize) -> (Vec<f64>, Vec<f64>) {

@@ -222,6 +222,52 @@ fn gradients_match_finite_differences_other_arms() {
     }
 }
 
+/// The score loss is the mean over the samples with targets: a sample without scene geometry
+/// (score weight 0) leaves every score term at the other samples' values (its zeros used to
+/// halve them in a batch of two), and score is the sum of the six sub-score terms.
+#[test]
+fn samples_without_targets_do_not_lower_the_score_loss() {
+    let cfg = tiny();
+    let model = Model::new(&cfg, Arm::None, 11).unwrap();
+    randomise(&model.params(), 5);
+    let mut pair = fixture(&cfg, Arm::None, 2, 3);
+    let n6 = cfg.proposals * 6;
+    let first = |t: &Tensor| {
+        let (v, mut shape) = (t.to_vec(), t.shape().to_vec());
+        shape[0] = 1;
+        Tensor::from_slice(&v[..v.len() / 2], &shape).unwrap()
+    };
+    let one = Fixture {
+        images: first(&pair.images),
+        ego: first(&pair.ego),
+        traj: first(&pair.traj),
+        omega: None,
+        targets: ScoreTargets {
+            targets: pair.targets.targets[..n6].to_vec(),
+            weights: vec![1.0; n6],
+        },
+    };
+    pair.targets.weights[n6..].fill(0.0);
+    let terms = |fx: &Fixture| -> Vec<(&'static str, f32)> {
+        let (_, l) = total(&model, fx, Arm::None, None);
+        l.terms
+            .iter()
+            .filter(|(n, _)| n.starts_with("score"))
+            .map(|(n, t)| (*n, t.item()))
+            .collect()
+    };
+    let (got, want) = (terms(&pair), terms(&one));
+    assert_eq!(got.len(), 7);
+    for ((name, g), (_, w)) in got.iter().zip(&want) {
+        assert!(
+            (g - w).abs() <= 1e-5 * w.abs().max(1e-3),
+            "{name}: {g} with a target-less sample beside, {w} alone"
+        );
+    }
+    let parts: f32 = got[1..].iter().map(|(_, v)| v).sum();
+    assert!((got[0].1 - parts).abs() <= 1e-5 * parts, "{got:?}");
+}
+
 #[test]
 fn planner_only_matches_training_model_bit_for_bit() {
     let cfg = tiny();

@@ -4,7 +4,8 @@
 //
 // l1 and bce: workgroup g reduces elements [g*chunk, min((g+1)*chunk, n)) like sum_partial,
 // and their backward kernels take one invocation per 4 elements;
-// an optional per-element weight multiplies each term (has_weight = 0: weight is not read).
+// an optional per-element weight multiplies each term (has_weight = 0: weight is not read);
+// a weighted mean's partials sum w term, and weighted_mean_finish divides by sum w.
 // wta: one workgroup per sample picks the proposal with the smallest L1 (lowest index on
 // ties); a non-finite proposal loss poisons the sample (NaN) so the step gets flagged.
 
@@ -162,6 +163,17 @@ fn bce_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
     if (4u * q >= p.n) { return; }
     let d = sigmoid(pred_quad(q, p.n)) - truth_quad(q, p.n);
     put_grad(q, dloss[0] * p.scale * weight_quad_or_one(q, p.n) * d);
+}
+
+// A weighted mean's last step, one invocation: partial[0] = scale * pred[0] / truth[0] (the
+// weighted sum over the weight sum), or scale * pred[0] when the weight sum is 0 (every
+// weight 0: the sum is 0, or NaN from a NaN term). The backward scales its upstream
+// gradient by 1 / sum w the same way.
+@compute @workgroup_size(1)
+fn weighted_mean_finish() {
+    let num = pred(0u);
+    let den = truth(0u);
+    partial[0] = p.scale * select(num / den, num, den == 0.0);
 }
 
 fn is_nonfinite(v: f32) -> bool {

@@ -316,9 +316,11 @@ def losses(P, m, batch, teacher_z, omega, reconstructs, drop=None, scorer_input=
     last = proposals[-1]
     L = {"traj": (last - batch["traj_gt"][:, None]).abs().mean((2, 3)).min(1).values.mean()}
     bce = F.binary_cross_entropy_with_logits(logits, batch["score_targets"], reduction="none")
-    bce = bce * batch["score_weights"]
+    # ntr's weights: the mean over the samples with targets (weighted mean, sum w x / sum w;
+    # 0 when no sample has any), which is the spec's mean when every weight is 1
+    w = batch["score_weights"]
     for k, name in enumerate(SUBSCORES):
-        L[f"score_{name}"] = bce[..., k].mean()
+        L[f"score_{name}"] = (bce[..., k] * w[..., k]).sum() / w[..., k].sum().clamp_min(1e-30)
     L["score"] = sum(L[f"score_{k}"] for k in SUBSCORES)
     L["plan"] = L["traj"] + L["score"]
     L["total"] = L["plan"]

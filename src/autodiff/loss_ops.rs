@@ -7,7 +7,7 @@ use crate::tensor::Tensor;
 use crate::Result;
 
 impl Graph {
-    /// mean over all elements of w * |pred - target| (w = 1 without a weight).
+    /// mean of |pred - target|: over all elements, or weighted, sum w |..| / sum w.
     pub fn l1_loss(&self, pred: &Var, target: &Tensor, weight: Option<&Tensor>) -> Result<Var> {
         let y = loss::l1_loss(&pred.value, target, weight)?;
         let (pv, tv, wv) = (pred.value.clone(), target.clone(), weight.cloned());
@@ -25,7 +25,8 @@ impl Graph {
         ))
     }
 
-    /// mean over all elements of w * BCE-with-logits(logits, targets), targets in [0, 1].
+    /// mean of BCE-with-logits(logits, targets), targets in [0, 1]: over all elements, or
+    /// weighted, sum w BCE / sum w.
     pub fn bce_with_logits(
         &self,
         logits: &Var,

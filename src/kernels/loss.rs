@@ -2,6 +2,8 @@
 //! gradient as a [1] GPU tensor (so an autodiff tape composes them without readback):
 //! L1 (mean |pred - target|, NTR's L_rec), BCE-with-logits with soft targets, and the
 //! planner's winner-takes-all min-L1 over trajectory proposals. Targets get no gradient.
+//! A weighted L1 or BCE is the weighted mean, sum w term / sum w (the weight sum taken on the
+//! GPU), so elements of weight 0 do not lower it.
 use super::reduce::{dispatch_groups, reduce_to_scalar, sum_partials_into};
 use super::{launch_1d, launch_quads};
 use crate::device::{Kernel, Params};
@@ -33,6 +35,12 @@ kernel!(
     "loss",
     "bce_backward",
     [Input, Input, Input, Read, ReadWrite]
+);
+kernel!(
+    WMEAN_FINISH,
+    "loss",
+    "weighted_mean_finish",
+    [Input, Input, Input, ReadWrite]
 );
 kernel!(
     WTA_FWD,
@@ -73,7 +81,17 @@ fn inv(n: usize) -> f32 {
     (1.0 / n as f64) as f32
 }
 
-/// mean_i w_i * term(pred_i, target_i) as a [1] tensor.
+/// out[0] = scale * num[0] / den[0], or scale * num[0] when den[0] is 0, on the GPU.
+fn finish_mean(num: &Tensor, den: &Tensor, scale: f32) -> Result<Tensor> {
+    let out = Tensor::empty(&[1])?;
+    let p = Params::new().u(1).u(1).f(scale).u(0);
+    dispatch_groups(&WMEAN_FINISH, &p, &[num, den, den, &out], 1);
+    Ok(out)
+}
+
+/// The mean of term(pred_i, target_i) as a [1] tensor: over all elements, or with a weight
+/// sum_i w_i term_i / sum_i w_i (so a zero weight leaves an element out instead of counting it
+/// as 0; every weight 0 gives 0, or NaN from a NaN term).
 fn elementwise_forward(
     op: &'static str,
     k: &'static Kernel,
@@ -82,11 +100,14 @@ fn elementwise_forward(
     weight: Option<&Tensor>,
 ) -> Result<Tensor> {
     let n = check_elementwise(op, pred, target, weight, None)?;
-    let w = weight.unwrap_or(target); // not read when has_weight = 0
-    let has_weight = weight.is_some() as usize;
-    reduce_to_scalar(k, &[pred, target, w], n, inv(n), |chunk, s| {
-        Params::new().u(n).u(chunk).f(s).u(has_weight)
-    })
+    let params = |has_weight: usize| move |chunk, s| Params::new().u(n).u(chunk).f(s).u(has_weight);
+    match weight {
+        None => reduce_to_scalar(k, &[pred, target, target], n, inv(n), params(0)),
+        Some(w) => {
+            let num = reduce_to_scalar(k, &[pred, target, w], n, 1.0, params(1))?;
+            finish_mean(&num, &super::reduce::sum(w)?, 1.0)
+        }
+    }
 }
 
 fn elementwise_backward(
@@ -98,23 +119,33 @@ fn elementwise_backward(
     dloss: &Tensor,
 ) -> Result<Tensor> {
     let n = check_elementwise(op, pred, target, weight, Some(dloss))?;
-    let w = weight.unwrap_or(target);
     let grad = Tensor::empty(pred.shape())?;
+    // the upstream gradient over the weight sum (on the GPU), or over n
+    let per_weight;
+    let (w, dl, scale) = match weight {
+        None => (target, dloss, inv(n)), // target: not read when has_weight = 0
+        Some(w) => {
+            per_weight = finish_mean(dloss, &super::reduce::sum(w)?, 1.0)?;
+            (w, &per_weight, 1.0)
+        }
+    };
     let p = Params::new()
         .u(n)
         .u(0)
-        .f(inv(n))
+        .f(scale)
         .u(weight.is_some() as usize);
-    launch_quads(k, n, p, &[pred, target, w, dloss, &grad]);
+    launch_quads(k, n, p, &[pred, target, w, dl, &grad]);
     Ok(grad)
 }
 
-/// mean over all elements of w * |pred - target| (w = 1 without a weight), shape [1].
+/// mean |pred - target|, shape [1]: over all elements, or weighted, sum w |pred - target| /
+/// sum w (a zero weight leaves an element out; every weight 0 gives 0).
 pub fn l1_loss(pred: &Tensor, target: &Tensor, weight: Option<&Tensor>) -> Result<Tensor> {
     elementwise_forward("l1_loss", &L1_PARTIAL, pred, target, weight)
 }
 
-/// d loss / d pred = dloss * w * sign(pred - target) / n, with sign(0) = 0.
+/// d loss / d pred = dloss * sign(pred - target) / n, or dloss * w * sign(pred - target) /
+/// sum w with a weight; sign(0) = 0.
 pub fn l1_loss_backward(
     pred: &Tensor,
     target: &Tensor,
@@ -124,8 +155,9 @@ pub fn l1_loss_backward(
     elementwise_backward("l1_loss_backward", &L1_BWD, pred, target, weight, dloss)
 }
 
-/// mean over elements of w * (max(x,0) - x t + log(1 + exp(-|x|))) for logits x and soft
-/// targets t in [0, 1]; finite for any finite logits. Shape [1].
+/// mean of max(x,0) - x t + log(1 + exp(-|x|)) for logits x and soft targets t in [0, 1]:
+/// over all elements, or weighted, divided by the weight sum as `l1_loss`; finite for any
+/// finite logits. Shape [1].
 pub fn bce_with_logits(
     logits: &Tensor,
     targets: &Tensor,
@@ -134,7 +166,7 @@ pub fn bce_with_logits(
     elementwise_forward("bce_with_logits", &BCE_PARTIAL, logits, targets, weight)
 }
 
-/// d loss / d logits = dloss * w * (sigmoid(x) - t) / n.
+/// d loss / d logits = dloss * (sigmoid(x) - t) / n, or dloss * w * (sigmoid(x) - t) / sum w.
 pub fn bce_with_logits_backward(
     logits: &Tensor,
     targets: &Tensor,

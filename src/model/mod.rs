@@ -290,17 +290,17 @@ impl Model {
         }
         let shape = out.logits.shape().to_vec();
         let targets = Tensor::from_slice(&st.targets, &shape)?;
-        // score = sum_k mean_(b,n) BCE_k = mean over all (b, n, k) of 6 w BCE
-        let w6: Vec<f32> = st.weights.iter().map(|w| w * k as f32).collect();
-        let score = g.bce_with_logits(
-            &out.logits,
-            &targets,
-            Some(&Tensor::from_slice(&w6, &shape)?),
-        )?;
+        // score = sum_k mean_(b,n) BCE_k over the samples with targets = 6 x the weighted mean
+        // over all (b, n, k) (a weighted mean divides by the weight sum: a sample without
+        // scene geometry, weight 0, is left out instead of counting as a zero loss)
+        let weights = Tensor::from_slice(&st.weights, &shape)?;
+        let mean = g.bce_with_logits(&out.logits, &targets, Some(&weights))?;
+        let score = g.scale(&mean, k as f32)?;
         let plan = g.add(&traj, &score)?;
         let mut per_score = Vec::with_capacity(k);
         for j in 0..k {
-            let wj: Vec<f32> = w6
+            let wj: Vec<f32> = st
+                .weights
                 .iter()
                 .enumerate()
                 .map(|(i, w)| if i % k == j { *w } else { 0.0 })

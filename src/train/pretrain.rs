@@ -122,7 +122,8 @@ impl Pretrainer {
         self.head.forward(g, &out.patches)
     }
 
-    /// The mean BCE of a batch against its mask fractions (cameras without masks weigh 0).
+    /// The mean BCE of a batch against its mask fractions over the cameras with masks
+    /// (the others weigh 0 and do not count).
     fn loss(&self, g: &Graph, hb: &HostBatch) -> Result<Var> {
         let gb = hb.upload()?;
         let logits = self.logits(g, &gb.images)?;
@@ -196,8 +197,9 @@ fn validate(pt: &Pretrainer, vl: &Loader, means: &[f64]) -> Result<(f32, f32)> {
         let g = Graph::new();
         let loss = pt.loss(&g, &hb)?.value.item() as f64;
         let (n, k, np) = (hb.batch * hb.views, hb.categories, hb.hp * hb.wp);
-        let elems = (n * np * k) as f64;
-        ours += loss * elems;
+        // the loss is the mean over the cameras with masks (a weighted mean)
+        let valid = hb.mask_valid.iter().filter(|&&v| v == 1.0).count();
+        ours += loss * (valid * np * k) as f64;
         for s in (0..n).filter(|&s| hb.mask_valid[s] == 1.0) {
             for (c, &m) in means.iter().enumerate().take(k) {
                 for &y in &hb.masks[(s * k + c) * np..][..np] {
