@@ -390,8 +390,9 @@ fn plan_errors_name_the_file() {
 }
 
 /// A nuScenes-to-MCAP style log of `seconds`: `/tf` map -> base_link at 20 Hz (driving along
-/// x at 5 m/s), one camera `/CAM_FRONT/...` at 2 Hz with its calibration and extrinsics.
-fn write_nuscenes_like(path: &Path, seconds: u64) {
+/// x at 5 m/s), one camera `/CAM_FRONT/...` at 2 Hz with its calibration and extrinsics; with
+/// `pose_only` the ego pose is instead a `/pose` in `map` (no `/tf`, so no ego frame).
+fn write_nuscenes_like(path: &Path, seconds: u64, pose_only: bool) {
     let mut w = mcap::Writer::new(std::io::BufWriter::new(
         std::fs::File::create(path).unwrap(),
     ))
@@ -438,23 +439,43 @@ fn write_nuscenes_like(path: &Path, seconds: u64) {
             (t / 1_000_000_000) as u32,
             (t % 1_000_000_000) as u32,
         ));
-        let pose = tf("map", "base_link", 5.0 * (i as f64 * 0.05), ts);
-        log(
-            "/tf",
-            t,
-            fm::FrameTransform::get_schema().unwrap(),
-            pose.encode_to_vec(),
-        );
+        let x = 5.0 * (i as f64 * 0.05);
+        if pose_only {
+            let pose = fm::PoseInFrame {
+                timestamp: ts,
+                frame_id: "map".into(),
+                pose: Some(fm::Pose {
+                    position: Some(fm::Vector3 { x, y: 0.0, z: 0.0 }),
+                    orientation: q(0.0, 1.0),
+                }),
+            };
+            log(
+                "/pose",
+                t,
+                fm::PoseInFrame::get_schema().unwrap(),
+                pose.encode_to_vec(),
+            );
+        } else {
+            let pose = tf("map", "base_link", x, ts);
+            log(
+                "/tf",
+                t,
+                fm::FrameTransform::get_schema().unwrap(),
+                pose.encode_to_vec(),
+            );
+        }
         if i % 10 != 0 || i == seconds * 20 {
             continue;
         }
-        let cam = tf("base_link", "cam_front", 1.5, ts);
-        log(
-            "/tf",
-            t,
-            fm::FrameTransform::get_schema().unwrap(),
-            cam.encode_to_vec(),
-        );
+        if !pose_only {
+            let cam = tf("base_link", "cam_front", 1.5, ts);
+            log(
+                "/tf",
+                t,
+                fm::FrameTransform::get_schema().unwrap(),
+                cam.encode_to_vec(),
+            );
+        }
         let img = fm::CompressedImage {
             timestamp: ts,
             frame_id: "cam_front".into(),
@@ -486,44 +507,72 @@ fn write_nuscenes_like(path: &Path, seconds: u64) {
     w.finish().unwrap();
 }
 
-/// A nuScenes-style log: one plan per sample the reader derives (those with 2 s of future).
+/// A nuScenes-style log: one plan per sample the reader derives (those with 2 s of future),
+/// drawn in the log's own ego frame (`base_link`; such logs have no `ego`). A log whose ego
+/// pose is only a `/pose` in `map` gets its plans in `map`, placed at each sample's pose.
 #[test]
 fn plan_reads_nuscenes_style_logs() {
     ntr::device::gpu();
     let (dir, ck, _) = fixture("nusc", common::tiny_model(&["front"], 4));
-    let log = dir.join("NuScenes-v1.0-mini-scene-0061.mcap");
-    write_nuscenes_like(&log, 4);
-    let picks = selections(&ck, &log, 3);
-    assert_eq!(
-        picks.len(),
-        5,
-        "camera frames at 0, 0.5, .. 3.5 s; 2 s of future up to 2 s"
-    );
-    let s = plan_log(&ck, &log, None, 3).unwrap();
-    assert_eq!(s.samples, 5);
-    let (input, output) = (topics_of(&log), topics_of(&s.out));
-    for (topic, want) in &input {
+    for pose_only in [false, true] {
+        let log = dir.join(if pose_only {
+            "pose-only.mcap"
+        } else {
+            "NuScenes-v1.0-mini-scene-0061.mcap"
+        });
+        write_nuscenes_like(&log, 4, pose_only);
+        let picks = selections(&ck, &log, 3);
         assert_eq!(
-            output.get(topic),
-            Some(want),
-            "{topic} differs in the output"
+            picks.len(),
+            5,
+            "camera frames at 0, 0.5, .. 3.5 s; 2 s of future up to 2 s"
         );
-    }
-    assert_eq!(output.len(), input.len() + 3);
-    let sel = &output[topics::SELECTED].4;
-    assert_eq!(
-        sel.iter().map(|m| m.1).collect::<Vec<_>>(),
-        picks.iter().map(|p| p.0).collect::<Vec<_>>()
-    );
-    for (m, (_, _, poses)) in sel.iter().zip(&picks) {
-        let m = fm::PosesInFrame::decode(&m.3[..]).unwrap();
-        let got: Vec<f32> = m
-            .poses
-            .iter()
-            .map(|p| p.position.unwrap().x as f32)
-            .collect();
-        let want: Vec<f32> = poses.chunks_exact(3).map(|p| p[0]).collect();
-        assert_eq!(got, want);
+        let s = plan_log(&ck, &log, None, 3).unwrap();
+        assert_eq!(s.samples, 5);
+        let (input, output) = (topics_of(&log), topics_of(&s.out));
+        for (topic, want) in &input {
+            assert_eq!(
+                output.get(topic),
+                Some(want),
+                "{topic} differs in the output"
+            );
+        }
+        assert_eq!(output.len(), input.len() + 3);
+        let sel = &output[topics::SELECTED].4;
+        assert_eq!(
+            sel.iter().map(|m| m.1).collect::<Vec<_>>(),
+            picks.iter().map(|p| p.0).collect::<Vec<_>>()
+        );
+        let frame = if pose_only { "map" } else { "base_link" };
+        let t0 = 1_600_000_000_000_000_000u64;
+        for ((m, (t, _, poses)), u) in sel.iter().zip(&picks).zip(&output[topics::PROPOSALS].4) {
+            let m = fm::PosesInFrame::decode(&m.3[..]).unwrap();
+            assert_eq!(m.frame_id, frame);
+            // the ego drives along x at 5 m/s, heading 0: world = ego position + plan
+            let ego_x = if pose_only {
+                5.0 * (t - t0) as f64 * 1e-9
+            } else {
+                0.0
+            };
+            for (p, want) in m.poses.iter().zip(poses.chunks_exact(3)) {
+                let pos = p.position.unwrap();
+                assert!(
+                    (pos.x - ego_x - want[0] as f64).abs() < 1e-4
+                        && (pos.y - want[1] as f64).abs() < 1e-4,
+                    "{frame}: {pos:?} vs {want:?} from x {ego_x}"
+                );
+            }
+            let u = fm::SceneUpdate::decode(&u.3[..]).unwrap();
+            for e in &u.entities {
+                assert_eq!(e.frame_id, frame);
+                let origin = e.lines[0].pose.as_ref().and_then(|p| p.position);
+                let x = origin.map_or(0.0, |o| o.x);
+                assert!(
+                    (x - ego_x).abs() < 1e-4,
+                    "{frame}: lines drawn from {origin:?}"
+                );
+            }
+        }
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -2,7 +2,7 @@
 //! and selection score, and the proposal the model selects.
 use crate::autodiff::Graph;
 use crate::data::loader::HostBatch;
-use crate::data::Trajectory;
+use crate::data::{Pose2, Trajectory};
 use crate::eval::from_flat;
 use crate::model::planner::{selection_score, sigmoid, SUBSCORES};
 use crate::model::Model;
@@ -13,6 +13,8 @@ use crate::Result;
 pub struct SamplePlan {
     pub timestamp_ns: u64,
     pub scene: String,
+    /// The sample's ego pose in the log's world frame.
+    pub ego_pose: Pose2,
     /// The last head's proposals, in the sample's ego frame.
     pub proposals: Vec<Trajectory>,
     /// Per proposal: sigmoid of the scorer's logits, in `SUBSCORES` order.
@@ -39,6 +41,7 @@ pub fn plan_batch(model: &Model, hb: &HostBatch) -> Result<Vec<SamplePlan>> {
         .map(|((s, (selected, _)), (l, p))| SamplePlan {
             timestamp_ns: s.timestamp_ns,
             scene: s.scene.clone(),
+            ego_pose: s.ego.pose,
             proposals: p
                 .chunks_exact(t3)
                 .map(|f| from_flat(f, cfg.pose_dt))

@@ -9,7 +9,7 @@ pub use copy::CopyCounts;
 pub use infer::SamplePlan;
 
 use crate::data::loader::make_batch;
-use crate::data::mcap::open_samples;
+use crate::data::mcap::{open_samples, PoseFrame};
 use crate::eval::{check_fits, load_planner};
 use crate::train::data;
 use crate::{Error, Result};
@@ -45,19 +45,20 @@ pub fn default_out(input: &Path) -> PathBuf {
 }
 
 /// Plan every sample of `input` (log-time order, batches of `batch`) with the checkpoint's
-/// planner, in memory.
+/// planner, in memory; also the frame the log's ego pose comes in (`ego` when it names none).
 pub fn plan_samples(
     ck_path: &Path,
     input: &Path,
     batch: usize,
     bar: &indicatif::ProgressBar,
-) -> Result<Vec<SamplePlan>> {
+) -> Result<(Vec<SamplePlan>, PoseFrame)> {
     let (cfg, model) = load_planner(ck_path)?;
     let lc = data::loader_config(&cfg, batch.max(1), false);
     let origin = input.display().to_string();
     let mut plans = Vec::new();
     let mut pending = Vec::with_capacity(lc.batch_size);
-    let mut samples = open_samples(input, &data::read_options(&cfg))?.peekable();
+    let mut stream = open_samples(input, &data::read_options(&cfg))?;
+    let mut samples = stream.by_ref().peekable();
     while let Some(s) = samples.next() {
         let s = s?;
         check_fits(&s, &cfg, &origin)?;
@@ -71,7 +72,8 @@ pub fn plan_samples(
     if plans.is_empty() {
         return Err(Error::Data(format!("{origin}: no samples to plan")));
     }
-    Ok(plans)
+    let frame = stream.report().pose_frames.values().next().cloned();
+    Ok((plans, frame.unwrap_or_else(|| PoseFrame::Ego("ego".into()))))
 }
 
 /// Plan `input` and write `out` (default `default_out`): the log with the `topics` added.
@@ -95,11 +97,11 @@ pub fn plan_log(
         )));
     }
     let bar = crate::progress::bar(None, "plan samples");
-    let plans = plan_samples(ck_path, input, batch, &bar)?;
+    let (plans, frame) = plan_samples(ck_path, input, batch, &bar)?;
     bar.set_message(format!("writing {}", out.display()));
     let mut added = Vec::with_capacity(plans.len() * 3);
     for p in &plans {
-        added.extend(topics::messages(p)?);
+        added.extend(topics::messages(p, &frame)?);
     }
     let bytes = std::fs::read(input)
         .map_err(|e| Error::Data(format!("{}: cannot read: {e}", input.display())))?;

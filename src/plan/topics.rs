@@ -1,7 +1,11 @@
-//! The topics `ntr plan` adds, at each sample's log time, in the sample's `ego` frame.
+//! The topics `ntr plan` adds, at each sample's log time, in the log's own ego frame (`ego`
+//! in ntr logs, `base_link` in nuScenes-to-MCAP ones), or, for a log whose ego pose is only a
+//! pose in a world frame, in that frame, placed with the sample's ego pose.
 use super::copy::{NewChannel, NewMessage};
 use super::infer::SamplePlan;
-use crate::data::mcap::{poses_in_frame, proposals_update, proto_schema, timestamp};
+use crate::data::mcap::PoseFrame;
+use crate::data::mcap::{pose3, poses_in_frame, proposals_update, proto_schema, timestamp};
+use crate::data::{Pose2, Trajectory};
 use crate::model::planner::SUBSCORES;
 use crate::{Error, Result};
 use foxglove::messages as fm;
@@ -53,17 +57,50 @@ fn brightness(scores: &[f32]) -> Vec<f64> {
     scores.iter().map(|&s| ((s - best) as f64).exp()).collect()
 }
 
-/// The three messages of one sample, on `channels()`.
-pub fn messages(p: &SamplePlan) -> Result<Vec<NewMessage>> {
+/// `tr` (in the frame of `ego`) in the frame `ego` is given in.
+fn to_world(ego: Pose2, tr: &Trajectory) -> Trajectory {
+    let (s, c) = ego.heading.sin_cos();
+    Trajectory {
+        dt: tr.dt,
+        poses: tr
+            .poses
+            .iter()
+            .map(|p| Pose2 {
+                x: ego.x + c * p.x - s * p.y,
+                y: ego.y + s * p.x + c * p.y,
+                heading: crate::geom::wrap(ego.heading + p.heading),
+            })
+            .collect(),
+    }
+}
+
+/// The three messages of one sample, on `channels()`, in `frame` (see the module docs).
+pub fn messages(p: &SamplePlan, frame: &PoseFrame) -> Result<Vec<NewMessage>> {
     let (t, ts) = (p.timestamp_ns, timestamp(p.timestamp_ns));
-    let selected = poses_in_frame(&p.proposals[p.selected], ts);
-    let update = proposals_update(
+    let chosen = &p.proposals[p.selected];
+    let mut selected = match frame {
+        PoseFrame::Ego(_) => poses_in_frame(chosen, ts),
+        PoseFrame::World(_) => poses_in_frame(&to_world(p.ego_pose, chosen), ts),
+    };
+    let mut update = proposals_update(
         &p.proposals,
         &p.scores,
         &brightness(&p.scores),
         p.selected,
         ts,
     );
+    let (PoseFrame::Ego(name) | PoseFrame::World(name)) = frame;
+    selected.frame_id = name.clone();
+    for e in &mut update.entities {
+        e.frame_id = name.clone();
+        if let PoseFrame::World(_) = frame {
+            // the lines' points stay in the ego frame, drawn from the ego pose
+            let q = p.ego_pose;
+            for l in &mut e.lines {
+                l.pose = Some(pose3(q.x as f64, q.y as f64, 0.0, q.heading));
+            }
+        }
+    }
     let scores: Vec<Scores> = p
         .subscores
         .iter()

@@ -13,10 +13,11 @@ pub use msgs::{
     EgoStateMsg, ExtrinsicsMsg, GeometryMsg, PoseMsg, RaterMsg, RatersMsg, TrajectoryMsg,
 };
 pub use reader::{
-    camera_name, mcap_files, open_samples, ReadOptions, ReadReport, SampleStream, TopicStats,
+    camera_name, mcap_files, open_samples, PoseFrame, ReadOptions, ReadReport, SampleStream,
+    TopicStats,
 };
 pub use viz::{agent_height, colorize_mask, MASK_PALETTE};
-pub(crate) use viz::{poses_in_frame, proposals_update};
+pub(crate) use viz::{pose3, poses_in_frame, proposals_update};
 pub(crate) use writer::{mcap_options, proto_schema, timestamp};
 pub use writer::{Compression, SampleWriter, WriterOptions};
 

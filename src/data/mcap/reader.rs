@@ -78,6 +78,19 @@ pub struct ReadReport {
     pub warnings: Vec<String>,
     /// Per topic (all files together).
     pub topics: BTreeMap<String, TopicStats>,
+    /// Per file, the frame its ego pose comes in (`ntr plan` draws its plans there).
+    pub pose_frames: BTreeMap<PathBuf, PoseFrame>,
+}
+
+/// Where a log's ego pose lives, as the log names it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum PoseFrame {
+    /// An ego frame that a transform from the world places (`ego` in ntr logs, `base_link`
+    /// in nuScenes-to-MCAP ones): plans can be drawn in it as they are.
+    Ego(String),
+    /// No ego frame, only the ego pose in this world frame (a `PoseInFrame` on `/pose` in
+    /// `map`, say): plans have to be placed in it with the sample's pose.
+    World(String),
 }
 
 impl ReadReport {
@@ -747,6 +760,10 @@ impl FileReader {
                     return Err(self.err(&topic, t, "NaN or infinite value in pose"));
                 }
                 if !EGO_FRAMES.contains(&p.frame_id.as_str()) {
+                    report
+                        .pose_frames
+                        .entry(self.path.clone())
+                        .or_insert_with(|| PoseFrame::World(p.frame_id.clone()));
                     self.frame_poses.0.insert(
                         t,
                         Pose2 {
@@ -785,6 +802,10 @@ impl FileReader {
                     }
                     let parent_is_ego = EGO_FRAMES.contains(&tr.parent_frame_id.as_str());
                     if EGO_FRAMES.contains(&tr.child_frame_id.as_str()) && !parent_is_ego {
+                        if !matches!(report.pose_frames.get(&self.path), Some(PoseFrame::Ego(_))) {
+                            let f = PoseFrame::Ego(tr.child_frame_id.clone());
+                            report.pose_frames.insert(self.path.clone(), f);
+                        }
                         self.tf_poses.0.insert(
                             t,
                             Pose2 {

@@ -95,7 +95,7 @@ pub fn yaw_quat(h: f32) -> fm::Quaternion {
     }
 }
 
-fn pose3(x: f64, y: f64, z: f64, heading: f32) -> fm::Pose {
+pub(crate) fn pose3(x: f64, y: f64, z: f64, heading: f32) -> fm::Pose {
     fm::Pose {
         position: Some(fm::Vector3 { x, y, z }),
         orientation: Some(yaw_quat(heading)),
