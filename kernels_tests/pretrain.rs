@@ -59,7 +59,7 @@ fn pretraining_lowers_the_loss_and_loads_through_the_backbone_path() {
     let data = dataset("load");
     let out = data.join("backbone.safetensors");
     let cfg = config();
-    let s = pretrain(&cfg, &out, 24, Some(&data), false).unwrap();
+    let s = pretrain(&cfg, &out, 24, Some(&data), false, None).unwrap();
     assert_eq!(s.steps, 24);
     let losses = logged_losses(&log_path(&out));
     assert_eq!(losses.len(), 24);
@@ -128,8 +128,66 @@ fn zero_steps_is_an_error() {
     ntr::device::gpu();
     let cfg = config();
     let out = std::env::temp_dir().join("ntr-pretrain-zero.safetensors");
-    let msg = pretrain(&cfg, &out, 0, None, false)
+    let msg = pretrain(&cfg, &out, 0, None, false, None)
         .unwrap_err()
         .to_string();
     assert!(msg.contains("--steps"), "{msg}");
+}
+
+/// Ctrl-C in `ntr pretrain` finishes the step under way, writes the backbone of the steps
+/// done (it used to write nothing) and exits 0.
+#[test]
+fn ctrl_c_writes_the_backbone_of_the_steps_done() {
+    let data = dataset("ctrlc");
+    let config = data.join("tiny.toml");
+    std::fs::write(&config, config_toml()).unwrap();
+    let out = data.join("backbone.safetensors");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_ntr"))
+        .args(["pretrain", "--steps", "100000", "--config"])
+        .arg(&config)
+        .arg("--data")
+        .arg(&data)
+        .arg("--out")
+        .arg(&out)
+        .env("NTR_QUIET", "1")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let log = log_path(&out);
+    let started = std::time::Instant::now();
+    while std::fs::read_to_string(&log).map_or(0, |t| t.lines().count()) < 2 {
+        assert!(
+            started.elapsed().as_secs() < 300,
+            "no pretraining step logged in 300 s"
+        );
+        assert!(child.try_wait().unwrap().is_none(), "pretrain exited early");
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    let sent = std::process::Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(sent.success());
+    let done = child.wait_with_output().unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&done.stdout),
+        String::from_utf8_lossy(&done.stderr),
+    );
+    assert!(done.status.success(), "{stdout}{stderr}");
+    let steps = logged_losses(&log).len();
+    assert!(steps >= 2, "{steps} steps logged");
+    assert!(
+        stdout.contains(&format!("interrupted after {steps} of 100000 steps")),
+        "{stdout}"
+    );
+    let ck = Checkpoint::load(&out).unwrap();
+    assert_eq!(ck.names().len(), 5 + 2 * 14 + 2);
+    assert!(ck.names().iter().all(|n| is_backbone(n)));
+    let _ = std::fs::remove_dir_all(&data);
+}
+
+/// `config()` as a TOML file for the command line (its data is given with `--data`).
+fn config_toml() -> String {
+    config().to_toml()
 }

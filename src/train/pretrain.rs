@@ -19,6 +19,8 @@ use serde_json::json;
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Instant;
 
 /// Steps of `ntr pretrain` when `--steps` is not given (about 4 minutes of the small preset
@@ -56,8 +58,11 @@ pub struct PretrainSummary {
     /// Training loss (mean BCE per patch and category) of the first and last step.
     pub first_loss: f32,
     pub last_loss: f32,
+    /// Stopped early (Ctrl-C): `steps` were done, the backbone written, no validation run.
+    pub interrupted: bool,
     /// Validation loss of the pretrained predictor and of the constant predictor that says
-    /// every category's mean training fraction everywhere (None without a val split).
+    /// every category's mean training fraction everywhere (None without a val split or when
+    /// interrupted).
     pub val_loss: Option<f32>,
     pub baseline_val_loss: Option<f32>,
     pub ms_per_step: f64,
@@ -231,13 +236,15 @@ pub fn log_path(out: &Path) -> PathBuf {
 /// Pretrain `cfg`'s backbone for `steps` steps (batch `cfg.train.batch_size`, AdamW with
 /// `cfg.train`'s hyper-parameters and warm-up + cosine schedule, seed `cfg.train.seed`) on
 /// the train split of `data` (else the config's, else the embedded dataset) and write it to
-/// `out`.
+/// `out`. Once `stop` is set (Ctrl-C in `ntr pretrain`) the step under way finishes, the
+/// backbone of the steps done is written and validation is skipped.
 pub fn pretrain(
     cfg: &Config,
     out: &Path,
     steps: usize,
     data: Option<&Path>,
     progress: bool,
+    stop: Option<&AtomicBool>,
 ) -> Result<PretrainSummary> {
     if steps == 0 {
         return Err(Error::Config("pretrain: --steps must be at least 1".into()));
@@ -261,11 +268,15 @@ pub fn pretrain(
     let (mut first_loss, mut last_loss) = (f32::NAN, f32::NAN);
     let (mut step, mut epoch, mut samples) = (0, 0, 0usize);
     let started = Instant::now();
-    while step < steps {
+    let stopped = || stop.is_some_and(|s| s.load(Ordering::SeqCst));
+    'epochs: while step < steps {
         let mut any = false;
         for hb in train.epoch(epoch) {
             if step >= steps {
                 break;
+            }
+            if stopped() {
+                break 'epochs;
             }
             let hb = hb?;
             any = true;
@@ -321,9 +332,10 @@ pub fn pretrain(
         }
         epoch += 1;
     }
-    let ms_per_step = started.elapsed().as_secs_f64() * 1e3 / steps as f64;
+    let interrupted = step < steps;
+    let ms_per_step = started.elapsed().as_secs_f64() * 1e3 / step.max(1) as f64;
     let (val_loss, baseline_val_loss) = match &val {
-        Some(vl) => {
+        Some(vl) if !interrupted => {
             let (o, b) = validate(&pt, vl, &means.means())?;
             writeln!(
                 log,
@@ -333,7 +345,7 @@ pub fn pretrain(
             .map_err(Error::Io)?;
             (Some(o), Some(b))
         }
-        None => (None, None),
+        _ => (None, None),
     };
     let tensors = backbone_tensors(&pt.encoder);
     let (hp, wp) = cfg.model.grid();
@@ -341,10 +353,15 @@ pub fn pretrain(
     let meta = HashMap::from([(POS_EMBED_GRID_KEY.to_string(), format!("{hp}x{wp}"))]);
     write_f32_safetensors(out, &tensors, &meta)?;
     if let Some(b) = &bar {
-        b.finish_with_message(format!("done: loss {first_loss:.4} -> {last_loss:.4}"));
+        if interrupted {
+            b.abandon_with_message(format!("stopped at step {step}; wrote {}", out.display()));
+        } else {
+            b.finish_with_message(format!("done: loss {first_loss:.4} -> {last_loss:.4}"));
+        }
     }
     Ok(PretrainSummary {
-        steps,
+        steps: step,
+        interrupted,
         first_loss,
         last_loss,
         val_loss,
@@ -363,7 +380,36 @@ pub fn run(args: &PretrainArgs) -> Result<i32> {
     }
     cfg.train.lr = args.lr;
     cfg.validate()?;
-    let s = pretrain(&cfg, &args.out, args.steps, args.data.as_deref(), true)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    // Ctrl-C: finish the step, write the backbone, exit 0 (a second Ctrl-C kills as usual)
+    let _ = ctrlc::set_handler(move || {
+        if flag.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!("\nntr: Ctrl-C: writing the backbone after this step");
+    });
+    let s = pretrain(
+        &cfg,
+        &args.out,
+        args.steps,
+        args.data.as_deref(),
+        true,
+        Some(&stop),
+    )?;
+    if s.interrupted {
+        println!(
+            "pretrain: interrupted after {} of {} steps, train loss {:.4} -> {:.4}; wrote {} backbone tensors to {} (log {})",
+            s.steps,
+            args.steps,
+            s.first_loss,
+            s.last_loss,
+            s.tensors,
+            args.out.display(),
+            s.log.display()
+        );
+        return Ok(0);
+    }
     let val = match (s.val_loss, s.baseline_val_loss) {
         (Some(o), Some(b)) => {
             format!("; val loss {o:.4} (constant mean-fraction predictor {b:.4})")
