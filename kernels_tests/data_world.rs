@@ -619,8 +619,11 @@ fn turns_at_intersections_get_their_command_on_both_sides() {
                 s.ego.command, want,
                 "seed {seed} sample {i}: the expert turns {turn} deg"
             );
-            let sc =
-                pdm::score_proposals(s.geometry.as_ref().unwrap(), &s.ego, &[s.expert.clone()]);
+            let sc = pdm::score_proposals(
+                s.geometry.as_ref().unwrap(),
+                &s.ego,
+                std::slice::from_ref(&s.expert),
+            );
             assert_eq!(
                 (sc[0].nc, sc[0].dac, sc[0].ddc),
                 (1.0, 1.0, 1.0),

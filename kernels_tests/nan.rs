@@ -189,7 +189,7 @@ fn image_token_and_loss_kernels_propagate_nan() {
         .iter()
         .map(|v| v + 0.5)
         .collect::<Vec<f32>>();
-    img[h * wd + 1 * wd + 5] = NAN;
+    img[h * wd + wd + 5] = NAN;
     let imgs = up(&img, &[1, c, h, wd]);
     let norm = pe::normalize_chw(&imgs, &pe::IMAGENET).unwrap();
     check("normalize_chw", &norm.to_vec(), |i| i == h * wd + wd + 5);
