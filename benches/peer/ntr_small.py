@@ -304,7 +304,8 @@ def reconstruct(P, m, scene, omega):
 
 
 def losses(P, m, batch, teacher_z, omega, reconstructs, drop=None, scorer_input=None):
-    """Every loss term of ntr-model.md "Losses" (dict of scalars) and P_last."""
+    """Every loss term of ntr-model.md "Losses" (dict of scalars), P_last and, with
+    reconstruction, (z_hat, target) of the L1 term (None without)."""
     images = batch["images"]
     bsz, v = images.shape[:2]
     omega_mask = None
@@ -324,12 +325,35 @@ def losses(P, m, batch, teacher_z, omega, reconstructs, drop=None, scorer_input=
     L["score"] = sum(L[f"score_{k}"] for k in SUBSCORES)
     L["plan"] = L["traj"] + L["score"]
     L["total"] = L["plan"]
+    rec = None
     if reconstructs:
         z_hat = reconstruct(P, m, scene, omega)
         target = torch.gather(teacher_z, 1, omega[..., None].expand(-1, -1, teacher_z.shape[2]))
         L["rec"] = (z_hat - target).abs().mean()
         L["total"] = L["plan"] + m["lambda_rec"] * L["rec"]
-    return L, last
+        rec = (z_hat, target)
+    return L, last, rec
+
+
+def l1_kink_allowance(P, keys, z_hat, target, lam, tol):
+    """Per parameter, how far the gradient may differ because of the L1 term's kinks: an
+    element with |z_hat - z*| under `tol` (the two implementations' forward agreement) may
+    take the other sign in ntr, which moves the gradient by 2 lam / N |d z_hat_i / d theta|.
+    A trained state (`ntr grad-dump --checkpoint`) has a few such elements; a fresh one none.
+    Returns ({key: allowance tensor}, number of such elements)."""
+    d = (z_hat - target).detach()
+    near = (d.abs() < tol).nonzero().tolist()
+    allow = {k: torch.zeros_like(P[k], dtype=torch.float64) for k in keys}
+    n = z_hat.numel()
+    for idx in near[:256]:
+        gs = torch.autograd.grad(z_hat[tuple(idx)], [P[k] for k in keys], retain_graph=True,
+                                 allow_unused=True)
+        for k, g in zip(keys, gs):
+            if g is not None:
+                allow[k] += (2.0 * lam / n) * g.detach().double().abs()
+    if len(near) > 256:
+        raise SystemExit(f"check: {len(near)} L1 elements within {tol:.1e} of their target")
+    return allow, len(near)
 
 
 def lr_at(base, step, total):
@@ -460,12 +484,26 @@ def check(args):
         report(rows, "teacher latents", {"z": teacher_z.reshape(bt["teacher_z"].shape)},
                {"z": batch["teacher_z"]}, args.tol_forward, 1e-6)
         omega = bt["omega"].reshape(bsz * v, -1)
-    L, last = losses(P, m, bt, teacher_z, omega, reconstructs, scorer_input=bt["scorer_input"])
+        # the losses from the dump's own teacher latents (checked just above), so that the
+        # gradients' L1 signs do not hang on the teacher's f32 rounding
+        teacher_z = bt["teacher_z"].reshape(teacher_z.shape)
+    L, last, rec = losses(P, m, bt, teacher_z, omega, reconstructs, scorer_input=bt["scorer_input"])
     report(rows, "proposals (P_last)", {"p": last}, {"p": batch["scorer_input"]}, args.tol_forward, 1e-6)
     report(rows, "loss terms", L, {k: loss_ref[k].reshape(()) for k in LOSS_TERMS if k in loss_ref},
            args.tol_forward, 1e-6)
+    allow, kinks = ({}, 0)
+    if rec is not None:
+        z_hat, target = rec
+        tol = args.tol_forward * max(target.abs().max().item(), 1e-30)
+        keys = [k for k in grads if k not in no_grad]
+        allow, kinks = l1_kink_allowance(P, keys, z_hat, target, m["lambda_rec"], tol)
     L["total"].backward()
     got = {k: (P[k].grad if P[k].grad is not None else torch.zeros_like(P[k])) for k in grads}
+    if kinks:
+        print(f"{'':<22} ({kinks} rec elements at an L1 kink: their sign may differ, allowed for)")
+        for k, a in allow.items():
+            diff = got[k].double() - grads[k].double()
+            got[k] = grads[k].double() + diff.sign() * (diff.abs() - a).clamp_min(0)
     report(rows, "gradients", got, grads, args.tol_grad, 1e-6)
     for k in sorted(no_grad):
         if P[k].grad is not None and P[k].grad.abs().max() > 0:
@@ -558,7 +596,7 @@ def bench(args):
             omega = score.topk(msk, -1).indices.sort(-1).values
             with torch.no_grad():
                 _, teacher_z = encoder(teacher, m, batch["images"])
-        L, _ = losses(P, m, batch, teacher_z, omega, reconstructs, drop)
+        L, _, _ = losses(P, m, batch, teacher_z, omega, reconstructs, drop)
         t1 = time.perf_counter()
         opt.zero_grad(set_to_none=True)
         L["total"].backward()
