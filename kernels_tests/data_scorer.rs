@@ -395,6 +395,22 @@ fn navsim_scorer_normalises_progress_against_the_expert() {
         (1.0, 1.0, 1.0, 1.0, 1.0)
     );
     assert!((own.pdms - 1.0).abs() < 1e-6);
+    assert!(
+        own.track_error < 0.01,
+        "a cruise is driven as drawn: {}",
+        own.track_error
+    );
+    // headings that do not fit the motion: the car follows them off the drawn line
+    let mut jitter = expert.clone();
+    for (i, p) in jitter.poses.iter_mut().enumerate() {
+        p.heading = if i % 2 == 0 { 0.3 } else { -0.3 };
+    }
+    let j = navsim(&g, &e, &expert, &jitter);
+    assert!(
+        j.track_error > 0.3,
+        "jittering headings: track error {}",
+        j.track_error
+    );
     // ~40 m of the expert's progress
     let r = pdm::Scorer::new(&g, &e, &expert).reference_progress();
     assert!((r - 40.0).abs() < 0.5, "reference progress {r}");

@@ -88,7 +88,7 @@ fn run_adamw(o: AdamW, scale: Option<f64>, seed: u64) {
     let ts = scale.map(|v| upload(&[v], &[1]));
     for t in 1..=5u32 {
         let mut opt = o;
-        opt.lr = optim::warmup_cosine_lr(o.lr, t, 2, 6);
+        opt.lr = ntr::train::optimizer::lr_at(o.lr, t as usize - 1, 6);
         let grads: Vec<Vec<f64>> = SIZES.iter().map(|&n| rng.vec(n, 1.0)).collect();
         let tg: Vec<Tensor> = grads.iter().map(|g| upload(g, &[g.len()])).collect();
         let list: Vec<_> = (0..SIZES.len())
@@ -139,22 +139,31 @@ fn adamw_skips_the_step_on_a_non_finite_scale() {
     s.check("AdamW with a NaN grad scale leaves everything as it was");
 }
 
+/// The one schedule training uses (`train::optimizer::lr_at`): 100 steps warm up over 10.
 #[test]
 fn warmup_cosine_schedule() {
-    let lr = |t| optim::warmup_cosine_lr(2e-4, t, 10, 110) as f64;
+    let lr = |s| ntr::train::optimizer::lr_at(2e-4, s, 100) as f64;
     assert_close(
         "warm-up",
-        &[lr(1), lr(5), lr(10)],
+        &[lr(0), lr(4), lr(9)],
         &[2e-5, 1e-4, 2e-4],
         1e-12,
         1e-6,
     );
     assert_close(
         "cosine",
-        &[lr(60), lr(110), lr(200)],
-        &[1e-4, 0.0, 0.0],
+        &[lr(10), lr(55), lr(100)],
+        &[2e-4, 1e-4, 0.0],
         1e-12,
         1e-6,
+    );
+    // one step of warm-up at least, and a schedule of one step is its base
+    assert_close(
+        "short",
+        &[ntr::train::optimizer::lr_at(1.0, 0, 1) as f64],
+        &[1.0],
+        1e-12,
+        0.0,
     );
 }
 

@@ -13,6 +13,7 @@ use crate::autodiff::Graph;
 use crate::checkpoint::Checkpoint;
 use crate::data::loader::HostBatch;
 use crate::data::{Pose2, Sample, Trajectory};
+use crate::metrics::ade::{displacements, mean_displacement};
 use crate::metrics::auc::auc;
 use crate::metrics::pdm::{self, PdmScores};
 use crate::metrics::rfs;
@@ -68,6 +69,8 @@ pub struct PdmMeans {
     pub ep: f64,
     pub comfort: f64,
     pub pdms: f64,
+    /// `PdmScores::track_error`: how far the simulated course strays from the drawn poses (m).
+    pub track_error: f64,
 }
 
 /// One planner's scores over the evaluated samples.
@@ -202,7 +205,7 @@ impl Acc {
         sc: Option<&PdmScores>,
         second_idx: &[usize],
     ) -> Result<Vec<f32>> {
-        let d = displacements(traj, &s.expert);
+        let d = displacements(&traj.poses, &s.expert.poses);
         for (acc, &k) in self.ade_at.iter_mut().zip(second_idx) {
             *acc += mean(&d[..=k]);
         }
@@ -225,6 +228,7 @@ impl Acc {
             p.ep += sc.ep as f64;
             p.comfort += sc.c as f64;
             p.pdms += sc.pdms as f64;
+            p.track_error += sc.track_error as f64;
             self.pdm_n += 1;
         }
         Ok(horizons)
@@ -253,6 +257,7 @@ impl Acc {
                 ep: p.ep / m,
                 comfort: p.comfort / m,
                 pdms: p.pdms / m,
+                track_error: p.track_error / m,
             },
             pdm_samples: self.pdm_n,
         }
@@ -261,15 +266,6 @@ impl Acc {
 
 fn mean(v: &[f64]) -> f64 {
     v.iter().sum::<f64>() / v.len().max(1) as f64
-}
-
-/// L2 distance per pose between two trajectories of the same length.
-fn displacements(a: &Trajectory, b: &Trajectory) -> Vec<f64> {
-    a.poses
-        .iter()
-        .zip(&b.poses)
-        .map(|(p, q)| ((p.x - q.x) as f64).hypot((p.y - q.y) as f64))
-        .collect()
 }
 
 /// Indices of the poses at whole seconds (pose k is at (k + 1) dt), and those seconds.
@@ -394,7 +390,7 @@ impl Evaluation {
                 }
             }
             self.selected[*sel] += 1;
-            let ade = |j: usize| mean(&displacements(&set[j], &s.expert));
+            let ade = |j: usize| mean_displacement(&set[j].poses, &s.expert.poses);
             let min_ade = (0..n)
                 .min_by(|&a, &b| ade(a).total_cmp(&ade(b)))
                 .unwrap_or(0);

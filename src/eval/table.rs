@@ -15,7 +15,7 @@ pub fn render(r: &EvalReport) -> String {
         );
     }
     for h in [
-        "ADE", "FDE", "RFS", "PDMS", "NC", "DAC", "DDC", "TTC", "EP", "C",
+        "ADE", "FDE", "RFS", "PDMS", "NC", "DAC", "DDC", "TTC", "EP", "C", "track",
     ] {
         head.push(format!("{h:>7}"));
     }
@@ -35,6 +35,7 @@ pub fn render(r: &EvalReport) -> String {
             p.ttc,
             p.ep,
             p.comfort,
+            p.track_error,
         ] {
             cells.push(format!("{v:>7.3}"));
         }
@@ -42,7 +43,7 @@ pub fn render(r: &EvalReport) -> String {
     }
     let _ = writeln!(
         out,
-        "PDMS 0-100 (as NAVSIM reports it, on simulated courses; the JSON keeps 0-1), its sub-scores 0-1; ADE/FDE in m; RFS 0-10"
+        "PDMS 0-100 (as NAVSIM reports it, on simulated courses; the JSON keeps 0-1), its sub-scores 0-1; ADE/FDE in m; RFS 0-10; track: simulated course vs drawn poses (m)"
     );
     out += &scorer_lines(&r.scorer, &r.selection);
     let _ = writeln!(

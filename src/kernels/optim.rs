@@ -109,18 +109,6 @@ impl AdamW {
     }
 }
 
-/// Linear warm-up over `warmup` steps then cosine to 0 at `total`: the lr for step t >= 1.
-pub fn warmup_cosine_lr(base_lr: f32, t: u32, warmup: u32, total: u32) -> f32 {
-    let (t, w, n) = (t as f64, warmup as f64, total.max(1) as f64);
-    let lr = if t <= w {
-        t / w.max(1.0)
-    } else {
-        let progress = ((t - w) / (n - w).max(1.0)).min(1.0);
-        0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
-    };
-    (base_lr as f64 * lr) as f32
-}
-
 /// teacher = mu * teacher + (1 - mu) * online for every pair, in place.
 pub fn ema_update(teacher: &[&Tensor], online: &[&Tensor], mu: f32) -> Result<()> {
     const OP: &str = "ema_update";

@@ -18,3 +18,17 @@ pub fn ade(pred: &[Pose2], gt: &[Pose2], dt: f32, horizon_s: f32) -> f32 {
         .sum();
     sum / n as f32
 }
+
+/// L2 distance (m) per pose between two trajectories' poses (as many as the shorter has).
+pub fn displacements(pred: &[Pose2], gt: &[Pose2]) -> Vec<f64> {
+    pred.iter()
+        .zip(gt)
+        .map(|(p, g)| ((p.x - g.x) as f64).hypot((p.y - g.y) as f64))
+        .collect()
+}
+
+/// The mean of `displacements`: ADE over all poses (0 for none).
+pub fn mean_displacement(pred: &[Pose2], gt: &[Pose2]) -> f64 {
+    let d = displacements(pred, gt);
+    d.iter().sum::<f64>() / d.len().max(1) as f64
+}

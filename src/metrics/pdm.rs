@@ -74,6 +74,10 @@ pub struct PdmScores {
     /// Raw progress along the route (m).
     pub progress: f32,
     pub red_light: bool,
+    /// How far the simulated course strays from the drawn poses: the mean distance at the
+    /// poses' times (m; `Scorer` only, 0 for trajectories scored as drawn). A trajectory a
+    /// car can drive as drawn has a small one (the benchmark's expert: 0.13 m).
+    pub track_error: f32,
 }
 
 /// Is a collision with `agent` at ego box `ego` (moving at `speed`) the ego's fault?
@@ -413,7 +417,22 @@ impl<'a> Scorer<'a> {
     }
 
     pub fn score(&self, traj: &Trajectory) -> PdmScores {
-        self.score_states(&simulate(traj, self.ego))
+        let states = simulate(traj, self.ego);
+        let per = traj.dt / SIM_DT;
+        let gap: f32 = traj
+            .poses
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let k = (((i + 1) as f32 * per).round() as usize).min(states.len() - 1);
+                let q = states[k].pose;
+                (p.x - q.x).hypot(p.y - q.y)
+            })
+            .sum();
+        PdmScores {
+            track_error: gap / traj.poses.len().max(1) as f32,
+            ..self.score_states(&states)
+        }
     }
 
     /// Score simulated states (`sim::simulate` of a proposal from this sample's ego).

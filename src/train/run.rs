@@ -14,6 +14,7 @@ use crate::autodiff::{DropSeed, Graph};
 use crate::checkpoint::Checkpoint;
 use crate::data::loader::HostBatch;
 use crate::device::gpu;
+use crate::metrics::ade::mean_displacement;
 use crate::model::{
     planner, targets, Arm, Config, Model, ModelBatch, OmegaTensors, LOSS_TERMS, SUBSCORES,
 };
@@ -360,22 +361,14 @@ pub struct StepPlanning {
 impl StepPlanning {
     fn of(cfg: &crate::model::ModelConfig, hb: &HostBatch, l: &crate::model::Losses) -> Self {
         let (n, t) = (cfg.proposals, cfg.poses);
-        let ade = |b: usize, j: usize| {
-            let p = &l.scorer_input[(b * n + j) * t * 3..(b * n + j + 1) * t * 3];
-            let gt = &hb.expert[b * t * 3..(b + 1) * t * 3];
-            (0..t)
-                .map(|i| {
-                    ((p[i * 3] - gt[i * 3]) as f64).hypot((p[i * 3 + 1] - gt[i * 3 + 1]) as f64)
-                })
-                .sum::<f64>()
-                / t as f64
-        };
+        let sets = targets::proposal_sets(&l.scorer_input, n, t, cfg.pose_dt);
         let batch = hb.batch.max(1);
         let (mut selected_ade, mut min_ade) = (0.0, 0.0);
-        for b in 0..hb.batch {
+        for (b, (set, s)) in sets.iter().zip(&hb.samples).enumerate() {
+            let ade = |j: usize| mean_displacement(&set[j].poses, &s.expert.poses);
             let sel = planner::select(&l.logits[b * n * 6..(b + 1) * n * 6], &cfg.select_weights);
-            selected_ade += ade(b, sel);
-            min_ade += (0..n).map(|j| ade(b, j)).fold(f64::INFINITY, f64::min);
+            selected_ade += ade(sel);
+            min_ade += (0..n).map(ade).fold(f64::INFINITY, f64::min);
         }
         let k = crate::model::SUBSCORES.len();
         let auc = (0..k)
