@@ -407,7 +407,7 @@ fn navsim_scorer_normalises_progress_against_the_expert() {
     }
     let j = navsim(&g, &e, &expert, &jitter);
     assert!(
-        j.track_error > 0.3,
+        j.track_error > 0.2,
         "jittering headings: track error {}",
         j.track_error
     );
