@@ -56,6 +56,9 @@ fn thread_cpu_ms() -> f64 {
         .map_or(f64::NAN, |ns| ns / 1e6)
 }
 
+/// Kernels by shape printed (and kept in the JSON) per case.
+const TOP: usize = 15;
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
@@ -92,9 +95,9 @@ fn main() {
         ("small 2 cameras".to_string(), views(2), 8),
     ];
     println!(
-        "{:<18} {:>5} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>8} {:>7} {:>7} {:>8}  fwd/targets/bwd/opt ms",
+        "{:<18} {:>5} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>8} {:>7} {:>7} {:>8} {:>8}  fwd/targets/bwd/opt ms",
         "case", "batch", "eval ms", "teach ms", "step ms", "busy ms", "idle %", "host %", "kernels",
-        "gaps %", "submit", "peak MiB"
+        "gaps %", "submit", "peak MiB", "first ms"
     );
     for (name, cfg, b) in cases {
         let name = name.as_str();
@@ -110,6 +113,25 @@ fn main() {
         let (params, trainable) = (count(model.params()), count(model.trainable()));
         let hb = batch(&cfg, b);
         let gb = hb.upload().expect("upload");
+        let mut split = (0.0, 0.0, 0.0, 0.0);
+        let mut clock = Default::default();
+        let mut step = 0;
+        g.reset_peak_memory();
+        let mut one_step = || {
+            let before = g.host_clock();
+            let (terms, gn, s) = train_step(&cfg, &model, &mut opt, &hb, step, 1e-4).expect("step");
+            let _ = (terms[0].1.item(), gn.item());
+            clock = g.host_clock().since(&before);
+            split = s;
+            step += 1;
+        };
+        // the first training step of the case, before anything else of it ran: in the first
+        // case this is the cold start (every pipeline compiled; the driver's and ntr's
+        // pipeline caches as this machine has them)
+        let t = Instant::now();
+        one_step();
+        g.sync();
+        let first_step_ms = t.elapsed().as_secs_f64() * 1e3;
         let time = |f: &mut dyn FnMut()| {
             f(); // warm-up (pipeline compilation)
             let v: Vec<f64> = (0..3)
@@ -136,21 +158,8 @@ fn main() {
                 .expect("teacher");
             drop(z);
         });
-        let mut split = (0.0, 0.0, 0.0, 0.0);
-        let mut clock = Default::default();
-        let mut step = 0;
-        g.reset_peak_memory();
-        let mut one_step = || {
-            let before = g.host_clock();
-            let (terms, gn, s) = train_step(&cfg, &model, &mut opt, &hb, step, 1e-4).expect("step");
-            let _ = (terms[0].1.item(), gn.item());
-            clock = g.host_clock().since(&before);
-            split = s;
-            step += 1;
-        };
-        // a warm-up (pipeline compilation), then (wall, GPU busy, host thread CPU) ms of
-        // each timed step, busy from per-submit timestamps of that same step
-        one_step();
+        // (wall, GPU busy, host thread CPU) ms of each timed step, busy from per-submit
+        // timestamps of that same step
         let runs: Vec<(f64, f64, f64)> = (0..3)
             .map(|_| {
                 g.sync();
@@ -177,16 +186,21 @@ fn main() {
         let (_, peak) = g.tensor_memory();
         // one more step with per-kernel GPU timestamps: the kernels' share of the step
         let mut phases: Vec<(&'static str, f64)> = Vec::new();
+        let mut top: Vec<serde_json::Value> = Vec::new();
+        let mut families: Vec<serde_json::Value> = Vec::new();
         let (kernels_ms, span_ms) = if g.start_profile() {
             let (terms, _, _) = train_step(&cfg, &model, &mut opt, &hb, step, 1e-4).expect("step");
             let _ = terms[0].1.item();
             let p = g.take_profile();
-            // NTR_PROFILE=1: the profiled step's kernels, by descending time
+            // the profiled step by op family and its top kernels by shape; NTR_PROFILE=1 also
+            // every kernel variant by descending time
+            p.print_summary(TOP);
             if std::env::var("NTR_PROFILE").is_ok_and(|v| v != "0") {
-                let n: u64 = p.rows.iter().map(|r| r.1).sum();
-                println!("    {n} dispatches, {:.1} ms", p.kernels_ms());
+                println!("    every kernel variant:");
                 p.print_rows();
             }
+            top = p.shapes.iter().take(TOP).map(|r| r.json()).collect();
+            families = p.families.iter().map(|r| r.json()).collect();
             phases = p.phases.clone();
             (p.kernels_ms(), p.span_ms)
         } else {
@@ -196,7 +210,7 @@ fn main() {
         let submit_ms = clock.submit_s * 1e3;
         let peak_mib = peak as f64 / (1 << 20) as f64;
         println!(
-            "{name:<18} {b:>5} {eval_ms:>8.1} {teacher_ms:>8.1} {step_ms:>8.1} {busy_ms:>8.1} {idle_pct:>6.1}% {cpu_pct:>6.1}% {kernels_ms:>8.1} {gaps_pct:>6.1}% {submit_ms:>7.1} {peak_mib:>8.1}  {:.0}/{:.1}/{:.0}/{:.0} ({} submits)",
+            "{name:<18} {b:>5} {eval_ms:>8.1} {teacher_ms:>8.1} {step_ms:>8.1} {busy_ms:>8.1} {idle_pct:>6.1}% {cpu_pct:>6.1}% {kernels_ms:>8.1} {gaps_pct:>6.1}% {submit_ms:>7.1} {peak_mib:>8.1} {first_step_ms:>8.0}  {:.0}/{:.1}/{:.0}/{:.0} ({} submits)",
             split.0, split.1, split.2, split.3, clock.submits
         );
         let line = serde_json::json!({
@@ -207,6 +221,7 @@ fn main() {
             "submit_ms": submit_ms, "wait_ms": clock.wait_s * 1e3, "submits": clock.submits,
             "peak_tensor_mib": peak_mib, "parameters": params, "trainable": trainable,
             "forward_ms": split.0, "targets_ms": split.1, "backward_ms": split.2, "optimizer_ms": split.3,
+            "first_step_ms": first_step_ms, "top_kernels": top, "families": families,
             "phases_ms": phases.iter().map(|(k, v)| (k.to_string(), *v)).collect::<std::collections::BTreeMap<_, _>>(),
         });
         // the profiled step's kernel time by part, and the host's score targets

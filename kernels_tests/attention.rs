@@ -2,7 +2,8 @@
 //! default on CPU adapters; CI reruns this file with NTR_ATTN_SCORES=0 for the fused kernel):
 //! fused multi-head attention against a plain f64 softmax-attention reference
 //! (per head, full score matrix) for self- and cross-attention, Tq != Tk, sizes that are not
-//! multiples of the tiles, head dims 8, 20, 64, 7 and 256, with and without a key mask (and a
+//! multiples of the tiles (and key counts the scores path pads), head dims 8, 20, 64, 7 and
+//! 256, with and without a key mask (and a
 //! batch whose keys are all masked); backward against central finite differences of the
 //! reference (sampled coordinates) and against its analytic gradient; packed qkv against the
 //! unpacked op; determinism; shape errors.
@@ -239,6 +240,18 @@ fn scores_path_shapes() {
     check(case(3, 40, 64, 2, 16), true, true, 13);
 }
 
+/// Tk not a multiple of 4 with Dh one: on CPU adapters the scores path pads the keys with
+/// zero rows that the score kernels never attend (the reconstruction decoder's 33 queries,
+/// 2 heads of 64, are the model's case), masked and not; 7 batch entries go in chunks under
+/// `.ci/test`'s NTR_ATTN_SCORE_BYTES=50000. The packed form is checked in
+/// `packed_matches_unpacked`.
+#[test]
+fn padded_keys_shapes() {
+    check(case(2, 33, 33, 2, 64), false, true, 15);
+    check(case(7, 10, 13, 2, 8), true, true, 16);
+    check(case(1, 4, 1, 1, 4), false, true, 17);
+}
+
 #[test]
 fn self_attention_odd_sizes() {
     check(case(2, 67, 67, 2, 8), false, true, 1);
@@ -340,7 +353,11 @@ fn pack(q: &[f64], k: &[f64], v: &[f64], d: usize) -> Vec<f64> {
 
 #[test]
 fn packed_matches_unpacked() {
-    for (c, masked) in [(case(2, 37, 37, 3, 8), false), (case(2, 9, 9, 2, 20), true)] {
+    for (c, masked) in [
+        (case(2, 37, 37, 3, 8), false),
+        (case(2, 9, 9, 2, 20), true),
+        (case(3, 33, 33, 2, 16), true),
+    ] {
         let mut rng = Rng::new(13);
         let x = inputs(&mut rng, c, masked);
         let w = c.width();

@@ -46,8 +46,9 @@ fn blocks(cfg: &VitConfig) -> Vec<Block> {
     blocks
 }
 
-/// `t` tokens: 7 runs the fused attention kernel, a multiple of 4 the scores path that CPU
-/// adapters use (`Tuning::attn_scores`; head dim 8).
+/// `t` tokens: on CPU adapters (`Tuning::attn_scores`; head dim 8) a multiple of 4 runs the
+/// scores path as it is and 7 runs it with the keys padded to 8; with NTR_ATTN_SCORES=0
+/// (`.ci/test` reruns this file so) both run the fused attention kernel.
 fn check(train_base: bool, t: usize) {
     let cfg = tiny(train_base);
     let blocks = blocks(&cfg);

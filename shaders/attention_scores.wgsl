@@ -1,7 +1,8 @@
 // Attention through materialized scores, for CPU adapters (kernels::attention_scores): the
 // products are matmuls; S = Q K^T [rows = B*H*Tq, Tk] comes from the matmul and these turn it into
 // probabilities in place. TEX = 1 reads S (and dP) from flat texture copies: on llvmpipe a texel
-// fetch is ~8x cheaper than a storage-buffer load. Tk % 4 == 0 (the host checks).
+// fetch is ~8x cheaper than a storage-buffer load. Tk % 4 == 0 (the host pads other key
+// counts with zero keys and says how many are real: `valid`).
 //
 // scores_softmax:  P = softmax_rows(scale S) over unmasked keys, LSE per row (-inf and P = 0
 //                  for a row with no unmasked key).
@@ -16,6 +17,9 @@ struct ScoreParams {
     scale: f32,
     // global index of this call's first row (calls may cover a chunk of the batch)
     row0: u32,
+    // keys 0..valid are keys (the mask has `valid` entries per batch entry); columns
+    // valid..tk are padding to a multiple of 4, never attended
+    valid: u32,
 }
 @group(0) @binding(0) var<uniform> sp: ScoreParams;
 @group(0) @binding(1) var sc_tex: texture_2d<f32>;
@@ -58,11 +62,15 @@ fn hsum(v: vec4<f32>) -> f32 {
 
 // Which of keys 4 j4 .. 4 j4 + 3 of batch entry b are attended.
 fn keys_ok4(b: u32, j4: u32) -> vec4<bool> {
+    let j = vec4<u32>(j4 * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
+    let real = j < vec4<u32>(sp.valid);
     if (sp.has_mask == 0u) {
-        return vec4<bool>(true);
+        return real;
     }
-    let i = b * sp.tk + j4 * 4u;
-    return vec4<bool>(sc_mask[i] != 0u, sc_mask[i + 1u] != 0u, sc_mask[i + 2u] != 0u, sc_mask[i + 3u] != 0u);
+    // padding columns read the row's last mask entry (and are not attended anyway)
+    let i = vec4<u32>(b * sp.valid) + min(j, vec4<u32>(sp.valid - 1u));
+    let m = vec4<bool>(sc_mask[i.x] != 0u, sc_mask[i.y] != 0u, sc_mask[i.z] != 0u, sc_mask[i.w] != 0u);
+    return real & m;
 }
 
 fn score_row(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> u32 {

@@ -14,6 +14,7 @@ pub use adapter::{choose_adapter, enumerate_adapters, parse_backends, DeviceOpti
 pub use pool::{PoolFigures, PooledBuffer, PooledTexture, DEFAULT_IDLE_LIMIT, FLAT_TEXELS};
 pub use recorder::{
     split_groups, Access, BufSlice, HostClock, Kernel, KernelProfile, Params, PhaseGuard, Resource,
+    Work, WorkRow,
 };
 pub use timer::GpuTimer;
 

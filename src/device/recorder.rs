@@ -152,9 +152,11 @@ struct Profile {
     set: wgpu::QuerySet,
     resolve: wgpu::Buffer,
     readback: wgpu::Buffer,
-    /// Kernel and phase of each pass recorded since the last submit.
-    labels: Vec<(String, &'static str)>,
+    /// Kernel, phase and work of each pass recorded since the last submit.
+    labels: Vec<(String, &'static str, Work)>,
     totals: std::collections::BTreeMap<String, (u64, f64)>,
+    /// Per (kernel, shape): dispatches, ms, FLOPs, bytes.
+    shapes: std::collections::BTreeMap<(String, String), (u64, f64, f64, f64)>,
     /// GPU ms per phase (`Gpu::phase`).
     phases: std::collections::BTreeMap<&'static str, f64>,
     /// Sum over submits of first pass begin to last pass end: the GPU's busy time, gaps
@@ -165,10 +167,58 @@ struct Profile {
 
 const PROFILE_PASSES: u32 = 2048;
 
+/// What one dispatch computes, for profiles (`Gpu::note_work`): its shape in words, its
+/// floating-point operations (0 when it is memory-bound) and the bytes it reads and writes.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Work {
+    pub shape: String,
+    pub flops: f64,
+    pub bytes: f64,
+}
+
+/// One row of a profile by shape or by family.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct WorkRow {
+    /// The kernel ("family.entry variant") or the family.
+    pub kernel: String,
+    /// The shape (empty for a family row).
+    pub shape: String,
+    pub dispatches: u64,
+    pub ms: f64,
+    pub flops: f64,
+    pub bytes: f64,
+}
+
+impl WorkRow {
+    /// GFLOP/s when the row counted FLOPs, else GB/s, with its unit.
+    pub fn rate(&self) -> (f64, &'static str) {
+        if self.ms <= 0.0 {
+            (0.0, "")
+        } else if self.flops > 0.0 {
+            (self.flops / self.ms / 1e6, "GFLOP/s")
+        } else {
+            (self.bytes / self.ms / 1e6, "GB/s")
+        }
+    }
+
+    /// A JSON object for bench logs.
+    pub fn json(&self) -> serde_json::Value {
+        let (rate, unit) = self.rate();
+        serde_json::json!({
+            "kernel": self.kernel, "shape": self.shape, "count": self.dispatches,
+            "ms": (self.ms * 1000.0).round() / 1000.0, "rate": (rate * 100.0).round() / 100.0, "unit": unit,
+        })
+    }
+}
+
 /// What `Gpu::take_profile` returns.
 pub struct KernelProfile {
     /// (kernel, dispatches, total ms), by descending time.
     pub rows: Vec<(String, u64, f64)>,
+    /// The same time per (kernel, shape) with FLOPs and bytes, by descending time.
+    pub shapes: Vec<WorkRow>,
+    /// Per op family (the WGSL file), by descending time.
+    pub families: Vec<WorkRow>,
     /// (phase, total ms) of the kernels recorded under each `Gpu::phase`, in name order.
     pub phases: Vec<(&'static str, f64)>,
     /// Sum over submits of first kernel start to last kernel end: the rows' sum plus the
@@ -180,6 +230,31 @@ impl KernelProfile {
     /// The kernels' summed GPU time.
     pub fn kernels_ms(&self) -> f64 {
         self.rows.iter().map(|r| r.2).sum()
+    }
+
+    /// Print the op families, then the `top` kernels by shape (dispatches, ms, GFLOP/s or
+    /// GB/s, share of the kernels' time), indented, for benches and `ntr train`.
+    pub fn print_summary(&self, top: usize) {
+        let total = self.kernels_ms();
+        let n: u64 = self.rows.iter().map(|r| r.1).sum();
+        println!("    {n} dispatches, {total:.1} ms of kernels; by op family:");
+        let line = |r: &WorkRow, name: &str| {
+            let (rate, unit) = r.rate();
+            println!(
+                "    {name:<78} {:>5} x {:>8.3} ms {:>9.2} ms {:>5.1}% {rate:>7.2} {unit}",
+                r.dispatches,
+                r.ms / r.dispatches.max(1) as f64,
+                r.ms,
+                100.0 * r.ms / total
+            );
+        };
+        for r in &self.families {
+            line(r, &r.kernel);
+        }
+        println!("    top {top} kernels by shape:");
+        for r in self.shapes.iter().take(top) {
+            line(r, &format!("{} {}", r.kernel, r.shape));
+        }
     }
 
     /// Print the rows (kernel, dispatches x ms each, total, share), indented, for benches.
@@ -222,6 +297,7 @@ impl Profile {
             ),
             labels: Vec::new(),
             totals: Default::default(),
+            shapes: Default::default(),
             phases: Default::default(),
             span_ms: 0.0,
             period_ns: queue.get_timestamp_period() as f64,
@@ -240,8 +316,13 @@ impl Profile {
             if let (Some(first), Some(last)) = (ticks.first(), ticks.last()) {
                 self.span_ms += last.saturating_sub(*first) as f64 * self.period_ns / 1e6;
             }
-            for ((label, phase), t) in self.labels.drain(..).zip(ticks.chunks(2)) {
+            for ((label, phase, work), t) in self.labels.drain(..).zip(ticks.chunks(2)) {
                 let ms = t[1].saturating_sub(t[0]) as f64 * self.period_ns / 1e6;
+                let e = self.shapes.entry((label.clone(), work.shape)).or_default();
+                e.0 += 1;
+                e.1 += ms;
+                e.2 += work.flops;
+                e.3 += work.bytes;
                 let e = self.totals.entry(label).or_default();
                 e.0 += 1;
                 e.1 += ms;
@@ -385,7 +466,12 @@ impl Drop for PhaseGuard<'_> {
 
 thread_local! {
     static THREAD_DISPATCHES: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+    /// The work of the calling thread's next dispatch (`Gpu::note_work`).
+    static NOTE: std::cell::RefCell<Option<Work>> = const { std::cell::RefCell::new(None) };
 }
+
+/// Whether any profile is on (so that wrappers skip describing their work otherwise).
+static PROFILING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 /// Split `n` workgroups over x and y so that neither exceeds the per-dimension limit.
 /// Kernels recover the linear index as `wg.x + wg.y * num_workgroups.x`.
@@ -581,8 +667,9 @@ impl Gpu {
                 .filter(|(n, _)| !matches!(*n, "TM" | "TN" | "WGX" | "WGY" | "WG"))
                 .map(|(n, v)| format!(" {n}={v}"))
                 .collect();
+            let work = NOTE.with(|n| n.borrow_mut().take()).unwrap_or_default();
             prof.labels
-                .push((format!("{}.{}{variant}", k.family, k.entry), phase));
+                .push((format!("{}.{}{variant}", k.family, k.entry), phase, work));
             i
         });
         let Recorder {
@@ -708,6 +795,29 @@ impl Gpu {
         out
     }
 
+    /// Describe the calling thread's next dispatch for the profile (`start_profile`): `f`
+    /// runs only while a profile is on, so describing costs nothing otherwise. A second
+    /// note before that dispatch replaces the first; `keep_note` leaves one in place.
+    pub fn note_work(&self, f: impl FnOnce() -> Work) {
+        if PROFILING.load(std::sync::atomic::Ordering::Relaxed) {
+            let w = f();
+            NOTE.with(|n| *n.borrow_mut() = Some(w));
+        }
+    }
+
+    /// Like `note_work`, but only when no note is pending (a generic default a caller's
+    /// more precise note overrides).
+    pub fn note_default(&self, f: impl FnOnce() -> Work) {
+        if PROFILING.load(std::sync::atomic::Ordering::Relaxed) {
+            NOTE.with(|n| {
+                let mut n = n.borrow_mut();
+                if n.is_none() {
+                    *n = Some(f());
+                }
+            });
+        }
+    }
+
     /// Start summing GPU time per kernel (needs timestamp queries; false without them).
     pub fn start_profile(&self) -> bool {
         if !self.has_timestamps() {
@@ -719,6 +829,7 @@ impl Gpu {
             Profile::new(&self.device, &self.queue)
         };
         self.rec.lock().unwrap().profile = Some(profile);
+        PROFILING.store(true, std::sync::atomic::Ordering::Relaxed);
         true
     }
 
@@ -782,7 +893,42 @@ impl Gpu {
     pub fn take_profile(&self) -> KernelProfile {
         self.sync();
         let prof = self.rec.lock().unwrap().profile.take();
+        PROFILING.store(false, std::sync::atomic::Ordering::Relaxed);
+        NOTE.with(|n| n.borrow_mut().take());
         let span_ms = prof.as_ref().map_or(0.0, |p| p.span_ms);
+        let mut shapes: Vec<WorkRow> = prof
+            .as_ref()
+            .map(|p| {
+                p.shapes
+                    .iter()
+                    .map(|((k, s), &(n, ms, flops, bytes))| WorkRow {
+                        kernel: k.clone(),
+                        shape: s.clone(),
+                        dispatches: n,
+                        ms,
+                        flops,
+                        bytes,
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        shapes.sort_by(|a, b| b.ms.total_cmp(&a.ms));
+        let mut fams: std::collections::BTreeMap<String, WorkRow> = Default::default();
+        for r in &shapes {
+            let fam = r.kernel.split('.').next().unwrap_or("").to_string();
+            let e = fams.entry(fam.clone()).or_insert_with(|| WorkRow {
+                kernel: fam,
+                ..Default::default()
+            });
+            e.dispatches += r.dispatches;
+            e.ms += r.ms;
+            e.bytes += r.bytes;
+            e.flops += r.flops;
+        }
+        let mut families: Vec<WorkRow> = fams.into_values().collect();
+        // a family with any FLOP-counting kernel reports GFLOP/s over all its time (matmul's
+        // bias gradient included), so it is a lower bound
+        families.sort_by(|a, b| b.ms.total_cmp(&a.ms));
         let phases = prof
             .as_ref()
             .map(|p| p.phases.iter().map(|(k, v)| (*k, *v)).collect())
@@ -798,6 +944,8 @@ impl Gpu {
         rows.sort_by(|a, b| b.2.total_cmp(&a.2));
         KernelProfile {
             rows,
+            shapes,
+            families,
             phases,
             span_ms,
         }

@@ -1,7 +1,7 @@
 //! Batched matmul with either operand transposed, optional bias and accumulation, and its
 //! backward (two more matmuls plus the bias column sum).
 use super::texture_copy;
-use crate::device::{gpu, BufSlice, Params, PooledTexture, Resource, FLAT_TEXELS};
+use crate::device::{gpu, BufSlice, Params, PooledTexture, Resource, Work, FLAT_TEXELS};
 use crate::error::shape_err;
 use crate::kernel;
 use crate::tensor::Tensor;
@@ -285,6 +285,15 @@ pub(crate) fn product(p: &Product) -> Result<()> {
         (p.batch * p.heads) as u32,
     ];
     let bias_buf = p.bias.map_or(BufSlice::whole(&g.dummy), |b| b.slice());
+    let z = p.batch * p.heads;
+    g.note_work(|| Work {
+        shape: match z {
+            1 => format!("{m}x{n}x{k}"),
+            _ => format!("{m}x{n}x{k} x{z}"),
+        },
+        flops: 2.0 * (m * n * k * z) as f64,
+        bytes: 4.0 * (z * (m * k + k * n + m * n * (1 + p.accumulate as usize))) as f64,
+    });
     if vec4 && g.tuning.textures {
         // A and B of one buffer (q and k of a packed qkv) share one copy.
         let shared = p.a.same_storage(p.b);

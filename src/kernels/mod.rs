@@ -14,7 +14,7 @@ pub mod softmax;
 pub mod tokens;
 
 use crate::device::FLAT_TEXELS;
-use crate::device::{gpu, split_groups, Access, Kernel, Params, PooledTexture, Resource};
+use crate::device::{gpu, split_groups, Access, Kernel, Params, PooledTexture, Resource, Work};
 use crate::tensor::Tensor;
 
 /// Whether this adapter reads kernel inputs through textures (`Tuning::textures`) and `t`
@@ -68,6 +68,12 @@ pub(crate) fn launch(
             },
         )
         .collect();
+    // for profiles: the first tensor's shape and the bytes of every bound tensor
+    gpu().note_default(|| Work {
+        shape: format!("{:?}", tensors.first().map_or(&[][..], |t| t.shape())),
+        flops: 0.0,
+        bytes: tensors.iter().map(|t| 4.0 * t.numel() as f64).sum(),
+    });
     let mut defs = defines.to_vec();
     defs.push(("TEX", tex as u32));
     defs.push(("TEXW", FLAT_TEXELS));

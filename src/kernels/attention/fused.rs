@@ -90,6 +90,16 @@ fn params(
         .u(gb.off)
 }
 
+/// Describe a fused kernel's work for profiles: `per` FLOPs per (query, key, head-dim)
+/// triple (forward 4: two products; dQ 6 and dK/dV 8 with the recomputed scores).
+fn note(d: Dims, per: f64) {
+    gpu().note_work(|| crate::device::Work {
+        shape: format!("b{} h{} tq{} tk{} dh{}", d.b, d.heads, d.tq, d.tk, d.dh),
+        flops: per * (d.b * d.heads * d.tq * d.tk * d.dh) as f64,
+        bytes: 0.0,
+    });
+}
+
 /// Workgroups over (row blocks of `rows_per_wg`, heads, batch).
 fn groups(rows: usize, rows_per_wg: u32, d: Dims) -> [u32; 3] {
     [
@@ -113,6 +123,7 @@ pub(super) fn forward(
 ) {
     let defs = defines(d);
     let t = tiles(d.dh);
+    note(d, 4.0);
     gpu().dispatch(
         &ATTN_FWD,
         &defs,
@@ -180,6 +191,7 @@ pub(super) fn backward(
         stats.slice(),
     ];
     if let Some(dq) = dq {
+        note(d, 6.0);
         g.dispatch(
             &ATTN_BWD_DQ,
             &defs,
@@ -196,6 +208,7 @@ pub(super) fn backward(
         dk.unwrap_or(Operand::whole(&scratch)),
         dv.unwrap_or(Operand::whole(&scratch)),
     );
+    note(d, 8.0);
     g.dispatch(
         &ATTN_BWD_DKV,
         &defs,

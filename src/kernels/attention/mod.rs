@@ -16,12 +16,14 @@ use crate::Result;
 /// Largest supported head dim (per-invocation rows live in registers).
 pub const MAX_HEAD_DIM: usize = 256;
 
-/// A column range of a [B, T, stride] tensor: head h of it at columns off + h*Dh.
+/// A column range of a [B, T, stride] tensor: head h of it at columns off + h*Dh; `rows` is
+/// its T (rows per batch entry), which may exceed the rows an op uses (padded keys).
 #[derive(Clone, Copy)]
 pub(super) struct Operand<'a> {
     pub t: &'a Tensor,
     pub stride: usize,
     pub off: usize,
+    pub rows: usize,
 }
 
 impl<'a> Operand<'a> {
@@ -30,8 +32,70 @@ impl<'a> Operand<'a> {
             t,
             stride: t.last_dim(),
             off: 0,
+            rows: t.shape().get(1).copied().unwrap_or(0),
         }
     }
+}
+
+/// Keys padded to a multiple of 4 for the scores path (whose vec4 score rows need it): the
+/// padded dims and the chunk, when Tk is not a multiple of 4 and the scores path would take
+/// the padded shape. The padded keys are zero rows that the score kernels mask (they count
+/// only the first `Dims::tk` of the caller's keys as keys).
+fn padded_scores(d: Dims) -> Option<(Dims, usize)> {
+    if d.tk.is_multiple_of(4) {
+        return None;
+    }
+    let pd = Dims {
+        tk: d.tk.next_multiple_of(4),
+        ..d
+    };
+    scores::chunk(pd).map(|c| (pd, c))
+}
+
+/// K and V padded with zero rows (one copy when they share a buffer, e.g. a packed qkv).
+struct PaddedKv {
+    k: Tensor,
+    v: Option<Tensor>,
+    rows: usize,
+}
+
+impl PaddedKv {
+    fn new(k: Operand, v: Operand, rows: usize) -> Result<Self> {
+        Ok(PaddedKv {
+            k: pad_rows(k.t, rows)?,
+            v: match v.t.same_storage(k.t) {
+                true => None,
+                false => Some(pad_rows(v.t, rows)?),
+            },
+            rows,
+        })
+    }
+
+    /// k and v re-pointed at the padded copies (same columns).
+    fn operands<'a>(&'a self, k: Operand, v: Operand) -> (Operand<'a>, Operand<'a>) {
+        let kp = Operand {
+            t: &self.k,
+            stride: k.stride,
+            off: k.off,
+            rows: self.rows,
+        };
+        let vp = Operand {
+            t: self.v.as_ref().unwrap_or(&self.k),
+            stride: v.stride,
+            off: v.off,
+            rows: self.rows,
+        };
+        (kp, vp)
+    }
+}
+
+/// x [B, T, W] with zero rows appended to `rows` tokens.
+fn pad_rows(x: &Tensor, rows: usize) -> Result<Tensor> {
+    let [_, t, w] = *x.shape() else {
+        return shape_err("attention", format!("{:?} is not [B, T, W]", x.shape()));
+    };
+    let zeros = crate::kernels::elementwise::full(&[1, rows - t, w], 0.0)?;
+    crate::kernels::tokens::concat_tokens(&[x, &zeros])
 }
 
 #[derive(Clone, Copy)]
@@ -148,9 +212,14 @@ fn forward_raw(
     if o.numel() == 0 {
         return Ok((o, lse));
     }
-    match scores::chunk(d) {
-        Some(chunk) => scores::forward(q, k, v, d, mask, scale, &o, &lse, chunk)?,
-        None => fused::forward(q, k, v, d, mask, scale, &o, &lse),
+    if let Some(chunk) = scores::chunk(d) {
+        scores::forward(q, k, v, d, mask, scale, &o, &lse, chunk, d.tk)?;
+    } else if let Some((pd, chunk)) = padded_scores(d) {
+        let padded = PaddedKv::new(k, v, pd.tk)?;
+        let (kp, vp) = padded.operands(k, v);
+        scores::forward(q, kp, vp, pd, mask, scale, &o, &lse, chunk, d.tk)?;
+    } else {
+        fused::forward(q, k, v, d, mask, scale, &o, &lse);
     }
     Ok((o, lse))
 }
@@ -182,10 +251,25 @@ fn backward_raw(
         return Ok(());
     }
     let stats = fused::stats(q, k, v, o, lse, d_o, d, scale)?;
-    match scores::chunk(d) {
-        Some(chunk) => scores::backward(q, k, v, d_o, &stats, d, mask, scale, grads, chunk),
-        None => fused::backward(q, k, v, d_o, &stats, d, mask, scale, grads),
+    if let Some(chunk) = scores::chunk(d) {
+        return scores::backward(q, k, v, d_o, &stats, d, mask, scale, grads, chunk, d.tk);
     }
+    if let Some((pd, chunk)) = padded_scores(d) {
+        // the caller gave dK and dV `pd.tk` rows per batch entry (`key_rows`)
+        for g in grads[1..].iter().flatten() {
+            assert_eq!(g.rows, pd.tk, "attention: padded key gradients");
+        }
+        let padded = PaddedKv::new(k, v, pd.tk)?;
+        let (kp, vp) = padded.operands(k, v);
+        return scores::backward(q, kp, vp, d_o, &stats, pd, mask, scale, grads, chunk, d.tk);
+    }
+    fused::backward(q, k, v, d_o, &stats, d, mask, scale, grads)
+}
+
+/// Rows per batch entry that dK and dV need for `d`: Tk, or Tk padded to a multiple of 4
+/// when the scores path pads the keys (the caller slices the real rows out).
+fn key_rows(d: Dims) -> usize {
+    padded_scores(d).map_or(d.tk, |(pd, _)| pd.tk)
 }
 
 fn scale_or_default(scale: Option<f32>, dh: usize) -> f32 {
@@ -267,10 +351,18 @@ pub fn attention_backward_needed(
     check_mask(OP, key_mask, d)?;
     check_saved(OP, saved.o, saved.lse, saved.d_o, d)?;
     let s = scale_or_default(scale, d.dh);
+    let kr = key_rows(d);
     let grads = [q, k, v]
         .iter()
         .zip(need)
-        .map(|(t, n)| n.then(|| Tensor::empty(t.shape())).transpose())
+        .enumerate()
+        .map(|(i, (t, n))| {
+            let shape = match i {
+                0 => t.shape().to_vec(),
+                _ => vec![d.b, kr, t.last_dim()],
+            };
+            n.then(|| Tensor::empty(&shape)).transpose()
+        })
         .collect::<Result<Vec<_>>>()?;
     let ops = [0, 1, 2].map(|i| grads[i].as_ref().map(Operand::whole));
     backward_raw(
@@ -285,6 +377,17 @@ pub fn attention_backward_needed(
         s,
         ops,
     )?;
+    // padded key gradients: their real rows
+    let grads = grads
+        .into_iter()
+        .enumerate()
+        .map(|(i, g)| match g {
+            Some(g) if i > 0 && kr != d.tk => {
+                crate::kernels::tokens::slice_tokens(&g, 0, d.tk).map(Some)
+            }
+            g => Ok(g),
+        })
+        .collect::<Result<Vec<_>>>()?;
     let mut it = grads.into_iter();
     Ok([0, 1, 2].map(|_| it.next().expect("three")))
 }
@@ -295,6 +398,7 @@ fn packed(t: &Tensor, d: usize) -> [Operand<'_>; 3] {
         t,
         stride: 3 * d,
         off: i * d,
+        rows: t.shape()[1],
     })
 }
 
@@ -327,7 +431,9 @@ pub fn attention_packed_backward(
     let (d, width) = packed_dims(OP, qkv, heads)?;
     check_mask(OP, key_mask, d)?;
     check_saved(OP, o, lse, d_o, d)?;
-    let dqkv = Tensor::empty(qkv.shape())?;
+    // with padded keys the gradient has their rows too (dQ fills the real ones), sliced below
+    let kr = key_rows(d);
+    let dqkv = Tensor::empty(&[d.b, kr, 3 * width])?;
     let [q, k, v] = packed(qkv, width);
     let [dq, dk, dv] = packed(&dqkv, width);
     backward_raw(
@@ -342,5 +448,8 @@ pub fn attention_packed_backward(
         scale_or_default(scale, d.dh),
         [Some(dq), Some(dk), Some(dv)],
     )?;
-    Ok(dqkv)
+    match kr == d.tk {
+        true => Ok(dqkv),
+        false => crate::kernels::tokens::slice_tokens(&dqkv, 0, d.tk),
+    }
 }

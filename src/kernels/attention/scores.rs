@@ -56,15 +56,16 @@ pub(crate) fn chunk(d: Dims) -> Option<usize> {
     ok.then(|| (limit / per_entry).clamp(1, d.b))
 }
 
-/// Head h of batch entry b0 + z of an operand with `t` rows per batch entry.
+/// Head h of batch entry b0 + z of an operand, its first `t` rows (of `op.rows` per batch
+/// entry).
 fn head_view(op: Operand, t: usize, dh: usize, b0: usize) -> View {
     View {
         rows: t,
         cols: dh,
         ld: op.stride,
-        batch_stride: t * op.stride,
+        batch_stride: op.rows * op.stride,
         head_stride: dh,
-        offset: b0 * t * op.stride + op.off,
+        offset: b0 * op.rows * op.stride + op.off,
     }
 }
 
@@ -133,11 +134,29 @@ fn per_head(
     .expect("attention views are built in range");
 }
 
+/// Describe a score kernel for profiles: `passes` row-length passes over the scores.
+fn note_rows(rows: usize, d: Dims, passes: usize) {
+    gpu().note_work(|| crate::device::Work {
+        shape: format!("{rows}x{} (b{} h{} tq{})", d.tk, d.b, d.heads, d.tq),
+        flops: 0.0,
+        bytes: (4 * passes * rows * d.tk) as f64,
+    });
+}
+
 fn tex_defines(tex: bool) -> [(&'static str, u32); 2] {
     [("TEX", tex as u32), ("TEXW", FLAT_TEXELS)]
 }
 
-fn score_params(d: Dims, rows: usize, row0: usize, scale: f32, has_mask: bool) -> Params {
+/// `valid`: keys 0..valid are keys (the key mask has `valid` entries per batch entry); the
+/// rest of the Tk score columns are padding, never attended.
+fn score_params(
+    d: Dims,
+    rows: usize,
+    row0: usize,
+    scale: f32,
+    has_mask: bool,
+    valid: usize,
+) -> Params {
     Params::new()
         .u(rows)
         .u(d.tk)
@@ -145,9 +164,10 @@ fn score_params(d: Dims, rows: usize, row0: usize, scale: f32, has_mask: bool) -
         .u(has_mask as usize)
         .f(scale)
         .u(row0)
+        .u(valid)
 }
 
-/// O [B, Tq, H*Dh] and LSE [B, H, Tq] (both preallocated).
+/// O [B, Tq, H*Dh] and LSE [B, H, Tq] (both preallocated); keys `valid..Tk` are padding.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn forward(
     q: Operand,
@@ -159,6 +179,7 @@ pub(crate) fn forward(
     o: &Tensor,
     lse: &Tensor,
     chunk: usize,
+    valid: usize,
 ) -> Result<()> {
     let g = gpu();
     let tex = Textures::new(&[q, k, v]);
@@ -178,8 +199,9 @@ pub(crate) fn forward(
             n,
             d.heads,
         );
-        let params = score_params(d, rows, b0 * d.heads * d.tq, scale, mask.is_some());
+        let params = score_params(d, rows, b0 * d.heads * d.tq, scale, mask.is_some(), valid);
         let groups = split_groups(rows.div_ceil(64) as u32);
+        note_rows(rows, d, 2);
         let s_tex = texture_copy(&s);
         let rest = [
             Resource::Buffer(BufSlice::whole(&g.dummy)),
@@ -220,7 +242,8 @@ pub(crate) fn forward(
 }
 
 /// dq, dk, dv (preallocated, possibly one packed buffer; None: not computed) from the saved
-/// stats [B*H*Tq, 2] = (LSE, rowsum(dO * O)) and dO.
+/// stats [B*H*Tq, 2] = (LSE, rowsum(dO * O)) and dO; keys `valid..Tk` are padding (their
+/// dK and dV rows come out zero).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn backward(
     q: Operand,
@@ -233,6 +256,7 @@ pub(crate) fn backward(
     scale: f32,
     [dq, dk, dv]: [Option<Operand>; 3],
     chunk: usize,
+    valid: usize,
 ) -> Result<()> {
     let g = gpu();
     let do_op = Operand::whole(d_o);
@@ -270,8 +294,9 @@ pub(crate) fn backward(
             d.heads,
         );
         // P over S, dS over dP
-        let params = score_params(d, rows, b0 * d.heads * d.tq, scale, mask.is_some());
+        let params = score_params(d, rows, b0 * d.heads * d.tq, scale, mask.is_some(), valid);
         let groups = split_groups(rows.div_ceil(64) as u32);
+        note_rows(rows, d, 4);
         let rest = [
             Resource::Buffer(s.slice()),
             Resource::Buffer(dp.slice()),
