@@ -331,12 +331,13 @@ fn frozen_inputs_skip_backward_work_matmul_tokens_patch_embed() {
 
 #[test]
 fn frozen_inputs_skip_backward_work_attention() {
-    // Tk = 8 takes the scores path on CPU adapters, Tk = 5 the fused kernel (dK and dV come
-    // from one fused kernel there, so k and v are frozen together)
+    // on CPU adapters Tk = 8 takes the scores path, Tk = 5 the same with the keys padded to
+    // 8, and head dim 3 (width 6) the fused kernel (dK and dV come from one fused kernel
+    // there, so k and v are frozen together)
     let mut rng = Rng::new(42);
-    for tk in [8, 5] {
+    for (tk, w) in [(8, 8), (5, 8), (5, 6)] {
         let mut t = |shape: &[usize]| upload(&rng.vec(shape.iter().product(), 1.0), shape);
-        let inputs = [t(&[2, 3, 8]), t(&[2, tk, 8]), t(&[2, tk, 8])];
+        let inputs = [t(&[2, 3, w]), t(&[2, tk, w]), t(&[2, tk, w])];
         let bits: Vec<u32> = (0..2 * tk).map(|i| (i % 3 != 1) as u32).collect();
         let mask = ntr::Tensor::from_u32(&bits, &[2, tk]).unwrap();
         check_frozen_skips(&inputs, &[(&[0], true), (&[1, 2], true)], &|g, v| {
@@ -347,16 +348,16 @@ fn frozen_inputs_skip_backward_work_attention() {
 
 #[test]
 fn cross_attention_with_a_key_mask_matches_finite_differences() {
-    // q, k, v gradients of Graph::attention; Tk = 8 takes the scores path on CPU adapters,
-    // Tk = 5 the fused kernel
+    // q, k, v gradients of Graph::attention; on CPU adapters Tk = 8 takes the scores path,
+    // Tk = 5 the same with padded keys, head dim 3 (width 6) the fused kernel
     let mut rng = Rng::new(43);
-    for tk in [8, 5] {
-        let q = param(&mut rng, "q", &[2, 3, 8], 1.0, true);
-        let k = param(&mut rng, "k", &[2, tk, 8], 1.0, true);
-        let v = param(&mut rng, "v", &[2, tk, 8], 1.0, true);
+    for (tk, w) in [(8, 8), (5, 8), (5, 6)] {
+        let q = param(&mut rng, "q", &[2, 3, w], 1.0, true);
+        let k = param(&mut rng, "k", &[2, tk, w], 1.0, true);
+        let v = param(&mut rng, "v", &[2, tk, w], 1.0, true);
         let bits: Vec<u32> = (0..2 * tk).map(|i| (i % 3 != 1) as u32).collect();
         let mask = ntr::Tensor::from_u32(&bits, &[2, tk]).unwrap();
-        let target = upload(&rng.vec(2 * 3 * 8, 1.0), &[2, 3, 8]);
+        let target = upload(&rng.vec(2 * 3 * w, 1.0), &[2, 3, w]);
         let forward = || {
             let g = Graph::new();
             let o = g
