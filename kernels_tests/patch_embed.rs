@@ -1,6 +1,7 @@
 //! patch_embed.wgsl + matmul: patch embedding (Conv2d, kernel = stride = P) against a direct
 //! f64 convolution; backward (dweight, dbias, dimages) against the analytic gradient and
-//! central FD (eps 1e-3) of L = sum(y * g); im2col/col2im exact; image normalisation.
+//! central FD (eps 1e-3) of L = sum(y * g); im2col/col2im exact; image normalisation, and
+//! the two in one pass (normalize_im2col: bit for bit the two kernels).
 //! Tolerances: im2col/col2im are permutations (exact); conv forward and gradients atol 1e-4
 //! rtol 1e-4 (f32 dot products of up to 3*14*14 = 588 O(0.1) terms, or sums over B*patches);
 //! normalisation atol 1e-5 rtol 1e-6 (one f32 subtract and divide, outputs up to ~2.6).
@@ -345,6 +346,59 @@ fn normalize_u8_and_f32_hwc() {
         1e-5,
         1e-6,
     );
+}
+
+/// `normalize_im2col` (the encoder's one pass) is `im2col(normalize_chw(x))` bit for bit and
+/// the f64 normalisation permuted, for patch sizes and widths that are multiples of 4 (one
+/// texel per 4 columns) and that are not (14, the ViT-S/14 patch; width 6), and a batch.
+#[test]
+fn normalize_im2col_is_normalize_then_im2col() {
+    let mut rng = Rng::new(9);
+    for (b, h, w, p) in [(2, 16, 32, 16), (1, 28, 42, 14), (3, 3, 6, 3), (1, 8, 8, 4)] {
+        let xf: Vec<f64> = rng
+            .vec(b * 3 * h * w, 0.5)
+            .iter()
+            .map(|v| v + 0.5)
+            .collect();
+        let x = upload(&xf, &[b, 3, h, w]);
+        let got = pe::normalize_im2col(&x, p, &pe::IMAGENET).unwrap();
+        let two = pe::im2col(&pe::normalize_chw(&x, &pe::IMAGENET).unwrap(), p).unwrap();
+        assert_eq!(got.shape(), two.shape());
+        let tag = format!("{b}x{h}x{w} p{p}");
+        let same = got
+            .to_vec()
+            .iter()
+            .zip(two.to_vec())
+            .all(|(a, b)| a.to_bits() == b.to_bits());
+        assert!(
+            same,
+            "normalize_im2col {tag} differs from normalize_chw + im2col"
+        );
+        // against f64: normalise (reference), then permute exactly like im2col
+        let (hp, wp) = (h / p, w / p);
+        let norm = &pe::IMAGENET;
+        let mut want = vec![0.0; b * 3 * h * w];
+        for bi in 0..b {
+            for c in 0..3 {
+                for y in 0..h {
+                    for xx in 0..w {
+                        let v = xf[((bi * 3 + c) * h + y) * w + xx];
+                        let row = (bi * hp + y / p) * wp + xx / p;
+                        let col = (c * p + y % p) * p + xx % p;
+                        want[row * 3 * p * p + col] =
+                            (v - norm.mean[c] as f64) / norm.std[c] as f64;
+                    }
+                }
+            }
+        }
+        assert_close(
+            &format!("normalize_im2col {tag}"),
+            &download(&got),
+            &want,
+            1e-5,
+            1e-6,
+        );
+    }
 }
 
 fn err(r: ntr::Result<impl Sized>) -> String {

@@ -88,3 +88,66 @@ fn normalize_hwc(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
     var stds = array<f32, 3>(np.std0, np.std1, np.std2);
     norm_out[i] = (v - means[c]) / stds[c];
 }
+
+// ---- normalise f32 CHW images in [0, 1] straight into cols (normalize_chw, then im2col) ----
+// cols[row, col] = (image[b, c, y, x] - mean[c]) / std[c], rows in patch order, columns in
+// (c, ky, kx) order. One invocation per 4 consecutive cols elements: with P and W multiples
+// of 4 they are 4 neighbouring pixels of one image row, read as one texel (one vec4 load).
+struct ColsParams {
+    n: u32, // B * C * H * W = cols elements
+    c: u32,
+    h: u32,
+    w: u32,
+    p: u32,
+    mean0: f32,
+    mean1: f32,
+    mean2: f32,
+    std0: f32,
+    std1: f32,
+    std2: f32,
+}
+@group(0) @binding(0) var<uniform> cp: ColsParams;
+
+// Image element of cols element o.
+fn image_of_col(o: u32) -> u32 {
+    let cpp = cp.c * cp.p * cp.p;
+    let row = o / cpp;
+    let col = o % cpp;
+    let kx = col % cp.p;
+    let ky = (col / cp.p) % cp.p;
+    let ch = col / (cp.p * cp.p);
+    let wp = cp.w / cp.p;
+    let hp = cp.h / cp.p;
+    let px = row % wp;
+    let py = (row / wp) % hp;
+    let b = row / (wp * hp);
+    return ((b * cp.c + ch) * cp.h + py * cp.p + ky) * cp.w + px * cp.p + kx;
+}
+
+fn channel_of_col(o: u32) -> u32 {
+    return (o % (cp.c * cp.p * cp.p)) / (cp.p * cp.p);
+}
+
+@compute @workgroup_size(WG)
+fn normalize_im2col(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let q = index(wg, lid, nwg);
+    if (4u * q >= cp.n) { return; }
+    var means = array<f32, 3>(cp.mean0, cp.mean1, cp.mean2);
+    var stds = array<f32, 3>(cp.std0, cp.std1, cp.std2);
+    if (cp.p % 4u == 0u && cp.w % 4u == 0u && 4u * q + 3u < cp.n) {
+        let ch = channel_of_col(4u * q);
+        let v = src4(image_of_col(4u * q) / 4u);
+        let out = (v - vec4<f32>(means[ch])) / vec4<f32>(stds[ch]);
+        for (var k = 0u; k < 4u; k++) {
+            dst[4u * q + k] = out[k];
+        }
+        return;
+    }
+    for (var k = 0u; k < 4u; k++) {
+        let o = 4u * q + k;
+        if (o < cp.n) {
+            let ch = channel_of_col(o);
+            dst[o] = (src(image_of_col(o)) - means[ch]) / stds[ch];
+        }
+    }
+}

@@ -135,6 +135,39 @@ impl Graph {
 impl Graph {
     /// Patch embedding (Conv2d with kernel = stride = P): images [B, C, H, W] (an input, no
     /// gradient) -> tokens [B, Hp*Wp, D] with weight [D, C, P, P] and bias [D].
+    /// `patch_embed` from the images' im2col rows `cols` [B * Np, C * P * P] (e.g.
+    /// `patch_embed::normalize_im2col`, which teacher and online share): tokens [B, Np, D].
+    pub fn patch_embed_cols(
+        &self,
+        cols: &Tensor,
+        batch: usize,
+        weight: &Var,
+        bias: &Var,
+    ) -> Result<Var> {
+        let [d, c, p, q] = *weight.shape() else {
+            return crate::error::shape_err("patch_embed", "weight must be [D, C, P, P]");
+        };
+        if p != q
+            || cols.rank() != 2
+            || cols.last_dim() != c * p * p
+            || batch == 0
+            || cols.rows() % batch != 0
+        {
+            return crate::error::shape_err(
+                "patch_embed",
+                format!(
+                    "cols {:?} of {batch} images do not fit weight {:?}",
+                    cols.shape(),
+                    weight.shape()
+                ),
+            );
+        }
+        let w2 = self.reshape(weight, &[d, c * p * p])?;
+        let x = self.input(cols);
+        let y = self.linear(&x, &w2, Some(bias))?;
+        self.reshape(&y, &[batch, cols.rows() / batch, d])
+    }
+
     pub fn patch_embed(&self, images: &Tensor, weight: &Var, bias: &Var) -> Result<Var> {
         let (iv, wv) = (images.clone(), weight.value.clone());
         Ok(self.record(

@@ -13,6 +13,12 @@ use crate::Result;
 kernel!(IM2COL, "patch_embed", "im2col", [Input, ReadWrite]);
 kernel!(COL2IM, "patch_embed", "col2im", [Input, ReadWrite]);
 kernel!(NORMALIZE, "patch_embed", "normalize_hwc", [Read, ReadWrite]);
+kernel!(
+    NORMALIZE_COLS,
+    "patch_embed",
+    "normalize_im2col",
+    [Input, ReadWrite]
+);
 
 /// Geometry of one patch embedding: images [b, c, h, w], patch p.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -226,6 +232,27 @@ pub fn normalize_hwc(x: &Tensor, norm: &ImageNorm) -> Result<Tensor> {
         [b, h, w, 3] => normalize(x, b, h, w, 0, norm),
         ref s => shape_err(OP, format!("images must be [B, H, W, 3], got {s:?}")),
     }
+}
+
+/// `im2col(normalize_chw(images, norm), p)` in one pass: the normalised patches of f32 RGB
+/// images [B, 3, H, W] in [0, 1] as rows [B * Hp * Wp, 3 * P * P] (the same numbers).
+pub fn normalize_im2col(images: &Tensor, p: usize, norm: &ImageNorm) -> Result<Tensor> {
+    const OP: &str = "normalize_im2col";
+    images.expect_dtype(OP, "images", DType::F32)?;
+    let g = Geometry::of(OP, images.shape(), p)?;
+    if g.c != 3 {
+        return shape_err(
+            OP,
+            format!("images must be [B, 3, H, W], got {:?}", images.shape()),
+        );
+    }
+    let cols = Tensor::empty(&g.cols())?;
+    let mut params = g.params();
+    for v in norm.mean.iter().chain(&norm.std) {
+        params = params.f(*v);
+    }
+    super::launch_quads(&NORMALIZE_COLS, images.numel(), params, &[images, &cols]);
+    Ok(cols)
 }
 
 /// Normalise f32 RGB images [B, 3, H, W] with values in [0, 1] (the model's input) in CHW.

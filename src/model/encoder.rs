@@ -7,7 +7,7 @@
 //! the materialized-scores attention; padding never changes the real tokens' values.
 use super::config::ModelConfig;
 use crate::autodiff::{Graph, Param, Var};
-use crate::kernels::patch_embed::{normalize_chw, IMAGENET};
+use crate::kernels::patch_embed::{normalize_im2col, IMAGENET};
 use crate::nn::vit::{Block, VitConfig};
 use crate::nn::{Init, LayerNorm, Module};
 use crate::rng::Rng;
@@ -158,6 +158,14 @@ impl Encoder {
         images: &Tensor,
         mask: Option<(&Tensor, &Param)>,
     ) -> Result<(EncoderOut, Var)> {
+        let cols = self.patch_cols(images)?;
+        self.forward_cols_traced(g, &cols, mask)
+    }
+
+    /// The ImageNet-normalised patches of images [B, V, 3, H, W] in [0, 1] as im2col rows
+    /// [B*V*Np, 3*P*P]: the patch embedding's input, which the teacher and the online encoder
+    /// share (the mask token replaces embedded patches, after this).
+    pub fn patch_cols(&self, images: &Tensor) -> Result<Tensor> {
         let [b, v, 3, h, w] = *images.shape() else {
             return crate::error::shape_err(
                 "encoder",
@@ -174,19 +182,40 @@ impl Encoder {
                 ),
             );
         }
-        let n = b * v;
-        let x = normalize_chw(&images.reshape(&[n, 3, h, w])?, &IMAGENET)?;
-        let mut tok = g.patch_embed(&x, &g.param(&self.patch_w), &g.param(&self.patch_b))?;
-        if tok.shape()[1] != self.patches {
+        let p = self.patch_w.value.shape()[2];
+        let cols = normalize_im2col(&images.reshape(&[b * v, 3, h, w])?, p, &IMAGENET)?;
+        if cols.rows() != b * v * self.patches {
             return crate::error::shape_err(
                 "encoder",
                 format!(
                     "images {h}x{w} give {} patches, the model has {}",
-                    tok.shape()[1],
+                    cols.rows() / (b * v),
                     self.patches
                 ),
             );
         }
+        Ok(cols)
+    }
+
+    /// `forward` from `patch_cols` of the images.
+    pub fn forward_cols(
+        &self,
+        g: &Graph,
+        cols: &Tensor,
+        mask: Option<(&Tensor, &Param)>,
+    ) -> Result<EncoderOut> {
+        Ok(self.forward_cols_traced(g, cols, mask)?.0)
+    }
+
+    fn forward_cols_traced(
+        &self,
+        g: &Graph,
+        cols: &Tensor,
+        mask: Option<(&Tensor, &Param)>,
+    ) -> Result<(EncoderOut, Var)> {
+        let n = cols.rows() / self.patches.max(1);
+        let mut tok =
+            g.patch_embed_cols(cols, n, &g.param(&self.patch_w), &g.param(&self.patch_b))?;
         if let Some((m, token)) = mask {
             let t = g.reshape(&g.param(token), &[self.dim])?;
             tok = g.mask_tokens(&tok, m, &t)?;

@@ -235,7 +235,9 @@ impl Model {
     ) -> Result<Losses> {
         let reconstructs = arm.reconstructs();
         let (b, v) = (batch.images.shape()[0], self.cfg.views());
-        // teacher first, on the clean images, on a graph of its own with nothing trainable
+        // teacher first, on the clean images, on a graph of its own with nothing trainable;
+        // its normalised patches are the online encoder's too
+        let mut cols = None;
         let teacher_z = match (reconstructs, &self.teacher) {
             (false, _) => None,
             (true, None) => {
@@ -246,7 +248,10 @@ impl Model {
             }
             (true, Some(t)) => {
                 let _phase = gpu().phase("teacher");
-                Some(t.forward(&Graph::new(), batch.images, None)?.patches.value)
+                let c = self.encoder.patch_cols(batch.images)?;
+                let z = t.forward_cols(&Graph::new(), &c, None)?.patches.value;
+                cols = Some(c);
+                Some(z)
             }
         };
         let omega = match (reconstructs, omega) {
@@ -262,7 +267,11 @@ impl Model {
         let mask = omega.map(|o| (&o.mask, self.mask_token.as_ref().expect("training model")));
         let enc = {
             let _phase = gpu().phase("encoder");
-            self.encoder.forward(g, batch.images, mask)?
+            let cols = match cols {
+                Some(c) => c,
+                None => self.encoder.patch_cols(batch.images)?,
+            };
+            self.encoder.forward_cols(g, &cols, mask)?
         };
         let out = {
             let _phase = gpu().phase("planner");
