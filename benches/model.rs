@@ -128,10 +128,13 @@ fn main() {
         // the first training step of the case, before anything else of it ran: in the first
         // case this is the cold start (every pipeline compiled; the driver's and ntr's
         // pipeline caches as this machine has them)
+        let (compiled0, compile_s0) = g.compile_stats();
         let t = Instant::now();
         one_step();
         g.sync();
         let first_step_ms = t.elapsed().as_secs_f64() * 1e3;
+        let (compiled, compile_s) = g.compile_stats();
+        let (compiled, compile_ms) = (compiled - compiled0, (compile_s - compile_s0) * 1e3);
         let time = |f: &mut dyn FnMut()| {
             f(); // warm-up (pipeline compilation)
             let v: Vec<f64> = (0..3)
@@ -221,7 +224,8 @@ fn main() {
             "submit_ms": submit_ms, "wait_ms": clock.wait_s * 1e3, "submits": clock.submits,
             "peak_tensor_mib": peak_mib, "parameters": params, "trainable": trainable,
             "forward_ms": split.0, "targets_ms": split.1, "backward_ms": split.2, "optimizer_ms": split.3,
-            "first_step_ms": first_step_ms, "top_kernels": top, "families": families,
+            "first_step_ms": first_step_ms, "first_step_pipelines": compiled, "first_step_compile_ms": compile_ms,
+            "top_kernels": top, "families": families,
             "phases_ms": phases.iter().map(|(k, v)| (k.to_string(), *v)).collect::<std::collections::BTreeMap<_, _>>(),
         });
         // the profiled step's kernel time by part, and the host's score targets
@@ -236,8 +240,9 @@ fn main() {
             split.1
         );
         println!(
-            "{:<18} parameters: {params} online, {trainable} trainable",
-            ""
+            "{:<18} parameters: {params} online, {trainable} trainable; first step {first_step_ms:.0} ms, of it {compile_ms:.0} ms compiling {compiled} pipelines (pipeline cache: {})",
+            "",
+            g.pipeline_cache_file().map_or("off".to_string(), |(p, n)| format!("{}, {n} bytes read", p.display()))
         );
         writeln!(out, "{line}").expect("model.jsonl");
     }

@@ -104,6 +104,12 @@ fn run(cli: Cli) -> ntr::Result<i32> {
             );
             println!("timestamp queries: {}", gpu.has_timestamps());
             println!("tuning: {:?}", gpu.tuning);
+            match gpu.pipeline_cache_file() {
+                Some((path, bytes)) => {
+                    println!("pipeline cache: {} ({bytes} bytes read)", path.display())
+                }
+                None => println!("pipeline cache: off"),
+            }
             Ok(0)
         }
         Command::GenData(args) => ntr::data::gen::run(&args),

@@ -5,6 +5,7 @@
 //! `flush` (or a download, which flushes). Dispatch parameters go into one uniform arena that
 //! is written once per submit, so a training step costs a handful of submits, not hundreds.
 mod adapter;
+mod cache;
 mod pool;
 mod recorder;
 mod timer;
@@ -183,6 +184,10 @@ pub struct Gpu {
     pub dummy: wgpu::Buffer,
     /// Compiled pipelines by (family, entry point, defines).
     pipelines: Mutex<HashMap<PipelineKey, Arc<recorder::Pipeline>>>,
+    /// Pipelines compiled in this process and the host seconds that took.
+    compiles: Mutex<(u64, f64)>,
+    /// The driver's pipeline cache, kept on disk across runs (`cache::PipelineDiskCache`).
+    pipeline_cache: Option<cache::PipelineDiskCache>,
     pool: Mutex<pool::Pool>,
     rec: Mutex<recorder::Recorder>,
     /// Mappable readback buffers by size (see `Gpu::read`).
@@ -262,7 +267,8 @@ impl Gpu {
                 info.name, limits.max_storage_buffers_per_shader_stage
             )));
         }
-        let features = adapter.features() & wgpu::Features::TIMESTAMP_QUERY;
+        let features =
+            adapter.features() & (wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::PIPELINE_CACHE);
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("ntr"),
             required_features: features,
@@ -275,6 +281,10 @@ impl Gpu {
         let api = ApiLock::for_backend(info.backend);
         let tuning = Tuning::for_adapter(&info)?;
         let rec = recorder::Recorder::new(&device, &limits, api.clone(), tuning.submit_every);
+        let pipeline_cache = features
+            .contains(wgpu::Features::PIPELINE_CACHE)
+            .then(|| cache::PipelineDiskCache::open(&device, &info))
+            .flatten();
         let dummy = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("ntr.dummy"),
             size: 16,
@@ -290,6 +300,8 @@ impl Gpu {
             limits,
             features,
             pipelines: Mutex::new(HashMap::new()),
+            compiles: Mutex::new((0, 0.0)),
+            pipeline_cache,
             pool: Mutex::new(pool::Pool::default()),
             rec: Mutex::new(rec),
             staging: Mutex::new(HashMap::new()),
@@ -307,6 +319,29 @@ impl Gpu {
 
     pub fn is_software(&self) -> bool {
         self.info.device_type == wgpu::DeviceType::Cpu
+    }
+
+    /// (pipelines compiled in this process, host seconds spent compiling them).
+    pub fn compile_stats(&self) -> (u64, f64) {
+        *self.compiles.lock().unwrap()
+    }
+
+    /// Where the driver's pipeline cache is kept across runs and its size when it was read,
+    /// None when it is off (`NTR_PIPELINE_CACHE=0`, or the adapter has no pipeline cache).
+    pub fn pipeline_cache_file(&self) -> Option<(std::path::PathBuf, usize)> {
+        self.pipeline_cache
+            .as_ref()
+            .map(|c| (c.path.clone(), c.loaded_bytes))
+    }
+
+    /// Write the pipeline cache to disk if pipelines were compiled since the last write
+    /// (atomically: a temporary file renamed over the old one). Readbacks call it, so a
+    /// training run saves after its first step's compiles; errors are reported once, not
+    /// raised (a missing cache only costs compile time).
+    pub fn save_pipeline_cache(&self) {
+        if let Some(c) = &self.pipeline_cache {
+            c.save_if_dirty();
+        }
     }
 
     pub fn has_timestamps(&self) -> bool {

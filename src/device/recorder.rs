@@ -497,6 +497,7 @@ impl Gpu {
         if let Some(p) = self.pipelines.lock().unwrap().get(&key) {
             return p.clone();
         }
+        let started = std::time::Instant::now();
         let body = super::unroll::expand(k.source, defines)
             .unwrap_or_else(|e| panic!("shaders/{}.wgsl: {e}", k.family));
         let header: String = defines
@@ -520,6 +521,7 @@ impl Gpu {
                     .create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked())
             }
         };
+        let module_s = started.elapsed().as_secs_f64();
         let mut entries = vec![wgpu::BindGroupLayoutEntry {
             binding: 0,
             visibility: wgpu::ShaderStages::COMPUTE,
@@ -575,8 +577,27 @@ impl Gpu {
                 module: &module,
                 entry_point: Some(k.entry),
                 compilation_options: Default::default(),
-                cache: None,
+                cache: self.pipeline_cache.as_ref().map(|c| &c.cache),
             });
+        if let Some(c) = &self.pipeline_cache {
+            c.mark_dirty();
+        }
+        {
+            let total = started.elapsed().as_secs_f64();
+            let mut c = self.compiles.lock().unwrap();
+            c.0 += 1;
+            c.1 += total;
+            if std::env::var("NTR_COMPILE_LOG").is_ok_and(|v| v != "0") {
+                eprintln!(
+                    "ntr: compiled {}.{} {} in {:.0} ms (shader module {:.0} ms)",
+                    k.family,
+                    k.entry,
+                    key.2,
+                    total * 1e3,
+                    module_s * 1e3
+                );
+            }
+        }
         let p = Arc::new(Pipeline { pipeline, layout });
         self.pipelines.lock().unwrap().insert(key, p.clone());
         p
@@ -792,6 +813,8 @@ impl Gpu {
         drop(api);
         self.rec.lock().unwrap().clock.wait_s += waited;
         self.staging.lock().unwrap().insert(cap, staging);
+        // pipelines compiled since the last readback go to the disk cache
+        self.save_pipeline_cache();
         out
     }
 

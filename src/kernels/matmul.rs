@@ -273,7 +273,10 @@ pub(crate) fn product(p: &Product) -> Result<()> {
         .u(p.av.head_stride)
         .u(p.bv.head_stride)
         .u(p.cv.head_stride);
-    let (tm, tn) = g.tuning.mm_tile;
+    // the scalar kernel (odd shapes: a planner head's 6 or 30 columns) keeps its tile in a
+    // loop-indexed array, which llvmpipe compiles slowly for big tiles (~1 s at 32x16) and
+    // which these small products do not need
+    let (tm, tn) = if vec4 { g.tuning.mm_tile } else { SCALAR_TILE };
     let (wgx, wgy) = g.tuning.mm_workgroup;
     // narrow products get workgroups of fewer column tiles and more row tiles
     let wg_cols = wgx.min((n as u32).div_ceil(tn).next_power_of_two());
@@ -317,7 +320,7 @@ pub(crate) fn product(p: &Product) -> Result<()> {
                 Resource::Buffer(bias_buf),
                 Resource::Buffer(p.c.slice()),
             ];
-            let defines = tile_defines(p.trans_a, p.trans_b, true);
+            let defines = tile_defines(p.trans_a, p.trans_b, true, (tm, tn));
             g.dispatch_resources(&MM_TEX, &defines, &params, &res, groups);
             return Ok(());
         }
@@ -325,7 +328,7 @@ pub(crate) fn product(p: &Product) -> Result<()> {
     let kernel = if vec4 { &MM_VEC4 } else { &MM_SCALAR };
     g.dispatch(
         kernel,
-        &tile_defines(p.trans_a, p.trans_b, false),
+        &tile_defines(p.trans_a, p.trans_b, false, (tm, tn)),
         &params,
         &[p.a.slice(), p.b.slice(), bias_buf, p.c.slice()],
         groups,
@@ -333,9 +336,19 @@ pub(crate) fn product(p: &Product) -> Result<()> {
     Ok(())
 }
 
-/// The shader's compile-time constants: per-adapter tiles and the operand layouts.
-fn tile_defines(trans_a: bool, trans_b: bool, tex: bool) -> Vec<(&'static str, u32)> {
+/// Outputs per invocation of the scalar kernel.
+const SCALAR_TILE: (u32, u32) = (4, 4);
+
+/// The shader's compile-time constants: the tile and the operand layouts.
+fn tile_defines(
+    trans_a: bool,
+    trans_b: bool,
+    tex: bool,
+    tile: (u32, u32),
+) -> Vec<(&'static str, u32)> {
     let mut d = layout_defines(trans_a, trans_b).to_vec();
+    d[0].1 = tile.0;
+    d[1].1 = tile.1;
     d.extend([("TEX", tex as u32), ("TEXW", FLAT_TEXELS)]);
     d
 }
