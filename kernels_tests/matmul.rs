@@ -286,3 +286,167 @@ fn column_ranges_read_and_write_slices() {
         );
     }
 }
+
+fn gelu_ref(x: f64) -> f64 {
+    0.5 * x * (1.0 + erf_ref(x / std::f64::consts::SQRT_2))
+}
+
+fn gelu_grad_ref(x: f64) -> f64 {
+    let pdf = (-0.5 * x * x).exp() / (2.0 * std::f64::consts::PI).sqrt();
+    0.5 * (1.0 + erf_ref(x / std::f64::consts::SQRT_2)) + x * pdf
+}
+
+/// erf in f64 (Abramowitz-Stegun 7.1.26 has |error| <= 1.5e-7; this series/continued
+/// fraction is exact to ~1e-15, so the kernels' erf error is inside the tolerance).
+fn erf_ref(x: f64) -> f64 {
+    // erf(x) = 2/sqrt(pi) sum_n (-1)^n x^(2n+1) / (n! (2n+1)), enough terms for |x| <= 6
+    if x.abs() > 6.0 {
+        return x.signum();
+    }
+    let (mut term, mut sum, mut n) = (x, x, 0.0);
+    while term.abs() > 1e-17 * sum.abs().max(1e-300) {
+        n += 1.0;
+        term *= -x * x / n;
+        sum += term / (2.0 * n + 1.0);
+        if n > 400.0 {
+            break;
+        }
+    }
+    sum * 2.0 / std::f64::consts::PI.sqrt()
+}
+
+/// The fused linear epilogues (ntr::kernels::matmul::{linear_gelu, linear_scale_residual,
+/// linear_input_grad}) against f64: shapes the vec4 kernel fuses (rows not a multiple of the
+/// 32-row tile, widths multiples of 4; with texture operands and not) and shapes that fall back
+/// to the separate kernels (an output width of 6, an input width of 7). Tolerances as the
+/// matmul's (atol 1e-4 + rtol 1e-4), GELU adding its erf's 1.5e-7.
+#[test]
+fn fused_epilogues_match_f64() {
+    use ntr::kernels::matmul::{linear_gelu, linear_input_grad, linear_scale_residual};
+    let mut rng = Rng::new(21);
+    for (rows, inp, out) in [
+        (37, 20, 44),
+        (64, 128, 64),
+        (130, 64, 128),
+        (9, 12, 6),
+        (5, 7, 8),
+    ] {
+        let x = rng.vec(rows * inp, 1.0);
+        let w = rng.vec(out * inp, 0.5);
+        let b = rng.vec(out, 0.5);
+        let gamma = rng.vec(out, 1.0);
+        let r = rng.vec(rows * out, 1.0);
+        let (gx, gw, gbias, gg, gr) = (
+            upload(&x, &[rows, inp]),
+            upload(&w, &[out, inp]),
+            upload(&b, &[out]),
+            upload(&gamma, &[out]),
+            upload(&r, &[rows, out]),
+        );
+        let mut lin = mm_ref(&x, &w, rows, out, inp, false, true);
+        for (i, v) in lin.iter_mut().enumerate() {
+            *v += b[i % out];
+        }
+        let tag = format!("rows={rows} in={inp} out={out}");
+        // GELU with and without the kept pre-activation
+        for keep in [false, true] {
+            let (y, pre) = linear_gelu(&gx, &gw, Some(&gbias), keep).unwrap();
+            let want: Vec<f64> = lin.iter().map(|&v| gelu_ref(v)).collect();
+            assert_close(
+                &format!("linear_gelu {tag}"),
+                &download(&y),
+                &want,
+                1e-4,
+                1e-4,
+            );
+            assert_eq!(pre.is_some(), keep);
+            if let Some(pre) = pre {
+                assert_close(
+                    &format!("linear_gelu pre {tag}"),
+                    &download(&pre),
+                    &lin,
+                    1e-4,
+                    1e-4,
+                );
+            }
+        }
+        // LayerScale + residual
+        let y = linear_scale_residual(&gx, &gw, Some(&gbias), &gg, &gr).unwrap();
+        let want: Vec<f64> = (0..rows * out)
+            .map(|i| r[i] + gamma[i % out] * lin[i])
+            .collect();
+        assert_close(
+            &format!("linear_scale_residual {tag}"),
+            &download(&y),
+            &want,
+            1e-4,
+            1e-4,
+        );
+        // the input gradient (dY diag(gamma)) W, with and without gelu'(u)
+        let dy = rng.vec(rows * out, 1.0);
+        let u = rng.vec(rows * inp, 2.0);
+        let (gdy, gu) = (upload(&dy, &[rows, out]), upload(&u, &[rows, inp]));
+        let scaled: Vec<f64> = (0..rows * out).map(|i| dy[i] * gamma[i % out]).collect();
+        let dx = mm_ref(&scaled, &w, rows, inp, out, false, false);
+        for (ks, gelu) in [(true, false), (true, true), (false, true), (false, false)] {
+            let got = linear_input_grad(&gdy, &gw, ks.then_some(&gg), gelu.then_some(&gu)).unwrap();
+            let base = if ks {
+                dx.clone()
+            } else {
+                mm_ref(&dy, &w, rows, inp, out, false, false)
+            };
+            let want: Vec<f64> = base
+                .iter()
+                .enumerate()
+                .map(|(i, &v)| if gelu { v * gelu_grad_ref(u[i]) } else { v })
+                .collect();
+            assert_close(
+                &format!("linear_input_grad kscale={ks} gelu={gelu} {tag}"),
+                &download(&got),
+                &want,
+                1e-4,
+                1e-4,
+            );
+        }
+    }
+}
+
+/// Fused epilogues give the separate kernels' numbers: GELU and its gradient bit for bit (the
+/// same f32 operations), LayerScale + residual within one f32 rounding (the compiler may
+/// contract the multiply-add).
+#[test]
+fn fused_epilogues_match_separate_kernels() {
+    use ntr::kernels::matmul::{linear_gelu, linear_input_grad, linear_scale_residual};
+    use ntr::kernels::{elementwise as ew, tokens};
+    let mut rng = Rng::new(22);
+    let (rows, inp, out) = (70, 32, 48);
+    let t = |rng: &mut Rng, s: &[usize], scale: f64| upload(&rng.vec(s.iter().product(), scale), s);
+    let (x, w, b, g, r) = (
+        t(&mut rng, &[rows, inp], 1.0),
+        t(&mut rng, &[out, inp], 0.5),
+        t(&mut rng, &[out], 0.5),
+        t(&mut rng, &[out], 1.0),
+        t(&mut rng, &[rows, out], 1.0),
+    );
+    let spec = MatmulSpec {
+        trans_b: true,
+        bias: Some(&b),
+        ..Default::default()
+    };
+    let lin = matmul_spec(&x, &w, spec).unwrap();
+    let bits = |t: &ntr::Tensor| t.to_vec().iter().map(|v| v.to_bits()).collect::<Vec<u32>>();
+    let (y, pre) = linear_gelu(&x, &w, Some(&b), true).unwrap();
+    assert_eq!(bits(&pre.unwrap()), bits(&lin), "pre-activation");
+    assert_eq!(bits(&y), bits(&ew::gelu(&lin).unwrap()), "gelu");
+    let y = linear_scale_residual(&x, &w, Some(&b), &g, &r).unwrap();
+    let sep = ew::add(&r, &tokens::layer_scale(&lin, &g).unwrap()).unwrap();
+    assert_close("scale+residual", &download(&y), &download(&sep), 1e-6, 1e-6);
+    let dy = t(&mut rng, &[rows, out], 1.0);
+    let u = t(&mut rng, &[rows, inp], 2.0);
+    let dx = linear_input_grad(&dy, &w, None, Some(&u)).unwrap();
+    let sep = ew::gelu_backward(&u, &matmul(&dy, &w, false, false).unwrap()).unwrap();
+    assert_eq!(bits(&dx), bits(&sep), "gelu gradient");
+    let dx = linear_input_grad(&dy, &w, Some(&g), None).unwrap();
+    let sep = matmul(&tokens::layer_scale(&dy, &g).unwrap(), &w, false, false).unwrap();
+    assert_close("k-scaled", &download(&dx), &download(&sep), 1e-6, 1e-6);
+}

@@ -10,7 +10,15 @@
 // offsets of the first used element, so LoRA can add into a slice without copies.
 //
 // Host-defined constants (prepended): TM x TN outputs per invocation (TN % 4 == 0,
-// TM % 4 == 0), WGX x WGY invocations per workgroup, TA, TB, TEX, TEXW.
+// TM % 4 == 0), WGX x WGY invocations per workgroup, TA, TB, TEX, TEXW, and KS (matmul_vec4:
+// op(B)'s row k scaled by kscale[k], i.e. C = op(A) diag(kscale) op(B); a LayerScale folded
+// into the backward of the product after it).
+//
+// matmul_vec4 also has fused epilogues (p.epi, on v = acc + bias): 1 GELU, c = gelu(v), v
+// kept in aux_out when p.has_pre (the backward's input); 2 LayerScale + residual,
+// c = aux + gamma * v (gamma [N], aux the residual, C's shape); 3 GELU gradient,
+// c = v * gelu'(aux) (aux the pre-activation, C's shape). Each is the same f32 arithmetic as
+// the separate kernels (elementwise.wgsl's GELU, tokens.wgsl's layer_scale, add).
 //
 // matmul_vec4 reads A and B as vec4 along their contiguous axis and writes C as vec4 (the host
 // checks those axes are multiples of 4); matmul_scalar handles every other shape. Out-of-range rows and
@@ -41,6 +49,9 @@ struct Params {
     // column tiles per workgroup (a power of two dividing WGX * WGY): fewer than WGX for
     // narrow products (a head's 64 columns) so that no lane idles
     wg_cols: u32,
+    // fused epilogue (see the top) and whether GELU keeps its pre-activation
+    epi: u32,
+    has_pre: u32,
 }
 
 // The workgroup's WGX * WGY invocations cover wg_cols x (WGX * WGY / wg_cols) tiles.
@@ -69,6 +80,57 @@ fn block_start(z: u32, stride: u32, hstride: u32, off: u32) -> u32 {
 @group(0) @binding(2) var texb: texture_2d<f32>;
 @group(0) @binding(3) var<storage, read> bias4: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read_write> c4: array<vec4<f32>>;
+// epilogue operands (matmul_vec4): aux in C's layout (a texture copy when TEX = 1), gamma
+// [N], kscale [K], and the pre-activation out
+@group(0) @binding(5) var aux_tex: texture_2d<f32>;
+@group(0) @binding(5) var<storage, read> aux_in4: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> gamma4: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read> kscale: array<f32>;
+@group(0) @binding(8) var<storage, read_write> aux_out4: array<vec4<f32>>;
+
+const INV_SQRT_2: f32 = 0.7071067811865476;
+const INV_SQRT_2PI: f32 = 0.3989422804014327;
+
+// erf by Abramowitz and Stegun 7.1.26, exactly as elementwise.wgsl (GELU must match it).
+fn erf4(x: vec4<f32>) -> vec4<f32> {
+    let z = abs(x);
+    let t = 1.0 / (1.0 + 0.3275911 * z);
+    let poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
+    return sign(x) * (1.0 - poly * exp(-z * z));
+}
+
+fn aux4(i4: u32) -> vec4<f32> {
+//@if TEX
+    return textureLoad(aux_tex, flat(i4), 0);
+//@end
+//@if 1 - TEX
+    return aux_in4[i4];
+//@end
+}
+
+// The epilogue of one output vec4 (C vec4 index i4, column vec4 col4); v = acc + bias.
+fn epilogue(v: vec4<f32>, i4: u32, col4: u32) -> vec4<f32> {
+    switch p.epi {
+        case 1u: {
+            if (p.has_pre != 0u) {
+                aux_out4[i4] = v;
+            }
+            return 0.5 * v * (1.0 + erf4(v * INV_SQRT_2));
+        }
+        case 2u: {
+            return aux4(i4) + v * gamma4[col4];
+        }
+        case 3u: {
+            let x = aux4(i4);
+            let cdf = 0.5 * (1.0 + erf4(x * INV_SQRT_2));
+            let pdf = INV_SQRT_2PI * exp(-0.5 * x * x);
+            return v * (cdf + x * pdf);
+        }
+        default: {
+            return v;
+        }
+    }
+}
 
 
 fn store(row: u32, col: u32, cbase: u32, v: f32) {
@@ -165,6 +227,22 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@end
 //@end
 //@end
+//@if KS
+        // op(B) row k + kk scaled by kscale[k + kk] (rows past K are zero anyway)
+//@for kk in 0..4
+        let ks{kk} = kscale[min(k + {kk}u, p.k - 1u)];
+//@for j in 0..TN/4
+        let bs{kk}_{j} = bv{kk}_{j} * ks{kk};
+//@end
+//@end
+//@end
+//@if 1 - KS
+//@for kk in 0..4
+//@for j in 0..TN/4
+        let bs{kk}_{j} = bv{kk}_{j};
+//@end
+//@end
+//@end
 //@if TA
 //@for kk in 0..4
         let ka{kk} = min(k + {kk}u, p.k - 1u) * lda4;
@@ -201,7 +279,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@for c in 0..4
 //@for j in 0..TN/4
 //@for kk in 0..4
-        acc{g*4+c}_{j} = fma(vec4<f32>(av{g*4+c}[{kk}]), bv{kk}_{j}, acc{g*4+c}_{j});
+        acc{g*4+c}_{j} = fma(vec4<f32>(av{g*4+c}[{kk}]), bs{kk}_{j}, acc{g*4+c}_{j});
 //@end
 //@end
 //@end
@@ -224,7 +302,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
             if (p.accumulate != 0u) {
                 v{i}_{j} += c4[crow{i} + {j}u];
             }
-            c4[crow{i} + {j}u] = v{i}_{j};
+            c4[crow{i} + {j}u] = epilogue(v{i}_{j}, crow{i} + {j}u, n0 / 4u + {j}u);
         }
 //@end
     }

@@ -11,7 +11,7 @@ kernel!(
     MM_VEC4,
     "matmul",
     "matmul_vec4",
-    [Read, Read, Read, ReadWrite]
+    [Read, Read, Read, ReadWrite, Read, Read, Read, ReadWrite]
 );
 kernel!(
     MM_SCALAR,
@@ -24,7 +24,7 @@ kernel!(
     MM_TEX,
     "matmul",
     "matmul_vec4",
-    [Texture, Texture, Read, ReadWrite]
+    [Texture, Texture, Read, ReadWrite, Texture, Read, Read, ReadWrite]
 );
 kernel!(BIAS_BWD, "matmul", "bias_backward", [Input, ReadWrite]);
 
@@ -105,6 +105,60 @@ pub(crate) struct Product<'a> {
     /// Texture copies of A / B made earlier (`operand_texture`), reused instead of copying.
     pub a_tex: Option<&'a PooledTexture>,
     pub b_tex: Option<&'a PooledTexture>,
+    /// Work fused into the product (the vec4 kernel only: `product` returns false without
+    /// recording anything where it cannot fuse).
+    pub fused: Fused<'a>,
+}
+
+/// Work fused into a product (shaders/matmul.wgsl, matmul_vec4).
+#[derive(Clone, Copy, Default)]
+pub(crate) struct Fused<'a> {
+    pub epi: Epi<'a>,
+    /// op(B)'s row k scaled by kscale[k] ([K]): C = op(A) diag(kscale) op(B).
+    pub kscale: Option<&'a Tensor>,
+}
+
+/// An epilogue on v = acc + bias, per output element. Its tensors have C's shape (C a whole
+/// tensor, not accumulated into).
+#[derive(Clone, Copy, Default)]
+pub(crate) enum Epi<'a> {
+    #[default]
+    None,
+    /// c = gelu(v); v also into `pre`.
+    Gelu { pre: Option<&'a Tensor> },
+    /// c = residual + gamma * v, gamma [N].
+    ScaleResidual {
+        gamma: &'a Tensor,
+        residual: &'a Tensor,
+    },
+    /// c = v * gelu'(u).
+    GeluGrad { u: &'a Tensor },
+}
+
+impl Epi<'_> {
+    fn code(&self) -> usize {
+        match self {
+            Epi::None => 0,
+            Epi::Gelu { .. } => 1,
+            Epi::ScaleResidual { .. } => 2,
+            Epi::GeluGrad { .. } => 3,
+        }
+    }
+    /// The C-shaped tensor the epilogue reads.
+    fn aux_in(&self) -> Option<&Tensor> {
+        match *self {
+            Epi::ScaleResidual { residual, .. } => Some(residual),
+            Epi::GeluGrad { u } => Some(u),
+            _ => None,
+        }
+    }
+}
+
+/// A 16-byte scratch bound where a read-write binding is unused (the device's dummy is bound
+/// read-only in the same dispatch, and one buffer cannot be both).
+fn dummy_rw() -> &'static Tensor {
+    static T: std::sync::OnceLock<Tensor> = std::sync::OnceLock::new();
+    T.get_or_init(|| Tensor::empty(&[4]).expect("a 16-byte tensor"))
 }
 
 /// The view of a rank-2 or rank-3 tensor's column range, one head.
@@ -226,13 +280,15 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
         accumulate: spec.accumulate.is_some(),
         a_tex: None,
         b_tex: None,
+        fused: Fused::default(),
     })?;
     Ok(c)
 }
 
 /// Record one `Product`: the texture kernel where both operands can be textures, else the
-/// vec4 kernel where every axis allows, else the scalar one.
-pub(crate) fn product(p: &Product) -> Result<()> {
+/// vec4 kernel where every axis allows, else the scalar one. With fused work (`p.fused`) only
+/// the vec4 kernels apply: false, with nothing recorded, where they do not.
+pub(crate) fn product(p: &Product) -> Result<bool> {
     const OP: &str = "matmul";
     let (m, k) = if p.trans_a {
         (p.av.cols, p.av.rows)
@@ -245,15 +301,45 @@ pub(crate) fn product(p: &Product) -> Result<()> {
             return shape_err(OP, format!("{what} view {v:?} overruns {:?}", t.shape()));
         }
     }
+    let fused = p.fused.kscale.is_some() || !matches!(p.fused.epi, Epi::None);
+    if fused {
+        let whole_c = p.cv.offset == 0
+            && p.cv.ld == n
+            && p.cv.rows * p.cv.cols * p.batch * p.heads == p.c.numel();
+        let shaped = |t: &Tensor| t.numel() == p.c.numel();
+        let ok = whole_c
+            && !p.accumulate
+            && p.heads == 1
+            && p.fused.epi.aux_in().is_none_or(shaped)
+            && match p.fused.epi {
+                Epi::Gelu { pre } => pre.is_none_or(shaped),
+                Epi::ScaleResidual { gamma, .. } => gamma.numel() == n,
+                _ => true,
+            }
+            && p.fused.kscale.is_none_or(|s| s.numel() == k);
+        if !ok {
+            return shape_err(
+                OP,
+                "fused epilogue operands do not fit the product".to_string(),
+            );
+        }
+    }
     if m == 0 || n == 0 || p.batch * p.heads == 0 {
-        return Ok(());
+        return Ok(true);
     }
     // vec4 loads and stores need the contiguous axis of each operand and of C, and every
     // stride and offset, in multiples of four.
     let a_contig_ok = if p.trans_a { m % 4 == 0 } else { k % 4 == 0 };
     let b_contig_ok = if p.trans_b { k % 4 == 0 } else { n % 4 == 0 };
     let vec4 = p.av.fours() && p.bv.fours() && p.cv.fours() && a_contig_ok && b_contig_ok;
+    if fused && !vec4 {
+        return Ok(false);
+    }
     let g = gpu();
+    let pre = match p.fused.epi {
+        Epi::Gelu { pre } => pre,
+        _ => None,
+    };
     let params = Params::new()
         .u(m)
         .u(n)
@@ -281,13 +367,24 @@ pub(crate) fn product(p: &Product) -> Result<()> {
     // narrow products get workgroups of fewer column tiles and more row tiles
     let wg_cols = wgx.min((n as u32).div_ceil(tn).next_power_of_two());
     let wg_rows = wgx * wgy / wg_cols;
-    let params = params.u(wg_cols as usize);
+    let params = params
+        .u(wg_cols as usize)
+        .u(p.fused.epi.code())
+        .u(pre.is_some() as usize);
     let groups = [
         (n as u32).div_ceil(wg_cols * tn),
         (m as u32).div_ceil(wg_rows * tm),
         (p.batch * p.heads) as u32,
     ];
-    let bias_buf = p.bias.map_or(BufSlice::whole(&g.dummy), |b| b.slice());
+    let dummy = BufSlice::whole(&g.dummy);
+    let bias_buf = p.bias.map_or(dummy, |b| b.slice());
+    let gamma_buf = match p.fused.epi {
+        Epi::ScaleResidual { gamma, .. } => gamma.slice(),
+        _ => dummy,
+    };
+    let ks_buf = p.fused.kscale.map_or(dummy, |t| t.slice());
+    let pre_buf = pre.unwrap_or(dummy_rw()).slice();
+    let ks = p.fused.kscale.is_some();
     let z = p.batch * p.heads;
     g.note_work(|| Work {
         shape: match z {
@@ -313,48 +410,79 @@ pub(crate) fn product(p: &Product) -> Result<()> {
             .b_tex
             .or(made_b.as_ref())
             .or(if shared { ta } else { None });
-        if let (Some(ta), Some(tb)) = (ta, tb) {
+        let aux = p.fused.epi.aux_in().map(texture_copy);
+        if let (Some(ta), Some(tb), None | Some(Some(_))) = (ta, tb, &aux) {
+            let aux_view = match &aux {
+                Some(Some(t)) => t.view(),
+                _ => ta.view(),
+            };
             let res = [
                 Resource::Texture(ta.view()),
                 Resource::Texture(tb.view()),
                 Resource::Buffer(bias_buf),
                 Resource::Buffer(p.c.slice()),
+                Resource::Texture(aux_view),
+                Resource::Buffer(gamma_buf),
+                Resource::Buffer(ks_buf),
+                Resource::Buffer(pre_buf),
             ];
-            let defines = tile_defines(p.trans_a, p.trans_b, true, (tm, tn));
+            let defines = tile_defines(p.trans_a, p.trans_b, true, (tm, tn), ks);
             g.dispatch_resources(&MM_TEX, &defines, &params, &res, groups);
-            return Ok(());
+            return Ok(true);
         }
     }
-    let kernel = if vec4 { &MM_VEC4 } else { &MM_SCALAR };
-    g.dispatch(
-        kernel,
-        &tile_defines(p.trans_a, p.trans_b, false, (tm, tn)),
-        &params,
-        &[p.a.slice(), p.b.slice(), bias_buf, p.c.slice()],
-        groups,
-    );
-    Ok(())
+    let defines = tile_defines(p.trans_a, p.trans_b, false, (tm, tn), ks);
+    if vec4 {
+        let aux_buf = p.fused.epi.aux_in().map_or(dummy, |t| t.slice());
+        g.dispatch(
+            &MM_VEC4,
+            &defines,
+            &params,
+            &[
+                p.a.slice(),
+                p.b.slice(),
+                bias_buf,
+                p.c.slice(),
+                aux_buf,
+                gamma_buf,
+                ks_buf,
+                pre_buf,
+            ],
+            groups,
+        );
+    } else {
+        g.dispatch(
+            &MM_SCALAR,
+            &defines,
+            &params,
+            &[p.a.slice(), p.b.slice(), bias_buf, p.c.slice()],
+            groups,
+        );
+    }
+    Ok(true)
 }
 
 /// Outputs per invocation of the scalar kernel.
 const SCALAR_TILE: (u32, u32) = (4, 4);
 
-/// The shader's compile-time constants: the tile and the operand layouts.
+/// The shader's compile-time constants: the tile, the operand layouts, the k-scale.
 fn tile_defines(
     trans_a: bool,
     trans_b: bool,
     tex: bool,
     tile: (u32, u32),
+    kscale: bool,
 ) -> Vec<(&'static str, u32)> {
     let mut d = layout_defines(trans_a, trans_b).to_vec();
     d[0].1 = tile.0;
     d[1].1 = tile.1;
+    d[6].1 = kscale as u32;
     d.extend([("TEX", tex as u32), ("TEXW", FLAT_TEXELS)]);
     d
 }
 
 /// Tiles and operand layouts, without the texture choice (which `launch` adds).
-fn layout_defines(trans_a: bool, trans_b: bool) -> [(&'static str, u32); 6] {
+fn layout_defines(trans_a: bool, trans_b: bool) -> [(&'static str, u32); 7] {
     let t = gpu().tuning;
     [
         ("TM", t.mm_tile.0),
@@ -363,6 +491,7 @@ fn layout_defines(trans_a: bool, trans_b: bool) -> [(&'static str, u32); 6] {
         ("WGY", t.mm_workgroup.1),
         ("TA", trans_a as u32),
         ("TB", trans_b as u32),
+        ("KS", 0),
     ]
 }
 
@@ -452,4 +581,154 @@ pub fn bias_backward(dc: &Tensor, acc: Option<&Tensor>) -> Result<Tensor> {
         [(n as u32).div_ceil(64), 1, 1],
     );
     Ok(out)
+}
+
+/// Checks of a linear layer's x [rows, in] against W [out, in]: (rows, in, out).
+fn linear_dims(op: &'static str, x: &Tensor, w: &Tensor) -> Result<(usize, usize, usize)> {
+    match (x.shape(), w.shape()) {
+        (&[rows, inp], &[out, win]) if inp == win => Ok((rows, inp, out)),
+        (xs, ws) => shape_err(
+            op,
+            format!("x {xs:?} must be [rows, in] and the weight [out, in], got {ws:?}"),
+        ),
+    }
+}
+
+/// The product x W^T (+ bias) into a fresh `c`, or dY W with `trans_b` false, with `fused`.
+fn fused_product(
+    x: &Tensor,
+    w: &Tensor,
+    trans_b: bool,
+    bias: Option<&Tensor>,
+    c: &Tensor,
+    fused: Fused,
+) -> Result<bool> {
+    let (_, av) = stored("matmul", "A", x, None)?;
+    let (_, bv) = stored("matmul", "B", w, None)?;
+    let (_, cv) = stored("matmul", "C", c, None)?;
+    product(&Product {
+        a: x,
+        av,
+        b: w,
+        bv,
+        c,
+        cv,
+        batch: 1,
+        heads: 1,
+        trans_a: false,
+        trans_b,
+        bias,
+        accumulate: false,
+        a_tex: None,
+        b_tex: None,
+        fused,
+    })
+}
+
+/// A linear layer with GELU: gelu(x W^T + b) for x [rows, in], W [out, in], and with
+/// `keep_pre` the pre-activation x W^T + b as well (what GELU's backward reads). One kernel
+/// (the GELU in the matmul's epilogue) where the vec4 matmul applies, else the matmul and
+/// `elementwise::gelu`: the same f32 arithmetic.
+pub fn linear_gelu(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    keep_pre: bool,
+) -> Result<(Tensor, Option<Tensor>)> {
+    let (rows, _, out) = linear_dims("linear_gelu", x, w)?;
+    if let Some(b) = bias {
+        b.expect("linear_gelu", "bias", &[out])?;
+    }
+    let y = Tensor::empty(&[rows, out])?;
+    let pre = keep_pre.then(|| Tensor::empty(&[rows, out])).transpose()?;
+    let epi = Epi::Gelu { pre: pre.as_ref() };
+    if fused_product(x, w, true, bias, &y, Fused { epi, kscale: None })? {
+        return Ok((y, pre));
+    }
+    let u = matmul_spec(
+        x,
+        w,
+        MatmulSpec {
+            trans_b: true,
+            bias,
+            ..Default::default()
+        },
+    )?;
+    let y = super::elementwise::gelu(&u)?;
+    Ok((y, keep_pre.then_some(u)))
+}
+
+/// A linear layer into a residual stream through a LayerScale: residual + gamma * (x W^T + b)
+/// for x [rows, in], W [out, in], gamma [out], residual [rows, out]. One kernel where the
+/// vec4 matmul applies, else the matmul, `tokens::layer_scale` and `elementwise::add`.
+pub fn linear_scale_residual(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    gamma: &Tensor,
+    residual: &Tensor,
+) -> Result<Tensor> {
+    const OP: &str = "linear_scale_residual";
+    let (rows, _, out) = linear_dims(OP, x, w)?;
+    if let Some(b) = bias {
+        b.expect(OP, "bias", &[out])?;
+    }
+    gamma.expect(OP, "gamma", &[out])?;
+    residual.expect(OP, "residual", &[rows, out])?;
+    let y = Tensor::empty(&[rows, out])?;
+    let epi = Epi::ScaleResidual { gamma, residual };
+    if fused_product(x, w, true, bias, &y, Fused { epi, kscale: None })? {
+        return Ok(y);
+    }
+    let h = matmul_spec(
+        x,
+        w,
+        MatmulSpec {
+            trans_b: true,
+            bias,
+            ..Default::default()
+        },
+    )?;
+    super::elementwise::add(residual, &super::tokens::layer_scale(&h, gamma)?)
+}
+
+/// The input gradient of a linear layer, dX = (dY diag(kscale)) W for dY [rows, out] and
+/// W [out, in] (a LayerScale after the layer folded in), times gelu'(u) when the layer's
+/// input was gelu(u) (u [rows, in]): one kernel where the vec4 matmul applies, else
+/// `tokens::layer_scale`, the matmul and `elementwise::gelu_backward`.
+pub fn linear_input_grad(
+    dy: &Tensor,
+    w: &Tensor,
+    kscale: Option<&Tensor>,
+    gelu_of: Option<&Tensor>,
+) -> Result<Tensor> {
+    const OP: &str = "linear_input_grad";
+    let (rows, out, inp) = match (dy.shape(), w.shape()) {
+        (&[rows, o], &[wo, i]) if o == wo => (rows, o, i),
+        (ds, ws) => {
+            return shape_err(
+                OP,
+                format!("dy {ds:?} must be [rows, out] and the weight [out, in], got {ws:?}"),
+            )
+        }
+    };
+    if let Some(s) = kscale {
+        s.expect(OP, "kscale", &[out])?;
+    }
+    if let Some(u) = gelu_of {
+        u.expect(OP, "gelu input", &[rows, inp])?;
+    }
+    let dx = Tensor::empty(&[rows, inp])?;
+    let epi = gelu_of.map_or(Epi::None, |u| Epi::GeluGrad { u });
+    if fused_product(dy, w, false, None, &dx, Fused { epi, kscale })? {
+        return Ok(dx);
+    }
+    let scaled = kscale
+        .map(|s| super::tokens::layer_scale(dy, s))
+        .transpose()?;
+    let dx = matmul(scaled.as_ref().unwrap_or(dy), w, false, false)?;
+    match gelu_of {
+        Some(u) => super::elementwise::gelu_backward(u, &dx),
+        None => Ok(dx),
+    }
 }

@@ -130,6 +130,7 @@ fn per_head(
         accumulate: false,
         a_tex,
         b_tex,
+        fused: Default::default(),
     })
     .expect("attention views are built in range");
 }
