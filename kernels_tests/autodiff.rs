@@ -369,3 +369,79 @@ fn cross_attention_with_a_key_mask_matches_finite_differences() {
         check_params(&[&q, &k, &v], &forward);
     }
 }
+
+/// The fused residual ops (`Graph::linear_scale_residual`, `Graph::mlp_scale_residual`, what
+/// the ViT block runs without drop-path) against finite differences of every trainable
+/// input, with the weights trainable and frozen (the LayerScale frozen: the fused path; and
+/// trainable: the composed fallback), and against the composed ops' gradients. 37 rows (not a
+/// multiple of the 32-row tile), widths 12 -> 20 -> 12.
+#[test]
+fn fused_residual_ops_match_composed_and_finite_differences() {
+    use ntr::autodiff::LinearVars;
+    let mut rng = Rng::new(44);
+    let (b, t, d, h) = (1, 37, 12, 20);
+    for (weights_train, gamma_trains) in [(false, false), (true, false), (true, true)] {
+        let x = param(&mut rng, "x", &[b, t, d], 1.0, true);
+        let r = param(&mut rng, "residual", &[b, t, d], 1.0, true);
+        let w1 = param(&mut rng, "w1", &[h, d], 0.5, weights_train);
+        let b1 = param(&mut rng, "b1", &[h], 0.5, weights_train);
+        let w2 = param(&mut rng, "w2", &[d, h], 0.5, weights_train);
+        let b2 = param(&mut rng, "b2", &[d], 0.5, weights_train);
+        let wp = param(&mut rng, "wp", &[d, d], 0.5, weights_train);
+        let gamma = param(&mut rng, "gamma", &[d], 1.0, gamma_trains);
+        let target = upload(&rng.vec(b * t * d, 1.0), &[b, t, d]);
+        // the MLP branch into r, then a projection of that into x, fused or composed
+        let run = |fused: bool| {
+            let g = Graph::new();
+            let (xv, rv) = (g.param(&x), g.param(&r));
+            let (w1v, b1v, w2v, b2v) = (g.param(&w1), g.param(&b1), g.param(&w2), g.param(&b2));
+            let (wpv, gv) = (g.param(&wp), g.param(&gamma));
+            let y = if fused {
+                let fc1 = LinearVars {
+                    w: &w1v,
+                    b: Some(&b1v),
+                };
+                let fc2 = LinearVars {
+                    w: &w2v,
+                    b: Some(&b2v),
+                };
+                let y = g.mlp_scale_residual(&xv, fc1, fc2, &gv, &rv).unwrap();
+                g.linear_scale_residual(&y, LinearVars { w: &wpv, b: None }, &gv, &xv)
+                    .unwrap()
+            } else {
+                let hh = g.gelu(&g.linear(&xv, &w1v, Some(&b1v)).unwrap()).unwrap();
+                let hh = g.linear(&hh, &w2v, Some(&b2v)).unwrap();
+                let y = g.add(&rv, &g.layer_scale(&hh, &gv).unwrap()).unwrap();
+                let p = g.linear(&y, &wpv, None).unwrap();
+                g.add(&xv, &g.layer_scale(&p, &gv).unwrap()).unwrap()
+            };
+            let l = loss_of(&g, &y, &target);
+            (g, l)
+        };
+        let params = [&x, &r, &w1, &b1, &w2, &b2, &wp, &gamma];
+        check_params(&params, &|| run(true));
+        // the same gradients as the composed ops, to f32 rounding
+        let grads = |fused: bool| {
+            let (g, l) = run(fused);
+            let gr = g.backward(&l).unwrap();
+            let out: Vec<Option<Vec<f64>>> =
+                params.iter().map(|p| gr.param(p).map(download)).collect();
+            (download(&l.value), out)
+        };
+        let ((lf, gf), (lc, gc)) = (grads(true), grads(false));
+        let tag = format!("weights_train={weights_train} gamma_trains={gamma_trains}");
+        assert_close(&format!("loss {tag}"), &lf, &lc, 1e-6, 1e-6);
+        for ((p, f), c) in params.iter().zip(&gf).zip(&gc) {
+            assert_eq!(f.is_some(), c.is_some(), "{} {tag}", p.name);
+            if let (Some(f), Some(c)) = (f, c) {
+                assert_close(
+                    &format!("d {} fused vs composed {tag}", p.name),
+                    f,
+                    c,
+                    1e-5,
+                    1e-4,
+                );
+            }
+        }
+    }
+}

@@ -6,9 +6,11 @@
 //! inputs requires a gradient records nothing, and a backward closure is told which inputs
 //! need gradients so it skips the rest (a frozen ViT weight costs no backward matmul).
 mod attn_ops;
+mod fused_ops;
 mod loss_ops;
 mod ops;
 mod token_ops;
+pub use fused_ops::LinearVars;
 pub use ops::LoraAdapter;
 pub use token_ops::DropSeed;
 

@@ -4,7 +4,7 @@
 //! Token order per camera: [scene x N_s, CLS, registers, patches]; the positional embedding is
 //! added to the patches only (timm `no_embed_class`), scene tokens get none.
 use super::{Init, LayerNorm, Linear, Mlp, Module};
-use crate::autodiff::{DropSeed, Graph, Param, Var};
+use crate::autodiff::{DropSeed, Graph, LinearVars, Param, Var};
 use crate::rng::Rng;
 use crate::tensor::Tensor;
 use crate::Result;
@@ -116,6 +116,37 @@ impl Block {
         let h = self.norm1.forward(g, x)?;
         let h = self.qkv.forward(g, &h)?;
         let h = g.self_attention_packed(&h, self.heads, key_mask)?;
+        let plain = |l: &Linear| l.lora.is_empty();
+        if drop.is_none() && plain(&self.proj) && plain(&self.mlp.fc1) && plain(&self.mlp.fc2) {
+            // no drop-path between the branches and the residual: the fused ops (the
+            // LayerScale and the residual add in the projections' epilogues, GELU in fc1's)
+            let (pw, pb) = (
+                g.param(&self.proj.weight),
+                self.proj.bias.as_ref().map(|b| g.param(b)),
+            );
+            let lin = LinearVars {
+                w: &pw,
+                b: pb.as_ref(),
+            };
+            let x = g.linear_scale_residual(&h, lin, &g.param(&self.ls1), x)?;
+            let h = self.norm2.forward(g, &x)?;
+            let (f1, f2) = (&self.mlp.fc1, &self.mlp.fc2);
+            let (w1, b1) = (g.param(&f1.weight), f1.bias.as_ref().map(|b| g.param(b)));
+            let (w2, b2) = (g.param(&f2.weight), f2.bias.as_ref().map(|b| g.param(b)));
+            return g.mlp_scale_residual(
+                &h,
+                LinearVars {
+                    w: &w1,
+                    b: b1.as_ref(),
+                },
+                LinearVars {
+                    w: &w2,
+                    b: b2.as_ref(),
+                },
+                &g.param(&self.ls2),
+                &x,
+            );
+        }
         let h = self.proj.forward(g, &h)?;
         let mut h = g.layer_scale(&h, &g.param(&self.ls1))?;
         if let Some((p, s)) = drop {
