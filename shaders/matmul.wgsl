@@ -46,21 +46,23 @@ struct Params {
     a_hstride: u32,
     b_hstride: u32,
     c_hstride: u32,
-    // column tiles per workgroup (a power of two dividing WGX * WGY): fewer than WGX for
-    // narrow products (a head's 64 columns) so that no lane idles
-    wg_cols: u32,
+    // the product's tiles: column tiles, row tiles, blocks (batch * heads)
+    col_tiles: u32,
     // fused epilogue (see the top) and whether GELU keeps its pre-activation
     epi: u32,
     has_pre: u32,
+    row_tiles: u32,
+    blocks: u32,
 }
 
-// The workgroup's WGX * WGY invocations cover wg_cols x (WGX * WGY / wg_cols) tiles.
-fn tile_col(wg: vec3<u32>, lid: vec3<u32>) -> u32 {
-    return wg.x * p.wg_cols + (lid.y * WGX + lid.x) % p.wg_cols;
-}
-
-fn tile_row(wg: vec3<u32>, lid: vec3<u32>) -> u32 {
-    return wg.y * (WGX * WGY / p.wg_cols) + (lid.y * WGX + lid.x) / p.wg_cols;
+// The (row tile, column tile, block) of an invocation: the product's col_tiles x row_tiles
+// x blocks tiles in one linear order over the whole dispatch, columns fastest, so that no
+// lane idles on narrow or ragged products (an attention head's 136 x 136 scores: 9 x 5
+// tiles of 32 x 16 per head, 64 heads); a block past the last means no tile.
+fn tile_of(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> vec3<u32> {
+    let t = (wg.x + wg.y * nwg.x) * (WGX * WGY) + lid.y * WGX + lid.x;
+    let per_block = p.col_tiles * p.row_tiles;
+    return vec3<u32>((t % per_block) / p.col_tiles, t % p.col_tiles, t / per_block);
 }
 
 // First element of operand block z = batch * heads + head.
@@ -156,15 +158,17 @@ fn flat(t: u32) -> vec2<u32> {
 // storage-buffer load. Stores are vec4 (the host checks N, ldc, c_off and the C batch stride
 // are multiples of 4).
 @compute @workgroup_size(WGX, WGY, 1)
-fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
-    let m0 = tile_row(wg, lid) * TM;
-    let n0 = tile_col(wg, lid) * TN;
-    if (m0 >= p.m || n0 >= p.n) {
+fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let tile = tile_of(wg, lid, nwg);
+    let m0 = tile.x * TM;
+    let n0 = tile.y * TN;
+    let tz = tile.z;
+    if (tz >= p.blocks || m0 >= p.m || n0 >= p.n) {
         return;
     }
     // vec4 indices of the blocks' first elements; rows are scaled by the row stride
-    let abase = block_start(wg.z, p.a_stride, p.a_hstride, p.a_off) / 4u;
-    let bbase = block_start(wg.z, p.b_stride, p.b_hstride, p.b_off) / 4u;
+    let abase = block_start(tz, p.a_stride, p.a_hstride, p.a_off) / 4u;
+    let bbase = block_start(tz, p.b_stride, p.b_hstride, p.b_off) / 4u;
     let lda4 = p.lda / 4u;
     let ldb4 = p.ldb / 4u;
     let k4n = (p.k + 3u) / 4u;
@@ -286,7 +290,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@end
     }
     // vec4 stores; bias loaded once per column group
-    let cbase4 = block_start(wg.z, p.c_stride, p.c_hstride, p.c_off) / 4u;
+    let cbase4 = block_start(tz, p.c_stride, p.c_hstride, p.c_off) / 4u;
 //@for j in 0..TN/4
     var badd{j} = vec4<f32>(0.0);
     if (p.has_bias != 0u) {
@@ -324,14 +328,16 @@ fn b_at(base: u32, k: u32, col: u32) -> f32 {
 }
 
 @compute @workgroup_size(WGX, WGY, 1)
-fn matmul_scalar(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
-    let m0 = tile_row(wg, lid) * TM;
-    let n0 = tile_col(wg, lid) * TN;
-    if (m0 >= p.m || n0 >= p.n) {
+fn matmul_scalar(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let tile = tile_of(wg, lid, nwg);
+    let m0 = tile.x * TM;
+    let n0 = tile.y * TN;
+    let tz = tile.z;
+    if (tz >= p.blocks || m0 >= p.m || n0 >= p.n) {
         return;
     }
-    let abase = block_start(wg.z, p.a_stride, p.a_hstride, p.a_off);
-    let bbase = block_start(wg.z, p.b_stride, p.b_hstride, p.b_off);
+    let abase = block_start(tz, p.a_stride, p.a_hstride, p.a_off);
+    let bbase = block_start(tz, p.b_stride, p.b_hstride, p.b_off);
     var acc: array<f32, TM * TN>;
     for (var k = 0u; k < p.k; k++) {
         var ar: array<f32, TM>;
@@ -345,7 +351,7 @@ fn matmul_scalar(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
             }
         }
     }
-    let cbase = block_start(wg.z, p.c_stride, p.c_hstride, p.c_off);
+    let cbase = block_start(tz, p.c_stride, p.c_hstride, p.c_off);
     for (var i = 0u; i < TM; i++) {
         let row = m0 + i;
         if (row >= p.m) {

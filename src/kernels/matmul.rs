@@ -1,7 +1,9 @@
 //! Batched matmul with either operand transposed, optional bias and accumulation, and its
 //! backward (two more matmuls plus the bias column sum).
 use super::texture_copy;
-use crate::device::{gpu, BufSlice, Params, PooledTexture, Resource, Work, FLAT_TEXELS};
+use crate::device::{
+    gpu, split_groups, BufSlice, Params, PooledTexture, Resource, Work, FLAT_TEXELS,
+};
 use crate::error::shape_err;
 use crate::kernel;
 use crate::tensor::Tensor;
@@ -364,18 +366,17 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
     // which these small products do not need
     let (tm, tn) = if vec4 { g.tuning.mm_tile } else { SCALAR_TILE };
     let (wgx, wgy) = g.tuning.mm_workgroup;
-    // narrow products get workgroups of fewer column tiles and more row tiles
-    let wg_cols = wgx.min((n as u32).div_ceil(tn).next_power_of_two());
-    let wg_rows = wgx * wgy / wg_cols;
+    // every tile of every block in one linear order over the dispatch (matmul.wgsl's
+    // tile_of): no lane idles on narrow or ragged products
+    let (col_tiles, row_tiles) = (n.div_ceil(tn as usize), m.div_ceil(tm as usize));
+    let tiles = col_tiles * row_tiles * p.batch * p.heads;
     let params = params
-        .u(wg_cols as usize)
+        .u(col_tiles)
         .u(p.fused.epi.code())
-        .u(pre.is_some() as usize);
-    let groups = [
-        (n as u32).div_ceil(wg_cols * tn),
-        (m as u32).div_ceil(wg_rows * tm),
-        (p.batch * p.heads) as u32,
-    ];
+        .u(pre.is_some() as usize)
+        .u(row_tiles)
+        .u(p.batch * p.heads);
+    let groups = split_groups(tiles.div_ceil((wgx * wgy) as usize) as u32);
     let dummy = BufSlice::whole(&g.dummy);
     let bias_buf = p.bias.map_or(dummy, |b| b.slice());
     let gamma_buf = match p.fused.epi {
