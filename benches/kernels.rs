@@ -135,6 +135,11 @@ fn bench_matmul(b: &mut Bench) {
         ("matmul vit fc1 (x W^T)", 1024, 384, 1536, true),
         ("matmul vit fc2 (x W^T)", 1024, 1536, 384, true),
         ("matmul vit fc1 (x W, NN)", 1024, 384, 1536, false),
+        // the small preset's encoder: 32 sequences of 136 tokens, D 128, MLP 512
+        ("matmul small fc1 (x W^T)", 4352, 128, 512, true),
+        ("matmul small fc1 (x W, NN)", 4352, 128, 512, false),
+        ("matmul small fc2 (x W^T)", 4352, 512, 128, true),
+        ("matmul small fc2 (x W, NN)", 4352, 512, 128, false),
     ];
     for (name, m, k, n, tb) in cases {
         let a = rand_tensor(&[m, k], 1);
