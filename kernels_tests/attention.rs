@@ -6,7 +6,8 @@
 //! 256, with and without a key mask (and a
 //! batch whose keys are all masked); backward against central finite differences of the
 //! reference (sampled coordinates) and against its analytic gradient; packed qkv against the
-//! unpacked op; determinism; shape errors.
+//! unpacked op; the backward from the probabilities the forward kept (scores path);
+//! determinism; shape errors.
 //! Tolerances: O atol 2e-5 rtol 1e-4 and LSE atol 1e-5 rtol 1e-5 (f32 accumulation over Tk
 //! keys of O(1) terms); gradients atol 1e-4 rtol 1e-3 vs analytic, atol 2e-4 rtol 2e-3 vs FD
 //! (eps 1e-3 in f64, FD error ~1e-6). Packed vs unpacked: atol 1e-6 (same arithmetic).
@@ -190,6 +191,27 @@ fn check(c: Case, masked: bool, grads: bool, seed: u64) {
     let got = [download(&dq), download(&dk), download(&dv)];
     let (gq, gk, gv) = attn_grad_ref(c, &x.q, &x.k, &x.v, &x.d_o, mask, scale);
     let want = [gq, gk, gv];
+    // the forward that keeps its probabilities (scores path, one chunk) and the backward
+    // that reads them instead of recomputing S = Q K^T: the same O and LSE, the gradients
+    // against the reference
+    let (ko, klse, p) =
+        attention_forward_keeping(&tq, &tk, &tv, c.heads, tm.as_ref(), None).unwrap();
+    assert_close(&format!("kept O {tag}"), &download(&ko), &o_ref, 2e-5, 1e-4);
+    assert_lse(&format!("kept LSE {tag}"), &download(&klse), &lse_ref);
+    let saved = Saved {
+        o: &ko,
+        lse: &klse,
+        d_o: &tdo,
+        p: p.as_ref(),
+    };
+    let kept =
+        attention_backward_needed(&tq, &tk, &tv, saved, c.heads, tm.as_ref(), None, [true; 3])
+            .unwrap();
+    for (n, name) in ["dQ", "dK", "dV"].iter().enumerate() {
+        let g = download(kept[n].as_ref().unwrap());
+        let what = format!("{name} from kept P (kept: {}) {tag}", p.is_some());
+        assert_close(&what, &g, &want[n], 1e-4, 1e-3);
+    }
     for (n, name) in ["dQ", "dK", "dV"].iter().enumerate() {
         assert_close(
             &format!("{name} vs analytic {tag}"),
@@ -397,6 +419,28 @@ fn packed_matches_unpacked() {
         assert_close(
             "packed dqkv vs analytic",
             &download(&dqkv),
+            &pack(&gq, &gk, &gv, w),
+            1e-4,
+            1e-3,
+        );
+        // with the probabilities kept by the forward (scores path)
+        let (ko, klse, p) =
+            attention_packed_forward_keeping(&qkv, c.heads, tm.as_ref(), None).unwrap();
+        assert_close("kept packed O", &download(&ko), &download(&o), 1e-6, 0.0);
+        let kept = attention_packed_backward_saved(
+            &qkv,
+            &ko,
+            &klse,
+            p.as_ref(),
+            &tdo,
+            c.heads,
+            tm.as_ref(),
+            None,
+        )
+        .unwrap();
+        assert_close(
+            "kept packed dqkv vs analytic",
+            &download(&kept),
             &pack(&gq, &gk, &gv, w),
             1e-4,
             1e-3,

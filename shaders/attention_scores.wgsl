@@ -8,6 +8,8 @@
 //                  for a row with no unmasked key).
 // scores_backward: P = exp(scale S - LSE) and dS = scale P (dP - D), D = rowsum(dO * O),
 //                  written over S and dP.
+// scores_backward_saved: the same dS from the forward's P (kept, binding 1; padded and masked
+//                  keys are 0 there), written over dP.
 struct ScoreParams {
     rows: u32,
     tk: u32,
@@ -120,5 +122,18 @@ fn scores_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocati
         let ds = sp.scale * pr * (dp4(r, j4) - st.y);
         sc_rw[r * tk4 + j4] = pr;
         dp_rw[r * tk4 + j4] = ds;
+    }
+}
+
+@compute @workgroup_size(64)
+fn scores_backward_saved(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let r = score_row(wg, lid, nwg);
+    if (r >= sp.rows) {
+        return;
+    }
+    let st = sc_stats[sp.row0 + r];
+    let tk4 = sp.tk / 4u;
+    for (var j4 = 0u; j4 < tk4; j4++) {
+        dp_rw[r * tk4 + j4] = sp.scale * score4(r, j4) * (dp4(r, j4) - st.y);
     }
 }

@@ -17,8 +17,9 @@ impl Graph {
     }
 
     /// Multi-head attention of q [B, Tq, H*Dh] over k, v [B, Tk, H*Dh], scale 1/sqrt(Dh);
-    /// `key_mask` [B, Tk] (u32, 1 = attend). The backward recomputes the probabilities from
-    /// the saved row log-sum-exp instead of storing them.
+    /// `key_mask` [B, Tk] (u32, 1 = attend). On the scores path (CPU adapters) the forward's
+    /// probabilities are kept for the backward when a gradient will flow (and the batch is one
+    /// chunk); else the backward recomputes them from the saved row log-sum-exp.
     pub fn attention(
         &self,
         q: &Var,
@@ -27,7 +28,15 @@ impl Graph {
         heads: usize,
         key_mask: Option<&Tensor>,
     ) -> Result<Var> {
-        let (o, lse) = at::attention_forward(&q.value, &k.value, &v.value, heads, key_mask, None)?;
+        // the probabilities are kept (scores path) when a gradient will flow
+        let grads = q.requires_grad || k.requires_grad || v.requires_grad;
+        let (o, lse, p) = if grads {
+            at::attention_forward_keeping(&q.value, &k.value, &v.value, heads, key_mask, None)?
+        } else {
+            let (o, lse) =
+                at::attention_forward(&q.value, &k.value, &v.value, heads, key_mask, None)?;
+            (o, lse, None)
+        };
         let (qv, kv, vv, ov) = (q.value.clone(), k.value.clone(), v.value.clone(), o.clone());
         let mask = key_mask.cloned();
         Ok(self.record(
@@ -38,6 +47,7 @@ impl Graph {
                     o: &ov,
                     lse: &lse,
                     d_o,
+                    p: p.as_ref(),
                 };
                 let need = [need[0], need[1], need[2]];
                 let grads = at::attention_backward_needed(
@@ -62,7 +72,12 @@ impl Graph {
         heads: usize,
         key_mask: Option<&Tensor>,
     ) -> Result<Var> {
-        let (o, lse) = at::attention_packed_forward(&qkv.value, heads, key_mask, None)?;
+        let (o, lse, p) = if qkv.requires_grad {
+            at::attention_packed_forward_keeping(&qkv.value, heads, key_mask, None)?
+        } else {
+            let (o, lse) = at::attention_packed_forward(&qkv.value, heads, key_mask, None)?;
+            (o, lse, None)
+        };
         let (qkvv, ov) = (qkv.value.clone(), o.clone());
         let mask = key_mask.cloned();
         Ok(self.record(
@@ -72,10 +87,11 @@ impl Graph {
                 if !need[0] {
                     return Ok(vec![None]);
                 }
-                Ok(vec![Some(at::attention_packed_backward(
+                Ok(vec![Some(at::attention_packed_backward_saved(
                     &qkvv,
                     &ov,
                     &lse,
+                    p.as_ref(),
                     d_o,
                     heads,
                     mask.as_ref(),

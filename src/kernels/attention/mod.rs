@@ -199,6 +199,7 @@ fn check_mask(op: &'static str, mask: Option<&Tensor>, d: Dims) -> Result<()> {
     Ok(())
 }
 
+/// (O, LSE, and with `keep` on the scores path the probabilities for the backward).
 fn forward_raw(
     q: Operand,
     k: Operand,
@@ -206,22 +207,24 @@ fn forward_raw(
     d: Dims,
     mask: Option<&Tensor>,
     scale: f32,
-) -> Result<(Tensor, Tensor)> {
+    keep: bool,
+) -> Result<(Tensor, Tensor, Option<Tensor>)> {
     let o = Tensor::empty(&[d.b, d.tq, d.heads * d.dh])?;
     let lse = Tensor::empty(&[d.b, d.heads, d.tq])?;
     if o.numel() == 0 {
-        return Ok((o, lse));
+        return Ok((o, lse, None));
     }
-    if let Some(chunk) = scores::chunk(d) {
-        scores::forward(q, k, v, d, mask, scale, &o, &lse, chunk, d.tk)?;
+    let p = if let Some(chunk) = scores::chunk(d) {
+        scores::forward(q, k, v, d, mask, scale, &o, &lse, chunk, d.tk, keep)?
     } else if let Some((pd, chunk)) = padded_scores(d) {
         let padded = PaddedKv::new(k, v, pd.tk)?;
         let (kp, vp) = padded.operands(k, v);
-        scores::forward(q, kp, vp, pd, mask, scale, &o, &lse, chunk, d.tk)?;
+        scores::forward(q, kp, vp, pd, mask, scale, &o, &lse, chunk, d.tk, keep)?
     } else {
         fused::forward(q, k, v, d, mask, scale, &o, &lse);
-    }
-    Ok((o, lse))
+        None
+    };
+    Ok((o, lse, p))
 }
 
 /// Gradients into dq (rows of q), dk and dv (rows of k), which may share one buffer; a
@@ -238,6 +241,7 @@ fn backward_raw(
     mask: Option<&Tensor>,
     scale: f32,
     grads: [Option<Operand>; 3],
+    saved_p: Option<&Tensor>,
 ) -> Result<()> {
     let rows = d.b * d.heads * d.tq;
     if rows == 0 || d.tk == 0 {
@@ -252,7 +256,9 @@ fn backward_raw(
     }
     let stats = fused::stats(q, k, v, o, lse, d_o, d, scale)?;
     if let Some(chunk) = scores::chunk(d) {
-        return scores::backward(q, k, v, d_o, &stats, d, mask, scale, grads, chunk, d.tk);
+        return scores::backward(
+            q, k, v, d_o, &stats, d, mask, scale, grads, chunk, d.tk, saved_p,
+        );
     }
     if let Some((pd, chunk)) = padded_scores(d) {
         // the caller gave dK and dV `pd.tk` rows per batch entry (`key_rows`)
@@ -261,7 +267,9 @@ fn backward_raw(
         }
         let padded = PaddedKv::new(k, v, pd.tk)?;
         let (kp, vp) = padded.operands(k, v);
-        return scores::backward(q, kp, vp, d_o, &stats, pd, mask, scale, grads, chunk, d.tk);
+        return scores::backward(
+            q, kp, vp, d_o, &stats, pd, mask, scale, grads, chunk, d.tk, saved_p,
+        );
     }
     fused::backward(q, k, v, d_o, &stats, d, mask, scale, grads)
 }
@@ -292,7 +300,27 @@ pub fn attention_forward(
     check_mask(OP, key_mask, d)?;
     let s = scale_or_default(scale, d.dh);
     let (q, k, v) = (Operand::whole(q), Operand::whole(k), Operand::whole(v));
-    forward_raw(q, k, v, d, key_mask, s)
+    let (o, lse, _) = forward_raw(q, k, v, d, key_mask, s, false)?;
+    Ok((o, lse))
+}
+
+/// `attention_forward` that also keeps what the backward can reuse (`Saved::p`): on the
+/// scores path the probabilities [B*H*Tq, Tk'] (Tk' = Tk padded to a multiple of 4) when the
+/// batch goes in one chunk, so the backward does not recompute S = Q K^T; None elsewhere.
+pub fn attention_forward_keeping(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    heads: usize,
+    key_mask: Option<&Tensor>,
+    scale: Option<f32>,
+) -> Result<(Tensor, Tensor, Option<Tensor>)> {
+    const OP: &str = "attention_forward";
+    let d = qkv_dims(OP, q, k, v, heads)?;
+    check_mask(OP, key_mask, d)?;
+    let s = scale_or_default(scale, d.dh);
+    let (q, k, v) = (Operand::whole(q), Operand::whole(k), Operand::whole(v));
+    forward_raw(q, k, v, d, key_mask, s, true)
 }
 
 fn check_saved(op: &'static str, o: &Tensor, lse: &Tensor, d_o: &Tensor, d: Dims) -> Result<()> {
@@ -315,7 +343,12 @@ pub fn attention_backward(
     key_mask: Option<&Tensor>,
     scale: Option<f32>,
 ) -> Result<(Tensor, Tensor, Tensor)> {
-    let saved = Saved { o, lse, d_o };
+    let saved = Saved {
+        o,
+        lse,
+        d_o,
+        p: None,
+    };
     let [dq, dk, dv] =
         attention_backward_needed(q, k, v, saved, heads, key_mask, scale, [true; 3])?;
     Ok((
@@ -325,12 +358,14 @@ pub fn attention_backward(
     ))
 }
 
-/// What the backward reads besides the inputs: the forward's O and LSE, and upstream dO.
+/// What the backward reads besides the inputs: the forward's O and LSE, upstream dO, and
+/// the probabilities `attention_forward_keeping` kept (None: recomputed).
 #[derive(Clone, Copy)]
 pub struct Saved<'a> {
     pub o: &'a Tensor,
     pub lse: &'a Tensor,
     pub d_o: &'a Tensor,
+    pub p: Option<&'a Tensor>,
 }
 
 /// The gradients [dQ, dK, dV] of `attention_forward` that `need` asks for (None elsewhere):
@@ -376,6 +411,7 @@ pub fn attention_backward_needed(
         key_mask,
         s,
         ops,
+        saved.p,
     )?;
     // padded key gradients: their real rows
     let grads = grads
@@ -414,7 +450,22 @@ pub fn attention_packed_forward(
     let (d, width) = packed_dims(OP, qkv, heads)?;
     check_mask(OP, key_mask, d)?;
     let [q, k, v] = packed(qkv, width);
-    forward_raw(q, k, v, d, key_mask, scale_or_default(scale, d.dh))
+    let (o, lse, _) = forward_raw(q, k, v, d, key_mask, scale_or_default(scale, d.dh), false)?;
+    Ok((o, lse))
+}
+
+/// `attention_packed_forward` keeping the probabilities as `attention_forward_keeping` does.
+pub fn attention_packed_forward_keeping(
+    qkv: &Tensor,
+    heads: usize,
+    key_mask: Option<&Tensor>,
+    scale: Option<f32>,
+) -> Result<(Tensor, Tensor, Option<Tensor>)> {
+    const OP: &str = "attention_packed_forward";
+    let (d, width) = packed_dims(OP, qkv, heads)?;
+    check_mask(OP, key_mask, d)?;
+    let [q, k, v] = packed(qkv, width);
+    forward_raw(q, k, v, d, key_mask, scale_or_default(scale, d.dh), true)
 }
 
 /// Backward of `attention_packed_forward`: dqkv [B, T, 3D] in the packed layout.
@@ -422,6 +473,21 @@ pub fn attention_packed_backward(
     qkv: &Tensor,
     o: &Tensor,
     lse: &Tensor,
+    d_o: &Tensor,
+    heads: usize,
+    key_mask: Option<&Tensor>,
+    scale: Option<f32>,
+) -> Result<Tensor> {
+    attention_packed_backward_saved(qkv, o, lse, None, d_o, heads, key_mask, scale)
+}
+
+/// `attention_packed_backward` with the probabilities `attention_packed_forward_keeping` kept.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_packed_backward_saved(
+    qkv: &Tensor,
+    o: &Tensor,
+    lse: &Tensor,
+    p: Option<&Tensor>,
     d_o: &Tensor,
     heads: usize,
     key_mask: Option<&Tensor>,
@@ -447,6 +513,7 @@ pub fn attention_packed_backward(
         key_mask,
         scale_or_default(scale, d.dh),
         [Some(dq), Some(dk), Some(dv)],
+        p,
     )?;
     match kr == d.tk {
         true => Ok(dqkv),

@@ -37,6 +37,18 @@ kernel!(
     "scores_backward",
     [Texture, Texture, ReadWrite, ReadWrite, Read, Read, Read]
 );
+kernel!(
+    BACKWARD_SAVED,
+    "attention_scores",
+    "scores_backward_saved",
+    [Read, Read, ReadWrite, ReadWrite, Read, Read, Read]
+);
+kernel!(
+    BACKWARD_SAVED_TEX,
+    "attention_scores",
+    "scores_backward_saved",
+    [Texture, Texture, ReadWrite, ReadWrite, Read, Read, Read]
+);
 
 /// Batch entries per chunk, or None when this path does not apply to `d` here: vec4 rows
 /// need Tk and Dh multiples of 4, and one batch entry's scores must fit the chunk size.
@@ -169,6 +181,8 @@ fn score_params(
 }
 
 /// O [B, Tq, H*Dh] and LSE [B, H, Tq] (both preallocated); keys `valid..Tk` are padding.
+/// With `keep`, and the batch in one chunk, also the probabilities P [B*H*Tq, Tk] for the
+/// backward (which then needs neither S = Q K^T again nor its exponentials).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn forward(
     q: Operand,
@@ -181,15 +195,22 @@ pub(crate) fn forward(
     lse: &Tensor,
     chunk: usize,
     valid: usize,
-) -> Result<()> {
+    keep: bool,
+) -> Result<Option<Tensor>> {
     let g = gpu();
     let tex = Textures::new(&[q, k, v]);
     let o_op = Operand::whole(o);
     let mask_buf = mask.map_or(BufSlice::whole(&g.dummy), |m| m.slice());
+    // the probabilities of one chunk covering the batch are kept for the backward
+    let keep = keep && chunk >= d.b;
+    let mut kept = None;
     for b0 in (0..d.b).step_by(chunk) {
         let n = chunk.min(d.b - b0);
         let rows = n * d.heads * d.tq;
         let s = Tensor::empty(&[rows, d.tk])?;
+        if keep {
+            kept = Some(s.clone());
+        }
         let sv = score_view(d);
         per_head(
             (q.t, head_view(q, d.tq, d.dh, b0), tex.of(q)),
@@ -239,7 +260,7 @@ pub(crate) fn forward(
             d.heads,
         );
     }
-    Ok(())
+    Ok(kept)
 }
 
 /// dq, dk, dv (preallocated, possibly one packed buffer; None: not computed) from the saved
@@ -258,6 +279,7 @@ pub(crate) fn backward(
     [dq, dk, dv]: [Option<Operand>; 3],
     chunk: usize,
     valid: usize,
+    saved_p: Option<&Tensor>,
 ) -> Result<()> {
     let g = gpu();
     let do_op = Operand::whole(d_o);
@@ -273,18 +295,24 @@ pub(crate) fn backward(
             head_view(v, d.tk, d.dh, b0),
         );
         let dov = head_view(do_op, d.tq, d.dh, b0);
-        // S = Q K^T, dP = dO V^T
-        let s = Tensor::empty(&[rows, d.tk])?;
+        // S = Q K^T (unless the forward kept P), dP = dO V^T
+        let saved = saved_p.filter(|p| chunk >= d.b && p.shape() == [rows, d.tk]);
+        let s = match saved {
+            Some(p) => p.clone(),
+            None => Tensor::empty(&[rows, d.tk])?,
+        };
         let dp = Tensor::empty(&[rows, d.tk])?;
-        per_head(
-            (q.t, qv, tex.of(q)),
-            (k.t, kv, tex.of(k)),
-            (&s, sv),
-            false,
-            true,
-            n,
-            d.heads,
-        );
+        if saved.is_none() {
+            per_head(
+                (q.t, qv, tex.of(q)),
+                (k.t, kv, tex.of(k)),
+                (&s, sv),
+                false,
+                true,
+                n,
+                d.heads,
+            );
+        }
         per_head(
             (d_o, dov, tex.of(do_op)),
             (v.t, vv, tex.of(v)),
@@ -305,14 +333,19 @@ pub(crate) fn backward(
             Resource::Buffer(mask_buf),
             Resource::Buffer(BufSlice::whole(&g.dummy)),
         ];
-        match (texture_copy(&s), texture_copy(&dp)) {
+        let (k_tex, k_buf) = match saved {
+            Some(_) => (&BACKWARD_SAVED_TEX, &BACKWARD_SAVED),
+            None => (&BACKWARD_TEX, &BACKWARD),
+        };
+        let s_tex = texture_copy(&s);
+        match (&s_tex, texture_copy(&dp)) {
             (Some(ts), Some(tdp)) => {
                 let res: Vec<Resource> =
                     [Resource::Texture(ts.view()), Resource::Texture(tdp.view())]
                         .into_iter()
                         .chain(rest)
                         .collect();
-                g.dispatch_resources(&BACKWARD_TEX, &tex_defines(true), &params, &res, groups);
+                g.dispatch_resources(k_tex, &tex_defines(true), &params, &res, groups);
             }
             _ => {
                 let res: Vec<Resource> = [
@@ -322,7 +355,7 @@ pub(crate) fn backward(
                 .into_iter()
                 .chain(rest)
                 .collect();
-                g.dispatch_resources(&BACKWARD, &tex_defines(false), &params, &res, groups);
+                g.dispatch_resources(k_buf, &tex_defines(false), &params, &res, groups);
             }
         }
         // dQ = dS K, dK = dS^T Q, dV = P^T dO (scale is folded into dS)
@@ -354,8 +387,9 @@ pub(crate) fn backward(
             );
         }
         if let Some(dv) = dv {
+            // the kept P is unchanged by the kernel above, so its copy serves here too
             per_head(
-                (&s, sv, None),
+                (&s, sv, saved.and(s_tex.as_ref())),
                 (d_o, dov, tex.of(do_op)),
                 (dv.t, head_view(dv, d.tk, d.dh, b0)),
                 true,
