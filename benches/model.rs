@@ -56,7 +56,7 @@ fn thread_cpu_ms() -> f64 {
         .map_or(f64::NAN, |ns| ns / 1e6)
 }
 
-/// Kernels by shape printed (and kept in the JSON) per case.
+/// Kernels by shape printed (`NTR_PROFILE_TOP=N` for more) and kept in the JSON per case.
 const TOP: usize = 15;
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -197,7 +197,11 @@ fn main() {
             let p = g.take_profile();
             // the profiled step by op family and its top kernels by shape; NTR_PROFILE=1 also
             // every kernel variant by descending time
-            p.print_summary(TOP);
+            let top_n = std::env::var("NTR_PROFILE_TOP")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(TOP);
+            p.print_summary(top_n);
             if std::env::var("NTR_PROFILE").is_ok_and(|v| v != "0") {
                 println!("    every kernel variant:");
                 p.print_rows();

@@ -450,3 +450,29 @@ fn fused_epilogues_match_separate_kernels() {
     let sep = matmul(&tokens::layer_scale(&dy, &g).unwrap(), &w, false, false).unwrap();
     assert_close("k-scaled", &download(&dx), &download(&sep), 1e-6, 1e-6);
 }
+
+/// `accumulate_rows` (LoRA merged into a weight's output rows): C[r0..r0+M] += A B, the other
+/// rows untouched, vec4 and scalar shapes.
+#[test]
+fn accumulate_rows_updates_a_row_range() {
+    use ntr::kernels::matmul::accumulate_rows;
+    let mut rng = Rng::new(23);
+    for (rows, n, m, r, row0) in [
+        (384, 128, 128, 16, 256),
+        (10, 6, 3, 5, 7),
+        (40, 36, 9, 4, 0),
+    ] {
+        let c0 = rng.vec(rows * n, 1.0);
+        let a = rng.vec(m * r, 1.0);
+        let b = rng.vec(r * n, 1.0);
+        let c = upload(&c0, &[rows, n]);
+        accumulate_rows(&c, row0, &upload(&a, &[m, r]), &upload(&b, &[r, n])).unwrap();
+        let ab = mm_ref(&a, &b, m, n, r, false, false);
+        let mut want = c0.clone();
+        for (i, v) in ab.iter().enumerate() {
+            want[row0 * n + i] += v;
+        }
+        let what = format!("accumulate_rows {rows}x{n} rows {row0}..{}", row0 + m);
+        assert_close(&what, &download(&c), &want, 1e-4, 1e-4);
+    }
+}

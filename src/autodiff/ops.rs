@@ -51,8 +51,9 @@ impl Graph {
         self.linear_lora(x, w, b, &[])
     }
 
-    /// y = x W^T + b + sum over adapters of (x A^T) B^T written into the adapter's columns.
-    /// The frozen base W gets no gradient work when it does not require one.
+    /// y = x W^T + b + sum over adapters of (x A^T) B^T written into the adapter's columns,
+    /// computed as x (W + sum B A placed at the adapter's rows)^T: the same function, one
+    /// product over x. The frozen base W gets no gradient work when it does not require one.
     pub fn linear_lora(
         &self,
         x: &Var,
@@ -78,17 +79,6 @@ impl Graph {
         }
         let rows = x.value.rows();
         let x2 = x.value.reshape(&[rows, inp])?;
-        let y = matmul::matmul_spec(
-            &x2,
-            &w.value,
-            MatmulSpec {
-                trans_b: true,
-                bias: b.map(|b| &b.value),
-                ..Default::default()
-            },
-        )?;
-        // LoRA: h = x A^T [rows, r], then y[:, cols] += h B^T
-        let mut hidden = Vec::new();
         for ad in adapters {
             let [r, ain] = *ad.a.shape() else {
                 return crate::error::shape_err(
@@ -114,23 +104,43 @@ impl Graph {
                     ),
                 );
             }
-            let h = matmul::matmul(&x2, &ad.a.value, false, true)?;
-            matmul::matmul_spec(
-                &h,
-                &ad.b.value,
-                MatmulSpec {
-                    trans_b: true,
-                    accumulate: Some(&y),
-                    c_cols: Some((ad.col, bout)),
-                    ..Default::default()
-                },
-            )?;
-            hidden.push((h, ad.a.value.clone(), ad.b.value.clone(), ad.col, bout));
         }
+        // LoRA merged into the weight: W' = W with B A added to the adapter's output rows
+        // (a copy and one small product per adapter, instead of x A^T and its product with
+        // B^T over every row of x); y = x W'^T + b is then one product, forward and back.
+        let w_eff = if adapters.is_empty() {
+            w.value.clone()
+        } else {
+            let merged = Tensor::empty(w.shape())?;
+            merged.copy_from(&w.value)?;
+            for ad in adapters {
+                matmul::accumulate_rows(&merged, ad.col, &ad.b.value, &ad.a.value)?;
+            }
+            merged
+        };
+        let y = matmul::matmul_spec(
+            &x2,
+            &w_eff,
+            MatmulSpec {
+                trans_b: true,
+                bias: b.map(|b| &b.value),
+                ..Default::default()
+            },
+        )?;
+        let lora: Vec<(Tensor, Tensor, usize, usize)> = adapters
+            .iter()
+            .map(|ad| {
+                (
+                    ad.a.value.clone(),
+                    ad.b.value.clone(),
+                    ad.col,
+                    ad.b.shape()[0],
+                )
+            })
+            .collect();
         let mut out_shape = x.shape().to_vec();
         *out_shape.last_mut().expect("rank >= 1") = out;
         let y = y.reshape(&out_shape)?;
-        let wv = w.value.clone();
         let x_shape = x.shape().to_vec();
         let mut inputs: Vec<&Var> = vec![x, w];
         if let Some(b) = b {
@@ -147,14 +157,14 @@ impl Graph {
             Box::new(move |dy, need| {
                 let dy2 = dy.reshape(&[rows, out])?;
                 let mut grads = Vec::new();
-                // dx = dY W (+ LoRA terms below)
+                // dx = dY W' (the merged weight: the adapters' terms included)
                 let dx = need[0]
-                    .then(|| matmul::matmul(&dy2, &wv, false, false))
+                    .then(|| matmul::matmul(&dy2, &w_eff, false, false))
                     .transpose()?;
                 let dw = need[1]
                     .then(|| matmul::matmul(&dy2, &x2, true, false))
                     .transpose()?;
-                grads.push(None); // dx, filled in at the end
+                grads.push(dx.map(|d| d.reshape(&x_shape)).transpose()?);
                 grads.push(dw);
                 if has_bias {
                     grads.push(
@@ -164,27 +174,31 @@ impl Graph {
                     );
                 }
                 let first = 2 + has_bias as usize;
-                for (i, (h, a, bm, col, bout)) in hidden.into_iter().enumerate() {
+                for (i, (a, bm, col, bout)) in lora.into_iter().enumerate() {
                     let cols = Some((col, bout));
-                    // dH = dY[:, cols] B  [rows, r]
-                    let dh = matmul::matmul_spec(
-                        &dy2,
-                        &bm,
-                        MatmulSpec {
-                            a_cols: cols,
-                            ..Default::default()
-                        },
-                    )?;
                     let need_a = need[first + 2 * i];
                     let need_b = need[first + 2 * i + 1];
+                    // dA = (dY[:, cols] B)^T x
                     grads.push(
                         need_a
-                            .then(|| matmul::matmul(&dh, &x2, true, false))
+                            .then(|| {
+                                let dh = matmul::matmul_spec(
+                                    &dy2,
+                                    &bm,
+                                    MatmulSpec {
+                                        a_cols: cols,
+                                        ..Default::default()
+                                    },
+                                )?;
+                                matmul::matmul(&dh, &x2, true, false)
+                            })
                             .transpose()?,
                     );
+                    // dB = dY[:, cols]^T (x A^T)
                     grads.push(
                         need_b
                             .then(|| {
+                                let h = matmul::matmul(&x2, &a, false, true)?;
                                 matmul::matmul_spec(
                                     &dy2,
                                     &h,
@@ -197,18 +211,7 @@ impl Graph {
                             })
                             .transpose()?,
                     );
-                    if let Some(dx) = &dx {
-                        matmul::matmul_spec(
-                            &dh,
-                            &a,
-                            MatmulSpec {
-                                accumulate: Some(dx),
-                                ..Default::default()
-                            },
-                        )?;
-                    }
                 }
-                grads[0] = dx.map(|d| d.reshape(&x_shape)).transpose()?;
                 Ok(grads)
             }),
         ))

@@ -733,3 +733,60 @@ pub fn linear_input_grad(
         None => Ok(dx),
     }
 }
+
+/// C[row0 .. row0 + M, :] += A B for A [M, R], B [R, N] and C [rows, N] (rank 2): a low-rank
+/// update of a row range of a weight (LoRA merged into a (out, in) weight at its output
+/// rows).
+pub fn accumulate_rows(c: &Tensor, row0: usize, a: &Tensor, b: &Tensor) -> Result<()> {
+    const OP: &str = "accumulate_rows";
+    let (&[rows, n], &[m, r], &[r2, n2]) = (c.shape(), a.shape(), b.shape()) else {
+        return shape_err(
+            OP,
+            format!(
+                "C {:?}, A {:?}, B {:?} must all be rank 2",
+                c.shape(),
+                a.shape(),
+                b.shape()
+            ),
+        );
+    };
+    if r != r2 || n != n2 || row0 + m > rows {
+        return shape_err(
+            OP,
+            format!(
+                "A {:?} B {:?} do not fit rows {row0}.. of C {:?}",
+                a.shape(),
+                b.shape(),
+                c.shape()
+            ),
+        );
+    }
+    let (_, av) = stored(OP, "A", a, None)?;
+    let (_, bv) = stored(OP, "B", b, None)?;
+    let cv = View {
+        rows: m,
+        cols: n,
+        ld: n,
+        batch_stride: 0,
+        head_stride: 0,
+        offset: row0 * n,
+    };
+    product(&Product {
+        a,
+        av,
+        b,
+        bv,
+        c,
+        cv,
+        batch: 1,
+        heads: 1,
+        trans_a: false,
+        trans_b: false,
+        bias: None,
+        accumulate: true,
+        a_tex: None,
+        b_tex: None,
+        fused: Fused::default(),
+    })?;
+    Ok(())
+}
