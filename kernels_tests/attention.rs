@@ -533,3 +533,78 @@ fn shape_errors_name_op_and_shapes() {
         .to_string();
     assert!(e.contains("d_o") && e.contains("[2, 5, 11]"), "{e}");
 }
+
+/// `attention_packed_prefix_*` (the encoder's last block: only the scene tokens' queries):
+/// O, LSE and the packed gradient against the reference restricted to the first rows (the
+/// q gradient of the other rows zero), with a key mask, Tk a multiple of 4 and not; with
+/// NTR_ATTN_SCORES=0 the fused kernel's fallback (the full attention, sliced).
+#[test]
+fn prefix_queries_match_the_reference() {
+    for (c, rows, masked) in [
+        (case(3, 24, 24, 2, 16), 5, true),
+        (case(2, 33, 33, 2, 8), 16, false),
+        (case(1, 8, 8, 1, 4), 8, true),
+    ] {
+        let mut rng = Rng::new(31);
+        let x = inputs(&mut rng, c, masked);
+        let w = c.width();
+        let qkv = upload(&pack(&x.q, &x.k, &x.v, w), &[c.b, c.tq, 3 * w]);
+        let tm = x
+            .mask
+            .as_ref()
+            .map(|m| Tensor::from_u32(m, &[c.b, c.tk]).unwrap());
+        let scale = 1.0 / (c.dh as f64).sqrt();
+        let (o, lse, p) =
+            attention_packed_prefix_forward_keeping(&qkv, rows, c.heads, tm.as_ref(), None)
+                .unwrap();
+        assert_eq!(o.shape(), [c.b, rows, w]);
+        assert_eq!(lse.shape(), [c.b, c.heads, rows]);
+        let (o_ref, lse_ref) = attn_ref(c, &x.q, &x.k, &x.v, x.mask.as_deref(), scale);
+        let first = |v: &[f64], per: usize, blocks: usize| -> Vec<f64> {
+            (0..blocks)
+                .flat_map(|b| v[b * c.tq * per..][..rows * per].to_vec())
+                .collect()
+        };
+        let tag = format!("{c:?} rows={rows}");
+        assert_close(
+            &format!("prefix O {tag}"),
+            &download(&o),
+            &first(&o_ref, w, c.b),
+            2e-5,
+            1e-4,
+        );
+        assert_lse(
+            &format!("prefix LSE {tag}"),
+            &download(&lse),
+            &first(&lse_ref, 1, c.b * c.heads),
+        );
+        // upstream gradient on the first rows only: the reference's with zeros elsewhere
+        let mut d_o = vec![0.0; c.b * c.tq * w];
+        let small = rng.vec(c.b * rows * w, 1.0);
+        for b in 0..c.b {
+            d_o[b * c.tq * w..][..rows * w].copy_from_slice(&small[b * rows * w..][..rows * w]);
+        }
+        let tdo = upload(&small, &[c.b, rows, w]);
+        let dqkv = attention_packed_prefix_backward_saved(
+            &qkv,
+            rows,
+            &o,
+            &lse,
+            p.as_ref(),
+            &tdo,
+            c.heads,
+            tm.as_ref(),
+            None,
+        )
+        .unwrap();
+        assert_eq!(dqkv.shape(), qkv.shape());
+        let (gq, gk, gv) = attn_grad_ref(c, &x.q, &x.k, &x.v, &d_o, x.mask.as_deref(), scale);
+        assert_close(
+            &format!("prefix dqkv {tag}"),
+            &download(&dqkv),
+            &pack(&gq, &gk, &gv, w),
+            1e-4,
+            1e-3,
+        );
+    }
+}

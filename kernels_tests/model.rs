@@ -242,6 +242,41 @@ fn planner_only_matches_training_model_bit_for_bit() {
     }
 }
 
+/// The encoder's scene-only forward (`Encoder::forward_scene`: the last block computes only
+/// the scene tokens' rows; training's online encoder and `plan`) gives the full forward's
+/// scene tokens bit for bit, with and without the Omega mask token.
+#[test]
+fn scene_only_encoder_matches_the_full_forward_bit_for_bit() {
+    let cfg = tiny();
+    let m = Model::new(&cfg, Arm::EmaSemantic, 5).unwrap();
+    let fx = fixture(&cfg, Arm::EmaSemantic, 2, 11);
+    let cols = m.encoder.patch_cols(&fx.images).unwrap();
+    let n = fx.images.shape()[0] * cfg.views();
+    let mask: Vec<u32> = (0..n * cfg.patches())
+        .map(|i| (i % 3 == 0) as u32)
+        .collect();
+    let mask = ntr::Tensor::from_u32(&mask, &[n, cfg.patches()]).unwrap();
+    let token = m.mask_token.as_ref().unwrap();
+    for masked in [None, Some((&mask, token))] {
+        let g = Graph::new();
+        let full = m
+            .encoder
+            .forward_cols(&g, &cols, masked)
+            .unwrap()
+            .scene
+            .value
+            .to_vec();
+        let scene = m
+            .encoder
+            .forward_scene(&g, &cols, masked)
+            .unwrap()
+            .value
+            .to_vec();
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
+        assert_eq!(bits(&full), bits(&scene), "masked: {}", masked.is_some());
+    }
+}
+
 #[test]
 fn parameter_names_and_shapes_follow_the_spec() {
     let cfg = tiny();

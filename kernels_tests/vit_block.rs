@@ -239,3 +239,39 @@ fn checkpoint_names_a_parameter_left_out() {
         "{msg}"
     );
 }
+
+/// `Block::forward_rows` (the encoder's last block computing only the scene tokens' rows):
+/// the same numbers as those rows of the full block, bit for bit (row-wise ops and per-row
+/// dot products), and every trainable parameter's gradient against finite differences, with
+/// the base frozen (the fused path) and trainable, on 7 tokens (padded keys) and 8.
+#[test]
+fn first_rows_of_a_block() {
+    for (train_base, t) in [(false, 7), (true, 8)] {
+        let cfg = tiny(train_base);
+        let blocks = blocks(&cfg);
+        let mut rng = Rng::new(9);
+        let (b, d, rows) = (2, cfg.dim, 3);
+        let x = upload(&rng.vec(b * t * d, 1.0), &[b, t, d]);
+        let target = upload(&rng.vec(b * rows * d, 1.0), &[b, rows, d]);
+        let g = Graph::new();
+        let h = g.input(&x);
+        let full = blocks[0].forward(&g, &h, None).unwrap();
+        let full = g.slice_tokens(&full, 0, rows).unwrap().value.to_vec();
+        let part = blocks[0]
+            .forward_rows(&g, &h, None, None, Some(rows))
+            .unwrap();
+        assert_eq!(part.shape(), [b, rows, d]);
+        assert_bitwise(&[full], &[part.value.to_vec()]);
+        let forward = || {
+            let g = Graph::new();
+            let h = blocks[0].forward(&g, &g.input(&x), None).unwrap();
+            let h = blocks[1]
+                .forward_rows(&g, &h, None, None, Some(rows))
+                .unwrap();
+            let l = loss_of(&g, &h, &target);
+            (g, l)
+        };
+        let params: Vec<&Param> = blocks.iter().flat_map(|b| b.params()).collect();
+        check_params(&params, &forward);
+    }
+}

@@ -100,4 +100,40 @@ impl Graph {
             }),
         ))
     }
+
+    /// `self_attention_packed` for the first `q_rows` tokens of each sequence only (all
+    /// tokens as keys): [B, q_rows, D], the same numbers as those rows of the full op.
+    pub fn self_attention_packed_prefix(
+        &self,
+        qkv: &Var,
+        q_rows: usize,
+        heads: usize,
+        key_mask: Option<&Tensor>,
+    ) -> Result<Var> {
+        let (o, lse, p) =
+            at::attention_packed_prefix_forward_keeping(&qkv.value, q_rows, heads, key_mask, None)?;
+        let p = p.filter(|_| qkv.requires_grad);
+        let (qkvv, ov) = (qkv.value.clone(), o.clone());
+        let mask = key_mask.cloned();
+        Ok(self.record(
+            o,
+            &[qkv],
+            Box::new(move |d_o, need| {
+                if !need[0] {
+                    return Ok(vec![None]);
+                }
+                Ok(vec![Some(at::attention_packed_prefix_backward_saved(
+                    &qkvv,
+                    q_rows,
+                    &ov,
+                    &lse,
+                    p.as_ref(),
+                    d_o,
+                    heads,
+                    mask.as_ref(),
+                    None,
+                )?)])
+            }),
+        ))
+    }
 }

@@ -207,12 +207,31 @@ impl Encoder {
         Ok(self.forward_cols_traced(g, cols, mask)?.0)
     }
 
-    fn forward_cols_traced(
+    /// The scene tokens [B*V, N_s, D] alone from `patch_cols` (the online encoder in
+    /// training, the planner at inference): the last block computes only their rows (every
+    /// token still a key), the same numbers as `forward`'s `scene`.
+    pub fn forward_scene(
         &self,
         g: &Graph,
         cols: &Tensor,
         mask: Option<(&Tensor, &Param)>,
-    ) -> Result<(EncoderOut, Var)> {
+    ) -> Result<Var> {
+        let (mut x, km) = self.tokens_in(g, cols, mask)?;
+        let (last, first) = self.blocks.split_last().expect("depth >= 1");
+        for blk in first {
+            x = blk.forward_masked(g, &x, None, km.as_ref())?;
+        }
+        let x = last.forward_rows(g, &x, None, km.as_ref(), Some(self.scene_tokens))?;
+        self.norm.forward(g, &x)
+    }
+
+    /// The first block's input [B*V, T + pad, D] and the key mask (when padded).
+    fn tokens_in(
+        &self,
+        g: &Graph,
+        cols: &Tensor,
+        mask: Option<(&Tensor, &Param)>,
+    ) -> Result<(Var, Option<Tensor>)> {
         let n = cols.rows() / self.patches.max(1);
         let mut tok =
             g.patch_embed_cols(cols, n, &g.param(&self.patch_w), &g.param(&self.patch_b))?;
@@ -231,8 +250,18 @@ impl Encoder {
         if pad > 0 {
             parts.push(&zeros);
         }
-        let mut x = g.concat_tokens(&parts)?;
-        let km = (pad > 0).then_some(&key_mask);
+        let x = g.concat_tokens(&parts)?;
+        Ok((x, (pad > 0).then_some(key_mask)))
+    }
+
+    fn forward_cols_traced(
+        &self,
+        g: &Graph,
+        cols: &Tensor,
+        mask: Option<(&Tensor, &Param)>,
+    ) -> Result<(EncoderOut, Var)> {
+        let (mut x, km) = self.tokens_in(g, cols, mask)?;
+        let km = km.as_ref();
         let mut last_input = x.clone();
         for blk in &self.blocks {
             last_input = x.clone();

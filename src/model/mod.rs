@@ -189,7 +189,9 @@ impl Model {
 
     /// Eval-mode planner on a batch: proposals of every head and the score logits.
     pub fn plan(&self, g: &Graph, images: &Tensor, ego: &Tensor) -> Result<planner::PlannerOut> {
-        Ok(self.plan_traced(g, images, ego)?.0)
+        let cols = self.encoder.patch_cols(images)?;
+        let scene = self.encoder.forward_scene(g, &cols, None)?;
+        self.planner.forward(g, &scene, ego, None, None)
     }
 
     /// `plan`, also returning the encoder's outputs and the last ViT block's input
@@ -271,12 +273,12 @@ impl Model {
                 Some(c) => c,
                 None => self.encoder.patch_cols(batch.images)?,
             };
-            self.encoder.forward_cols(g, &cols, mask)?
+            self.encoder.forward_scene(g, &cols, mask)?
         };
         let out = {
             let _phase = gpu().phase("planner");
             self.planner
-                .forward(g, &enc.scene, batch.ego, drop, batch.scorer_input)?
+                .forward(g, &enc, batch.ego, drop, batch.scorer_input)?
         };
         let _phase = gpu().phase("losses");
         let last = out.proposals.last().expect("heads");
@@ -326,7 +328,7 @@ impl Model {
                 let _phase = gpu().phase("reconstruction");
                 let pos = g.param(&self.encoder.pos_embed);
                 let zeros = self.rec_zeros_for(b * v, o.indices.shape()[1])?;
-                let z_hat = r.forward(g, &enc.scene, &pos, &o.indices, &zeros)?;
+                let z_hat = r.forward(g, &enc, &pos, &o.indices, &zeros)?;
                 let target = tokens::gather_tokens(z, &o.indices)?;
                 let rec = g.l1_loss(&z_hat, &target, None)?;
                 let total = g.weighted_sum(&[(1.0, &plan), (self.cfg.lambda_rec, &rec)])?;

@@ -113,9 +113,30 @@ impl Block {
         drop: Option<(f32, DropSeed)>,
         key_mask: Option<&Tensor>,
     ) -> Result<Var> {
+        self.forward_rows(g, x, drop, key_mask, None)
+    }
+
+    /// `forward_masked` for the first `rows` tokens of each sequence only (`Some`): every
+    /// token is still a key, but only those rows' outputs [B, rows, D] are computed (the
+    /// encoder's last block, whose other outputs nothing reads): the same numbers as those
+    /// rows of the full block.
+    pub fn forward_rows(
+        &self,
+        g: &Graph,
+        x: &Var,
+        drop: Option<(f32, DropSeed)>,
+        key_mask: Option<&Tensor>,
+        rows: Option<usize>,
+    ) -> Result<Var> {
         let h = self.norm1.forward(g, x)?;
         let h = self.qkv.forward(g, &h)?;
-        let h = g.self_attention_packed(&h, self.heads, key_mask)?;
+        let (h, x) = match rows {
+            Some(r) => (
+                g.self_attention_packed_prefix(&h, r, self.heads, key_mask)?,
+                &g.slice_tokens(x, 0, r)?,
+            ),
+            None => (g.self_attention_packed(&h, self.heads, key_mask)?, x),
+        };
         let plain = |l: &Linear| l.lora.is_empty();
         if drop.is_none() && plain(&self.proj) && plain(&self.mlp.fc1) && plain(&self.mlp.fc2) {
             // no drop-path between the branches and the residual: the fused ops (the

@@ -520,3 +520,111 @@ pub fn attention_packed_backward_saved(
         false => crate::kernels::tokens::slice_tokens(&dqkv, 0, d.tk),
     }
 }
+
+/// Self-attention of the first `q_rows` tokens of each sequence of a packed qkv [B, T, 3D]
+/// over all T keys: (O [B, q_rows, D], LSE [B, H, q_rows], the kept probabilities as
+/// `attention_forward_keeping`), the same numbers as those rows of the full attention (the
+/// last ViT block, where only the scene tokens' outputs are used). Off the scores path the
+/// full attention runs and its first rows are returned.
+pub fn attention_packed_prefix_forward_keeping(
+    qkv: &Tensor,
+    q_rows: usize,
+    heads: usize,
+    key_mask: Option<&Tensor>,
+    scale: Option<f32>,
+) -> Result<(Tensor, Tensor, Option<Tensor>)> {
+    const OP: &str = "attention_packed_prefix_forward";
+    let (full, width) = packed_dims(OP, qkv, heads)?;
+    check_mask(OP, key_mask, full)?;
+    let d = prefix_dims(OP, full, q_rows)?;
+    let s = scale_or_default(scale, d.dh);
+    if !on_scores_path(d) {
+        let (o, lse, _) = forward_raw_packed(qkv, full, width, key_mask, s)?;
+        let lse = lse.reshape(&[d.b * d.heads, full.tq, 1])?;
+        let lse = crate::kernels::tokens::slice_tokens(&lse, 0, q_rows)?;
+        let o = crate::kernels::tokens::slice_tokens(&o, 0, q_rows)?;
+        return Ok((o, lse.reshape(&[d.b, d.heads, q_rows])?, None));
+    }
+    let [q, k, v] = packed(qkv, width);
+    forward_raw(q, k, v, d, key_mask, s, true)
+}
+
+/// Backward of `attention_packed_prefix_forward_keeping`: dqkv [B, T, 3D] (the q gradient of
+/// rows past `q_rows` is zero).
+#[allow(clippy::too_many_arguments)]
+pub fn attention_packed_prefix_backward_saved(
+    qkv: &Tensor,
+    q_rows: usize,
+    o: &Tensor,
+    lse: &Tensor,
+    p: Option<&Tensor>,
+    d_o: &Tensor,
+    heads: usize,
+    key_mask: Option<&Tensor>,
+    scale: Option<f32>,
+) -> Result<Tensor> {
+    const OP: &str = "attention_packed_prefix_backward";
+    let (full, width) = packed_dims(OP, qkv, heads)?;
+    check_mask(OP, key_mask, full)?;
+    let d = prefix_dims(OP, full, q_rows)?;
+    check_saved(OP, o, lse, d_o, d)?;
+    let s = scale_or_default(scale, d.dh);
+    if !on_scores_path(d) {
+        // the full attention's backward with dO zero past the first rows
+        let (fo, flse, _) = forward_raw_packed(qkv, full, width, key_mask, s)?;
+        let full_do = crate::kernels::tokens::slice_tokens_backward(d_o, full.tq, 0)?;
+        return attention_packed_backward(qkv, &fo, &flse, &full_do, heads, key_mask, Some(s));
+    }
+    let kr = key_rows(d);
+    let dqkv = Tensor::empty(&[d.b, kr, 3 * width])?;
+    // dQ is written for the first rows only
+    dqkv.fill_zero();
+    let [q, k, v] = packed(qkv, width);
+    let [dq, dk, dv] = packed(&dqkv, width);
+    backward_raw(
+        q,
+        k,
+        v,
+        o,
+        lse,
+        d_o,
+        d,
+        key_mask,
+        s,
+        [Some(dq), Some(dk), Some(dv)],
+        p,
+    )?;
+    match kr == d.tk {
+        true => Ok(dqkv),
+        false => crate::kernels::tokens::slice_tokens(&dqkv, 0, d.tk),
+    }
+}
+
+/// The full packed attention's (O, LSE) without keeping anything.
+fn forward_raw_packed(
+    qkv: &Tensor,
+    d: Dims,
+    width: usize,
+    key_mask: Option<&Tensor>,
+    scale: f32,
+) -> Result<(Tensor, Tensor, Option<Tensor>)> {
+    let [q, k, v] = packed(qkv, width);
+    forward_raw(q, k, v, d, key_mask, scale, false)
+}
+
+/// `d` with its queries cut to the first `q_rows`.
+fn prefix_dims(op: &'static str, d: Dims, q_rows: usize) -> Result<Dims> {
+    if q_rows == 0 || q_rows > d.tq {
+        return shape_err(
+            op,
+            format!("{q_rows} query rows of sequences of {} tokens", d.tq),
+        );
+    }
+    Ok(Dims { tq: q_rows, ..d })
+}
+
+/// Whether attention of `d` runs through materialized scores (the path whose query operand
+/// may be a row range of a longer sequence).
+fn on_scores_path(d: Dims) -> bool {
+    scores::chunk(d).is_some() || padded_scores(d).is_some()
+}
