@@ -608,3 +608,59 @@ fn prefix_queries_match_the_reference() {
         );
     }
 }
+
+/// `attention_packed_queries_forward` (the teacher's last block: queries gathered from the
+/// packed qkv at some rows, every token a key) against the reference's rows, masked, Tk a
+/// multiple of 4 and not.
+#[test]
+fn gathered_queries_match_the_reference() {
+    for (c, masked) in [
+        (case(3, 24, 24, 2, 16), true),
+        (case(2, 33, 33, 2, 8), false),
+    ] {
+        let mut rng = Rng::new(32);
+        let x = inputs(&mut rng, c, masked);
+        let w = c.width();
+        let packed_all = pack(&x.q, &x.k, &x.v, w);
+        let qkv = upload(&packed_all, &[c.b, c.tq, 3 * w]);
+        let tm = x
+            .mask
+            .as_ref()
+            .map(|m| Tensor::from_u32(m, &[c.b, c.tk]).unwrap());
+        let rows: Vec<usize> = vec![c.tq - 1, 2, 2, 0, 5];
+        let gathered: Vec<f64> = (0..c.b)
+            .flat_map(|b| {
+                rows.iter()
+                    .flat_map(|&r| packed_all[(b * c.tq + r) * 3 * w..][..3 * w].to_vec())
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let queries = upload(&gathered, &[c.b, rows.len(), 3 * w]);
+        let (o, lse) =
+            attention_packed_queries_forward(&qkv, &queries, c.heads, tm.as_ref(), None).unwrap();
+        let scale = 1.0 / (c.dh as f64).sqrt();
+        let (o_ref, lse_ref) = attn_ref(c, &x.q, &x.k, &x.v, x.mask.as_deref(), scale);
+        let want_o: Vec<f64> = (0..c.b)
+            .flat_map(|b| {
+                rows.iter()
+                    .flat_map(|&r| o_ref[(b * c.tq + r) * w..][..w].to_vec())
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let want_lse: Vec<f64> = (0..c.b * c.heads)
+            .flat_map(|bh| {
+                rows.iter()
+                    .map(|&r| lse_ref[bh * c.tq + r])
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        assert_close(
+            &format!("gathered O {c:?}"),
+            &download(&o),
+            &want_o,
+            2e-5,
+            1e-4,
+        );
+        assert_lse(&format!("gathered LSE {c:?}"), &download(&lse), &want_lse);
+    }
+}

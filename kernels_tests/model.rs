@@ -277,6 +277,31 @@ fn scene_only_encoder_matches_the_full_forward_bit_for_bit() {
     }
 }
 
+/// The teacher's reconstruction targets alone (`Encoder::forward_patch_rows`: the last block
+/// computes only the patch rows at Omega) are the full forward's patch outputs gathered at
+/// Omega, bit for bit, indices repeated and unsorted included.
+#[test]
+fn teacher_targets_match_the_gathered_full_forward_bit_for_bit() {
+    let cfg = tiny();
+    let m = Model::new(&cfg, Arm::EmaSemantic, 6).unwrap();
+    let teacher = m.teacher.as_ref().unwrap();
+    let fx = fixture(&cfg, Arm::EmaSemantic, 2, 12);
+    let cols = m.encoder.patch_cols(&fx.images).unwrap();
+    let n = fx.images.shape()[0] * cfg.views();
+    let np = cfg.patches() as u32;
+    let idx: Vec<u32> = (0..n * 3).map(|i| (7 * i as u32 + 3) % np).collect();
+    let idx = ntr::Tensor::from_u32(&idx, &[n, 3]).unwrap();
+    let g = Graph::new();
+    let z = teacher.forward_cols(&g, &cols, None).unwrap().patches.value;
+    let full = ntr::kernels::tokens::gather_tokens(&z, &idx)
+        .unwrap()
+        .to_vec();
+    let rows = teacher.forward_patch_rows(&g, &cols, &idx).unwrap();
+    assert_eq!(rows.shape(), [n, 3, cfg.dim]);
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
+    assert_eq!(bits(&full), bits(&rows.value.to_vec()));
+}
+
 #[test]
 fn parameter_names_and_shapes_follow_the_spec() {
     let cfg = tiny();

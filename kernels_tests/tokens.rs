@@ -623,3 +623,36 @@ fn shape_errors_name_op_and_shapes() {
         &["layer_scale_backward", "[2, 3, 5]", "[2, 3, 4]"],
     );
 }
+
+/// `gather_tokens_at` (rows idx + offset, the teacher's patch rows without a slice) equals
+/// the gather of the slice from `offset` bit for bit (an index past the end gives zeros), and
+/// its autodiff op's gradient matches finite differences.
+#[test]
+fn gather_at_an_offset() {
+    use ntr::autodiff::Graph;
+    use ntr::kernels::tokens::{gather_tokens, gather_tokens_at, slice_tokens};
+    let mut rng = Rng::new(77);
+    let (b, t, d, off) = (2, 9, 5, 4);
+    let x = upload(&rng.vec(b * t * d, 1.0), &[b, t, d]);
+    let idx = ntr::Tensor::from_u32(&[0, 4, 2, 2, 9, 1], &[b, 3]).unwrap();
+    let got = gather_tokens_at(&x, &idx, off).unwrap().to_vec();
+    let want = gather_tokens(&slice_tokens(&x, off, t).unwrap(), &idx)
+        .unwrap()
+        .to_vec();
+    assert_eq!(
+        got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+        want.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+    );
+    assert!(
+        got[4 * d..5 * d].iter().all(|&v| v == 0.0),
+        "index 9 + 4 is past the end"
+    );
+    let p = param(&mut rng, "x", &[b, t, d], 1.0, true);
+    let target = upload(&rng.vec(b * 3 * d, 1.0), &[b, 3, d]);
+    check_params(&[&p], &|| {
+        let g = Graph::new();
+        let y = g.gather_tokens_at(&g.param(&p), &idx, off).unwrap();
+        let l = loss_of(&g, &y, &target);
+        (g, l)
+    });
+}

@@ -226,13 +226,14 @@ struct GatherParams {
     m: u32,
     t: u32,
     bx: u32, // batch of the gathered tensor (1 broadcasts it over the index batch)
+    offset: u32, // gather_forward: rows idx + offset (0 elsewhere)
 }
 @group(0) @binding(0) var<uniform> gp: GatherParams;
 //@input g_src 1
 @group(0) @binding(2) var<storage, read> g_idx: array<u32>;
 @group(0) @binding(3) var<storage, read_write> g_out: array<f32>;
 
-// out[b, m, :] = x[b % bx, idx[b, m], :]; an index >= T yields zeros.
+// out[b, m, :] = x[b % bx, idx[b, m] + offset, :]; a row >= T yields zeros.
 @compute @workgroup_size(WG)
 fn gather_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = index(wg, lid, nwg);
@@ -240,9 +241,9 @@ fn gather_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocatio
     let d = i % gp.d;
     let r = i / gp.d;
     let b = r / gp.m;
-    let t = g_idx[r];
+    let t = g_idx[r] + gp.offset;
     var v = 0.0;
-    if (t < gp.t) {
+    if (t < gp.t && t >= gp.offset) {
         v = g_src(((b % gp.bx) * gp.t + t) * gp.d + d);
     }
     g_out[i] = v;

@@ -136,4 +136,35 @@ impl Graph {
             }),
         ))
     }
+
+    /// Self-attention over a packed qkv [B, T, 3D] for the queries in the first D columns of
+    /// `queries` [B, M, 3D]: [B, M, D]. Forward only: an error on inputs that need a gradient
+    /// (it serves the teacher, which has none).
+    pub fn self_attention_packed_queries(
+        &self,
+        qkv: &Var,
+        queries: &Var,
+        heads: usize,
+        key_mask: Option<&Tensor>,
+    ) -> Result<Var> {
+        if qkv.requires_grad || queries.requires_grad {
+            return Err(crate::Error::Config(
+                "self_attention_packed_queries has no backward: use it on a graph without \
+                 gradients"
+                    .into(),
+            ));
+        }
+        let (o, _) = at::attention_packed_queries_forward(
+            &qkv.value,
+            &queries.value,
+            heads,
+            key_mask,
+            None,
+        )?;
+        Ok(self.record(
+            o,
+            &[qkv, queries],
+            Box::new(|_, _| unreachable!("no input needs a gradient")),
+        ))
+    }
 }

@@ -60,6 +60,20 @@ impl Graph {
         ))
     }
 
+    /// `gather_tokens` of rows `idx + offset`.
+    pub fn gather_tokens_at(&self, x: &Var, idx: &Tensor, offset: usize) -> Result<Var> {
+        let (xb, tokens) = (x.shape()[0], x.shape()[1]);
+        let iv = idx.clone();
+        Ok(self.record(
+            tk::gather_tokens_at(&x.value, idx, offset)?,
+            &[x],
+            Box::new(move |dy, _| {
+                let sub = tk::gather_tokens_backward(dy, &iv, xb, tokens.saturating_sub(offset))?;
+                Ok(vec![Some(tk::slice_tokens_backward(&sub, tokens, offset)?)])
+            }),
+        ))
+    }
+
     /// Rows where mask [B, T] (u32) is set replaced by the learnable `token` [D].
     pub fn mask_tokens(&self, x: &Var, mask: &Tensor, token: &Var) -> Result<Var> {
         let mv = mask.clone();

@@ -270,12 +270,17 @@ pub fn slice_tokens_backward(dy: &Tensor, tokens: usize, start: usize) -> Result
 /// An index >= T yields a zero row (indices are not checked on the host: that would need a
 /// readback).
 pub fn gather_tokens(x: &Tensor, idx: &Tensor) -> Result<Tensor> {
+    gather_tokens_at(x, idx, 0)
+}
+
+/// `gather_tokens` of rows `idx + offset` (x's tokens from `offset` on, without a slice).
+pub fn gather_tokens_at(x: &Tensor, idx: &Tensor, offset: usize) -> Result<Tensor> {
     const OP: &str = "gather_tokens";
     let (bx, t, d) = btd(OP, "x", x)?;
     let (b, m) = gather_dims(OP, idx, bx, x.shape())?;
     let out = Tensor::empty(&[b, m, d])?;
     let n = out.numel();
-    let params = Params::new().u(n).u(d).u(m).u(t).u(bx);
+    let params = Params::new().u(n).u(d).u(m).u(t).u(bx).u(offset);
     launch_1d(&GATHER_FWD, n, params, &[x, idx, &out]);
     Ok(out)
 }

@@ -225,6 +225,19 @@ impl Encoder {
         self.norm.forward(g, &x)
     }
 
+    /// The patch outputs at `idx` (u32 [B*V, m], patch indices) alone from `patch_cols`:
+    /// `gather_tokens(forward(..).patches, idx)`, the same numbers, with the last block
+    /// computing only those rows. Forward only (the teacher's reconstruction targets).
+    pub fn forward_patch_rows(&self, g: &Graph, cols: &Tensor, idx: &Tensor) -> Result<Var> {
+        let (mut x, km) = self.tokens_in(g, cols, None)?;
+        let (last, first) = self.blocks.split_last().expect("depth >= 1");
+        for blk in first {
+            x = blk.forward_masked(g, &x, None, km.as_ref())?;
+        }
+        let x = last.forward_gathered(g, &x, km.as_ref(), self.first_patch(), idx)?;
+        self.norm.forward(g, &x)
+    }
+
     /// The first block's input [B*V, T + pad, D] and the key mask (when padded).
     fn tokens_in(
         &self,

@@ -40,6 +40,10 @@ pub struct Model {
     pub teacher: Option<Encoder>,
     /// Zero indices [B*V, m] by batch size (the rec query broadcast).
     rec_zeros: RefCell<HashMap<usize, Tensor>>,
+    /// `losses` computes the teacher's every patch output (`Losses::teacher_z`, for
+    /// `ntr grad-dump`) instead of only its reconstruction targets at Omega (the last block
+    /// then computes those rows alone). Off by default.
+    pub full_teacher_latents: std::cell::Cell<bool>,
 }
 
 /// One batch on the GPU as the model takes it.
@@ -87,7 +91,8 @@ pub struct Losses {
     /// The detached proposals the scorer saw, [B, N, T, 3] on the host.
     pub scorer_input: Vec<f32>,
     pub targets: ScoreTargets,
-    /// Teacher patch outputs [B*V, Np, D] (arms with reconstruction).
+    /// Teacher patch outputs [B*V, Np, D] (arms with reconstruction, when
+    /// `Model::full_teacher_latents` is set).
     pub teacher_z: Option<Tensor>,
     /// Every head's proposals, [B, N, T, 3] each (P_last last).
     pub proposals: Vec<Var>,
@@ -143,6 +148,7 @@ impl Model {
             rec: None,
             teacher: None,
             rec_zeros: RefCell::default(),
+            full_teacher_latents: Default::default(),
         })
     }
 
@@ -237,25 +243,6 @@ impl Model {
     ) -> Result<Losses> {
         let reconstructs = arm.reconstructs();
         let (b, v) = (batch.images.shape()[0], self.cfg.views());
-        // teacher first, on the clean images, on a graph of its own with nothing trainable;
-        // its normalised patches are the online encoder's too
-        let mut cols = None;
-        let teacher_z = match (reconstructs, &self.teacher) {
-            (false, _) => None,
-            (true, None) => {
-                return Err(crate::Error::Config(format!(
-                    "model: arm {} needs a teacher; this model was built without one",
-                    arm.name()
-                )))
-            }
-            (true, Some(t)) => {
-                let _phase = gpu().phase("teacher");
-                let c = self.encoder.patch_cols(batch.images)?;
-                let z = t.forward_cols(&Graph::new(), &c, None)?.patches.value;
-                cols = Some(c);
-                Some(z)
-            }
-        };
         let omega = match (reconstructs, omega) {
             (true, Some(o)) => Some(o),
             (true, None) => {
@@ -265,6 +252,35 @@ impl Model {
                 )))
             }
             (false, _) => None,
+        };
+        // teacher first, on the clean images, on a graph of its own with nothing trainable;
+        // its normalised patches are the online encoder's too. The reconstruction targets are
+        // its patch outputs at Omega (every patch output only for a dump).
+        let mut cols = None;
+        let mut teacher_z = None;
+        let targets_z = match (omega, &self.teacher) {
+            (None, _) => None,
+            (Some(_), None) => {
+                return Err(crate::Error::Config(format!(
+                    "model: arm {} needs a teacher; this model was built without one",
+                    arm.name()
+                )))
+            }
+            (Some(o), Some(t)) => {
+                let _phase = gpu().phase("teacher");
+                let c = self.encoder.patch_cols(batch.images)?;
+                let tg = Graph::new();
+                let target = if self.full_teacher_latents.get() {
+                    let z = t.forward_cols(&tg, &c, None)?.patches.value;
+                    let target = tokens::gather_tokens(&z, &o.indices)?;
+                    teacher_z = Some(z);
+                    target
+                } else {
+                    t.forward_patch_rows(&tg, &c, &o.indices)?.value
+                };
+                cols = Some(c);
+                Some(target)
+            }
         };
         let mask = omega.map(|o| (&o.mask, self.mask_token.as_ref().expect("training model")));
         let enc = {
@@ -323,14 +339,13 @@ impl Model {
                 Some(&wj),
             )?);
         }
-        let (total, rec) = match (&self.rec, omega, &teacher_z) {
-            (Some(r), Some(o), Some(z)) => {
+        let (total, rec) = match (&self.rec, omega, &targets_z) {
+            (Some(r), Some(o), Some(target)) => {
                 let _phase = gpu().phase("reconstruction");
                 let pos = g.param(&self.encoder.pos_embed);
                 let zeros = self.rec_zeros_for(b * v, o.indices.shape()[1])?;
                 let z_hat = r.forward(g, &enc, &pos, &o.indices, &zeros)?;
-                let target = tokens::gather_tokens(z, &o.indices)?;
-                let rec = g.l1_loss(&z_hat, &target, None)?;
+                let rec = g.l1_loss(&z_hat, target, None)?;
                 let total = g.weighted_sum(&[(1.0, &plan), (self.cfg.lambda_rec, &rec)])?;
                 (total, Some(rec.value))
             }

@@ -116,6 +116,24 @@ impl Block {
         self.forward_rows(g, x, drop, key_mask, None)
     }
 
+    /// `forward_masked` for the tokens `first + idx[b, m]` of sequence b only (idx u32
+    /// [B, M]): every token is still a key; [B, M, D], the same numbers as those rows of the
+    /// full block. Forward only (the teacher's last block: its patch outputs at Omega).
+    pub fn forward_gathered(
+        &self,
+        g: &Graph,
+        x: &Var,
+        key_mask: Option<&Tensor>,
+        first: usize,
+        idx: &Tensor,
+    ) -> Result<Var> {
+        let pick = |v: &Var| g.gather_tokens_at(v, idx, first);
+        let h = self.norm1.forward(g, x)?;
+        let qkv = self.qkv.forward(g, &h)?;
+        let h = g.self_attention_packed_queries(&qkv, &pick(&qkv)?, self.heads, key_mask)?;
+        self.forward_tail(g, &pick(x)?, h, None)
+    }
+
     /// `forward_masked` for the first `rows` tokens of each sequence only (`Some`): every
     /// token is still a key, but only those rows' outputs [B, rows, D] are computed (the
     /// encoder's last block, whose other outputs nothing reads): the same numbers as those
@@ -137,6 +155,18 @@ impl Block {
             ),
             None => (g.self_attention_packed(&h, self.heads, key_mask)?, x),
         };
+        self.forward_tail(g, x, h, drop)
+    }
+
+    /// The block after its attention: the projection into the residual stream `x`, then the
+    /// MLP branch.
+    fn forward_tail(
+        &self,
+        g: &Graph,
+        x: &Var,
+        h: Var,
+        drop: Option<(f32, DropSeed)>,
+    ) -> Result<Var> {
         let plain = |l: &Linear| l.lora.is_empty();
         if drop.is_none() && plain(&self.proj) && plain(&self.mlp.fc1) && plain(&self.mlp.fc2) {
             // no drop-path between the branches and the residual: the fused ops (the

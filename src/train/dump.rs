@@ -48,6 +48,8 @@ pub fn write_dump(cfg: &Config, model: &Model, arm: Arm, hb: &HostBatch, out: &P
         scorer_input: None,
     };
     let g = Graph::new();
+    // the dump holds every teacher patch output (batch.teacher_z)
+    model.full_teacher_latents.set(true);
     let samples = hb.samples.clone();
     let (n, t, dt) = (mc.proposals, mc.poses, mc.pose_dt);
     let losses = model.losses(&g, &batch, arm, om_t.as_ref(), None, &mut |p| {

@@ -628,3 +628,34 @@ fn prefix_dims(op: &'static str, d: Dims, q_rows: usize) -> Result<Dims> {
 fn on_scores_path(d: Dims) -> bool {
     scores::chunk(d).is_some() || padded_scores(d).is_some()
 }
+
+/// Self-attention over a packed qkv [B, T, 3D] for other queries: the first D columns of
+/// `queries` [B, M, 3D] (rows gathered from a packed qkv, e.g. the teacher's patches at Omega)
+/// against all T keys: (O [B, M, D], LSE [B, H, M]). Forward only (the teacher's last block).
+pub fn attention_packed_queries_forward(
+    qkv: &Tensor,
+    queries: &Tensor,
+    heads: usize,
+    key_mask: Option<&Tensor>,
+    scale: Option<f32>,
+) -> Result<(Tensor, Tensor)> {
+    const OP: &str = "attention_packed_queries_forward";
+    let (full, width) = packed_dims(OP, qkv, heads)?;
+    check_mask(OP, key_mask, full)?;
+    let (b, m, w3) = rank3(OP, "queries", queries)?;
+    if b != full.b || w3 != 3 * width {
+        return shape_err(
+            OP,
+            format!(
+                "queries {:?} must be [B, M, 3D] for qkv {:?}",
+                queries.shape(),
+                qkv.shape()
+            ),
+        );
+    }
+    let d = Dims { tq: m, ..full };
+    let [_, k, v] = packed(qkv, width);
+    let [q, _, _] = packed(queries, width);
+    let (o, lse, _) = forward_raw(q, k, v, d, key_mask, scale_or_default(scale, d.dh), false)?;
+    Ok((o, lse))
+}
