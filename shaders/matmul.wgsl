@@ -21,8 +21,10 @@
 // the separate kernels (elementwise.wgsl's GELU, tokens.wgsl's layer_scale, add).
 //
 // matmul_vec4 reads A and B as vec4 along their contiguous axis and writes C as vec4 (the host
-// checks those axes are multiples of 4); matmul_scalar handles every other shape. Out-of-range rows and
-// columns are clamped on load and skipped on store, so any M, N, K works.
+// checks those axes are multiples of 4, or that the operand's rows have finite padding up to a
+// multiple of 4: attention's score rows); matmul_scalar handles every other shape.
+// Out-of-range rows and columns are clamped on load and skipped on store, so any M, N, K
+// works (a padded C's last vec4 may write into its padding).
 
 struct Params {
     m: u32,
@@ -186,12 +188,12 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@end
 //@if TA
 //@for i in 0..TM/4
-    let ca{i} = abase + min(m0 / 4u + {i}u, p.m / 4u - 1u);
+    let ca{i} = abase + min(m0 / 4u + {i}u, (p.m + 3u) / 4u - 1u);
 //@end
 //@end
 //@if 1 - TB
 //@for j in 0..TN/4
-    let cb{j} = bbase + min(n0 / 4u + {j}u, p.n / 4u - 1u);
+    let cb{j} = bbase + min(n0 / 4u + {j}u, (p.n + 3u) / 4u - 1u);
 //@end
 //@end
 //@if TB
@@ -294,7 +296,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@for j in 0..TN/4
     var badd{j} = vec4<f32>(0.0);
     if (p.has_bias != 0u) {
-        badd{j} = bias4[min(n0 / 4u + {j}u, p.n / 4u - 1u)];
+        badd{j} = bias4[min(n0 / 4u + {j}u, (p.n + 3u) / 4u - 1u)];
     }
 //@end
 //@for i in 0..TM

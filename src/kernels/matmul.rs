@@ -59,9 +59,21 @@ pub(crate) struct View {
     pub batch_stride: usize,
     pub head_stride: usize,
     pub offset: usize,
+    /// Each row has finite padding up to `cols` rounded to 4 (within `ld`), which vec4
+    /// loads may read and, for C, stores may overwrite (attention's score rows for a key
+    /// count that is not a multiple of 4).
+    pub pad: bool,
 }
 
 impl View {
+    /// The columns a vec4 access touches: `cols`, or rounded up to 4 when padded.
+    fn span(&self) -> usize {
+        match self.pad {
+            true => self.cols.next_multiple_of(4),
+            false => self.cols,
+        }
+    }
+
     /// One past the last element the view touches over `batch` x `heads` blocks.
     fn extent(&self, batch: usize, heads: usize) -> usize {
         if self.rows == 0 || self.cols == 0 {
@@ -71,7 +83,7 @@ impl View {
             + (batch - 1) * self.batch_stride
             + (heads - 1) * self.head_stride
             + (self.rows - 1) * self.ld
-            + self.cols
+            + self.span()
     }
 
     /// Every stride and offset a multiple of 4 (vec4 loads and stores).
@@ -81,7 +93,7 @@ impl View {
             self.batch_stride,
             self.head_stride,
             self.offset,
-            self.cols,
+            self.span(),
         ]
         .iter()
         .all(|v| v % 4 == 0)
@@ -193,6 +205,7 @@ fn stored(
         batch_stride: if batch == 1 { 0 } else { rows * width },
         head_stride: 0,
         offset,
+        pad: false,
     };
     Ok((batch, view))
 }
@@ -331,8 +344,9 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
     }
     // vec4 loads and stores need the contiguous axis of each operand and of C, and every
     // stride and offset, in multiples of four.
-    let a_contig_ok = if p.trans_a { m % 4 == 0 } else { k % 4 == 0 };
-    let b_contig_ok = if p.trans_b { k % 4 == 0 } else { n % 4 == 0 };
+    // (a padded operand's contiguous axis counts as its rounded span, see `View::pad`)
+    let a_contig_ok = p.av.pad || if p.trans_a { m % 4 == 0 } else { k % 4 == 0 };
+    let b_contig_ok = p.bv.pad || if p.trans_b { k % 4 == 0 } else { n % 4 == 0 };
     let vec4 = p.av.fours() && p.bv.fours() && p.cv.fours() && a_contig_ok && b_contig_ok;
     if fused && !vec4 {
         return Ok(false);
@@ -770,6 +784,7 @@ pub fn accumulate_rows(c: &Tensor, row0: usize, a: &Tensor, b: &Tensor) -> Resul
         batch_stride: 0,
         head_stride: 0,
         offset: row0 * n,
+        pad: false,
     };
     product(&Product {
         a,

@@ -17,7 +17,8 @@ use crate::Result;
 pub const MAX_HEAD_DIM: usize = 256;
 
 /// A column range of a [B, T, stride] tensor: head h of it at columns off + h*Dh; `rows` is
-/// its T (rows per batch entry), which may exceed the rows an op uses (padded keys).
+/// its T (rows per batch entry), which may exceed the rows an op uses (the first rows as
+/// queries).
 #[derive(Clone, Copy)]
 pub(super) struct Operand<'a> {
     pub t: &'a Tensor,
@@ -35,67 +36,6 @@ impl<'a> Operand<'a> {
             rows: t.shape().get(1).copied().unwrap_or(0),
         }
     }
-}
-
-/// Keys padded to a multiple of 4 for the scores path (whose vec4 score rows need it): the
-/// padded dims and the chunk, when Tk is not a multiple of 4 and the scores path would take
-/// the padded shape. The padded keys are zero rows that the score kernels mask (they count
-/// only the first `Dims::tk` of the caller's keys as keys).
-fn padded_scores(d: Dims) -> Option<(Dims, usize)> {
-    if d.tk.is_multiple_of(4) {
-        return None;
-    }
-    let pd = Dims {
-        tk: d.tk.next_multiple_of(4),
-        ..d
-    };
-    scores::chunk(pd).map(|c| (pd, c))
-}
-
-/// K and V padded with zero rows (one copy when they share a buffer, e.g. a packed qkv).
-struct PaddedKv {
-    k: Tensor,
-    v: Option<Tensor>,
-    rows: usize,
-}
-
-impl PaddedKv {
-    fn new(k: Operand, v: Operand, rows: usize) -> Result<Self> {
-        Ok(PaddedKv {
-            k: pad_rows(k.t, rows)?,
-            v: match v.t.same_storage(k.t) {
-                true => None,
-                false => Some(pad_rows(v.t, rows)?),
-            },
-            rows,
-        })
-    }
-
-    /// k and v re-pointed at the padded copies (same columns).
-    fn operands<'a>(&'a self, k: Operand, v: Operand) -> (Operand<'a>, Operand<'a>) {
-        let kp = Operand {
-            t: &self.k,
-            stride: k.stride,
-            off: k.off,
-            rows: self.rows,
-        };
-        let vp = Operand {
-            t: self.v.as_ref().unwrap_or(&self.k),
-            stride: v.stride,
-            off: v.off,
-            rows: self.rows,
-        };
-        (kp, vp)
-    }
-}
-
-/// x [B, T, W] with zero rows appended to `rows` tokens.
-fn pad_rows(x: &Tensor, rows: usize) -> Result<Tensor> {
-    let [_, t, w] = *x.shape() else {
-        return shape_err("attention", format!("{:?} is not [B, T, W]", x.shape()));
-    };
-    let zeros = crate::kernels::elementwise::full(&[1, rows - t, w], 0.0)?;
-    crate::kernels::tokens::concat_tokens(&[x, &zeros])
 }
 
 #[derive(Clone, Copy)]
@@ -214,15 +154,12 @@ fn forward_raw(
     if o.numel() == 0 {
         return Ok((o, lse, None));
     }
-    let p = if let Some(chunk) = scores::chunk(d) {
-        scores::forward(q, k, v, d, mask, scale, &o, &lse, chunk, d.tk, keep)?
-    } else if let Some((pd, chunk)) = padded_scores(d) {
-        let padded = PaddedKv::new(k, v, pd.tk)?;
-        let (kp, vp) = padded.operands(k, v);
-        scores::forward(q, kp, vp, pd, mask, scale, &o, &lse, chunk, d.tk, keep)?
-    } else {
-        fused::forward(q, k, v, d, mask, scale, &o, &lse);
-        None
+    let p = match scores::chunk(d) {
+        Some(chunk) => scores::forward(q, k, v, d, mask, scale, &o, &lse, chunk, keep)?,
+        None => {
+            fused::forward(q, k, v, d, mask, scale, &o, &lse);
+            None
+        }
     };
     Ok((o, lse, p))
 }
@@ -255,29 +192,12 @@ fn backward_raw(
         return Ok(());
     }
     let stats = fused::stats(q, k, v, o, lse, d_o, d, scale)?;
-    if let Some(chunk) = scores::chunk(d) {
-        return scores::backward(
-            q, k, v, d_o, &stats, d, mask, scale, grads, chunk, d.tk, saved_p,
-        );
-    }
-    if let Some((pd, chunk)) = padded_scores(d) {
-        // the caller gave dK and dV `pd.tk` rows per batch entry (`key_rows`)
-        for g in grads[1..].iter().flatten() {
-            assert_eq!(g.rows, pd.tk, "attention: padded key gradients");
+    match scores::chunk(d) {
+        Some(chunk) => {
+            scores::backward(q, k, v, d_o, &stats, d, mask, scale, grads, chunk, saved_p)
         }
-        let padded = PaddedKv::new(k, v, pd.tk)?;
-        let (kp, vp) = padded.operands(k, v);
-        return scores::backward(
-            q, kp, vp, d_o, &stats, pd, mask, scale, grads, chunk, d.tk, saved_p,
-        );
+        None => fused::backward(q, k, v, d_o, &stats, d, mask, scale, grads),
     }
-    fused::backward(q, k, v, d_o, &stats, d, mask, scale, grads)
-}
-
-/// Rows per batch entry that dK and dV need for `d`: Tk, or Tk padded to a multiple of 4
-/// when the scores path pads the keys (the caller slices the real rows out).
-fn key_rows(d: Dims) -> usize {
-    padded_scores(d).map_or(d.tk, |(pd, _)| pd.tk)
 }
 
 fn scale_or_default(scale: Option<f32>, dh: usize) -> f32 {
@@ -386,18 +306,10 @@ pub fn attention_backward_needed(
     check_mask(OP, key_mask, d)?;
     check_saved(OP, saved.o, saved.lse, saved.d_o, d)?;
     let s = scale_or_default(scale, d.dh);
-    let kr = key_rows(d);
     let grads = [q, k, v]
         .iter()
         .zip(need)
-        .enumerate()
-        .map(|(i, (t, n))| {
-            let shape = match i {
-                0 => t.shape().to_vec(),
-                _ => vec![d.b, kr, t.last_dim()],
-            };
-            n.then(|| Tensor::empty(&shape)).transpose()
-        })
+        .map(|(t, n)| n.then(|| Tensor::empty(t.shape())).transpose())
         .collect::<Result<Vec<_>>>()?;
     let ops = [0, 1, 2].map(|i| grads[i].as_ref().map(Operand::whole));
     backward_raw(
@@ -413,17 +325,6 @@ pub fn attention_backward_needed(
         ops,
         saved.p,
     )?;
-    // padded key gradients: their real rows
-    let grads = grads
-        .into_iter()
-        .enumerate()
-        .map(|(i, g)| match g {
-            Some(g) if i > 0 && kr != d.tk => {
-                crate::kernels::tokens::slice_tokens(&g, 0, d.tk).map(Some)
-            }
-            g => Ok(g),
-        })
-        .collect::<Result<Vec<_>>>()?;
     let mut it = grads.into_iter();
     Ok([0, 1, 2].map(|_| it.next().expect("three")))
 }
@@ -497,9 +398,7 @@ pub fn attention_packed_backward_saved(
     let (d, width) = packed_dims(OP, qkv, heads)?;
     check_mask(OP, key_mask, d)?;
     check_saved(OP, o, lse, d_o, d)?;
-    // with padded keys the gradient has their rows too (dQ fills the real ones), sliced below
-    let kr = key_rows(d);
-    let dqkv = Tensor::empty(&[d.b, kr, 3 * width])?;
+    let dqkv = Tensor::empty(qkv.shape())?;
     let [q, k, v] = packed(qkv, width);
     let [dq, dk, dv] = packed(&dqkv, width);
     backward_raw(
@@ -515,10 +414,7 @@ pub fn attention_packed_backward_saved(
         [Some(dq), Some(dk), Some(dv)],
         p,
     )?;
-    match kr == d.tk {
-        true => Ok(dqkv),
-        false => crate::kernels::tokens::slice_tokens(&dqkv, 0, d.tk),
-    }
+    Ok(dqkv)
 }
 
 /// Self-attention of the first `q_rows` tokens of each sequence of a packed qkv [B, T, 3D]
@@ -575,8 +471,7 @@ pub fn attention_packed_prefix_backward_saved(
         let full_do = crate::kernels::tokens::slice_tokens_backward(d_o, full.tq, 0)?;
         return attention_packed_backward(qkv, &fo, &flse, &full_do, heads, key_mask, Some(s));
     }
-    let kr = key_rows(d);
-    let dqkv = Tensor::empty(&[d.b, kr, 3 * width])?;
+    let dqkv = Tensor::empty(qkv.shape())?;
     // dQ is written for the first rows only
     dqkv.fill_zero();
     let [q, k, v] = packed(qkv, width);
@@ -594,10 +489,7 @@ pub fn attention_packed_prefix_backward_saved(
         [Some(dq), Some(dk), Some(dv)],
         p,
     )?;
-    match kr == d.tk {
-        true => Ok(dqkv),
-        false => crate::kernels::tokens::slice_tokens(&dqkv, 0, d.tk),
-    }
+    Ok(dqkv)
 }
 
 /// The full packed attention's (O, LSE) without keeping anything.
@@ -626,7 +518,7 @@ fn prefix_dims(op: &'static str, d: Dims, q_rows: usize) -> Result<Dims> {
 /// Whether attention of `d` runs through materialized scores (the path whose query operand
 /// may be a row range of a longer sequence).
 fn on_scores_path(d: Dims) -> bool {
-    scores::chunk(d).is_some() || padded_scores(d).is_some()
+    scores::chunk(d).is_some()
 }
 
 /// Self-attention over a packed qkv [B, T, 3D] for other queries: the first D columns of

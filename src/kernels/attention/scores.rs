@@ -51,10 +51,11 @@ kernel!(
 );
 
 /// Batch entries per chunk, or None when this path does not apply to `d` here: vec4 rows
-/// need Tk and Dh multiples of 4, and one batch entry's scores must fit the chunk size.
+/// need Dh a multiple of 4 (a key count that is not one gets score rows padded to one), and
+/// one batch entry's scores must fit the chunk size.
 pub(crate) fn chunk(d: Dims) -> Option<usize> {
     let g = gpu();
-    let per_entry = d.heads * d.tq * d.tk * 4;
+    let per_entry = d.heads * d.tq * row_len(d) * 4;
     let limit = g
         .tuning
         .attn_score_bytes
@@ -62,10 +63,14 @@ pub(crate) fn chunk(d: Dims) -> Option<usize> {
     let ok = g.tuning.attn_scores
         && d.tk > 0
         && d.tq > 0
-        && d.tk.is_multiple_of(4)
         && d.dh.is_multiple_of(4)
         && per_entry <= limit;
     ok.then(|| (limit / per_entry).clamp(1, d.b))
+}
+
+/// Floats per score row: Tk rounded up to 4 (the padding columns are never attended).
+fn row_len(d: Dims) -> usize {
+    d.tk.next_multiple_of(4)
 }
 
 /// Head h of batch entry b0 + z of an operand, its first `t` rows (of `op.rows` per batch
@@ -78,18 +83,22 @@ fn head_view(op: Operand, t: usize, dh: usize, b0: usize) -> View {
         batch_stride: op.rows * op.stride,
         head_stride: dh,
         offset: b0 * op.rows * op.stride + op.off,
+        pad: false,
     }
 }
 
-/// The scores of a chunk: [chunk * H * Tq, Tk], head blocks of Tq rows.
+/// The scores of a chunk: [chunk * H * Tq, Tk'] (Tk' = `row_len`), head blocks of Tq rows;
+/// the columns past Tk are padding the products may read and write.
 fn score_view(d: Dims) -> View {
+    let ld = row_len(d);
     View {
         rows: d.tq,
         cols: d.tk,
-        ld: d.tk,
-        batch_stride: d.heads * d.tq * d.tk,
-        head_stride: d.tq * d.tk,
+        ld,
+        batch_stride: d.heads * d.tq * ld,
+        head_stride: d.tq * ld,
         offset: 0,
+        pad: ld != d.tk,
     }
 }
 
@@ -160,28 +169,21 @@ fn tex_defines(tex: bool) -> [(&'static str, u32); 2] {
     [("TEX", tex as u32), ("TEXW", FLAT_TEXELS)]
 }
 
-/// `valid`: keys 0..valid are keys (the key mask has `valid` entries per batch entry); the
-/// rest of the Tk score columns are padding, never attended.
-fn score_params(
-    d: Dims,
-    rows: usize,
-    row0: usize,
-    scale: f32,
-    has_mask: bool,
-    valid: usize,
-) -> Params {
+/// The score kernels' parameters: rows of `row_len` floats, of which the first Tk are keys
+/// (the key mask has Tk entries per batch entry); the rest is padding, never attended.
+fn score_params(d: Dims, rows: usize, row0: usize, scale: f32, has_mask: bool) -> Params {
     Params::new()
         .u(rows)
-        .u(d.tk)
+        .u(row_len(d))
         .u(d.heads * d.tq)
         .u(has_mask as usize)
         .f(scale)
         .u(row0)
-        .u(valid)
+        .u(d.tk)
 }
 
-/// O [B, Tq, H*Dh] and LSE [B, H, Tq] (both preallocated); keys `valid..Tk` are padding.
-/// With `keep`, and the batch in one chunk, also the probabilities P [B*H*Tq, Tk] for the
+/// O [B, Tq, H*Dh] and LSE [B, H, Tq] (both preallocated).
+/// With `keep`, and the batch in one chunk, also the probabilities P [B*H*Tq, Tk'] for the
 /// backward (which then needs neither S = Q K^T again nor its exponentials).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn forward(
@@ -194,7 +196,6 @@ pub(crate) fn forward(
     o: &Tensor,
     lse: &Tensor,
     chunk: usize,
-    valid: usize,
     keep: bool,
 ) -> Result<Option<Tensor>> {
     let g = gpu();
@@ -207,7 +208,7 @@ pub(crate) fn forward(
     for b0 in (0..d.b).step_by(chunk) {
         let n = chunk.min(d.b - b0);
         let rows = n * d.heads * d.tq;
-        let s = Tensor::empty(&[rows, d.tk])?;
+        let s = Tensor::empty(&[rows, row_len(d)])?;
         if keep {
             kept = Some(s.clone());
         }
@@ -221,7 +222,7 @@ pub(crate) fn forward(
             n,
             d.heads,
         );
-        let params = score_params(d, rows, b0 * d.heads * d.tq, scale, mask.is_some(), valid);
+        let params = score_params(d, rows, b0 * d.heads * d.tq, scale, mask.is_some());
         let groups = split_groups(rows.div_ceil(64) as u32);
         note_rows(rows, d, 2);
         let s_tex = texture_copy(&s);
@@ -264,8 +265,7 @@ pub(crate) fn forward(
 }
 
 /// dq, dk, dv (preallocated, possibly one packed buffer; None: not computed) from the saved
-/// stats [B*H*Tq, 2] = (LSE, rowsum(dO * O)) and dO; keys `valid..Tk` are padding (their
-/// dK and dV rows come out zero).
+/// stats [B*H*Tq, 2] = (LSE, rowsum(dO * O)) and dO.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn backward(
     q: Operand,
@@ -278,7 +278,6 @@ pub(crate) fn backward(
     scale: f32,
     [dq, dk, dv]: [Option<Operand>; 3],
     chunk: usize,
-    valid: usize,
     saved_p: Option<&Tensor>,
 ) -> Result<()> {
     let g = gpu();
@@ -296,12 +295,12 @@ pub(crate) fn backward(
         );
         let dov = head_view(do_op, d.tq, d.dh, b0);
         // S = Q K^T (unless the forward kept P), dP = dO V^T
-        let saved = saved_p.filter(|p| chunk >= d.b && p.shape() == [rows, d.tk]);
+        let saved = saved_p.filter(|p| chunk >= d.b && p.shape() == [rows, row_len(d)]);
         let s = match saved {
             Some(p) => p.clone(),
-            None => Tensor::empty(&[rows, d.tk])?,
+            None => Tensor::empty(&[rows, row_len(d)])?,
         };
-        let dp = Tensor::empty(&[rows, d.tk])?;
+        let dp = Tensor::empty(&[rows, row_len(d)])?;
         if saved.is_none() {
             per_head(
                 (q.t, qv, tex.of(q)),
@@ -323,7 +322,7 @@ pub(crate) fn backward(
             d.heads,
         );
         // P over S, dS over dP
-        let params = score_params(d, rows, b0 * d.heads * d.tq, scale, mask.is_some(), valid);
+        let params = score_params(d, rows, b0 * d.heads * d.tq, scale, mask.is_some());
         let groups = split_groups(rows.div_ceil(64) as u32);
         note_rows(rows, d, 4);
         let rest = [
