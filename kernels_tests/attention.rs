@@ -2,10 +2,12 @@
 //! default on CPU adapters; CI reruns this file with NTR_ATTN_SCORES=0 for the fused kernel):
 //! fused multi-head attention against a plain f64 softmax-attention reference
 //! (per head, full score matrix) for self- and cross-attention, Tq != Tk, sizes that are not
-//! multiples of the tiles, head dims 8, 20, 64, 7 and 256, with and without a key mask (and a
+//! multiples of the tiles (and key counts the scores path pads), head dims 8, 20, 64, 7 and
+//! 256, with and without a key mask (and a
 //! batch whose keys are all masked); backward against central finite differences of the
 //! reference (sampled coordinates) and against its analytic gradient; packed qkv against the
-//! unpacked op; determinism; shape errors.
+//! unpacked op; the backward from the probabilities the forward kept (scores path);
+//! determinism; shape errors.
 //! Tolerances: O atol 2e-5 rtol 1e-4 and LSE atol 1e-5 rtol 1e-5 (f32 accumulation over Tk
 //! keys of O(1) terms); gradients atol 1e-4 rtol 1e-3 vs analytic, atol 2e-4 rtol 2e-3 vs FD
 //! (eps 1e-3 in f64, FD error ~1e-6). Packed vs unpacked: atol 1e-6 (same arithmetic).
@@ -189,6 +191,27 @@ fn check(c: Case, masked: bool, grads: bool, seed: u64) {
     let got = [download(&dq), download(&dk), download(&dv)];
     let (gq, gk, gv) = attn_grad_ref(c, &x.q, &x.k, &x.v, &x.d_o, mask, scale);
     let want = [gq, gk, gv];
+    // the forward that keeps its probabilities (scores path, one chunk) and the backward
+    // that reads them instead of recomputing S = Q K^T: the same O and LSE, the gradients
+    // against the reference
+    let (ko, klse, p) =
+        attention_forward_keeping(&tq, &tk, &tv, c.heads, tm.as_ref(), None).unwrap();
+    assert_close(&format!("kept O {tag}"), &download(&ko), &o_ref, 2e-5, 1e-4);
+    assert_lse(&format!("kept LSE {tag}"), &download(&klse), &lse_ref);
+    let saved = Saved {
+        o: &ko,
+        lse: &klse,
+        d_o: &tdo,
+        p: p.as_ref(),
+    };
+    let kept =
+        attention_backward_needed(&tq, &tk, &tv, saved, c.heads, tm.as_ref(), None, [true; 3])
+            .unwrap();
+    for (n, name) in ["dQ", "dK", "dV"].iter().enumerate() {
+        let g = download(kept[n].as_ref().unwrap());
+        let what = format!("{name} from kept P (kept: {}) {tag}", p.is_some());
+        assert_close(&what, &g, &want[n], 1e-4, 1e-3);
+    }
     for (n, name) in ["dQ", "dK", "dV"].iter().enumerate() {
         assert_close(
             &format!("{name} vs analytic {tag}"),
@@ -237,6 +260,18 @@ fn scores_path_shapes() {
     // `.ci/test` reruns with NTR_ATTN_SCORE_BYTES=50000: this batch of 3 then goes in
     // chunks of 2 and 1 entries
     check(case(3, 40, 64, 2, 16), true, true, 13);
+}
+
+/// Tk not a multiple of 4 with Dh one: on CPU adapters the scores path pads the keys with
+/// zero rows that the score kernels never attend (the reconstruction decoder's 33 queries,
+/// 2 heads of 64, are the model's case), masked and not; 7 batch entries go in chunks under
+/// `.ci/test`'s NTR_ATTN_SCORE_BYTES=50000. The packed form is checked in
+/// `packed_matches_unpacked`.
+#[test]
+fn padded_keys_shapes() {
+    check(case(2, 33, 33, 2, 64), false, true, 15);
+    check(case(7, 10, 13, 2, 8), true, true, 16);
+    check(case(1, 4, 1, 1, 4), false, true, 17);
 }
 
 #[test]
@@ -340,7 +375,11 @@ fn pack(q: &[f64], k: &[f64], v: &[f64], d: usize) -> Vec<f64> {
 
 #[test]
 fn packed_matches_unpacked() {
-    for (c, masked) in [(case(2, 37, 37, 3, 8), false), (case(2, 9, 9, 2, 20), true)] {
+    for (c, masked) in [
+        (case(2, 37, 37, 3, 8), false),
+        (case(2, 9, 9, 2, 20), true),
+        (case(3, 33, 33, 2, 16), true),
+    ] {
         let mut rng = Rng::new(13);
         let x = inputs(&mut rng, c, masked);
         let w = c.width();
@@ -380,6 +419,28 @@ fn packed_matches_unpacked() {
         assert_close(
             "packed dqkv vs analytic",
             &download(&dqkv),
+            &pack(&gq, &gk, &gv, w),
+            1e-4,
+            1e-3,
+        );
+        // with the probabilities kept by the forward (scores path)
+        let (ko, klse, p) =
+            attention_packed_forward_keeping(&qkv, c.heads, tm.as_ref(), None).unwrap();
+        assert_close("kept packed O", &download(&ko), &download(&o), 1e-6, 0.0);
+        let kept = attention_packed_backward_saved(
+            &qkv,
+            &ko,
+            &klse,
+            p.as_ref(),
+            &tdo,
+            c.heads,
+            tm.as_ref(),
+            None,
+        )
+        .unwrap();
+        assert_close(
+            "kept packed dqkv vs analytic",
+            &download(&kept),
             &pack(&gq, &gk, &gv, w),
             1e-4,
             1e-3,
@@ -471,4 +532,135 @@ fn shape_errors_name_op_and_shapes() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("d_o") && e.contains("[2, 5, 11]"), "{e}");
+}
+
+/// `attention_packed_prefix_*` (the encoder's last block: only the scene tokens' queries):
+/// O, LSE and the packed gradient against the reference restricted to the first rows (the
+/// q gradient of the other rows zero), with a key mask, Tk a multiple of 4 and not; with
+/// NTR_ATTN_SCORES=0 the fused kernel's fallback (the full attention, sliced).
+#[test]
+fn prefix_queries_match_the_reference() {
+    for (c, rows, masked) in [
+        (case(3, 24, 24, 2, 16), 5, true),
+        (case(2, 33, 33, 2, 8), 16, false),
+        (case(1, 8, 8, 1, 4), 8, true),
+    ] {
+        let mut rng = Rng::new(31);
+        let x = inputs(&mut rng, c, masked);
+        let w = c.width();
+        let qkv = upload(&pack(&x.q, &x.k, &x.v, w), &[c.b, c.tq, 3 * w]);
+        let tm = x
+            .mask
+            .as_ref()
+            .map(|m| Tensor::from_u32(m, &[c.b, c.tk]).unwrap());
+        let scale = 1.0 / (c.dh as f64).sqrt();
+        let (o, lse, p) =
+            attention_packed_prefix_forward_keeping(&qkv, rows, c.heads, tm.as_ref(), None)
+                .unwrap();
+        assert_eq!(o.shape(), [c.b, rows, w]);
+        assert_eq!(lse.shape(), [c.b, c.heads, rows]);
+        let (o_ref, lse_ref) = attn_ref(c, &x.q, &x.k, &x.v, x.mask.as_deref(), scale);
+        let first = |v: &[f64], per: usize, blocks: usize| -> Vec<f64> {
+            (0..blocks)
+                .flat_map(|b| v[b * c.tq * per..][..rows * per].to_vec())
+                .collect()
+        };
+        let tag = format!("{c:?} rows={rows}");
+        assert_close(
+            &format!("prefix O {tag}"),
+            &download(&o),
+            &first(&o_ref, w, c.b),
+            2e-5,
+            1e-4,
+        );
+        assert_lse(
+            &format!("prefix LSE {tag}"),
+            &download(&lse),
+            &first(&lse_ref, 1, c.b * c.heads),
+        );
+        // upstream gradient on the first rows only: the reference's with zeros elsewhere
+        let mut d_o = vec![0.0; c.b * c.tq * w];
+        let small = rng.vec(c.b * rows * w, 1.0);
+        for b in 0..c.b {
+            d_o[b * c.tq * w..][..rows * w].copy_from_slice(&small[b * rows * w..][..rows * w]);
+        }
+        let tdo = upload(&small, &[c.b, rows, w]);
+        let dqkv = attention_packed_prefix_backward_saved(
+            &qkv,
+            rows,
+            &o,
+            &lse,
+            p.as_ref(),
+            &tdo,
+            c.heads,
+            tm.as_ref(),
+            None,
+        )
+        .unwrap();
+        assert_eq!(dqkv.shape(), qkv.shape());
+        let (gq, gk, gv) = attn_grad_ref(c, &x.q, &x.k, &x.v, &d_o, x.mask.as_deref(), scale);
+        assert_close(
+            &format!("prefix dqkv {tag}"),
+            &download(&dqkv),
+            &pack(&gq, &gk, &gv, w),
+            1e-4,
+            1e-3,
+        );
+    }
+}
+
+/// `attention_packed_queries_forward` (the teacher's last block: queries gathered from the
+/// packed qkv at some rows, every token a key) against the reference's rows, masked, Tk a
+/// multiple of 4 and not.
+#[test]
+fn gathered_queries_match_the_reference() {
+    for (c, masked) in [
+        (case(3, 24, 24, 2, 16), true),
+        (case(2, 33, 33, 2, 8), false),
+    ] {
+        let mut rng = Rng::new(32);
+        let x = inputs(&mut rng, c, masked);
+        let w = c.width();
+        let packed_all = pack(&x.q, &x.k, &x.v, w);
+        let qkv = upload(&packed_all, &[c.b, c.tq, 3 * w]);
+        let tm = x
+            .mask
+            .as_ref()
+            .map(|m| Tensor::from_u32(m, &[c.b, c.tk]).unwrap());
+        let rows: Vec<usize> = vec![c.tq - 1, 2, 2, 0, 5];
+        let gathered: Vec<f64> = (0..c.b)
+            .flat_map(|b| {
+                rows.iter()
+                    .flat_map(|&r| packed_all[(b * c.tq + r) * 3 * w..][..3 * w].to_vec())
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let queries = upload(&gathered, &[c.b, rows.len(), 3 * w]);
+        let (o, lse) =
+            attention_packed_queries_forward(&qkv, &queries, c.heads, tm.as_ref(), None).unwrap();
+        let scale = 1.0 / (c.dh as f64).sqrt();
+        let (o_ref, lse_ref) = attn_ref(c, &x.q, &x.k, &x.v, x.mask.as_deref(), scale);
+        let want_o: Vec<f64> = (0..c.b)
+            .flat_map(|b| {
+                rows.iter()
+                    .flat_map(|&r| o_ref[(b * c.tq + r) * w..][..w].to_vec())
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let want_lse: Vec<f64> = (0..c.b * c.heads)
+            .flat_map(|bh| {
+                rows.iter()
+                    .map(|&r| lse_ref[bh * c.tq + r])
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        assert_close(
+            &format!("gathered O {c:?}"),
+            &download(&o),
+            &want_o,
+            2e-5,
+            1e-4,
+        );
+        assert_lse(&format!("gathered LSE {c:?}"), &download(&lse), &want_lse);
+    }
 }

@@ -331,12 +331,13 @@ fn frozen_inputs_skip_backward_work_matmul_tokens_patch_embed() {
 
 #[test]
 fn frozen_inputs_skip_backward_work_attention() {
-    // Tk = 8 takes the scores path on CPU adapters, Tk = 5 the fused kernel (dK and dV come
-    // from one fused kernel there, so k and v are frozen together)
+    // on CPU adapters Tk = 8 takes the scores path, Tk = 5 the same with the keys padded to
+    // 8, and head dim 3 (width 6) the fused kernel (dK and dV come from one fused kernel
+    // there, so k and v are frozen together)
     let mut rng = Rng::new(42);
-    for tk in [8, 5] {
+    for (tk, w) in [(8, 8), (5, 8), (5, 6)] {
         let mut t = |shape: &[usize]| upload(&rng.vec(shape.iter().product(), 1.0), shape);
-        let inputs = [t(&[2, 3, 8]), t(&[2, tk, 8]), t(&[2, tk, 8])];
+        let inputs = [t(&[2, 3, w]), t(&[2, tk, w]), t(&[2, tk, w])];
         let bits: Vec<u32> = (0..2 * tk).map(|i| (i % 3 != 1) as u32).collect();
         let mask = ntr::Tensor::from_u32(&bits, &[2, tk]).unwrap();
         check_frozen_skips(&inputs, &[(&[0], true), (&[1, 2], true)], &|g, v| {
@@ -347,16 +348,16 @@ fn frozen_inputs_skip_backward_work_attention() {
 
 #[test]
 fn cross_attention_with_a_key_mask_matches_finite_differences() {
-    // q, k, v gradients of Graph::attention; Tk = 8 takes the scores path on CPU adapters,
-    // Tk = 5 the fused kernel
+    // q, k, v gradients of Graph::attention; on CPU adapters Tk = 8 takes the scores path,
+    // Tk = 5 the same with padded keys, head dim 3 (width 6) the fused kernel
     let mut rng = Rng::new(43);
-    for tk in [8, 5] {
-        let q = param(&mut rng, "q", &[2, 3, 8], 1.0, true);
-        let k = param(&mut rng, "k", &[2, tk, 8], 1.0, true);
-        let v = param(&mut rng, "v", &[2, tk, 8], 1.0, true);
+    for (tk, w) in [(8, 8), (5, 8), (5, 6)] {
+        let q = param(&mut rng, "q", &[2, 3, w], 1.0, true);
+        let k = param(&mut rng, "k", &[2, tk, w], 1.0, true);
+        let v = param(&mut rng, "v", &[2, tk, w], 1.0, true);
         let bits: Vec<u32> = (0..2 * tk).map(|i| (i % 3 != 1) as u32).collect();
         let mask = ntr::Tensor::from_u32(&bits, &[2, tk]).unwrap();
-        let target = upload(&rng.vec(2 * 3 * 8, 1.0), &[2, 3, 8]);
+        let target = upload(&rng.vec(2 * 3 * w, 1.0), &[2, 3, w]);
         let forward = || {
             let g = Graph::new();
             let o = g
@@ -366,5 +367,81 @@ fn cross_attention_with_a_key_mask_matches_finite_differences() {
             (g, l)
         };
         check_params(&[&q, &k, &v], &forward);
+    }
+}
+
+/// The fused residual ops (`Graph::linear_scale_residual`, `Graph::mlp_scale_residual`, what
+/// the ViT block runs without drop-path) against finite differences of every trainable
+/// input, with the weights trainable and frozen (the LayerScale frozen: the fused path; and
+/// trainable: the composed fallback), and against the composed ops' gradients. 37 rows (not a
+/// multiple of the 32-row tile), widths 12 -> 20 -> 12.
+#[test]
+fn fused_residual_ops_match_composed_and_finite_differences() {
+    use ntr::autodiff::LinearVars;
+    let mut rng = Rng::new(44);
+    let (b, t, d, h) = (1, 37, 12, 20);
+    for (weights_train, gamma_trains) in [(false, false), (true, false), (true, true)] {
+        let x = param(&mut rng, "x", &[b, t, d], 1.0, true);
+        let r = param(&mut rng, "residual", &[b, t, d], 1.0, true);
+        let w1 = param(&mut rng, "w1", &[h, d], 0.5, weights_train);
+        let b1 = param(&mut rng, "b1", &[h], 0.5, weights_train);
+        let w2 = param(&mut rng, "w2", &[d, h], 0.5, weights_train);
+        let b2 = param(&mut rng, "b2", &[d], 0.5, weights_train);
+        let wp = param(&mut rng, "wp", &[d, d], 0.5, weights_train);
+        let gamma = param(&mut rng, "gamma", &[d], 1.0, gamma_trains);
+        let target = upload(&rng.vec(b * t * d, 1.0), &[b, t, d]);
+        // the MLP branch into r, then a projection of that into x, fused or composed
+        let run = |fused: bool| {
+            let g = Graph::new();
+            let (xv, rv) = (g.param(&x), g.param(&r));
+            let (w1v, b1v, w2v, b2v) = (g.param(&w1), g.param(&b1), g.param(&w2), g.param(&b2));
+            let (wpv, gv) = (g.param(&wp), g.param(&gamma));
+            let y = if fused {
+                let fc1 = LinearVars {
+                    w: &w1v,
+                    b: Some(&b1v),
+                };
+                let fc2 = LinearVars {
+                    w: &w2v,
+                    b: Some(&b2v),
+                };
+                let y = g.mlp_scale_residual(&xv, fc1, fc2, &gv, &rv).unwrap();
+                g.linear_scale_residual(&y, LinearVars { w: &wpv, b: None }, &gv, &xv)
+                    .unwrap()
+            } else {
+                let hh = g.gelu(&g.linear(&xv, &w1v, Some(&b1v)).unwrap()).unwrap();
+                let hh = g.linear(&hh, &w2v, Some(&b2v)).unwrap();
+                let y = g.add(&rv, &g.layer_scale(&hh, &gv).unwrap()).unwrap();
+                let p = g.linear(&y, &wpv, None).unwrap();
+                g.add(&xv, &g.layer_scale(&p, &gv).unwrap()).unwrap()
+            };
+            let l = loss_of(&g, &y, &target);
+            (g, l)
+        };
+        let params = [&x, &r, &w1, &b1, &w2, &b2, &wp, &gamma];
+        check_params(&params, &|| run(true));
+        // the same gradients as the composed ops, to f32 rounding
+        let grads = |fused: bool| {
+            let (g, l) = run(fused);
+            let gr = g.backward(&l).unwrap();
+            let out: Vec<Option<Vec<f64>>> =
+                params.iter().map(|p| gr.param(p).map(download)).collect();
+            (download(&l.value), out)
+        };
+        let ((lf, gf), (lc, gc)) = (grads(true), grads(false));
+        let tag = format!("weights_train={weights_train} gamma_trains={gamma_trains}");
+        assert_close(&format!("loss {tag}"), &lf, &lc, 1e-6, 1e-6);
+        for ((p, f), c) in params.iter().zip(&gf).zip(&gc) {
+            assert_eq!(f.is_some(), c.is_some(), "{} {tag}", p.name);
+            if let (Some(f), Some(c)) = (f, c) {
+                assert_close(
+                    &format!("d {} fused vs composed {tag}", p.name),
+                    f,
+                    c,
+                    1e-5,
+                    1e-4,
+                );
+            }
+        }
     }
 }

@@ -10,11 +10,21 @@
 // offsets of the first used element, so LoRA can add into a slice without copies.
 //
 // Host-defined constants (prepended): TM x TN outputs per invocation (TN % 4 == 0,
-// TM % 4 == 0), WGX x WGY invocations per workgroup, TA, TB, TEX, TEXW.
+// TM % 4 == 0), WGX x WGY invocations per workgroup, TA, TB, TEX, TEXW, and KS (matmul_vec4:
+// op(B)'s row k scaled by kscale[k], i.e. C = op(A) diag(kscale) op(B); a LayerScale folded
+// into the backward of the product after it).
+//
+// matmul_vec4 also has fused epilogues (p.epi, on v = acc + bias): 1 GELU, c = gelu(v), v
+// kept in aux_out when p.has_pre (the backward's input); 2 LayerScale + residual,
+// c = aux + gamma * v (gamma [N], aux the residual, C's shape); 3 GELU gradient,
+// c = v * gelu'(aux) (aux the pre-activation, C's shape). Each is the same f32 arithmetic as
+// the separate kernels (elementwise.wgsl's GELU, tokens.wgsl's layer_scale, add).
 //
 // matmul_vec4 reads A and B as vec4 along their contiguous axis and writes C as vec4 (the host
-// checks those axes are multiples of 4); matmul_scalar handles every other shape. Out-of-range rows and
-// columns are clamped on load and skipped on store, so any M, N, K works.
+// checks those axes are multiples of 4, or that the operand's rows have finite padding up to a
+// multiple of 4: attention's score rows); matmul_scalar handles every other shape.
+// Out-of-range rows and columns are clamped on load and skipped on store, so any M, N, K
+// works (a padded C's last vec4 may write into its padding).
 
 struct Params {
     m: u32,
@@ -38,18 +48,23 @@ struct Params {
     a_hstride: u32,
     b_hstride: u32,
     c_hstride: u32,
-    // column tiles per workgroup (a power of two dividing WGX * WGY): fewer than WGX for
-    // narrow products (a head's 64 columns) so that no lane idles
-    wg_cols: u32,
+    // the product's tiles: column tiles, row tiles, blocks (batch * heads)
+    col_tiles: u32,
+    // fused epilogue (see the top) and whether GELU keeps its pre-activation
+    epi: u32,
+    has_pre: u32,
+    row_tiles: u32,
+    blocks: u32,
 }
 
-// The workgroup's WGX * WGY invocations cover wg_cols x (WGX * WGY / wg_cols) tiles.
-fn tile_col(wg: vec3<u32>, lid: vec3<u32>) -> u32 {
-    return wg.x * p.wg_cols + (lid.y * WGX + lid.x) % p.wg_cols;
-}
-
-fn tile_row(wg: vec3<u32>, lid: vec3<u32>) -> u32 {
-    return wg.y * (WGX * WGY / p.wg_cols) + (lid.y * WGX + lid.x) / p.wg_cols;
+// The (row tile, column tile, block) of an invocation: the product's col_tiles x row_tiles
+// x blocks tiles in one linear order over the whole dispatch, columns fastest, so that no
+// lane idles on narrow or ragged products (an attention head's 136 x 136 scores: 9 x 5
+// tiles of 32 x 16 per head, 64 heads); a block past the last means no tile.
+fn tile_of(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> vec3<u32> {
+    let t = (wg.x + wg.y * nwg.x) * (WGX * WGY) + lid.y * WGX + lid.x;
+    let per_block = p.col_tiles * p.row_tiles;
+    return vec3<u32>((t % per_block) / p.col_tiles, t % p.col_tiles, t / per_block);
 }
 
 // First element of operand block z = batch * heads + head.
@@ -69,6 +84,57 @@ fn block_start(z: u32, stride: u32, hstride: u32, off: u32) -> u32 {
 @group(0) @binding(2) var texb: texture_2d<f32>;
 @group(0) @binding(3) var<storage, read> bias4: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read_write> c4: array<vec4<f32>>;
+// epilogue operands (matmul_vec4): aux in C's layout (a texture copy when TEX = 1), gamma
+// [N], kscale [K], and the pre-activation out
+@group(0) @binding(5) var aux_tex: texture_2d<f32>;
+@group(0) @binding(5) var<storage, read> aux_in4: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> gamma4: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read> kscale: array<f32>;
+@group(0) @binding(8) var<storage, read_write> aux_out4: array<vec4<f32>>;
+
+const INV_SQRT_2: f32 = 0.7071067811865476;
+const INV_SQRT_2PI: f32 = 0.3989422804014327;
+
+// erf by Abramowitz and Stegun 7.1.26, exactly as elementwise.wgsl (GELU must match it).
+fn erf4(x: vec4<f32>) -> vec4<f32> {
+    let z = abs(x);
+    let t = 1.0 / (1.0 + 0.3275911 * z);
+    let poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
+    return sign(x) * (1.0 - poly * exp(-z * z));
+}
+
+fn aux4(i4: u32) -> vec4<f32> {
+//@if TEX
+    return textureLoad(aux_tex, flat(i4), 0);
+//@end
+//@if 1 - TEX
+    return aux_in4[i4];
+//@end
+}
+
+// The epilogue of one output vec4 (C vec4 index i4, column vec4 col4); v = acc + bias.
+fn epilogue(v: vec4<f32>, i4: u32, col4: u32) -> vec4<f32> {
+    switch p.epi {
+        case 1u: {
+            if (p.has_pre != 0u) {
+                aux_out4[i4] = v;
+            }
+            return 0.5 * v * (1.0 + erf4(v * INV_SQRT_2));
+        }
+        case 2u: {
+            return aux4(i4) + v * gamma4[col4];
+        }
+        case 3u: {
+            let x = aux4(i4);
+            let cdf = 0.5 * (1.0 + erf4(x * INV_SQRT_2));
+            let pdf = INV_SQRT_2PI * exp(-0.5 * x * x);
+            return v * (cdf + x * pdf);
+        }
+        default: {
+            return v;
+        }
+    }
+}
 
 
 fn store(row: u32, col: u32, cbase: u32, v: f32) {
@@ -94,15 +160,17 @@ fn flat(t: u32) -> vec2<u32> {
 // storage-buffer load. Stores are vec4 (the host checks N, ldc, c_off and the C batch stride
 // are multiples of 4).
 @compute @workgroup_size(WGX, WGY, 1)
-fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
-    let m0 = tile_row(wg, lid) * TM;
-    let n0 = tile_col(wg, lid) * TN;
-    if (m0 >= p.m || n0 >= p.n) {
+fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let tile = tile_of(wg, lid, nwg);
+    let m0 = tile.x * TM;
+    let n0 = tile.y * TN;
+    let tz = tile.z;
+    if (tz >= p.blocks || m0 >= p.m || n0 >= p.n) {
         return;
     }
     // vec4 indices of the blocks' first elements; rows are scaled by the row stride
-    let abase = block_start(wg.z, p.a_stride, p.a_hstride, p.a_off) / 4u;
-    let bbase = block_start(wg.z, p.b_stride, p.b_hstride, p.b_off) / 4u;
+    let abase = block_start(tz, p.a_stride, p.a_hstride, p.a_off) / 4u;
+    let bbase = block_start(tz, p.b_stride, p.b_hstride, p.b_off) / 4u;
     let lda4 = p.lda / 4u;
     let ldb4 = p.ldb / 4u;
     let k4n = (p.k + 3u) / 4u;
@@ -120,12 +188,12 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@end
 //@if TA
 //@for i in 0..TM/4
-    let ca{i} = abase + min(m0 / 4u + {i}u, p.m / 4u - 1u);
+    let ca{i} = abase + min(m0 / 4u + {i}u, (p.m + 3u) / 4u - 1u);
 //@end
 //@end
 //@if 1 - TB
 //@for j in 0..TN/4
-    let cb{j} = bbase + min(n0 / 4u + {j}u, p.n / 4u - 1u);
+    let cb{j} = bbase + min(n0 / 4u + {j}u, (p.n + 3u) / 4u - 1u);
 //@end
 //@end
 //@if TB
@@ -165,6 +233,22 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@end
 //@end
 //@end
+//@if KS
+        // op(B) row k + kk scaled by kscale[k + kk] (rows past K are zero anyway)
+//@for kk in 0..4
+        let ks{kk} = kscale[min(k + {kk}u, p.k - 1u)];
+//@for j in 0..TN/4
+        let bs{kk}_{j} = bv{kk}_{j} * ks{kk};
+//@end
+//@end
+//@end
+//@if 1 - KS
+//@for kk in 0..4
+//@for j in 0..TN/4
+        let bs{kk}_{j} = bv{kk}_{j};
+//@end
+//@end
+//@end
 //@if TA
 //@for kk in 0..4
         let ka{kk} = min(k + {kk}u, p.k - 1u) * lda4;
@@ -201,18 +285,18 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@for c in 0..4
 //@for j in 0..TN/4
 //@for kk in 0..4
-        acc{g*4+c}_{j} = fma(vec4<f32>(av{g*4+c}[{kk}]), bv{kk}_{j}, acc{g*4+c}_{j});
+        acc{g*4+c}_{j} = fma(vec4<f32>(av{g*4+c}[{kk}]), bs{kk}_{j}, acc{g*4+c}_{j});
 //@end
 //@end
 //@end
 //@end
     }
     // vec4 stores; bias loaded once per column group
-    let cbase4 = block_start(wg.z, p.c_stride, p.c_hstride, p.c_off) / 4u;
+    let cbase4 = block_start(tz, p.c_stride, p.c_hstride, p.c_off) / 4u;
 //@for j in 0..TN/4
     var badd{j} = vec4<f32>(0.0);
     if (p.has_bias != 0u) {
-        badd{j} = bias4[min(n0 / 4u + {j}u, p.n / 4u - 1u)];
+        badd{j} = bias4[min(n0 / 4u + {j}u, (p.n + 3u) / 4u - 1u)];
     }
 //@end
 //@for i in 0..TM
@@ -224,7 +308,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
             if (p.accumulate != 0u) {
                 v{i}_{j} += c4[crow{i} + {j}u];
             }
-            c4[crow{i} + {j}u] = v{i}_{j};
+            c4[crow{i} + {j}u] = epilogue(v{i}_{j}, crow{i} + {j}u, n0 / 4u + {j}u);
         }
 //@end
     }
@@ -246,14 +330,16 @@ fn b_at(base: u32, k: u32, col: u32) -> f32 {
 }
 
 @compute @workgroup_size(WGX, WGY, 1)
-fn matmul_scalar(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
-    let m0 = tile_row(wg, lid) * TM;
-    let n0 = tile_col(wg, lid) * TN;
-    if (m0 >= p.m || n0 >= p.n) {
+fn matmul_scalar(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let tile = tile_of(wg, lid, nwg);
+    let m0 = tile.x * TM;
+    let n0 = tile.y * TN;
+    let tz = tile.z;
+    if (tz >= p.blocks || m0 >= p.m || n0 >= p.n) {
         return;
     }
-    let abase = block_start(wg.z, p.a_stride, p.a_hstride, p.a_off);
-    let bbase = block_start(wg.z, p.b_stride, p.b_hstride, p.b_off);
+    let abase = block_start(tz, p.a_stride, p.a_hstride, p.a_off);
+    let bbase = block_start(tz, p.b_stride, p.b_hstride, p.b_off);
     var acc: array<f32, TM * TN>;
     for (var k = 0u; k < p.k; k++) {
         var ar: array<f32, TM>;
@@ -267,7 +353,7 @@ fn matmul_scalar(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
             }
         }
     }
-    let cbase = block_start(wg.z, p.c_stride, p.c_hstride, p.c_off);
+    let cbase = block_start(tz, p.c_stride, p.c_hstride, p.c_off);
     for (var i = 0u; i < TM; i++) {
         let row = m0 + i;
         if (row >= p.m) {

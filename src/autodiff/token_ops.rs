@@ -60,6 +60,20 @@ impl Graph {
         ))
     }
 
+    /// `gather_tokens` of rows `idx + offset`.
+    pub fn gather_tokens_at(&self, x: &Var, idx: &Tensor, offset: usize) -> Result<Var> {
+        let (xb, tokens) = (x.shape()[0], x.shape()[1]);
+        let iv = idx.clone();
+        Ok(self.record(
+            tk::gather_tokens_at(&x.value, idx, offset)?,
+            &[x],
+            Box::new(move |dy, _| {
+                let sub = tk::gather_tokens_backward(dy, &iv, xb, tokens.saturating_sub(offset))?;
+                Ok(vec![Some(tk::slice_tokens_backward(&sub, tokens, offset)?)])
+            }),
+        ))
+    }
+
     /// Rows where mask [B, T] (u32) is set replaced by the learnable `token` [D].
     pub fn mask_tokens(&self, x: &Var, mask: &Tensor, token: &Var) -> Result<Var> {
         let mv = mask.clone();
@@ -135,6 +149,39 @@ impl Graph {
 impl Graph {
     /// Patch embedding (Conv2d with kernel = stride = P): images [B, C, H, W] (an input, no
     /// gradient) -> tokens [B, Hp*Wp, D] with weight [D, C, P, P] and bias [D].
+    /// `patch_embed` from the images' im2col rows `cols` [B * Np, C * P * P] (e.g.
+    /// `patch_embed::normalize_im2col`, which teacher and online share): tokens [B, Np, D].
+    pub fn patch_embed_cols(
+        &self,
+        cols: &Tensor,
+        batch: usize,
+        weight: &Var,
+        bias: &Var,
+    ) -> Result<Var> {
+        let [d, c, p, q] = *weight.shape() else {
+            return crate::error::shape_err("patch_embed", "weight must be [D, C, P, P]");
+        };
+        if p != q
+            || cols.rank() != 2
+            || cols.last_dim() != c * p * p
+            || batch == 0
+            || cols.rows() % batch != 0
+        {
+            return crate::error::shape_err(
+                "patch_embed",
+                format!(
+                    "cols {:?} of {batch} images do not fit weight {:?}",
+                    cols.shape(),
+                    weight.shape()
+                ),
+            );
+        }
+        let w2 = self.reshape(weight, &[d, c * p * p])?;
+        let x = self.input(cols);
+        let y = self.linear(&x, &w2, Some(bias))?;
+        self.reshape(&y, &[batch, cols.rows() / batch, d])
+    }
+
     pub fn patch_embed(&self, images: &Tensor, weight: &Var, bias: &Var) -> Result<Var> {
         let (iv, wv) = (images.clone(), weight.value.clone());
         Ok(self.record(

@@ -16,12 +16,15 @@ use crate::Result;
 /// Largest supported head dim (per-invocation rows live in registers).
 pub const MAX_HEAD_DIM: usize = 256;
 
-/// A column range of a [B, T, stride] tensor: head h of it at columns off + h*Dh.
+/// A column range of a [B, T, stride] tensor: head h of it at columns off + h*Dh; `rows` is
+/// its T (rows per batch entry), which may exceed the rows an op uses (the first rows as
+/// queries).
 #[derive(Clone, Copy)]
 pub(super) struct Operand<'a> {
     pub t: &'a Tensor,
     pub stride: usize,
     pub off: usize,
+    pub rows: usize,
 }
 
 impl<'a> Operand<'a> {
@@ -30,6 +33,7 @@ impl<'a> Operand<'a> {
             t,
             stride: t.last_dim(),
             off: 0,
+            rows: t.shape().get(1).copied().unwrap_or(0),
         }
     }
 }
@@ -135,6 +139,7 @@ fn check_mask(op: &'static str, mask: Option<&Tensor>, d: Dims) -> Result<()> {
     Ok(())
 }
 
+/// (O, LSE, and with `keep` on the scores path the probabilities for the backward).
 fn forward_raw(
     q: Operand,
     k: Operand,
@@ -142,17 +147,21 @@ fn forward_raw(
     d: Dims,
     mask: Option<&Tensor>,
     scale: f32,
-) -> Result<(Tensor, Tensor)> {
+    keep: bool,
+) -> Result<(Tensor, Tensor, Option<Tensor>)> {
     let o = Tensor::empty(&[d.b, d.tq, d.heads * d.dh])?;
     let lse = Tensor::empty(&[d.b, d.heads, d.tq])?;
     if o.numel() == 0 {
-        return Ok((o, lse));
+        return Ok((o, lse, None));
     }
-    match scores::chunk(d) {
-        Some(chunk) => scores::forward(q, k, v, d, mask, scale, &o, &lse, chunk)?,
-        None => fused::forward(q, k, v, d, mask, scale, &o, &lse),
-    }
-    Ok((o, lse))
+    let p = match scores::chunk(d) {
+        Some(chunk) => scores::forward(q, k, v, d, mask, scale, &o, &lse, chunk, keep)?,
+        None => {
+            fused::forward(q, k, v, d, mask, scale, &o, &lse);
+            None
+        }
+    };
+    Ok((o, lse, p))
 }
 
 /// Gradients into dq (rows of q), dk and dv (rows of k), which may share one buffer; a
@@ -169,6 +178,7 @@ fn backward_raw(
     mask: Option<&Tensor>,
     scale: f32,
     grads: [Option<Operand>; 3],
+    saved_p: Option<&Tensor>,
 ) -> Result<()> {
     let rows = d.b * d.heads * d.tq;
     if rows == 0 || d.tk == 0 {
@@ -183,7 +193,9 @@ fn backward_raw(
     }
     let stats = fused::stats(q, k, v, o, lse, d_o, d, scale)?;
     match scores::chunk(d) {
-        Some(chunk) => scores::backward(q, k, v, d_o, &stats, d, mask, scale, grads, chunk),
+        Some(chunk) => {
+            scores::backward(q, k, v, d_o, &stats, d, mask, scale, grads, chunk, saved_p)
+        }
         None => fused::backward(q, k, v, d_o, &stats, d, mask, scale, grads),
     }
 }
@@ -208,7 +220,27 @@ pub fn attention_forward(
     check_mask(OP, key_mask, d)?;
     let s = scale_or_default(scale, d.dh);
     let (q, k, v) = (Operand::whole(q), Operand::whole(k), Operand::whole(v));
-    forward_raw(q, k, v, d, key_mask, s)
+    let (o, lse, _) = forward_raw(q, k, v, d, key_mask, s, false)?;
+    Ok((o, lse))
+}
+
+/// `attention_forward` that also keeps what the backward can reuse (`Saved::p`): on the
+/// scores path the probabilities [B*H*Tq, Tk'] (Tk' = Tk padded to a multiple of 4) when the
+/// batch goes in one chunk, so the backward does not recompute S = Q K^T; None elsewhere.
+pub fn attention_forward_keeping(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    heads: usize,
+    key_mask: Option<&Tensor>,
+    scale: Option<f32>,
+) -> Result<(Tensor, Tensor, Option<Tensor>)> {
+    const OP: &str = "attention_forward";
+    let d = qkv_dims(OP, q, k, v, heads)?;
+    check_mask(OP, key_mask, d)?;
+    let s = scale_or_default(scale, d.dh);
+    let (q, k, v) = (Operand::whole(q), Operand::whole(k), Operand::whole(v));
+    forward_raw(q, k, v, d, key_mask, s, true)
 }
 
 fn check_saved(op: &'static str, o: &Tensor, lse: &Tensor, d_o: &Tensor, d: Dims) -> Result<()> {
@@ -231,7 +263,12 @@ pub fn attention_backward(
     key_mask: Option<&Tensor>,
     scale: Option<f32>,
 ) -> Result<(Tensor, Tensor, Tensor)> {
-    let saved = Saved { o, lse, d_o };
+    let saved = Saved {
+        o,
+        lse,
+        d_o,
+        p: None,
+    };
     let [dq, dk, dv] =
         attention_backward_needed(q, k, v, saved, heads, key_mask, scale, [true; 3])?;
     Ok((
@@ -241,12 +278,14 @@ pub fn attention_backward(
     ))
 }
 
-/// What the backward reads besides the inputs: the forward's O and LSE, and upstream dO.
+/// What the backward reads besides the inputs: the forward's O and LSE, upstream dO, and
+/// the probabilities `attention_forward_keeping` kept (None: recomputed).
 #[derive(Clone, Copy)]
 pub struct Saved<'a> {
     pub o: &'a Tensor,
     pub lse: &'a Tensor,
     pub d_o: &'a Tensor,
+    pub p: Option<&'a Tensor>,
 }
 
 /// The gradients [dQ, dK, dV] of `attention_forward` that `need` asks for (None elsewhere):
@@ -284,6 +323,7 @@ pub fn attention_backward_needed(
         key_mask,
         s,
         ops,
+        saved.p,
     )?;
     let mut it = grads.into_iter();
     Ok([0, 1, 2].map(|_| it.next().expect("three")))
@@ -295,6 +335,7 @@ fn packed(t: &Tensor, d: usize) -> [Operand<'_>; 3] {
         t,
         stride: 3 * d,
         off: i * d,
+        rows: t.shape()[1],
     })
 }
 
@@ -310,7 +351,22 @@ pub fn attention_packed_forward(
     let (d, width) = packed_dims(OP, qkv, heads)?;
     check_mask(OP, key_mask, d)?;
     let [q, k, v] = packed(qkv, width);
-    forward_raw(q, k, v, d, key_mask, scale_or_default(scale, d.dh))
+    let (o, lse, _) = forward_raw(q, k, v, d, key_mask, scale_or_default(scale, d.dh), false)?;
+    Ok((o, lse))
+}
+
+/// `attention_packed_forward` keeping the probabilities as `attention_forward_keeping` does.
+pub fn attention_packed_forward_keeping(
+    qkv: &Tensor,
+    heads: usize,
+    key_mask: Option<&Tensor>,
+    scale: Option<f32>,
+) -> Result<(Tensor, Tensor, Option<Tensor>)> {
+    const OP: &str = "attention_packed_forward";
+    let (d, width) = packed_dims(OP, qkv, heads)?;
+    check_mask(OP, key_mask, d)?;
+    let [q, k, v] = packed(qkv, width);
+    forward_raw(q, k, v, d, key_mask, scale_or_default(scale, d.dh), true)
 }
 
 /// Backward of `attention_packed_forward`: dqkv [B, T, 3D] in the packed layout.
@@ -318,6 +374,21 @@ pub fn attention_packed_backward(
     qkv: &Tensor,
     o: &Tensor,
     lse: &Tensor,
+    d_o: &Tensor,
+    heads: usize,
+    key_mask: Option<&Tensor>,
+    scale: Option<f32>,
+) -> Result<Tensor> {
+    attention_packed_backward_saved(qkv, o, lse, None, d_o, heads, key_mask, scale)
+}
+
+/// `attention_packed_backward` with the probabilities `attention_packed_forward_keeping` kept.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_packed_backward_saved(
+    qkv: &Tensor,
+    o: &Tensor,
+    lse: &Tensor,
+    p: Option<&Tensor>,
     d_o: &Tensor,
     heads: usize,
     key_mask: Option<&Tensor>,
@@ -341,6 +412,142 @@ pub fn attention_packed_backward(
         key_mask,
         scale_or_default(scale, d.dh),
         [Some(dq), Some(dk), Some(dv)],
+        p,
     )?;
     Ok(dqkv)
+}
+
+/// Self-attention of the first `q_rows` tokens of each sequence of a packed qkv [B, T, 3D]
+/// over all T keys: (O [B, q_rows, D], LSE [B, H, q_rows], the kept probabilities as
+/// `attention_forward_keeping`), the same numbers as those rows of the full attention (the
+/// last ViT block, where only the scene tokens' outputs are used). Off the scores path the
+/// full attention runs and its first rows are returned.
+pub fn attention_packed_prefix_forward_keeping(
+    qkv: &Tensor,
+    q_rows: usize,
+    heads: usize,
+    key_mask: Option<&Tensor>,
+    scale: Option<f32>,
+) -> Result<(Tensor, Tensor, Option<Tensor>)> {
+    const OP: &str = "attention_packed_prefix_forward";
+    let (full, width) = packed_dims(OP, qkv, heads)?;
+    check_mask(OP, key_mask, full)?;
+    let d = prefix_dims(OP, full, q_rows)?;
+    let s = scale_or_default(scale, d.dh);
+    if !on_scores_path(d) {
+        let (o, lse, _) = forward_raw_packed(qkv, full, width, key_mask, s)?;
+        let lse = lse.reshape(&[d.b * d.heads, full.tq, 1])?;
+        let lse = crate::kernels::tokens::slice_tokens(&lse, 0, q_rows)?;
+        let o = crate::kernels::tokens::slice_tokens(&o, 0, q_rows)?;
+        return Ok((o, lse.reshape(&[d.b, d.heads, q_rows])?, None));
+    }
+    let [q, k, v] = packed(qkv, width);
+    forward_raw(q, k, v, d, key_mask, s, true)
+}
+
+/// Backward of `attention_packed_prefix_forward_keeping`: dqkv [B, T, 3D] (the q gradient of
+/// rows past `q_rows` is zero).
+#[allow(clippy::too_many_arguments)]
+pub fn attention_packed_prefix_backward_saved(
+    qkv: &Tensor,
+    q_rows: usize,
+    o: &Tensor,
+    lse: &Tensor,
+    p: Option<&Tensor>,
+    d_o: &Tensor,
+    heads: usize,
+    key_mask: Option<&Tensor>,
+    scale: Option<f32>,
+) -> Result<Tensor> {
+    const OP: &str = "attention_packed_prefix_backward";
+    let (full, width) = packed_dims(OP, qkv, heads)?;
+    check_mask(OP, key_mask, full)?;
+    let d = prefix_dims(OP, full, q_rows)?;
+    check_saved(OP, o, lse, d_o, d)?;
+    let s = scale_or_default(scale, d.dh);
+    if !on_scores_path(d) {
+        // the full attention's backward with dO zero past the first rows
+        let (fo, flse, _) = forward_raw_packed(qkv, full, width, key_mask, s)?;
+        let full_do = crate::kernels::tokens::slice_tokens_backward(d_o, full.tq, 0)?;
+        return attention_packed_backward(qkv, &fo, &flse, &full_do, heads, key_mask, Some(s));
+    }
+    let dqkv = Tensor::empty(qkv.shape())?;
+    // dQ is written for the first rows only
+    dqkv.fill_zero();
+    let [q, k, v] = packed(qkv, width);
+    let [dq, dk, dv] = packed(&dqkv, width);
+    backward_raw(
+        q,
+        k,
+        v,
+        o,
+        lse,
+        d_o,
+        d,
+        key_mask,
+        s,
+        [Some(dq), Some(dk), Some(dv)],
+        p,
+    )?;
+    Ok(dqkv)
+}
+
+/// The full packed attention's (O, LSE) without keeping anything.
+fn forward_raw_packed(
+    qkv: &Tensor,
+    d: Dims,
+    width: usize,
+    key_mask: Option<&Tensor>,
+    scale: f32,
+) -> Result<(Tensor, Tensor, Option<Tensor>)> {
+    let [q, k, v] = packed(qkv, width);
+    forward_raw(q, k, v, d, key_mask, scale, false)
+}
+
+/// `d` with its queries cut to the first `q_rows`.
+fn prefix_dims(op: &'static str, d: Dims, q_rows: usize) -> Result<Dims> {
+    if q_rows == 0 || q_rows > d.tq {
+        return shape_err(
+            op,
+            format!("{q_rows} query rows of sequences of {} tokens", d.tq),
+        );
+    }
+    Ok(Dims { tq: q_rows, ..d })
+}
+
+/// Whether attention of `d` runs through materialized scores (the path whose query operand
+/// may be a row range of a longer sequence).
+fn on_scores_path(d: Dims) -> bool {
+    scores::chunk(d).is_some()
+}
+
+/// Self-attention over a packed qkv [B, T, 3D] for other queries: the first D columns of
+/// `queries` [B, M, 3D] (rows gathered from a packed qkv, e.g. the teacher's patches at Omega)
+/// against all T keys: (O [B, M, D], LSE [B, H, M]). Forward only (the teacher's last block).
+pub fn attention_packed_queries_forward(
+    qkv: &Tensor,
+    queries: &Tensor,
+    heads: usize,
+    key_mask: Option<&Tensor>,
+    scale: Option<f32>,
+) -> Result<(Tensor, Tensor)> {
+    const OP: &str = "attention_packed_queries_forward";
+    let (full, width) = packed_dims(OP, qkv, heads)?;
+    check_mask(OP, key_mask, full)?;
+    let (b, m, w3) = rank3(OP, "queries", queries)?;
+    if b != full.b || w3 != 3 * width {
+        return shape_err(
+            OP,
+            format!(
+                "queries {:?} must be [B, M, 3D] for qkv {:?}",
+                queries.shape(),
+                qkv.shape()
+            ),
+        );
+    }
+    let d = Dims { tq: m, ..full };
+    let [_, k, v] = packed(qkv, width);
+    let [q, _, _] = packed(queries, width);
+    let (o, lse, _) = forward_raw(q, k, v, d, key_mask, scale_or_default(scale, d.dh), false)?;
+    Ok((o, lse))
 }

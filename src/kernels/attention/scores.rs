@@ -37,12 +37,25 @@ kernel!(
     "scores_backward",
     [Texture, Texture, ReadWrite, ReadWrite, Read, Read, Read]
 );
+kernel!(
+    BACKWARD_SAVED,
+    "attention_scores",
+    "scores_backward_saved",
+    [Read, Read, ReadWrite, ReadWrite, Read, Read, Read]
+);
+kernel!(
+    BACKWARD_SAVED_TEX,
+    "attention_scores",
+    "scores_backward_saved",
+    [Texture, Texture, ReadWrite, ReadWrite, Read, Read, Read]
+);
 
 /// Batch entries per chunk, or None when this path does not apply to `d` here: vec4 rows
-/// need Tk and Dh multiples of 4, and one batch entry's scores must fit the chunk size.
+/// need Dh a multiple of 4 (a key count that is not one gets score rows padded to one), and
+/// one batch entry's scores must fit the chunk size.
 pub(crate) fn chunk(d: Dims) -> Option<usize> {
     let g = gpu();
-    let per_entry = d.heads * d.tq * d.tk * 4;
+    let per_entry = d.heads * d.tq * row_len(d) * 4;
     let limit = g
         .tuning
         .attn_score_bytes
@@ -50,33 +63,42 @@ pub(crate) fn chunk(d: Dims) -> Option<usize> {
     let ok = g.tuning.attn_scores
         && d.tk > 0
         && d.tq > 0
-        && d.tk.is_multiple_of(4)
         && d.dh.is_multiple_of(4)
         && per_entry <= limit;
     ok.then(|| (limit / per_entry).clamp(1, d.b))
 }
 
-/// Head h of batch entry b0 + z of an operand with `t` rows per batch entry.
+/// Floats per score row: Tk rounded up to 4 (the padding columns are never attended).
+fn row_len(d: Dims) -> usize {
+    d.tk.next_multiple_of(4)
+}
+
+/// Head h of batch entry b0 + z of an operand, its first `t` rows (of `op.rows` per batch
+/// entry).
 fn head_view(op: Operand, t: usize, dh: usize, b0: usize) -> View {
     View {
         rows: t,
         cols: dh,
         ld: op.stride,
-        batch_stride: t * op.stride,
+        batch_stride: op.rows * op.stride,
         head_stride: dh,
-        offset: b0 * t * op.stride + op.off,
+        offset: b0 * op.rows * op.stride + op.off,
+        pad: false,
     }
 }
 
-/// The scores of a chunk: [chunk * H * Tq, Tk], head blocks of Tq rows.
+/// The scores of a chunk: [chunk * H * Tq, Tk'] (Tk' = `row_len`), head blocks of Tq rows;
+/// the columns past Tk are padding the products may read and write.
 fn score_view(d: Dims) -> View {
+    let ld = row_len(d);
     View {
         rows: d.tq,
         cols: d.tk,
-        ld: d.tk,
-        batch_stride: d.heads * d.tq * d.tk,
-        head_stride: d.tq * d.tk,
+        ld,
+        batch_stride: d.heads * d.tq * ld,
+        head_stride: d.tq * ld,
         offset: 0,
+        pad: ld != d.tk,
     }
 }
 
@@ -129,25 +151,40 @@ fn per_head(
         accumulate: false,
         a_tex,
         b_tex,
+        fused: Default::default(),
     })
     .expect("attention views are built in range");
+}
+
+/// Describe a score kernel for profiles: `passes` row-length passes over the scores.
+fn note_rows(rows: usize, d: Dims, passes: usize) {
+    gpu().note_work(|| crate::device::Work {
+        shape: format!("{rows}x{} (b{} h{} tq{})", d.tk, d.b, d.heads, d.tq),
+        flops: 0.0,
+        bytes: (4 * passes * rows * d.tk) as f64,
+    });
 }
 
 fn tex_defines(tex: bool) -> [(&'static str, u32); 2] {
     [("TEX", tex as u32), ("TEXW", FLAT_TEXELS)]
 }
 
+/// The score kernels' parameters: rows of `row_len` floats, of which the first Tk are keys
+/// (the key mask has Tk entries per batch entry); the rest is padding, never attended.
 fn score_params(d: Dims, rows: usize, row0: usize, scale: f32, has_mask: bool) -> Params {
     Params::new()
         .u(rows)
-        .u(d.tk)
+        .u(row_len(d))
         .u(d.heads * d.tq)
         .u(has_mask as usize)
         .f(scale)
         .u(row0)
+        .u(d.tk)
 }
 
 /// O [B, Tq, H*Dh] and LSE [B, H, Tq] (both preallocated).
+/// With `keep`, and the batch in one chunk, also the probabilities P [B*H*Tq, Tk'] for the
+/// backward (which then needs neither S = Q K^T again nor its exponentials).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn forward(
     q: Operand,
@@ -159,15 +196,22 @@ pub(crate) fn forward(
     o: &Tensor,
     lse: &Tensor,
     chunk: usize,
-) -> Result<()> {
+    keep: bool,
+) -> Result<Option<Tensor>> {
     let g = gpu();
     let tex = Textures::new(&[q, k, v]);
     let o_op = Operand::whole(o);
     let mask_buf = mask.map_or(BufSlice::whole(&g.dummy), |m| m.slice());
+    // the probabilities of one chunk covering the batch are kept for the backward
+    let keep = keep && chunk >= d.b;
+    let mut kept = None;
     for b0 in (0..d.b).step_by(chunk) {
         let n = chunk.min(d.b - b0);
         let rows = n * d.heads * d.tq;
-        let s = Tensor::empty(&[rows, d.tk])?;
+        let s = Tensor::empty(&[rows, row_len(d)])?;
+        if keep {
+            kept = Some(s.clone());
+        }
         let sv = score_view(d);
         per_head(
             (q.t, head_view(q, d.tq, d.dh, b0), tex.of(q)),
@@ -180,6 +224,7 @@ pub(crate) fn forward(
         );
         let params = score_params(d, rows, b0 * d.heads * d.tq, scale, mask.is_some());
         let groups = split_groups(rows.div_ceil(64) as u32);
+        note_rows(rows, d, 2);
         let s_tex = texture_copy(&s);
         let rest = [
             Resource::Buffer(BufSlice::whole(&g.dummy)),
@@ -216,7 +261,7 @@ pub(crate) fn forward(
             d.heads,
         );
     }
-    Ok(())
+    Ok(kept)
 }
 
 /// dq, dk, dv (preallocated, possibly one packed buffer; None: not computed) from the saved
@@ -233,6 +278,7 @@ pub(crate) fn backward(
     scale: f32,
     [dq, dk, dv]: [Option<Operand>; 3],
     chunk: usize,
+    saved_p: Option<&Tensor>,
 ) -> Result<()> {
     let g = gpu();
     let do_op = Operand::whole(d_o);
@@ -248,18 +294,24 @@ pub(crate) fn backward(
             head_view(v, d.tk, d.dh, b0),
         );
         let dov = head_view(do_op, d.tq, d.dh, b0);
-        // S = Q K^T, dP = dO V^T
-        let s = Tensor::empty(&[rows, d.tk])?;
-        let dp = Tensor::empty(&[rows, d.tk])?;
-        per_head(
-            (q.t, qv, tex.of(q)),
-            (k.t, kv, tex.of(k)),
-            (&s, sv),
-            false,
-            true,
-            n,
-            d.heads,
-        );
+        // S = Q K^T (unless the forward kept P), dP = dO V^T
+        let saved = saved_p.filter(|p| chunk >= d.b && p.shape() == [rows, row_len(d)]);
+        let s = match saved {
+            Some(p) => p.clone(),
+            None => Tensor::empty(&[rows, row_len(d)])?,
+        };
+        let dp = Tensor::empty(&[rows, row_len(d)])?;
+        if saved.is_none() {
+            per_head(
+                (q.t, qv, tex.of(q)),
+                (k.t, kv, tex.of(k)),
+                (&s, sv),
+                false,
+                true,
+                n,
+                d.heads,
+            );
+        }
         per_head(
             (d_o, dov, tex.of(do_op)),
             (v.t, vv, tex.of(v)),
@@ -272,6 +324,7 @@ pub(crate) fn backward(
         // P over S, dS over dP
         let params = score_params(d, rows, b0 * d.heads * d.tq, scale, mask.is_some());
         let groups = split_groups(rows.div_ceil(64) as u32);
+        note_rows(rows, d, 4);
         let rest = [
             Resource::Buffer(s.slice()),
             Resource::Buffer(dp.slice()),
@@ -279,14 +332,19 @@ pub(crate) fn backward(
             Resource::Buffer(mask_buf),
             Resource::Buffer(BufSlice::whole(&g.dummy)),
         ];
-        match (texture_copy(&s), texture_copy(&dp)) {
+        let (k_tex, k_buf) = match saved {
+            Some(_) => (&BACKWARD_SAVED_TEX, &BACKWARD_SAVED),
+            None => (&BACKWARD_TEX, &BACKWARD),
+        };
+        let s_tex = texture_copy(&s);
+        match (&s_tex, texture_copy(&dp)) {
             (Some(ts), Some(tdp)) => {
                 let res: Vec<Resource> =
                     [Resource::Texture(ts.view()), Resource::Texture(tdp.view())]
                         .into_iter()
                         .chain(rest)
                         .collect();
-                g.dispatch_resources(&BACKWARD_TEX, &tex_defines(true), &params, &res, groups);
+                g.dispatch_resources(k_tex, &tex_defines(true), &params, &res, groups);
             }
             _ => {
                 let res: Vec<Resource> = [
@@ -296,7 +354,7 @@ pub(crate) fn backward(
                 .into_iter()
                 .chain(rest)
                 .collect();
-                g.dispatch_resources(&BACKWARD, &tex_defines(false), &params, &res, groups);
+                g.dispatch_resources(k_buf, &tex_defines(false), &params, &res, groups);
             }
         }
         // dQ = dS K, dK = dS^T Q, dV = P^T dO (scale is folded into dS)
@@ -328,8 +386,9 @@ pub(crate) fn backward(
             );
         }
         if let Some(dv) = dv {
+            // the kept P is unchanged by the kernel above, so its copy serves here too
             per_head(
-                (&s, sv, None),
+                (&s, sv, saved.and(s_tex.as_ref())),
                 (d_o, dov, tex.of(do_op)),
                 (dv.t, head_view(dv, d.tk, d.dh, b0)),
                 true,
