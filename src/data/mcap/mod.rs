@@ -1,6 +1,6 @@
-//! Driving samples in MCAP: the topic layout (TOPICS.md), a chunked zstd writer with summary
-//! and indexes, and a streaming reader that also reads other tools' foxglove layouts
-//! (nuScenes-to-MCAP style camera topics with poses from `/tf` or `/pose`).
+//! Driving samples in MCAP: the topic layout (docs/data.md#mcap-layout), a chunked zstd
+//! writer with summary and indexes, and a streaming reader that also reads other tools'
+//! foxglove layouts (nuScenes-to-MCAP style camera topics with poses from `/tf` or `/pose`).
 mod codec;
 mod msgs;
 mod reader;

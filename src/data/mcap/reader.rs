@@ -7,10 +7,10 @@
 //! (one image per camera, ...) is free. Calibrations, extrinsics and poses are side streams:
 //! the latest calibration per camera is taken, poses are interpolated.
 //!
-//! Two layouts (TOPICS.md): ntr files carry `/ego/state` and `/plan/expert` in each group;
-//! other tools' files (nuScenes-to-MCAP style) carry only images and poses, and the ego state
-//! and future trajectory are derived from the pose stream, so a sample is handed out only once
-//! the poses reach `horizon * dt` past it.
+//! Two layouts (docs/data.md#mcap-layout): ntr files carry `/ego/state` and `/plan/expert` in
+//! each group; other tools' files (nuScenes-to-MCAP style) carry only images and poses, and the
+//! ego state and future trajectory are derived from the pose stream, so a sample is handed out
+//! only once the poses reach `horizon * dt` past it.
 use super::codec;
 use super::msgs::{EgoStateMsg, ExtrinsicsMsg, GeometryMsg, RatersMsg, TrajectoryMsg};
 use super::source::{self, Source, SourceError};

@@ -1,5 +1,6 @@
-//! `SampleWriter`: one sample = the messages of one log time (see TOPICS.md), written into
-//! zstd-compressed chunks with message/chunk indexes and a summary so readers can seek.
+//! `SampleWriter`: one sample = the messages of one log time (see docs/data.md#mcap-layout),
+//! written into zstd-compressed chunks with message/chunk indexes and a summary so readers can
+//! seek.
 use super::codec::{self, ImageFormat};
 use super::msgs::{self, EgoStateMsg, ExtrinsicsMsg, GeometryMsg, RatersMsg, TrajectoryMsg};
 use super::viz::{self, yaw_quat};
