@@ -1,4 +1,4 @@
-//! The NTR model as a whole (ntr-model.md): every trainable tensor's gradient against central
+//! The NTR model as a whole (docs/model.md): every trainable tensor's gradient against central
 //! finite differences of the total loss in each arm, the teacher and frozen tensors getting
 //! no gradient, the planner-only path equal to the training model's eval output bit for bit,
 //! the dump's AdamW and EMA against a plain-Rust f64 computation, and bad configs.

@@ -17,7 +17,8 @@
 //! `NAME_quad(q, n) -> vec4<f32>` (elements 4q .. 4q + 3, zeros from element n on): with
 //! the define TEX = 1 the binding is a flat texture copy of the tensor (texel t at
 //! (t % TEXW, t / TEXW), see `Gpu::buffer_to_texture`), else a storage buffer. On llvmpipe a
-//! texel fetch was ~6x cheaper per float than a storage-buffer load (2-vCPU EPYC, see README).
+//! texel fetch was ~6x cheaper per float than a storage-buffer load (2-vCPU EPYC,
+//! docs/engine.md#kernels).
 use std::collections::HashMap;
 
 pub fn expand(source: &str, defines: &[(&str, u32)]) -> Result<String, String> {

@@ -1,4 +1,4 @@
-//! Scene-token diagnostics over a split (ntr-reference.md section 7): per camera, the mean
+//! Scene-token diagnostics over a split (docs/training.md#diagnostics): per camera, the mean
 //! over samples of `metrics::tokens` similarity and effective rank of that camera's N_s
 //! scene tokens, as the planner sees them (the encoder's output, eval mode, no Omega).
 use crate::metrics::tokens::{per_view_stats, TokenStats};

@@ -1,5 +1,5 @@
 //! The model and training configuration: one TOML file with `[model]` and `[train]`
-//! sections. Defaults are those of `ntr-model.md` (DINOv2 ViT-S/14-reg4 + DrivoR planner);
+//! sections. Defaults are the spec's (docs/model.md#presets: DINOv2 ViT-S/14-reg4 + DrivoR);
 //! presets live in `assets/configs/`. Unknown keys and impossible values are errors that
 //! name the key.
 use crate::data::sample::CATEGORIES;

@@ -1,4 +1,4 @@
-//! The NTR model, exactly as `ntr-model.md` specifies it: the LoRA-adapted ViT encoder with
+//! The NTR model as docs/model.md describes it: the LoRA-adapted ViT encoder with
 //! scene tokens (online on the masked view, an EMA or frozen teacher on the clean view), the
 //! DrivoR planner and scorer on the scene tokens, and the reconstruction branch. The
 //! planner-only model (`Model::planner_only`) allocates no teacher, decoder or mask token.
@@ -230,7 +230,7 @@ impl Model {
             .collect()
     }
 
-    /// The training forward and every loss term of `arm` (ntr-model.md "Losses").
+    /// The training forward and every loss term of `arm` (docs/model.md#losses).
     /// `omega` is required for arms with reconstruction; `drop` enables dropout and
     /// drop-path; `score_targets` maps the detached final proposals [B, N, T, 3] (host) to
     /// the BCE targets (the PDM scorer, or fixed targets in a gradient check).

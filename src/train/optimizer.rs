@@ -1,4 +1,4 @@
-//! The optimizer step of `ntr-model.md` "Optimisation" with PyTorch semantics: optional
+//! The optimizer step (docs/training.md#training) with PyTorch semantics: optional
 //! global gradient-norm clipping, AdamW with bias correction, the warm-up + cosine schedule,
 //! and the teacher's EMA, all on the GPU.
 use crate::autodiff::{Gradients, Param};

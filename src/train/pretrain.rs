@@ -24,7 +24,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 /// Steps of `ntr pretrain` when `--steps` is not given (about 4 minutes of the small preset
-/// on 2 CPU cores; see the README).
+/// on 2 CPU cores; see docs/training.md#pretrained-backbone-for-the-cpu-preset).
 pub const DEFAULT_STEPS: usize = 60;
 /// Peak learning rate of `ntr pretrain` when `--lr` is not given: every tensor trains from
 /// scratch here, faster than the config's `train.lr` (meant for LoRA adaptation) allows.

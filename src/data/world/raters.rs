@@ -1,4 +1,4 @@
-//! Rater trajectories scored as a human rater would, by stated rules (README, "Raters"):
+//! Rater trajectories scored as a human rater would, by stated rules (docs/world.md#raters):
 //! the expert 10; a cautious alternative (another legal speed profile); and an unsafe one
 //! that swerves left into the oncoming lane or right off the road. Every rater moves only
 //! forward along its path and its heading follows its motion.

@@ -1,5 +1,5 @@
 //! What each generated sample shows, from the world and the expert's plan over the sample's
-//! horizon, counted for `dataset.json` and `gen-data` (README, "Synthetic world").
+//! horizon, counted for `dataset.json` and `gen-data` (docs/world.md#behaviour-shares).
 use super::scene::{GateKind, EGO_S0, EGO_SIZE};
 use super::{SceneInfo, WorldConfig};
 use crate::data::Trajectory;
