@@ -61,6 +61,20 @@ fn traj(f: impl Fn(f32) -> (f32, f32)) -> Trajectory {
     Trajectory { dt: 0.5, poses }
 }
 
+/// A model configuration of `n` proposals of 8 poses at 0.5 s.
+fn poses8(n: usize) -> ntr::model::ModelConfig {
+    ntr::model::ModelConfig {
+        proposals: n,
+        poses: 8,
+        pose_dt: 0.5,
+        ..Default::default()
+    }
+}
+
+fn flat_poses(t: &Trajectory) -> Vec<f32> {
+    t.poses.iter().flat_map(|p| [p.x, p.y, p.heading]).collect()
+}
+
 fn cruise(v: f32) -> Trajectory {
     traj(move |t| (v * t, 0.0))
 }
@@ -446,7 +460,7 @@ fn navsim_progress_does_not_depend_on_the_other_proposals() {
     };
     let off = traj(|t| (10.0 * t, -1.5 * t * t));
     let set = [cruise(5.0), off.clone(), cruise(10.0)];
-    let st = pdm_targets(&[sample.clone()], &flat(&set), 3, 8, 0.5);
+    let st = pdm_targets(&[sample.clone()], &flat(&set), &poses8(3));
     let ep: Vec<f32> = (0..3).map(|j| st.targets[j * 6 + 4]).collect();
     assert!(
         ep[0] > 0.5 && ep[0] < 0.65 && ep[1] == 0.0 && ep[2] == 1.0,
@@ -454,9 +468,9 @@ fn navsim_progress_does_not_depend_on_the_other_proposals() {
     );
     // no proposal valid: EP is 0 for all (it was 1 for all when normalised by the set's
     // best valid proposal), and the slow proposal scored alone keeps its EP
-    let st = pdm_targets(&[sample.clone()], &flat(&[off.clone(), off]), 2, 8, 0.5);
+    let st = pdm_targets(&[sample.clone()], &flat(&[off.clone(), off]), &poses8(2));
     assert_eq!((st.targets[4], st.targets[10]), (0.0, 0.0));
-    let alone = pdm_targets(&[sample], &flat(&[cruise(5.0)]), 1, 8, 0.5);
+    let alone = pdm_targets(&[sample], &flat(&[cruise(5.0)]), &poses8(1));
     assert_eq!(alone.targets[4], ep[0]);
     assert!(st.weights.iter().all(|&w| w == 1.0));
 }
@@ -480,4 +494,53 @@ fn navsim_gives_valid_proposals_full_progress_when_the_expert_stands() {
         (0.0, 0.0),
         "at fault: no progress credit"
     );
+}
+
+#[test]
+fn tangent_headings_follow_the_motion() {
+    use ntr::model::config::Headings;
+    use ntr::model::targets::{tangent_headings, trajectories, with_headings};
+    // a circle of radius 20 m at 10 m/s (heading 0.5 t): the chord through a pose's
+    // neighbours is parallel to its tangent; the last pose's chord runs back to the pose
+    // before, half a step's turn (0.125 rad) behind
+    let r = 20.0f32;
+    let arc = traj(|t| ((10.0 * t / r).sin() * r, r - (10.0 * t / r).cos() * r));
+    let mut f = flat_poses(&arc);
+    let drawn = f.clone();
+    tangent_headings(&mut f);
+    for (i, p) in arc.poses.iter().enumerate() {
+        assert_eq!((f[i * 3], f[i * 3 + 1]), (p.x, p.y), "positions kept");
+        let err = (f[i * 3 + 2] - 0.25 * (i + 1) as f32).abs();
+        let bound = if i == 7 { 0.13 } else { 1e-4 };
+        assert!(
+            err < bound,
+            "pose {i}: heading {}, error {err}",
+            f[i * 3 + 2]
+        );
+    }
+    // a stop: the heading of the last motion stays; standing from the start: the ego's 0
+    let stop = traj(|t| (0.0, 4.0 * t.min(2.0)));
+    let mut s = flat_poses(&stop);
+    tangent_headings(&mut s);
+    let h: Vec<f32> = s.chunks(3).map(|p| p[2]).collect();
+    assert!(
+        h.iter()
+            .all(|&x| (x - std::f32::consts::FRAC_PI_2).abs() < 1e-6),
+        "{h:?}"
+    );
+    let mut still = flat_poses(&traj(|_| (0.0, 0.0)));
+    still.iter_mut().skip(2).step_by(3).for_each(|x| *x = 1.0);
+    tangent_headings(&mut still);
+    assert!(still.iter().skip(2).step_by(3).all(|&x| x == 0.0));
+    // Predicted leaves the drawn headings; Tangent fixes a jittered proposal's simulated course
+    assert_eq!(with_headings(&drawn, 8, Headings::Predicted), drawn);
+    let (g, e) = (road(), ego(10.0));
+    let mut jitter = cruise(10.0);
+    for (i, p) in jitter.poses.iter_mut().enumerate() {
+        p.heading = if i % 2 == 0 { 0.3 } else { -0.3 };
+    }
+    let fixed = &trajectories(&flat_poses(&jitter), 8, 0.5, Headings::Tangent)[0];
+    let sc = navsim(&g, &e, &cruise(10.0), fixed);
+    assert!(sc.track_error < 0.01, "track error {}", sc.track_error);
+    assert_eq!(sc.pdms, 1.0);
 }

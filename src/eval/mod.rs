@@ -347,10 +347,10 @@ impl Evaluation {
         self.infer_s += t0.elapsed().as_secs_f64();
         let logits = out.logits.value.to_vec();
         let props = out.proposals.last().expect("heads").value.to_vec();
-        let (n, t, dt) = (model.cfg.proposals, self.poses, self.dt);
+        let (n, dt) = (model.cfg.proposals, self.dt);
         // per sample: its proposals, then the refined selection (with --refine), constant
         // velocity and the expert, all scored in one parallel pass
-        let mut sets = targets::proposal_sets(&props, n, t, dt);
+        let mut sets = targets::proposal_sets(&props, &model.cfg);
         for (set, (s, (_, flat))) in sets.iter_mut().zip(hb.samples.iter().zip(&selected)) {
             if let Some(counts) = &mut self.refine {
                 let r = refine(&from_flat(flat, dt), &s.ego, &pdm::COMFORT);

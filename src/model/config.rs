@@ -8,6 +8,18 @@ use crate::Result;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
+/// Where the published trajectory's headings come from (docs/model.md#deviations).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Headings {
+    /// The trajectory head's third channel, as DrivoR publishes it.
+    #[default]
+    Predicted,
+    /// The direction of motion through each pose (`model::targets::tangent_headings`); the
+    /// head's heading channel is still trained by the trajectory loss.
+    Tangent,
+}
+
 /// The five arms of the paper's ablation (Table 4).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -92,6 +104,8 @@ pub struct ModelConfig {
     pub poses: usize,
     /// Seconds between poses.
     pub pose_dt: f32,
+    /// Headings of the trajectories that are scored, selected and published.
+    pub headings: Headings,
     pub dec_layers: usize,
     pub scorer_layers: usize,
     pub dropout: f32,
@@ -136,6 +150,7 @@ impl Default for ModelConfig {
             proposals: 64,
             poses: 8,
             pose_dt: 0.5,
+            headings: Headings::Predicted,
             dec_layers: 4,
             scorer_layers: 4,
             dropout: 0.1,

@@ -225,7 +225,8 @@ impl Model {
             .zip(props.chunks_exact(n * t * 3))
             .map(|(l, p)| {
                 let i = planner::select(l, &self.cfg.select_weights);
-                (i, p[i * t * 3..(i + 1) * t * 3].to_vec())
+                let drawn = &p[i * t * 3..(i + 1) * t * 3];
+                (i, targets::with_headings(drawn, t, self.cfg.headings))
             })
             .collect()
     }

@@ -1,14 +1,49 @@
 //! Score targets: NAVSIM's PDM score (`pdm::Scorer`: each proposal simulated, EP against the
 //! expert) of every proposal of every sample, one thread per sample chunk. For NC and DDC a
 //! 0.5 becomes 0 (the binary targets of the reference); EP, TTC and C are taken as they are.
+use super::config::{Headings, ModelConfig};
 use super::ScoreTargets;
 use crate::data::{Pose2, Sample, Trajectory};
 use crate::metrics::pdm::{PdmScores, Scorer};
 use std::sync::Arc;
 
-/// Proposals [N, T, 3] of one sample (ego frame) as trajectories.
-pub fn trajectories(flat: &[f32], t: usize, dt: f32) -> Vec<Trajectory> {
-    flat.chunks_exact(t * 3)
+/// Headings of one trajectory [T, 3] (ego frame) set to its direction of motion: the chord
+/// through each pose's neighbours (the ego's origin before the first, the pose itself after
+/// the last). Where the neighbours are within 0.2 m (standing still) the previous heading
+/// stays, the ego's 0 at the start.
+pub fn tangent_headings(poses: &mut [f32]) {
+    let t = poses.len() / 3;
+    let xy = |p: &[f32], i: usize| (p[i * 3], p[i * 3 + 1]);
+    let mut heading = 0.0f32;
+    let drawn = poses.to_vec();
+    for i in 0..t {
+        let a = if i == 0 {
+            (0.0, 0.0)
+        } else {
+            xy(&drawn, i - 1)
+        };
+        let b = xy(&drawn, (i + 1).min(t - 1));
+        let (dx, dy) = (b.0 - a.0, b.1 - a.1);
+        if dx.hypot(dy) > 0.2 {
+            heading = dy.atan2(dx);
+        }
+        poses[i * 3 + 2] = heading;
+    }
+}
+
+/// The trajectory head's output [.., T, 3] with the headings `mode` asks for.
+pub fn with_headings(flat: &[f32], t: usize, mode: Headings) -> Vec<f32> {
+    let mut out = flat.to_vec();
+    if mode == Headings::Tangent {
+        out.chunks_exact_mut(t * 3).for_each(tangent_headings);
+    }
+    out
+}
+
+/// Proposals [N, T, 3] of one sample (ego frame) as trajectories, headings as `mode` says.
+pub fn trajectories(flat: &[f32], t: usize, dt: f32, mode: Headings) -> Vec<Trajectory> {
+    with_headings(flat, t, mode)
+        .chunks_exact(t * 3)
         .map(|p| Trajectory {
             dt,
             poses: p
@@ -54,10 +89,11 @@ pub fn score_sets(
 }
 
 /// Proposals [B, N, T, 3] (ego frame) as one set of N trajectories per sample.
-pub fn proposal_sets(proposals: &[f32], n: usize, t: usize, dt: f32) -> Vec<Vec<Trajectory>> {
+pub fn proposal_sets(proposals: &[f32], cfg: &ModelConfig) -> Vec<Vec<Trajectory>> {
+    let (n, t) = (cfg.proposals, cfg.poses);
     proposals
         .chunks_exact((n * t * 3).max(1))
-        .map(|p| trajectories(p, t, dt))
+        .map(|p| trajectories(p, t, cfg.pose_dt, cfg.headings))
         .collect()
 }
 
@@ -84,12 +120,9 @@ pub fn targets_of(scores: &[Option<Vec<PdmScores>>], n: usize) -> ScoreTargets {
 
 /// `proposals` [B, N, T, 3] (ego frame) for `samples` (B); a sample without scene geometry
 /// (or missing from `samples`) gets weight 0 on all its targets.
-pub fn pdm_targets(
-    samples: &[Arc<Sample>],
-    proposals: &[f32],
-    n: usize,
-    t: usize,
-    dt: f32,
-) -> ScoreTargets {
-    targets_of(&score_sets(samples, &proposal_sets(proposals, n, t, dt)), n)
+pub fn pdm_targets(samples: &[Arc<Sample>], proposals: &[f32], cfg: &ModelConfig) -> ScoreTargets {
+    targets_of(
+        &score_sets(samples, &proposal_sets(proposals, cfg)),
+        cfg.proposals,
+    )
 }

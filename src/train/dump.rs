@@ -51,9 +51,9 @@ pub fn write_dump(cfg: &Config, model: &Model, arm: Arm, hb: &HostBatch, out: &P
     // the dump holds every teacher patch output (batch.teacher_z)
     model.full_teacher_latents.set(true);
     let samples = hb.samples.clone();
-    let (n, t, dt) = (mc.proposals, mc.poses, mc.pose_dt);
+    let (n, t) = (mc.proposals, mc.poses);
     let losses = model.losses(&g, &batch, arm, om_t.as_ref(), None, &mut |p| {
-        Ok(targets::pdm_targets(&samples, p, n, t, dt))
+        Ok(targets::pdm_targets(&samples, p, mc))
     })?;
     let grads = g.backward(&losses.total)?;
 

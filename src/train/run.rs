@@ -360,8 +360,8 @@ pub struct StepPlanning {
 
 impl StepPlanning {
     fn of(cfg: &crate::model::ModelConfig, hb: &HostBatch, l: &crate::model::Losses) -> Self {
-        let (n, t) = (cfg.proposals, cfg.poses);
-        let sets = targets::proposal_sets(&l.scorer_input, n, t, cfg.pose_dt);
+        let n = cfg.proposals;
+        let sets = targets::proposal_sets(&l.scorer_input, cfg);
         let batch = hb.batch.max(1);
         let (mut selected_ade, mut min_ade) = (0.0, 0.0);
         for (b, (set, s)) in sets.iter().zip(&hb.samples).enumerate() {
@@ -426,12 +426,11 @@ pub fn train_step(
         step: step as u32,
     };
     let g = Graph::new();
-    let (n, t, dt) = (mc.proposals, mc.poses, mc.pose_dt);
     let t0 = Instant::now();
     let mut targets_ms = 0.0;
     let losses = model.losses(&g, &batch, arm, om_t.as_ref(), Some(drop), &mut |p| {
         let clock = Instant::now();
-        let st = targets::pdm_targets(&hb.samples, p, n, t, dt);
+        let st = targets::pdm_targets(&hb.samples, p, mc);
         targets_ms = clock.elapsed().as_secs_f64() * 1e3;
         Ok(st)
     })?;
