@@ -3,8 +3,9 @@
 //! [scene, CLS, registers, patches] per camera, the ViT blocks with LoRA on q and v, and the
 //! final norm. The B*V camera sequences of a batch go through the blocks as one batch.
 //!
-//! Sequences are padded with masked keys to a multiple of 4 tokens, so CPU adapters can use
-//! the materialized-scores attention; padding never changes the real tokens' values.
+//! Sequences are padded with masked keys to a multiple of 4 tokens (the vec4 kernels' width;
+//! the scores attention also pads its score rows itself); padding never changes the real
+//! tokens' values.
 use super::config::ModelConfig;
 use crate::autodiff::{Graph, Param, Var};
 use crate::kernels::patch_embed::{normalize_im2col, IMAGENET};

@@ -1,4 +1,4 @@
-//! `ntr grad-dump`: one training step on one batch of the embedded data, written as one
+//! `ntr grad-dump`: one training step on one batch (the embedded data unless `--data`), written as one
 //! safetensors file with the names of docs/model.md#gradient-dump, so that an
 //! independent implementation can recompute every loss term, gradient, the AdamW step and
 //! the EMA. Dropout and drop-path are off.

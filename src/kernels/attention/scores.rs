@@ -1,6 +1,7 @@
 //! Attention through materialized scores: S = Q K^T, a row softmax, O = P V, each product a
-//! matmul over per-head views of the operands; the backward recomputes S the same way (only
-//! O and LSE are kept from the forward) and gets dQ, dK, dV as three more products.
+//! matmul over per-head views of the operands; the backward reuses the forward's P when it was
+//! kept (`keep`: a gradient will flow and the batch is one chunk), else recomputes S from Q,
+//! K and the kept LSE, and gets dQ, dK, dV as three more products.
 //!
 //! Chosen on CPU adapters (`Tuning::attn_scores`): there the texture-reading matmul is about
 //! ten times faster than the fused kernel's per-lane loads. The scores of one call are at
