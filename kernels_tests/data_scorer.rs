@@ -460,7 +460,7 @@ fn navsim_progress_does_not_depend_on_the_other_proposals() {
     };
     let off = traj(|t| (10.0 * t, -1.5 * t * t));
     let set = [cruise(5.0), off.clone(), cruise(10.0)];
-    let st = pdm_targets(&[sample.clone()], &flat(&set), &poses8(3));
+    let st = pdm_targets(std::slice::from_ref(&sample), &flat(&set), &poses8(3));
     let ep: Vec<f32> = (0..3).map(|j| st.targets[j * 6 + 4]).collect();
     assert!(
         ep[0] > 0.5 && ep[0] < 0.65 && ep[1] == 0.0 && ep[2] == 1.0,
@@ -468,7 +468,11 @@ fn navsim_progress_does_not_depend_on_the_other_proposals() {
     );
     // no proposal valid: EP is 0 for all (it was 1 for all when normalised by the set's
     // best valid proposal), and the slow proposal scored alone keeps its EP
-    let st = pdm_targets(&[sample.clone()], &flat(&[off.clone(), off]), &poses8(2));
+    let st = pdm_targets(
+        std::slice::from_ref(&sample),
+        &flat(&[off.clone(), off]),
+        &poses8(2),
+    );
     assert_eq!((st.targets[4], st.targets[10]), (0.0, 0.0));
     let alone = pdm_targets(&[sample], &flat(&[cruise(5.0)]), &poses8(1));
     assert_eq!(alone.targets[4], ep[0]);

@@ -260,7 +260,7 @@ fn broken_links(root: &Path, files: &[PathBuf]) -> Vec<String> {
                 .entry(key)
                 .or_insert_with(|| anchors(&std::fs::read_to_string(&dest).unwrap_or_default()));
             let want = decode(anchor).to_lowercase();
-            if !heads.iter().any(|h| *h == want) {
+            if !heads.contains(&want) {
                 problems.push(format!(
                     "{shown}:{line}: `{target}`: no heading with the anchor #{want} in {} (anchors: {})",
                     dest.display(),

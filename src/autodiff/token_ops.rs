@@ -165,7 +165,7 @@ impl Graph {
             || cols.rank() != 2
             || cols.last_dim() != c * p * p
             || batch == 0
-            || cols.rows() % batch != 0
+            || !cols.rows().is_multiple_of(batch)
         {
             return crate::error::shape_err(
                 "patch_embed",

@@ -10,7 +10,7 @@
 pub fn savgol(y: &[f64], window: usize, poly: usize, deriv: usize, delta: f64) -> Vec<f64> {
     let n = y.len();
     let mut w = window.min(n);
-    if w % 2 == 0 {
+    if w.is_multiple_of(2) {
         w = w.saturating_sub(1);
     }
     if w <= poly || n == 0 {
@@ -37,7 +37,9 @@ pub fn savgol(y: &[f64], window: usize, poly: usize, deriv: usize, delta: f64) -
     out
 }
 
-/// Least-squares coefficients c_0..c_poly of sum c_j t^j over `y`, t evenly in [-1, 1].
+/// Least-squares coefficients c_0..c_poly of sum c_j t^j over `y`, t evenly in [-1, 1]
+/// (normal equations by Gaussian elimination; indices as in the maths).
+#[allow(clippy::needless_range_loop)]
 fn poly_fit(y: &[f64], poly: usize) -> Vec<f64> {
     let k = poly + 1;
     let half = (y.len() / 2) as f64;

@@ -228,7 +228,8 @@ fn add_difference_penalty(ata: &mut [Vec<f64>], first: usize, w: f64) {
     }
 }
 
-/// Solve `a x = b` for a symmetric positive definite `a` (Cholesky).
+/// Solve `a x = b` for a symmetric positive definite `a` (Cholesky; indices as in the maths).
+#[allow(clippy::needless_range_loop)]
 fn solve_spd(mut a: Vec<Vec<f64>>, mut b: Vec<f64>) -> Vec<f64> {
     let n = b.len();
     for j in 0..n {
