@@ -53,6 +53,39 @@ fn headless_start_prints_no_display_errors() {
     );
 }
 
+/// `NTR_TUNING` picks the tuning class on any adapter; another value is an error naming it.
+#[test]
+fn tuning_class_can_be_forced() {
+    let info = |tuning: &str| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_ntr"))
+            .arg("info")
+            .env("NTR_TUNING", tuning)
+            .env_remove("NTR_MM_TILE")
+            .env_remove("NTR_MM_WORKGROUP")
+            .env_remove("NTR_TEXTURES")
+            .env_remove("NTR_ATTN_SCORES")
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).to_string()
+            + &String::from_utf8_lossy(&out.stderr);
+        (out.status.success(), text)
+    };
+    let (ok, gpu) = info("gpu");
+    assert!(ok, "{gpu}");
+    assert!(
+        gpu.contains("mm_tile: (4, 8)") && gpu.contains("attn_scores: false"),
+        "{gpu}"
+    );
+    let (ok, cpu) = info("cpu");
+    assert!(ok, "{cpu}");
+    assert!(
+        cpu.contains("mm_tile: (32, 16)") && cpu.contains("textures: true"),
+        "{cpu}"
+    );
+    let (ok, bad) = info("fast");
+    assert!(!ok && bad.contains("NTR_TUNING") && bad.contains("cpu or gpu"), "{bad}");
+}
+
 #[test]
 fn invalid_tile_settings_name_the_accepted_form() {
     use ntr::device::Tuning;

@@ -74,9 +74,20 @@ impl Tuning {
     /// The defaults for this adapter class, overridable with `NTR_MM_TILE=RxC`,
     /// `NTR_MM_WORKGROUP=XxY`, `NTR_TEXTURES`, `NTR_ATTN_SCORES` and `NTR_ATTN_SCORE_BYTES`
     /// for tuning on new hardware; a value that does not parse is an error naming the form.
+    /// `NTR_TUNING=cpu|gpu` starts from that class's defaults on any adapter (so the GPU
+    /// kernels' variants run in CI on lavapipe too).
     fn for_adapter(info: &wgpu::AdapterInfo) -> Result<Self> {
-        let mut t = Self::default_for(info);
         let var = |k: &str| std::env::var(k).ok().filter(|v| !v.trim().is_empty());
+        let mut t = match var("NTR_TUNING").as_deref().map(str::trim) {
+            None => Self::default_for(info),
+            Some("cpu") => Self::cpu(),
+            Some("gpu") => Self::gpu(),
+            Some(v) => {
+                return Err(Error::Config(format!(
+                    "NTR_TUNING={v:?}: expected cpu or gpu (the tuning class to start from)"
+                )))
+            }
+        };
         if let Some(v) = var("NTR_MM_TILE") {
             t.mm_tile = Self::parse_mm_tile(&v)?;
         }
@@ -133,42 +144,51 @@ impl Tuning {
 
     fn default_for(info: &wgpu::AdapterInfo) -> Self {
         match info.device_type {
-            // llvmpipe: big per-invocation tiles, small workgroups, no shared memory, inputs
-            // through textures. The matmul is texel-fetch bound, so the biggest tile that
-            // still compiles in seconds: 32x16 (~5 s per layout, 19.5 GFLOP/s at 512^3 on
-            // the CI machine), against 16x16 (~2 s, 16) and 32x32 (~18 s, 22.7).
-            wgpu::DeviceType::Cpu => Tuning {
-                mm_tile: (32, 16),
-                mm_workgroup: (8, 4),
-                textures: true,
-                attn_scores: true,
-                attn_score_bytes: 128 << 20,
-                // every per-lane value costs a gather, so big register blocks; past ~128
-                // scores per invocation the blocks stop being unrolled and speed collapses
-                attn_tiles: AttentionTiles {
-                    wg: 16,
-                    tq: 16,
-                    bk: 8,
-                    tk: 8,
-                    bq: 8,
-                },
-                submit_every: SUBMIT_EVERY,
+            wgpu::DeviceType::Cpu => Self::cpu(),
+            _ => Self::gpu(),
+        }
+    }
+
+    /// CPU adapters (llvmpipe): big per-invocation tiles, small workgroups, no shared memory,
+    /// inputs through textures. The matmul is texel-fetch bound, so the biggest tile that
+    /// still compiles in seconds: 32x16 (~5 s per layout, 19.5 GFLOP/s at 512^3 on the CI
+    /// machine), against 16x16 (~2 s, 16) and 32x32 (~18 s, 22.7).
+    pub fn cpu() -> Self {
+        Tuning {
+            mm_tile: (32, 16),
+            mm_workgroup: (8, 4),
+            textures: true,
+            attn_scores: true,
+            attn_score_bytes: 128 << 20,
+            // every per-lane value costs a gather, so big register blocks; past ~128
+            // scores per invocation the blocks stop being unrolled and speed collapses
+            attn_tiles: AttentionTiles {
+                wg: 16,
+                tq: 16,
+                bk: 8,
+                tk: 8,
+                bq: 8,
             },
-            _ => Tuning {
-                mm_tile: (4, 8),
-                mm_workgroup: (16, 16),
-                textures: false,
-                attn_scores: false,
-                attn_score_bytes: 128 << 20,
-                attn_tiles: AttentionTiles {
-                    wg: 64,
-                    tq: 2,
-                    bk: 8,
-                    tk: 2,
-                    bq: 8,
-                },
-                submit_every: SUBMIT_EVERY,
+            submit_every: SUBMIT_EVERY,
+        }
+    }
+
+    /// GPUs: small register tiles in big workgroups, storage-buffer reads, fused attention.
+    pub fn gpu() -> Self {
+        Tuning {
+            mm_tile: (4, 8),
+            mm_workgroup: (16, 16),
+            textures: false,
+            attn_scores: false,
+            attn_score_bytes: 128 << 20,
+            attn_tiles: AttentionTiles {
+                wg: 64,
+                tq: 2,
+                bk: 8,
+                tk: 2,
+                bq: 8,
             },
+            submit_every: SUBMIT_EVERY,
         }
     }
 }
