@@ -229,10 +229,22 @@ fn bench_attention(b: &mut Bench) {
     );
 }
 
+/// The `vit-s14` preset's block (assets/configs/vit-s14.toml) on a 32x32 grid, one camera.
+fn vit_s14_block() -> VitConfig {
+    let mc = ntr::model::Config::load("vit-s14")
+        .expect("vit-s14 preset")
+        .model;
+    VitConfig {
+        grid: (32, 32),
+        views: 1,
+        ..ntr::model::encoder::vit_config(&mc)
+    }
+}
+
 /// One pre-norm ViT-S block (D 384, 6 heads, MLP 1536) on 1024 tokens, batch 1, with the NTR
 /// training setup: frozen base weights, LoRA rank 32 on q and v, input gradient needed.
 fn bench_block(b: &mut Bench) {
-    let cfg = VitConfig::vit_s14((32, 32), 1);
+    let cfg = vit_s14_block();
     let rng = ntr::rng::Rng::new(1);
     let block = Block::new("blocks.0", &cfg, &rng);
     let t = 1024;
@@ -296,7 +308,7 @@ fn mean_loss(g: &Graph, y: &ntr::autodiff::Var, d: usize) -> ntr::autodiff::Var 
 /// checkpointing per block (`Graph::checkpoint`): the time checkpointing costs (one more
 /// forward of each block) and the peak tensor memory it saves.
 fn bench_checkpoint(b: &mut Bench) {
-    let cfg = VitConfig::vit_s14((32, 32), 1);
+    let cfg = vit_s14_block();
     let rng = ntr::rng::Rng::new(2);
     let blocks: Vec<Block> = (0..4)
         .map(|i| Block::new(&format!("blocks.{i}"), &cfg, &rng))

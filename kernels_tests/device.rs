@@ -83,7 +83,10 @@ fn tuning_class_can_be_forced() {
         "{cpu}"
     );
     let (ok, bad) = info("fast");
-    assert!(!ok && bad.contains("NTR_TUNING") && bad.contains("cpu or gpu"), "{bad}");
+    assert!(
+        !ok && bad.contains("NTR_TUNING") && bad.contains("cpu or gpu"),
+        "{bad}"
+    );
 }
 
 #[test]

@@ -337,10 +337,6 @@ impl Gpu {
         )
     }
 
-    pub fn is_software(&self) -> bool {
-        self.info.device_type == wgpu::DeviceType::Cpu
-    }
-
     /// (pipelines compiled in this process, host seconds spent compiling them).
     pub fn compile_stats(&self) -> (u64, f64) {
         *self.compiles.lock().unwrap()

@@ -45,9 +45,6 @@ impl Linear {
     pub fn in_features(&self) -> usize {
         self.weight.value.shape()[1]
     }
-    pub fn out_features(&self) -> usize {
-        self.weight.value.shape()[0]
-    }
 
     /// Add a trainable adapter of `rank` on output columns `col..col + width`.
     pub fn add_lora(&mut self, name: &str, rank: usize, col: usize, width: usize, rng: &Rng) {

@@ -31,26 +31,6 @@ pub struct VitConfig {
 }
 
 impl VitConfig {
-    /// ViT-S/14 with 4 registers (DINOv2), 16 scene tokens per camera, LoRA rank 32.
-    pub fn vit_s14(grid: (usize, usize), views: usize) -> Self {
-        VitConfig {
-            dim: 384,
-            depth: 12,
-            heads: 6,
-            mlp_hidden: 1536,
-            patch: 14,
-            in_chans: 3,
-            grid,
-            registers: 4,
-            scene_tokens: 16,
-            views,
-            lora_rank: 32,
-            ln_eps: 1e-6,
-            layerscale_init: 1e-5,
-            train_base: false,
-        }
-    }
-
     /// Tokens per camera sequence.
     pub fn tokens(&self) -> usize {
         self.scene_tokens + 1 + self.registers + self.grid.0 * self.grid.1
