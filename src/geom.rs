@@ -1,9 +1,16 @@
 //! Planar geometry shared by the synthetic world, the PDM scorer and the MCAP reader:
 //! angles, ego-frame transforms, pose interpolation along a track, oriented boxes, and
 //! polylines (route projection, segment crossing, point in polygon).
-use crate::data::Pose2;
 use glam::Vec2;
 use std::f32::consts::{PI, TAU};
+
+/// A planar pose (x, y, heading).
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct Pose2 {
+    pub x: f32,
+    pub y: f32,
+    pub heading: f32,
+}
 
 /// An angle wrapped to (-pi, pi].
 pub fn wrap(a: f32) -> f32 {

@@ -28,13 +28,8 @@ pub enum DrivingCommand {
     Unknown = 3,
 }
 
-/// A planar pose (x, y, heading).
-#[derive(Clone, Copy, Debug, PartialEq, Default)]
-pub struct Pose2 {
-    pub x: f32,
-    pub y: f32,
-    pub heading: f32,
-}
+/// Planar poses live with the geometry (a lower layer); samples hold them.
+pub use crate::geom::Pose2;
 
 /// Poses at `t = dt, 2dt, ...` after the sample time.
 #[derive(Clone, Debug, PartialEq)]
