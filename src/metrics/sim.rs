@@ -161,59 +161,63 @@ impl Profiles {
         let scale = |c: usize, c2: usize| dt.powi(2 + (c > 0) as i32 + (c2 > 0) as i32);
         let ones = vec![1.0; m];
         let (n_sum, d_sum) = (suffix(&ones), suffix(&d));
-        let mut ata = vec![vec![0.0; m]; m];
-        let mut aty = vec![0.0; m];
-        for c in 0..m {
-            for c2 in 0..m {
-                ata[c][c2] = scale(c, c2) * n_sum[c.max(c2)];
-            }
-            aty[c] = if c == 0 {
-                dt * d_sum[0]
-            } else {
-                dt * dt * d_sum[c]
-            };
-        }
+        let (mut ata, aty) = normal_equations(m, &n_sum, &d_sum, dt, scale);
         add_difference_penalty(&mut ata, 1, JERK_PENALTY);
-        let x = solve_spd(ata, aty);
-        let mut velocity = Vec::with_capacity(m);
-        velocity.push(x[0]);
-        for k in 1..m {
-            velocity.push(velocity[k - 1] + dt * x[k]);
-        }
+        let velocity = integrate(&solve_spd(ata, aty), dt);
         // heading change j = kappa_j v_j dt, kappa_j = kappa_0 + dt sum_{k<j} kappa'_k;
         // unknowns [kappa_0, kappa'_0 .. kappa'_{M-2}], curvature rate penalised
         let dh: Vec<f64> = (0..m).map(|j| poses[j + 1][2] - poses[j][2]).collect();
         let v2: Vec<f64> = velocity.iter().map(|v| v * v).collect();
         let vdh: Vec<f64> = velocity.iter().zip(&dh).map(|(v, h)| v * h).collect();
         let (v2_sum, vdh_sum) = (suffix(&v2), suffix(&vdh));
-        let mut ata = vec![vec![0.0; m]; m];
-        let mut aty = vec![0.0; m];
-        for c in 0..m {
-            for c2 in 0..m {
-                ata[c][c2] = scale(c, c2) * v2_sum[c.max(c2)];
-            }
-            aty[c] = if c == 0 {
-                dt * vdh_sum[0]
-            } else {
-                dt * dt * vdh_sum[c]
-            };
-            ata[c][c] += if c == 0 {
+        let (mut ata, aty) = normal_equations(m, &v2_sum, &vdh_sum, dt, scale);
+        for (c, row) in ata.iter_mut().enumerate() {
+            row[c] += if c == 0 {
                 INITIAL_CURVATURE_PENALTY
             } else {
                 CURVATURE_RATE_PENALTY
             };
         }
-        let x = solve_spd(ata, aty);
-        let mut curvature = Vec::with_capacity(m);
-        curvature.push(x[0]);
-        for k in 1..m {
-            curvature.push(curvature[k - 1] + dt * x[k]);
-        }
+        let curvature = integrate(&solve_spd(ata, aty), dt);
         Profiles {
             velocity,
             curvature,
         }
     }
+}
+
+/// The normal equations of a profile whose unknowns are [start, rate_0 .. rate_{M-2}]: the
+/// Gram entries `scale(c, c2) * w_sum[max(c, c2)]` and the right side `dt * r_sum[0]`, then
+/// `dt^2 * r_sum[c]` (suffix sums of the weights and of the weighted targets).
+fn normal_equations(
+    m: usize,
+    w_sum: &[f64],
+    r_sum: &[f64],
+    dt: f64,
+    scale: impl Fn(usize, usize) -> f64,
+) -> (Vec<Vec<f64>>, Vec<f64>) {
+    let ata = (0..m)
+        .map(|c| (0..m).map(|c2| scale(c, c2) * w_sum[c.max(c2)]).collect())
+        .collect();
+    let aty = (0..m)
+        .map(|c| {
+            if c == 0 {
+                dt * r_sum[0]
+            } else {
+                dt * dt * r_sum[c]
+            }
+        })
+        .collect();
+    (ata, aty)
+}
+
+/// The profile from its start and rates: p_0 = x_0, p_k = p_{k-1} + dt x_k.
+fn integrate(x: &[f64], dt: f64) -> Vec<f64> {
+    let mut p = Vec::with_capacity(x.len());
+    for (k, &xk) in x.iter().enumerate() {
+        p.push(if k == 0 { xk } else { p[k - 1] + dt * xk });
+    }
+    p
 }
 
 /// `ata += w R^T R` for R the first differences of the unknowns `first..` (the jerk of the
