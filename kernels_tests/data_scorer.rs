@@ -45,20 +45,7 @@ fn ego(v: f32) -> EgoState {
 
 /// 8 poses at 0.5 s from position function `f(t) -> (x, y)`, headings from the motion.
 fn traj(f: impl Fn(f32) -> (f32, f32)) -> Trajectory {
-    let poses = (1..=8)
-        .map(|i| {
-            let t = i as f32 * 0.5;
-            let (x, y) = f(t);
-            let (x2, y2) = f(t + 0.05);
-            let heading = if (x2 - x).hypot(y2 - y) > 1e-4 {
-                (y2 - y).atan2(x2 - x)
-            } else {
-                0.0
-            };
-            Pose2 { x, y, heading }
-        })
-        .collect();
-    Trajectory { dt: 0.5, poses }
+    common::drawn_trajectory(8, f)
 }
 
 /// A model configuration of `n` proposals of 8 poses at 0.5 s.

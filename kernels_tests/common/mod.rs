@@ -235,3 +235,22 @@ pub fn tiny_model(cameras: &[&str], poses: usize) -> ntr::model::ModelConfig {
         ..ntr::model::ModelConfig::default()
     }
 }
+
+/// `n` poses at 0.5 s from position function `f(t) -> (x, y)`, headings from the motion
+/// (a forward difference over 0.05 s; 0 where the car stands).
+pub fn drawn_trajectory(n: usize, f: impl Fn(f32) -> (f32, f32)) -> ntr::data::Trajectory {
+    let poses = (1..=n)
+        .map(|i| {
+            let t = i as f32 * 0.5;
+            let (x, y) = f(t);
+            let (x2, y2) = f(t + 0.05);
+            let heading = if (x2 - x).hypot(y2 - y) > 1e-4 {
+                (y2 - y).atan2(x2 - x)
+            } else {
+                0.0
+            };
+            ntr::data::Pose2 { x, y, heading }
+        })
+        .collect();
+    ntr::data::Trajectory { dt: 0.5, poses }
+}
