@@ -94,6 +94,18 @@ fn eval_scores_model_baseline_and_expert() {
     );
     assert_eq!(r.selection.counts.iter().sum::<usize>(), 3);
     assert_eq!(r.selection.counts.len(), 4, "one count per proposal");
+    // what selecting by true PDMS can reach, over every scored sample
+    let reach = &r.selection.reach;
+    assert_eq!(reach.samples, 3);
+    assert!(
+        (1.0..=4.0).contains(&reach.max_pdms_ties),
+        "ties among 4 proposals: {reach:?}"
+    );
+    assert!((0.0..=1.0).contains(&reach.near_share), "{reach:?}");
+    assert!(reach.near_max_pdms <= reach.max_pdms + 1e-9, "{reach:?}");
+    if reach.near_share == 0.0 {
+        assert_eq!((reach.max_pdms, reach.near_max_pdms), (0.0, 0.0));
+    }
     assert_eq!(
         r.scorer.proposals,
         3 * 4,
@@ -111,7 +123,9 @@ fn eval_scores_model_baseline_and_expert() {
     assert!(table.contains("RFS truncated"), "{table}");
     let json: serde_json::Value = serde_json::to_value(&r).unwrap();
     assert!(
-        table.contains("scorer AUC") && table.contains("selected:"),
+        table.contains("scorer AUC")
+            && table.contains("selected:")
+            && table.contains("reach of PDMS selection"),
         "{table}"
     );
     assert_eq!(json["rows"].as_array().unwrap().len(), 6);

@@ -121,6 +121,28 @@ pub struct SelectionReport {
     pub counts: Vec<usize>,
     /// Indices picked at least once.
     pub distinct: usize,
+    /// What any selection by true PDMS can reach (`Reach`), from the targets of every sample.
+    pub reach: Reach,
+}
+
+/// Where selecting by PDMS can land, measured on the true (simulated) scores: whether the
+/// best-scoring proposals are near the expert. Why eval prints it: when the max-PDMS proposal
+/// is far from the expert, no scorer, however good, brings the selection's ADE down.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct Reach {
+    /// Samples with true scores.
+    pub samples: usize,
+    /// Mean number of proposals that share their sample's maximum PDMS (the `max-PDMS
+    /// proposal` row takes the one nearest the expert among them: the rule's best case).
+    pub max_pdms_ties: f64,
+    /// Share of samples with a proposal nearer the expert (mean displacement) than constant
+    /// velocity is.
+    pub near_share: f64,
+    /// Mean maximum PDMS over all proposals, and over the proposals nearer the expert than
+    /// constant velocity, both over the samples that have such a proposal: the PDMS a
+    /// selection gives up to beat constant velocity on ADE.
+    pub max_pdms: f64,
+    pub near_max_pdms: f64,
 }
 
 impl SelectionReport {
@@ -149,7 +171,7 @@ pub struct EvalReport {
     pub rfs_horizons: Vec<f32>,
     /// Rows: `model` (the selected proposal), `model+qp` (with `--refine`), `min-ADE
     /// proposal` and `max-PDMS proposal` (the model's best proposal by each: what a perfect
-    /// selection would reach), `constant-velocity`, `expert`.
+    /// selection would reach; among equal PDMS the one nearest the expert), `constant-velocity`, `expert`.
     pub rows: Vec<Row>,
     pub refine: Option<RefineCounts>,
     pub scorer: ScorerReport,
@@ -304,6 +326,9 @@ pub struct Evaluation {
     /// Per sub-score: (sigmoid(logit), target) of every scored proposal.
     scorer: Vec<Vec<(f32, f32)>>,
     selected: Vec<usize>,
+    /// Sums behind `Reach`: samples, ties, samples with near proposals, and over those the
+    /// max PDMS of all and of the near proposals.
+    reach: (usize, usize, usize, f64, f64),
     rfs_horizons: Vec<f32>,
     infer_s: f64,
     pub samples: usize,
@@ -332,6 +357,7 @@ impl Evaluation {
             refine: refine_qp.then(RefineCounts::default),
             scorer: vec![Vec::new(); SUBSCORES.len()],
             selected: vec![0; cfg.proposals],
+            reach: (0, 0, 0, 0.0, 0.0),
             rfs_horizons: vec![],
             infer_s: 0.0,
             samples: 0,
@@ -395,8 +421,24 @@ impl Evaluation {
                 .min_by(|&a, &b| ade(a).total_cmp(&ade(b)))
                 .unwrap_or(0);
             let max_pdms = sc.map_or(*sel, |sc| {
-                (0..n)
-                    .max_by(|&a, &b| sc[a].pdms.total_cmp(&sc[b].pdms).then(b.cmp(&a)))
+                let best = (0..n).map(|j| sc[j].pdms as f64).fold(f64::MIN, f64::max);
+                let ties: Vec<usize> = (0..n)
+                    .filter(|&j| sc[j].pdms as f64 >= best - 1e-6)
+                    .collect();
+                let cv = ade(set.len() - 2);
+                let near = (0..n).filter(|&j| ade(j) < cv).map(|j| sc[j].pdms as f64);
+                let near_best =
+                    near.fold(None, |m: Option<f64>, p| Some(m.map_or(p, |m| m.max(p))));
+                let r = &mut self.reach;
+                r.0 += 1;
+                r.1 += ties.len();
+                if let Some(nb) = near_best {
+                    r.2 += 1;
+                    r.3 += best;
+                    r.4 += nb;
+                }
+                ties.into_iter()
+                    .min_by(|&a, &b| ade(a).total_cmp(&ade(b)))
                     .unwrap_or(0)
             });
             // rows in `Evaluation::new`'s order: model, [model+qp], min-ADE, max-PDMS, cv, expert
@@ -435,6 +477,18 @@ impl Evaluation {
         r
     }
 
+    fn reach(&self) -> Reach {
+        let (n, ties, near, best, near_best) = self.reach;
+        let per = |x: f64, k: usize| x / k.max(1) as f64;
+        Reach {
+            samples: n,
+            max_pdms_ties: per(ties as f64, n),
+            near_share: per(near as f64, n),
+            max_pdms: per(best, near),
+            near_max_pdms: per(near_best, near),
+        }
+    }
+
     pub fn report(&self, checkpoint: &str, data: &str, split: &str) -> EvalReport {
         EvalReport {
             checkpoint: checkpoint.to_string(),
@@ -450,6 +504,7 @@ impl Evaluation {
             selection: SelectionReport {
                 distinct: self.selected.iter().filter(|&&c| c > 0).count(),
                 counts: self.selected.clone(),
+                reach: self.reach(),
             },
             samples_per_s: self.samples as f64 / self.infer_s.max(1e-9),
         }

@@ -104,5 +104,16 @@ pub fn scorer_lines(sc: &ScorerReport, sel: &SelectionReport) -> String {
         sel.counts.len(),
         top.join(", ")
     );
+    let r = &sel.reach;
+    let _ = writeln!(
+        out,
+        "reach of PDMS selection (true scores): {:.1} proposals share the max PDMS on average; \
+         {:.0}% of samples have a proposal nearer the expert than constant velocity, \
+         best PDMS among those {:.3} (among all {:.3})",
+        r.max_pdms_ties,
+        100.0 * r.near_share,
+        r.near_max_pdms,
+        r.max_pdms
+    );
     out
 }

@@ -25,9 +25,12 @@ pub fn log_line(ev: &Evaluation, step: usize) -> Value {
     let r = ev.report("", "", "val");
     let model = r.row("model").expect("model row");
     let best = r.row("min-ADE proposal").expect("min-ADE row");
+    let top = r.row("max-PDMS proposal").expect("max-PDMS row");
     let mut line = json!({
         "kind": "val", "step": step, "samples": r.samples,
         "ade": model.ade_all, "fde": model.fde, "min_ade": best.ade_all,
+        "max_pdms_ade": top.ade_all, "max_pdms": top.pdm.pdms,
+        "max_pdms_ties": r.selection.reach.max_pdms_ties,
         "pdms": model.pdm.pdms, "selected_distinct": r.selection.distinct,
     });
     for (n, a) in SUBSCORES.iter().zip(&r.scorer.auc) {
