@@ -141,7 +141,12 @@ fn bench_matmul(b: &mut Bench) {
         ("matmul small fc2 (x W^T)", 4352, 512, 128, true),
         ("matmul small fc2 (x W, NN)", 4352, 512, 128, false),
     ];
-    for (name, m, k, n, tb) in cases {
+    // GPU-sized: NTR_BENCH_LARGE=1 (benches/gpu.sh); minutes per iteration on a CPU adapter
+    let large = [("matmul 4096^3", 4096, 4096, 4096, false)];
+    let cases = cases
+        .iter()
+        .chain(if bench_large() { &large[..] } else { &[] });
+    for &(name, m, k, n, tb) in cases {
         let a = rand_tensor(&[m, k], 1);
         let w = if tb {
             rand_tensor(&[n, k], 2)
@@ -196,8 +201,19 @@ fn bench_layernorm(b: &mut Bench) {
     );
 }
 
+/// NTR_BENCH_LARGE=1 adds the GPU-sized cases (matmul 4096^3, attention over 4096 tokens).
+fn bench_large() -> bool {
+    std::env::var("NTR_BENCH_LARGE").is_ok_and(|v| v == "1")
+}
+
 fn bench_attention(b: &mut Bench) {
-    let (t, h, dh) = (1024, 6, 64);
+    for t in [1024].into_iter().chain(bench_large().then_some(4096)) {
+        bench_attention_at(b, t);
+    }
+}
+
+fn bench_attention_at(b: &mut Bench, t: usize) {
+    let (h, dh) = (6, 64);
     let d = h * dh;
     let qkv = rand_tensor(&[1, t, 3 * d], 8);
     // QK^T and PV: 2 * 2 * T^2 * D

@@ -8,44 +8,12 @@
 //! (`Gpu::phase`); and the peak tensor memory. One JSON line per case goes to
 //! target/bench/model.jsonl; NTR_PROFILE=1 also prints the profiled step's kernels.
 use ntr::autodiff::Graph;
-use ntr::data::loader::HostBatch;
 use ntr::device::gpu;
 use ntr::model::{Arm, Config, Model};
 use ntr::train::optimizer::Optimizer;
 use ntr::train::run::train_step;
 use std::io::Write;
 use std::time::Instant;
-
-/// A host batch of random pixels, masks and a straight expert, no scene geometry (the score
-/// targets then cost nothing: the scorer's host time is measured in `ntr train`'s log).
-fn batch(cfg: &Config, b: usize) -> HostBatch {
-    let m = &cfg.model;
-    let (v, k) = (m.views(), ntr::data::CATEGORIES.len());
-    let (hp, wp) = m.grid();
-    let mut rng = ntr::rng::Rng::new(1);
-    HostBatch {
-        batch: b,
-        views: v,
-        height: m.image_height,
-        width: m.image_width,
-        categories: k,
-        hp,
-        wp,
-        horizon: m.poses,
-        images: (0..b * v * 3 * m.image_height * m.image_width)
-            .map(|_| rng.uniform())
-            .collect(),
-        masks: (0..b * v * k * hp * wp).map(|_| rng.uniform()).collect(),
-        mask_valid: vec![1.0; b * v],
-        ego: (0..b * 11)
-            .map(|i| if i % 11 == 3 { 8.0 } else { 0.0 })
-            .collect(),
-        expert: (0..b * m.poses)
-            .flat_map(|i| [4.0 * ((i % m.poses) + 1) as f32 * m.pose_dt, 0.0, 0.0])
-            .collect(),
-        samples: Vec::new(),
-    }
-}
 
 /// CPU time of the calling thread (Linux's schedstat; NaN elsewhere): the host's own work,
 /// not the time it waits on the GPU.
@@ -111,7 +79,7 @@ fn main() {
         let count =
             |ps: Vec<&ntr::autodiff::Param>| ps.iter().map(|p| p.value.numel()).sum::<usize>();
         let (params, trainable) = (count(model.params()), count(model.trainable()));
-        let hb = batch(&cfg, b);
+        let hb = ntr::train::data::synthetic_batch(&cfg.model, b, 1);
         let gb = hb.upload().expect("upload");
         let mut split = Default::default();
         let mut clock = Default::default();

@@ -281,3 +281,36 @@ fn profiles_sum_gpu_time_per_phase() {
         p.kernels_ms()
     );
 }
+
+/// `ntr selftest` on this adapter: every check passes, the report names the adapter, and its
+/// comparison fails a wrong value, a NaN, an infinity where a number is due, a short result.
+#[test]
+fn selftest_passes_and_its_comparison_can_fail() {
+    use ntr::selftest::{compare, run};
+    gpu();
+    let r = run().unwrap();
+    assert!(r.ok(), "{}", r.render());
+    assert!(r.checks.len() >= 10, "{}", r.render());
+    assert!(r.render().contains(&gpu().describe()));
+    let want = [1.0, -2.0, f64::NEG_INFINITY];
+    assert!(
+        compare(
+            "same",
+            &[1.0, -2.0, f32::NEG_INFINITY],
+            &want,
+            1e-6,
+            0.0,
+            0.0
+        )
+        .ok
+    );
+    for got in [
+        [1.0, -2.1, f32::NEG_INFINITY],
+        [f32::NAN, -2.0, f32::NEG_INFINITY],
+        [1.0, f32::INFINITY, f32::NEG_INFINITY],
+        [1.0, -2.0, 0.0],
+    ] {
+        assert!(!compare("wrong", &got, &want, 1e-6, 0.0, 0.0).ok, "{got:?}");
+    }
+    assert!(!compare("short", &[1.0, -2.0], &want, 1e-6, 0.0, 0.0).ok);
+}

@@ -102,6 +102,10 @@ fn eval_scores_model_baseline_and_expert() {
         "ties among 4 proposals: {reach:?}"
     );
     assert!((0.0..=1.0).contains(&reach.near_share), "{reach:?}");
+    assert!((0.0..=1.0).contains(&reach.zero_share), "{reach:?}");
+    // the max-PDMS row takes the nearest of the ties, so it is no further than their mean
+    let top_ade = r.row("max-PDMS proposal").unwrap().ade_all;
+    assert!(top_ade <= reach.tie_ade + 1e-6, "{top_ade} vs {reach:?}");
     assert!(reach.near_max_pdms <= reach.max_pdms + 1e-9, "{reach:?}");
     if reach.near_share == 0.0 {
         assert_eq!((reach.max_pdms, reach.near_max_pdms), (0.0, 0.0));

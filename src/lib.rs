@@ -21,6 +21,7 @@ pub mod progress;
 pub mod refine;
 pub mod report;
 pub mod rng;
+pub mod selftest;
 pub mod tensor;
 pub mod train;
 

@@ -53,6 +53,50 @@ enum Command {
     /// evaluate each (RFS, ADE, PDMS, scene-token rank and similarity) and write the table,
     /// its JSON and the loss and metric plots.
     Ablate(ntr::ablate::AblateArgs),
+    /// Check this adapter: each kernel family once against an f64 reference at a small size,
+    /// and one training step of the small preset (every pipeline it uses); exit 1 on a failure.
+    Selftest {
+        /// Run once per backend that has an adapter here (each in its own process).
+        #[arg(long)]
+        each_backend: bool,
+        /// Also write the report as JSON.
+        #[arg(long)]
+        json: Option<std::path::PathBuf>,
+    },
+}
+
+/// `ntr selftest --each-backend`: this binary's `selftest` once per backend with an adapter.
+fn selftest_each_backend(opts: &DeviceOptions) -> ntr::Result<i32> {
+    // each backend on its own: with all of them enabled wgpu lists GL only where nothing
+    // else is found
+    let mut backends = Vec::new();
+    for b in ["vulkan", "metal", "dx12", "gl"] {
+        let one = DeviceOptions {
+            backend: Some(b.into()),
+            adapter: None,
+            ..opts.clone()
+        };
+        if device::enumerate_adapters(&one).is_ok_and(|a| !a.is_empty()) {
+            backends.push(b.to_string());
+        }
+    }
+    let exe = std::env::current_exe().map_err(|e| ntr::Error::Config(format!("selftest: {e}")))?;
+    let mut failed = Vec::new();
+    for b in &backends {
+        println!("== backend {b}");
+        let status = std::process::Command::new(&exe)
+            .args(["selftest", "--backend", b])
+            .status()
+            .map_err(|e| ntr::Error::Config(format!("selftest: running {}: {e}", exe.display())))?;
+        if !status.success() {
+            failed.push(b.clone());
+        }
+    }
+    match failed.is_empty() {
+        true => println!("selftest passed on {}", backends.join(", ")),
+        false => println!("selftest FAILED on {}", failed.join(", ")),
+    }
+    Ok(i32::from(!failed.is_empty()))
 }
 
 fn device_options(cli: &Cli) -> DeviceOptions {
@@ -111,6 +155,20 @@ fn run(cli: Cli) -> ntr::Result<i32> {
                 None => println!("pipeline cache: off"),
             }
             Ok(0)
+        }
+        Command::Selftest {
+            each_backend: true, ..
+        } => selftest_each_backend(&opts),
+        Command::Selftest { json, .. } => {
+            device::init(&opts)?;
+            let r = ntr::selftest::run()?;
+            print!("{}", r.render());
+            if let Some(path) = json {
+                let text = serde_json::to_string_pretty(&r)
+                    .map_err(|e| ntr::Error::Config(format!("selftest report: {e}")))?;
+                ntr::checkpoint::write_atomic(&path, text.as_bytes())?;
+            }
+            Ok(i32::from(!r.ok()))
         }
         Command::GenData(args) => ntr::data::gen::run(&args),
         Command::DataInfo(args) if args.baselines => {

@@ -10,7 +10,7 @@ An independent implementation of the function ntr trains, written from the spec
       targets from batch.score_targets), one AdamW step (torch.optim.AdamW on the dump's
       gradients) and the EMA. Prints max abs / rel error per group; exits 1 above tolerance.
 
-  python3 benches/peer/ntr_small.py bench [--steps N] [--threads 2] [--batch 8] [--dump D]
+  python3 benches/peer/ntr_small.py bench [--steps N] [--threads 2] [--batch 8] [--dump D] [--device cuda]
       Time the same training step as `cargo bench --bench model` (small preset, NTR arm:
       Omega, teacher, masked forward, losses, backward, AdamW, EMA) on this CPU; prints one
       JSON line with the median ms/step.
@@ -546,6 +546,9 @@ def check(args):
 
 def bench(args):
     torch.set_num_threads(args.threads)
+    # every tensor on the bench's device; the step's closing .item() waits for it, so the
+    # step time is the device's (the forward/backward split is not synchronised on a GPU)
+    torch.set_default_device(args.device)
     torch.manual_seed(0)
     if args.dump:
         with safe_open(args.dump, "np") as f:
@@ -629,6 +632,7 @@ def bench(args):
     med = lambda i: statistics.median(x[1][i] for x in times)  # noqa: E731
     print(json.dumps({
         "name": "small (pytorch)", "batch": b, "threads": args.threads, "torch": torch.__version__,
+        "device": args.device,
         "step_ms": round(step_ms, 2), "step_ms_min": round(min(x[0] for x in times), 2),
         "forward_ms": round(med(0), 2), "backward_ms": round(med(1), 2),
         "optimizer_ms": round(med(2), 2), "steps": args.steps,
@@ -653,6 +657,7 @@ def main():
     bn.add_argument("--threads", type=int, default=2)
     bn.add_argument("--batch", type=int, default=8)
     bn.add_argument("--dump", help="take the config from a dump instead of assets/configs/small.toml")
+    bn.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
     args = ap.parse_args()
     sys.exit(check(args) if args.mode == "check" else bench(args))
 

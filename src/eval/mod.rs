@@ -114,6 +114,20 @@ pub struct ScorerReport {
     pub proposals: usize,
 }
 
+/// Sums over samples behind `Reach`: ties and their mean ADE, samples with no scoring
+/// proposal, samples with a proposal nearer than constant velocity and, over those, the
+/// max PDMS of all proposals and of the near ones.
+#[derive(Default)]
+struct ReachSums {
+    samples: usize,
+    ties: usize,
+    tie_ade: f64,
+    zero: usize,
+    near: usize,
+    best: f64,
+    near_best: f64,
+}
+
 /// Which proposal index the selection picked, over the evaluated samples.
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
 pub struct SelectionReport {
@@ -135,6 +149,11 @@ pub struct Reach {
     /// Mean number of proposals that share their sample's maximum PDMS (the `max-PDMS
     /// proposal` row takes the one nearest the expert among them: the rule's best case).
     pub max_pdms_ties: f64,
+    /// Mean displacement from the expert (m, all poses) averaged over those tied proposals:
+    /// what a perfect scorer that picks among equals at random would reach.
+    pub tie_ade: f64,
+    /// Share of samples where no proposal scores above 0.
+    pub zero_share: f64,
     /// Share of samples with a proposal nearer the expert (mean displacement) than constant
     /// velocity is.
     pub near_share: f64,
@@ -326,9 +345,8 @@ pub struct Evaluation {
     /// Per sub-score: (sigmoid(logit), target) of every scored proposal.
     scorer: Vec<Vec<(f32, f32)>>,
     selected: Vec<usize>,
-    /// Sums behind `Reach`: samples, ties, samples with near proposals, and over those the
-    /// max PDMS of all and of the near proposals.
-    reach: (usize, usize, usize, f64, f64),
+    /// Sums behind `Reach`.
+    reach: ReachSums,
     rfs_horizons: Vec<f32>,
     infer_s: f64,
     pub samples: usize,
@@ -357,7 +375,7 @@ impl Evaluation {
             refine: refine_qp.then(RefineCounts::default),
             scorer: vec![Vec::new(); SUBSCORES.len()],
             selected: vec![0; cfg.proposals],
-            reach: (0, 0, 0, 0.0, 0.0),
+            reach: ReachSums::default(),
             rfs_horizons: vec![],
             infer_s: 0.0,
             samples: 0,
@@ -430,12 +448,14 @@ impl Evaluation {
                 let near_best =
                     near.fold(None, |m: Option<f64>, p| Some(m.map_or(p, |m| m.max(p))));
                 let r = &mut self.reach;
-                r.0 += 1;
-                r.1 += ties.len();
+                r.samples += 1;
+                r.ties += ties.len();
+                r.tie_ade += ties.iter().map(|&j| ade(j)).sum::<f64>() / ties.len() as f64;
+                r.zero += usize::from(best <= 0.0);
                 if let Some(nb) = near_best {
-                    r.2 += 1;
-                    r.3 += best;
-                    r.4 += nb;
+                    r.near += 1;
+                    r.best += best;
+                    r.near_best += nb;
                 }
                 ties.into_iter()
                     .min_by(|&a, &b| ade(a).total_cmp(&ade(b)))
@@ -478,14 +498,16 @@ impl Evaluation {
     }
 
     fn reach(&self) -> Reach {
-        let (n, ties, near, best, near_best) = self.reach;
+        let r = &self.reach;
         let per = |x: f64, k: usize| x / k.max(1) as f64;
         Reach {
-            samples: n,
-            max_pdms_ties: per(ties as f64, n),
-            near_share: per(near as f64, n),
-            max_pdms: per(best, near),
-            near_max_pdms: per(near_best, near),
+            samples: r.samples,
+            max_pdms_ties: per(r.ties as f64, r.samples),
+            tie_ade: per(r.tie_ade, r.samples),
+            zero_share: per(r.zero as f64, r.samples),
+            near_share: per(r.near as f64, r.samples),
+            max_pdms: per(r.best, r.near),
+            near_max_pdms: per(r.near_best, r.near),
         }
     }
 

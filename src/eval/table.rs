@@ -107,10 +107,13 @@ pub fn scorer_lines(sc: &ScorerReport, sel: &SelectionReport) -> String {
     let r = &sel.reach;
     let _ = writeln!(
         out,
-        "reach of PDMS selection (true scores): {:.1} proposals share the max PDMS on average; \
-         {:.0}% of samples have a proposal nearer the expert than constant velocity, \
-         best PDMS among those {:.3} (among all {:.3})",
+        "reach of PDMS selection (true scores): {:.1} proposals share the max PDMS on average, \
+         {:.2} m from the expert on average (ADE, a perfect scorer choosing among them at \
+         random); {:.0}% of samples have no proposal above 0; {:.0}% have a proposal nearer the \
+         expert than constant velocity, best PDMS among those {:.3} (among all {:.3})",
         r.max_pdms_ties,
+        r.tie_ade,
+        100.0 * r.zero_share,
         100.0 * r.near_share,
         r.near_max_pdms,
         r.max_pdms

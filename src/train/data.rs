@@ -2,9 +2,10 @@
 //! synthetic dataset (generated on first use under `runs/data`), read with the model's
 //! cameras, horizon and image size.
 use crate::data::gen::ensure_default_dataset;
-use crate::data::loader::{Loader, LoaderConfig};
+use crate::data::loader::{HostBatch, Loader, LoaderConfig};
 use crate::data::mcap::ReadOptions;
-use crate::model::Config;
+use crate::model::{Config, ModelConfig};
+use crate::rng::Rng;
 use crate::Result;
 use std::path::{Path, PathBuf};
 
@@ -63,5 +64,35 @@ pub fn loader_config(cfg: &Config, batch: usize, shuffle: bool) -> LoaderConfig 
         seed: cfg.train.seed,
         drop_last: false,
         ..LoaderConfig::default()
+    }
+}
+
+/// A host batch of `b` random images and masks, an ego at 8 m/s, a straight expert and no scene
+/// geometry (so the score targets cost nothing): what the model bench and `ntr selftest` step on.
+pub fn synthetic_batch(m: &ModelConfig, b: usize, seed: u64) -> HostBatch {
+    let (v, k) = (m.views(), crate::data::CATEGORIES.len());
+    let (hp, wp) = m.grid();
+    let mut rng = Rng::new(seed);
+    HostBatch {
+        batch: b,
+        views: v,
+        height: m.image_height,
+        width: m.image_width,
+        categories: k,
+        hp,
+        wp,
+        horizon: m.poses,
+        images: (0..b * v * 3 * m.image_height * m.image_width)
+            .map(|_| rng.uniform())
+            .collect(),
+        masks: (0..b * v * k * hp * wp).map(|_| rng.uniform()).collect(),
+        mask_valid: vec![1.0; b * v],
+        ego: (0..b * 11)
+            .map(|i| if i % 11 == 3 { 8.0 } else { 0.0 })
+            .collect(),
+        expert: (0..b * m.poses)
+            .flat_map(|i| [4.0 * ((i % m.poses) + 1) as f32 * m.pose_dt, 0.0, 0.0])
+            .collect(),
+        samples: Vec::new(),
     }
 }
