@@ -74,12 +74,7 @@ fn fixture(cfg: &ModelConfig, arm: Arm, b: usize, seed: u64) -> Fixture {
     }
 }
 
-fn total(
-    model: &Model,
-    fx: &Fixture,
-    arm: Arm,
-    held: Option<&Tensor>,
-) -> (Graph, ntr::model::Losses) {
+fn total(model: &Model, fx: &Fixture, held: Option<&Tensor>) -> (Graph, ntr::model::Losses) {
     let g = Graph::new();
     let batch = ModelBatch {
         images: &fx.images,
@@ -89,9 +84,7 @@ fn total(
     };
     let t = fx.targets.clone();
     let l = model
-        .losses(&g, &batch, arm, fx.omega.as_ref(), None, &mut |_| {
-            Ok(t.clone())
-        })
+        .losses(&g, &batch, fx.omega.as_ref(), None, &mut |_| Ok(t.clone()))
         .unwrap();
     (g, l)
 }
@@ -122,7 +115,7 @@ fn gradient_check(arm: Arm, per_tensor: usize, which: &dyn Fn(&str) -> bool) {
     randomise(&model.params(), 5);
     model.reset_teacher().unwrap();
     let fx = fixture(&cfg, arm, 2, 3);
-    let (g, l) = total(&model, &fx, arm, None);
+    let (g, l) = total(&model, &fx, None);
     let grads = g.backward(&l.total).unwrap();
     let b = fx.ego.shape()[0];
     let held = Tensor::from_slice(&l.scorer_input, &[b, cfg.proposals, cfg.poses, 3]).unwrap();
@@ -170,7 +163,7 @@ fn gradient_check(arm: Arm, per_tensor: usize, which: &dyn Fn(&str) -> bool) {
                 let mut v = base.clone();
                 v[i] += d;
                 p.value.write(&v).unwrap();
-                let (_, l) = total(&model, &fx, arm, Some(&held));
+                let (_, l) = total(&model, &fx, Some(&held));
                 l.total.value.item() as f64
             };
             let fd = (at(h) - at(-h)) / (2.0 * h as f64);
@@ -249,7 +242,7 @@ fn samples_without_targets_do_not_lower_the_score_loss() {
     };
     pair.targets.weights[n6..].fill(0.0);
     let terms = |fx: &Fixture| -> Vec<(&'static str, f32)> {
-        let (_, l) = total(&model, fx, Arm::None, None);
+        let (_, l) = total(&model, fx, None);
         l.terms
             .iter()
             .filter(|(n, _)| n.starts_with("score"))

@@ -281,7 +281,7 @@ fn dump_step_matches_f64_adamw_and_ema() {
     let hb = loader.epoch(0).next().unwrap().unwrap();
     let model = Model::new(&cfg.model, Arm::EmaSemantic, 3).unwrap();
     let out = scratch("dump").with_extension("safetensors");
-    ntr::train::dump::write_dump(&cfg, &model, Arm::EmaSemantic, &hb, &out).unwrap();
+    ntr::train::dump::write_dump(&cfg, &model, &hb, &out).unwrap();
     let d = Checkpoint::load(&out).unwrap();
     let lr = d.metadata["lr"].parse::<f32>().unwrap() as f64;
     assert!((lr - ntr::train::optimizer::lr_at(cfg.train.lr, 0, 10) as f64).abs() < 1e-12);

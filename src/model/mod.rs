@@ -32,6 +32,8 @@ use std::collections::HashMap;
 #[derive(Clone)]
 pub struct Model {
     pub cfg: ModelConfig,
+    /// The ablation arm it was built for (`planner_only`: `Arm::None`).
+    pub arm: Arm,
     pub encoder: Encoder,
     pub planner: Planner,
     /// Training only (arms with reconstruction).
@@ -128,6 +130,7 @@ impl Model {
     pub fn new(cfg: &ModelConfig, arm: Arm, seed: u64) -> Result<Model> {
         cfg.validate()?;
         let mut m = Model::planner_only(cfg, seed)?;
+        m.arm = arm;
         if arm.reconstructs() {
             let rng = Rng::new(seed);
             m.mask_token = Some(Init::Zeros.param("mask_token", &[1, 1, cfg.dim], &rng, true));
@@ -144,6 +147,7 @@ impl Model {
         let rng = Rng::new(seed);
         Ok(Model {
             cfg: cfg.clone(),
+            arm: Arm::None,
             encoder: Encoder::new(cfg, &rng),
             planner: Planner::new(cfg, &rng),
             mask_token: None,
@@ -239,11 +243,11 @@ impl Model {
         &self,
         g: &Graph,
         batch: &ModelBatch,
-        arm: Arm,
         omega: Option<&OmegaTensors>,
         drop: Option<DropSeed>,
         score_targets: &mut dyn FnMut(&[f32]) -> Result<ScoreTargets>,
     ) -> Result<Losses> {
+        let arm = self.arm;
         let reconstructs = arm.reconstructs();
         let (b, v) = (batch.images.shape()[0], self.cfg.views());
         let omega = match (reconstructs, omega) {

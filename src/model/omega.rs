@@ -3,6 +3,8 @@
 //! Semantic prior: A = sum_k alpha_k G_k + tau * noise, G the per-patch mask fractions
 //! normalised over the K categories (all-zero columns stay zero). Noise ~ N(0, 1), seeded.
 //! Chosen on the host: a sort of a few hundred scores per view costs microseconds.
+use super::Model;
+use crate::data::loader::HostBatch;
 use crate::rng::Rng;
 
 /// Omega of one batch.
@@ -75,5 +77,28 @@ pub fn choose(
         views,
         m,
         patches,
+    }
+}
+
+impl Model {
+    /// Omega of a host batch for the model's arm (None for the baseline), seeded by `rng`.
+    pub fn omega_for(&self, hb: &HostBatch, rng: &mut Rng) -> Option<Omega> {
+        let (cfg, arm) = (&self.cfg, self.arm);
+        if !arm.reconstructs() {
+            return None;
+        }
+        let prior = arm.semantic().then(|| Prior {
+            masks: &hb.masks,
+            alpha: &cfg.prior_alpha,
+            noise: cfg.prior_noise,
+        });
+        Some(choose(
+            hb.batch * hb.views,
+            hb.views,
+            cfg.patches(),
+            cfg.masked_patches(),
+            prior.as_ref(),
+            rng,
+        ))
     }
 }

@@ -6,40 +6,19 @@ use super::optimizer::{ema, lr_at, Optimizer};
 use crate::autodiff::Graph;
 use crate::checkpoint;
 use crate::data::loader::HostBatch;
-use crate::model::{omega, targets, Arm, Config, Model, ModelBatch, OmegaTensors};
+use crate::model::{targets, Arm, Config, Model, ModelBatch, OmegaTensors};
 use crate::rng::Rng;
 use crate::tensor::Tensor;
 use crate::Result;
 use std::collections::HashMap;
 use std::path::Path;
 
-/// Omega of a host batch for `arm` (None for the baseline), seeded by `rng`.
-pub fn omega_for(model: &Model, arm: Arm, hb: &HostBatch, rng: &mut Rng) -> Option<omega::Omega> {
-    let cfg = &model.cfg;
-    if !arm.reconstructs() {
-        return None;
-    }
-    let prior = arm.semantic().then(|| omega::Prior {
-        masks: &hb.masks,
-        alpha: &cfg.prior_alpha,
-        noise: cfg.prior_noise,
-    });
-    Some(omega::choose(
-        hb.batch * hb.views,
-        hb.views,
-        cfg.patches(),
-        cfg.masked_patches(),
-        prior.as_ref(),
-        rng,
-    ))
-}
-
-/// Run one step of `model` (built for `arm`) on `hb` and write the dump to `out`.
-pub fn write_dump(cfg: &Config, model: &Model, arm: Arm, hb: &HostBatch, out: &Path) -> Result<()> {
-    let mc = &model.cfg;
+/// Run one step of `model` on `hb` and write the dump to `out`.
+pub fn write_dump(cfg: &Config, model: &Model, hb: &HostBatch, out: &Path) -> Result<()> {
+    let (mc, arm) = (&model.cfg, model.arm);
     let gb = hb.upload()?;
     let mut rng = Rng::new(cfg.train.seed).fork("omega");
-    let om = omega_for(model, arm, hb, &mut rng);
+    let om = model.omega_for(hb, &mut rng);
     let om_t = om.as_ref().map(OmegaTensors::upload).transpose()?;
     let batch = ModelBatch {
         images: &gb.images,
@@ -52,7 +31,7 @@ pub fn write_dump(cfg: &Config, model: &Model, arm: Arm, hb: &HostBatch, out: &P
     model.full_teacher_latents.set(true);
     let samples = hb.samples.clone();
     let (n, t) = (mc.proposals, mc.poses);
-    let losses = model.losses(&g, &batch, arm, om_t.as_ref(), None, &mut |p| {
+    let losses = model.losses(&g, &batch, om_t.as_ref(), None, &mut |p| {
         Ok(targets::pdm_targets(&samples, p, mc))
     })?;
     let grads = g.backward(&losses.total)?;
@@ -205,7 +184,7 @@ pub fn run(args: &GradDumpArgs) -> Result<i32> {
             }
         }
     }
-    write_dump(&cfg, &model, arm, &hb, &args.out)?;
+    write_dump(&cfg, &model, &hb, &args.out)?;
     println!(
         "grad-dump: arm {}, {} samples, {} trainable tensors -> {}",
         arm.name(),

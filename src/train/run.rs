@@ -7,7 +7,6 @@
 //! and per validation) and `checkpoints/`. Resuming continues from the newest checkpoint and
 //! gives the same losses step for step as an uninterrupted run on the same adapter.
 use super::data::{data_root, loader};
-use super::dump::omega_for;
 use super::optimizer::{ema, lr_at, Optimizer};
 use super::state;
 use crate::autodiff::{DropSeed, Graph};
@@ -409,10 +408,10 @@ pub fn train_step(
     step: usize,
     lr: f32,
 ) -> Result<StepOutput> {
-    let arm = cfg.train.arm;
+    let arm = model.arm;
     let mc = &model.cfg;
     let mut rng = Rng::new(cfg.train.seed).fork(&format!("omega/{step}"));
-    let om = omega_for(model, arm, hb, &mut rng);
+    let om = model.omega_for(hb, &mut rng);
     let om_t = om.as_ref().map(OmegaTensors::upload).transpose()?;
     let gb = hb.upload()?;
     let batch = ModelBatch {
@@ -428,7 +427,7 @@ pub fn train_step(
     let g = Graph::new();
     let t0 = Instant::now();
     let mut targets_ms = 0.0;
-    let losses = model.losses(&g, &batch, arm, om_t.as_ref(), Some(drop), &mut |p| {
+    let losses = model.losses(&g, &batch, om_t.as_ref(), Some(drop), &mut |p| {
         let clock = Instant::now();
         let st = targets::pdm_targets(&hb.samples, p, mc);
         targets_ms = clock.elapsed().as_secs_f64() * 1e3;
