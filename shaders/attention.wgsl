@@ -46,6 +46,9 @@ struct Params {
     ga_off: u32,
     gb_stride: u32,
     gb_off: u32,
+    // -inf, the LSE of a row with no attended key: from the host, because WGSL forbids a
+    // non-finite constant (bitcast<f32>(0xff800000u) is a shader-creation error in tint)
+    lse_empty: f32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -297,8 +300,7 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
             for (var d4 = 0u; d4 < DH4; d4++) {
                 st_o(base, d4, ld_o(base, d4) * inv);
             }
-            let neg_inf = bitcast<f32>(0xff800000u);
-            lse_out[(b * p.heads + h) * p.tq + row] = select(neg_inf, m[i] + log(l[i]), has);
+            lse_out[(b * p.heads + h) * p.tq + row] = select(p.lse_empty, m[i] + log(l[i]), has);
         }
     }
 }

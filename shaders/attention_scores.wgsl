@@ -22,6 +22,9 @@ struct ScoreParams {
     // keys 0..valid are keys (the mask has `valid` entries per batch entry); columns
     // valid..tk are padding to a multiple of 4, never attended
     valid: u32,
+    // -inf, the LSE of a row with no attended key: from the host, because WGSL forbids a
+    // non-finite constant (bitcast<f32>(0xff800000u) is a shader-creation error in tint)
+    lse_empty: f32,
 }
 @group(0) @binding(0) var<uniform> sp: ScoreParams;
 @group(0) @binding(1) var sc_tex: texture_2d<f32>;
@@ -104,7 +107,7 @@ fn scores_softmax(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocatio
         let e = select(vec4<f32>(0.0), exp(score4(r, j4) * sp.scale - mx), keys_ok4(b, j4));
         sc_rw[r * tk4 + j4] = e * inv;
     }
-    sc_lse[sp.row0 + r] = select(bitcast<f32>(0xff800000u), mx + log(sum), has);
+    sc_lse[sp.row0 + r] = select(sp.lse_empty, mx + log(sum), has);
 }
 
 @compute @workgroup_size(64)

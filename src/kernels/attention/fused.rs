@@ -88,6 +88,7 @@ fn params(
         .u(ga.off)
         .u(gb.stride)
         .u(gb.off)
+        .f(f32::NEG_INFINITY) // lse_empty: WGSL has no -inf constant
 }
 
 /// Describe a fused kernel's work for profiles: `per` FLOPs per (query, key, head-dim)

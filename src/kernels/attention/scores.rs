@@ -181,6 +181,7 @@ fn score_params(d: Dims, rows: usize, row0: usize, scale: f32, has_mask: bool) -
         .f(scale)
         .u(row0)
         .u(d.tk)
+        .f(f32::NEG_INFINITY) // lse_empty: WGSL has no -inf constant
 }
 
 /// O [B, Tq, H*Dh] and LSE [B, H, Tq] (both preallocated).
