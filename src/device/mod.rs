@@ -14,8 +14,8 @@ pub mod unroll;
 pub use adapter::{choose_adapter, enumerate_adapters, parse_backends, DeviceOptions};
 pub use pool::{PoolFigures, PooledBuffer, PooledTexture, DEFAULT_IDLE_LIMIT, FLAT_TEXELS};
 pub use recorder::{
-    split_groups, Access, BufSlice, HostClock, Kernel, KernelProfile, Params, PhaseGuard, Resource,
-    Work, WorkRow,
+    shader_source, split_groups, Access, BufSlice, HostClock, Kernel, KernelProfile, Params,
+    PhaseGuard, Resource, Work, WorkRow,
 };
 pub use timer::GpuTimer;
 

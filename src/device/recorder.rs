@@ -485,6 +485,19 @@ pub fn split_groups(n: u32) -> [u32; 3] {
     }
 }
 
+/// The WGSL that `k` compiles to with `defines`: one `const NAME: u32` per define, then the
+/// shader file expanded by `unroll::expand`. The pipeline cache and the shader-variant test
+/// (kernels_tests/shader_variants.rs) both take it from here.
+pub fn shader_source(k: &Kernel, defines: &[(&str, u32)]) -> Result<String, String> {
+    let body = super::unroll::expand(k.source, defines)
+        .map_err(|e| format!("shaders/{}.wgsl: {e}", k.family))?;
+    let header: String = defines
+        .iter()
+        .map(|(n, v)| format!("const {n}: u32 = {v}u;\n"))
+        .collect();
+    Ok(header + &body)
+}
+
 /// wgpu's per-access shader bounds checks: on unless `NTR_SHADER_CHECKS=0`.
 fn checks_enabled() -> bool {
     std::env::var("NTR_SHADER_CHECKS").map_or(true, |v| v != "0")
@@ -498,16 +511,11 @@ impl Gpu {
             return p.clone();
         }
         let started = std::time::Instant::now();
-        let body = super::unroll::expand(k.source, defines)
-            .unwrap_or_else(|e| panic!("shaders/{}.wgsl: {e}", k.family));
-        let header: String = defines
-            .iter()
-            .map(|(n, v)| format!("const {n}: u32 = {v}u;\n"))
-            .collect();
+        let source = shader_source(k, defines).unwrap_or_else(|e| panic!("{e}"));
         let _api = self.api.hold();
         let desc = wgpu::ShaderModuleDescriptor {
             label: Some(k.family),
-            source: wgpu::ShaderSource::Wgsl(format!("{header}{body}").into()),
+            source: wgpu::ShaderSource::Wgsl(source.into()),
         };
         // Bounds checks are on by default: on lavapipe they cost nothing measurable, and on a
         // real GPU a host-side size bug would otherwise corrupt memory.

@@ -2,7 +2,7 @@
 //! backward (two more matmuls plus the bias column sum).
 use super::texture_copy;
 use crate::device::{
-    gpu, split_groups, BufSlice, Params, PooledTexture, Resource, Work, FLAT_TEXELS,
+    gpu, split_groups, BufSlice, Params, PooledTexture, Resource, Tuning, Work, FLAT_TEXELS,
 };
 use crate::error::shape_err;
 use crate::kernel;
@@ -441,12 +441,12 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
                 Resource::Buffer(ks_buf),
                 Resource::Buffer(pre_buf),
             ];
-            let defines = tile_defines(p.trans_a, p.trans_b, true, (tm, tn), ks);
+            let defines = tile_defines(&g.tuning, p.trans_a, p.trans_b, true, (tm, tn), ks);
             g.dispatch_resources(&MM_TEX, &defines, &params, &res, groups);
             return Ok(true);
         }
     }
-    let defines = tile_defines(p.trans_a, p.trans_b, false, (tm, tn), ks);
+    let defines = tile_defines(&g.tuning, p.trans_a, p.trans_b, false, (tm, tn), ks);
     if vec4 {
         let aux_buf = p.fused.epi.aux_in().map_or(dummy, |t| t.slice());
         g.dispatch(
@@ -477,18 +477,48 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
     Ok(true)
 }
 
+/// Every matmul shader `t` can request: the vec4 kernel read from buffers and from textures,
+/// the scalar kernel and the bias gradient, over both operand layouts and, for the vec4
+/// kernel, the k-scale (a fused product, never scalar).
+pub(crate) fn variants(t: &Tuning, out: &mut Vec<super::variants::Variant>) {
+    use super::variants::Variant;
+    for ta in [false, true] {
+        for tb in [false, true] {
+            for ks in [false, true] {
+                out.push(Variant::new(
+                    &MM_VEC4,
+                    tile_defines(t, ta, tb, false, t.mm_tile, ks),
+                ));
+                out.push(Variant::new(
+                    &MM_TEX,
+                    tile_defines(t, ta, tb, true, t.mm_tile, ks),
+                ));
+            }
+            out.push(Variant::new(
+                &MM_SCALAR,
+                tile_defines(t, ta, tb, false, SCALAR_TILE, false),
+            ));
+        }
+    }
+    for tex in [false, true] {
+        let defs = super::launch_defines(&layout_defines(t, false, false), tex);
+        out.push(Variant::new(&BIAS_BWD, defs));
+    }
+}
+
 /// Outputs per invocation of the scalar kernel.
 const SCALAR_TILE: (u32, u32) = (4, 4);
 
 /// The shader's compile-time constants: the tile, the operand layouts, the k-scale.
 fn tile_defines(
+    t: &Tuning,
     trans_a: bool,
     trans_b: bool,
     tex: bool,
     tile: (u32, u32),
     kscale: bool,
 ) -> Vec<(&'static str, u32)> {
-    let mut d = layout_defines(trans_a, trans_b).to_vec();
+    let mut d = layout_defines(t, trans_a, trans_b).to_vec();
     d[0].1 = tile.0;
     d[1].1 = tile.1;
     d[6].1 = kscale as u32;
@@ -497,8 +527,7 @@ fn tile_defines(
 }
 
 /// Tiles and operand layouts, without the texture choice (which `launch` adds).
-fn layout_defines(trans_a: bool, trans_b: bool) -> [(&'static str, u32); 7] {
-    let t = gpu().tuning;
+fn layout_defines(t: &Tuning, trans_a: bool, trans_b: bool) -> [(&'static str, u32); 7] {
     [
         ("TM", t.mm_tile.0),
         ("TN", t.mm_tile.1),
@@ -590,7 +619,7 @@ pub fn bias_backward(dc: &Tensor, acc: Option<&Tensor>) -> Result<Tensor> {
     };
     super::launch(
         &BIAS_BWD,
-        &layout_defines(false, false),
+        &layout_defines(&gpu().tuning, false, false),
         &Params::new().u(dc.rows()).u(n).u(acc.is_some() as usize),
         &[dc, &out],
         [(n as u32).div_ceil(64), 1, 1],

@@ -12,6 +12,7 @@ pub mod patch_embed;
 pub mod reduce;
 pub mod softmax;
 pub mod tokens;
+pub mod variants;
 
 use crate::device::FLAT_TEXELS;
 use crate::device::{gpu, split_groups, Access, Kernel, Params, PooledTexture, Resource, Work};
@@ -74,10 +75,19 @@ pub(crate) fn launch(
         flops: 0.0,
         bytes: tensors.iter().map(|t| 4.0 * t.numel() as f64).sum(),
     });
+    gpu().dispatch_resources(k, &launch_defines(defines, tex), params, &res, groups);
+}
+
+/// The defines `launch` compiles a kernel with: `defines`, then TEX (1: the `Access::Input`
+/// tensors are read through texture copies) and TEXW.
+pub(crate) fn launch_defines(
+    defines: &[(&'static str, u32)],
+    tex: bool,
+) -> Vec<(&'static str, u32)> {
     let mut defs = defines.to_vec();
     defs.push(("TEX", tex as u32));
     defs.push(("TEXW", FLAT_TEXELS));
-    gpu().dispatch_resources(k, &defs, params, &res, groups);
+    defs
 }
 
 /// Record `k` over `n` elements with 256-wide workgroups (the elementwise convention).

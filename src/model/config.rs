@@ -306,6 +306,30 @@ impl ModelConfig {
         self.scene_tokens + 1 + self.registers + self.patches()
     }
 
+    /// (config key, heads, width) of each attention of the model: the ViT's, the planner's
+    /// and the reconstruction decoder's.
+    fn attention_widths(&self) -> [(&'static str, usize, usize); 3] {
+        [
+            ("model.heads", self.heads, self.dim),
+            ("model.planner_heads", self.planner_heads, self.planner_dim),
+            ("model.rec_heads", self.rec_heads, self.dim),
+        ]
+    }
+
+    /// The attention head dims the model uses (each compiles its own fused-attention
+    /// shaders), ascending, without duplicates.
+    pub fn head_dims(&self) -> Vec<usize> {
+        let mut d: Vec<usize> = self
+            .attention_widths()
+            .iter()
+            .filter(|(_, h, _)| *h > 0)
+            .map(|(_, h, w)| w / h)
+            .collect();
+        d.sort_unstable();
+        d.dedup();
+        d
+    }
+
     pub fn validate(&self) -> Result<()> {
         let pos = |key: &str, v: usize| {
             if v == 0 {
@@ -366,9 +390,9 @@ impl ModelConfig {
                 Ok(())
             }
         };
-        divides("model.heads", self.heads, self.dim)?;
-        divides("model.planner_heads", self.planner_heads, self.planner_dim)?;
-        divides("model.rec_heads", self.rec_heads, self.dim)?;
+        for (key, heads, width) in self.attention_widths() {
+            divides(key, heads, width)?;
+        }
         if self.lora_rank > self.dim {
             return bad(
                 "model.lora_rank",

@@ -34,8 +34,7 @@ kernel!(
 /// The fused kernel's tiles for head dim `dh`: the adapter's `Tuning::attn_tiles`, with fewer
 /// rows per invocation for wide heads so the per-invocation arrays (rows x dh floats, 2-4 of
 /// them) stay the same size.
-fn tiles(dh: usize) -> AttentionTiles {
-    let base = gpu().tuning.attn_tiles;
+fn tiles(base: AttentionTiles, dh: usize) -> AttentionTiles {
     let shrink = (dh.div_ceil(64)) as u32; // 1 up to 64, 4 at 256
     AttentionTiles {
         tq: (base.tq / shrink).max(1),
@@ -44,16 +43,35 @@ fn tiles(dh: usize) -> AttentionTiles {
     }
 }
 
-fn defines(d: Dims) -> [(&'static str, u32); 6] {
-    let t = tiles(d.dh);
+fn defines(base: AttentionTiles, dh: usize) -> [(&'static str, u32); 6] {
+    let t = tiles(base, dh);
     [
-        ("DH", d.dh as u32),
+        ("DH", dh as u32),
         ("WG", t.wg),
         ("TQ", t.tq),
         ("BK", t.bk),
         ("TK", t.tk),
         ("BQ", t.bq),
     ]
+}
+
+/// Every fused-attention shader tiles `base` give for head dim `dh`.
+pub(super) fn variants(
+    base: AttentionTiles,
+    dh: usize,
+    out: &mut Vec<crate::kernels::variants::Variant>,
+) {
+    use crate::kernels::variants::Variant;
+    let defs = defines(base, dh);
+    for k in [&ATTN_FWD, &ATTN_BWD_DQ, &ATTN_BWD_DKV] {
+        out.push(Variant::new(k, defs.to_vec()));
+    }
+    for tex in [false, true] {
+        out.push(Variant::new(
+            &ATTN_BWD_STATS,
+            crate::kernels::launch_defines(&defs, tex),
+        ));
+    }
 }
 
 /// The parameter words every attention kernel reads (the WGSL `Params` struct, in order).
@@ -122,8 +140,9 @@ pub(super) fn forward(
     o: &Tensor,
     lse: &Tensor,
 ) {
-    let defs = defines(d);
-    let t = tiles(d.dh);
+    let base = gpu().tuning.attn_tiles;
+    let defs = defines(base, d.dh);
+    let t = tiles(base, d.dh);
     note(d, 4.0);
     gpu().dispatch(
         &ATTN_FWD,
@@ -157,7 +176,7 @@ pub(super) fn stats(
     let stats = Tensor::empty(&[rows, 2])?;
     crate::kernels::launch(
         &ATTN_BWD_STATS,
-        &defines(d),
+        &defines(gpu().tuning.attn_tiles, d.dh),
         &params(d, scale, false, q, k, v, None, None),
         &[o, d_o, lse, &stats],
         split_groups(rows.div_ceil(64) as u32),
@@ -180,8 +199,9 @@ pub(super) fn backward(
     [dq, dk, dv]: [Option<Operand>; 3],
 ) -> Result<()> {
     let g = gpu();
-    let defs = defines(d);
-    let t = tiles(d.dh);
+    let base = g.tuning.attn_tiles;
+    let defs = defines(base, d.dh);
+    let t = tiles(base, d.dh);
     let m = mask.unwrap_or(q.t).slice();
     let ins = [
         q.t.slice(),

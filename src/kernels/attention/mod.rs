@@ -16,6 +16,19 @@ use crate::Result;
 /// Largest supported head dim (per-invocation rows live in registers).
 pub const MAX_HEAD_DIM: usize = 256;
 
+/// Every attention shader tuning `t` can request for the head dims `head_dims` (the scores
+/// path's kernels do not depend on either).
+pub(crate) fn variants(
+    t: &crate::device::Tuning,
+    head_dims: &[usize],
+    out: &mut Vec<crate::kernels::variants::Variant>,
+) {
+    for &dh in head_dims {
+        fused::variants(t.attn_tiles, dh, out);
+    }
+    scores::variants(out);
+}
+
 /// A column range of a [B, T, stride] tensor: head h of it at columns off + h*Dh; `rows` is
 /// its T (rows per batch entry), which may exceed the rows an op uses (the first rows as
 /// queries).

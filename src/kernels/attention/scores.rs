@@ -170,6 +170,19 @@ fn tex_defines(tex: bool) -> [(&'static str, u32); 2] {
     [("TEX", tex as u32), ("TEXW", FLAT_TEXELS)]
 }
 
+/// Every score-kernel shader: the softmax and both backwards, from buffers and from textures.
+pub(super) fn variants(out: &mut Vec<crate::kernels::variants::Variant>) {
+    use crate::kernels::variants::Variant;
+    for (buf, tex) in [
+        (&SOFTMAX, &SOFTMAX_TEX),
+        (&BACKWARD, &BACKWARD_TEX),
+        (&BACKWARD_SAVED, &BACKWARD_SAVED_TEX),
+    ] {
+        out.push(Variant::new(buf, tex_defines(false).to_vec()));
+        out.push(Variant::new(tex, tex_defines(true).to_vec()));
+    }
+}
+
 /// The score kernels' parameters: rows of `row_len` floats, of which the first Tk are keys
 /// (the key mask has Tk entries per batch entry); the rest is padding, never attended.
 fn score_params(d: Dims, rows: usize, row0: usize, scale: f32, has_mask: bool) -> Params {

@@ -1,0 +1,110 @@
+//! Every shader variant the host can request: each kernel with each set of defines its
+//! wrapper can compile it with, under given tunings and attention head dims. The wrappers
+//! build their defines with the same functions (`launch_defines`, the matmul's and the fused
+//! attention's), so this list and the dispatches agree; kernels_tests/shader_variants.rs
+//! validates every entry with naga and translates it for each backend.
+use super::{dropout, elementwise, layernorm, loss, optim, patch_embed, reduce, softmax, tokens};
+use crate::device::{shader_source, Access, Kernel, Tuning};
+
+/// One kernel and the defines of one pipeline of it.
+#[derive(Clone)]
+pub struct Variant {
+    pub kernel: &'static Kernel,
+    pub defines: Vec<(&'static str, u32)>,
+}
+
+impl Variant {
+    pub(crate) fn new(kernel: &'static Kernel, defines: Vec<(&'static str, u32)>) -> Self {
+        Variant { kernel, defines }
+    }
+
+    /// The WGSL the device compiles for it (`device::shader_source`).
+    pub fn source(&self) -> Result<String, String> {
+        shader_source(self.kernel, &self.defines)
+    }
+
+    /// "family.entry NAME=V;..." (the pipeline cache's key).
+    pub fn name(&self) -> String {
+        let defs: String = self
+            .defines
+            .iter()
+            .map(|(n, v)| format!("{n}={v};"))
+            .collect();
+        format!("{}.{} {defs}", self.kernel.family, self.kernel.entry)
+    }
+}
+
+/// The kernels that every wrapper records through `launch` (or `dispatch`) without defines
+/// of their own.
+const PLAIN: &[&Kernel] = &[
+    &dropout::DROPOUT,
+    &elementwise::GELU_FWD,
+    &elementwise::RELU_FWD,
+    &elementwise::SIGMOID_FWD,
+    &elementwise::SCALE_FWD,
+    &elementwise::FILL,
+    &elementwise::AXPY,
+    &elementwise::ADD_FWD,
+    &elementwise::GELU_BWD,
+    &elementwise::RELU_BWD,
+    &elementwise::SIGMOID_BWD,
+    &layernorm::LN_FWD,
+    &layernorm::LN_BWD_X,
+    &layernorm::LN_BWD_P1,
+    &layernorm::LN_BWD_P2,
+    &loss::L1_PARTIAL,
+    &loss::L1_BWD,
+    &loss::BCE_PARTIAL,
+    &loss::BCE_BWD,
+    &loss::WMEAN_FINISH,
+    &loss::WTA_FWD,
+    &loss::WTA_BWD,
+    &optim::ADAMW,
+    &optim::EMA,
+    &optim::SCALE_BY,
+    &patch_embed::IM2COL,
+    &patch_embed::COL2IM,
+    &patch_embed::NORMALIZE,
+    &patch_embed::NORMALIZE_COLS,
+    &reduce::SUM_PARTIAL,
+    &reduce::SUMSQ_PARTIAL,
+    &reduce::NORM_FINALIZE,
+    &reduce::FLAG_NONFINITE,
+    &reduce::ROWS_SUM,
+    &reduce::COLS_SUM,
+    &softmax::SOFTMAX_FWD,
+    &softmax::SOFTMAX_BWD,
+    &tokens::CONCAT_PLACE,
+    &tokens::SLICE_SUM,
+    &tokens::ADD_POS,
+    &tokens::MASK_FWD,
+    &tokens::MASK_BWD,
+    &tokens::LS_FWD,
+    &tokens::LS_BWD,
+    &tokens::GATHER_FWD,
+    &tokens::GATHER_LINK,
+    &tokens::GATHER_SCATTER,
+];
+
+/// Every variant under each of `tunings` (matmul tiles and workgroups, attention tiles),
+/// both input modes (textures and storage buffers, whatever a tuning's default: `NTR_TEXTURES`
+/// overrides it) and the attention head dims `head_dims`, without duplicates.
+pub fn variants(tunings: &[Tuning], head_dims: &[usize]) -> Vec<Variant> {
+    let mut out = Vec::new();
+    for &k in PLAIN {
+        // TEX = 1 only where the kernel has inputs to read through textures (`launch`)
+        let has_inputs = k.bindings.contains(&Access::Input);
+        for tex in [false, true] {
+            if !tex || has_inputs {
+                out.push(Variant::new(k, super::launch_defines(&[], tex)));
+            }
+        }
+    }
+    for t in tunings {
+        super::matmul::variants(t, &mut out);
+        super::attention::variants(t, head_dims, &mut out);
+    }
+    let mut seen = std::collections::HashSet::new();
+    out.retain(|v| seen.insert(v.name()));
+    out
+}
