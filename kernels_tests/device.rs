@@ -89,6 +89,42 @@ fn tuning_class_can_be_forced() {
     );
 }
 
+/// `NTR_LIMITS=webgpu` makes the device request the WebGPU defaults (16 KiB of workgroup
+/// storage, 256-byte view alignment, which lavapipe's own limits exceed and undercut); another
+/// value is an error naming it.
+#[test]
+fn webgpu_limits_can_be_requested() {
+    let info = |limits: &str| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_ntr"))
+            .arg("info")
+            .env("NTR_LIMITS", limits)
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).to_string()
+            + &String::from_utf8_lossy(&out.stderr);
+        (out.status.success(), text)
+    };
+    let d = wgpu::Limits::default();
+    let (ok, web) = info("webgpu");
+    assert!(ok, "{web}");
+    let want = format!(
+        "limits: storage binding {} MiB, buffer {} MiB, workgroup storage {} KiB, {} invocations, views aligned to {} bytes",
+        d.max_storage_buffer_binding_size >> 20,
+        d.max_buffer_size >> 20,
+        d.max_compute_workgroup_storage_size >> 10,
+        d.max_compute_invocations_per_workgroup,
+        d.min_storage_buffer_offset_alignment.max(16),
+    );
+    assert!(web.contains(&want), "want {want:?} in\n{web}");
+    let (ok, adapter) = info("adapter");
+    assert!(ok, "{adapter}");
+    let (ok, bad) = info("max");
+    assert!(
+        !ok && bad.contains("NTR_LIMITS") && bad.contains("adapter or webgpu"),
+        "{bad}"
+    );
+}
+
 #[test]
 fn invalid_tile_settings_name_the_accepted_form() {
     use ntr::device::Tuning;

@@ -279,8 +279,22 @@ impl Gpu {
     fn new(opts: &DeviceOptions) -> Result<Gpu> {
         let adapter = choose_adapter(opts)?;
         let info = adapter.get_info();
-        // Everything the adapter offers: big storage bindings matter for 4 x 3957-token batches.
-        let limits = adapter.limits();
+        // Everything the adapter offers (big storage bindings matter for 4 x 3957-token
+        // batches), or the WebGPU defaults under NTR_LIMITS=webgpu.
+        let webgpu = match std::env::var("NTR_LIMITS").ok().as_deref().map(str::trim) {
+            None | Some("") | Some("adapter") => false,
+            Some("webgpu") => true,
+            Some(v) => {
+                return Err(Error::Config(format!(
+                    "NTR_LIMITS={v:?}: expected adapter or webgpu (the limits the device requests)"
+                )))
+            }
+        };
+        let limits = if webgpu {
+            wgpu::Limits::default()
+        } else {
+            adapter.limits()
+        };
         if limits.max_storage_buffers_per_shader_stage < 8 {
             return Err(Error::Limits(format!(
                 "{} offers {} storage buffers per shader stage; ntr kernels need 8",
@@ -297,7 +311,14 @@ impl Gpu {
             memory_hints: wgpu::MemoryHints::Performance,
             trace: wgpu::Trace::Off,
         }))
-        .map_err(|e| Error::Gpu(format!("request_device on {}: {e}", info.name)))?;
+        .map_err(|e| {
+            let what = if webgpu {
+                " with the WebGPU default limits (NTR_LIMITS=webgpu)"
+            } else {
+                ""
+            };
+            Error::Gpu(format!("request_device on {}{what}: {e}", info.name))
+        })?;
         let api = ApiLock::for_backend(info.backend);
         let tuning = Tuning::for_adapter(&info)?;
         let rec = recorder::Recorder::new(&device, &limits, api.clone(), tuning.submit_every);

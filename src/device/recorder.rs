@@ -564,6 +564,33 @@ impl Gpu {
                 count: None,
             });
         }
+        // the device's per-stage binding limits (NTR_LIMITS=webgpu: 8 storage buffers, 16
+        // textures), named here rather than as a wgpu validation error; no kernel exceeds
+        // them (kernels_tests/shader_variants.rs checks the WebGPU defaults)
+        let storage = entries
+            .iter()
+            .filter(|e| {
+                matches!(
+                    e.ty,
+                    wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Storage { .. },
+                        ..
+                    }
+                )
+            })
+            .count() as u32;
+        let textures = entries.len() as u32 - 1 - storage;
+        let l = &self.limits;
+        assert!(
+            storage <= l.max_storage_buffers_per_shader_stage
+                && textures <= l.max_sampled_textures_per_shader_stage,
+            "{}.{}: binds {storage} storage buffers and {textures} textures; the device allows \
+             {} and {} per shader stage",
+            k.family,
+            k.entry,
+            l.max_storage_buffers_per_shader_stage,
+            l.max_sampled_textures_per_shader_stage
+        );
         let layout = self
             .device
             .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
