@@ -34,8 +34,8 @@ impl Variant {
     }
 }
 
-/// The kernels that every wrapper records through `launch` (or `dispatch`) without defines
-/// of their own.
+/// The kernels their wrappers record through `launch` without defines of their own (`FILL`
+/// and `LN_BWD_P2` through `dispatch` with none: the same shader, less two unused constants).
 const PLAIN: &[&Kernel] = &[
     &dropout::DROPOUT,
     &elementwise::GELU_FWD,
