@@ -4,7 +4,10 @@
 //! Ops record compute dispatches into the current command encoder; nothing runs until
 //! `flush` (or a download, which flushes). Dispatch parameters go into one uniform arena that
 //! is written once per submit, so a training step costs a handful of submits, not hundreds.
+//! Consecutive dispatches share one compute pass (split only by copies, clears, readbacks
+//! and profiles' per-kernel timestamps) and reuse cached bind groups (`bindings`).
 mod adapter;
+mod bindings;
 mod cache;
 mod pool;
 mod recorder;
@@ -14,8 +17,8 @@ pub mod unroll;
 pub use adapter::{choose_adapter, enumerate_adapters, parse_backends, DeviceOptions};
 pub use pool::{PoolFigures, PooledBuffer, PooledTexture, DEFAULT_IDLE_LIMIT, FLAT_TEXELS};
 pub use recorder::{
-    split_groups, Access, BufSlice, HostClock, Kernel, KernelProfile, Params, PhaseGuard, Resource,
-    Work, WorkRow,
+    split_groups, Access, BufSlice, DispatchStats, HostClock, Kernel, KernelProfile, Params,
+    PhaseGuard, Resource, Work, WorkRow,
 };
 pub use timer::GpuTimer;
 
@@ -210,6 +213,8 @@ pub struct Gpu {
     pipeline_cache: Option<cache::PipelineDiskCache>,
     pool: Mutex<pool::Pool>,
     rec: Mutex<recorder::Recorder>,
+    /// Bind groups by what they bind (taken after `rec` when both are held).
+    bind_groups: Mutex<bindings::BindGroupCache>,
     /// Mappable readback buffers by size (see `Gpu::read`).
     staging: Mutex<HashMap<u64, wgpu::Buffer>>,
     /// On GL, held around every wgpu call that takes the GL context (see `ApiLock`).
@@ -324,6 +329,7 @@ impl Gpu {
             pipeline_cache,
             pool: Mutex::new(pool::Pool::default()),
             rec: Mutex::new(rec),
+            bind_groups: Mutex::new(Default::default()),
             staging: Mutex::new(HashMap::new()),
             api,
         })

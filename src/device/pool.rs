@@ -9,16 +9,19 @@
 //! again: every later use is recorded after them, and wgpu orders dispatches in a queue.
 //! Dropping one is safe too: wgpu keeps it alive until the commands that use it complete.
 use crate::error::{Error, Result};
-use std::collections::BTreeMap;
-use std::collections::HashMap;
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 
 /// Idle bytes the pool keeps by default before it frees buffers.
 pub const DEFAULT_IDLE_LIMIT: u64 = 1 << 30;
 
 pub(crate) struct Pool {
-    /// Idle buffers by size class (ordered, so trimming can take the largest).
-    free: BTreeMap<u64, Vec<wgpu::Buffer>>,
-    textures: HashMap<(u32, u32), Vec<(wgpu::Texture, wgpu::TextureView)>>,
+    /// Idle buffers by size class (ordered, so trimming can take the largest). Within a
+    /// class the lowest id goes out first, not the last returned: which buffers a step gets
+    /// then depends only on which are idle, not on the order earlier steps returned them,
+    /// so a repeated step binds the same buffers and reuses its bind groups.
+    free: BTreeMap<u64, BTreeSet<wgpu::Buffer>>,
+    /// Idle operand textures by size, lowest id first for the same reason.
+    textures: HashMap<(u32, u32), BTreeMap<wgpu::Texture, wgpu::TextureView>>,
     pub(crate) allocated_bytes: u64,
     pub(crate) allocations: u64,
     /// Bytes of tensors alive now, and the most alive at once since `reset_peak_memory`.
@@ -61,7 +64,7 @@ impl Pool {
                 break;
             };
             let class = *entry.key();
-            if let Some(b) = entry.get_mut().pop() {
+            if let Some(b) = entry.get_mut().pop_last() {
                 self.idle -= class;
                 self.freed_bytes += class;
                 out.push(b);
@@ -122,7 +125,7 @@ impl Drop for PooledBuffer {
             let mut pool = gpu.pool.lock().unwrap();
             pool.in_use -= self.bytes;
             pool.idle += self.bytes;
-            pool.free.entry(self.bytes).or_default().push(b);
+            pool.free.entry(self.bytes).or_default().insert(b);
             // past the bound, down to half of it, so that trimming does not run on every drop
             let keep = pool.idle_limit / 2;
             let evicted = if pool.idle > pool.idle_limit {
@@ -157,7 +160,7 @@ impl super::Gpu {
         };
         {
             let mut pool = self.pool.lock().unwrap();
-            if let Some(b) = pool.free.get_mut(&bytes).and_then(|v| v.pop()) {
+            if let Some(b) = pool.free.get_mut(&bytes).and_then(|v| v.pop_first()) {
                 pool.idle -= bytes;
                 pool.take(bytes);
                 return Ok(PooledBuffer {
@@ -241,15 +244,19 @@ impl super::Gpu {
             (p.trim_to(0), std::mem::take(&mut p.textures))
         };
         let bytes = buffers.iter().map(|b| b.size()).sum();
+        let views: Vec<&wgpu::TextureView> = textures.values().flat_map(|t| t.values()).collect();
+        self.bind_groups.lock().unwrap().evict(&buffers, &views);
         let _api = self.api.hold();
         drop(textures);
         drop(buffers);
         bytes
     }
 
-    /// Drop buffers taken out of the pool, under the API lock (GL frees them in its context).
+    /// Drop buffers taken out of the pool, under the API lock (GL frees them in its context),
+    /// after the cached bind groups that would keep them alive.
     fn release(&self, buffers: Vec<wgpu::Buffer>) {
         if !buffers.is_empty() {
+            self.bind_groups.lock().unwrap().evict(&buffers, &[]);
             let _api = self.api.hold();
             drop(buffers);
         }
@@ -297,7 +304,7 @@ impl Drop for PooledTexture {
                 .textures
                 .entry(self.key)
                 .or_default()
-                .push(t);
+                .insert(t.0, t.1);
         }
     }
 }
@@ -323,7 +330,7 @@ impl super::Gpu {
             .unwrap()
             .textures
             .get_mut(&key)
-            .and_then(|v| v.pop());
+            .and_then(|v| v.pop_first());
         let (tex, view) = reused.unwrap_or_else(|| {
             let _api = self.api.hold();
             let t = self.device.create_texture(&wgpu::TextureDescriptor {

@@ -100,6 +100,10 @@ pub(crate) struct Pipeline {
 }
 
 pub(crate) struct Recorder {
+    /// The compute pass that consecutive dispatches share; ended (dropped) before any other
+    /// command, a submit, or a profiled dispatch. Declared before the encoder it records
+    /// into, so it is dropped first.
+    pass: Option<wgpu::ComputePass<'static>>,
     encoder: Option<wgpu::CommandEncoder>,
     /// Parameter blocks of the dispatches recorded since the last submit.
     params: Vec<u8>,
@@ -111,6 +115,9 @@ pub(crate) struct Recorder {
     submit_every: usize,
     pub(crate) dispatches: u64,
     pub(crate) submits: u64,
+    passes: u64,
+    /// Host time inside `dispatch_resources`, submits it triggers aside.
+    record_s: f64,
     /// Host time spent finishing and submitting encoders, and blocked on the GPU.
     clock: HostClock,
     /// Per-kernel GPU times when `NTR_PROFILE=1` and the adapter has timestamps.
@@ -394,6 +401,9 @@ impl Recorder {
             mapped_at_creation: false,
         });
         Recorder {
+            pass: None,
+            passes: 0,
+            record_s: 0.0,
             profile: None,
             spans: None,
             phase: "other",
@@ -411,13 +421,16 @@ impl Recorder {
         }
     }
 
+    /// The open encoder for a command other than a dispatch: the shared pass ends first.
     fn encoder(&mut self, device: &wgpu::Device) -> &mut wgpu::CommandEncoder {
+        self.pass = None;
         open_encoder(&mut self.encoder, &mut self.spans, device)
     }
 
     fn submit(&mut self, device: &wgpu::Device, queue: &wgpu::Queue) {
         let api = self.api.clone();
         let _api = api.hold();
+        self.pass = None;
         if let Some(mut enc) = self.encoder.take() {
             let t = std::time::Instant::now();
             if !self.params.is_empty() {
@@ -448,6 +461,42 @@ impl Recorder {
             if profiled {
                 self.profile.as_mut().unwrap().collect(device);
             }
+        }
+    }
+}
+
+/// Counts of the recorder's work (`Gpu::dispatch_stats`): what a step costs the host per
+/// dispatch besides its kernels.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct DispatchStats {
+    pub dispatches: u64,
+    /// Compute passes holding dispatches (the spans' empty timestamp passes aside).
+    pub passes: u64,
+    /// Bind groups created, and dispatches that reused a cached one.
+    pub bind_groups: u64,
+    pub bind_group_hits: u64,
+    /// Bind groups in the cache now (a level, not a count: `since` keeps the later one).
+    pub cached_bind_groups: u64,
+    /// Pipelines compiled.
+    pub pipelines: u64,
+    pub submits: u64,
+    /// Host seconds inside `Gpu::dispatch` (pipeline lookup or compile, parameters, bind
+    /// group, pass recording), the submits it triggers aside.
+    pub record_s: f64,
+}
+
+impl DispatchStats {
+    /// `self - earlier`: the work in between.
+    pub fn since(&self, earlier: &DispatchStats) -> DispatchStats {
+        DispatchStats {
+            dispatches: self.dispatches - earlier.dispatches,
+            passes: self.passes - earlier.passes,
+            bind_groups: self.bind_groups - earlier.bind_groups,
+            bind_group_hits: self.bind_group_hits - earlier.bind_group_hits,
+            cached_bind_groups: self.cached_bind_groups,
+            pipelines: self.pipelines - earlier.pipelines,
+            submits: self.submits - earlier.submits,
+            record_s: self.record_s - earlier.record_s,
         }
     }
 }
@@ -525,9 +574,11 @@ impl Gpu {
         let mut entries = vec![wgpu::BindGroupLayoutEntry {
             binding: 0,
             visibility: wgpu::ShaderStages::COMPUTE,
+            // each dispatch's parameters are a block of one arena: a dynamic offset, so that
+            // the bind group does not depend on it (device::bindings)
             ty: wgpu::BindingType::Buffer {
                 ty: wgpu::BufferBindingType::Uniform,
-                has_dynamic_offset: false,
+                has_dynamic_offset: true,
                 min_binding_size: None,
             },
             count: None,
@@ -638,6 +689,7 @@ impl Gpu {
         if groups.contains(&0) {
             return;
         }
+        let started = std::time::Instant::now();
         let p = self.pipeline(k, defines);
         let mut rec = self.rec.lock().unwrap();
         let profile_full = rec
@@ -647,38 +699,17 @@ impl Gpu {
         if rec.pending as u64 >= rec.capacity || profile_full {
             rec.submit(&self.device, &self.queue);
         }
-        let offset = rec.params.len() as u64;
+        let offset = rec.params.len() as u32;
         let mut block = vec![0u8; rec.stride as usize];
         for (i, w) in params.words.iter().enumerate() {
             block[i * 4..i * 4 + 4].copy_from_slice(&w.to_le_bytes());
         }
         rec.params.extend_from_slice(&block);
-        let mut entries = vec![wgpu::BindGroupEntry {
-            binding: 0,
-            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                buffer: &rec.arena,
-                offset,
-                size: wgpu::BufferSize::new(PARAM_BYTES),
-            }),
-        }];
-        for (i, b) in buffers.iter().enumerate() {
-            entries.push(wgpu::BindGroupEntry {
-                binding: i as u32 + 1,
-                resource: match b {
-                    Resource::Buffer(b) => wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                        buffer: b.buffer,
-                        offset: b.offset,
-                        size: wgpu::BufferSize::new(b.size),
-                    }),
-                    Resource::Texture(v) => wgpu::BindingResource::TextureView(v),
-                },
-            });
-        }
-        let bg = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: None,
-            layout: &p.layout,
-            entries: &entries,
-        });
+        let bg = self
+            .bind_groups
+            .lock()
+            .unwrap()
+            .get(&self.device, &p.layout, &rec.arena, buffers);
         let phase = rec.phase;
         let timestamps = rec.profile.as_mut().map(|prof| {
             let i = prof.labels.len() as u32 * 2;
@@ -697,27 +728,48 @@ impl Gpu {
             encoder,
             profile,
             spans,
+            pass,
+            passes,
             ..
         } = &mut *rec;
-        let enc = open_encoder(encoder, spans, &self.device);
-        {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some(k.entry),
-                timestamp_writes: match (profile.as_ref(), timestamps) {
-                    (Some(prof), Some(i)) => Some(wgpu::ComputePassTimestampWrites {
+        match (profile.as_ref(), timestamps) {
+            // timestamps around one dispatch take a pass of its own (writes inside a pass
+            // would need TIMESTAMP_QUERY_INSIDE_PASSES), so only profiles split every pass
+            (Some(prof), Some(i)) => {
+                *pass = None;
+                let enc = open_encoder(encoder, spans, &self.device);
+                let mut own = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some(k.entry),
+                    timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
                         query_set: &prof.set,
                         beginning_of_pass_write_index: Some(i),
                         end_of_pass_write_index: Some(i + 1),
                     }),
-                    _ => None,
-                },
-            });
-            pass.set_pipeline(&p.pipeline);
-            pass.set_bind_group(0, &bg, &[]);
-            pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+                });
+                own.set_pipeline(&p.pipeline);
+                own.set_bind_group(0, &bg, &[offset]);
+                own.dispatch_workgroups(groups[0], groups[1], groups[2]);
+                *passes += 1;
+            }
+            _ => {
+                if pass.is_none() {
+                    *passes += 1;
+                    let enc = open_encoder(encoder, spans, &self.device);
+                    let desc = wgpu::ComputePassDescriptor {
+                        label: Some("ntr"),
+                        timestamp_writes: None,
+                    };
+                    *pass = Some(enc.begin_compute_pass(&desc).forget_lifetime());
+                }
+                let shared = pass.as_mut().expect("opened above");
+                shared.set_pipeline(&p.pipeline);
+                shared.set_bind_group(0, &bg, &[offset]);
+                shared.dispatch_workgroups(groups[0], groups[1], groups[2]);
+            }
         }
         rec.pending += 1;
         rec.dispatches += 1;
+        rec.record_s += started.elapsed().as_secs_f64();
         THREAD_DISPATCHES.with(|c| c.set(c.get() + 1));
         // the GPU starts on what is recorded while the host records the rest
         if rec.submit_every > 0 && rec.pending >= rec.submit_every {
@@ -984,5 +1036,37 @@ impl Gpu {
     pub fn counters(&self) -> (u64, u64) {
         let r = self.rec.lock().unwrap();
         (r.dispatches, r.submits)
+    }
+
+    /// What recording cost since start, process-wide (take two and `since`).
+    pub fn dispatch_stats(&self) -> DispatchStats {
+        let (dispatches, submits, passes, record_s) = {
+            let r = self.rec.lock().unwrap();
+            (r.dispatches, r.submits, r.passes, r.record_s)
+        };
+        let (bind_groups, bind_group_hits, cached_bind_groups) = {
+            let c = self.bind_groups.lock().unwrap();
+            (c.created, c.hits, c.len() as u64)
+        };
+        DispatchStats {
+            dispatches,
+            passes,
+            bind_groups,
+            bind_group_hits,
+            cached_bind_groups,
+            pipelines: self.compile_stats().0,
+            submits,
+            record_s,
+        }
+    }
+
+    /// Cache bind groups (the default) or create one per dispatch, as a reference for tests:
+    /// the results must not depend on it. Off also empties the cache.
+    pub fn set_bind_group_cache(&self, on: bool) {
+        let mut c = self.bind_groups.lock().unwrap();
+        c.enabled = on;
+        if !on {
+            c.clear();
+        }
     }
 }
