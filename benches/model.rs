@@ -115,13 +115,16 @@ fn main() {
         let gb = hb.upload().expect("upload");
         let mut split = Default::default();
         let mut clock = Default::default();
+        let counts = std::cell::Cell::new(ntr::device::DispatchStats::default());
         let mut step = 0;
         g.reset_peak_memory();
         let mut one_step = || {
             let before = g.host_clock();
+            let stats = g.dispatch_stats();
             let out = train_step(&cfg, &model, &mut opt, &hb, step, 1e-4).expect("step");
             let _ = (out.terms[0].1.item(), out.grad_norm.item());
             clock = g.host_clock().since(&before);
+            counts.set(g.dispatch_stats().since(&stats));
             split = out.times;
             step += 1;
         };
@@ -135,6 +138,7 @@ fn main() {
         let first_step_ms = t.elapsed().as_secs_f64() * 1e3;
         let (compiled, compile_s) = g.compile_stats();
         let (compiled, compile_ms) = (compiled - compiled0, (compile_s - compile_s0) * 1e3);
+        let first_counts = counts.get();
         let time = |f: &mut dyn FnMut()| {
             f(); // warm-up (pipeline compilation)
             let v: Vec<f64> = (0..3)
@@ -186,6 +190,8 @@ fn main() {
                 .collect(),
         );
         let cpu_pct = median(runs.iter().map(|r| 100.0 * r.2 / r.1).collect());
+        // the last timed step's recording (the first step's when it made the bind groups)
+        let step_counts = counts.get();
         let (_, peak) = g.tensor_memory();
         // one more step with per-kernel GPU timestamps: the kernels' share of the step
         let mut phases: Vec<(&'static str, f64)> = Vec::new();
@@ -229,6 +235,10 @@ fn main() {
             "peak_tensor_mib": peak_mib, "parameters": params, "trainable": trainable,
             "forward_ms": split.forward_ms, "targets_ms": split.targets_ms, "backward_ms": split.backward_ms, "optimizer_ms": split.optimizer_ms,
             "first_step_ms": first_step_ms, "first_step_pipelines": compiled, "first_step_compile_ms": compile_ms,
+            "dispatches": step_counts.dispatches, "passes": step_counts.passes,
+            "bind_groups_created": step_counts.bind_groups, "pipelines_created": step_counts.pipelines,
+            "record_ms": step_counts.record_s * 1e3, "bind_groups_cached": step_counts.cached_bind_groups,
+            "first_step_bind_groups_created": first_counts.bind_groups,
             "top_kernels": top, "families": families,
             "phases_ms": phases.iter().map(|(k, v)| (k.to_string(), *v)).collect::<std::collections::BTreeMap<_, _>>(),
         });
@@ -247,6 +257,17 @@ fn main() {
             "{:<18} parameters: {params} online, {trainable} trainable; first step {first_step_ms:.0} ms, of it {compile_ms:.0} ms compiling {compiled} pipelines (pipeline cache: {})",
             "",
             g.pipeline_cache_file().map_or("off".to_string(), |(p, n)| format!("{}, {n} bytes read", p.display()))
+        );
+        println!(
+            "{:<18} per step: {} dispatches in {} passes, {} bind groups and {} pipelines created, {:.1} ms recording them (first step: {} bind groups; {} cached)",
+            "",
+            step_counts.dispatches,
+            step_counts.passes,
+            step_counts.bind_groups,
+            step_counts.pipelines,
+            step_counts.record_s * 1e3,
+            first_counts.bind_groups,
+            step_counts.cached_bind_groups
         );
         writeln!(out, "{line}").expect("model.jsonl");
     }
