@@ -124,6 +124,7 @@ fn enumerate_adapters_sees_the_chosen_one() {
 
 #[test]
 fn oversized_buffer_is_a_clear_error() {
+    let _guard = COUNTERS.lock().unwrap();
     let g = gpu();
     let too_big = g.limits.max_storage_buffer_binding_size as u64 + 16;
     let e = g
@@ -279,5 +280,119 @@ fn profiles_sum_gpu_time_per_phase() {
         (sum - p.kernels_ms()).abs() < 1e-6 * sum.max(1.0),
         "{sum} vs {}",
         p.kernels_ms()
+    );
+}
+
+/// A tiny-config batch of random pixels and masks with a straight expert (as the model
+/// bench's): no scene, so the score targets cost nothing.
+fn synthetic_batch(cfg: &ntr::model::ModelConfig, b: usize) -> ntr::data::loader::HostBatch {
+    let (v, k) = (cfg.views(), ntr::data::CATEGORIES.len());
+    let (hp, wp) = cfg.grid();
+    let mut rng = ntr::rng::Rng::new(1);
+    ntr::data::loader::HostBatch {
+        batch: b,
+        views: v,
+        height: cfg.image_height,
+        width: cfg.image_width,
+        categories: k,
+        hp,
+        wp,
+        horizon: cfg.poses,
+        images: (0..b * v * 3 * cfg.image_height * cfg.image_width)
+            .map(|_| rng.uniform())
+            .collect(),
+        masks: (0..b * v * k * hp * wp).map(|_| rng.uniform()).collect(),
+        mask_valid: vec![1.0; b * v],
+        ego: (0..b * 11)
+            .map(|i| if i % 11 == 3 { 8.0 } else { 0.0 })
+            .collect(),
+        expert: (0..b * cfg.poses)
+            .flat_map(|i| [2.0 * ((i % cfg.poses) + 1) as f32 * cfg.pose_dt, 0.0, 0.0])
+            .collect(),
+        samples: Vec::new(),
+    }
+}
+
+/// A repeated training step (NTR arm: teacher, losses, backward, AdamW, EMA) creates no bind
+/// group and no pipeline: the pool hands it the same buffers, so the cached groups fit. The
+/// cache changes no number: the same steps with a group made per dispatch give the same bits.
+/// Freeing idle buffers evicts the groups that bind them.
+#[test]
+fn repeated_training_step_reuses_bind_groups_bit_for_bit() {
+    use ntr::model::{Arm, Config, Model, TrainConfig};
+    let _guard = COUNTERS.lock().unwrap();
+    let g = gpu();
+    let cfg = Config {
+        model: common::tiny_model(&["front", "back"], 3),
+        train: TrainConfig {
+            arm: Arm::EmaSemantic,
+            batch_size: 2,
+            ..TrainConfig::default()
+        },
+    };
+    let hb = synthetic_batch(&cfg.model, 2);
+    // per step: what recording it cost; then every loss term, the gradient norm and the
+    // parameters after the steps, as bits
+    let run = |cached: bool| {
+        g.set_bind_group_cache(cached);
+        let model = Model::new(&cfg.model, cfg.train.arm, 0).unwrap();
+        let mut opt =
+            ntr::train::optimizer::Optimizer::new(&cfg.train, &model.trainable()).unwrap();
+        let mut stats = Vec::new();
+        let mut bits = Vec::new();
+        for step in 0..3 {
+            let before = g.dispatch_stats();
+            let out = ntr::train::run::train_step(&cfg, &model, &mut opt, &hb, step, 1e-3).unwrap();
+            for (_, t) in &out.terms {
+                bits.extend(t.to_vec().iter().map(|v| v.to_bits()));
+            }
+            bits.push(out.grad_norm.item().to_bits());
+            stats.push(g.dispatch_stats().since(&before));
+        }
+        for p in model.params() {
+            bits.extend(p.value.to_vec().iter().map(|v| v.to_bits()));
+        }
+        (stats, bits)
+    };
+    let (plain_stats, plain) = run(false);
+    let (stats, cached) = run(true);
+    // without the cache every dispatch makes its group
+    assert_eq!(plain_stats[2].bind_groups, plain_stats[2].dispatches);
+    // The second step still makes a few: the first allocated tensors it keeps (the encoder's
+    // padding cache) out of buffers its own transients had, so some of the second's land
+    // elsewhere. From then on the idle set repeats and so do the buffers.
+    for (i, s) in stats.iter().enumerate().skip(1) {
+        assert!(s.dispatches > 100, "step {i}: {s:?}");
+        assert_eq!(s.pipelines, 0, "step {i} compiled pipelines: {s:?}");
+        // dispatches share passes (on textures every kernel's operand copy still splits one)
+        assert!(s.passes < s.dispatches, "step {i}: {s:?}");
+    }
+    let third = stats[2];
+    assert_eq!(
+        third.bind_groups, 0,
+        "the third step created bind groups: {third:?}"
+    );
+    assert_eq!(third.bind_group_hits, third.dispatches, "{third:?}");
+    assert!(
+        stats[1].bind_groups * 10 < stats[1].dispatches,
+        "{:?}",
+        stats[1]
+    );
+    assert_eq!(cached.len(), plain.len());
+    let differ = cached.iter().zip(&plain).filter(|(a, b)| a != b).count();
+    assert_eq!(
+        differ,
+        0,
+        "{differ} of {} values differ with the cache",
+        plain.len()
+    );
+    // freeing the idle buffers drops the groups that bind them (the cache keeps no
+    // freed buffer alive)
+    let held = g.dispatch_stats().cached_bind_groups;
+    g.trim_pool();
+    let left = g.dispatch_stats().cached_bind_groups;
+    assert!(
+        left < held,
+        "{left} of {held} cached bind groups left after trim_pool"
     );
 }
