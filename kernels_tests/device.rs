@@ -358,9 +358,9 @@ fn repeated_training_step_reuses_bind_groups_bit_for_bit() {
     let (stats, cached) = run(true);
     // without the cache every dispatch makes its group
     assert_eq!(plain_stats[2].bind_groups, plain_stats[2].dispatches);
-    // The second step still makes a few: the first allocated tensors it keeps (the encoder's
-    // padding cache) out of buffers its own transients had, so some of the second's land
-    // elsewhere. From then on the idle set repeats and so do the buffers.
+    // The second step still makes a few: the first allocated tensors the model keeps (its
+    // cached key masks, padding and zeros) out of buffers its own transients had, so some of
+    // the second's land elsewhere. From then on the idle set repeats and so do the buffers.
     for (i, s) in stats.iter().enumerate().skip(1) {
         assert!(s.dispatches > 100, "step {i}: {s:?}");
         assert_eq!(s.pipelines, 0, "step {i} compiled pipelines: {s:?}");
