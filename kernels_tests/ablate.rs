@@ -4,9 +4,9 @@
 //! arm and a rerun resumes it; a run directory of another budget is an error naming it.
 mod common;
 use ntr::ablate::{ablate, AblateOptions, Ablation, RunStatus};
-use ntr::data::gen::{generate_dataset, write_scene};
-use ntr::data::world::WorldConfig;
 use ntr::model::{Arm, Config, TrainConfig};
+use ntr::world::gen::{generate_dataset, write_scene};
+use ntr::world::WorldConfig;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, OnceLock};

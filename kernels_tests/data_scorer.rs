@@ -355,8 +355,8 @@ fn ade_averages_the_poses_up_to_the_horizon() {
 /// beats constant velocity on its own training data.
 #[test]
 fn baselines_rank_the_expert_first() {
-    use ntr::data::world;
     use ntr::eval::baselines;
+    use ntr::world;
     let cfg = world::WorldConfig {
         cameras: 1,
         width: 16,

@@ -6,11 +6,11 @@
 //! relative, f32 output); the comfort bounds to 1e-3 on top of the QP's own margin.
 mod common;
 use common::Rng as TestRng;
-use ntr::data::world::expert::{self, SpeedProblem, QP_COMFORT};
-use ntr::data::world::scene::{Agent, Gate, GateKind, Lead, Light};
-use ntr::data::world::{self as world, render, World, WorldConfig, EGO_S0};
 use ntr::data::{AgentKind, LightState, Pose2, CATEGORIES};
 use ntr::metrics::pdm;
+use ntr::world::expert::{self, SpeedProblem, QP_COMFORT};
+use ntr::world::types::{Agent, Gate, GateKind, Lead, Light};
+use ntr::world::{self as world, render, World, WorldConfig, EGO_S0};
 
 fn small() -> WorldConfig {
     WorldConfig {
@@ -257,7 +257,7 @@ fn speed_qp_infeasible_world_uses_slack_and_bad_input_errors() {
 /// them): a world whose QP fails or whose expert is unclean is re-drawn, never an error.
 #[test]
 fn many_seeds_always_plan() {
-    use ntr::data::gen;
+    use ntr::world::gen;
     let cfg = WorldConfig::default();
     let extra = std::env::var("NTR_PLAN_SEEDS")
         .ok()
@@ -559,8 +559,9 @@ fn commands_follow_the_route_and_ego_state_matches_the_motion() {
 /// expert on the drivable area.
 #[test]
 fn turns_at_intersections_get_their_command_on_both_sides() {
-    use ntr::data::world::scene::{self, Layout};
     use ntr::data::DrivingCommand as C;
+    use ntr::world::build::build_world;
+    use ntr::world::types::{self, Layout};
     use std::f32::consts::FRAC_PI_2;
     // 12 s logs: long enough to drive well past the turn (the benchmark's are 20 s).
     let cfg = WorldConfig {
@@ -573,7 +574,7 @@ fn turns_at_intersections_get_their_command_on_both_sides() {
     // The layout alone (no QP): the route after the turn and the cross road agree.
     let mut drawn = [0usize; 2];
     for seed in 0..400u64 {
-        let w = scene::build_world(seed, 120, 0.1);
+        let w = build_world(seed, 120, 0.1);
         let Some(t) = w.turn else { continue };
         let (i, sign) = if t.command == C::Left {
             (0, 1.0)
@@ -587,7 +588,7 @@ fn turns_at_intersections_get_their_command_on_both_sides() {
             let p = w.route.pose_at(s);
             assert!(
                 (p.heading - sign * FRAC_PI_2).abs() < 1e-4
-                    && (p.x - (x_c + sign * scene::LANE / 2.0)).abs() < 0.05,
+                    && (p.x - (x_c + sign * types::LANE / 2.0)).abs() < 0.05,
                 "seed {seed} {:?} turn: route at s {s} is {p:?}, cross road centre x {x_c}",
                 t.command
             );
@@ -801,8 +802,8 @@ fn experts_score_high_and_raters_rank_below() {
 /// thread count not changing the output, and `ensure_dataset_with` generating only once.
 #[test]
 fn gen_data_writes_splits_that_read_back() {
-    use ntr::data::gen;
     use ntr::data::mcap::{open_samples, ReadOptions};
+    use ntr::world::gen;
     let dir = std::env::temp_dir().join(format!("ntr_gen_test_{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let cfg = WorldConfig {
@@ -875,7 +876,7 @@ fn gen_data_writes_splits_that_read_back() {
 /// ensure_dataset_with: generates once (counting writes), then returns the existing root.
 #[test]
 fn ensure_dataset_generates_once() {
-    use ntr::data::gen;
+    use ntr::world::gen;
     use std::sync::atomic::{AtomicUsize, Ordering};
     let dir = std::env::temp_dir().join(format!("ntr_ensure_test_{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -1045,7 +1046,7 @@ fn long_logs_keep_the_horizon_and_spread_events() {
             );
         }
         // Events (gates, nudges, crosswalks) placed beyond the first 90 m stretch.
-        let far = EGO_S0 + world::scene::SEGMENT;
+        let far = EGO_S0 + world::types::SEGMENT;
         late_events += w.gates.iter().filter(|g| g.s > far).count()
             + w.nudges.iter().filter(|n| n.s_in > far).count()
             + w.crosswalks.iter().filter(|c| c.s > far).count();

@@ -8,13 +8,13 @@
 //! GPU's f32 LayerNorm and matmuls; the reference is f64 throughout).
 mod common;
 use ntr::autodiff::Graph;
-use ntr::data::world::{self, WorldConfig};
-use ntr::data::{gen, Sample};
+use ntr::data::Sample;
 use ntr::diagnose::{self, pictures::grid_size, scene_attention, DiagnoseArgs};
 use ntr::eval::CheckpointSplit;
 use ntr::metrics::tokens::per_view_stats;
 use ntr::model::{Arm, Config, Model, ModelConfig};
 use ntr::train::{optimizer::Optimizer, state};
+use ntr::world::{self, gen, WorldConfig};
 use std::path::{Path, PathBuf};
 
 /// 2 cameras at 32x16 (a 2x4 patch grid), 4 scene tokens: 17 tokens, padded to 20.

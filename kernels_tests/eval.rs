@@ -5,11 +5,11 @@
 //! (not a training checkpoint, a config that does not fit the data, an empty split) are
 //! errors that name what is wrong.
 mod common;
-use ntr::data::world::{self, WorldConfig};
-use ntr::data::{gen, Sample};
+use ntr::data::Sample;
 use ntr::eval::{evaluate, render, CheckpointSplit, EvalArgs, EvalReport};
 use ntr::model::{Arm, Config, Model, ModelConfig};
 use ntr::train::{optimizer::Optimizer, state};
+use ntr::world::{self, gen, WorldConfig};
 use std::path::{Path, PathBuf};
 
 /// 2 cameras, 6 poses at 0.5 s (3 s: RFS at its first horizon only).

@@ -514,7 +514,7 @@ fn refine_keeps_the_raw_trajectory_when_impossible() {
 /// (zigzag of +-0.3 m sideways and +-0.5 m along) makes it comfortable again.
 #[test]
 fn world_expert_scores_and_refines() {
-    use ntr::data::world::{generate_scene, WorldConfig};
+    use ntr::world::{generate_scene, WorldConfig};
     let cfg = WorldConfig {
         cameras: 1,
         width: 32,

@@ -3,12 +3,12 @@
 //! path puts them into a `Model` unchanged, and a model of another width refuses the file.
 mod common;
 use ntr::checkpoint::Checkpoint;
-use ntr::data::gen;
-use ntr::data::world::WorldConfig;
 use ntr::model::pretrained::is_backbone;
 use ntr::model::{Arm, Config, Model, ModelConfig, TrainConfig};
 use ntr::nn::Module;
 use ntr::train::pretrain::{log_path, pretrain};
+use ntr::world::gen;
+use ntr::world::WorldConfig;
 use std::path::PathBuf;
 
 fn tiny() -> ModelConfig {

@@ -185,7 +185,7 @@ fn topdown_draws_scene_and_trajectories_in_place() {
 /// its colour and the picture has road, agents and the ego.
 #[test]
 fn topdown_of_a_world_sample() {
-    use ntr::data::world::{generate_scene, WorldConfig};
+    use ntr::world::{generate_scene, WorldConfig};
     let cfg = WorldConfig {
         cameras: 1,
         width: 32,

@@ -5,11 +5,11 @@
 //! move and the teacher moves only by EMA; the gradient dump's AdamW and EMA step equal a
 //! plain-Rust f64 computation from the dumped tensors.
 use ntr::checkpoint::Checkpoint;
-use ntr::data::gen::{generate_dataset, write_scene};
-use ntr::data::world::WorldConfig;
 use ntr::model::{Arm, Config, Model, ModelConfig, TrainConfig};
 use ntr::train::run::{train, RunOptions};
 use ntr::train::state;
+use ntr::world::gen::{generate_dataset, write_scene};
+use ntr::world::WorldConfig;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 

@@ -2,7 +2,9 @@
 //! Neural Token Reconstruction.
 //!
 //! Layers, bottom up: `device` (adapter, pool, recorder), `tensor`, `kernels` (host wrappers
-//! over `shaders/*.wgsl`), `autodiff`, `nn`, then the model, `data`, training and the CLI.
+//! over `shaders/*.wgsl`), `autodiff`, `nn`, then the model, training and the commands. Beside
+//! them, bottom up: `geom` and `rng`, `data` (the sample, MCAP), `metrics` (which scores
+//! samples), `world` (the synthetic world, which writes samples and scores its expert).
 pub mod ablate;
 pub mod autodiff;
 pub mod checkpoint;
@@ -23,6 +25,7 @@ pub mod report;
 pub mod rng;
 pub mod tensor;
 pub mod train;
+pub mod world;
 
 pub use error::{Error, Result};
 pub use tensor::Tensor;

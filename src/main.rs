@@ -27,7 +27,7 @@ enum Command {
     /// Print the adapter ntr picks, its limits and the adapters it can see.
     Info,
     /// Generate a synthetic driving dataset (MCAP, train/val/test splits).
-    GenData(ntr::data::gen::GenArgs),
+    GenData(ntr::world::gen::GenArgs),
     /// Summarise an MCAP file or directory as driving samples; exit 1 if unusable.
     DataInfo(ntr::data::info::DataInfoArgs),
     /// One training step on one batch, written as a safetensors file (parameters, gradients,
@@ -112,7 +112,7 @@ fn run(cli: Cli) -> ntr::Result<i32> {
             }
             Ok(0)
         }
-        Command::GenData(args) => ntr::data::gen::run(&args),
+        Command::GenData(args) => ntr::world::gen::run(&args),
         Command::DataInfo(args) if args.baselines => {
             ntr::eval::baselines::run(&args.path, &args.baseline_train())
         }

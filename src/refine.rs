@@ -17,8 +17,8 @@
 //! Cost: squared distance to the raw positions plus `W_HEADING` times the squared heading
 //! difference. The result must pass `pdm::comfort`; otherwise, or when clarabel reports the
 //! problem infeasible or fails, the raw trajectory comes back with the reason.
-use crate::data::world::wrap;
 use crate::data::{EgoState, Pose2, Trajectory};
+use crate::geom::wrap;
 use crate::metrics::pdm::{self, ComfortBounds};
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};

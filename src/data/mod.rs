@@ -1,7 +1,6 @@
-//! Driving data: the sample type, MCAP reading and writing, the synthetic world and the loader.
-pub mod gen;
+//! Driving data: the sample type, MCAP reading and writing, `data-info` and the loader
+//! (the synthetic world that generates it is `crate::world`).
 pub mod sample;
-pub mod world;
 pub use sample::*;
 pub mod info;
 pub mod loader;

@@ -1,10 +1,10 @@
 //! The data a config trains on: the directory from `--data` or the config, or the embedded
 //! synthetic dataset (generated on first use under `runs/data`), read with the model's
 //! cameras, horizon and image size.
-use crate::data::gen::ensure_default_dataset;
 use crate::data::loader::{Loader, LoaderConfig};
 use crate::data::mcap::ReadOptions;
 use crate::model::Config;
+use crate::world::gen::ensure_default_dataset;
 use crate::Result;
 use std::path::{Path, PathBuf};
 

@@ -4,6 +4,18 @@
 use crate::data::Pose2;
 use glam::Vec2;
 
+/// The ego's drive line leaves its lane centre to pass an obstacle that blocks part of the
+/// lane: over route arc lengths [s_in, s_in + len_in] it eases `offset` metres left, holds
+/// it, and from `s_out` eases back over `len_out`.
+#[derive(Clone, Copy, Debug)]
+pub struct Nudge {
+    pub s_in: f32,
+    pub len_in: f32,
+    pub s_out: f32,
+    pub len_out: f32,
+    pub offset: f32,
+}
+
 #[derive(Clone, Debug)]
 pub struct Path {
     pub step: f32,
@@ -132,7 +144,7 @@ impl Path {
     /// ease-in and ease-out, so heading and curvature stay continuous), with heading and
     /// curvature of the shifted line. The arc-length parameter stays the route's: nudges lie
     /// on straight stretches, where the shifted line is at most 0.7% longer.
-    pub fn with_lateral(&self, nudges: &[super::scene::Nudge]) -> Path {
+    pub fn with_lateral(&self, nudges: &[Nudge]) -> Path {
         let mut out = self.clone();
         for (i, p) in out.pts.iter_mut().enumerate() {
             let s = i as f32 * self.step;

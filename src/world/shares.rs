@@ -1,7 +1,8 @@
 //! What each generated sample shows, from the world and the expert's plan over the sample's
 //! horizon, counted for `dataset.json` and `gen-data` (docs/world.md#behaviour-shares).
-use super::scene::{GateKind, EGO_S0, EGO_SIZE};
-use super::{SceneInfo, WorldConfig};
+use super::config::WorldConfig;
+use super::plan::SceneInfo;
+use super::types::{GateKind, Lead, EGO_S0, EGO_SIZE};
 use crate::data::Trajectory;
 
 /// Samples showing each behaviour (one sample may show several).
@@ -73,7 +74,7 @@ pub fn of_sample(info: &SceneInfo, k: usize, cfg: &WorldConfig, expert: &Traject
                 .any(|j| g.blocked[j] && p.v[j] < v_max && (-0.5..=8.0).contains(&(g.s - at(j))))
         })
     };
-    let gap = |lead: &super::scene::Lead, j: usize| {
+    let gap = |lead: &Lead, j: usize| {
         lead.s[j] - at(j) - (w.agents[lead.agent].length + EGO_SIZE[0]) / 2.0
     };
     let turned = expert

@@ -2,8 +2,8 @@
 //! per scene under `train/`, `val/` and `test/`, plus a `dataset.json` manifest. Output is a
 //! function of (seed, scenes, world config) only, whatever the thread count.
 use crate::data::mcap::{SampleWriter, WriterOptions};
-use crate::data::world::{self, WorldConfig};
 use crate::data::Sample;
+use crate::world::{self, WorldConfig};
 use crate::{Error, Result};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};

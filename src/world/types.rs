@@ -1,11 +1,7 @@
-//! Procedural scenes (the types, and `build_world` calling `roads`, `lights`, `behaviour`
-//! and `agents` in turn): road layout (straight, curved, four-way intersection), traffic lights
-//! with a phase program, moving agents (lead vehicle or cyclist, oncoming and crossing
-//! traffic, pedestrians on sidewalks and crosswalks), static obstacles, signs and lighting.
-//! Everything is in the world frame and sampled on a fine time grid (`h` seconds per step),
-//! and deterministic given the seed.
-use super::path::Path;
-use super::{agents, behaviour, lights, roads};
+//! The scene types every part of the world shares: road layout, lights, agents, gates,
+//! leads, nudges and lighting, the `World` they make up, and its constants. Everything is in
+//! the world frame and sampled on a fine time grid (`h` seconds per step).
+use super::path::{Nudge, Path};
 use crate::data::{AgentKind, DrivingCommand, LightState, Pose2};
 use glam::{Vec2, Vec3};
 
@@ -106,18 +102,6 @@ pub struct Lead {
     pub from: usize,
 }
 
-/// The ego's drive line leaves its lane centre to pass an obstacle that blocks part of the
-/// lane: over route arc lengths [s_in, s_in + len_in] it eases `offset` metres left, holds
-/// it, and from `s_out` eases back over `len_out`.
-#[derive(Clone, Copy, Debug)]
-pub struct Nudge {
-    pub s_in: f32,
-    pub len_in: f32,
-    pub s_out: f32,
-    pub len_out: f32,
-    pub offset: f32,
-}
-
 #[derive(Clone, Copy, Debug)]
 pub struct Lighting {
     pub name: &'static str,
@@ -200,6 +184,10 @@ pub struct Turn {
     pub s_end: f32,
     pub command: DrivingCommand,
 }
+
+/// The expert drives this long before the first sample, so that every sample's ego state
+/// (speed, acceleration) comes from the drive itself rather than from the world's start.
+pub const WARM_UP_S: f32 = 2.0;
 
 /// The command is the next decision point's turn once it starts within this distance.
 pub const COMMAND_LOOKAHEAD: f32 = 40.0;
@@ -295,36 +283,4 @@ impl World {
             (p.x - j.center.x).abs() < j.half + margin && (p.y - j.center.y).abs() < j.half + margin
         })
     }
-}
-
-/// Build a random world for `seed`, sampled over `steps` fine steps of `h` seconds.
-pub fn build_world(seed: u64, steps: usize, h: f32) -> World {
-    let mut rng = super::world_rng(seed);
-    let mut w = World::empty(steps, h);
-    let v0_cap = roads::lay_out(&mut rng, &mut w);
-    let has_lead = rng.uniform() < 0.45;
-    w.ego_v0 = rng.range(2.0, 11.0).min(v0_cap);
-    let mut ego_gates = lights::intersection_lights(&mut rng, &mut w);
-    for base in segments(&w) {
-        behaviour::crosswalk(&mut rng, &mut w, &mut ego_gates, base);
-    }
-    let in_lane_obstacle = behaviour::blocking_obstacle(&mut rng, &mut w, has_lead);
-    for base in segments(&w) {
-        behaviour::nudge_obstacle(&mut rng, &mut w, base);
-    }
-    w.drive = w.route.with_lateral(&w.nudges);
-    if has_lead && !in_lane_obstacle {
-        behaviour::lead(&mut rng, &mut w, &ego_gates);
-    } else if !in_lane_obstacle && w.nudges.is_empty() {
-        behaviour::cut_in(&mut rng, &mut w, &ego_gates);
-    }
-    // The oncoming lane is free while the ego nudges into it or a vehicle overtakes to cut in.
-    if w.nudges.is_empty() && w.leads.iter().all(|l| l.from == 0) {
-        agents::oncoming(&mut rng, &mut w);
-    }
-    for base in segments(&w) {
-        agents::sidewalk_pedestrians(&mut rng, &mut w, base);
-        agents::roadside(&mut rng, &mut w, base);
-    }
-    w
 }

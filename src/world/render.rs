@@ -3,7 +3,7 @@
 //! pedestrians, cyclists, obstacles, lights, signs) are clipped, projected and z-buffered
 //! against it. The semantic bit mask is written by the same pass that writes the colour,
 //! so it is pixel-exact with the image.
-use super::scene::{CenterMarking, Light, Lighting, World, LANE};
+use super::types::{CenterMarking, Light, Lighting, World, LANE};
 use crate::data::{AgentKind, CameraCalib, LightState, Pose2};
 use glam::{Affine3A, Mat3A, Vec2, Vec3, Vec3A};
 

@@ -1,9 +1,9 @@
 //! Road layouts: the ego route and the roads around it (straight, curve, four-way
 //! intersection with the ego turning left, going straight or turning right).
 use super::path::{Path, Piece};
-use super::scene::*;
-use super::Rng;
+use super::types::*;
 use crate::data::{DrivingCommand, Pose2};
+use crate::rng::Rng;
 use glam::Vec2;
 use std::f32::consts::FRAC_PI_2;
 

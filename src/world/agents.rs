@@ -2,9 +2,9 @@
 //! the traffic that does not gate the ego (oncoming, sidewalks, roadside objects, signs).
 use super::path::Path;
 use super::roads::ROAD_STEP;
-use super::scene::*;
-use super::Rng;
+use super::types::*;
 use crate::data::{AgentKind, Pose2};
+use crate::rng::Rng;
 use glam::{Vec2, Vec3};
 use std::f32::consts::PI;
 

@@ -9,7 +9,7 @@
 //! how far the world forced a violation): |a_0 - a0| <= jerk h, v_k <= v_max_k (curvature),
 //! s_k <= stop_k (red light, crosswalk, obstacle), s_k + headway v_k <= follow_k (lead agent).
 //! Cost: sum w_v (v_k - v_ref)^2 + w_a a_k^2 + w_j ((a_{k+1} - a_k)/h)^2 - pull s_k.
-use super::scene::{World, EGO_S0, EGO_SIZE};
+use super::types::{World, EGO_S0, EGO_SIZE};
 use crate::{Error, Result};
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};

@@ -2,9 +2,10 @@
 //! blocking the lane (stop) or part of it (nudge around), a lead vehicle or cyclist, a
 //! vehicle that overtakes and cuts in. Each adds its gate, nudge or lead to the world.
 use super::agents::{car_color, cyclist, drive_along, pedestrian, poses_on, still, vehicle};
-use super::scene::*;
-use super::Rng;
+use super::path::Nudge;
+use super::types::*;
 use crate::data::{AgentKind, Pose2};
+use crate::rng::Rng;
 use glam::Vec3;
 
 /// Maybe a crosswalk with a crossing pedestrian (not at intersections) in the stretch from

@@ -3,9 +3,9 @@
 use super::agents::{drive_along, poses_on, vehicle};
 use super::path::Path;
 use super::roads::ROAD_STEP;
-use super::scene::*;
-use super::Rng;
+use super::types::*;
 use crate::data::{LightState, Pose2};
+use crate::rng::Rng;
 use glam::{Vec2, Vec3};
 use std::f32::consts::{FRAC_PI_2, PI};
 
@@ -18,7 +18,7 @@ pub fn ego_phase(rng: &mut Rng, steps: usize, h: f32, waiting: bool) -> Vec<Ligh
         Box::new(|_| LightState::Green)
     } else if r < 0.65 {
         let t_g = if waiting {
-            rng.range(super::WARM_UP_S + 0.5, (t_end - 2.0).max(3.0))
+            rng.range(WARM_UP_S + 0.5, (t_end - 2.0).max(3.0))
         } else {
             rng.range(1.0, (t_end - 1.0).max(1.5))
         };
