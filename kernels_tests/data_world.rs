@@ -886,7 +886,7 @@ fn ensure_dataset_generates_once() {
         writes.fetch_add(1, Ordering::Relaxed);
         assert_eq!(s.len(), 4);
         assert_eq!(s[0].cameras.len(), 4);
-        std::fs::write(p, b"").map_err(ntr::Error::Io)
+        std::fs::write(p, b"").map_err(ntr::Error::from)
     };
     let t0 = std::time::Instant::now();
     let root = gen::ensure_dataset_with(&dir, &sink).unwrap();

@@ -13,7 +13,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 fn err(path: &Path, what: impl std::fmt::Display) -> Error {
-    Error::Config(format!("checkpoint {}: {what}", path.display()))
+    Error::Checkpoint(format!("{}: {what}", path.display()))
 }
 
 /// Write `tensors` (unique names) and `metadata` to `path` atomically.
@@ -92,7 +92,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     };
     let name = path
         .file_name()
-        .ok_or_else(|| err(path, "not a file path"))?
+        .ok_or_else(|| Error::Io(format!("{}: not a file path", path.display())))?
         .to_string_lossy();
     let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
     let result = (|| -> std::io::Result<()> {
@@ -108,7 +108,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     })();
     result.map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
-        err(path, e)
+        Error::io(path)(e)
     })
 }
 
@@ -121,7 +121,7 @@ pub struct Checkpoint {
 
 impl Checkpoint {
     pub fn load(path: &Path) -> Result<Checkpoint> {
-        let bytes = std::fs::read(path).map_err(|e| err(path, e))?;
+        let bytes = std::fs::read(path).map_err(Error::io(path))?;
         let st = SafeTensors::deserialize(&bytes).map_err(|e| err(path, e))?;
         let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| err(path, e))?;
         let mut tensors = HashMap::new();

@@ -208,7 +208,7 @@ pub fn ablate(cfg: &Config, opts: &AblateOptions) -> Result<Ablation> {
     let mut per_seed = vec![];
     for run in trained {
         let ck = run.checkpoint.clone().ok_or_else(|| {
-            Error::Config(format!(
+            Error::Checkpoint(format!(
                 "ablate: {} has no checkpoint",
                 run.run_dir.display()
             ))
@@ -289,7 +289,7 @@ fn write_outputs(a: &Ablation, out: &Path) -> Result<Vec<PathBuf>> {
     write_atomic(&md, render(a).as_bytes())?;
     let json = out.join("ablation.json");
     let text = serde_json::to_string_pretty(a)
-        .map_err(|e| Error::Config(format!("ablation json: {e}")))?;
+        .map_err(|e| Error::Misuse(format!("ablation json: {e}")))?;
     write_atomic(&json, text.as_bytes())?;
     let mut files = vec![md, json];
     let several = a.rows.iter().any(|r| r.seeds > 1);

@@ -148,7 +148,7 @@ impl Graph {
         key_mask: Option<&Tensor>,
     ) -> Result<Var> {
         if qkv.requires_grad || queries.requires_grad {
-            return Err(crate::Error::Config(
+            return Err(crate::Error::Misuse(
                 "self_attention_packed_queries has no backward: use it on a graph without \
                  gradients"
                     .into(),

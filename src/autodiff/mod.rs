@@ -251,7 +251,7 @@ impl Graph {
             // a parameter missing from `params` would silently get no gradient
             let missing: Vec<String> = g.param_names.borrow()[declared..].to_vec();
             if !missing.is_empty() {
-                return Err(crate::Error::Config(format!(
+                return Err(crate::Error::Misuse(format!(
                     "checkpoint: the segment uses parameters not passed in `params`: {}",
                     missing.join(", ")
                 )));
@@ -358,17 +358,17 @@ impl Graph {
                 );
             }
             if y.graph != self.id {
-                return Err(crate::Error::Config(format!(
+                return Err(crate::Error::Misuse(format!(
                     "backward: var {} belongs to another graph",
                     y.id
                 )));
             }
         }
         if let Some(e) = self.foreign.borrow().as_ref() {
-            return Err(crate::Error::Config(format!("backward: {e}")));
+            return Err(crate::Error::Misuse(format!("backward: {e}")));
         }
         if self.consumed.replace(true) {
-            return Err(crate::Error::Config(
+            return Err(crate::Error::Misuse(
                 "backward: this graph's backward already ran (its tape is consumed); \
                  build a new graph"
                     .into(),

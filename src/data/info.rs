@@ -260,7 +260,7 @@ pub fn print(info: &DataInfo, args: &DataInfoArgs) {
 /// The subcommand: prints the summary; exit status 0 when usable, 1 otherwise.
 pub fn run(args: &DataInfoArgs) -> Result<i32> {
     if args.baselines {
-        return Err(crate::Error::Config(
+        return Err(crate::Error::Misuse(
             "data-info --baselines is run by the binary (eval::baselines)".into(),
         ));
     }

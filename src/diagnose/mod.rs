@@ -184,7 +184,7 @@ pub fn run(args: &DiagnoseArgs) -> Result<i32> {
         .out
         .clone()
         .unwrap_or_else(|| default_out(&args.on.checkpoint));
-    std::fs::create_dir_all(&out).map_err(|e| Error::Data(format!("{}: {e}", out.display())))?;
+    std::fs::create_dir_all(&out).map_err(Error::io(&out))?;
     let report = diagnose(
         &args.on.checkpoint,
         args.on.data.as_deref(),
@@ -195,7 +195,7 @@ pub fn run(args: &DiagnoseArgs) -> Result<i32> {
     )?;
     print!("{}", render(&report.tokens, report.scene_tokens));
     let json = serde_json::to_string_pretty(&report)
-        .map_err(|e| Error::Config(format!("diagnose report: {e}")))?;
+        .map_err(|e| Error::Misuse(format!("diagnose report: {e}")))?;
     let path = out.join("diagnose.json");
     crate::checkpoint::write_atomic(&path, json.as_bytes())?;
     println!(

@@ -567,7 +567,7 @@ pub fn run(args: &EvalArgs) -> Result<i32> {
     )?;
     print!("{}", render(&report));
     let json = serde_json::to_string_pretty(&report)
-        .map_err(|e| Error::Config(format!("eval report: {e}")))?;
+        .map_err(|e| Error::Misuse(format!("eval report: {e}")))?;
     crate::checkpoint::write_atomic(&args.out, json.as_bytes())?;
     println!("report: {}", args.out.display());
     Ok(0)

@@ -25,7 +25,7 @@ pub fn keep_threshold(p: f32) -> u32 {
 
 fn check_p(op: &'static str, p: f32) -> Result<()> {
     if !(0.0..1.0).contains(&p) {
-        return Err(Error::Config(format!("{op}: p = {p} must be in [0, 1)")));
+        return Err(Error::Misuse(format!("{op}: p = {p} must be in [0, 1)")));
     }
     Ok(())
 }

@@ -69,7 +69,7 @@ impl AdamW {
     ) -> Result<()> {
         const OP: &str = "AdamW::step";
         if t == 0 {
-            return Err(Error::Config(format!("{OP}: step t starts at 1, got 0")));
+            return Err(Error::Misuse(format!("{OP}: step t starts at 1, got 0")));
         }
         if let Some(s) = grad_scale {
             scalar_f32(OP, "grad_scale", s)?;
@@ -123,7 +123,7 @@ pub fn ema_update(teacher: &[&Tensor], online: &[&Tensor], mu: f32) -> Result<()
         );
     }
     if !(0.0..=1.0).contains(&mu) {
-        return Err(Error::Config(format!(
+        return Err(Error::Misuse(format!(
             "{OP}: mu must be in [0, 1], got {mu}"
         )));
     }
@@ -160,7 +160,7 @@ pub struct GradNorm {
 pub fn grad_norm(grads: &[&Tensor], max_norm: f32) -> Result<GradNorm> {
     const OP: &str = "grad_norm";
     if !(max_norm > 0.0 && max_norm.is_finite()) {
-        return Err(Error::Config(format!(
+        return Err(Error::Misuse(format!(
             "{OP}: max_norm must be positive, got {max_norm}"
         )));
     }

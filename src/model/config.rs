@@ -227,13 +227,13 @@ pub struct Config {
 }
 
 fn bad<T>(key: &str, why: impl std::fmt::Display) -> Result<T> {
-    Err(Error::Config(format!("config: {key}: {why}")))
+    Err(Error::Config(format!("{key}: {why}")))
 }
 
 impl Config {
     pub fn from_toml(text: &str, origin: &str) -> Result<Config> {
         let cfg: Config =
-            toml::from_str(text).map_err(|e| Error::Config(format!("config {origin}: {e}")))?;
+            toml::from_str(text).map_err(|e| Error::Config(format!("{origin}: {e}")))?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -246,7 +246,7 @@ impl Config {
         let path = Path::new(name_or_path);
         let text = std::fs::read_to_string(path).map_err(|e| {
             Error::Config(format!(
-                "config {}: {e} (presets: {})",
+                "{}: {e} (presets: {})",
                 path.display(),
                 PRESETS.map(|p| p.0).join(", ")
             ))

@@ -249,7 +249,7 @@ impl Model {
         let omega = match (reconstructs, omega) {
             (true, Some(o)) => Some(o),
             (true, None) => {
-                return Err(crate::Error::Config(format!(
+                return Err(crate::Error::Misuse(format!(
                     "model: arm {} needs Omega",
                     arm.name()
                 )))
@@ -264,7 +264,7 @@ impl Model {
         let targets_z = match (omega, &self.teacher) {
             (None, _) => None,
             (Some(_), None) => {
-                return Err(crate::Error::Config(format!(
+                return Err(crate::Error::Misuse(format!(
                     "model: arm {} needs a teacher; this model was built without one",
                     arm.name()
                 )))

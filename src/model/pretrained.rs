@@ -452,7 +452,7 @@ pub fn load_tensors(
                 msg += &format!("\n  {what} ({}): {}", list.len(), list.join(", "));
             }
         }
-        return Err(Error::Config(msg));
+        return Err(Error::Checkpoint(msg));
     }
     let mut out: Vec<Loaded> = Vec::new();
     for e in expected.iter().filter(|e| in_file(&e.name)) {
@@ -481,7 +481,7 @@ fn fold_and_resize(
             continue;
         }
         let t = find(out, token).ok_or_else(|| {
-            Error::Config(format!(
+            Error::Checkpoint(format!(
                 "pos_embed has a position for `{token}`, which the model does not load"
             ))
         })?;
@@ -509,7 +509,7 @@ pub fn write_f32_safetensors(
     tensors: &[Loaded],
     metadata: &HashMap<String, String>,
 ) -> Result<()> {
-    let bad = |m: String| Error::Config(format!("safetensors {}: {m}", path.display()));
+    let bad = |m: String| Error::Checkpoint(format!("safetensors {}: {m}", path.display()));
     let bytes: Vec<Vec<u8>> = tensors
         .iter()
         .map(|(_, d, _)| d.iter().flat_map(|v| v.to_le_bytes()).collect())
@@ -543,7 +543,7 @@ pub fn write_timm_backbone(
     seed: u64,
 ) -> Result<Vec<Loaded>> {
     if heads == 0 || !dim.is_multiple_of(heads) {
-        return Err(Error::Config(format!(
+        return Err(Error::Misuse(format!(
             "write_timm_backbone: heads {heads} do not divide dim {dim}"
         )));
     }

@@ -103,8 +103,7 @@ pub fn plan_log(
     for p in &plans {
         added.extend(topics::messages(p, &frame)?);
     }
-    let bytes = std::fs::read(input)
-        .map_err(|e| Error::Data(format!("{}: cannot read: {e}", input.display())))?;
+    let bytes = std::fs::read(input).map_err(Error::io(input))?;
     let copied = copy::copy_with(input, &bytes, &out, &topics::channels(), &added)?;
     bar.finish_and_clear();
     Ok(PlanSummary {

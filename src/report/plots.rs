@@ -22,8 +22,7 @@ pub const PALETTE: [RGBColor; 8] = [
 /// (step, value) of `key` on every line of a JSONL log that has both as numbers.
 /// A line that is not a JSON object is an error naming the file and line.
 pub fn read_series(path: &Path, key: &str) -> Result<Vec<(f64, f64)>> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| Error::Data(format!("{}: {e}", path.display())))?;
+    let text = std::fs::read_to_string(path).map_err(Error::io(path))?;
     let mut out = vec![];
     for (i, line) in text.lines().enumerate() {
         if line.trim().is_empty() {

@@ -108,7 +108,7 @@ impl Optimizer {
     /// that have a gradient; unpacked ones one per parameter that has one.
     pub fn step(&mut self, params: &[&Param], grads: &Gradients, lr: f32) -> Result<StepReport> {
         if params.len() != self.moments.len() {
-            return Err(Error::Config(format!(
+            return Err(Error::Misuse(format!(
                 "Optimizer::step: {} parameters for an optimizer made for {}",
                 params.len(),
                 self.moments.len()

@@ -257,12 +257,10 @@ pub fn pretrain(
     let params: Vec<&Param> = pt.params().into_iter().filter(|p| p.trainable).collect();
     let mut opt = Optimizer::new(&cfg.train, &params)?;
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir)
-            .map_err(|e| Error::Config(format!("{}: {e}", dir.display())))?;
+        std::fs::create_dir_all(dir).map_err(Error::io(dir))?;
     }
     let log_file = log_path(out);
-    let mut log = std::fs::File::create(&log_file)
-        .map_err(|e| Error::Config(format!("{}: {e}", log_file.display())))?;
+    let mut log = std::fs::File::create(&log_file).map_err(Error::io(&log_file))?;
     let bar = progress.then(|| crate::progress::bar(Some(steps as u64), "pretrain"));
     let mut means = MeanFractions::default();
     let (mut first_loss, mut last_loss) = (f32::NAN, f32::NAN);
@@ -281,7 +279,7 @@ pub fn pretrain(
             let hb = hb?;
             any = true;
             if hb.mask_valid.iter().all(|&v| v == 0.0) {
-                return Err(Error::Config(format!(
+                return Err(Error::Data(format!(
                     "pretrain: the data under {} has no semantic masks (scene {}); the per-patch target needs them",
                     root.display(),
                     hb.samples[0].scene
@@ -317,7 +315,7 @@ pub fn pretrain(
                 json!({"kind": "train", "step": step, "epoch": epoch, "loss": l, "lr": lr,
                        "grad_norm": gn, "samples": hb.batch, "step_ms": step_ms})
             )
-            .map_err(Error::Io)?;
+            .map_err(Error::io(&log_file))?;
             if let Some(b) = &bar {
                 let rate = samples as f64 / started.elapsed().as_secs_f64();
                 b.set_position(step as u64);
@@ -342,7 +340,7 @@ pub fn pretrain(
                 "{}",
                 json!({"kind": "val", "step": step, "loss": o, "baseline_loss": b})
             )
-            .map_err(Error::Io)?;
+            .map_err(Error::io(&log_file))?;
             (Some(o), Some(b))
         }
         _ => (None, None),

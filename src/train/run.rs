@@ -167,8 +167,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
     let arm = cfg.train.arm;
     let total = cfg.train.steps;
     let ck_dir = run_dir.join("checkpoints");
-    std::fs::create_dir_all(run_dir)
-        .map_err(|e| Error::Config(format!("{}: {e}", run_dir.display())))?;
+    std::fs::create_dir_all(run_dir).map_err(Error::io(run_dir))?;
     let model = Model::new(&cfg.model, arm, cfg.train.seed)?;
     super::backbone::load_configured(&cfg.model, &model)?;
     let mut opt = Optimizer::new(&cfg.train, &model.trainable())?;
@@ -193,16 +192,17 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
             eprintln!("ntr: resuming {} at step {step}", path.display());
         }
     }
-    std::fs::write(run_dir.join("config.toml"), cfg.to_toml())
-        .map_err(|e| Error::Config(format!("{}: {e}", run_dir.display())))?;
+    let config_file = run_dir.join("config.toml");
+    std::fs::write(&config_file, cfg.to_toml()).map_err(Error::io(&config_file))?;
     let root = data_root(cfg, opts.data.as_deref())?;
     let train_loader = loader(cfg, &root, "train", cfg.train.batch_size, true)?;
     let val_loader = loader(cfg, &root, "val", cfg.train.batch_size, false).ok();
+    let log_file = run_dir.join("log.jsonl");
     let mut log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
-        .open(run_dir.join("log.jsonl"))
-        .map_err(|e| Error::Config(format!("{}: {e}", run_dir.display())))?;
+        .open(&log_file)
+        .map_err(Error::io(&log_file))?;
     let bar = opts.progress.then(|| progress_bar(total, step));
     let scalars = StepScalars::new()?;
     let save = |step: usize, pos: (usize, usize), opt: &Optimizer| -> Result<PathBuf> {
@@ -300,7 +300,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
             for (n, a) in SUBSCORES.iter().zip(&pl.auc) {
                 line[format!("auc_{n}")] = json!(a);
             }
-            writeln!(log, "{line}").map_err(Error::Io)?;
+            writeln!(log, "{line}").map_err(Error::io(&log_file))?;
             if let Some(b) = &bar {
                 let rate = done_here as f64 * hb.batch as f64 / started.elapsed().as_secs_f64();
                 b.set_position(step as u64);
@@ -313,7 +313,8 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
             if cfg.train.val_every > 0 && step % cfg.train.val_every == 0 {
                 if let Some(vl) = &val_loader {
                     let v = super::validate::validate(&model, vl, cfg.train.val_samples)?;
-                    writeln!(log, "{}", super::validate::log_line(&v, step)).map_err(Error::Io)?;
+                    writeln!(log, "{}", super::validate::log_line(&v, step))
+                        .map_err(Error::io(&log_file))?;
                 }
             }
             if cfg.train.checkpoint_every > 0

@@ -78,7 +78,7 @@ pub fn save(
     keep: usize,
     extra: &[(&str, String)],
 ) -> Result<PathBuf> {
-    std::fs::create_dir_all(dir).map_err(|e| Error::Config(format!("{}: {e}", dir.display())))?;
+    std::fs::create_dir_all(dir).map_err(Error::io(dir))?;
     let mut tensors: Vec<(String, &Tensor)> = Vec::new();
     for p in model.params() {
         tensors.push((format!("online.{}", p.name), &p.value));
@@ -114,8 +114,8 @@ pub fn config_of(ck: &Checkpoint) -> Result<Config> {
     let origin = ck.path.display().to_string();
     match (ck.metadata.get("format"), ck.metadata.get("config")) {
         (Some(f), Some(c)) if f == FORMAT => Config::from_toml(c, &origin),
-        _ => Err(Error::Config(format!(
-            "checkpoint {origin}: not an ntr training checkpoint (no `{FORMAT}` metadata)"
+        _ => Err(Error::Checkpoint(format!(
+            "{origin}: not an ntr training checkpoint (no `{FORMAT}` metadata)"
         ))),
     }
 }
@@ -126,7 +126,7 @@ pub fn load(ck: &Checkpoint, model: &Model, opt: &mut Optimizer) -> Result<usize
         ck.metadata
             .get(k)
             .and_then(|v| v.parse().ok())
-            .ok_or_else(|| Error::Config(format!("checkpoint {}: no `{k}`", ck.path.display())))
+            .ok_or_else(|| Error::Checkpoint(format!("{}: no `{k}`", ck.path.display())))
     };
     for p in model.params() {
         ck.load_into(&format!("online.{}", p.name), &p.value)?;

@@ -134,8 +134,8 @@ pub fn generate_dataset(
 ) -> Result<DatasetSummary> {
     let t0 = std::time::Instant::now();
     for split in SPLITS {
-        std::fs::create_dir_all(root.join(split))
-            .map_err(|e| Error::Data(format!("{}: {e}", root.join(split).display())))?;
+        let dir = root.join(split);
+        std::fs::create_dir_all(&dir).map_err(Error::io(&dir))?;
     }
     let threads = if threads == 0 {
         std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -221,9 +221,9 @@ pub fn generate_dataset(
             "sample_interval": cfg.sample_interval, "hfov_deg": cfg.hfov_deg,
         },
     });
-    let text = serde_json::to_string_pretty(&manifest).map_err(|e| Error::Data(e.to_string()))?;
-    std::fs::write(root.join("dataset.json"), text)
-        .map_err(|e| Error::Data(format!("{}: {e}", root.join("dataset.json").display())))?;
+    let text = serde_json::to_string_pretty(&manifest).map_err(|e| Error::Misuse(e.to_string()))?;
+    let manifest_file = root.join("dataset.json");
+    std::fs::write(&manifest_file, text).map_err(Error::io(&manifest_file))?;
     Ok(summary)
 }
 

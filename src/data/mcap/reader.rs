@@ -138,10 +138,8 @@ pub fn mcap_files(path: &Path) -> Result<Vec<PathBuf>> {
 
 /// Every `.mcap` below `dir` (a dataset root holds train/val/test subdirectories).
 fn collect_mcap(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
-    for e in std::fs::read_dir(dir).map_err(|e| data_err(format!("{}: {e}", dir.display())))? {
-        let p = e
-            .map_err(|e| data_err(format!("{}: {e}", dir.display())))?
-            .path();
+    for e in std::fs::read_dir(dir).map_err(Error::io(dir))? {
+        let p = e.map_err(Error::io(dir))?.path();
         if p.is_dir() {
             collect_mcap(&p, out)?;
         } else if p.extension().is_some_and(|x| x == "mcap") {

@@ -6,7 +6,7 @@ use super::msgs::{self, EgoStateMsg, ExtrinsicsMsg, GeometryMsg, RatersMsg, Traj
 use super::viz::{self, yaw_quat};
 use super::{data_err, topic};
 use crate::data::sample::*;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use foxglove::messages as fm;
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -76,8 +76,7 @@ pub(crate) fn mcap_options(opts: &WriterOptions, profile: &str) -> mcap::WriteOp
 
 impl SampleWriter {
     pub fn create(path: &Path, opts: &WriterOptions) -> Result<Self> {
-        let file = File::create(path)
-            .map_err(|e| data_err(format!("{}: cannot create: {e}", path.display())))?;
+        let file = File::create(path).map_err(Error::io(path))?;
         let mcap = mcap_options(opts, "ntr")
             .create(BufWriter::new(file))
             .map_err(|e| data_err(format!("{}: {e}", path.display())))?;
