@@ -151,6 +151,27 @@ fn eval_scores_model_baseline_and_expert() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// One check for every command that feeds samples to a model (train, eval, diagnose, plan):
+/// a data error that names the sample and the config keys that differ.
+#[test]
+fn samples_that_do_not_fit_the_config_name_the_keys() {
+    let s = &scene()[0];
+    let fits = tiny();
+    fits.check_fits(s, "here").unwrap();
+    let other_cameras = ModelConfig {
+        cameras: vec!["front".into(), "back".into()],
+        ..tiny()
+    };
+    let e = other_cameras.check_fits(s, "here").unwrap_err().to_string();
+    assert!(
+        e.starts_with("data: here: sample synth-") && e.contains("model.cameras"),
+        "{e}"
+    );
+    let other_horizon = ModelConfig { poses: 8, ..tiny() };
+    let e = other_horizon.check_fits(s, "here").unwrap_err().to_string();
+    assert!(e.contains("6 poses") && e.contains("model.poses 8"), "{e}");
+}
+
 #[test]
 fn eval_errors_name_what_is_wrong() {
     ntr::device::gpu();

@@ -11,7 +11,7 @@ pub use attention::{scene_attention, SceneAttention};
 pub use tokens::{render, TokenReport};
 
 use crate::autodiff::Graph;
-use crate::eval::{check_fits, from_flat, open, Opened};
+use crate::eval::{from_flat, open, Opened};
 use crate::model::planner::selection_scores;
 use crate::{Error, Result};
 use serde::Serialize;
@@ -108,7 +108,7 @@ pub fn diagnose(
         }
         let hb = hb?;
         for s in &hb.samples {
-            check_fits(s, &cfg, &origin)?;
+            cfg.model.check_fits(s, &origin)?;
         }
         let take = (limit - n).min(hb.samples.len());
         let draw = want.saturating_sub(n).min(take);

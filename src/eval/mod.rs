@@ -456,31 +456,6 @@ impl Evaluation {
     }
 }
 
-/// A sample the model cannot be scored on, named with what differs from the config.
-pub(crate) fn check_fits(s: &Sample, cfg: &Config, origin: &str) -> Result<()> {
-    let m = &cfg.model;
-    let cams: Vec<&str> = s.cameras.iter().map(|c| c.calib.name.as_str()).collect();
-    let differs = |what: String| {
-        Err(Error::Data(format!(
-            "{origin}: sample {} at {} ns does not fit the checkpoint's config: {what}",
-            s.scene, s.timestamp_ns
-        )))
-    };
-    if cams.len() != m.views() {
-        return differs(format!("cameras {cams:?}, config has {:?}", m.cameras));
-    }
-    if s.expert.poses.len() != m.poses || (s.expert.dt - m.pose_dt).abs() > 1e-4 {
-        return differs(format!(
-            "expert horizon {} poses at {} s, config has {} at {} s",
-            s.expert.poses.len(),
-            s.expert.dt,
-            m.poses,
-            m.pose_dt
-        ));
-    }
-    Ok(())
-}
-
 /// The training checkpoint's config and its planner-only model with the checkpoint's weights.
 pub fn load_planner(ck_path: &Path) -> Result<(Config, Model)> {
     let ck = Checkpoint::load(ck_path)?;
@@ -538,7 +513,7 @@ pub fn evaluate(
     for hb in loader.epoch(0) {
         let hb = hb?;
         for s in &hb.samples {
-            check_fits(s, &cfg, &origin)?;
+            cfg.model.check_fits(s, &origin)?;
         }
         ev.add(&model, &hb)?;
         if max_samples.is_some_and(|m| ev.samples >= m) {

@@ -2,7 +2,7 @@
 //! sections. Defaults are the spec's (docs/model.md#presets: DINOv2 ViT-S/14-reg4 + DrivoR);
 //! presets live in `assets/configs/`. Unknown keys and impossible values are errors that
 //! name the key.
-use crate::data::sample::CATEGORIES;
+use crate::data::sample::{Sample, CATEGORIES};
 use crate::error::Error;
 use crate::Result;
 use serde::{Deserialize, Serialize};
@@ -283,6 +283,34 @@ impl Config {
 }
 
 impl ModelConfig {
+    /// A sample this model cannot take, named (`origin`, scene, log time) with what differs
+    /// from the config: its cameras (names, in order) or its expert horizon (poses, spacing).
+    pub fn check_fits(&self, s: &Sample, origin: &str) -> Result<()> {
+        let cams: Vec<&str> = s.cameras.iter().map(|c| c.calib.name.as_str()).collect();
+        let differs = |what: String| {
+            Err(Error::Data(format!(
+                "{origin}: sample {} at {} ns does not fit the model's config: {what}",
+                s.scene, s.timestamp_ns
+            )))
+        };
+        if cams != self.cameras.iter().map(String::as_str).collect::<Vec<_>>() {
+            return differs(format!(
+                "cameras {cams:?}, model.cameras {:?}",
+                self.cameras
+            ));
+        }
+        if s.expert.poses.len() != self.poses || (s.expert.dt - self.pose_dt).abs() > 1e-4 {
+            return differs(format!(
+                "expert horizon {} poses at {} s, model.poses {} at model.pose_dt {} s",
+                s.expert.poses.len(),
+                s.expert.dt,
+                self.poses,
+                self.pose_dt
+            ));
+        }
+        Ok(())
+    }
+
     pub fn views(&self) -> usize {
         self.cameras.len()
     }

@@ -10,7 +10,7 @@ pub use infer::SamplePlan;
 
 use crate::data::loader::make_batch;
 use crate::data::mcap::{open_samples, PoseFrame};
-use crate::eval::{check_fits, load_planner};
+use crate::eval::load_planner;
 use crate::train::data;
 use crate::{Error, Result};
 use std::path::{Path, PathBuf};
@@ -61,7 +61,7 @@ pub fn plan_samples(
     let mut samples = stream.by_ref().peekable();
     while let Some(s) = samples.next() {
         let s = s?;
-        check_fits(&s, &cfg, &origin)?;
+        cfg.model.check_fits(&s, &origin)?;
         pending.push(Arc::new(s));
         if pending.len() == lc.batch_size || samples.peek().is_none() {
             let hb = make_batch(std::mem::take(&mut pending), &lc)?;

@@ -84,36 +84,14 @@ pub fn latest_checkpoint(run_dir: &Path) -> Option<PathBuf> {
     state::newest_loadable(&run_dir.join("checkpoints"))
 }
 
-/// Check the data against the config before the first step.
-fn check_fits(cfg: &Config, hb: &HostBatch, arm: Arm) -> Result<()> {
-    let m = &cfg.model;
+/// Check the first batch against the config before the first step: the samples' cameras and
+/// horizon, and the masks the arm needs.
+fn check_first_batch(cfg: &Config, hb: &HostBatch, arm: Arm, origin: &str) -> Result<()> {
     let first = &hb.samples[0];
-    let names: Vec<&str> = first
-        .cameras
-        .iter()
-        .map(|c| c.calib.name.as_str())
-        .collect();
-    if names != m.cameras.iter().map(String::as_str).collect::<Vec<_>>() {
-        return Err(Error::Config(format!(
-            "config model.cameras {:?} do not match the data's cameras {:?} (scene {})",
-            m.cameras, names, first.scene
-        )));
-    }
-    if hb.horizon != m.poses {
-        return Err(Error::Config(format!(
-            "config model.poses = {} but the data's expert trajectories have {} poses",
-            m.poses, hb.horizon
-        )));
-    }
-    if (first.expert.dt - m.pose_dt).abs() > 1e-4 {
-        return Err(Error::Config(format!(
-            "config model.pose_dt = {} but the data's poses are {} s apart",
-            m.pose_dt, first.expert.dt
-        )));
-    }
+    cfg.model.check_fits(first, origin)?;
     if arm.semantic() && hb.mask_valid.iter().all(|&v| v == 0.0) {
-        return Err(Error::Config(format!(
-            "arm {} needs semantic masks; the data (scene {}) has none on any camera",
+        return Err(Error::Data(format!(
+            "{origin}: arm {} needs semantic masks; the data (scene {}) has none on any camera",
             arm.name(),
             first.scene
         )));
@@ -195,6 +173,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
     let config_file = run_dir.join("config.toml");
     std::fs::write(&config_file, cfg.to_toml()).map_err(Error::io(&config_file))?;
     let root = data_root(cfg, opts.data.as_deref())?;
+    let origin = format!("{} (train)", root.display());
     let train_loader = loader(cfg, &root, "train", cfg.train.batch_size, true)?;
     let val_loader = loader(cfg, &root, "val", cfg.train.batch_size, false).ok();
     let log_file = run_dir.join("log.jsonl");
@@ -254,7 +233,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
             let mut hb = hb?;
             index += 1;
             if !checked {
-                check_fits(cfg, &hb, arm)?;
+                check_first_batch(cfg, &hb, arm, &origin)?;
                 checked = true;
             }
             if opts.inject_nan_at == Some(step) {
