@@ -337,7 +337,8 @@ fn epoch_rng(seed: u64, epoch: usize) -> Rng {
     Rng::new(seed ^ (epoch as u64).wrapping_mul(0xD1B5_4A32_D192_ED03))
 }
 
-enum Source {
+/// Where a loader's samples come from: held in memory, or read from MCAP files each epoch.
+enum SampleSource {
     Memory(Arc<Vec<Arc<Sample>>>),
     Mcap {
         files: Vec<PathBuf>,
@@ -346,7 +347,7 @@ enum Source {
 }
 
 pub struct Loader {
-    source: Source,
+    source: SampleSource,
     cfg: LoaderConfig,
 }
 
@@ -358,7 +359,7 @@ impl Loader {
             return Err(Error::Data("loader: no samples".into()));
         }
         Ok(Loader {
-            source: Source::Memory(Arc::new(samples.into_iter().map(Arc::new).collect())),
+            source: SampleSource::Memory(Arc::new(samples.into_iter().map(Arc::new).collect())),
             cfg: cfg.clone(),
         })
     }
@@ -368,7 +369,7 @@ impl Loader {
         cfg.validate()?;
         let files = mcap_files(path)?;
         Ok(Loader {
-            source: Source::Mcap {
+            source: SampleSource::Mcap {
                 files,
                 opts: opts.clone(),
             },
@@ -383,12 +384,12 @@ impl Loader {
     /// Batches per epoch, when known without reading (in-memory sources).
     pub fn batches_per_epoch(&self) -> Option<usize> {
         match &self.source {
-            Source::Memory(s) => Some(if self.cfg.drop_last {
+            SampleSource::Memory(s) => Some(if self.cfg.drop_last {
                 s.len() / self.cfg.batch_size
             } else {
                 s.len().div_ceil(self.cfg.batch_size)
             }),
-            Source::Mcap { .. } => None,
+            SampleSource::Mcap { .. } => None,
         }
     }
 
@@ -398,8 +399,8 @@ impl Loader {
         let cfg = self.cfg.clone();
         let mut rng = epoch_rng(cfg.seed, epoch);
         let source = match &self.source {
-            Source::Memory(s) => Source::Memory(s.clone()),
-            Source::Mcap { files, opts } => Source::Mcap {
+            SampleSource::Memory(s) => SampleSource::Memory(s.clone()),
+            SampleSource::Mcap { files, opts } => SampleSource::Mcap {
                 files: files.clone(),
                 opts: opts.clone(),
             },
@@ -415,7 +416,7 @@ impl Loader {
                 tx.send(make_batch(std::mem::take(pending), &cfg)).is_ok()
             };
             match source {
-                Source::Memory(all) => {
+                SampleSource::Memory(all) => {
                     let mut order: Vec<usize> = (0..all.len()).collect();
                     if cfg.shuffle {
                         rng.shuffle(&mut order);
@@ -426,7 +427,7 @@ impl Loader {
                         }
                     }
                 }
-                Source::Mcap { mut files, opts } => {
+                SampleSource::Mcap { mut files, opts } => {
                     if cfg.shuffle {
                         rng.shuffle(&mut files);
                     }

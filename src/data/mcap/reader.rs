@@ -13,7 +13,7 @@
 //! only once the poses reach `horizon * dt` past it.
 use super::codec;
 use super::msgs::{EgoStateMsg, ExtrinsicsMsg, GeometryMsg, RatersMsg, TrajectoryMsg};
-use super::source::{self, Source, SourceError};
+use super::source::{self, MessageSource, SourceError};
 use super::{data_err, topic};
 use crate::data::sample::*;
 use crate::error::{Error, Result};
@@ -391,7 +391,7 @@ impl PoseTrack {
 
 struct FileReader {
     path: PathBuf,
-    source: Source,
+    source: MessageSource,
     roles: HashMap<u16, (Role, String)>,
     group: Option<Group>,
     pending: VecDeque<Pending>,
@@ -456,7 +456,7 @@ impl FileReader {
                 path.display()
             )));
         }
-        let (source, fallback) = Source::open(path).map_err(cannot)?;
+        let (source, fallback) = MessageSource::open(path).map_err(cannot)?;
         if let Some(why) = fallback {
             let w = format!(
                 "{}: {why}; reading in file order (messages out of log-time order are dropped)",

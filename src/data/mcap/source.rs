@@ -35,7 +35,8 @@ pub struct SourceError {
     pub chunk: Option<ChunkInfo>,
 }
 
-pub enum Source {
+/// One file's messages: through its chunk indexes in log-time order, or in file order.
+pub enum MessageSource {
     /// File order; with the summary when it is intact but has no chunk indexes.
     Linear(
         Box<mcap::io::MessageReader<BufReader<File>>>,
@@ -239,11 +240,11 @@ impl mcap::sans_io::decompressor::Decompressor for CrcDecompressor {
     }
 }
 
-impl Source {
+impl MessageSource {
     /// The indexed source when the summary allows it, else file order; the `String` says why
     /// the file is read in file order.
-    pub fn open(path: &Path) -> std::io::Result<(Source, Option<String>)> {
-        let linear = |why: String, summary| -> std::io::Result<(Source, Option<String>)> {
+    pub fn open(path: &Path) -> std::io::Result<(MessageSource, Option<String>)> {
+        let linear = |why: String, summary| -> std::io::Result<(MessageSource, Option<String>)> {
             let options = mcap::sans_io::LinearReaderOptions::default()
                 .with_prevalidate_chunk_crcs(true)
                 .with_validate_data_section_crc(true)
@@ -252,7 +253,7 @@ impl Source {
                 .with_skip_end_magic(true);
             let src = BufReader::with_capacity(1 << 20, File::open(path)?);
             let msgs = mcap::io::MessageReader::new_with_options(src, options);
-            Ok((Source::Linear(Box::new(msgs), summary), Some(why)))
+            Ok((MessageSource::Linear(Box::new(msgs), summary), Some(why)))
         };
         let (summary, chunks) = match checked_summary(path) {
             Ok(s) => s,
@@ -291,24 +292,24 @@ impl Source {
             buf: Vec::new(),
             crc,
         };
-        Ok((Source::Indexed(Box::new(indexed)), None))
+        Ok((MessageSource::Indexed(Box::new(indexed)), None))
     }
 
     /// The summary's channels, when the file has an intact summary.
     pub fn channels(&self) -> Option<impl Iterator<Item = &mcap::Channel<'static>>> {
         let summary = match self {
-            Source::Indexed(x) => Some(&x.summary),
-            Source::Linear(_, s) => s.as_deref(),
+            MessageSource::Indexed(x) => Some(&x.summary),
+            MessageSource::Linear(_, s) => s.as_deref(),
         };
         summary.map(|s| s.channels.values().map(|c| c.as_ref()))
     }
 
     pub fn next_message(&mut self) -> Option<Result<Message<'static>, SourceError>> {
         match self {
-            Source::Linear(m, _) => m
+            MessageSource::Linear(m, _) => m
                 .next()
                 .map(|r| r.map_err(|err| SourceError { err, chunk: None })),
-            Source::Indexed(x) => x.next_message(),
+            MessageSource::Indexed(x) => x.next_message(),
         }
     }
 }
