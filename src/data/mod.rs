@@ -1,5 +1,5 @@
 //! Driving data: the sample type, MCAP reading and writing, `data-info` and the loader
-//! (the synthetic world that generates it is `crate::world`).
+//! (the synthetic world that generates it is `src/world/`, a layer above).
 pub mod sample;
 pub use sample::*;
 pub mod info;
