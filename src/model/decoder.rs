@@ -4,7 +4,7 @@
 //! (`in_proj_weight` (3E, E) = [Wq; Wk; Wv], `in_proj_bias`, `out_proj`). In training,
 //! dropout on the attention outputs and the MLP output and drop-path on each residual branch.
 use crate::autodiff::{DropSeed, Graph, Param, Var};
-use crate::nn::{Init, LayerNorm, Linear, Mlp, Module};
+use crate::nn::{Activation, Init, LayerNorm, Linear, Mlp, Module};
 use crate::rng::Rng;
 use crate::Result;
 
@@ -108,7 +108,14 @@ impl DecoderBlock {
             cross_attn_norm_kv: ln("cross_attn_norm_kv"),
             cross_attn: Mha::new(&format!("{name}.cross_attn"), e, heads, rng),
             mlp_norm: ln("mlp_norm"),
-            mlp: Mlp::new(&format!("{name}.mlp"), e, hidden, e, rng, true),
+            mlp: Mlp::new(
+                &format!("{name}.mlp"),
+                ["fc1", "fc2"],
+                [e, hidden, e],
+                Activation::Gelu,
+                rng,
+                true,
+            ),
         }
     }
 

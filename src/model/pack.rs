@@ -7,7 +7,7 @@
 //! A parameter a visitor here misses stays in its own buffer, and the optimizer then falls
 //! back to one dispatch per tensor: the numbers are the same either way.
 use super::decoder::{DecoderBlock, Mha};
-use super::planner::{Head, Planner};
+use super::planner::Planner;
 use super::Model;
 use crate::autodiff::Param;
 use crate::nn::{LayerNorm, Linear, Mlp, Module};
@@ -54,11 +54,6 @@ fn block(b: &mut DecoderBlock, f: Visit) {
     mlp(&mut b.mlp, f);
 }
 
-fn head(h: &mut Head, f: Visit) {
-    linear(&mut h.lin0, f);
-    linear(&mut h.lin1, f);
-}
-
 fn planner(p: &mut Planner, f: Visit) {
     linear(&mut p.neck, f);
     linear(&mut p.ego, f);
@@ -67,14 +62,14 @@ fn planner(p: &mut Planner, f: Visit) {
         block(b, f);
     }
     for h in &mut p.traj_head {
-        head(h, f);
+        mlp(h, f);
     }
-    head(&mut p.score_embed, f);
+    mlp(&mut p.score_embed, f);
     for b in &mut p.score_dec {
         block(b, f);
     }
     for h in &mut p.score_head {
-        head(h, f);
+        mlp(h, f);
     }
 }
 

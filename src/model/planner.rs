@@ -3,7 +3,7 @@
 use super::config::ModelConfig;
 use super::decoder::{DecoderBlock, Regularisation};
 use crate::autodiff::{DropSeed, Graph, Param, Var};
-use crate::nn::{Init, Linear, Module};
+use crate::nn::{Activation, Init, Linear, Mlp, Module};
 use crate::rng::Rng;
 use crate::tensor::Tensor;
 use crate::Result;
@@ -13,45 +13,16 @@ use std::collections::HashMap;
 /// Sub-score names in the model's order (logits and targets).
 pub const SUBSCORES: [&str; 6] = ["nc", "dac", "ddc", "ttc", "ep", "c"];
 
-/// lin0 -> ReLU -> lin1.
-#[derive(Clone)]
-pub struct Head {
-    pub lin0: Linear,
-    pub lin1: Linear,
-}
-
-impl Head {
-    pub fn new(name: &str, inp: usize, hidden: usize, out: usize, rng: &Rng) -> Head {
-        Head {
-            lin0: Linear::new(&format!("{name}.lin0"), inp, hidden, true, rng, true),
-            lin1: Linear::new(&format!("{name}.lin1"), hidden, out, true, rng, true),
-        }
-    }
-    pub fn forward(&self, g: &Graph, x: &Var) -> Result<Var> {
-        let h = self.lin0.forward(g, x)?;
-        let h = g.relu(&h)?;
-        self.lin1.forward(g, &h)
-    }
-}
-
-impl Module for Head {
-    fn params(&self) -> Vec<&Param> {
-        let mut p = self.lin0.params();
-        p.extend(self.lin1.params());
-        p
-    }
-}
-
 #[derive(Clone)]
 pub struct Planner {
     pub neck: Linear,
     pub ego: Linear,
     pub traj_query: Param,
     pub traj_dec: Vec<DecoderBlock>,
-    pub traj_head: Vec<Head>,
-    pub score_embed: Head,
+    pub traj_head: Vec<Mlp>,
+    pub score_embed: Mlp,
     pub score_dec: Vec<DecoderBlock>,
-    pub score_head: Vec<Head>,
+    pub score_head: Vec<Mlp>,
     pub proposals: usize,
     pub poses: usize,
     pub views: usize,
@@ -75,6 +46,17 @@ impl Planner {
         let block = |name: String| {
             DecoderBlock::new(&name, dp, cfg.planner_heads, cfg.planner_mlp, 1e-5, rng)
         };
+        // DrivoR's heads: lin0 -> ReLU -> lin1.
+        let head = |name: String, inp: usize, out: usize| {
+            Mlp::new(
+                &name,
+                ["lin0", "lin1"],
+                [inp, hid, out],
+                Activation::Relu,
+                rng,
+                true,
+            )
+        };
         Planner {
             neck: Linear::new("neck", cfg.dim, dp, true, rng, true),
             ego: Linear::new("ego", 11, dp, true, rng, true),
@@ -89,15 +71,15 @@ impl Planner {
                 .map(|i| block(format!("traj_dec.layers.{i}")))
                 .collect(),
             traj_head: (0..=cfg.dec_layers)
-                .map(|l| Head::new(&format!("traj_head.{l}"), dp, hid, t3, rng))
+                .map(|l| head(format!("traj_head.{l}"), dp, t3))
                 .collect(),
-            score_embed: Head::new("score_embed", t3, hid, dp, rng),
+            score_embed: head("score_embed".into(), t3, dp),
             score_dec: (0..cfg.scorer_layers)
                 .map(|i| block(format!("score_dec.layers.{i}")))
                 .collect(),
             score_head: SUBSCORES
                 .iter()
-                .map(|k| Head::new(&format!("score_head.{k}"), dp, hid, 1, rng))
+                .map(|k| head(format!("score_head.{k}"), dp, 1))
                 .collect(),
             proposals: cfg.proposals,
             poses: cfg.poses,

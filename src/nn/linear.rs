@@ -115,30 +115,47 @@ impl Module for LayerNorm {
     }
 }
 
-/// fc1 -> GELU -> fc2 (timm's `mlp.fc1`, `mlp.fc2`).
+/// The nonlinearity between an `Mlp`'s two layers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Activation {
+    Gelu,
+    Relu,
+}
+
+/// fc1 -> activation -> fc2.
 #[derive(Clone)]
 pub struct Mlp {
     pub fc1: Linear,
     pub fc2: Linear,
+    pub act: Activation,
 }
 
 impl Mlp {
+    /// `layers` names the two layers under `name` (timm's `fc1`, `fc2`; DrivoR's heads `lin0`,
+    /// `lin1`): the names of their parameters, which also seed their init. `dims` is
+    /// [input, hidden, output].
     pub fn new(
         name: &str,
-        d: usize,
-        hidden: usize,
-        out: usize,
+        layers: [&str; 2],
+        dims: [usize; 3],
+        act: Activation,
         rng: &Rng,
         trainable: bool,
     ) -> Self {
+        let [d, hidden, out] = dims;
+        let [first, second] = layers.map(|l| format!("{name}.{l}"));
         Mlp {
-            fc1: Linear::new(&format!("{name}.fc1"), d, hidden, true, rng, trainable),
-            fc2: Linear::new(&format!("{name}.fc2"), hidden, out, true, rng, trainable),
+            fc1: Linear::new(&first, d, hidden, true, rng, trainable),
+            fc2: Linear::new(&second, hidden, out, true, rng, trainable),
+            act,
         }
     }
     pub fn forward(&self, g: &Graph, x: &Var) -> Result<Var> {
         let h = self.fc1.forward(g, x)?;
-        let h = g.gelu(&h)?;
+        let h = match self.act {
+            Activation::Gelu => g.gelu(&h)?,
+            Activation::Relu => g.relu(&h)?,
+        };
         self.fc2.forward(g, &h)
     }
 }

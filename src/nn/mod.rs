@@ -5,7 +5,7 @@ mod linear;
 pub mod vit;
 
 pub use init::Init;
-pub use linear::{LayerNorm, Linear, Lora, Mlp};
+pub use linear::{Activation, LayerNorm, Linear, Lora, Mlp};
 
 use crate::autodiff::Param;
 

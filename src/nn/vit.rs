@@ -3,7 +3,7 @@
 //!
 //! Token order per camera: [scene x N_s, CLS, registers, patches]; the positional embedding is
 //! added to the patches only (timm `no_embed_class`), scene tokens get none.
-use super::{Init, LayerNorm, Linear, Mlp, Module};
+use super::{Activation, Init, LayerNorm, Linear, Mlp, Module};
 use crate::autodiff::{DropSeed, Graph, LinearVars, Param, Var};
 use crate::rng::Rng;
 use crate::tensor::Tensor;
@@ -69,7 +69,14 @@ impl Block {
                 t,
             ),
             norm2: LayerNorm::new(&format!("{name}.norm2"), d, cfg.ln_eps, rng, t),
-            mlp: Mlp::new(&format!("{name}.mlp"), d, cfg.mlp_hidden, d, rng, t),
+            mlp: Mlp::new(
+                &format!("{name}.mlp"),
+                ["fc1", "fc2"],
+                [d, cfg.mlp_hidden, d],
+                Activation::Gelu,
+                rng,
+                t,
+            ),
             ls2: Init::Constant(cfg.layerscale_init).param(
                 &format!("{name}.ls2.gamma"),
                 &[d],
