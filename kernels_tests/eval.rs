@@ -5,11 +5,11 @@
 //! (not a training checkpoint, a config that does not fit the data, an empty split) are
 //! errors that name what is wrong.
 mod common;
-use ntr::data::world::{self, WorldConfig};
-use ntr::data::{gen, Sample};
+use ntr::data::Sample;
 use ntr::eval::{evaluate, render, CheckpointSplit, EvalArgs, EvalReport};
 use ntr::model::{Arm, Config, Model, ModelConfig};
 use ntr::train::{optimizer::Optimizer, state};
+use ntr::world::{self, gen, WorldConfig};
 use std::path::{Path, PathBuf};
 
 /// 2 cameras, 6 poses at 0.5 s (3 s: RFS at its first horizon only).
@@ -167,6 +167,27 @@ fn eval_scores_model_baseline_and_expert() {
         "{err}"
     );
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// One check for every command that feeds samples to a model (train, eval, diagnose, plan):
+/// a data error that names the sample and the config keys that differ.
+#[test]
+fn samples_that_do_not_fit_the_config_name_the_keys() {
+    let s = &scene()[0];
+    let fits = tiny();
+    fits.check_fits(s, "here").unwrap();
+    let other_cameras = ModelConfig {
+        cameras: vec!["front".into(), "back".into()],
+        ..tiny()
+    };
+    let e = other_cameras.check_fits(s, "here").unwrap_err().to_string();
+    assert!(
+        e.starts_with("data: here: sample synth-") && e.contains("model.cameras"),
+        "{e}"
+    );
+    let other_horizon = ModelConfig { poses: 8, ..tiny() };
+    let e = other_horizon.check_fits(s, "here").unwrap_err().to_string();
+    assert!(e.contains("6 poses") && e.contains("model.poses 8"), "{e}");
 }
 
 #[test]

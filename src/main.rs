@@ -27,7 +27,7 @@ enum Command {
     /// Print the adapter ntr picks, its limits and the adapters it can see.
     Info,
     /// Generate a synthetic driving dataset (MCAP, train/val/test splits).
-    GenData(ntr::data::gen::GenArgs),
+    GenData(ntr::world::gen::GenArgs),
     /// Summarise an MCAP file or directory as driving samples; exit 1 if unusable.
     DataInfo(ntr::data::info::DataInfoArgs),
     /// One training step on one batch, written as a safetensors file (parameters, gradients,
@@ -80,14 +80,15 @@ fn selftest_each_backend(opts: &DeviceOptions) -> ntr::Result<i32> {
             backends.push(b.to_string());
         }
     }
-    let exe = std::env::current_exe().map_err(|e| ntr::Error::Config(format!("selftest: {e}")))?;
+    let exe = std::env::current_exe()
+        .map_err(|e| ntr::Error::Io(format!("selftest: this binary's path: {e}")))?;
     let mut failed = Vec::new();
     for b in &backends {
         println!("== backend {b}");
         let status = std::process::Command::new(&exe)
             .args(["selftest", "--backend", b])
             .status()
-            .map_err(|e| ntr::Error::Config(format!("selftest: running {}: {e}", exe.display())))?;
+            .map_err(|e| ntr::Error::Io(format!("selftest: running {}: {e}", exe.display())))?;
         if !status.success() {
             failed.push(b.clone());
         }
@@ -165,12 +166,12 @@ fn run(cli: Cli) -> ntr::Result<i32> {
             print!("{}", r.render());
             if let Some(path) = json {
                 let text = serde_json::to_string_pretty(&r)
-                    .map_err(|e| ntr::Error::Config(format!("selftest report: {e}")))?;
+                    .map_err(|e| ntr::Error::Misuse(format!("selftest report: {e}")))?;
                 ntr::checkpoint::write_atomic(&path, text.as_bytes())?;
             }
             Ok(i32::from(!r.ok()))
         }
-        Command::GenData(args) => ntr::data::gen::run(&args),
+        Command::GenData(args) => ntr::world::gen::run(&args),
         Command::DataInfo(args) if args.baselines => {
             ntr::eval::baselines::run(&args.path, &args.baseline_train())
         }

@@ -83,36 +83,14 @@ pub fn latest_checkpoint(run_dir: &Path) -> Option<PathBuf> {
     state::newest_loadable(&run_dir.join("checkpoints"))
 }
 
-/// Check the data against the config before the first step.
-fn check_fits(cfg: &Config, hb: &HostBatch, arm: Arm) -> Result<()> {
-    let m = &cfg.model;
+/// Check the first batch against the config before the first step: the samples' cameras and
+/// horizon, and the masks the arm needs.
+fn check_first_batch(cfg: &Config, hb: &HostBatch, arm: Arm, origin: &str) -> Result<()> {
     let first = &hb.samples[0];
-    let names: Vec<&str> = first
-        .cameras
-        .iter()
-        .map(|c| c.calib.name.as_str())
-        .collect();
-    if names != m.cameras.iter().map(String::as_str).collect::<Vec<_>>() {
-        return Err(Error::Config(format!(
-            "config model.cameras {:?} do not match the data's cameras {:?} (scene {})",
-            m.cameras, names, first.scene
-        )));
-    }
-    if hb.horizon != m.poses {
-        return Err(Error::Config(format!(
-            "config model.poses = {} but the data's expert trajectories have {} poses",
-            m.poses, hb.horizon
-        )));
-    }
-    if (first.expert.dt - m.pose_dt).abs() > 1e-4 {
-        return Err(Error::Config(format!(
-            "config model.pose_dt = {} but the data's poses are {} s apart",
-            m.pose_dt, first.expert.dt
-        )));
-    }
+    cfg.model.check_fits(first, origin)?;
     if arm.semantic() && hb.mask_valid.iter().all(|&v| v == 0.0) {
-        return Err(Error::Config(format!(
-            "arm {} needs semantic masks; the data (scene {}) has none on any camera",
+        return Err(Error::Data(format!(
+            "{origin}: arm {} needs semantic masks; the data (scene {}) has none on any camera",
             arm.name(),
             first.scene
         )));
@@ -166,8 +144,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
     let arm = cfg.train.arm;
     let total = cfg.train.steps;
     let ck_dir = run_dir.join("checkpoints");
-    std::fs::create_dir_all(run_dir)
-        .map_err(|e| Error::Config(format!("{}: {e}", run_dir.display())))?;
+    std::fs::create_dir_all(run_dir).map_err(Error::io(run_dir))?;
     let model = Model::new(&cfg.model, arm, cfg.train.seed)?;
     super::backbone::load_configured(&cfg.model, &model)?;
     let mut opt = Optimizer::new(&cfg.train, &model.trainable())?;
@@ -192,16 +169,18 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
             eprintln!("ntr: resuming {} at step {step}", path.display());
         }
     }
-    std::fs::write(run_dir.join("config.toml"), cfg.to_toml())
-        .map_err(|e| Error::Config(format!("{}: {e}", run_dir.display())))?;
+    let config_file = run_dir.join("config.toml");
+    std::fs::write(&config_file, cfg.to_toml()).map_err(Error::io(&config_file))?;
     let root = data_root(cfg, opts.data.as_deref())?;
+    let origin = format!("{} (train)", root.display());
     let train_loader = loader(cfg, &root, "train", cfg.train.batch_size, true)?;
     let val_loader = loader(cfg, &root, "val", cfg.train.batch_size, false).ok();
+    let log_file = run_dir.join("log.jsonl");
     let mut log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
-        .open(run_dir.join("log.jsonl"))
-        .map_err(|e| Error::Config(format!("{}: {e}", run_dir.display())))?;
+        .open(&log_file)
+        .map_err(Error::io(&log_file))?;
     let bar = opts.progress.then(|| progress_bar(total, step));
     let scalars = StepScalars::new()?;
     let save = |step: usize, pos: (usize, usize), opt: &Optimizer| -> Result<PathBuf> {
@@ -253,7 +232,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
             let mut hb = hb?;
             index += 1;
             if !checked {
-                check_fits(cfg, &hb, arm)?;
+                check_first_batch(cfg, &hb, arm, &origin)?;
                 checked = true;
             }
             if opts.inject_nan_at == Some(step) {
@@ -299,7 +278,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
             for (n, a) in SUBSCORES.iter().zip(&pl.auc) {
                 line[format!("auc_{n}")] = json!(a);
             }
-            writeln!(log, "{line}").map_err(Error::Io)?;
+            writeln!(log, "{line}").map_err(Error::io(&log_file))?;
             if let Some(b) = &bar {
                 let rate = done_here as f64 * hb.batch as f64 / started.elapsed().as_secs_f64();
                 b.set_position(step as u64);
@@ -312,7 +291,8 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
             if cfg.train.val_every > 0 && step % cfg.train.val_every == 0 {
                 if let Some(vl) = &val_loader {
                     let v = super::validate::validate(&model, vl, cfg.train.val_samples)?;
-                    writeln!(log, "{}", super::validate::log_line(&v, step)).map_err(Error::Io)?;
+                    writeln!(log, "{}", super::validate::log_line(&v, step))
+                        .map_err(Error::io(&log_file))?;
                 }
             }
             if cfg.train.checkpoint_every > 0

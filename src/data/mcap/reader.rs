@@ -13,7 +13,7 @@
 //! only once the poses reach `horizon * dt` past it.
 use super::codec;
 use super::msgs::{EgoStateMsg, ExtrinsicsMsg, GeometryMsg, RatersMsg, TrajectoryMsg};
-use super::source::{self, Source, SourceError};
+use super::source::{self, MessageSource, SourceError};
 use super::{data_err, topic};
 use crate::data::sample::*;
 use crate::error::{Error, Result};
@@ -138,10 +138,8 @@ pub fn mcap_files(path: &Path) -> Result<Vec<PathBuf>> {
 
 /// Every `.mcap` below `dir` (a dataset root holds train/val/test subdirectories).
 fn collect_mcap(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
-    for e in std::fs::read_dir(dir).map_err(|e| data_err(format!("{}: {e}", dir.display())))? {
-        let p = e
-            .map_err(|e| data_err(format!("{}: {e}", dir.display())))?
-            .path();
+    for e in std::fs::read_dir(dir).map_err(Error::io(dir))? {
+        let p = e.map_err(Error::io(dir))?.path();
         if p.is_dir() {
             collect_mcap(&p, out)?;
         } else if p.extension().is_some_and(|x| x == "mcap") {
@@ -393,7 +391,7 @@ impl PoseTrack {
 
 struct FileReader {
     path: PathBuf,
-    source: Source,
+    source: MessageSource,
     roles: HashMap<u16, (Role, String)>,
     group: Option<Group>,
     pending: VecDeque<Pending>,
@@ -458,7 +456,7 @@ impl FileReader {
                 path.display()
             )));
         }
-        let (source, fallback) = Source::open(path).map_err(cannot)?;
+        let (source, fallback) = MessageSource::open(path).map_err(cannot)?;
         if let Some(why) = fallback {
             let w = format!(
                 "{}: {why}; reading in file order (messages out of log-time order are dropped)",
