@@ -397,26 +397,17 @@ fn repeated_training_step_reuses_bind_groups_bit_for_bit() {
     let (stats, cached) = run(true);
     // without the cache every dispatch makes its group
     assert_eq!(plain_stats[2].bind_groups, plain_stats[2].dispatches);
-    // The second step still makes a few: the first allocated tensors the model keeps (its
-    // cached key masks, padding and zeros) out of buffers its own transients had, so some of
-    // the second's land elsewhere. From then on the idle set repeats and so do the buffers.
+    // From the second step on every group is cached: the tensors the model keeps (its key
+    // masks, padding and zeros) take buffers of their own (`Tensor::kept_u32`), so the idle
+    // set each step draws from repeats, and the pool hands out lowest ids first.
     for (i, s) in stats.iter().enumerate().skip(1) {
         assert!(s.dispatches > 100, "step {i}: {s:?}");
         assert_eq!(s.pipelines, 0, "step {i} compiled pipelines: {s:?}");
+        assert_eq!(s.bind_groups, 0, "step {i} created bind groups: {s:?}");
+        assert_eq!(s.bind_group_hits, s.dispatches, "step {i}: {s:?}");
         // dispatches share passes (on textures every kernel's operand copy still splits one)
         assert!(s.passes < s.dispatches, "step {i}: {s:?}");
     }
-    let third = stats[2];
-    assert_eq!(
-        third.bind_groups, 0,
-        "the third step created bind groups: {third:?}"
-    );
-    assert_eq!(third.bind_group_hits, third.dispatches, "{third:?}");
-    assert!(
-        stats[1].bind_groups * 10 < stats[1].dispatches,
-        "{:?}",
-        stats[1]
-    );
     assert_eq!(cached.len(), plain.len());
     let differ = cached.iter().zip(&plain).filter(|(a, b)| a != b).count();
     assert_eq!(

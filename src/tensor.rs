@@ -37,8 +37,18 @@ impl Tensor {
     /// A pooled buffer for `shape`; an error names the shape when the adapter's binding
     /// limit or its memory cannot hold it.
     fn alloc(shape: &[usize], dtype: DType) -> Result<Tensor> {
+        Self::alloc_from(shape, dtype, true)
+    }
+
+    fn alloc_from(shape: &[usize], dtype: DType, reuse: bool) -> Result<Tensor> {
         let bytes = (numel(shape) * 4) as u64;
-        let buf = gpu().try_alloc(bytes).map_err(|e| match e {
+        let g = gpu();
+        let buf = if reuse {
+            g.try_alloc(bytes)
+        } else {
+            g.try_alloc_kept(bytes)
+        };
+        let buf = buf.map_err(|e| match e {
             Error::Limits(m) => Error::Limits(format!("{dtype:?} tensor {shape:?}: {m}")),
             Error::Gpu(m) => Error::Gpu(format!("{dtype:?} tensor {shape:?}: {m}")),
             e => e,
@@ -54,6 +64,27 @@ impl Tensor {
     /// Uninitialised f32 tensor (from the pool): for outputs a kernel writes completely.
     pub fn empty(shape: &[usize]) -> Result<Tensor> {
         Self::alloc(shape, DType::F32)
+    }
+
+    /// A u32 tensor of `data` in a buffer of its own, never an idle one of the pool: for a
+    /// tensor a model caches across steps (`Gpu::try_alloc_kept`).
+    pub fn kept_u32(data: &[u32], shape: &[usize]) -> Result<Tensor> {
+        if data.len() != numel(shape) {
+            return shape_err(
+                "Tensor::kept_u32",
+                format!("{} values for shape {shape:?}", data.len()),
+            );
+        }
+        let t = Self::alloc_from(shape, DType::U32, false)?;
+        t.write_u32(data)?;
+        Ok(t)
+    }
+
+    /// Zeros in a buffer of its own (see `kept_u32`).
+    pub fn kept_zeros(shape: &[usize]) -> Result<Tensor> {
+        let t = Self::alloc_from(shape, DType::F32, false)?;
+        t.fill_zero();
+        Ok(t)
     }
 
     /// Uninitialised u32 tensor (indices, flags, winners) without an upload.

@@ -149,6 +149,17 @@ impl super::Gpu {
     /// is out of memory (caught with a wgpu error scope, after one retry with the pool's idle
     /// buffers freed).
     pub fn try_alloc(&self, bytes: u64) -> Result<PooledBuffer> {
+        self.alloc_buffer(bytes, true)
+    }
+
+    /// `try_alloc` that never takes an idle buffer: for tensors a model keeps across steps
+    /// (its caches), so that the steps' temporaries get the same buffers every step and their
+    /// cached bind groups fit from the second step on.
+    pub fn try_alloc_kept(&self, bytes: u64) -> Result<PooledBuffer> {
+        self.alloc_buffer(bytes, false)
+    }
+
+    fn alloc_buffer(&self, bytes: u64, reuse: bool) -> Result<PooledBuffer> {
         let bytes = bytes.max(16).div_ceil(16) * 16;
         self.check_fits("a tensor", bytes)?;
         // the class, unless it would pass the binding limit that the request fits
@@ -158,7 +169,7 @@ impl super::Gpu {
         } else {
             bytes
         };
-        {
+        if reuse {
             let mut pool = self.pool.lock().unwrap();
             if let Some(b) = pool.free.get_mut(&bytes).and_then(|v| v.pop_first()) {
                 pool.idle -= bytes;

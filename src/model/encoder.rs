@@ -133,8 +133,8 @@ impl Encoder {
         }
         let (t, pad) = (self.tokens(), self.padding());
         let mask = self.key_mask_row().repeat(sequences);
-        let mask = Tensor::from_u32(&mask, &[sequences, t + pad])?;
-        let zeros = Tensor::zeros(&[1, pad.max(1), self.dim])?;
+        let mask = Tensor::kept_u32(&mask, &[sequences, t + pad])?;
+        let zeros = Tensor::kept_zeros(&[1, pad.max(1), self.dim])?;
         let entry = (mask, zeros);
         self.pad_cache.borrow_mut().insert(sequences, entry.clone());
         Ok(entry)

@@ -194,7 +194,7 @@ impl Model {
         if let Some(z) = self.rec_zeros.borrow().get(&n) {
             return Ok(z.clone());
         }
-        let z = Tensor::from_u32(&vec![0; n * m], &[n, m])?;
+        let z = Tensor::kept_u32(&vec![0; n * m], &[n, m])?;
         self.rec_zeros.borrow_mut().insert(n, z.clone());
         Ok(z)
     }

@@ -95,7 +95,7 @@ impl Planner {
         if let Some(z) = self.zeros.borrow().get(&b) {
             return Ok(z.clone());
         }
-        let z = Tensor::from_u32(&vec![0; b * self.proposals], &[b, self.proposals])?;
+        let z = Tensor::kept_u32(&vec![0; b * self.proposals], &[b, self.proposals])?;
         self.zeros.borrow_mut().insert(b, z.clone());
         Ok(z)
     }
