@@ -135,13 +135,6 @@ fn mm_ref(a: &[f64], b: &[f64], (m, n, k): (usize, usize, usize), ta: bool, tb: 
     c
 }
 
-/// Rows x cols transposed.
-fn transpose(x: &[f64], rows: usize, cols: usize) -> Vec<f64> {
-    (0..cols * rows)
-        .map(|i| x[(i % rows) * cols + i / rows])
-        .collect()
-}
-
 fn matmul_checks(rng: &mut Rng, out: &mut Vec<Check>) -> Result<()> {
     let (m, n, k) = (37, 29, 45);
     for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
@@ -166,8 +159,8 @@ fn matmul_checks(rng: &mut Rng, out: &mut Vec<Check>) -> Result<()> {
         upload(&dc, &[m, n])?,
     );
     let ((da, db), ms) = timed(|| matmul_backward(&ga, &gb, false, false, &gdc))?;
-    let want_da = mm_ref(&dc, &transpose(&b, k, n), (m, k, n), false, false);
-    let want_db = mm_ref(&transpose(&a, m, k), &dc, (k, n, m), false, false);
+    let want_da = mm_ref(&dc, &b, (m, k, n), false, true);
+    let want_db = mm_ref(&a, &dc, (k, n, m), true, false);
     out.push(compare(
         "matmul backward dA",
         &da.to_vec(),

@@ -69,13 +69,15 @@ impl Tensor {
     /// A u32 tensor of `data` in a buffer of its own, never an idle one of the pool: for a
     /// tensor a model caches across steps (`Gpu::try_alloc_kept`).
     pub fn kept_u32(data: &[u32], shape: &[usize]) -> Result<Tensor> {
+        Self::upload_u32("Tensor::kept_u32", data, shape, false)
+    }
+
+    /// A u32 tensor of `data`, from an idle buffer where `reuse` allows.
+    fn upload_u32(op: &'static str, data: &[u32], shape: &[usize], reuse: bool) -> Result<Tensor> {
         if data.len() != numel(shape) {
-            return shape_err(
-                "Tensor::kept_u32",
-                format!("{} values for shape {shape:?}", data.len()),
-            );
+            return shape_err(op, format!("{} values for shape {shape:?}", data.len()));
         }
-        let t = Self::alloc_from(shape, DType::U32, false)?;
+        let t = Self::alloc_from(shape, DType::U32, reuse)?;
         t.write_u32(data)?;
         Ok(t)
     }
@@ -142,15 +144,7 @@ impl Tensor {
     }
 
     pub fn from_u32(data: &[u32], shape: &[usize]) -> Result<Tensor> {
-        if data.len() != numel(shape) {
-            return shape_err(
-                "Tensor::from_u32",
-                format!("{} values for shape {shape:?}", data.len()),
-            );
-        }
-        let t = Self::alloc(shape, DType::U32)?;
-        t.write_u32(data)?;
-        Ok(t)
+        Self::upload_u32("Tensor::from_u32", data, shape, true)
     }
 
     /// Overwrite the contents (same number of elements).

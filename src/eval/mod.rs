@@ -128,6 +128,31 @@ struct ReachSums {
     near_best: f64,
 }
 
+impl ReachSums {
+    /// One sample: its proposals' displacements from the expert and true PDMS, and constant
+    /// velocity's displacement. Returns the proposals that share the maximum PDMS.
+    fn add(&mut self, ades: &[f64], pdms: &[f64], cv_ade: f64) -> Vec<usize> {
+        let best = pdms.iter().copied().fold(f64::MIN, f64::max);
+        let ties: Vec<usize> = (0..pdms.len())
+            .filter(|&j| pdms[j] >= best - 1e-6)
+            .collect();
+        let near_best = (0..pdms.len())
+            .filter(|&j| ades[j] < cv_ade)
+            .map(|j| pdms[j])
+            .max_by(f64::total_cmp);
+        self.samples += 1;
+        self.ties += ties.len();
+        self.tie_ade += ties.iter().map(|&j| ades[j]).sum::<f64>() / ties.len() as f64;
+        self.zero += usize::from(best <= 0.0);
+        if let Some(nb) = near_best {
+            self.near += 1;
+            self.best += best;
+            self.near_best += nb;
+        }
+        ties
+    }
+}
+
 /// Which proposal index the selection picked, over the evaluated samples.
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
 pub struct SelectionReport {
@@ -434,33 +459,23 @@ impl Evaluation {
                 }
             }
             self.selected[*sel] += 1;
-            let ade = |j: usize| mean_displacement(&set[j].poses, &s.expert.poses);
-            let min_ade = (0..n)
-                .min_by(|&a, &b| ade(a).total_cmp(&ade(b)))
-                .unwrap_or(0);
-            let max_pdms = sc.map_or(*sel, |sc| {
-                let best = (0..n).map(|j| sc[j].pdms as f64).fold(f64::MIN, f64::max);
-                let ties: Vec<usize> = (0..n)
-                    .filter(|&j| sc[j].pdms as f64 >= best - 1e-6)
-                    .collect();
-                let cv = ade(set.len() - 2);
-                let near = (0..n).filter(|&j| ade(j) < cv).map(|j| sc[j].pdms as f64);
-                let near_best =
-                    near.fold(None, |m: Option<f64>, p| Some(m.map_or(p, |m| m.max(p))));
-                let r = &mut self.reach;
-                r.samples += 1;
-                r.ties += ties.len();
-                r.tie_ade += ties.iter().map(|&j| ade(j)).sum::<f64>() / ties.len() as f64;
-                r.zero += usize::from(best <= 0.0);
-                if let Some(nb) = near_best {
-                    r.near += 1;
-                    r.best += best;
-                    r.near_best += nb;
+            // every trajectory's mean displacement from the expert, once
+            let ades: Vec<f64> = set
+                .iter()
+                .map(|t| mean_displacement(&t.poses, &s.expert.poses))
+                .collect();
+            let nearest = |js: &mut dyn Iterator<Item = usize>| {
+                js.min_by(|&a, &b| ades[a].total_cmp(&ades[b])).unwrap_or(0)
+            };
+            let min_ade = nearest(&mut (0..n));
+            let max_pdms = match sc {
+                Some(sc) => {
+                    let pdms: Vec<f64> = sc[..n].iter().map(|p| p.pdms as f64).collect();
+                    let ties = self.reach.add(&ades[..n], &pdms, ades[set.len() - 2]);
+                    nearest(&mut ties.into_iter())
                 }
-                ties.into_iter()
-                    .min_by(|&a, &b| ade(a).total_cmp(&ade(b)))
-                    .unwrap_or(0)
-            });
+                None => *sel,
+            };
             // rows in `Evaluation::new`'s order: model, [model+qp], min-ADE, max-PDMS, cv, expert
             let mut rows: Vec<usize> = vec![*sel];
             if self.refine.is_some() {
