@@ -527,3 +527,67 @@ fn errors_name_the_op_and_shapes() {
         "{e}"
     );
 }
+
+/// -mean_b sum_m y log softmax(x)_m in f64 (the imitation head's loss).
+fn xent_ref(x: &[f64], y: &[f64], b: usize, m: usize) -> f64 {
+    let mut total = 0.0;
+    for r in 0..b {
+        let (xr, yr) = (&x[r * m..(r + 1) * m], &y[r * m..(r + 1) * m]);
+        let mx = xr.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let lse = mx + xr.iter().map(|v| (v - mx).exp()).sum::<f64>().ln();
+        total += xr.iter().zip(yr).map(|(v, t)| t * (lse - v)).sum::<f64>();
+    }
+    total / b as f64
+}
+
+/// Rows of soft targets (a softmax, so each row sums to 1, with one row of an unnormalised
+/// sum to check the general gradient sum_m y_m softmax - y).
+fn xent_inputs(rng: &mut Rng, b: usize, m: usize) -> (Vec<f64>, Vec<f64>) {
+    let x = rng.vec(b * m, 4.0);
+    let mut y = vec![0.0; b * m];
+    for r in 0..b {
+        let z = rng.vec(m, 3.0);
+        let s: f64 = z.iter().map(|v| v.exp()).sum();
+        let norm = if r == 1 { 0.5 * s } else { s };
+        for k in 0..m {
+            y[r * m + k] = (z[k].exp() / norm) as f32 as f64;
+        }
+    }
+    (x, y)
+}
+
+/// Softmax cross-entropy forward against the f64 reference and backward against central
+/// finite differences (eps 1e-4) of it, on row counts and widths that are not multiples of
+/// the workgroup (1 x 1 up to 300 x 64), and huge logits without overflow.
+/// Tolerances: forward atol 1e-6 + rtol 1e-5 (f32 exp/log over a row of O(1) terms);
+/// gradient atol 1e-6 / B + rtol 1e-4.
+#[test]
+fn softmax_xent_forward_backward() {
+    let mut rng = Rng::new(41);
+    for (b, m) in [(1, 1), (1, 32), (3, 7), (8, 32), (300, 64), (2, 257)] {
+        let (x, y) = xent_inputs(&mut rng, b, m);
+        let (tx, ty) = (upload(&x, &[b, m]), upload(&y, &[b, m]));
+        let what = format!("xent {b}x{m}");
+        let got = download(&loss::softmax_xent(&tx, &ty).unwrap());
+        assert_close(&what, &got, &[xent_ref(&x, &y, b, m)], 1e-6, 1e-5);
+        let g = download(&loss::softmax_xent_backward(&tx, &ty, &scalar(DLOSS)).unwrap());
+        let eps = 1e-4;
+        let fd: Vec<f64> = (0..b * m)
+            .map(|i| {
+                let at = |d: f64| {
+                    let mut v = x.clone();
+                    v[i] += d;
+                    xent_ref(&v, &y, b, m)
+                };
+                DLOSS * (at(eps) - at(-eps)) / (2.0 * eps)
+            })
+            .collect();
+        assert_close(&format!("{what} grad"), &g, &fd, 1e-6 / b as f64, 1e-4);
+    }
+    // logits of 1e4: the max is subtracted before exp
+    let (x, y) = ([1e4, -1e4, 0.0, 1e4], [0.5, 0.5, 0.0, 0.0]);
+    let (tx, ty) = (upload(&x, &[1, 4]), upload(&y, &[1, 4]));
+    let got = download(&loss::softmax_xent(&tx, &ty).unwrap());
+    assert_close("xent huge", &got, &[xent_ref(&x, &y, 1, 4)], 1e-3, 1e-5);
+    assert!(loss::softmax_xent(&tx, &upload(&y, &[4])).is_err(), "shape mismatch accepted");
+}

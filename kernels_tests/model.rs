@@ -47,6 +47,10 @@ fn fixture(cfg: &ModelConfig, arm: Arm, b: usize, seed: u64) -> Fixture {
             .map(|_| (rng.uniform() * 0.5 + 0.5) as f32)
             .collect(),
         weights: vec![1.0; n6],
+        imitation: match cfg.imitates() {
+            true => (0..b * cfg.proposals).map(|_| rng.uniform() as f32).collect(),
+            false => Vec::new(),
+        },
     };
     let prior = Prior {
         masks: &masks,
@@ -110,7 +114,16 @@ fn randomise(params: &[&Param], seed: u64) {
 
 /// Check `per_tensor` entries of every trainable tensor whose name passes `which`.
 fn gradient_check(arm: Arm, per_tensor: usize, which: &dyn Fn(&str) -> bool) {
-    let cfg = tiny();
+    gradient_check_of(&tiny(), arm, per_tensor, which)
+}
+
+fn gradient_check_of(
+    cfg: &ModelConfig,
+    arm: Arm,
+    per_tensor: usize,
+    which: &dyn Fn(&str) -> bool,
+) {
+    let cfg = cfg.clone();
     let model = Model::new(&cfg, arm, 11).unwrap();
     randomise(&model.params(), 5);
     model.reset_teacher().unwrap();
@@ -215,6 +228,30 @@ fn gradients_match_finite_differences_other_arms() {
     }
 }
 
+/// The imitation head (docs/model.md#deviations): its BCE reaches the head and the scorer's
+/// trunk, and the selection adds w_im log s_im.
+#[test]
+fn gradients_match_finite_differences_imitation_head() {
+    let cfg = ModelConfig {
+        imitation_weight: 1.0,
+        ..tiny()
+    };
+    // the head and the scorer's input MLP (the trunk in between is checked in every arm)
+    gradient_check_of(&cfg, Arm::None, 2, &|n| {
+        n.starts_with("score_head.im") || n.starts_with("score_embed")
+    });
+    let model = Model::new(&cfg, Arm::None, 11).unwrap();
+    assert!(model.params().iter().any(|p| p.name == "score_head.im.lin1.weight"));
+    let fx = fixture(&cfg, Arm::None, 2, 3);
+    let (_, l) = total(&model, &fx, None);
+    assert!(l.terms.iter().any(|(n, _)| *n == "score_im"));
+    // a proposal the imitation head rates far higher wins over equal sub-scores
+    let logits = vec![0.0; 3 * 6];
+    let im = [-4.0, 4.0, 0.0];
+    assert_eq!(ntr::model::planner::select(&logits, Some(&im), &cfg), 1);
+    assert_eq!(ntr::model::planner::select(&logits, None, &cfg), 0);
+}
+
 /// The score loss is the mean over the samples with targets: a sample without scene geometry
 /// (score weight 0) leaves every score term at the other samples' values (its zeros used to
 /// halve them in a batch of two), and score is the sum of the six sub-score terms.
@@ -238,6 +275,7 @@ fn samples_without_targets_do_not_lower_the_score_loss() {
         targets: ScoreTargets {
             targets: pair.targets.targets[..n6].to_vec(),
             weights: vec![1.0; n6],
+            imitation: Vec::new(),
         },
     };
     pair.targets.weights[n6..].fill(0.0);

@@ -8,6 +8,9 @@
 // a weighted mean's partials sum w term, and weighted_mean_finish divides by sum w.
 // wta: one workgroup per sample picks the proposal with the smallest L1 (lowest index on
 // ties); a non-finite proposal loss poisons the sample (NaN) so the step gets flagged.
+// xent: softmax cross-entropy with soft targets over the last axis (rows of M <= a few
+// hundred: one invocation per row in the forward, per element in the backward, each
+// looping over its row).
 
 struct Params {
     n: u32,
@@ -35,6 +38,10 @@ struct WtaParams {
 @group(0) @binding(4) var<storage, read_write> partial: array<f32>;
 @group(0) @binding(4) var<storage, read> dloss: array<f32>;
 @group(0) @binding(5) var<storage, read_write> grad: array<f32>;
+// softmax cross-entropy: per-row losses (forward), upstream gradient and gradient (backward)
+@group(0) @binding(3) var<storage, read_write> row_loss: array<f32>;
+@group(0) @binding(3) var<storage, read> xent_dloss: array<f32>;
+@group(0) @binding(4) var<storage, read_write> xent_grad: array<f32>;
 
 const WG: u32 = 256u;
 const WTA_WG: u32 = 64u;
@@ -251,4 +258,45 @@ fn wta_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
         g = dloss[0] * wp.scale * sign(pred(i) - truth(b * wp.per_mode + k));
     }
     grad[i] = g;
+}
+
+// Row b of x [B, M]: (max, sum_m exp(x_m - max), sum_m y_m).
+fn xent_row(b: u32) -> vec3<f32> {
+    let base = b * wp.modes;
+    var mx = pred(base);
+    for (var m = 1u; m < wp.modes; m++) {
+        mx = max(mx, pred(base + m));
+    }
+    var s = 0.0;
+    var ys = 0.0;
+    for (var m = 0u; m < wp.modes; m++) {
+        s += exp(pred(base + m) - mx);
+        ys += truth(base + m);
+    }
+    return vec3<f32>(mx, s, ys);
+}
+
+// row_loss[b] = sum_m y[b, m] (logsumexp_m x[b, .] - x[b, m]) = -sum_m y log softmax(x)_m.
+@compute @workgroup_size(WG)
+fn xent_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let b = element_index(wg, lid, nwg);
+    if (b >= wp.batch) { return; }
+    let r = xent_row(b);
+    let lse = r.x + log(r.y);
+    var l = 0.0;
+    for (var m = 0u; m < wp.modes; m++) {
+        let i = b * wp.modes + m;
+        l += truth(i) * (lse - pred(i));
+    }
+    row_loss[b] = l;
+}
+
+// d/dx[b, m] of scale * sum_b row_loss[b]: scale * (sum_m' y[b, m'] softmax(x)_m - y[b, m]).
+@compute @workgroup_size(WG)
+fn xent_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = element_index(wg, lid, nwg);
+    if (i >= wp.batch * wp.modes) { return; }
+    let r = xent_row(i / wp.modes);
+    let prob = exp(pred(i) - r.x) / r.y;
+    xent_grad[i] = xent_dloss[0] * wp.scale * (r.z * prob - truth(i));
 }

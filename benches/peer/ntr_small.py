@@ -62,6 +62,11 @@ SUBSCORES = ["nc", "dac", "ddc", "ttc", "ep", "c"]
 IMAGENET_MEAN = [0.485, 0.456, 0.406]
 IMAGENET_STD = [0.229, 0.224, 0.225]
 LOSS_TERMS = ["total", "plan", "traj", "score"] + [f"score_{k}" for k in SUBSCORES] + ["rec"]
+# docs/model.md#deviations: the imitation head, in a model with imitation_weight > 0
+
+
+def imitates(m):
+    return m.get("imitation_weight", 0.0) > 0
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(os.path.dirname(HERE))
 
@@ -133,6 +138,8 @@ def param_shapes(m, reconstructs):
         trained.update(decoder_shapes(f"score_dec.layers.{i}", dp, m["planner_mlp"]))
     for k in SUBSCORES:
         trained.update(head_shapes(f"score_head.{k}", dp, hid, 1))
+    if imitates(m):
+        trained.update(head_shapes("score_head.im", dp, hid, 1))
     if reconstructs:
         trained["rec.query"] = (d,)
         for i in range(m["rec_layers"]):
@@ -292,7 +299,8 @@ def planner(P, m, scene, ego, drop=None, scorer_input=None):
         s = decoder_block(P, f"score_dec.layers.{i}", s, mem, m["planner_heads"], 1e-5, drop)
     s = s + et
     logits = torch.cat([head(P, f"score_head.{k}", s) for k in SUBSCORES], -1)
-    return proposals, logits
+    im = head(P, "score_head.im", s) if imitates(m) else None
+    return proposals, logits, im
 
 
 def reconstruct(P, m, scene, omega):
@@ -313,7 +321,7 @@ def losses(P, m, batch, teacher_z, omega, reconstructs, drop=None, scorer_input=
         omega_mask = torch.zeros(bsz * v, teacher_z.shape[1], dtype=torch.bool)
         omega_mask.scatter_(1, omega, True)
     scene, _ = encoder(P, m, images, omega_mask)
-    proposals, logits = planner(P, m, scene, batch["ego"], drop, scorer_input)
+    proposals, logits, im = planner(P, m, scene, batch["ego"], drop, scorer_input)
     last = proposals[-1]
     L = {"traj": (last - batch["traj_gt"][:, None]).abs().mean((2, 3)).min(1).values.mean()}
     bce = F.binary_cross_entropy_with_logits(logits, batch["score_targets"], reduction="none")
@@ -324,6 +332,12 @@ def losses(P, m, batch, teacher_z, omega, reconstructs, drop=None, scorer_input=
         L[f"score_{name}"] = (bce[..., k] * w[..., k]).sum() / w[..., k].sum().clamp_min(1e-30)
     L["score"] = sum(L[f"score_{k}"] for k in SUBSCORES)
     L["plan"] = L["traj"] + L["score"]
+    if im is not None:
+        # cross-entropy of the softmax over the proposals against softmax(-ADE / imitation_scale),
+        # the mean over the samples
+        y = batch["imitation_targets"][..., 0]
+        L["score_im"] = -(y * F.log_softmax(im[..., 0], -1)).sum(-1).mean()
+        L["plan"] = L["plan"] + L["score_im"]
     L["total"] = L["plan"]
     rec = None
     if reconstructs:
@@ -430,8 +444,10 @@ def check(args):
     no_grad = set(filter(None, meta.get("no_grad", "").split(",")))
     need = ["images", "ego", "traj_gt", "score_targets", "scorer_input"]
     need += ["omega", "teacher_z"] if reconstructs else []
+    need += ["imitation_targets"] if imitates(m) else []
     missing = [f"batch.{k}" for k in need if k not in batch]
-    missing += [f"loss.{k}" for k in LOSS_TERMS[:-1] + ["rec"] * reconstructs if k not in loss_ref]
+    terms = LOSS_TERMS[:-1] + ["rec"] * reconstructs + ["score_im"] * imitates(m)
+    missing += [f"loss.{k}" for k in terms if k not in loss_ref]
     if missing or not grads or not nxt:
         raise SystemExit(f"check: {args.dump}: missing {', '.join(missing) or 'grad.* or next.*'}")
     # the weights are ntr's extra (0 for a sample without scene geometry); the spec has none
@@ -489,7 +505,7 @@ def check(args):
         teacher_z = bt["teacher_z"].reshape(teacher_z.shape)
     L, last, rec = losses(P, m, bt, teacher_z, omega, reconstructs, scorer_input=bt["scorer_input"])
     report(rows, "proposals (P_last)", {"p": last}, {"p": batch["scorer_input"]}, args.tol_forward, 1e-6)
-    report(rows, "loss terms", L, {k: loss_ref[k].reshape(()) for k in LOSS_TERMS if k in loss_ref},
+    report(rows, "loss terms", L, {k: loss_ref[k].reshape(()) for k in LOSS_TERMS + ["score_im"] if k in loss_ref},
            args.tol_forward, 1e-6)
     allow, kinks = ({}, 0)
     if rec is not None:
@@ -574,6 +590,7 @@ def bench(args):
                                 torch.zeros(t), torch.zeros(t)], -1).expand(b, t, 3).contiguous(),
         "score_targets": torch.rand(b, n, 6).round(),
         "score_weights": torch.ones(b, n, 6),
+        "imitation_targets": torch.softmax(torch.randn(b, n, 1), 1),
     }
     masks = torch.rand(b * v, k, np_)
     P = {name: tns.requires_grad_(trains)

@@ -66,6 +66,18 @@ impl Graph {
         Ok((y, w.winner))
     }
 
+    /// Softmax cross-entropy with soft targets over the last axis of logits [B, M]: the
+    /// mean over rows of -sum_m y_m log softmax(x)_m.
+    pub fn softmax_xent(&self, logits: &Var, targets: &Tensor) -> Result<Var> {
+        let y = loss::softmax_xent(&logits.value, targets)?;
+        let (lv, tv) = (logits.value.clone(), targets.clone());
+        Ok(self.record(
+            y,
+            &[logits],
+            Box::new(move |dl, _| Ok(vec![Some(loss::softmax_xent_backward(&lv, &tv, dl)?)])),
+        ))
+    }
+
     /// sum_i c_i x_i of scalar (or same-shape) terms: the total loss.
     pub fn weighted_sum(&self, terms: &[(f32, &Var)]) -> Result<Var> {
         let Some(((c0, x0), rest)) = terms.split_first() else {

@@ -118,7 +118,7 @@ pub fn diagnose(
             let (out, enc_out, last_input) = model.plan_traced(&g, &gb.images, &gb.ego)?;
             let att = scene_attention(enc, &last_input.value, 0..draw * v)?;
             let selected = model.select(&out);
-            let logits = out.logits.value.to_vec();
+            let (logits, im) = out.selection_inputs();
             let props = out.proposals.last().expect("heads").value.to_vec();
             let (np, t, dt) = (cfg.model.proposals, cfg.model.poses, cfg.model.pose_dt);
             for b in 0..draw {
@@ -126,8 +126,8 @@ pub fn diagnose(
                 let k = n + b;
                 let at = dir.join(format!("attention-{k:02}.png"));
                 pictures::attention_grid(s, &att, b * v, cfg.model.grid(), &at)?;
-                let scores =
-                    selection_scores(&logits[b * np * 6..][..np * 6], &cfg.model.select_weights);
+                let im = im.as_ref().map(|im| &im[b * np..(b + 1) * np]);
+                let scores = selection_scores(&logits[b * np * 6..][..np * 6], im, &cfg.model);
                 let trajs: Vec<_> = props[b * np * t * 3..][..np * t * 3]
                     .chunks_exact(t * 3)
                     .map(|p| from_flat(p, dt))

@@ -162,7 +162,22 @@ pub struct SelectionReport {
     pub distinct: usize,
     /// What any selection by true PDMS can reach (`Reach`), from the targets of every sample.
     pub reach: Reach,
+    /// A model with an imitation head: the selection at other imitation weights w_im (the
+    /// rule's one free weight), each with its mean ADE over all poses and PDMS (0-1).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub imitation_sweep: Vec<SweepPoint>,
 }
+
+/// The selection with w_im = `weight` over the evaluated samples (`SelectionReport`).
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct SweepPoint {
+    pub weight: f32,
+    pub ade: f64,
+    pub pdms: f64,
+}
+
+/// The imitation weights `eval` sweeps (with the config's own).
+pub const IMITATION_SWEEP: [f32; 7] = [0.0, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0];
 
 /// Where selecting by PDMS can land, measured on the true (simulated) scores: whether the
 /// best-scoring proposals are near the expert. Why eval prints it: when the max-PDMS proposal
@@ -366,12 +381,16 @@ pub struct Evaluation {
     second_idx: Vec<usize>,
     seconds: Vec<f32>,
     refine: Option<RefineCounts>,
+    /// The model has an imitation head: rows for each half of its selection rule.
+    imitates: bool,
     accs: Vec<Acc>,
     /// Per sub-score: (sigmoid(logit), target) of every scored proposal.
     scorer: Vec<Vec<(f32, f32)>>,
     selected: Vec<usize>,
     /// Sums behind `Reach`.
     reach: ReachSums,
+    /// Per `IMITATION_SWEEP` weight: (sum of ADE, sum of PDMS, samples with scores).
+    sweep: Vec<(f64, f64, usize)>,
     rfs_horizons: Vec<f32>,
     infer_s: f64,
     pub samples: usize,
@@ -388,9 +407,11 @@ impl Evaluation {
         names.extend([
             "min-ADE proposal",
             "max-PDMS proposal",
-            "constant-velocity",
-            "expert",
         ]);
+        if cfg.imitates() {
+            names.extend(["sub-scores only", "imitation only"]);
+        }
+        names.extend(["constant-velocity", "expert"]);
         Evaluation {
             poses,
             dt,
@@ -398,9 +419,11 @@ impl Evaluation {
             second_idx,
             seconds,
             refine: refine_qp.then(RefineCounts::default),
+            imitates: cfg.imitates(),
             scorer: vec![Vec::new(); SUBSCORES.len()],
             selected: vec![0; cfg.proposals],
             reach: ReachSums::default(),
+            sweep: vec![(0.0, 0.0, 0); IMITATION_SWEEP.len()],
             rfs_horizons: vec![],
             infer_s: 0.0,
             samples: 0,
@@ -414,7 +437,7 @@ impl Evaluation {
         let out = model.plan(&Graph::new(), &gb.images, &gb.ego)?;
         let selected = model.select(&out);
         self.infer_s += t0.elapsed().as_secs_f64();
-        let logits = out.logits.value.to_vec();
+        let (logits, im) = out.selection_inputs();
         let props = out.proposals.last().expect("heads").value.to_vec();
         let (n, dt) = (model.cfg.proposals, self.dt);
         // per sample: its proposals, then the refined selection (with --refine), constant
@@ -476,12 +499,30 @@ impl Evaluation {
                 }
                 None => *sel,
             };
-            // rows in `Evaluation::new`'s order: model, [model+qp], min-ADE, max-PDMS, cv, expert
+            // rows in `Evaluation::new`'s order: model, [model+qp], min-ADE, max-PDMS,
+            // [sub-scores only, imitation only], cv, expert
             let mut rows: Vec<usize> = vec![*sel];
             if self.refine.is_some() {
                 rows.push(n);
             }
-            rows.extend([min_ade, max_pdms, set.len() - 2, set.len() - 1]);
+            rows.extend([min_ade, max_pdms]);
+            if let (true, Some(im)) = (self.imitates, &im) {
+                let l = &logits[b * n * 6..(b + 1) * n * 6];
+                let im = &im[b * n..(b + 1) * n];
+                rows.push(planner::select(l, None, &model.cfg));
+                rows.push((0..n).max_by(|&i, &j| im[i].total_cmp(&im[j])).unwrap_or(0));
+                if let Some(sc) = sc {
+                    for (w, acc) in IMITATION_SWEEP.iter().zip(&mut self.sweep) {
+                        let cfg = crate::model::ModelConfig {
+                            imitation_weight: *w,
+                            ..model.cfg.clone()
+                        };
+                        let j = planner::select(l, Some(im), &cfg);
+                        *acc = (acc.0 + ades[j], acc.1 + sc[j].pdms as f64, acc.2 + 1);
+                    }
+                }
+            }
+            rows.extend([set.len() - 2, set.len() - 1]);
             for (acc, &j) in self.accs.iter_mut().zip(&rows) {
                 let h = acc.add(&set[j], s, sc.map(|sc| &sc[j]), &self.second_idx)?;
                 if !h.is_empty() {
@@ -542,6 +583,18 @@ impl Evaluation {
                 distinct: self.selected.iter().filter(|&&c| c > 0).count(),
                 counts: self.selected.clone(),
                 reach: self.reach(),
+                imitation_sweep: match self.imitates {
+                    true => IMITATION_SWEEP
+                        .iter()
+                        .zip(&self.sweep)
+                        .map(|(w, (a, p, k))| SweepPoint {
+                            weight: *w,
+                            ade: a / (*k).max(1) as f64,
+                            pdms: p / (*k).max(1) as f64,
+                        })
+                        .collect(),
+                    false => Vec::new(),
+                },
             },
             samples_per_s: self.samples as f64 / self.infer_s.max(1e-9),
         }

@@ -118,5 +118,17 @@ pub fn scorer_lines(sc: &ScorerReport, sel: &SelectionReport) -> String {
         r.near_max_pdms,
         r.max_pdms
     );
+    if !sel.imitation_sweep.is_empty() {
+        let points: Vec<String> = sel
+            .imitation_sweep
+            .iter()
+            .map(|p| format!("{} {:.2} m / {:.1}", p.weight, p.ade, 100.0 * p.pdms))
+            .collect();
+        let _ = writeln!(
+            out,
+            "selection by imitation weight w_im (ADE / PDMS): {}",
+            points.join(", ")
+        );
+    }
     out
 }

@@ -55,6 +55,14 @@ kernel!(
     [Input, Input, Read, Read, ReadWrite]
 );
 
+kernel!(XENT_FWD, "loss", "xent_forward", [Input, Input, ReadWrite]);
+kernel!(
+    XENT_BWD,
+    "loss",
+    "xent_backward",
+    [Input, Input, Read, ReadWrite]
+);
+
 /// Check pred/target/weight/dloss of an elementwise loss; returns n = pred.numel().
 fn check_elementwise(
     op: &'static str,
@@ -249,5 +257,42 @@ pub fn wta_l1_loss_backward(
         p,
         &[pred, target, winner, dloss, &grad],
     );
+    Ok(grad)
+}
+
+/// (B, M) of logits [B, M] and targets of the same shape.
+fn xent_dims(op: &'static str, logits: &Tensor, targets: &Tensor) -> Result<(usize, usize)> {
+    logits.expect_dtype(op, "logits", DType::F32)?;
+    let [b, m] = *logits.shape() else {
+        return shape_err(op, format!("logits must be [B, M], got {:?}", logits.shape()));
+    };
+    if b * m == 0 {
+        return shape_err(op, format!("logits {:?} are empty", logits.shape()));
+    }
+    targets.expect(op, "targets", &[b, m])?;
+    Ok((b, m))
+}
+
+/// Softmax cross-entropy with soft targets, [1]: the mean over the B rows of
+/// -sum_m targets[b, m] log softmax(logits[b, .])_m (the imitation head's loss; targets
+/// summing to 1 per row make it a cross-entropy between two distributions).
+pub fn softmax_xent(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
+    let (b, m) = xent_dims("softmax_xent", logits, targets)?;
+    let rows = Tensor::empty(&[b])?;
+    let p = Params::new().u(b).u(m).u(1).f(1.0);
+    launch_1d(&XENT_FWD, b, p, &[logits, targets, &rows]);
+    let loss = Tensor::empty(&[1])?;
+    sum_partials_into(&rows, b, inv(b), &loss);
+    Ok(loss)
+}
+
+/// Gradient w.r.t. logits: dloss (sum_m y[b, m] softmax(logits[b, .]) - targets) / B.
+pub fn softmax_xent_backward(logits: &Tensor, targets: &Tensor, dloss: &Tensor) -> Result<Tensor> {
+    const OP: &str = "softmax_xent_backward";
+    let (b, m) = xent_dims(OP, logits, targets)?;
+    dloss.expect(OP, "upstream gradient", &[1])?;
+    let grad = Tensor::empty(logits.shape())?;
+    let p = Params::new().u(b).u(m).u(1).f(inv(b));
+    launch_1d(&XENT_BWD, b * m, p, &[logits, targets, dloss, &grad]);
     Ok(grad)
 }

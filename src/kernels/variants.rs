@@ -59,6 +59,8 @@ const PLAIN: &[&Kernel] = &[
     &loss::WMEAN_FINISH,
     &loss::WTA_FWD,
     &loss::WTA_BWD,
+    &loss::XENT_FWD,
+    &loss::XENT_BWD,
     &optim::ADAMW,
     &optim::EMA,
     &optim::SCALE_BY,

@@ -112,6 +112,12 @@ pub struct ModelConfig {
     pub drop_path: f32,
     /// Selection weights w_nc, w_dac, w_ddc, w_ttc, w_ep, w_c.
     pub select_weights: [f32; 6],
+    /// Weight w_im of the imitation score in the selection (docs/model.md#deviations); 0 (the
+    /// default, DrivoR's model) builds no imitation head.
+    pub imitation_weight: f32,
+    /// Temperature (m) of the imitation target softmax(-ADE / scale) over the proposals, ADE
+    /// a proposal's mean distance from the expert.
+    pub imitation_scale: f32,
     // ---- reconstruction ----
     pub rec_layers: usize,
     pub rec_heads: usize,
@@ -156,6 +162,8 @@ impl Default for ModelConfig {
             dropout: 0.1,
             drop_path: 0.2,
             select_weights: [1.0, 1.0, 0.0, 5.0, 5.0, 2.0],
+            imitation_weight: 0.0,
+            imitation_scale: 1.0,
             rec_layers: 2,
             rec_heads: 6,
             rec_mlp: 1536,
@@ -311,6 +319,10 @@ impl ModelConfig {
         Ok(())
     }
 
+    /// A model with the imitation head (`imitation_weight` > 0).
+    pub fn imitates(&self) -> bool {
+        self.imitation_weight > 0.0
+    }
     pub fn views(&self) -> usize {
         self.cameras.len()
     }
@@ -469,6 +481,12 @@ impl ModelConfig {
             .any(|w| !(w.is_finite() && *w >= 0.0))
         {
             return bad("model.select_weights", "weights must be finite and >= 0");
+        }
+        if !(self.imitation_weight.is_finite() && self.imitation_weight >= 0.0) {
+            return bad("model.imitation_weight", "must be finite and >= 0");
+        }
+        if !(self.imitation_scale.is_finite() && self.imitation_scale > 0.0) {
+            return bad("model.imitation_scale", "must be finite and > 0 (metres)");
         }
         Ok(())
     }

@@ -84,6 +84,9 @@ impl OmegaTensors {
 pub struct ScoreTargets {
     pub targets: Vec<f32>,
     pub weights: Vec<f32>,
+    /// The imitation targets [B, N], per sample softmax(-ADE / imitation_scale) over the
+    /// proposals (empty for a model without an imitation head).
+    pub imitation: Vec<f32>,
 }
 
 /// The loss terms of one forward, all [1] GPU scalars, in `LOSS_TERMS` order.
@@ -94,6 +97,8 @@ pub struct Losses {
     pub scorer_input: Vec<f32>,
     /// The score logits [B, N, 6] on the host (the training log's diagnostics).
     pub logits: Vec<f32>,
+    /// The imitation logits [B, N] on the host (a model with an imitation head).
+    pub imitation: Option<Vec<f32>>,
     pub targets: ScoreTargets,
     /// Teacher patch outputs [B*V, Np, D] (arms with reconstruction, when
     /// `Model::full_teacher_latents` is set).
@@ -102,8 +107,9 @@ pub struct Losses {
     pub proposals: Vec<Var>,
 }
 
-/// Names of the logged loss terms, in order.
-pub const LOSS_TERMS: [&str; 11] = [
+/// Names of the logged loss terms, in order (`score_im` 0 without an imitation head, `rec`
+/// 0 without reconstruction).
+pub const LOSS_TERMS: [&str; 12] = [
     "total",
     "plan",
     "traj",
@@ -115,6 +121,7 @@ pub const LOSS_TERMS: [&str; 11] = [
     "score_ep",
     "score_c",
     "rec",
+    "score_im",
 ];
 
 /// A deep copy of `p` (new buffer), trainable or not.
@@ -221,14 +228,16 @@ impl Model {
 
     /// Selected proposal per sample and its trajectory [T, 3], from an eval-mode forward.
     pub fn select(&self, out: &planner::PlannerOut) -> Vec<(usize, Vec<f32>)> {
-        let logits = out.logits.value.to_vec();
+        let (logits, im) = out.selection_inputs();
         let props = out.proposals.last().expect("heads").value.to_vec();
         let (n, t) = (self.cfg.proposals, self.cfg.poses);
         logits
             .chunks_exact(n * 6)
             .zip(props.chunks_exact(n * t * 3))
-            .map(|(l, p)| {
-                let i = planner::select(l, &self.cfg.select_weights);
+            .enumerate()
+            .map(|(b, (l, p))| {
+                let im = im.as_ref().map(|im| &im[b * n..(b + 1) * n]);
+                let i = planner::select(l, im, &self.cfg);
                 let drawn = &p[i * t * 3..(i + 1) * t * 3];
                 (i, targets::with_headings(drawn, t, self.cfg.headings))
             })
@@ -308,7 +317,7 @@ impl Model {
         let (traj, _winner) = g.wta_l1_loss(last, batch.traj_gt)?;
         // the scorer's targets need the proposals on the host: the step's one readback
         let scorer_input = last.value.to_vec();
-        let logits = out.logits.value.to_vec();
+        let (logits, imitation) = out.selection_inputs();
         let st = score_targets(&scorer_input)?;
         let k = SUBSCORES.len();
         let n_scores = b * self.cfg.proposals * k;
@@ -331,7 +340,23 @@ impl Model {
         let weights = Tensor::from_slice(&st.weights, &shape)?;
         let mean = g.bce_with_logits(&out.logits, &targets, Some(&weights))?;
         let score = g.scale(&mean, k as f32)?;
-        let plan = g.add(&traj, &score)?;
+        let (plan, im_loss) = match &out.imitation {
+            None => (g.add(&traj, &score)?, None),
+            Some(im) => {
+                let shape = im.shape().to_vec();
+                if st.imitation.len() != shape.iter().product::<usize>() {
+                    return crate::error::shape_err(
+                        "imitation targets",
+                        format!("{} targets for logits {shape:?}", st.imitation.len()),
+                    );
+                }
+                let im_targets = Tensor::from_slice(&st.imitation, &[b, self.cfg.proposals])?;
+                let im = g.reshape(im, &[b, self.cfg.proposals])?;
+                let im_loss = g.softmax_xent(&im, &im_targets)?;
+                let plan = g.weighted_sum(&[(1.0, &traj), (1.0, &score), (1.0, &im_loss)])?;
+                (plan, Some(im_loss.value))
+            }
+        };
         let mut per_score = Vec::with_capacity(k);
         for j in 0..k {
             let wj: Vec<f32> = st
@@ -369,11 +394,15 @@ impl Model {
         if let Some(r) = rec {
             terms.push(("rec", r));
         }
+        if let Some(im) = im_loss {
+            terms.push(("score_im", im));
+        }
         Ok(Losses {
             total,
             terms,
             scorer_input,
             logits,
+            imitation,
             targets: st,
             teacher_z,
             proposals: out.proposals,

@@ -23,6 +23,9 @@ pub struct Planner {
     pub score_embed: Mlp,
     pub score_dec: Vec<DecoderBlock>,
     pub score_head: Vec<Mlp>,
+    /// The imitation head (`ModelConfig::imitation_weight` > 0): how near the expert each
+    /// proposal is, docs/model.md#deviations.
+    pub imitation_head: Option<Mlp>,
     pub proposals: usize,
     pub poses: usize,
     pub views: usize,
@@ -38,6 +41,17 @@ pub struct PlannerOut {
     pub proposals: Vec<Var>,
     /// [B, N, 6] in `SUBSCORES` order.
     pub logits: Var,
+    /// The imitation head's logits [B, N, 1] (a model with one).
+    pub imitation: Option<Var>,
+}
+
+impl PlannerOut {
+    /// The selection rule's inputs on the host: the sub-score logits [B*N*6] and the
+    /// imitation logits [B*N] (a model with an imitation head).
+    pub fn selection_inputs(&self) -> (Vec<f32>, Option<Vec<f32>>) {
+        let im = self.imitation.as_ref().map(|v| v.value.to_vec());
+        (self.logits.value.to_vec(), im)
+    }
 }
 
 impl Planner {
@@ -81,6 +95,9 @@ impl Planner {
                 .iter()
                 .map(|k| head(format!("score_head.{k}"), dp, 1))
                 .collect(),
+            imitation_head: cfg
+                .imitates()
+                .then(|| head("score_head.im".into(), dp, 1)),
             proposals: cfg.proposals,
             poses: cfg.poses,
             views: cfg.views(),
@@ -156,7 +173,15 @@ impl Planner {
             .collect::<Result<_>>()?;
         let refs: Vec<&Var> = cols.iter().collect();
         let logits = g.reshape(&g.concat_tokens(&refs)?, &[b, n, SUBSCORES.len()])?;
-        Ok(PlannerOut { proposals, logits })
+        let imitation = match &self.imitation_head {
+            Some(h) => Some(h.forward(g, &s)?),
+            None => None,
+        };
+        Ok(PlannerOut {
+            proposals,
+            logits,
+            imitation,
+        })
     }
 }
 
@@ -178,31 +203,51 @@ impl Module for Planner {
         for h in &self.score_head {
             p.extend(h.params());
         }
+        if let Some(h) = &self.imitation_head {
+            p.extend(h.params());
+        }
         p
     }
 }
 
-/// The selection score of one proposal, `logits` [6] in `SUBSCORES` order: w_nc log s_nc +
-/// w_dac log s_dac + w_ddc log s_ddc + log(w_ttc s_ttc + w_ep s_ep + w_c s_c),
-/// s = sigmoid(logit), log(max(., 1e-7)).
-pub fn selection_score(logits: &[f32], w: &[f32; 6]) -> f32 {
+/// The selection score of one proposal, `logits` [6] in `SUBSCORES` order and the log of its
+/// imitation probability (a model with an imitation head: `imitation_log_probs`):
+/// w_nc log s_nc + w_dac log s_dac + w_ddc log s_ddc + log(w_ttc s_ttc + w_ep s_ep + w_c s_c)
+/// [+ w_im log p_im], s = sigmoid(logit), log(max(., 1e-7)); the weights are
+/// `select_weights` and `imitation_weight`.
+pub fn selection_score(logits: &[f32], imitation: Option<f32>, cfg: &ModelConfig) -> f32 {
     let lg = |x: f32| x.max(1e-7).ln();
+    let w = &cfg.select_weights;
     let s: Vec<f32> = logits.iter().map(|&x| sigmoid(x)).collect();
-    w[0] * lg(s[0])
+    let drivor = w[0] * lg(s[0])
         + w[1] * lg(s[1])
         + w[2] * lg(s[2])
-        + lg(w[3] * s[3] + w[4] * s[4] + w[5] * s[5])
+        + lg(w[3] * s[3] + w[4] * s[4] + w[5] * s[5]);
+    match imitation {
+        Some(log_p) => drivor + cfg.imitation_weight * log_p,
+        None => drivor,
+    }
+}
+
+/// log softmax over one sample's imitation logits [N].
+pub fn imitation_log_probs(logits: &[f32]) -> Vec<f32> {
+    let mx = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let lse = mx + logits.iter().map(|x| (x - mx).exp()).sum::<f32>().ln();
+    logits.iter().map(|x| x - lse).collect()
 }
 
 pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
 
-/// The selection rule: argmax over proposals of `selection_score`.
-/// `logits` [N * 6] of one sample; ties go to the lowest index.
-pub fn select(logits: &[f32], w: &[f32; 6]) -> usize {
+/// The selection rule: argmax over proposals of `selection_score`, for one sample's
+/// `logits` [N * 6] and imitation logits [N]; ties go to the lowest index.
+pub fn select(logits: &[f32], imitation: Option<&[f32]>, cfg: &ModelConfig) -> usize {
     let mut best = (0, f32::NEG_INFINITY);
-    for (i, v) in selection_scores(logits, w).into_iter().enumerate() {
+    for (i, v) in selection_scores(logits, imitation, cfg)
+        .into_iter()
+        .enumerate()
+    {
         if v > best.1 {
             best = (i, v);
         }
@@ -210,11 +255,13 @@ pub fn select(logits: &[f32], w: &[f32; 6]) -> usize {
     best.0
 }
 
-/// The selection score of each proposal of one sample (logits [N, 6]), the quantity
-/// `select` maximises.
-pub fn selection_scores(logits: &[f32], w: &[f32; 6]) -> Vec<f32> {
+/// The selection score of each proposal of one sample (logits [N, 6], imitation logits
+/// [N]), the quantity `select` maximises.
+pub fn selection_scores(logits: &[f32], imitation: Option<&[f32]>, cfg: &ModelConfig) -> Vec<f32> {
+    let log_p = imitation.map(imitation_log_probs);
     logits
         .chunks_exact(6)
-        .map(|l| selection_score(l, w))
+        .enumerate()
+        .map(|(i, l)| selection_score(l, log_p.as_ref().map(|p| p[i]), cfg))
         .collect()
 }

@@ -4,6 +4,7 @@
 use super::config::{Headings, ModelConfig};
 use super::ScoreTargets;
 use crate::data::{Pose2, Sample, Trajectory};
+use crate::metrics::ade::mean_displacement;
 use crate::metrics::pdm::{PdmScores, Scorer};
 use std::sync::Arc;
 
@@ -115,14 +116,42 @@ pub fn targets_of(scores: &[Option<Vec<PdmScores>>], n: usize) -> ScoreTargets {
             weights[o..o + 6].fill(1.0);
         }
     }
-    ScoreTargets { targets, weights }
+    ScoreTargets {
+        targets,
+        weights,
+        imitation: Vec::new(),
+    }
 }
 
-/// `proposals` [B, N, T, 3] (ego frame) for `samples` (B); a sample without scene geometry
-/// (or missing from `samples`) gets weight 0 on all its targets.
+/// The imitation targets [B, N] of `sets` against each sample's expert: per sample the
+/// softmax over its proposals of -ADE / scale, ADE a proposal's mean distance from the expert
+/// over the poses (Hydra-MDP's imitation target, docs/model.md#deviations); 0 for a set
+/// without a sample.
+pub fn imitation_targets(samples: &[Arc<Sample>], sets: &[Vec<Trajectory>], scale: f32) -> Vec<f32> {
+    let mut out = Vec::new();
+    for (b, set) in sets.iter().enumerate() {
+        let Some(s) = samples.get(b) else {
+            out.extend(std::iter::repeat_n(0.0, set.len()));
+            continue;
+        };
+        let d: Vec<f64> = set
+            .iter()
+            .map(|t| mean_displacement(&t.poses, &s.expert.poses) / scale as f64)
+            .collect();
+        let near = d.iter().copied().fold(f64::INFINITY, f64::min);
+        let e: Vec<f64> = d.iter().map(|x| (near - x).exp()).collect();
+        let sum: f64 = e.iter().sum();
+        out.extend(e.iter().map(|x| (x / sum) as f32));
+    }
+    out
+}
+
+/// With an imitation head, also its targets.
 pub fn pdm_targets(samples: &[Arc<Sample>], proposals: &[f32], cfg: &ModelConfig) -> ScoreTargets {
-    targets_of(
-        &score_sets(samples, &proposal_sets(proposals, cfg)),
-        cfg.proposals,
-    )
+    let sets = proposal_sets(proposals, cfg);
+    let mut t = targets_of(&score_sets(samples, &sets), cfg.proposals);
+    if cfg.imitates() {
+        t.imitation = imitation_targets(samples, &sets, cfg.imitation_scale);
+    }
+    t
 }

@@ -4,7 +4,7 @@ use crate::autodiff::Graph;
 use crate::data::loader::HostBatch;
 use crate::data::{Pose2, Trajectory};
 use crate::eval::from_flat;
-use crate::model::planner::{selection_score, sigmoid, SUBSCORES};
+use crate::model::planner::{selection_scores, sigmoid, SUBSCORES};
 use crate::model::Model;
 use crate::Result;
 
@@ -29,7 +29,7 @@ pub fn plan_batch(model: &Model, hb: &HostBatch) -> Result<Vec<SamplePlan>> {
     let gb = hb.upload()?;
     let out = model.plan(&Graph::new(), &gb.images, &gb.ego)?;
     let selected = model.select(&out);
-    let logits = out.logits.value.to_vec();
+    let (logits, im) = out.selection_inputs();
     let props = out.proposals.last().expect("heads").value.to_vec();
     let cfg = &model.cfg;
     let (n, t3, k) = (cfg.proposals, cfg.poses * 3, SUBSCORES.len());
@@ -38,7 +38,8 @@ pub fn plan_batch(model: &Model, hb: &HostBatch) -> Result<Vec<SamplePlan>> {
         .iter()
         .zip(selected)
         .zip(logits.chunks_exact(n * k).zip(props.chunks_exact(n * t3)))
-        .map(|((s, (selected, _)), (l, p))| SamplePlan {
+        .enumerate()
+        .map(|(b, ((s, (selected, _)), (l, p)))| SamplePlan {
             timestamp_ns: s.timestamp_ns,
             scene: s.scene.clone(),
             ego_pose: s.ego.pose,
@@ -50,10 +51,7 @@ pub fn plan_batch(model: &Model, hb: &HostBatch) -> Result<Vec<SamplePlan>> {
                 .chunks_exact(k)
                 .map(|l| std::array::from_fn(|j| sigmoid(l[j])))
                 .collect(),
-            scores: l
-                .chunks_exact(k)
-                .map(|l| selection_score(l, &cfg.select_weights))
-                .collect(),
+            scores: selection_scores(l, im.as_ref().map(|im| &im[b * n..(b + 1) * n]), cfg),
             selected,
         })
         .collect();

@@ -78,6 +78,12 @@ pub fn write_dump(cfg: &Config, model: &Model, hb: &HostBatch, out: &Path) -> Re
         "batch.score_weights".into(),
         Tensor::from_slice(&losses.targets.weights, &st_shape)?,
     ));
+    if mc.imitates() {
+        tensors.push((
+            "batch.imitation_targets".into(),
+            Tensor::from_slice(&losses.targets.imitation, &[b, n, 1])?,
+        ));
+    }
     tensors.push((
         "batch.scorer_input".into(),
         Tensor::from_slice(&losses.scorer_input, &[b, n, t, 3])?,

@@ -345,7 +345,8 @@ impl StepPlanning {
         let (mut selected_ade, mut min_ade) = (0.0, 0.0);
         for (b, (set, s)) in sets.iter().zip(&hb.samples).enumerate() {
             let ade = |j: usize| mean_displacement(&set[j].poses, &s.expert.poses);
-            let sel = planner::select(&l.logits[b * n * 6..(b + 1) * n * 6], &cfg.select_weights);
+            let im = l.imitation.as_ref().map(|im| &im[b * n..(b + 1) * n]);
+            let sel = planner::select(&l.logits[b * n * 6..(b + 1) * n * 6], im, cfg);
             selected_ade += ade(sel);
             min_ade += (0..n).map(ade).fold(f64::INFINITY, f64::min);
         }
