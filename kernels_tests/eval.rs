@@ -227,3 +227,42 @@ fn eval_errors_name_what_is_wrong() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A model with the imitation head: each half of the selection rule gets its row, and the
+/// sweep over w_im holds the configured weight's selection (the model row) among its points.
+#[test]
+fn eval_measures_each_half_of_an_imitation_rule() {
+    ntr::device::gpu();
+    let cfg = ModelConfig {
+        imitation_weight: 1.0,
+        ..tiny()
+    };
+    let (dir, ck) = fixture("imitation", cfg);
+    let r: EvalReport = evaluate(&ck, Some(&data(&dir)), "test", false, 2, None).unwrap();
+    let names: Vec<&str> = r.rows.iter().map(|r| r.name.as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            "model",
+            "min-ADE proposal",
+            "max-PDMS proposal",
+            "sub-scores only",
+            "imitation only",
+            "constant-velocity",
+            "expert"
+        ]
+    );
+    let sweep = &r.selection.imitation_sweep;
+    let weights: Vec<f32> = sweep.iter().map(|p| p.weight).collect();
+    assert_eq!(weights, ntr::eval::IMITATION_SWEEP);
+    let m = r.row("model").unwrap();
+    let at = |w: f32| sweep.iter().find(|p| p.weight == w).unwrap();
+    assert!((at(1.0).ade - m.ade_all).abs() < 1e-6, "{sweep:?} vs {m:?}");
+    assert!((at(1.0).pdms - m.pdm.pdms).abs() < 1e-6, "{sweep:?} vs {m:?}");
+    let sub = r.row("sub-scores only").unwrap();
+    assert!((at(0.0).ade - sub.ade_all).abs() < 1e-6, "{sweep:?} vs {sub:?}");
+    let best = r.row("min-ADE proposal").unwrap().ade_all;
+    assert!(r.row("imitation only").unwrap().ade_all >= best - 1e-9);
+    assert!(render(&r).contains("selection by imitation weight"));
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -275,7 +275,9 @@ fn config_that_does_not_fit_the_data_fails_before_the_first_step() {
 
 #[test]
 fn dump_step_matches_f64_adamw_and_ema() {
-    let cfg = tiny(Arm::EmaSemantic, 10);
+    let mut cfg = tiny(Arm::EmaSemantic, 10);
+    // with the imitation head (its targets and loss term in the dump)
+    cfg.model.imitation_weight = 1.0;
     let root = dataset();
     let loader = ntr::train::data::loader(&cfg, root, "train", 2, false).unwrap();
     let hb = loader.epoch(0).next().unwrap().unwrap();
@@ -352,6 +354,9 @@ fn dump_step_matches_f64_adamw_and_ema() {
     ] {
         assert!(d.shape(name).is_some(), "dump lacks {name}");
     }
+    let n = cfg.model.proposals;
+    assert_eq!(d.shape("batch.imitation_targets").unwrap(), &[2, n, 1]);
+    assert!(d.shape("loss.score_im").is_some(), "dump lacks loss.score_im");
     assert_eq!(
         d.shape("batch.omega").unwrap(),
         &[2, 4, cfg.model.masked_patches()]
