@@ -258,9 +258,15 @@ fn eval_measures_each_half_of_an_imitation_rule() {
     let m = r.row("model").unwrap();
     let at = |w: f32| sweep.iter().find(|p| p.weight == w).unwrap();
     assert!((at(1.0).ade - m.ade_all).abs() < 1e-6, "{sweep:?} vs {m:?}");
-    assert!((at(1.0).pdms - m.pdm.pdms).abs() < 1e-6, "{sweep:?} vs {m:?}");
+    assert!(
+        (at(1.0).pdms - m.pdm.pdms).abs() < 1e-6,
+        "{sweep:?} vs {m:?}"
+    );
     let sub = r.row("sub-scores only").unwrap();
-    assert!((at(0.0).ade - sub.ade_all).abs() < 1e-6, "{sweep:?} vs {sub:?}");
+    assert!(
+        (at(0.0).ade - sub.ade_all).abs() < 1e-6,
+        "{sweep:?} vs {sub:?}"
+    );
     let best = r.row("min-ADE proposal").unwrap().ade_all;
     assert!(r.row("imitation only").unwrap().ade_all >= best - 1e-9);
     assert!(render(&r).contains("selection by imitation weight"));

@@ -589,5 +589,8 @@ fn softmax_xent_forward_backward() {
     let (tx, ty) = (upload(&x, &[1, 4]), upload(&y, &[1, 4]));
     let got = download(&loss::softmax_xent(&tx, &ty).unwrap());
     assert_close("xent huge", &got, &[xent_ref(&x, &y, 1, 4)], 1e-3, 1e-5);
-    assert!(loss::softmax_xent(&tx, &upload(&y, &[4])).is_err(), "shape mismatch accepted");
+    assert!(
+        loss::softmax_xent(&tx, &upload(&y, &[4])).is_err(),
+        "shape mismatch accepted"
+    );
 }

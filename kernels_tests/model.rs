@@ -48,7 +48,9 @@ fn fixture(cfg: &ModelConfig, arm: Arm, b: usize, seed: u64) -> Fixture {
             .collect(),
         weights: vec![1.0; n6],
         imitation: match cfg.imitates() {
-            true => (0..b * cfg.proposals).map(|_| rng.uniform() as f32).collect(),
+            true => (0..b * cfg.proposals)
+                .map(|_| rng.uniform() as f32)
+                .collect(),
             false => Vec::new(),
         },
     };
@@ -117,12 +119,7 @@ fn gradient_check(arm: Arm, per_tensor: usize, which: &dyn Fn(&str) -> bool) {
     gradient_check_of(&tiny(), arm, per_tensor, which)
 }
 
-fn gradient_check_of(
-    cfg: &ModelConfig,
-    arm: Arm,
-    per_tensor: usize,
-    which: &dyn Fn(&str) -> bool,
-) {
+fn gradient_check_of(cfg: &ModelConfig, arm: Arm, per_tensor: usize, which: &dyn Fn(&str) -> bool) {
     let cfg = cfg.clone();
     let model = Model::new(&cfg, arm, 11).unwrap();
     randomise(&model.params(), 5);
@@ -241,7 +238,10 @@ fn gradients_match_finite_differences_imitation_head() {
         n.starts_with("score_head.im") || n.starts_with("score_embed")
     });
     let model = Model::new(&cfg, Arm::None, 11).unwrap();
-    assert!(model.params().iter().any(|p| p.name == "score_head.im.lin1.weight"));
+    assert!(model
+        .params()
+        .iter()
+        .any(|p| p.name == "score_head.im.lin1.weight"));
     let fx = fixture(&cfg, Arm::None, 2, 3);
     let (_, l) = total(&model, &fx, None);
     assert!(l.terms.iter().any(|(n, _)| *n == "score_im"));

@@ -356,7 +356,10 @@ fn dump_step_matches_f64_adamw_and_ema() {
     }
     let n = cfg.model.proposals;
     assert_eq!(d.shape("batch.imitation_targets").unwrap(), &[2, n, 1]);
-    assert!(d.shape("loss.score_im").is_some(), "dump lacks loss.score_im");
+    assert!(
+        d.shape("loss.score_im").is_some(),
+        "dump lacks loss.score_im"
+    );
     assert_eq!(
         d.shape("batch.omega").unwrap(),
         &[2, 4, cfg.model.masked_patches()]

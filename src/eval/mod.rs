@@ -404,10 +404,7 @@ impl Evaluation {
         if refine_qp {
             names.push("model+qp");
         }
-        names.extend([
-            "min-ADE proposal",
-            "max-PDMS proposal",
-        ]);
+        names.extend(["min-ADE proposal", "max-PDMS proposal"]);
         if cfg.imitates() {
             names.extend(["sub-scores only", "imitation only"]);
         }

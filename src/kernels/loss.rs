@@ -264,7 +264,10 @@ pub fn wta_l1_loss_backward(
 fn xent_dims(op: &'static str, logits: &Tensor, targets: &Tensor) -> Result<(usize, usize)> {
     logits.expect_dtype(op, "logits", DType::F32)?;
     let [b, m] = *logits.shape() else {
-        return shape_err(op, format!("logits must be [B, M], got {:?}", logits.shape()));
+        return shape_err(
+            op,
+            format!("logits must be [B, M], got {:?}", logits.shape()),
+        );
     };
     if b * m == 0 {
         return shape_err(op, format!("logits {:?} are empty", logits.shape()));

@@ -95,9 +95,7 @@ impl Planner {
                 .iter()
                 .map(|k| head(format!("score_head.{k}"), dp, 1))
                 .collect(),
-            imitation_head: cfg
-                .imitates()
-                .then(|| head("score_head.im".into(), dp, 1)),
+            imitation_head: cfg.imitates().then(|| head("score_head.im".into(), dp, 1)),
             proposals: cfg.proposals,
             poses: cfg.poses,
             views: cfg.views(),

@@ -127,7 +127,11 @@ pub fn targets_of(scores: &[Option<Vec<PdmScores>>], n: usize) -> ScoreTargets {
 /// softmax over its proposals of -ADE / scale, ADE a proposal's mean distance from the expert
 /// over the poses (Hydra-MDP's imitation target, docs/model.md#deviations); 0 for a set
 /// without a sample.
-pub fn imitation_targets(samples: &[Arc<Sample>], sets: &[Vec<Trajectory>], scale: f32) -> Vec<f32> {
+pub fn imitation_targets(
+    samples: &[Arc<Sample>],
+    sets: &[Vec<Trajectory>],
+    scale: f32,
+) -> Vec<f32> {
     let mut out = Vec::new();
     for (b, set) in sets.iter().enumerate() {
         let Some(s) = samples.get(b) else {
