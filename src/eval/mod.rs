@@ -437,6 +437,14 @@ impl Evaluation {
         let (logits, im) = out.selection_inputs();
         let props = out.proposals.last().expect("heads").value.to_vec();
         let (n, dt) = (model.cfg.proposals, self.dt);
+        // the model's config at each swept imitation weight
+        let sweep_cfgs: Vec<crate::model::ModelConfig> = IMITATION_SWEEP
+            .iter()
+            .map(|w| crate::model::ModelConfig {
+                imitation_weight: *w,
+                ..model.cfg.clone()
+            })
+            .collect();
         // per sample: its proposals, then the refined selection (with --refine), constant
         // velocity and the expert, all scored in one parallel pass
         let mut sets = targets::proposal_sets(&props, &model.cfg);
@@ -509,12 +517,8 @@ impl Evaluation {
                 rows.push(planner::select(l, None, &model.cfg));
                 rows.push((0..n).max_by(|&i, &j| im[i].total_cmp(&im[j])).unwrap_or(0));
                 if let Some(sc) = sc {
-                    for (w, acc) in IMITATION_SWEEP.iter().zip(&mut self.sweep) {
-                        let cfg = crate::model::ModelConfig {
-                            imitation_weight: *w,
-                            ..model.cfg.clone()
-                        };
-                        let j = planner::select(l, Some(im), &cfg);
+                    for (cfg, acc) in sweep_cfgs.iter().zip(&mut self.sweep) {
+                        let j = planner::select(l, Some(im), cfg);
                         *acc = (acc.0 + ades[j], acc.1 + sc[j].pdms as f64, acc.2 + 1);
                     }
                 }
