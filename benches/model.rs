@@ -79,7 +79,7 @@ fn main() {
         let count =
             |ps: Vec<&ntr::autodiff::Param>| ps.iter().map(|p| p.value.numel()).sum::<usize>();
         let (params, trainable) = (count(model.params()), count(model.trainable()));
-        let hb = ntr::train::data::synthetic_batch(&cfg.model, b, 1);
+        let hb = ntr::model::data::synthetic_batch(&cfg.model, b, 1);
         let gb = hb.upload().expect("upload");
         let mut split = Default::default();
         let mut clock = Default::default();

@@ -369,7 +369,7 @@ fn repeated_training_step_reuses_bind_groups_bit_for_bit() {
             ..TrainConfig::default()
         },
     };
-    let hb = ntr::train::data::synthetic_batch(&cfg.model, 2, 1);
+    let hb = ntr::model::data::synthetic_batch(&cfg.model, 2, 1);
     // per step: what recording it cost; then every loss term, the gradient norm and the
     // parameters after the steps, as bits
     let run = |cached: bool| {

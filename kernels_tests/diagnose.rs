@@ -245,10 +245,10 @@ fn token_diagnostics_are_in_range_and_deterministic() {
     let cfg = tiny();
     let model = Model::planner_only(&cfg, 0).unwrap();
     let ckpt = ntr::checkpoint::Checkpoint::load(&ck).unwrap();
-    state::load_model(&ckpt, &model).unwrap();
+    ntr::model::saved::load_model(&ckpt, &model).unwrap();
     let mut full = Config::load("small").unwrap();
     full.model = cfg.clone();
-    let loader = ntr::train::data::loader(&full, &data(&dir), "test", 1, false).unwrap();
+    let loader = ntr::model::data::loader(&full, &data(&dir), "test", 1, false).unwrap();
     let hb = loader.epoch(0).next().unwrap().unwrap();
     let gb = hb.upload().unwrap();
     let scene = model

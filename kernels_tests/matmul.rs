@@ -315,14 +315,14 @@ fn erf_ref(x: f64) -> f64 {
     sum * 2.0 / std::f64::consts::PI.sqrt()
 }
 
-/// The fused linear epilogues (ntr::kernels::matmul::{linear_gelu, linear_scale_residual,
+/// The fused linear epilogues (ntr::kernels::linear::{linear_gelu, linear_scale_residual,
 /// linear_input_grad}) against f64: shapes the vec4 kernel fuses (rows not a multiple of the
 /// 32-row tile, widths multiples of 4; with texture operands and not) and shapes that fall back
 /// to the separate kernels (an output width of 6, an input width of 7). Tolerances as the
 /// matmul's (atol 1e-4 + rtol 1e-4), GELU adding its erf's 1.5e-7.
 #[test]
 fn fused_epilogues_match_f64() {
-    use ntr::kernels::matmul::{linear_gelu, linear_input_grad, linear_scale_residual};
+    use ntr::kernels::linear::{linear_gelu, linear_input_grad, linear_scale_residual};
     let mut rng = Rng::new(21);
     for (rows, inp, out) in [
         (37, 20, 44),
@@ -416,7 +416,7 @@ fn fused_epilogues_match_f64() {
 /// contract the multiply-add).
 #[test]
 fn fused_epilogues_match_separate_kernels() {
-    use ntr::kernels::matmul::{linear_gelu, linear_input_grad, linear_scale_residual};
+    use ntr::kernels::linear::{linear_gelu, linear_input_grad, linear_scale_residual};
     use ntr::kernels::{elementwise as ew, tokens};
     let mut rng = Rng::new(22);
     let (rows, inp, out) = (70, 32, 48);

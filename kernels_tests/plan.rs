@@ -8,9 +8,10 @@ use ntr::checkpoint::Checkpoint;
 use ntr::data::loader::make_batch;
 use ntr::data::mcap::open_samples;
 use ntr::data::Sample;
+use ntr::model::{data, saved};
 use ntr::model::{Arm, Config, Model, ModelConfig};
 use ntr::plan::{plan_log, topics};
-use ntr::train::{data, optimizer::Optimizer, state};
+use ntr::train::{optimizer::Optimizer, state};
 use ntr::world::{self, gen, WorldConfig};
 use prost::Message as _;
 use std::collections::BTreeMap;
@@ -93,9 +94,9 @@ fn topics_of(path: &Path) -> BTreeMap<String, Topic> {
 /// (log time, selected index, its [T, 3] poses).
 fn selections(ck: &Path, log: &Path, batch: usize) -> Vec<(u64, usize, Vec<f32>)> {
     let ck = Checkpoint::load(ck).unwrap();
-    let cfg = state::config_of(&ck).unwrap();
+    let cfg = saved::config_of(&ck).unwrap();
     let model = Model::planner_only(&cfg.model, cfg.train.seed).unwrap();
-    state::load_model(&ck, &model).unwrap();
+    saved::load_model(&ck, &model).unwrap();
     let samples: Vec<Arc<Sample>> = open_samples(log, &data::read_options(&cfg))
         .unwrap()
         .map(|s| Arc::new(s.unwrap()))

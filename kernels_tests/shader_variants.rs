@@ -19,8 +19,9 @@
 use naga::back::{hlsl, msl, spv};
 use naga::valid::{Capabilities, ModuleInfo, ValidationFlags, Validator};
 use naga::{AddressSpace, Expression, Literal, Module, ScalarKind, ShaderStage};
+use ntr::device::Variant;
 use ntr::device::{Kernel, Tuning};
-use ntr::kernels::variants::{variants, Variant};
+use ntr::kernels::variants::variants;
 
 /// Parse and validate: the module and its analysis, or the error with its source location.
 fn validate(source: &str) -> Result<(Module, ModuleInfo), String> {

@@ -279,7 +279,7 @@ fn dump_step_matches_f64_adamw_and_ema() {
     // with the imitation head (its targets and loss term in the dump)
     cfg.model.imitation_weight = 1.0;
     let root = dataset();
-    let loader = ntr::train::data::loader(&cfg, root, "train", 2, false).unwrap();
+    let loader = ntr::model::data::loader(&cfg, root, "train", 2, false).unwrap();
     let hb = loader.epoch(0).next().unwrap().unwrap();
     let model = Model::new(&cfg.model, Arm::EmaSemantic, 3).unwrap();
     let out = scratch("dump").with_extension("safetensors");

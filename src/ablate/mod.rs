@@ -11,8 +11,8 @@ pub use runs::{run_arm, ArmRun, RunStatus};
 pub use table::{render, ArmRow, Stat};
 
 use crate::checkpoint::write_atomic;
+use crate::model::data::data_root;
 use crate::model::{Arm, Config};
-use crate::train::data::data_root;
 use crate::train::run::RunOptions;
 use crate::{Error, Result};
 use serde::Serialize;

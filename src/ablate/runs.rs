@@ -2,9 +2,9 @@
 //! newest checkpoint, or skipped when its final checkpoint exists. A directory trained with
 //! another config or budget is an error naming it and the keys that differ.
 use crate::checkpoint::{write_atomic, Checkpoint};
+use crate::model::saved;
 use crate::model::{Arm, Config};
 use crate::train::run::{latest_checkpoint, train, RunOptions};
-use crate::train::state;
 use crate::{Error, Result};
 use serde::Serialize;
 use serde_json::Value;
@@ -73,7 +73,7 @@ fn differing_keys(a: &Config, b: &Config) -> Vec<String> {
 /// `config.toml` (a run stopped before its first checkpoint).
 fn stored_config(run_dir: &Path, ck: Option<&Path>) -> Result<Option<Config>> {
     if let Some(p) = ck {
-        return state::config_of(&Checkpoint::load(p)?).map(Some);
+        return saved::config_of(&Checkpoint::load(p)?).map(Some);
     }
     let toml = run_dir.join("config.toml");
     match std::fs::read_to_string(&toml) {

@@ -7,7 +7,8 @@
 //! fused kernel per product (LayerScale folded into the product, GELU's derivative in its
 //! epilogue). A trainable LayerScale falls back to the composed ops.
 use super::{Graph, Var};
-use crate::kernels::matmul::{self, linear_gelu, linear_input_grad, linear_scale_residual};
+use crate::kernels::linear::{linear_gelu, linear_input_grad, linear_scale_residual};
+use crate::kernels::matmul;
 use crate::kernels::tokens as tk;
 use crate::tensor::Tensor;
 use crate::Result;

@@ -76,7 +76,7 @@ impl BindGroupCache {
             resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
                 buffer: params,
                 offset: 0,
-                size: wgpu::BufferSize::new(super::recorder::PARAM_BYTES),
+                size: wgpu::BufferSize::new(super::kernel::PARAM_BYTES),
             }),
         }];
         for (i, r) in resources.iter().enumerate() {

@@ -9,17 +9,20 @@
 mod adapter;
 mod bindings;
 mod cache;
+mod kernel;
 mod pool;
+mod profile;
 mod recorder;
 mod timer;
 pub mod unroll;
 
 pub use adapter::{choose_adapter, enumerate_adapters, parse_backends, DeviceOptions};
-pub use pool::{PoolFigures, PooledBuffer, PooledTexture, DEFAULT_IDLE_LIMIT, FLAT_TEXELS};
-pub use recorder::{
-    shader_source, split_groups, Access, BufSlice, DispatchStats, HostClock, Kernel, KernelProfile,
-    Params, PhaseGuard, Resource, Work, WorkRow,
+pub use kernel::{
+    shader_source, split_groups, Access, BufSlice, Kernel, Params, Resource, Variant,
 };
+pub use pool::{PoolFigures, PooledBuffer, PooledTexture, DEFAULT_IDLE_LIMIT, FLAT_TEXELS};
+pub use profile::{DispatchStats, HostClock, KernelProfile, Work, WorkRow};
+pub use recorder::PhaseGuard;
 pub use timer::GpuTimer;
 
 use crate::error::{Error, Result};

@@ -17,9 +17,9 @@ use crate::metrics::ade::{displacements, mean_displacement};
 use crate::metrics::auc::auc;
 use crate::metrics::pdm::{self, PdmScores};
 use crate::metrics::rfs;
+use crate::model::{data, saved};
 use crate::model::{planner, targets, Config, Model, SUBSCORES};
 use crate::refine::{refine, RefineStatus};
-use crate::train::{data, state};
 use crate::{Error, Result};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -605,9 +605,9 @@ impl Evaluation {
 /// The training checkpoint's config and its planner-only model with the checkpoint's weights.
 pub fn load_planner(ck_path: &Path) -> Result<(Config, Model)> {
     let ck = Checkpoint::load(ck_path)?;
-    let cfg = state::config_of(&ck)?;
+    let cfg = saved::config_of(&ck)?;
     let model = Model::planner_only(&cfg.model, cfg.train.seed)?;
-    state::load_model(&ck, &model)?;
+    saved::load_model(&ck, &model)?;
     Ok((cfg, model))
 }
 

@@ -5,6 +5,7 @@ pub mod attention;
 pub mod dropout;
 pub mod elementwise;
 pub mod layernorm;
+pub mod linear;
 pub mod loss;
 pub mod matmul;
 pub mod optim;

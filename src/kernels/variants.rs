@@ -4,35 +4,7 @@
 //! attention's), so this list and the dispatches agree; kernels_tests/shader_variants.rs
 //! validates every entry with naga and translates it for each backend.
 use super::{dropout, elementwise, layernorm, loss, optim, patch_embed, reduce, softmax, tokens};
-use crate::device::{shader_source, Access, Kernel, Tuning};
-
-/// One kernel and the defines of one pipeline of it.
-#[derive(Clone)]
-pub struct Variant {
-    pub kernel: &'static Kernel,
-    pub defines: Vec<(&'static str, u32)>,
-}
-
-impl Variant {
-    pub(crate) fn new(kernel: &'static Kernel, defines: Vec<(&'static str, u32)>) -> Self {
-        Variant { kernel, defines }
-    }
-
-    /// The WGSL the device compiles for it (`device::shader_source`).
-    pub fn source(&self) -> Result<String, String> {
-        shader_source(self.kernel, &self.defines)
-    }
-
-    /// "family.entry NAME=V;..." (the pipeline cache's key).
-    pub fn name(&self) -> String {
-        let defs: String = self
-            .defines
-            .iter()
-            .map(|(n, v)| format!("{n}={v};"))
-            .collect();
-        format!("{}.{} {defs}", self.kernel.family, self.kernel.entry)
-    }
-}
+use crate::device::{Access, Kernel, Tuning, Variant};
 
 /// The kernels their wrappers record through `launch` without defines of their own (`FILL`
 /// and `LN_BWD_P2` through `dispatch` with none: the same shader, less two unused constants).

@@ -3,6 +3,7 @@
 //! DrivoR planner and scorer on the scene tokens, and the reconstruction branch. The
 //! planner-only model (`Model::planner_only`) allocates no teacher, decoder or mask token.
 pub mod config;
+pub mod data;
 pub mod decoder;
 pub mod encoder;
 pub mod omega;
@@ -10,6 +11,7 @@ mod pack;
 pub mod planner;
 pub mod pretrained;
 pub mod recon;
+pub mod saved;
 pub mod targets;
 
 pub use config::{Arm, Config, ModelConfig, TrainConfig};

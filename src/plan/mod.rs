@@ -11,7 +11,7 @@ pub use infer::SamplePlan;
 use crate::data::loader::make_batch;
 use crate::data::mcap::{open_samples, PoseFrame};
 use crate::eval::load_planner;
-use crate::train::data;
+use crate::model::data;
 use crate::{Error, Result};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;

@@ -165,21 +165,21 @@ pub fn run(args: &GradDumpArgs) -> Result<i32> {
         .map(checkpoint::Checkpoint::load)
         .transpose()?;
     let cfg = match &ck {
-        Some(ck) => super::state::config_of(ck)?,
+        Some(ck) => crate::model::saved::config_of(ck)?,
         None => Config::load(&args.config)?,
     };
     let arm = match &args.arm {
         Some(a) => Arm::parse(a)?,
         None => cfg.train.arm,
     };
-    let root = super::data::data_root(&cfg, args.data.as_deref())?;
-    let loader = super::data::loader(&cfg, &root, "train", args.batch, false)?;
+    let root = crate::model::data::data_root(&cfg, args.data.as_deref())?;
+    let loader = crate::model::data::loader(&cfg, &root, "train", args.batch, false)?;
     let hb = loader.epoch(0).next().ok_or_else(|| {
         crate::Error::Data(format!("grad-dump: no samples under {}", root.display()))
     })??;
     let model = Model::new(&cfg.model, arm, cfg.train.seed)?;
     if let Some(ck) = &ck {
-        super::state::load_model(ck, &model)?;
+        crate::model::saved::load_model(ck, &model)?;
         // the checkpoint's teacher where it has one (an arm with reconstruction), else a
         // copy of its online encoder
         model.reset_teacher()?;

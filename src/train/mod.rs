@@ -2,7 +2,6 @@
 //! (`ntr train`), validation, backbone loading, backbone pretraining (`ntr pretrain`) and the
 //! gradient dump.
 pub mod backbone;
-pub mod data;
 pub mod dump;
 pub mod optimizer;
 pub mod pretrain;

@@ -4,10 +4,10 @@
 //! the K semantic mask fractions of each patch, BCE-with-logits against the fractions.
 //! The backbone tensors (timm names, `is_backbone`) are then written as a safetensors file
 //! that `ntr train` loads through `model.backbone` like DINOv2 weights.
-use super::data::{data_root, loader};
 use super::optimizer::{lr_at, Optimizer};
 use crate::autodiff::{Graph, Param, Var};
 use crate::data::loader::{HostBatch, Loader};
+use crate::model::data::{data_root, loader};
 use crate::model::encoder::Encoder;
 use crate::model::pretrained::{is_backbone, write_f32_safetensors, Loaded, POS_EMBED_GRID_KEY};
 use crate::model::{Config, ModelConfig};

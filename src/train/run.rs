@@ -6,7 +6,6 @@
 //! A run directory holds `config.toml` (the resolved config), `log.jsonl` (one line per step
 //! and per validation) and `checkpoints/`. Resuming continues from the newest checkpoint and
 //! gives the same losses step for step as an uninterrupted run on the same adapter.
-use super::data::{data_root, loader};
 use super::optimizer::{ema, lr_at, Optimizer};
 use super::state;
 use crate::autodiff::{DropSeed, Graph};
@@ -14,6 +13,7 @@ use crate::checkpoint::Checkpoint;
 use crate::data::loader::HostBatch;
 use crate::device::gpu;
 use crate::metrics::ade::mean_displacement;
+use crate::model::data::{data_root, loader};
 use crate::model::{
     planner, targets, Arm, Config, Model, ModelBatch, OmegaTensors, LOSS_TERMS, SUBSCORES,
 };
@@ -153,7 +153,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
     if opts.resume {
         if let Some(path) = latest_checkpoint(run_dir) {
             let ck = Checkpoint::load(&path)?;
-            let stored = state::config_of(&ck)?;
+            let stored = crate::model::saved::config_of(&ck)?;
             if stored.model != cfg.model
                 || stored.train.arm != cfg.train.arm
                 || stored.train.seed != cfg.train.seed

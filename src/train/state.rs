@@ -10,7 +10,7 @@ use crate::{Error, Result};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-pub const FORMAT: &str = "ntr-train-1";
+use crate::model::saved::{config_of, FORMAT};
 
 /// Checkpoint file of `step` in `dir`.
 pub fn path_of(dir: &Path, step: usize) -> PathBuf {
@@ -109,17 +109,6 @@ pub fn save(
     Ok(path)
 }
 
-/// The config stored in a training checkpoint.
-pub fn config_of(ck: &Checkpoint) -> Result<Config> {
-    let origin = ck.path.display().to_string();
-    match (ck.metadata.get("format"), ck.metadata.get("config")) {
-        (Some(f), Some(c)) if f == FORMAT => Config::from_toml(c, &origin),
-        _ => Err(Error::Checkpoint(format!(
-            "{origin}: not an ntr training checkpoint (no `{FORMAT}` metadata)"
-        ))),
-    }
-}
-
 /// Restore model, teacher and moments; returns the step the checkpoint was taken after.
 pub fn load(ck: &Checkpoint, model: &Model, opt: &mut Optimizer) -> Result<usize> {
     let meta = |k: &str| -> Result<usize> {
@@ -140,12 +129,4 @@ pub fn load(ck: &Checkpoint, model: &Model, opt: &mut Optimizer) -> Result<usize
     }
     opt.steps = meta("adam_steps")? as u32;
     meta("step")
-}
-
-/// Load only the online model's tensors (evaluation, planning).
-pub fn load_model(ck: &Checkpoint, model: &Model) -> Result<()> {
-    for p in model.params() {
-        ck.load_into(&format!("online.{}", p.name), &p.value)?;
-    }
-    Ok(())
 }

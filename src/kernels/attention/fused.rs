@@ -56,12 +56,8 @@ fn defines(base: AttentionTiles, dh: usize) -> [(&'static str, u32); 6] {
 }
 
 /// Every fused-attention shader tiles `base` give for head dim `dh`.
-pub(super) fn variants(
-    base: AttentionTiles,
-    dh: usize,
-    out: &mut Vec<crate::kernels::variants::Variant>,
-) {
-    use crate::kernels::variants::Variant;
+pub(super) fn variants(base: AttentionTiles, dh: usize, out: &mut Vec<crate::device::Variant>) {
+    use crate::device::Variant;
     let defs = defines(base, dh);
     for k in [&ATTN_FWD, &ATTN_BWD_DQ, &ATTN_BWD_DKV] {
         out.push(Variant::new(k, defs.to_vec()));

@@ -21,7 +21,7 @@ pub const MAX_HEAD_DIM: usize = 256;
 pub(crate) fn variants(
     t: &crate::device::Tuning,
     head_dims: &[usize],
-    out: &mut Vec<crate::kernels::variants::Variant>,
+    out: &mut Vec<crate::device::Variant>,
 ) {
     for &dh in head_dims {
         fused::variants(t.attn_tiles, dh, out);

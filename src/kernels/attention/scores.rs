@@ -171,8 +171,8 @@ fn tex_defines(tex: bool) -> [(&'static str, u32); 2] {
 }
 
 /// Every score-kernel shader: the softmax and both backwards, from buffers and from textures.
-pub(super) fn variants(out: &mut Vec<crate::kernels::variants::Variant>) {
-    use crate::kernels::variants::Variant;
+pub(super) fn variants(out: &mut Vec<crate::device::Variant>) {
+    use crate::device::Variant;
     for (buf, tex) in [
         (&SOFTMAX, &SOFTMAX_TEX),
         (&BACKWARD, &BACKWARD_TEX),

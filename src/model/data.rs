@@ -1,9 +1,9 @@
 //! The data a config trains on: the directory from `--data` or the config, or the embedded
 //! synthetic dataset (generated on first use under `runs/data`), read with the model's
 //! cameras, horizon and image size.
+use super::{Config, ModelConfig};
 use crate::data::loader::{HostBatch, Loader, LoaderConfig};
 use crate::data::mcap::ReadOptions;
-use crate::model::{Config, ModelConfig};
 use crate::rng::Rng;
 use crate::world::gen::ensure_default_dataset;
 use crate::Result;
