@@ -91,7 +91,7 @@ pub struct ScoreTargets {
     pub imitation: Vec<f32>,
 }
 
-/// The loss terms of one forward, all [1] GPU scalars, in `LOSS_TERMS` order.
+/// The loss terms of one forward, all [1] GPU scalars, named as in `LOSS_TERMS`.
 pub struct Losses {
     pub total: Var,
     pub terms: Vec<(&'static str, Tensor)>,
@@ -110,7 +110,7 @@ pub struct Losses {
 }
 
 /// Names of the logged loss terms, in order (`score_im` 0 without an imitation head, `rec`
-/// 0 without reconstruction).
+/// 0 without reconstruction): the train log's keys and `LossTerms::values`' order.
 pub const LOSS_TERMS: [&str; 12] = [
     "total",
     "plan",
@@ -125,6 +125,60 @@ pub const LOSS_TERMS: [&str; 12] = [
     "rec",
     "score_im",
 ];
+
+/// One step's loss terms on the host, by name (0 for a term the model does not have).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct LossTerms {
+    pub total: f32,
+    /// traj + score (+ w_im score_im).
+    pub plan: f32,
+    pub traj: f32,
+    pub score: f32,
+    /// The scorer's BCE per sub-score, `SUBSCORES` order.
+    pub per_score: [f32; 6],
+    pub rec: f32,
+    pub score_im: f32,
+}
+
+impl LossTerms {
+    /// The name of sub-score `j`'s term (`SUBSCORES[j]`).
+    pub fn score_name(j: usize) -> &'static str {
+        LOSS_TERMS[4 + j]
+    }
+
+    /// The GPU scalar of each named term (`Losses::terms`), read back as one.
+    pub fn from_named(named: &[(&str, f32)]) -> LossTerms {
+        let mut v = [0.0; 12];
+        for (n, x) in named {
+            let i = LOSS_TERMS.iter().position(|t| t == n);
+            v[i.unwrap_or_else(|| panic!("unknown loss term {n}"))] = *x;
+        }
+        LossTerms {
+            total: v[0],
+            plan: v[1],
+            traj: v[2],
+            score: v[3],
+            per_score: v[4..10].try_into().unwrap(),
+            rec: v[10],
+            score_im: v[11],
+        }
+    }
+
+    /// The values in `LOSS_TERMS` order.
+    pub fn values(&self) -> [f32; 12] {
+        let mut v = [0.0; 12];
+        v[..4].copy_from_slice(&[self.total, self.plan, self.traj, self.score]);
+        v[4..10].copy_from_slice(&self.per_score);
+        v[10] = self.rec;
+        v[11] = self.score_im;
+        v
+    }
+
+    /// (name, value) in `LOSS_TERMS` order.
+    pub fn named(&self) -> impl Iterator<Item = (&'static str, f32)> {
+        LOSS_TERMS.into_iter().zip(self.values())
+    }
+}
 
 /// A deep copy of `p` (new buffer), trainable or not.
 pub fn copy_param(p: &Param, trainable: bool) -> Result<Param> {
@@ -392,7 +446,12 @@ impl Model {
             ("traj", traj.value.clone()),
             ("score", score.value.clone()),
         ];
-        terms.extend(LOSS_TERMS[4..10].iter().copied().zip(per_score));
+        terms.extend(
+            per_score
+                .into_iter()
+                .enumerate()
+                .map(|(j, t)| (LossTerms::score_name(j), t)),
+        );
         if let Some(r) = rec {
             terms.push(("rec", r));
         }

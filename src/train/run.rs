@@ -15,7 +15,7 @@ use crate::device::gpu;
 use crate::metrics::ade::mean_displacement;
 use crate::model::data::{data_root, loader};
 use crate::model::{
-    planner, targets, Arm, Config, Model, ModelBatch, OmegaTensors, LOSS_TERMS, SUBSCORES,
+    planner, targets, Arm, Config, LossTerms, Model, ModelBatch, OmegaTensors, SUBSCORES,
 };
 use crate::rng::Rng;
 use crate::tensor::{Packed, Tensor};
@@ -73,8 +73,8 @@ pub struct RunOptions {
 pub struct RunSummary {
     pub steps_done: usize,
     pub interrupted: bool,
-    /// The last step's loss terms, `LOSS_TERMS` order (rec 0 without reconstruction).
-    pub last_losses: Vec<f32>,
+    /// The last step's loss terms (all 0 when no step ran).
+    pub last_losses: LossTerms,
     pub checkpoint: Option<PathBuf>,
 }
 
@@ -107,35 +107,27 @@ struct StepScalars {
 }
 
 impl StepScalars {
-    fn new() -> Result<StepScalars> {
-        let shapes: Vec<&[usize]> = vec![&[1]; LOSS_TERMS.len() + 1];
+    fn new(terms: usize) -> Result<StepScalars> {
+        let shapes: Vec<&[usize]> = vec![&[1]; terms + 1];
         Ok(StepScalars {
             packed: Packed::zeros(&shapes)?,
         })
     }
     /// (loss terms, grad norm) on the host.
-    fn read(
-        &self,
-        terms: &[(&str, Tensor)],
-        grad_norm: Option<&Tensor>,
-    ) -> Result<(Vec<f32>, f32)> {
-        let mut src: Vec<Option<&Tensor>> = vec![None; LOSS_TERMS.len() + 1];
-        for (name, t) in terms {
-            let i = LOSS_TERMS
-                .iter()
-                .position(|n| n == name)
-                .expect("known term");
-            src[i] = Some(t);
-        }
-        src[LOSS_TERMS.len()] = grad_norm;
+    fn read(&self, terms: &[(&str, Tensor)], grad_norm: &Tensor) -> Result<(LossTerms, f32)> {
+        let mut src: Vec<Option<&Tensor>> = terms.iter().map(|(_, t)| Some(t)).collect();
+        src.resize(self.packed.parts.len() - 1, None);
+        src.push(Some(grad_norm));
         self.packed.gather(&src)?;
         let all = self.packed.whole.to_vec();
-        let vals: Vec<f32> = self.packed_offsets().iter().map(|&o| all[o]).collect();
-        Ok((vals[..LOSS_TERMS.len()].to_vec(), vals[LOSS_TERMS.len()]))
-    }
-    fn packed_offsets(&self) -> Vec<usize> {
         let align = (crate::device::gpu().view_align() / 4) as usize;
-        (0..self.packed.parts.len()).map(|i| i * align).collect()
+        let at = |i: usize| all[i * align];
+        let named: Vec<(&str, f32)> = terms
+            .iter()
+            .enumerate()
+            .map(|(i, (n, _))| (*n, at(i)))
+            .collect();
+        Ok((LossTerms::from_named(&named), at(src.len() - 1)))
     }
 }
 
@@ -182,7 +174,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
         .open(&log_file)
         .map_err(Error::io(&log_file))?;
     let bar = opts.progress.then(|| progress_bar(total, step));
-    let scalars = StepScalars::new()?;
+    let scalars = StepScalars::new(crate::model::LOSS_TERMS.len())?;
     let save = |step: usize, pos: (usize, usize), opt: &Optimizer| -> Result<PathBuf> {
         let extra = [
             ("epoch", pos.0.to_string()),
@@ -198,7 +190,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
             &extra,
         )
     };
-    let mut last_losses = Vec::new();
+    let mut last_losses = LossTerms::default();
     let mut done_here = 0;
     let started = Instant::now();
     let mut checked = false;
@@ -243,20 +235,19 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
             crate::device::gpu().reset_peak_memory();
             let lr = lr_at(cfg.train.lr, step, total);
             let out = train_step(cfg, &model, &mut opt, &hb, step, lr)?;
-            let (vals, gn) = scalars.read(&out.terms, Some(&out.grad_norm))?;
+            let (losses, gn) = scalars.read(&out.terms, &out.grad_norm)?;
             let step_ms = t0.elapsed().as_secs_f64() * 1e3;
-            if let Some(i) = vals.iter().position(|v| !v.is_finite()) {
+            if let Some((name, v)) = losses.named().find(|(_, v)| !v.is_finite()) {
                 let last = latest_checkpoint(run_dir);
                 return Err(Error::NonFinite(format!(
-                    "step {step}: loss term `{}` is {} (the update was skipped); last good checkpoint: {}",
-                    LOSS_TERMS[i],
-                    vals[i],
+                    "step {step}: loss term `{name}` is {v} (the update was skipped); last good checkpoint: {}",
                     last.map_or("none".into(), |p| p.display().to_string())
                 )));
             }
             if !gn.is_finite() {
                 return Err(Error::NonFinite(format!(
-                    "step {step}: the gradient norm is {gn} with finite losses {vals:?} (the update was skipped); last good checkpoint: {}",
+                    "step {step}: the gradient norm is {gn} with finite losses {:?} (the update was skipped); last good checkpoint: {}",
+                    losses.values(),
                     latest_checkpoint(run_dir).map_or("none".into(), |p| p.display().to_string())
                 )));
             }
@@ -272,8 +263,8 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
                 "peak_tensor_mib": peak as f64 / (1 << 20) as f64,
                 "selected_ade": pl.selected_ade, "min_ade": pl.min_ade,
             });
-            for (n, v) in LOSS_TERMS.iter().zip(&vals) {
-                line[*n] = json!(v);
+            for (n, v) in losses.named() {
+                line[n] = json!(v);
             }
             for (n, a) in SUBSCORES.iter().zip(&pl.auc) {
                 line[format!("auc_{n}")] = json!(a);
@@ -284,10 +275,10 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
                 b.set_position(step as u64);
                 b.set_message(format!(
                     "traj {:.3} score {:.3} rec {:.3} total {:.3} lr {lr:.2e} {rate:.2} samples/s",
-                    vals[2], vals[3], vals[10], vals[0]
+                    losses.traj, losses.score, losses.rec, losses.total
                 ));
             }
-            last_losses = vals;
+            last_losses = losses;
             if cfg.train.val_every > 0 && step % cfg.train.val_every == 0 {
                 if let Some(vl) = &val_loader {
                     let v = super::validate::validate(&model, vl, cfg.train.val_samples)?;
