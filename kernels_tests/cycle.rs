@@ -6,26 +6,8 @@ mod common;
 use ntr::model::{Config, TrainConfig};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 const POSES: usize = 6;
-
-/// Run `ntr ARGS` and return its stdout; a failure shows the command and its stderr.
-fn ntr(args: &[&str]) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_ntr"))
-        .args(args)
-        .env("NTR_QUIET", "1")
-        .output()
-        .expect("spawn ntr");
-    assert!(
-        out.status.success(),
-        "ntr {args:?} exited {:?}\nstdout:\n{}\nstderr:\n{}",
-        out.status.code(),
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -72,7 +54,7 @@ fn pretrain_train_eval_diagnose_plan() {
     std::fs::create_dir_all(&dir).unwrap();
     let data = dir.join("data");
     let horizon = POSES.to_string();
-    ntr(&[
+    common::ntr_binary(&[
         "gen-data",
         "--out",
         s(&data),
@@ -95,7 +77,7 @@ fn pretrain_train_eval_diagnose_plan() {
     let pre_cfg = dir.join("pre.toml");
     write_config(&pre_cfg, None);
     let backbone = dir.join("backbone.safetensors");
-    ntr(&[
+    common::ntr_binary(&[
         "pretrain",
         "--config",
         s(&pre_cfg),
@@ -111,7 +93,7 @@ fn pretrain_train_eval_diagnose_plan() {
     let cfg = dir.join("ntr.toml");
     write_config(&cfg, Some(&backbone));
     let run = dir.join("run");
-    ntr(&[
+    common::ntr_binary(&[
         "train",
         "--config",
         s(&cfg),
@@ -126,7 +108,7 @@ fn pretrain_train_eval_diagnose_plan() {
     assert!(ck.is_file(), "no final checkpoint in {}", run.display());
 
     let eval_json = dir.join("eval.json");
-    let table = ntr(&[
+    let table = common::ntr_binary(&[
         "eval",
         "--checkpoint",
         s(&ck),
@@ -153,7 +135,7 @@ fn pretrain_train_eval_diagnose_plan() {
     }
 
     let diag = dir.join("diagnose");
-    ntr(&[
+    common::ntr_binary(&[
         "diagnose",
         "--checkpoint",
         s(&ck),
@@ -184,7 +166,7 @@ fn pretrain_train_eval_diagnose_plan() {
         .find(|p| p.extension().is_some_and(|e| e == "mcap"))
         .expect("a test log");
     let planned = dir.join("planned.mcap");
-    ntr(&[
+    common::ntr_binary(&[
         "plan",
         "--checkpoint",
         s(&ck),

@@ -9,8 +9,7 @@
 mod common;
 use ntr::autodiff::Graph;
 use ntr::data::Sample;
-use ntr::diagnose::{self, pictures::grid_size, scene_attention, DiagnoseArgs};
-use ntr::eval::CheckpointSplit;
+use ntr::diagnose::{self, pictures::grid_size, scene_attention};
 use ntr::metrics::tokens::per_view_stats;
 use ntr::model::{Arm, Config, Model, ModelConfig};
 use ntr::train::{optimizer::Optimizer, state};
@@ -280,18 +279,17 @@ fn load_png(path: &Path) -> image::RgbImage {
 fn command_writes_the_report_and_pictures() {
     ntr::device::gpu();
     let (dir, ck) = fixture("run");
-    let args = DiagnoseArgs {
-        on: CheckpointSplit {
-            checkpoint: ck.clone(),
-            data: Some(data(&dir)),
-            split: "test".into(),
-        },
-        out: None,
-        samples: 2,
-        batch: 2,
-        max_samples: None,
-    };
-    assert_eq!(diagnose::run(&args).unwrap(), 0);
+    let (ck_arg, data_arg) = (ck.display().to_string(), data(&dir).display().to_string());
+    let on = [
+        "diagnose",
+        "--checkpoint",
+        &ck_arg,
+        "--data",
+        &data_arg,
+        "--split",
+        "test",
+    ];
+    common::ntr_binary(&[&on[..], &["--samples", "2", "--batch", "2"]].concat());
     // default out: next to the run's checkpoints
     let out = dir.join("run/diagnose");
     assert_eq!(diagnose::default_out(&ck), out);
@@ -335,13 +333,18 @@ fn command_writes_the_report_and_pictures() {
     }
     // more pictures than samples: all of them, in an explicit folder
     let out2 = dir.join("explicit");
-    let args = DiagnoseArgs {
-        out: Some(out2.clone()),
-        samples: 5,
-        max_samples: Some(3),
-        ..args
-    };
-    assert_eq!(diagnose::run(&args).unwrap(), 0);
+    let out2_arg = out2.display().to_string();
+    let more = [
+        "--out",
+        &out2_arg,
+        "--samples",
+        "5",
+        "--batch",
+        "2",
+        "--max-samples",
+        "3",
+    ];
+    common::ntr_binary(&[&on[..], &more[..]].concat());
     for k in 0..3 {
         assert!(out2.join(format!("attention-{k:02}.png")).is_file());
         assert!(out2.join(format!("topdown-{k:02}.png")).is_file());

@@ -6,7 +6,7 @@
 //! errors that name what is wrong.
 mod common;
 use ntr::data::Sample;
-use ntr::eval::{evaluate, render, CheckpointSplit, EvalArgs, EvalReport};
+use ntr::eval::{evaluate, render, EvalReport};
 use ntr::model::{Arm, Config, Model, ModelConfig};
 use ntr::train::{optimizer::Optimizer, state};
 use ntr::world::{self, gen, WorldConfig};
@@ -137,18 +137,24 @@ fn eval_scores_model_baseline_and_expert() {
 
     // The command writes the same report as JSON.
     let out = dir.join("report.json");
-    let args = EvalArgs {
-        on: CheckpointSplit {
-            checkpoint: ck.clone(),
-            data: Some(data(&dir)),
-            split: "test".into(),
-        },
-        refine: false,
-        batch: 2,
-        max_samples: None,
-        out: out.clone(),
-    };
-    assert_eq!(ntr::eval::run(&args).unwrap(), 0);
+    let (ck_arg, data_arg, out_arg) = (
+        ck.display().to_string(),
+        data(&dir).display().to_string(),
+        out.display().to_string(),
+    );
+    common::ntr_binary(&[
+        "eval",
+        "--checkpoint",
+        &ck_arg,
+        "--data",
+        &data_arg,
+        "--split",
+        "test",
+        "--batch",
+        "2",
+        "--out",
+        &out_arg,
+    ]);
     let file: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
     assert_eq!(file["samples"].as_u64(), Some(3));

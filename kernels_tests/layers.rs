@@ -115,12 +115,14 @@ fn heads_after(code: &str, prefix: &str) -> BTreeSet<String> {
     out
 }
 
-/// The top-level module a file of `src/` belongs to (`None` for lib.rs and main.rs).
+/// The library's top-level module a file of `src/` belongs to (`None` for lib.rs and the
+/// binary's files).
 fn top_module(src: &Path, file: &Path) -> Option<String> {
     let rel = file.strip_prefix(src).unwrap();
     let first = rel.components().next()?.as_os_str().to_str()?.to_string();
     match first.as_str() {
-        "lib.rs" | "main.rs" => None,
+        // the binary: main.rs and its command-line modules use the library as `ntr::`
+        "lib.rs" | "main.rs" | "cli" => None,
         f => Some(f.trim_end_matches(".rs").to_string()),
     }
 }

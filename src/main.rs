@@ -1,4 +1,6 @@
 //! The `ntr` command line.
+mod cli;
+
 use clap::{Parser, Subcommand};
 use ntr::device::{self, DeviceOptions};
 
@@ -27,32 +29,32 @@ enum Command {
     /// Print the adapter ntr picks, its limits and the adapters it can see.
     Info,
     /// Generate a synthetic driving dataset (MCAP, train/val/test splits).
-    GenData(ntr::world::gen::GenArgs),
+    GenData(cli::gen_data::GenArgs),
     /// Summarise an MCAP file or directory as driving samples; exit 1 if unusable.
-    DataInfo(ntr::data::info::DataInfoArgs),
+    DataInfo(cli::data_info::DataInfoArgs),
     /// One training step on one batch, written as a safetensors file (parameters, gradients,
     /// batch, losses, the AdamW and EMA step) for checking against another implementation.
-    GradDump(ntr::train::dump::GradDumpArgs),
+    GradDump(cli::grad_dump::GradDumpArgs),
     /// Train a model (an arm of the ablation) with progress, a JSONL log and checkpoints.
-    Train(ntr::train::run::TrainArgs),
+    Train(cli::train::TrainArgs),
     /// Evaluate a training checkpoint's planner on a split (ADE, FDE, RFS, PDMS) next to a
     /// constant-velocity baseline and the expert; prints a table and writes a JSON report.
-    Eval(ntr::eval::EvalArgs),
+    Eval(cli::eval::EvalArgs),
     /// Scene-token diagnostics of a training checkpoint on a split (similarity and effective
     /// rank per camera), the scene tokens' last-block attention over the image patches and
     /// top-down views of the proposals; prints a table, writes diagnose.json and PNGs.
-    Diagnose(ntr::diagnose::DiagnoseArgs),
+    Diagnose(cli::diagnose::DiagnoseArgs),
     /// Run a training checkpoint's planner over every sample of an MCAP log and write a copy
     /// of the log with the plans added as Foxglove topics (/ntr/plan/selected, /ntr/plan/proposals,
     /// /ntr/plan/scores).
-    Plan(ntr::plan::PlanArgs),
+    Plan(cli::plan::PlanArgs),
     /// Pretrain the config's ViT backbone on the synthetic images (per-patch semantic mask
     /// fractions) and write it with timm names for `backbone = "..."` in `[model]`.
-    Pretrain(ntr::train::pretrain::PretrainArgs),
+    Pretrain(cli::pretrain::PretrainArgs),
     /// The paper's core ablation: train the five arms (same seed, data and budget; resumable),
     /// evaluate each (RFS, ADE, PDMS, scene-token rank and similarity) and write the table,
     /// its JSON and the loss and metric plots.
-    Ablate(ntr::ablate::AblateArgs),
+    Ablate(cli::ablate::AblateArgs),
     /// Check this adapter: each kernel family once against an f64 reference at a small size,
     /// and one training step of the small preset (every pipeline it uses); exit 1 on a failure.
     Selftest {
@@ -171,38 +173,35 @@ fn run(cli: Cli) -> ntr::Result<i32> {
             }
             Ok(i32::from(!r.ok()))
         }
-        Command::GenData(args) => ntr::world::gen::run(&args),
-        Command::DataInfo(args) if args.baselines => {
-            ntr::eval::baselines::run(&args.path, &args.baseline_train())
-        }
-        Command::DataInfo(args) => ntr::data::info::run(&args),
+        Command::GenData(args) => cli::gen_data::run(&args),
+        Command::DataInfo(args) => cli::data_info::run(&args),
         Command::GradDump(args) => {
             device::init(&opts)?;
-            ntr::train::dump::run(&args)
+            cli::grad_dump::run(&args)
         }
         Command::Train(args) => {
             device::init(&opts)?;
-            ntr::train::run::run(&args)
+            cli::train::run(&args)
         }
         Command::Eval(args) => {
             device::init(&opts)?;
-            ntr::eval::run(&args)
+            cli::eval::run(&args)
         }
         Command::Diagnose(args) => {
             device::init(&opts)?;
-            ntr::diagnose::run(&args)
+            cli::diagnose::run(&args)
         }
         Command::Plan(args) => {
             device::init(&opts)?;
-            ntr::plan::run(&args)
+            cli::plan::run(&args)
         }
         Command::Pretrain(args) => {
             device::init(&opts)?;
-            ntr::train::pretrain::run(&args)
+            cli::pretrain::run(&args)
         }
         Command::Ablate(args) => {
             device::init(&opts)?;
-            ntr::ablate::run(&args)
+            cli::ablate::run(&args)
         }
     }
 }

@@ -254,3 +254,20 @@ pub fn drawn_trajectory(n: usize, f: impl Fn(f32) -> (f32, f32)) -> ntr::data::T
         .collect();
     ntr::data::Trajectory { dt: 0.5, poses }
 }
+
+/// Run `ntr ARGS` and return its stdout; a failure shows the command and its stderr.
+pub fn ntr_binary(args: &[&str]) -> String {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_ntr"))
+        .args(args)
+        .env("NTR_QUIET", "1")
+        .output()
+        .expect("spawn ntr");
+    assert!(
+        out.status.success(),
+        "ntr {args:?} exited {:?}\nstdout:\n{}\nstderr:\n{}",
+        out.status.code(),
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}

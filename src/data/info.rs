@@ -5,43 +5,7 @@
 use crate::data::mcap::{open_samples, ReadOptions, ReadReport};
 use crate::error::Result;
 use std::collections::BTreeMap;
-use std::path::PathBuf;
-
-#[derive(clap::Args, Debug, Clone)]
-pub struct DataInfoArgs {
-    /// An .mcap file or a directory of them
-    pub path: PathBuf,
-    /// Messages within this many milliseconds belong to one sample
-    #[arg(long, default_value_t = 50.0)]
-    pub tolerance_ms: f64,
-    /// Expert trajectory poses (0: as stored; a log without stored ones derives 5 s)
-    #[arg(long, default_value_t = 0)]
-    pub horizon: usize,
-    /// Spacing of the expert trajectory poses in seconds
-    #[arg(long, default_value_t = 0.5)]
-    pub dt: f32,
-    /// Only these cameras, in this order (comma separated)
-    #[arg(long, value_delimiter = ',')]
-    pub cameras: Vec<String>,
-    /// Instead of the summary: ADE and PDMS of blind baselines (constant velocity, ridge on
-    /// ego state + command) and of the expert on PATH, a split directory
-    #[arg(long)]
-    pub baselines: bool,
-    /// Training split the ridge baseline is fit on (default: PATH's sibling `train`)
-    #[arg(long)]
-    pub train: Option<PathBuf>,
-}
-
-impl DataInfoArgs {
-    /// The split the ridge baseline is fit on: `--train`, else PATH's sibling `train`.
-    pub fn baseline_train(&self) -> PathBuf {
-        self.train.clone().unwrap_or_else(|| {
-            self.path
-                .parent()
-                .map_or_else(|| PathBuf::from("train"), |p| p.join("train"))
-        })
-    }
-}
+use std::path::{Path, PathBuf};
 
 /// What `inspect` found.
 #[derive(Debug, Default)]
@@ -69,18 +33,14 @@ impl DataInfo {
     }
 }
 
-/// Read everything (bad files are skipped and listed as problems).
-pub fn inspect(args: &DataInfoArgs) -> Result<DataInfo> {
+/// Read everything with `opts` (bad files are skipped and listed as problems).
+pub fn inspect(path: &Path, opts: &ReadOptions) -> Result<DataInfo> {
     let opts = ReadOptions {
-        tolerance_ns: (args.tolerance_ms * 1e6).round().max(0.0) as u64,
         skip_bad_files: true,
-        horizon: args.horizon,
-        dt: args.dt,
-        cameras: args.cameras.clone(),
         quiet: true, // problems are printed in the summary instead
-        ..Default::default()
+        ..opts.clone()
     };
-    let mut stream = open_samples(&args.path, &opts)?;
+    let mut stream = open_samples(path, &opts)?;
     let mut info = DataInfo::default();
     while let Some(s) = stream.next() {
         let s = match s {
@@ -172,11 +132,11 @@ fn fmt_time(ns: u64) -> String {
     format!("{}.{:09}", ns / 1_000_000_000, ns % 1_000_000_000)
 }
 
-pub fn print(info: &DataInfo, args: &DataInfoArgs) {
+pub fn print(info: &DataInfo, path: &Path) {
     let r = &info.report;
     println!(
         "path:      {} ({} file{})",
-        args.path.display(),
+        path.display(),
         r.files.len(),
         if r.files.len() == 1 { "" } else { "s" }
     );
@@ -234,7 +194,7 @@ pub fn print(info: &DataInfo, args: &DataInfoArgs) {
             println!("  {w}");
         }
     }
-    if let Some(line) = behaviour_line(&args.path) {
+    if let Some(line) = behaviour_line(path) {
         println!("behaviour: {line}");
     }
     if info.problems.is_empty() {
@@ -255,16 +215,4 @@ pub fn print(info: &DataInfo, args: &DataInfoArgs) {
             "NOT usable"
         }
     );
-}
-
-/// The subcommand: prints the summary; exit status 0 when usable, 1 otherwise.
-pub fn run(args: &DataInfoArgs) -> Result<i32> {
-    if args.baselines {
-        return Err(crate::Error::Misuse(
-            "data-info --baselines is run by the binary (eval::baselines)".into(),
-        ));
-    }
-    let info = inspect(args)?;
-    print(&info, args);
-    Ok(if info.usable() { 0 } else { 1 })
 }

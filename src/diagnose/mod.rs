@@ -13,29 +13,10 @@ pub use tokens::{render, TokenReport};
 use crate::autodiff::Graph;
 use crate::eval::{from_flat, open, Opened};
 use crate::model::planner::selection_scores;
-use crate::{Error, Result};
+use crate::Result;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use tokens::TokenAcc;
-
-#[derive(clap::Args, Debug)]
-pub struct DiagnoseArgs {
-    #[command(flatten)]
-    pub on: crate::eval::CheckpointSplit,
-    /// Output folder (default: `diagnose/` in the checkpoint's run directory when the
-    /// checkpoint is in `<run>/checkpoints/`, else `./diagnose`).
-    #[arg(long)]
-    pub out: Option<PathBuf>,
-    /// Samples (the split's first) to draw attention and top-down pictures of.
-    #[arg(long, default_value_t = 2)]
-    pub samples: usize,
-    /// Inference batch size.
-    #[arg(long, default_value_t = 8)]
-    pub batch: usize,
-    /// Token statistics over at most this many samples (default: the whole split).
-    #[arg(long)]
-    pub max_samples: Option<usize>,
-}
 
 /// The pictures of one sample.
 #[derive(Clone, Debug, Serialize)]
@@ -176,36 +157,4 @@ pub fn default_out(ck_path: &Path) -> PathBuf {
         Some(d) => d.parent().unwrap_or(Path::new(".")).join("diagnose"),
         None => PathBuf::from("diagnose"),
     }
-}
-
-/// `ntr diagnose`: print the token table, write `diagnose.json` and the pictures.
-pub fn run(args: &DiagnoseArgs) -> Result<i32> {
-    let out = args
-        .out
-        .clone()
-        .unwrap_or_else(|| default_out(&args.on.checkpoint));
-    std::fs::create_dir_all(&out).map_err(Error::io(&out))?;
-    let report = diagnose(
-        &args.on.checkpoint,
-        args.on.data.as_deref(),
-        &args.on.split,
-        args.batch,
-        args.max_samples,
-        Some((args.samples, &out)),
-    )?;
-    print!("{}", render(&report.tokens, report.scene_tokens));
-    let json = serde_json::to_string_pretty(&report)
-        .map_err(|e| Error::Misuse(format!("diagnose report: {e}")))?;
-    let path = out.join("diagnose.json");
-    crate::checkpoint::write_atomic(&path, json.as_bytes())?;
-    println!(
-        "{} samples of {} ({}); pictures of {} in {}; report: {}",
-        report.tokens.samples,
-        report.split,
-        report.data,
-        report.pictures.len(),
-        out.display(),
-        path.display()
-    );
-    Ok(0)
 }

@@ -16,22 +16,6 @@ use crate::{Error, Result};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-#[derive(clap::Args, Debug)]
-pub struct PlanArgs {
-    /// Training checkpoint (`step-*.safetensors` of `ntr train`).
-    #[arg(long)]
-    pub checkpoint: PathBuf,
-    /// The log: an MCAP file of `ntr gen-data`, or a nuScenes-style one `ntr data-info` reads.
-    #[arg(long)]
-    pub mcap: PathBuf,
-    /// Output MCAP [default: the log with `.plan.mcap`].
-    #[arg(long)]
-    pub out: Option<PathBuf>,
-    /// Inference batch size.
-    #[arg(long, default_value_t = 8)]
-    pub batch: usize,
-}
-
 #[derive(Clone, Debug, PartialEq)]
 pub struct PlanSummary {
     pub out: PathBuf,
@@ -111,26 +95,4 @@ pub fn plan_log(
         samples: plans.len(),
         copied,
     })
-}
-
-/// `ntr plan`: plan the log, print a one-line summary.
-pub fn run(args: &PlanArgs) -> Result<i32> {
-    let s = plan_log(
-        &args.checkpoint,
-        &args.mcap,
-        args.out.as_deref(),
-        args.batch,
-    )?;
-    let c = &s.copied;
-    println!(
-        "planned {} samples: {} messages copied, {} added on {}, {}, {} -> {}",
-        s.samples,
-        c.messages,
-        c.added,
-        topics::SELECTED,
-        topics::PROPOSALS,
-        topics::SCORES,
-        s.out.display()
-    );
-    Ok(0)
 }

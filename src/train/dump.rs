@@ -6,7 +6,7 @@ use super::optimizer::{ema, lr_at, Optimizer};
 use crate::autodiff::Graph;
 use crate::checkpoint;
 use crate::data::loader::HostBatch;
-use crate::model::{targets, Arm, Config, Model, ModelBatch, OmegaTensors};
+use crate::model::{Config, Model};
 use crate::rng::Rng;
 use crate::tensor::Tensor;
 use crate::Result;
@@ -16,24 +16,13 @@ use std::path::Path;
 /// Run one step of `model` on `hb` and write the dump to `out`.
 pub fn write_dump(cfg: &Config, model: &Model, hb: &HostBatch, out: &Path) -> Result<()> {
     let (mc, arm) = (&model.cfg, model.arm);
-    let gb = hb.upload()?;
-    let mut rng = Rng::new(cfg.train.seed).fork("omega");
-    let om = model.omega_for(hb, &mut rng);
-    let om_t = om.as_ref().map(OmegaTensors::upload).transpose()?;
-    let batch = ModelBatch {
-        images: &gb.images,
-        ego: &gb.ego,
-        traj_gt: &gb.expert,
-        scorer_input: None,
-    };
     let g = Graph::new();
     // the dump holds every teacher patch output (batch.teacher_z)
     model.full_teacher_latents.set(true);
-    let samples = hb.samples.clone();
     let (n, t) = (mc.proposals, mc.poses);
-    let losses = model.losses(&g, &batch, om_t.as_ref(), None, &mut |p| {
-        Ok(targets::pdm_targets(&samples, p, mc))
-    })?;
+    let mut omega_rng = Rng::new(cfg.train.seed).fork("omega");
+    let fwd = super::run::step_forward(model, hb, &mut omega_rng, None, &g)?;
+    let (gb, om, losses) = (fwd.batch, fwd.omega, fwd.losses);
     let grads = g.backward(&losses.total)?;
 
     // everything before the step, read now (the step updates parameters in place)
@@ -131,72 +120,4 @@ pub fn write_dump(cfg: &Config, model: &Model, hb: &HostBatch, out: &Path) -> Re
     meta.insert("no_grad".to_string(), skipped.join(","));
     let refs: Vec<(&str, &Tensor)> = tensors.iter().map(|(n, t)| (n.as_str(), t)).collect();
     checkpoint::save(out, &refs, &meta)
-}
-
-/// `ntr grad-dump`.
-#[derive(clap::Args, Debug)]
-pub struct GradDumpArgs {
-    /// A preset (`small`, `vit-s14`) or a TOML file.
-    #[arg(long, default_value = "small")]
-    pub config: String,
-    /// Output safetensors file.
-    #[arg(long)]
-    pub out: std::path::PathBuf,
-    /// none, frozen-random, frozen-semantic, ema-random or ema-semantic (default: the config's).
-    #[arg(long)]
-    pub arm: Option<String>,
-    /// Data directory (default: the config's, else the embedded dataset).
-    #[arg(long)]
-    pub data: Option<std::path::PathBuf>,
-    /// Samples in the batch.
-    #[arg(long, default_value_t = 2)]
-    pub batch: usize,
-    /// Dump from a training checkpoint (`step-*.safetensors`): its config, online parameters
-    /// and teacher (a trained state, LoRA B no longer zero) instead of a fresh model of
-    /// `--config`. The dump's AdamW step still starts from zero moments (t = 1).
-    #[arg(long, conflicts_with = "config")]
-    pub checkpoint: Option<std::path::PathBuf>,
-}
-
-pub fn run(args: &GradDumpArgs) -> Result<i32> {
-    let ck = args
-        .checkpoint
-        .as_deref()
-        .map(checkpoint::Checkpoint::load)
-        .transpose()?;
-    let cfg = match &ck {
-        Some(ck) => crate::model::saved::config_of(ck)?,
-        None => Config::load(&args.config)?,
-    };
-    let arm = match &args.arm {
-        Some(a) => Arm::parse(a)?,
-        None => cfg.train.arm,
-    };
-    let root = crate::model::data::data_root(&cfg, args.data.as_deref())?;
-    let loader = crate::model::data::loader(&cfg, &root, "train", args.batch, false)?;
-    let hb = loader.epoch(0).next().ok_or_else(|| {
-        crate::Error::Data(format!("grad-dump: no samples under {}", root.display()))
-    })??;
-    let model = Model::new(&cfg.model, arm, cfg.train.seed)?;
-    if let Some(ck) = &ck {
-        crate::model::saved::load_model(ck, &model)?;
-        // the checkpoint's teacher where it has one (an arm with reconstruction), else a
-        // copy of its online encoder
-        model.reset_teacher()?;
-        for (t, _) in model.teacher_pairs() {
-            let name = format!("teacher.{}", t.name);
-            if ck.shape(&name).is_some() {
-                ck.load_into(&name, &t.value)?;
-            }
-        }
-    }
-    write_dump(&cfg, &model, &hb, &args.out)?;
-    println!(
-        "grad-dump: arm {}, {} samples, {} trainable tensors -> {}",
-        arm.name(),
-        hb.batch,
-        model.trainable().len(),
-        args.out.display()
-    );
-    Ok(0)
 }

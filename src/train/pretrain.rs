@@ -20,7 +20,6 @@ use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::time::Instant;
 
 /// Steps of `ntr pretrain` when `--steps` is not given (about 4 minutes of the small preset
@@ -29,28 +28,6 @@ pub const DEFAULT_STEPS: usize = 60;
 /// Peak learning rate of `ntr pretrain` when `--lr` is not given: every tensor trains from
 /// scratch here, faster than the config's `train.lr` (meant for LoRA adaptation) allows.
 pub const DEFAULT_LR: f32 = 2e-3;
-
-#[derive(clap::Args, Debug, Clone)]
-pub struct PretrainArgs {
-    /// A preset (`small`, `vit-s14`) or a TOML file.
-    #[arg(long, default_value = "small")]
-    pub config: String,
-    /// Where the backbone is written (safetensors, timm names); the log goes beside it.
-    #[arg(long)]
-    pub out: PathBuf,
-    /// Optimizer steps.
-    #[arg(long, default_value_t = DEFAULT_STEPS)]
-    pub steps: usize,
-    /// Data directory with train/val splits (default: the config's, else the embedded dataset).
-    #[arg(long)]
-    pub data: Option<PathBuf>,
-    /// Samples per batch (overrides the config).
-    #[arg(long)]
-    pub batch: Option<usize>,
-    /// Peak learning rate (replaces the config's `train.lr`, which is for adaptation).
-    #[arg(long, default_value_t = DEFAULT_LR)]
-    pub lr: f32,
-}
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct PretrainSummary {
@@ -368,61 +345,4 @@ pub fn pretrain(
         tensors: tensors.len(),
         log: log_file,
     })
-}
-
-/// `ntr pretrain`.
-pub fn run(args: &PretrainArgs) -> Result<i32> {
-    let mut cfg = Config::load(&args.config)?;
-    if let Some(b) = args.batch {
-        cfg.train.batch_size = b;
-    }
-    cfg.train.lr = args.lr;
-    cfg.validate()?;
-    let stop = Arc::new(AtomicBool::new(false));
-    let flag = stop.clone();
-    // Ctrl-C: finish the step, write the backbone, exit 0 (a second Ctrl-C kills as usual)
-    let _ = ctrlc::set_handler(move || {
-        if flag.swap(true, Ordering::SeqCst) {
-            std::process::exit(130);
-        }
-        eprintln!("\nntr: Ctrl-C: writing the backbone after this step");
-    });
-    let s = pretrain(
-        &cfg,
-        &args.out,
-        args.steps,
-        args.data.as_deref(),
-        true,
-        Some(&stop),
-    )?;
-    if s.interrupted {
-        println!(
-            "pretrain: interrupted after {} of {} steps, train loss {:.4} -> {:.4}; wrote {} backbone tensors to {} (log {})",
-            s.steps,
-            args.steps,
-            s.first_loss,
-            s.last_loss,
-            s.tensors,
-            args.out.display(),
-            s.log.display()
-        );
-        return Ok(0);
-    }
-    let val = match (s.val_loss, s.baseline_val_loss) {
-        (Some(o), Some(b)) => {
-            format!("; val loss {o:.4} (constant mean-fraction predictor {b:.4})")
-        }
-        _ => String::new(),
-    };
-    println!(
-        "pretrain: {} steps, {:.0} ms/step, train loss {:.4} -> {:.4}{val}; wrote {} backbone tensors to {} (log {})",
-        s.steps,
-        s.ms_per_step,
-        s.first_loss,
-        s.last_loss,
-        s.tensors,
-        args.out.display(),
-        s.log.display()
-    );
-    Ok(0)
 }

@@ -10,12 +10,13 @@ use super::optimizer::{ema, lr_at, Optimizer};
 use super::state;
 use crate::autodiff::{DropSeed, Graph};
 use crate::checkpoint::Checkpoint;
-use crate::data::loader::HostBatch;
+use crate::data::loader::{Batch, HostBatch};
 use crate::device::gpu;
 use crate::metrics::ade::mean_displacement;
 use crate::model::data::{data_root, loader};
 use crate::model::{
-    planner, targets, Arm, Config, LossTerms, Model, ModelBatch, OmegaTensors, SUBSCORES,
+    planner, targets, Arm, Config, LossTerms, Losses, Model, ModelBatch, Omega, OmegaTensors,
+    SUBSCORES,
 };
 use crate::rng::Rng;
 use crate::tensor::{Packed, Tensor};
@@ -26,34 +27,6 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
-
-#[derive(clap::Args, Debug, Clone)]
-pub struct TrainArgs {
-    /// A preset (`small`, `vit-s14`) or a TOML file.
-    #[arg(long, default_value = "small")]
-    pub config: String,
-    /// Data directory with train/val splits (default: the config's, else the embedded dataset).
-    #[arg(long)]
-    pub data: Option<PathBuf>,
-    /// Run directory (default runs/<arm>).
-    #[arg(long)]
-    pub out: Option<PathBuf>,
-    /// Continue from the newest checkpoint in the run directory.
-    #[arg(long)]
-    pub resume: bool,
-    /// Total optimizer steps (overrides the config).
-    #[arg(long)]
-    pub steps: Option<usize>,
-    /// none, frozen-random, frozen-semantic, ema-random or ema-semantic (overrides the config).
-    #[arg(long)]
-    pub arm: Option<String>,
-    /// Samples per batch (overrides the config).
-    #[arg(long)]
-    pub batch: Option<usize>,
-    /// Seed (overrides the config).
-    #[arg(long)]
-    pub seed: Option<u64>,
-}
 
 /// How a run is driven (the CLI, `ablate` and tests).
 #[derive(Clone, Default)]
@@ -371,6 +344,48 @@ pub struct StepOutput {
     pub planning: StepPlanning,
 }
 
+/// The forward of a training step on `hb`, what `train_step` and the gradient dump share: the
+/// batch uploaded, Omega drawn from `omega_rng` (arms with reconstruction) and the losses, the
+/// score targets computed from the model's own proposals.
+pub struct StepForward {
+    pub batch: Batch,
+    pub omega: Option<Omega>,
+    pub losses: Losses,
+    /// The host time of the score targets (inside the forward).
+    pub targets_ms: f64,
+}
+
+pub fn step_forward(
+    model: &Model,
+    hb: &HostBatch,
+    omega_rng: &mut Rng,
+    drop: Option<DropSeed>,
+    g: &Graph,
+) -> Result<StepForward> {
+    let omega = model.omega_for(hb, omega_rng);
+    let om_t = omega.as_ref().map(OmegaTensors::upload).transpose()?;
+    let batch = hb.upload()?;
+    let inputs = ModelBatch {
+        images: &batch.images,
+        ego: &batch.ego,
+        traj_gt: &batch.expert,
+        scorer_input: None,
+    };
+    let mut targets_ms = 0.0;
+    let losses = model.losses(g, &inputs, om_t.as_ref(), drop, &mut |p| {
+        let clock = Instant::now();
+        let st = targets::pdm_targets(&hb.samples, p, &model.cfg);
+        targets_ms = clock.elapsed().as_secs_f64() * 1e3;
+        Ok(st)
+    })?;
+    Ok(StepForward {
+        batch,
+        omega,
+        losses,
+        targets_ms,
+    })
+}
+
 /// One training step.
 pub fn train_step(
     cfg: &Config,
@@ -382,29 +397,15 @@ pub fn train_step(
 ) -> Result<StepOutput> {
     let arm = model.arm;
     let mc = &model.cfg;
-    let mut rng = Rng::new(cfg.train.seed).fork(&format!("omega/{step}"));
-    let om = model.omega_for(hb, &mut rng);
-    let om_t = om.as_ref().map(OmegaTensors::upload).transpose()?;
-    let gb = hb.upload()?;
-    let batch = ModelBatch {
-        images: &gb.images,
-        ego: &gb.ego,
-        traj_gt: &gb.expert,
-        scorer_input: None,
-    };
     let drop = DropSeed {
         seed: Rng::new(cfg.train.seed).fork("dropout").next_u64(),
         step: step as u32,
     };
     let g = Graph::new();
     let t0 = Instant::now();
-    let mut targets_ms = 0.0;
-    let losses = model.losses(&g, &batch, om_t.as_ref(), Some(drop), &mut |p| {
-        let clock = Instant::now();
-        let st = targets::pdm_targets(&hb.samples, p, mc);
-        targets_ms = clock.elapsed().as_secs_f64() * 1e3;
-        Ok(st)
-    })?;
+    let mut omega_rng = Rng::new(cfg.train.seed).fork(&format!("omega/{step}"));
+    let fwd = step_forward(model, hb, &mut omega_rng, Some(drop), &g)?;
+    let (losses, targets_ms) = (fwd.losses, fwd.targets_ms);
     let forward_ms = t0.elapsed().as_secs_f64() * 1e3 - targets_ms;
     let planning = StepPlanning::of(mc, hb, &losses);
     let t1 = Instant::now();
@@ -441,53 +442,4 @@ fn progress_bar(total: usize, at: usize) -> indicatif::ProgressBar {
     b.set_position(at as u64);
     b.reset_eta();
     b
-}
-
-/// `ntr train`.
-pub fn run(args: &TrainArgs) -> Result<i32> {
-    let mut cfg = Config::load(&args.config)?;
-    if let Some(a) = &args.arm {
-        cfg.train.arm = Arm::parse(a)?;
-    }
-    if let Some(s) = args.steps {
-        cfg.train.steps = s;
-    }
-    if let Some(b) = args.batch {
-        cfg.train.batch_size = b;
-    }
-    if let Some(s) = args.seed {
-        cfg.train.seed = s;
-    }
-    cfg.validate()?;
-    let run_dir = args
-        .out
-        .clone()
-        .unwrap_or_else(|| PathBuf::from("runs").join(cfg.train.arm.name()));
-    let stop = Arc::new(AtomicBool::new(false));
-    let flag = stop.clone();
-    // Ctrl-C: finish the step, save, exit 0 (a second Ctrl-C kills as usual)
-    let _ = ctrlc::set_handler(move || {
-        if flag.swap(true, Ordering::SeqCst) {
-            std::process::exit(130);
-        }
-        eprintln!("\nntr: Ctrl-C: saving a checkpoint after this step");
-    });
-    let opts = RunOptions {
-        data: args.data.clone(),
-        resume: args.resume,
-        progress: true,
-        stop: Some(stop),
-        ..RunOptions::default()
-    };
-    let s = train(&cfg, &run_dir, &opts)?;
-    println!(
-        "train: {} steps of {} ({}) in {}; checkpoint {}",
-        s.steps_done,
-        cfg.train.steps,
-        cfg.train.arm.name(),
-        run_dir.display(),
-        s.checkpoint
-            .map_or("none".into(), |p| p.display().to_string())
-    );
-    Ok(0)
 }
