@@ -1,21 +1,24 @@
 //! Driving samples in MCAP: the topic layout (docs/data.md#mcap-layout), a chunked zstd
 //! writer with summary and indexes, and a streaming reader that also reads other tools'
 //! foxglove layouts (nuScenes-to-MCAP style camera topics with poses from `/tf` or `/pose`).
+mod assemble;
 mod codec;
+mod file;
 mod msgs;
+mod options;
+mod poses;
 mod reader;
 mod source;
 mod viz;
 mod writer;
 
 pub use codec::ImageFormat;
+pub use file::camera_name;
 pub use msgs::{
     EgoStateMsg, ExtrinsicsMsg, GeometryMsg, PoseMsg, RaterMsg, RatersMsg, TrajectoryMsg,
 };
-pub use reader::{
-    camera_name, mcap_files, open_samples, PoseFrame, ReadOptions, ReadReport, SampleStream,
-    TopicStats,
-};
+pub use options::{PoseFrame, ReadOptions, ReadReport, TopicStats};
+pub use reader::{mcap_files, open_samples, SampleStream};
 pub use viz::{agent_height, colorize_mask, MASK_PALETTE};
 pub(crate) use viz::{pose3, poses_in_frame, proposals_update};
 pub(crate) use writer::{mcap_options, proto_schema, timestamp};
