@@ -2,10 +2,14 @@
 //! and lists its parameters with their checkpoint names (timm names for the ViT).
 mod init;
 mod linear;
+mod mlp;
+mod norm;
 pub mod vit;
 
 pub use init::Init;
-pub use linear::{Activation, LayerNorm, Linear, Lora, Mlp};
+pub use linear::{Linear, Lora};
+pub use mlp::{Activation, Mlp};
+pub use norm::LayerNorm;
 
 use crate::autodiff::Param;
 
