@@ -29,7 +29,6 @@ impl FileReader {
     pub(super) fn build(
         &mut self,
         mut p: Pending,
-        opts: &ReadOptions,
         report: &mut ReadReport,
     ) -> Result<Option<Sample>> {
         if p.cameras.is_none() {
@@ -100,11 +99,11 @@ impl FileReader {
                         "missing required topic in this sample",
                     ));
                 };
-                let expert =
-                    resample(&x.to_traj(), opts).map_err(|m| self.err(topic::EXPERT, *te, m))?;
+                let expert = resample(&x.to_traj(), &self.opts)
+                    .map_err(|m| self.err(topic::EXPERT, *te, m))?;
                 (ego, expert)
             }
-            None => match self.derive(t, opts) {
+            None => match self.derive(t) {
                 Ok(v) => v,
                 Err(reason) => {
                     if self.poses().is_none() {
@@ -148,17 +147,13 @@ impl FileReader {
     }
 
     /// Ego state and expert trajectory from the pose stream (other tools' files).
-    pub(super) fn derive(
-        &self,
-        t: u64,
-        opts: &ReadOptions,
-    ) -> std::result::Result<(EgoState, Trajectory), String> {
+    pub(super) fn derive(&self, t: u64) -> std::result::Result<(EgoState, Trajectory), String> {
         let track = self.poses().ok_or("no ego pose")?;
         let p0 = track.at(t).ok_or("no ego pose at the sample time")?;
         // Differences over the pose spacing where poses are coarser than `diff_dt`: over
         // linearly interpolated poses a finer step sees one segment's slope, a step of the
         // spacing sees the interpolation error cancel (exact for constant acceleration).
-        let h = ns(opts.diff_dt)
+        let h = ns(self.opts.diff_dt)
             .max(1)
             .max(track.spacing_at(t).unwrap_or(0));
         let hs = h as f64 * 1e-9;
@@ -194,10 +189,10 @@ impl FileReader {
                 (-s * w[0] + co * w[1]) as f32,
             ]
         };
-        let horizon = derived_horizon(opts);
+        let horizon = derived_horizon(&self.opts);
         let mut poses = Vec::with_capacity(horizon);
         for k in 1..=horizon {
-            let q = at(t + ns(opts.dt * k as f32))?;
+            let q = at(t + ns(self.opts.dt * k as f32))?;
             let e = to_ego([q.x as f64 - p0.x as f64, q.y as f64 - p0.y as f64]);
             poses.push(Pose2 {
                 x: e[0],
@@ -220,7 +215,10 @@ impl FileReader {
                 acceleration: to_ego(acc),
                 command,
             },
-            Trajectory { dt: opts.dt, poses },
+            Trajectory {
+                dt: self.opts.dt,
+                poses,
+            },
         ))
     }
 

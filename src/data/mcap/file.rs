@@ -12,6 +12,7 @@ use foxglove::messages as fm;
 use prost::Message as _;
 use std::collections::{HashMap, VecDeque};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 pub(super) const EGO_FRAMES: [&str; 6] = [
     "ego",
@@ -126,12 +127,13 @@ pub(super) struct Pending {
     pub(super) group: Group,
     /// Explicit (ReadOptions) or ntr rig; None: the file's rig, fixed at the first sample.
     pub(super) cameras: Option<Vec<String>>,
-    pub(super) calibs: HashMap<String, Calib>,
-    pub(super) extrinsics: HashMap<String, glam::Affine3A>,
-    pub(super) tf: HashMap<String, glam::Affine3A>,
+    pub(super) calibs: Arc<HashMap<String, Calib>>,
+    pub(super) extrinsics: Arc<HashMap<String, glam::Affine3A>>,
+    pub(super) tf: Arc<HashMap<String, glam::Affine3A>>,
 }
 
 pub(super) struct FileReader {
+    pub(super) opts: ReadOptions,
     pub(super) path: PathBuf,
     pub(super) source: MessageSource,
     pub(super) roles: HashMap<u16, (Role, String)>,
@@ -142,9 +144,11 @@ pub(super) struct FileReader {
     /// Cameras with a calibration channel (from the summary, or seen so far): only their
     /// images open and split groups; other image topics only fill free slots.
     pub(super) confirmed: std::collections::HashSet<String>,
-    pub(super) calibs: HashMap<String, Calib>,
-    pub(super) extrinsics: HashMap<String, glam::Affine3A>,
-    pub(super) tf: HashMap<String, glam::Affine3A>,
+    /// The latest calibration, extrinsics and ego -> sensor transform per camera; a closed
+    /// group takes a snapshot (shared until the next change, copied on write).
+    pub(super) calibs: Arc<HashMap<String, Calib>>,
+    pub(super) extrinsics: Arc<HashMap<String, glam::Affine3A>>,
+    pub(super) tf: Arc<HashMap<String, glam::Affine3A>>,
     /// Pose sources by preference: tf (world -> ego), PoseInFrame in a world frame.
     pub(super) tf_poses: PoseTrack,
     pub(super) frame_poses: PoseTrack,
@@ -220,6 +224,7 @@ impl FileReader {
             })
             .unwrap_or_default();
         Ok(FileReader {
+            opts: opts.clone(),
             path: path.to_path_buf(),
             source,
             roles: HashMap::new(),
@@ -228,9 +233,9 @@ impl FileReader {
             cameras: None,
             image_cams: Vec::new(),
             confirmed,
-            calibs: HashMap::new(),
-            extrinsics: HashMap::new(),
-            tf: HashMap::new(),
+            calibs: Arc::default(),
+            extrinsics: Arc::default(),
+            tf: Arc::default(),
             tf_poses: PoseTrack::default(),
             frame_poses: PoseTrack::default(),
             sizes: HashMap::new(),
@@ -276,37 +281,33 @@ impl FileReader {
     }
 
     /// Seconds of poses a derived sample needs before (`back`) and after (`ahead`) its time.
-    pub(super) fn need(opts: &ReadOptions) -> (u64, u64) {
-        let back = ns(opts.diff_dt);
-        let ahead = ns(opts.dt * derived_horizon(opts) as f32).max(2 * back);
+    pub(super) fn need(&self) -> (u64, u64) {
+        let back = ns(self.opts.diff_dt);
+        let ahead = ns(self.opts.dt * derived_horizon(&self.opts) as f32).max(2 * back);
         (back, ahead)
     }
 
-    pub(super) fn ready(&self, p: &Pending, opts: &ReadOptions) -> bool {
+    pub(super) fn ready(&self, p: &Pending) -> bool {
         if self.eof || p.group.ego.is_some() {
             return true;
         }
-        let (_, ahead) = Self::need(opts);
+        let (_, ahead) = self.need();
         let latest = self.last.as_ref().map_or(0, |l| l.0);
         let poses = self.poses();
         let pose_end = poses.and_then(|p| p.last()).unwrap_or(0);
         // The differences may step over coarse poses (`derive`).
         let ahead = ahead.max(2 * poses.and_then(|tr| tr.spacing_at(p.time)).unwrap_or(0));
         // Also give up waiting 2 s past the need, so memory stays bounded without poses.
-        let t = p.time + opts.tolerance_ns;
+        let t = p.time + self.opts.tolerance_ns;
         pose_end >= t + ahead || latest > t + ahead + 2_000_000_000
     }
 
-    pub(super) fn next_sample(
-        &mut self,
-        opts: &ReadOptions,
-        report: &mut ReadReport,
-    ) -> Option<Result<Sample>> {
+    pub(super) fn next_sample(&mut self, report: &mut ReadReport) -> Option<Result<Sample>> {
         loop {
             if let Some(p) = self.pending.front() {
-                if self.ready(p, opts) {
+                if self.ready(p) {
                     let p = self.pending.pop_front().unwrap();
-                    match self.build(p, opts, report) {
+                    match self.build(p, report) {
                         Ok(Some(s)) => return Some(Ok(s)),
                         Ok(None) => continue,
                         Err(e) => return Some(Err(e)),
@@ -320,7 +321,7 @@ impl FileReader {
                 None => {
                     self.eof = true;
                     if let Some(g) = self.group.take() {
-                        self.close(g, opts);
+                        self.close(g);
                     }
                 }
                 Some(Err(e)) => {
@@ -335,7 +336,7 @@ impl FileReader {
                     }
                 }
                 Some(Ok(m)) => {
-                    if let Err(e) = self.on_message(m, opts, report) {
+                    if let Err(e) = self.on_message(m, report) {
                         return Some(Err(e));
                     }
                 }
@@ -346,13 +347,12 @@ impl FileReader {
     pub(super) fn on_message(
         &mut self,
         m: mcap::Message<'static>,
-        opts: &ReadOptions,
         report: &mut ReadReport,
     ) -> Result<()> {
         if !self.roles.contains_key(&m.channel.id) {
             let mut role = classify(&m.channel);
             if let (Role::Image(cam), Some(rig)) = (&role, &self.cameras) {
-                if !rig.contains(cam) && opts.cameras.is_empty() {
+                if !rig.contains(cam) && self.opts.cameras.is_empty() {
                     report.warn(format!(
                         "{}: image topic {} (camera '{cam}') first appears at log time {}, after the rig {rig:?} was fixed; ignored",
                         self.path.display(), m.channel.topic, m.log_time
@@ -383,18 +383,18 @@ impl FileReader {
         // A used message past the open group's window closes it (side streams included, so
         // the group snapshots the calibration of its own time).
         if let Some(g) = &self.group {
-            if t > g.t0 + opts.tolerance_ns {
+            if t > g.t0 + self.opts.tolerance_ns {
                 let g = self.group.take().unwrap();
-                self.close(g, opts);
+                self.close(g);
             }
         }
         let data = &m.data[..];
         let schema = m.channel.schema.as_ref().map_or("", |s| s.name.as_str());
         match role {
-            Role::Image(cam) => self.on_image(cam, false, schema, data, t, &topic, opts, report),
-            Role::Mask(cam) => self.on_image(cam, true, schema, data, t, &topic, opts, report),
+            Role::Image(cam) => self.on_image(cam, false, schema, data, t, &topic, report),
+            Role::Mask(cam) => self.on_image(cam, true, schema, data, t, &topic, report),
             Role::EgoState | Role::Expert | Role::Raters | Role::Geometry => {
-                self.on_json_member(&role, data, t, &topic, opts, report)
+                self.on_json_member(&role, data, t, &topic, report)
             }
             Role::Calibration(cam) => self.on_calibration(cam, data, t, &topic),
             Role::Extrinsics(cam) => self.on_extrinsics(cam, data, t, &topic),
@@ -417,7 +417,6 @@ impl FileReader {
         data: &[u8],
         t: u64,
         topic: &str,
-        opts: &ReadOptions,
         report: &mut ReadReport,
     ) -> Result<()> {
         let bad =
@@ -447,9 +446,9 @@ impl FileReader {
             payload,
         };
         let free = |g: &Group| !(if is_mask { &g.masks } else { &g.images }).contains_key(&cam);
-        let camera = is_mask || self.confirmed.contains(&cam) || opts.cameras.contains(&cam);
+        let camera = is_mask || self.confirmed.contains(&cam) || self.opts.cameras.contains(&cam);
         let group = if camera {
-            self.group_for(t, opts, report, topic, free)
+            self.group_for(t, report, topic, free)
         } else {
             // Not (yet) known as a camera: fills a free slot, never opens or splits a group.
             self.group.as_mut().filter(|g| free(g))
@@ -467,7 +466,6 @@ impl FileReader {
         data: &[u8],
         t: u64,
         topic: &str,
-        opts: &ReadOptions,
         report: &mut ReadReport,
     ) -> Result<()> {
         let parse_err = |e: serde_json::Error| self.err(topic, t, format!("bad JSON: {e}"));
@@ -489,7 +487,7 @@ impl FileReader {
             J::R(_) => g.raters.is_none(),
             J::G(_) => g.geometry.is_none(),
         };
-        if let Some(g) = self.group_for(t, opts, report, topic, free) {
+        if let Some(g) = self.group_for(t, report, topic, free) {
             match j {
                 J::E(e) => g.ego = Some((t, e)),
                 J::X(x) => g.expert = Some(x),
@@ -509,7 +507,7 @@ impl FileReader {
             return Err(self.err(topic, t, "calibration K must be 9 finite numbers"));
         }
         let frame_id = c.frame_id.clone();
-        self.calibs.insert(
+        Arc::make_mut(&mut self.calibs).insert(
             cam,
             Calib {
                 topic: topic.to_string(),
@@ -527,7 +525,7 @@ impl FileReader {
         if e.matrix.iter().any(|v| !v.is_finite()) {
             return Err(self.err(topic, t, "non-finite extrinsics"));
         }
-        self.extrinsics.insert(cam, e.to_affine());
+        Arc::make_mut(&mut self.extrinsics).insert(cam, e.to_affine());
         Ok(())
     }
 
@@ -628,7 +626,7 @@ impl FileReader {
                     rot,
                     glam::Vec3::new(p.x as f32, p.y as f32, p.z as f32),
                 );
-                self.tf.insert(tr.child_frame_id.to_ascii_lowercase(), a);
+                Arc::make_mut(&mut self.tf).insert(tr.child_frame_id.to_ascii_lowercase(), a);
             }
         }
         Ok(())
@@ -640,13 +638,12 @@ impl FileReader {
     pub(super) fn group_for(
         &mut self,
         t: u64,
-        opts: &ReadOptions,
         report: &mut ReadReport,
         topic: &str,
         free: impl Fn(&Group) -> bool,
     ) -> Option<&mut Group> {
         if let Some(g) = &self.group {
-            if t + opts.tolerance_ns < g.t0 {
+            if t + self.opts.tolerance_ns < g.t0 {
                 report.drop_group(format!(
                     "message older than its group (out of order) on {topic}"
                 ));
@@ -654,7 +651,7 @@ impl FileReader {
             }
             if !free(g) {
                 let g = self.group.take().unwrap();
-                self.close(g, opts);
+                self.close(g);
             }
         }
         Some(self.group.get_or_insert_with(|| Group {
@@ -663,9 +660,9 @@ impl FileReader {
         }))
     }
 
-    pub(super) fn close(&mut self, g: Group, opts: &ReadOptions) {
-        let cameras = if !opts.cameras.is_empty() {
-            Some(opts.cameras.clone())
+    pub(super) fn close(&mut self, g: Group) {
+        let cameras = if !self.opts.cameras.is_empty() {
+            Some(self.opts.cameras.clone())
         } else {
             g.ego.as_ref().map(|(_, e)| e.cameras.clone())
         };

@@ -100,7 +100,7 @@ impl Iterator for SampleStream {
                 }
             }
             let r = self.current.as_mut().unwrap();
-            match r.next_sample(&self.opts, &mut self.report) {
+            match r.next_sample(&mut self.report) {
                 Some(Ok(s)) => {
                     self.report.samples += 1;
                     return Some(Ok(s));
