@@ -347,13 +347,11 @@ fn upload_to_gpu() {
     let hb = make_batch(samples, &cfg(2)).unwrap();
     let g = hb.upload().unwrap();
     assert_eq!(g.images.shape(), &[2, 2, 3, 14, 28]);
-    assert_eq!(g.masks.shape(), &[2, 2, 8, 1, 2]);
-    assert_eq!(g.mask_valid.shape(), &[2, 2]);
     assert_eq!(g.ego.shape(), &[2, 11]);
     assert_eq!(g.expert.shape(), &[2, 8, 3]);
     assert_eq!(g.images.to_vec(), hb.images);
-    assert_eq!(g.masks.to_vec(), hb.masks);
     assert_eq!(g.ego.to_vec(), hb.ego);
     assert_eq!(g.expert.to_vec(), hb.expert);
-    assert_eq!(g.samples.len(), 2);
+    // the masks stay on the host (Omega is drawn there)
+    assert_eq!(hb.masks.len(), 2 * 2 * 8 * 2);
 }

@@ -10,8 +10,9 @@
 mod common;
 use common::Rng;
 use ntr::autodiff::{Graph, Param};
+use ntr::data::loader::Batch;
 use ntr::model::omega::{self, Prior};
-use ntr::model::{Arm, Config, Model, ModelBatch, ModelConfig, OmegaTensors, ScoreTargets};
+use ntr::model::{Arm, Config, Model, ModelConfig, OmegaTensors, ScoreTargets};
 use ntr::Tensor;
 
 fn tiny() -> ModelConfig {
@@ -19,9 +20,7 @@ fn tiny() -> ModelConfig {
 }
 
 struct Fixture {
-    images: Tensor,
-    ego: Tensor,
-    traj: Tensor,
+    batch: Batch,
     omega: Option<OmegaTensors>,
     targets: ScoreTargets,
 }
@@ -72,9 +71,11 @@ fn fixture(cfg: &ModelConfig, arm: Arm, b: usize, seed: u64) -> Fixture {
         OmegaTensors::upload(&o).unwrap()
     });
     Fixture {
-        images: Tensor::from_slice(&img, &[b, v, 3, h, w]).unwrap(),
-        ego: Tensor::from_slice(&ego, &[b, 11]).unwrap(),
-        traj: Tensor::from_slice(&traj, &[b, cfg.poses, 3]).unwrap(),
+        batch: Batch {
+            images: Tensor::from_slice(&img, &[b, v, 3, h, w]).unwrap(),
+            ego: Tensor::from_slice(&ego, &[b, 11]).unwrap(),
+            expert: Tensor::from_slice(&traj, &[b, cfg.poses, 3]).unwrap(),
+        },
         omega,
         targets,
     }
@@ -82,15 +83,11 @@ fn fixture(cfg: &ModelConfig, arm: Arm, b: usize, seed: u64) -> Fixture {
 
 fn total(model: &Model, fx: &Fixture, held: Option<&Tensor>) -> (Graph, ntr::model::Losses) {
     let g = Graph::new();
-    let batch = ModelBatch {
-        images: &fx.images,
-        ego: &fx.ego,
-        traj_gt: &fx.traj,
-        scorer_input: held,
-    };
     let t = fx.targets.clone();
     let l = model
-        .losses(&g, &batch, fx.omega.as_ref(), None, &mut |_| Ok(t.clone()))
+        .losses(&g, &fx.batch, held, fx.omega.as_ref(), None, &mut |_| {
+            Ok(t.clone())
+        })
         .unwrap();
     (g, l)
 }
@@ -127,7 +124,7 @@ fn gradient_check_of(cfg: &ModelConfig, arm: Arm, per_tensor: usize, which: &dyn
     let fx = fixture(&cfg, arm, 2, 3);
     let (g, l) = total(&model, &fx, None);
     let grads = g.backward(&l.total).unwrap();
-    let b = fx.ego.shape()[0];
+    let b = fx.batch.ego.shape()[0];
     let held = Tensor::from_slice(&l.scorer_input, &[b, cfg.proposals, cfg.poses, 3]).unwrap();
     // the teacher gets no gradient, frozen tensors none either
     for (t, _) in model.teacher_pairs() {
@@ -268,9 +265,11 @@ fn samples_without_targets_do_not_lower_the_score_loss() {
         Tensor::from_slice(&v[..v.len() / 2], &shape).unwrap()
     };
     let one = Fixture {
-        images: first(&pair.images),
-        ego: first(&pair.ego),
-        traj: first(&pair.traj),
+        batch: Batch {
+            images: first(&pair.batch.images),
+            ego: first(&pair.batch.ego),
+            expert: first(&pair.batch.expert),
+        },
         omega: None,
         targets: ScoreTargets {
             targets: pair.targets.targets[..n6].to_vec(),
@@ -306,8 +305,16 @@ fn planner_only_matches_training_model_bit_for_bit() {
     let infer = Model::planner_only(&cfg, 4).unwrap();
     assert!(infer.rec.is_none() && infer.teacher.is_none() && infer.mask_token.is_none());
     let fx = fixture(&cfg, Arm::None, 3, 9);
-    let a = train.select(&train.plan(&Graph::new(), &fx.images, &fx.ego).unwrap());
-    let b = infer.select(&infer.plan(&Graph::new(), &fx.images, &fx.ego).unwrap());
+    let a = train.select(
+        &train
+            .plan(&Graph::new(), &fx.batch.images, &fx.batch.ego)
+            .unwrap(),
+    );
+    let b = infer.select(
+        &infer
+            .plan(&Graph::new(), &fx.batch.images, &fx.batch.ego)
+            .unwrap(),
+    );
     assert_eq!(a.len(), 3);
     for ((ia, ta), (ib, tb)) in a.iter().zip(&b) {
         assert_eq!(ia, ib);
@@ -327,8 +334,8 @@ fn scene_only_encoder_matches_the_full_forward_bit_for_bit() {
     let cfg = tiny();
     let m = Model::new(&cfg, Arm::EmaSemantic, 5).unwrap();
     let fx = fixture(&cfg, Arm::EmaSemantic, 2, 11);
-    let cols = m.encoder.patch_cols(&fx.images).unwrap();
-    let n = fx.images.shape()[0] * cfg.views();
+    let cols = m.encoder.patch_cols(&fx.batch.images).unwrap();
+    let n = fx.batch.images.shape()[0] * cfg.views();
     let mask: Vec<u32> = (0..n * cfg.patches())
         .map(|i| (i % 3 == 0) as u32)
         .collect();
@@ -363,8 +370,8 @@ fn teacher_targets_match_the_gathered_full_forward_bit_for_bit() {
     let m = Model::new(&cfg, Arm::EmaSemantic, 6).unwrap();
     let teacher = m.teacher.as_ref().unwrap();
     let fx = fixture(&cfg, Arm::EmaSemantic, 2, 12);
-    let cols = m.encoder.patch_cols(&fx.images).unwrap();
-    let n = fx.images.shape()[0] * cfg.views();
+    let cols = m.encoder.patch_cols(&fx.batch.images).unwrap();
+    let n = fx.batch.images.shape()[0] * cfg.views();
     let np = cfg.patches() as u32;
     let idx: Vec<u32> = (0..n * 3).map(|i| (7 * i as u32 + 3) % np).collect();
     let idx = ntr::Tensor::from_u32(&idx, &[n, 3]).unwrap();

@@ -99,27 +99,25 @@ pub struct HostBatch {
     pub samples: Vec<Arc<Sample>>,
 }
 
-/// A batch on the GPU.
+/// A batch on the GPU: what the model reads. The masks stay on the host, where Omega is
+/// drawn from them (`Model::omega_for`).
 pub struct Batch {
+    /// [B, V, 3, H, W], RGB in [0, 1].
     pub images: Tensor,
-    pub masks: Tensor,
-    pub mask_valid: Tensor,
+    /// [B, 11].
     pub ego: Tensor,
+    /// [B, T, 3].
     pub expert: Tensor,
-    pub samples: Vec<Arc<Sample>>,
 }
 
 impl HostBatch {
     /// Copy to the GPU (no readback; ordered with recorded dispatches).
     pub fn upload(&self) -> Result<Batch> {
-        let (b, v, k) = (self.batch, self.views, self.categories);
+        let (b, v) = (self.batch, self.views);
         Ok(Batch {
             images: Tensor::from_slice(&self.images, &[b, v, 3, self.height, self.width])?,
-            masks: Tensor::from_slice(&self.masks, &[b, v, k, self.hp, self.wp])?,
-            mask_valid: Tensor::from_slice(&self.mask_valid, &[b, v])?,
             ego: Tensor::from_slice(&self.ego, &[b, 11])?,
             expert: Tensor::from_slice(&self.expert, &[b, self.horizon, 3])?,
-            samples: self.samples.clone(),
         })
     }
 }

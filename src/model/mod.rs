@@ -19,6 +19,7 @@ pub use omega::Omega;
 pub use planner::SUBSCORES;
 
 use crate::autodiff::{DropSeed, Graph, Param, Var};
+use crate::data::loader::Batch;
 use crate::device::gpu;
 use crate::kernels::{loss, tokens};
 use crate::nn::{Init, Module};
@@ -48,18 +49,6 @@ pub struct Model {
     /// `ntr grad-dump`) instead of only its reconstruction targets at Omega (the last block
     /// then computes those rows alone). Off by default.
     pub full_teacher_latents: std::cell::Cell<bool>,
-}
-
-/// One batch on the GPU as the model takes it.
-pub struct ModelBatch<'a> {
-    /// [B, V, 3, H, W], RGB in [0, 1].
-    pub images: &'a Tensor,
-    /// [B, 11].
-    pub ego: &'a Tensor,
-    /// [B, T, 3].
-    pub traj_gt: &'a Tensor,
-    /// Held scorer input [B, N, T, 3] instead of the detached proposals (gradient checks).
-    pub scorer_input: Option<&'a Tensor>,
 }
 
 /// Omega of a batch on the GPU.
@@ -300,14 +289,16 @@ impl Model {
             .collect()
     }
 
-    /// The training forward and every loss term of `arm` (docs/model.md#losses).
-    /// `omega` is required for arms with reconstruction; `drop` enables dropout and
+    /// The training forward and every loss term of `arm` (docs/model.md#losses) on a batch
+    /// on the GPU. `scorer_input` holds the scorer's input [B, N, T, 3] fixed instead of the
+    /// detached proposals (gradient checks); `omega` is required for arms with reconstruction; `drop` enables dropout and
     /// drop-path; `score_targets` maps the detached final proposals [B, N, T, 3] (host) to
     /// the BCE targets (the PDM scorer, or fixed targets in a gradient check).
     pub fn losses(
         &self,
         g: &Graph,
-        batch: &ModelBatch,
+        batch: &Batch,
+        scorer_input: Option<&Tensor>,
         omega: Option<&OmegaTensors>,
         drop: Option<DropSeed>,
         score_targets: &mut dyn FnMut(&[f32]) -> Result<ScoreTargets>,
@@ -340,7 +331,7 @@ impl Model {
             }
             (Some(o), Some(t)) => {
                 let _phase = gpu().phase("teacher");
-                let c = self.encoder.patch_cols(batch.images)?;
+                let c = self.encoder.patch_cols(&batch.images)?;
                 let tg = Graph::new();
                 let target = if self.full_teacher_latents.get() {
                     let z = t.forward_cols(&tg, &c, None)?.patches.value;
@@ -359,18 +350,18 @@ impl Model {
             let _phase = gpu().phase("encoder");
             let cols = match cols {
                 Some(c) => c,
-                None => self.encoder.patch_cols(batch.images)?,
+                None => self.encoder.patch_cols(&batch.images)?,
             };
             self.encoder.forward_scene(g, &cols, mask)?
         };
         let out = {
             let _phase = gpu().phase("planner");
             self.planner
-                .forward(g, &enc, batch.ego, drop, batch.scorer_input)?
+                .forward(g, &enc, &batch.ego, drop, scorer_input)?
         };
         let _phase = gpu().phase("losses");
         let last = out.proposals.last().expect("heads");
-        let (traj, _winner) = g.wta_l1_loss(last, batch.traj_gt)?;
+        let (traj, _winner) = g.wta_l1_loss(last, &batch.expert)?;
         // the scorer's targets need the proposals on the host: the step's one readback
         let scorer_input = last.value.to_vec();
         let (logits, imitation) = out.selection_inputs();

@@ -15,8 +15,7 @@ use crate::device::gpu;
 use crate::metrics::ade::mean_displacement;
 use crate::model::data::{data_root, loader};
 use crate::model::{
-    planner, targets, Arm, Config, LossTerms, Losses, Model, ModelBatch, Omega, OmegaTensors,
-    SUBSCORES,
+    planner, targets, Arm, Config, LossTerms, Losses, Model, Omega, OmegaTensors, SUBSCORES,
 };
 use crate::rng::Rng;
 use crate::tensor::{Packed, Tensor};
@@ -365,14 +364,8 @@ pub fn step_forward(
     let omega = model.omega_for(hb, omega_rng);
     let om_t = omega.as_ref().map(OmegaTensors::upload).transpose()?;
     let batch = hb.upload()?;
-    let inputs = ModelBatch {
-        images: &batch.images,
-        ego: &batch.ego,
-        traj_gt: &batch.expert,
-        scorer_input: None,
-    };
     let mut targets_ms = 0.0;
-    let losses = model.losses(g, &inputs, om_t.as_ref(), drop, &mut |p| {
+    let losses = model.losses(g, &batch, None, om_t.as_ref(), drop, &mut |p| {
         let clock = Instant::now();
         let st = targets::pdm_targets(&hb.samples, p, &model.cfg);
         targets_ms = clock.elapsed().as_secs_f64() * 1e3;
