@@ -245,6 +245,11 @@ impl FileReader {
         })
     }
 
+    /// A message of `topic` at log time `t` that does not decode as its schema.
+    fn undecodable(&self, topic: &str, t: u64, e: impl std::fmt::Display) -> Error {
+        self.err(topic, t, format!("cannot decode: {e}"))
+    }
+
     pub(super) fn err(&self, topic: &str, t: u64, what: impl std::fmt::Display) -> Error {
         data_err(format!(
             "{}: {topic} at log time {t}: {what}",
@@ -419,10 +424,8 @@ impl FileReader {
         topic: &str,
         report: &mut ReadReport,
     ) -> Result<()> {
-        let bad =
-            |what: &dyn std::fmt::Display| self.err(topic, t, format!("cannot decode: {what}"));
         let payload = if schema == "foxglove.RawImage" {
-            let r = fm::RawImage::decode(data).map_err(|e| bad(&e))?;
+            let r = fm::RawImage::decode(data).map_err(|e| self.undecodable(topic, t, e))?;
             Payload::Raw {
                 w: r.width,
                 h: r.height,
@@ -431,7 +434,7 @@ impl FileReader {
                 data: r.data,
             }
         } else {
-            let c = fm::CompressedImage::decode(data).map_err(|e| bad(&e))?;
+            let c = fm::CompressedImage::decode(data).map_err(|e| self.undecodable(topic, t, e))?;
             Payload::Compressed {
                 format: c.format,
                 data: c.data,
@@ -500,9 +503,7 @@ impl FileReader {
 
     /// A camera's calibration: the latest one is taken for the samples after it.
     fn on_calibration(&mut self, cam: String, data: &[u8], t: u64, topic: &str) -> Result<()> {
-        let bad =
-            |what: &dyn std::fmt::Display| self.err(topic, t, format!("cannot decode: {what}"));
-        let c = fm::CameraCalibration::decode(data).map_err(|e| bad(&e))?;
+        let c = fm::CameraCalibration::decode(data).map_err(|e| self.undecodable(topic, t, e))?;
         if c.k.len() != 9 || c.k.iter().any(|v| !v.is_finite()) {
             return Err(self.err(topic, t, "calibration K must be 9 finite numbers"));
         }
@@ -537,9 +538,7 @@ impl FileReader {
         topic: &str,
         report: &mut ReadReport,
     ) -> Result<()> {
-        let bad =
-            |what: &dyn std::fmt::Display| self.err(topic, t, format!("cannot decode: {what}"));
-        let p = fm::PoseInFrame::decode(data).map_err(|e| bad(&e))?;
+        let p = fm::PoseInFrame::decode(data).map_err(|e| self.undecodable(topic, t, e))?;
         let pose = p.pose.unwrap_or_default();
         let (pos, q) = (
             pose.position.unwrap_or_default(),
@@ -578,13 +577,11 @@ impl FileReader {
         topic: &str,
         report: &mut ReadReport,
     ) -> Result<()> {
-        let bad =
-            |what: &dyn std::fmt::Display| self.err(topic, t, format!("cannot decode: {what}"));
         let list = if !many {
-            vec![fm::FrameTransform::decode(data).map_err(|e| bad(&e))?]
+            vec![fm::FrameTransform::decode(data).map_err(|e| self.undecodable(topic, t, e))?]
         } else {
             fm::FrameTransforms::decode(data)
-                .map_err(|e| bad(&e))?
+                .map_err(|e| self.undecodable(topic, t, e))?
                 .transforms
         };
         for tr in list {
