@@ -4,8 +4,15 @@ use ntr::device::{choose_adapter, gpu, parse_backends, DeviceOptions};
 use ntr::Tensor;
 use std::sync::Mutex;
 
-/// Tests that read the device's global counters must not run beside other allocating tests.
+/// Tests that read the device's global counters, or allocate and dispatch on the shared
+/// device, must not run beside each other: a test that counts bind groups or pool buffers
+/// sees another test's allocations otherwise (the selftest's, once, in CI).
 static COUNTERS: Mutex<()> = Mutex::new(());
+
+/// The counters' lock; a test that failed while holding it does not fail the others.
+fn counters() -> std::sync::MutexGuard<'static, ()> {
+    COUNTERS.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 #[test]
 fn unknown_backend_names_the_choices() {
@@ -160,7 +167,7 @@ fn enumerate_adapters_sees_the_chosen_one() {
 
 #[test]
 fn oversized_buffer_is_a_clear_error() {
-    let _guard = COUNTERS.lock().unwrap();
+    let _guard = counters();
     let g = gpu();
     let too_big = g.limits.max_storage_buffer_binding_size as u64 + 16;
     let e = g
@@ -183,7 +190,7 @@ fn oversized_buffer_is_a_clear_error() {
 
 #[test]
 fn pool_reuses_buffers_of_a_repeated_step() {
-    let _guard = COUNTERS.lock().unwrap();
+    let _guard = counters();
     let g = gpu();
     let step = || {
         let a = Tensor::zeros(&[333, 7]).unwrap();
@@ -204,7 +211,7 @@ fn pool_reuses_buffers_of_a_repeated_step() {
 
 #[test]
 fn many_dispatches_share_few_submits() {
-    let _guard = COUNTERS.lock().unwrap();
+    let _guard = counters();
     let g = gpu();
     let x = Tensor::zeros(&[64]).unwrap();
     g.sync();
@@ -221,7 +228,7 @@ fn many_dispatches_share_few_submits() {
 
 #[test]
 fn pool_stays_bounded_when_shapes_vary() {
-    let _guard = COUNTERS.lock().unwrap();
+    let _guard = counters();
     let g = gpu();
     // steps whose tensors change size every time (a last batch, eval batches, chunks)
     let step = |i: usize| {
@@ -259,7 +266,7 @@ fn pool_stays_bounded_when_shapes_vary() {
 
 #[test]
 fn spans_measure_the_gpu_busy_time_of_each_submit() {
-    let _guard = COUNTERS.lock().unwrap();
+    let _guard = counters();
     let g = gpu();
     if !g.has_timestamps() {
         return; // nothing to measure on this adapter
@@ -291,7 +298,7 @@ fn spans_measure_the_gpu_busy_time_of_each_submit() {
 
 #[test]
 fn profiles_sum_gpu_time_per_phase() {
-    let _guard = COUNTERS.lock().unwrap();
+    let _guard = counters();
     let g = gpu();
     if !g.start_profile() {
         return; // no timestamps on this adapter
@@ -324,6 +331,7 @@ fn profiles_sum_gpu_time_per_phase() {
 #[test]
 fn selftest_passes_and_its_comparison_can_fail() {
     use ntr::selftest::{compare, run};
+    let _guard = counters();
     gpu();
     let r = run().unwrap();
     assert!(r.ok(), "{}", r.render());
@@ -359,7 +367,7 @@ fn selftest_passes_and_its_comparison_can_fail() {
 #[test]
 fn repeated_training_step_reuses_bind_groups_bit_for_bit() {
     use ntr::model::{Arm, Config, Model, TrainConfig};
-    let _guard = COUNTERS.lock().unwrap();
+    let _guard = counters();
     let g = gpu();
     let cfg = Config {
         model: common::tiny_model(&["front", "back"], 3),
