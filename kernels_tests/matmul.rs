@@ -169,7 +169,9 @@ fn backward_matches_finite_differences() {
 #[test]
 fn bias_gradient_is_column_sum() {
     let mut rng = Rng::new(4);
-    for &(rows, cols) in &[(1, 1), (7, 3), (130, 65)] {
+    // past 256 rows the GPU tuning (NTR_TUNING=gpu, as CI reruns this file) takes the
+    // two-pass column sum
+    for &(rows, cols) in &[(1, 1), (7, 3), (130, 65), (1000, 37)] {
         let g = rng.vec(rows * cols, 1.0);
         let db = bias_backward(&upload(&g, &[rows, cols]), None).unwrap();
         let want: Vec<f64> = (0..cols)
@@ -184,6 +186,19 @@ fn bias_gradient_is_column_sum() {
         );
         assert_close("db analytic", &download(&db), &want, 1e-5, 1e-5);
         assert_close("db FD", &download(&db), &fd, 1e-4, 1e-5);
+        // accumulated into an existing gradient
+        let a = rng.vec(cols, 1.0);
+        let acc = upload(&a, &[cols]);
+        let db = bias_backward(&upload(&g, &[rows, cols]), Some(&acc)).unwrap();
+        let want_acc: Vec<f64> = want.iter().zip(&a).map(|(w, a)| w + a).collect();
+        assert_close("db accumulated", &download(&db), &want_acc, 1e-5, 1e-5);
+        assert_close(
+            "db accumulated in place",
+            &download(&acc),
+            &want_acc,
+            1e-5,
+            1e-5,
+        );
     }
 }
 

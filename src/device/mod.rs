@@ -48,6 +48,10 @@ pub struct Tuning {
     pub attn_score_bytes: usize,
     /// Tiles of the fused attention kernel (kernels::attention, the fused path).
     pub attn_tiles: AttentionTiles,
+    /// Bias gradients (`matmul::bias_backward`) of more than 256 rows through the two-pass
+    /// column sum (`reduce::sum_cols`) instead of one serial sum per column: more workgroups,
+    /// which a GPU needs and a 2-core CPU does not. `NTR_BIAS_TWO_PASS=0|1`.
+    pub bias_two_pass: bool,
     /// Submit after this many recorded commands, so the GPU starts on a step's first
     /// kernels while the host still records the rest (0: only when a readback, an upload
     /// or the parameter arena forces it). `NTR_SUBMIT_EVERY=N`.
@@ -78,7 +82,8 @@ fn parse_pair(v: &str) -> Option<(u32, u32)> {
 
 impl Tuning {
     /// The defaults for this adapter class, overridable with `NTR_MM_TILE=RxC`,
-    /// `NTR_MM_WORKGROUP=XxY`, `NTR_TEXTURES`, `NTR_ATTN_SCORES` and `NTR_ATTN_SCORE_BYTES`
+    /// `NTR_MM_WORKGROUP=XxY`, `NTR_TEXTURES`, `NTR_ATTN_SCORES`, `NTR_BIAS_TWO_PASS` and
+    /// `NTR_ATTN_SCORE_BYTES`
     /// for tuning on new hardware; a value that does not parse is an error naming the form.
     /// `NTR_TUNING=cpu|gpu` starts from that class's defaults on any adapter (so the GPU
     /// kernels' variants run in CI on lavapipe too).
@@ -105,6 +110,9 @@ impl Tuning {
         }
         if let Some(v) = var("NTR_ATTN_SCORES") {
             t.attn_scores = v != "0";
+        }
+        if let Some(v) = var("NTR_BIAS_TWO_PASS") {
+            t.bias_two_pass = v != "0";
         }
         if let Some(v) = var("NTR_SUBMIT_EVERY") {
             t.submit_every = v.trim().parse().map_err(|_| {
@@ -175,6 +183,7 @@ impl Tuning {
                 tk: 8,
                 bq: 8,
             },
+            bias_two_pass: false,
             submit_every: SUBMIT_EVERY,
         }
     }
@@ -194,6 +203,7 @@ impl Tuning {
                 tk: 2,
                 bq: 8,
             },
+            bias_two_pass: true,
             submit_every: SUBMIT_EVERY,
         }
     }

@@ -607,14 +607,26 @@ pub fn matmul_backward_needed(
     Ok((da, db))
 }
 
-/// db[n] = sum over all rows of dC (viewed as rows x N), optionally added into `acc`.
+/// db[n] = sum over all rows of dC (viewed as rows x N), optionally added into `acc`: one
+/// serial sum per column, or with `Tuning::bias_two_pass` (GPUs) past 256 rows the two-pass
+/// column sum of `reduce::sum_cols`.
 pub fn bias_backward(dc: &Tensor, acc: Option<&Tensor>) -> Result<Tensor> {
     let n = dc.last_dim();
+    if let Some(t) = acc {
+        t.expect("bias_backward", "accumulator", &[n])?;
+    }
+    if gpu().tuning.bias_two_pass && dc.rows() > super::reduce::SERIAL_ROWS {
+        let sums = super::reduce::sum_cols(dc)?;
+        return match acc {
+            Some(t) => {
+                super::elementwise::axpy_inplace(t, 1.0, &sums)?;
+                Ok(t.clone())
+            }
+            None => Ok(sums),
+        };
+    }
     let out = match acc {
-        Some(t) => {
-            t.expect("bias_backward", "accumulator", &[n])?;
-            t.clone()
-        }
+        Some(t) => t.clone(),
         None => Tensor::empty(&[n])?,
     };
     super::launch(

@@ -27,7 +27,7 @@ kernel!(COLS_SUM, "reduce", "cols_sum", [Input, ReadWrite]);
 /// Elements per workgroup in a first pass: 256 invocations x 16 serial adds each.
 pub(crate) const CHUNK: usize = 4096;
 /// Up to this many rows, column sums take one pass (one serial sum per column).
-const SERIAL_ROWS: usize = 256;
+pub(crate) const SERIAL_ROWS: usize = 256;
 /// Rows at least this long get a whole workgroup each instead of one invocation, unless
 /// there are at least MANY_ROWS of them (then one invocation per row keeps every core busy
 /// and skips the workgroup tree, which costs more than the adds on software adapters).
