@@ -290,15 +290,15 @@ impl Model {
     }
 
     /// The training forward and every loss term of `arm` (docs/model.md#losses) on a batch
-    /// on the GPU. `scorer_input` holds the scorer's input [B, N, T, 3] fixed instead of the
-    /// detached proposals (gradient checks); `omega` is required for arms with reconstruction; `drop` enables dropout and
-    /// drop-path; `score_targets` maps the detached final proposals [B, N, T, 3] (host) to
+    /// on the GPU. `held_scorer_input` [B, N, T, 3] replaces the detached proposals as the
+    /// scorer's input (gradient checks); `omega` is required for arms with reconstruction;
+    /// `drop` enables dropout and drop-path; `score_targets` maps the detached final proposals [B, N, T, 3] (host) to
     /// the BCE targets (the PDM scorer, or fixed targets in a gradient check).
     pub fn losses(
         &self,
         g: &Graph,
         batch: &Batch,
-        scorer_input: Option<&Tensor>,
+        held_scorer_input: Option<&Tensor>,
         omega: Option<&OmegaTensors>,
         drop: Option<DropSeed>,
         score_targets: &mut dyn FnMut(&[f32]) -> Result<ScoreTargets>,
@@ -357,7 +357,7 @@ impl Model {
         let out = {
             let _phase = gpu().phase("planner");
             self.planner
-                .forward(g, &enc, &batch.ego, drop, scorer_input)?
+                .forward(g, &enc, &batch.ego, drop, held_scorer_input)?
         };
         let _phase = gpu().phase("losses");
         let last = out.proposals.last().expect("heads");

@@ -15,7 +15,8 @@ use crate::device::gpu;
 use crate::metrics::ade::mean_displacement;
 use crate::model::data::{data_root, loader};
 use crate::model::{
-    planner, targets, Arm, Config, LossTerms, Losses, Model, Omega, OmegaTensors, SUBSCORES,
+    planner, targets, Arm, Config, LossTerms, Losses, Model, Omega, OmegaTensors, LOSS_TERMS,
+    SUBSCORES,
 };
 use crate::rng::Rng;
 use crate::tensor::{Packed, Tensor};
@@ -79,17 +80,20 @@ struct StepScalars {
 }
 
 impl StepScalars {
-    fn new(terms: usize) -> Result<StepScalars> {
-        let shapes: Vec<&[usize]> = vec![&[1]; terms + 1];
+    fn new() -> Result<StepScalars> {
+        let shapes: Vec<&[usize]> = vec![&[1]; LOSS_TERMS.len() + 1];
         Ok(StepScalars {
             packed: Packed::zeros(&shapes)?,
         })
     }
     /// (loss terms, grad norm) on the host.
     fn read(&self, terms: &[(&str, Tensor)], grad_norm: &Tensor) -> Result<(LossTerms, f32)> {
-        let mut src: Vec<Option<&Tensor>> = terms.iter().map(|(_, t)| Some(t)).collect();
-        src.resize(self.packed.parts.len() - 1, None);
-        src.push(Some(grad_norm));
+        // the terms first (at most LOSS_TERMS of them), the gradient norm in the last slot
+        let mut src: Vec<Option<&Tensor>> = vec![None; LOSS_TERMS.len() + 1];
+        for (slot, (_, t)) in src.iter_mut().zip(terms) {
+            *slot = Some(t);
+        }
+        src[LOSS_TERMS.len()] = Some(grad_norm);
         self.packed.gather(&src)?;
         let all = self.packed.whole.to_vec();
         let align = (crate::device::gpu().view_align() / 4) as usize;
@@ -99,7 +103,7 @@ impl StepScalars {
             .enumerate()
             .map(|(i, (n, _))| (*n, at(i)))
             .collect();
-        Ok((LossTerms::from_named(&named), at(src.len() - 1)))
+        Ok((LossTerms::from_named(&named), at(LOSS_TERMS.len())))
     }
 }
 
@@ -146,7 +150,7 @@ pub fn train(cfg: &Config, run_dir: &Path, opts: &RunOptions) -> Result<RunSumma
         .open(&log_file)
         .map_err(Error::io(&log_file))?;
     let bar = opts.progress.then(|| progress_bar(total, step));
-    let scalars = StepScalars::new(crate::model::LOSS_TERMS.len())?;
+    let scalars = StepScalars::new()?;
     let save = |step: usize, pos: (usize, usize), opt: &Optimizer| -> Result<PathBuf> {
         let extra = [
             ("epoch", pos.0.to_string()),
