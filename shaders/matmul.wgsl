@@ -394,3 +394,148 @@ fn bias_backward(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     db[col] = s;
 }
+
+// ---- matmul_tiled: the GPU kernel (Tuning::mm_tiled) ----
+// One workgroup computes a BM x BN block of C (BM = WGY * TM, BN = WGX * TN); invocation
+// (x, y) holds TM rows (y * TM ..) by TN columns (x * TN ..) of it in registers. K is walked
+// in steps of BK: the workgroup first loads op(A)'s BM x BK and op(B)'s BK x BN tiles into
+// workgroup memory with vec4 loads (every invocation a few), both stored k-major so that an
+// invocation reads its TM values of A and TN values of B at one k as vec4s, then every
+// invocation runs BK rank-1 updates out of workgroup memory. Same operands, views, bias,
+// accumulation, k-scale and epilogues as matmul_vec4, the same clamped loads (edge blocks
+// re-read the last row or column; their extra outputs are never stored), and k past K reads
+// as zero. The host checks that the two tiles fit the adapter's workgroup memory.
+//@if TILED
+const BM: u32 = WGY * TM;
+const BN: u32 = WGX * TN;
+const BK: u32 = 16u;
+const NT: u32 = WGX * WGY;
+// sa[k * BM / 4 + m / 4] = op(A)[m .. m + 4, k]; sb[k * BN / 4 + n / 4] = op(B)[k, n .. n + 4]
+var<workgroup> sa: array<vec4<f32>, BK * BM / 4u>;
+var<workgroup> sb: array<vec4<f32>, BK * BN / 4u>;
+
+@compute @workgroup_size(WGX, WGY, 1)
+fn matmul_tiled(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(local_invocation_index) tid: u32, @builtin(num_workgroups) nwg: vec3<u32>) {
+    // the block of this workgroup: the tiles of every product in one linear order, columns
+    // fastest (as tile_of, one tile per workgroup); uniform, so the barriers below are too
+    let t = wg.x + wg.y * nwg.x;
+    let per_block = p.col_tiles * p.row_tiles;
+    let tz = t / per_block;
+    let bm = ((t % per_block) / p.col_tiles) * BM;
+    let bn = (t % p.col_tiles) * BN;
+    if (tz >= p.blocks) {
+        return;
+    }
+    let abase = block_start(tz, p.a_stride, p.a_hstride, p.a_off) / 4u;
+    let bbase = block_start(tz, p.b_stride, p.b_hstride, p.b_off) / 4u;
+    let lda4 = p.lda / 4u;
+    let ldb4 = p.ldb / 4u;
+    let k4n = (p.k + 3u) / 4u;
+    let m4n = (p.m + 3u) / 4u;
+    let n4n = (p.n + 3u) / 4u;
+//@for i in 0..TM
+//@for j in 0..TN/4
+    var acc{i}_{j} = vec4<f32>(0.0);
+//@end
+//@end
+    for (var k0 = 0u; k0 < p.k; k0 += BK) {
+        // op(A)'s tile
+//@if 1 - TA
+        // stored M x K: vec4s along k, written transposed
+        for (var e = tid; e < BM * BK / 4u; e += NT) {
+            let m = e / (BK / 4u);
+            let kq = e % (BK / 4u);
+            let kk = k0 + kq * 4u;
+            let v = a4[abase + min(bm + m, p.m - 1u) * lda4 + min(kk / 4u, k4n - 1u)];
+            let ok = vec4<u32>(kk, kk + 1u, kk + 2u, kk + 3u) < vec4<u32>(p.k);
+            let w = select(vec4<f32>(0.0), v, ok);
+//@for c in 0..4
+            sa[(kq * 4u + {c}u) * (BM / 4u) + m / 4u][m % 4u] = w[{c}];
+//@end
+        }
+//@end
+//@if TA
+        // stored K x M: vec4s along m, as they are
+        for (var e = tid; e < BM * BK / 4u; e += NT) {
+            let kr = e / (BM / 4u);
+            let mq = e % (BM / 4u);
+            let kk = k0 + kr;
+            let v = a4[abase + min(kk, p.k - 1u) * lda4 + min(bm / 4u + mq, m4n - 1u)];
+            sa[e] = select(vec4<f32>(0.0), v, kk < p.k);
+        }
+//@end
+        // op(B)'s tile (rows scaled by kscale with KS)
+//@if 1 - TB
+        // stored K x N: vec4s along n, as they are
+        for (var e = tid; e < BN * BK / 4u; e += NT) {
+            let kr = e / (BN / 4u);
+            let nq = e % (BN / 4u);
+            let kk = k0 + kr;
+            let kc = min(kk, p.k - 1u);
+            var v = b4[bbase + kc * ldb4 + min(bn / 4u + nq, n4n - 1u)];
+//@if KS
+            v *= kscale[kc];
+//@end
+            sb[e] = select(vec4<f32>(0.0), v, kk < p.k);
+        }
+//@end
+//@if TB
+        // stored N x K: vec4s along k, written transposed
+        for (var e = tid; e < BN * BK / 4u; e += NT) {
+            let n = e / (BK / 4u);
+            let kq = e % (BK / 4u);
+            let kk = k0 + kq * 4u;
+            let v = b4[bbase + min(bn + n, p.n - 1u) * ldb4 + min(kk / 4u, k4n - 1u)];
+            let ok = vec4<u32>(kk, kk + 1u, kk + 2u, kk + 3u) < vec4<u32>(p.k);
+            let w = select(vec4<f32>(0.0), v, ok);
+//@for c in 0..4
+//@if KS
+            sb[(kq * 4u + {c}u) * (BN / 4u) + n / 4u][n % 4u] = w[{c}] * kscale[min(kk + {c}u, p.k - 1u)];
+//@end
+//@if 1 - KS
+            sb[(kq * 4u + {c}u) * (BN / 4u) + n / 4u][n % 4u] = w[{c}];
+//@end
+//@end
+        }
+//@end
+        workgroupBarrier();
+        for (var kr = 0u; kr < BK; kr++) {
+//@for g in 0..TM/4
+            let av{g} = sa[kr * (BM / 4u) + lid.y * (TM / 4u) + {g}u];
+//@end
+//@for j in 0..TN/4
+            let bv{j} = sb[kr * (BN / 4u) + lid.x * (TN / 4u) + {j}u];
+//@end
+//@for i in 0..TM
+//@for j in 0..TN/4
+            acc{i}_{j} = fma(vec4<f32>(av{i/4}[{i%4}]), bv{j}, acc{i}_{j});
+//@end
+//@end
+        }
+        workgroupBarrier();
+    }
+    let m0 = bm + lid.y * TM;
+    let n0 = bn + lid.x * TN;
+    let cbase4 = block_start(tz, p.c_stride, p.c_hstride, p.c_off) / 4u;
+//@for j in 0..TN/4
+    var badd{j} = vec4<f32>(0.0);
+    if (p.has_bias != 0u) {
+        badd{j} = bias4[min(n0 / 4u + {j}u, n4n - 1u)];
+    }
+//@end
+//@for i in 0..TM
+    if (m0 + {i}u < p.m) {
+        let crow{i} = cbase4 + (m0 + {i}u) * (p.ldc / 4u) + n0 / 4u;
+//@for j in 0..TN/4
+        if (n0 + {4*j}u < p.n) {
+            var v{i}_{j} = acc{i}_{j} + badd{j};
+            if (p.accumulate != 0u) {
+                v{i}_{j} += c4[crow{i} + {j}u];
+            }
+            c4[crow{i} + {j}u] = epilogue(v{i}_{j}, crow{i} + {j}u, n0 / 4u + {j}u);
+        }
+//@end
+    }
+//@end
+}
+//@end

@@ -36,6 +36,11 @@ pub struct Tuning {
     pub mm_tile: (u32, u32),
     /// Matmul workgroup (x over columns, y over rows).
     pub mm_workgroup: (u32, u32),
+    /// The workgroup-tiled matmul (matmul.wgsl's matmul_tiled: a workgroup computes an
+    /// (mm_tile.0 * y) x (mm_tile.1 * x) block, K tiles in workgroup memory) instead of
+    /// per-invocation register tiles read straight from memory; storage-buffer operands
+    /// only. `NTR_MM_TILED=0|1`.
+    pub mm_tiled: bool,
     /// Read kernel inputs (matmul operands, `Access::Input` tensors) through flat rgba32float
     /// texture copies: on llvmpipe a texel fetch costs ~1/6 of a storage-buffer load per
     /// float. `NTR_TEXTURES=0|1`.
@@ -83,7 +88,7 @@ fn parse_pair(v: &str) -> Option<(u32, u32)> {
 impl Tuning {
     /// The defaults for this adapter class, overridable with `NTR_MM_TILE=RxC`,
     /// `NTR_MM_WORKGROUP=XxY`, `NTR_TEXTURES`, `NTR_ATTN_SCORES`, `NTR_BIAS_TWO_PASS` and
-    /// `NTR_ATTN_SCORE_BYTES`
+    /// `NTR_ATTN_SCORE_BYTES`, `NTR_MM_TILED`
     /// for tuning on new hardware; a value that does not parse is an error naming the form.
     /// `NTR_TUNING=cpu|gpu` starts from that class's defaults on any adapter (so the GPU
     /// kernels' variants run in CI on lavapipe too).
@@ -110,6 +115,9 @@ impl Tuning {
         }
         if let Some(v) = var("NTR_ATTN_SCORES") {
             t.attn_scores = v != "0";
+        }
+        if let Some(v) = var("NTR_MM_TILED") {
+            t.mm_tiled = v != "0";
         }
         if let Some(v) = var("NTR_BIAS_TWO_PASS") {
             t.bias_two_pass = v != "0";
@@ -171,6 +179,7 @@ impl Tuning {
         Tuning {
             mm_tile: (32, 16),
             mm_workgroup: (8, 4),
+            mm_tiled: false,
             textures: true,
             attn_scores: true,
             attn_score_bytes: 128 << 20,
@@ -193,6 +202,7 @@ impl Tuning {
         Tuning {
             mm_tile: (4, 8),
             mm_workgroup: (16, 16),
+            mm_tiled: true,
             textures: false,
             attn_scores: false,
             attn_score_bytes: 128 << 20,

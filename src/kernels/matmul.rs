@@ -28,6 +28,13 @@ kernel!(
     "matmul_vec4",
     [Texture, Texture, Read, ReadWrite, Texture, Read, Read, ReadWrite]
 );
+// The GPU kernel (Tuning::mm_tiled): K tiles in workgroup memory, same bindings as MM_VEC4.
+kernel!(
+    MM_TILED,
+    "matmul",
+    "matmul_tiled",
+    [Read, Read, Read, ReadWrite, Read, Read, Read, ReadWrite]
+);
 kernel!(BIAS_BWD, "matmul", "bias_backward", [Input, ReadWrite]);
 
 /// How to read the operands and where the result goes.
@@ -380,9 +387,20 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
     // which these small products do not need
     let (tm, tn) = if vec4 { g.tuning.mm_tile } else { SCALAR_TILE };
     let (wgx, wgy) = g.tuning.mm_workgroup;
+    // the workgroup-tiled kernel where the tuning asks for it and its tiles fit; it reads
+    // storage buffers, so not where the texture kernel applies
+    let tiled = vec4
+        && g.tuning.mm_tiled
+        && !g.tuning.textures
+        && tiled_fits(&g.tuning, g.limits.max_compute_workgroup_storage_size);
     // every tile of every block in one linear order over the dispatch (matmul.wgsl's
-    // tile_of): no lane idles on narrow or ragged products
-    let (col_tiles, row_tiles) = (n.div_ceil(tn as usize), m.div_ceil(tm as usize));
+    // tile_of): no lane idles on narrow or ragged products; a tile of the tiled kernel is a
+    // workgroup's block
+    let (bm, bn) = match tiled {
+        true => (tm * wgy, tn * wgx),
+        false => (tm, tn),
+    };
+    let (col_tiles, row_tiles) = (n.div_ceil(bn as usize), m.div_ceil(bm as usize));
     let tiles = col_tiles * row_tiles * p.batch * p.heads;
     let params = params
         .u(col_tiles)
@@ -390,7 +408,10 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
         .u(pre.is_some() as usize)
         .u(row_tiles)
         .u(p.batch * p.heads);
-    let groups = split_groups(tiles.div_ceil((wgx * wgy) as usize) as u32);
+    let groups = match tiled {
+        true => split_groups(tiles as u32),
+        false => split_groups(tiles.div_ceil((wgx * wgy) as usize) as u32),
+    };
     let dummy = BufSlice::whole(&g.dummy);
     let bias_buf = p.bias.map_or(dummy, |b| b.slice());
     let gamma_buf = match p.fused.epi {
@@ -447,7 +468,26 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
         }
     }
     let defines = tile_defines(&g.tuning, p.trans_a, p.trans_b, false, (tm, tn), ks);
-    if vec4 {
+    if tiled {
+        let aux_buf = p.fused.epi.aux_in().map_or(dummy, |t| t.slice());
+        let defines = tiled_defines(&g.tuning, p.trans_a, p.trans_b, ks);
+        g.dispatch(
+            &MM_TILED,
+            &defines,
+            &params,
+            &[
+                p.a.slice(),
+                p.b.slice(),
+                bias_buf,
+                p.c.slice(),
+                aux_buf,
+                gamma_buf,
+                ks_buf,
+                pre_buf,
+            ],
+            groups,
+        );
+    } else if vec4 {
         let aux_buf = p.fused.epi.aux_in().map_or(dummy, |t| t.slice());
         g.dispatch(
             &MM_VEC4,
@@ -500,10 +540,46 @@ pub(crate) fn variants(t: &Tuning, out: &mut Vec<crate::device::Variant>) {
             ));
         }
     }
+    // (the host picks it only where its tiles fit the adapter; the WebGPU default here)
+    let webgpu = wgpu::Limits::default().max_compute_workgroup_storage_size;
+    if t.mm_tiled && !t.textures && tiled_fits(t, webgpu) {
+        for ta in [false, true] {
+            for tb in [false, true] {
+                for ks in [false, true] {
+                    out.push(Variant::new(&MM_TILED, tiled_defines(t, ta, tb, ks)));
+                }
+            }
+        }
+    }
     for tex in [false, true] {
         let defs = super::launch_defines(&layout_defines(t, false, false), tex);
         out.push(Variant::new(&BIAS_BWD, defs));
     }
+}
+
+/// K rows per workgroup-memory tile of matmul_tiled (matmul.wgsl's BK).
+const TILED_BK: u32 = 16;
+
+/// Whether matmul_tiled's two tiles (BM x BK and BK x BN floats) fit `bytes` of workgroup
+/// memory with this tuning's tile and workgroup.
+pub(crate) fn tiled_fits(t: &Tuning, bytes: u32) -> bool {
+    let (bm, bn) = (
+        t.mm_tile.0 * t.mm_workgroup.1,
+        t.mm_tile.1 * t.mm_workgroup.0,
+    );
+    (bm + bn) * TILED_BK * 4 <= bytes
+}
+
+/// matmul_tiled's constants: the vec4 kernel's, with TILED = 1.
+fn tiled_defines(
+    t: &Tuning,
+    trans_a: bool,
+    trans_b: bool,
+    kscale: bool,
+) -> Vec<(&'static str, u32)> {
+    let mut d = tile_defines(t, trans_a, trans_b, false, t.mm_tile, kscale);
+    d[7].1 = 1;
+    d
 }
 
 /// Outputs per invocation of the scalar kernel.
@@ -526,8 +602,9 @@ fn tile_defines(
     d
 }
 
-/// Tiles and operand layouts, without the texture choice (which `launch` adds).
-fn layout_defines(t: &Tuning, trans_a: bool, trans_b: bool) -> [(&'static str, u32); 7] {
+/// Tiles, operand layouts and the kernel's form (KS, TILED), without the texture choice
+/// (which `launch` adds).
+fn layout_defines(t: &Tuning, trans_a: bool, trans_b: bool) -> [(&'static str, u32); 8] {
     [
         ("TM", t.mm_tile.0),
         ("TN", t.mm_tile.1),
@@ -536,6 +613,7 @@ fn layout_defines(t: &Tuning, trans_a: bool, trans_b: bool) -> [(&'static str, u
         ("TA", trans_a as u32),
         ("TB", trans_b as u32),
         ("KS", 0),
+        ("TILED", 0),
     ]
 }
 
