@@ -45,7 +45,16 @@ fn ln_grad_ref(x: &[f64], g: &[f64], dy: &[f64], d: usize) -> (Vec<f64>, Vec<f64
 #[test]
 fn forward_matches_reference() {
     let mut rng = Rng::new(10);
-    for &(rows, d) in &[(1, 1), (1, 7), (3, 384), (65, 33), (600, 8)] {
+    // d past 64 quads (or elements) gives each lane of a row's workgroup several
+    for &(rows, d) in &[
+        (1, 1),
+        (1, 7),
+        (3, 384),
+        (65, 33),
+        (600, 8),
+        (2, 600),
+        (3, 301),
+    ] {
         let x: Vec<f64> = rng.vec(rows * d, 2.0).iter().map(|v| v + 0.5).collect();
         let g = rng.vec(d, 1.0);
         let b = rng.vec(d, 1.0);
@@ -70,7 +79,8 @@ fn forward_matches_reference() {
 fn backward_matches_fd_and_analytic() {
     let mut rng = Rng::new(11);
     // rows > 256 exercises more than one chunk of the parameter-gradient reduction
-    for &(rows, d) in &[(1, 5), (4, 16), (3, 40), (300, 3)] {
+    // (and d past 64 quads or elements, for the GPU tuning's workgroup per row)
+    for &(rows, d) in &[(1, 5), (4, 16), (3, 40), (300, 3), (2, 520), (2, 131)] {
         let x = rng.vec(rows * d, 2.0);
         let g = rng.vec(d, 1.0);
         let b = rng.vec(d, 1.0);

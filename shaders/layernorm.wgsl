@@ -161,3 +161,87 @@ fn layernorm_backward_params_final(@builtin(global_invocation_id) gid: vec3<u32>
     dgamma[col] = dg;
     dbeta[col] = db;
 }
+
+// ---- one workgroup per row (Tuning::ln_workgroup, GPUs) ----
+// The same forward and input gradient with a row's WG invocations splitting its quads (or
+// elements) and combining their partial sums in workgroup memory, in a fixed tree order so
+// that the result does not depend on scheduling. A GPU has far more lanes than a batch has
+// rows; on lavapipe a row per lane is faster.
+var<workgroup> red: array<f32, WG>;
+
+// The sum of every invocation's v, the same value in each.
+fn wg_sum(v: f32, li: u32) -> f32 {
+    red[li] = v;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s = s / 2u) {
+        if (li < s) {
+            red[li] += red[li + s];
+        }
+        workgroupBarrier();
+    }
+    let total = red[0];
+    workgroupBarrier();
+    return total;
+}
+
+@compute @workgroup_size(WG)
+fn layernorm_forward_wg(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) li: u32, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let r = wg.x + wg.y * nwg.x;
+    if (r >= p.rows) { return; }
+    let base = r * p.d;
+    let nq = quads();
+    let b4 = base / 4u;
+    var s = 0.0;
+    for (var q = li; q < nq; q += WG) { s += hsum(x4(b4 + q)); }
+    for (var i = nq * 4u + li; i < p.d; i += WG) { s += x(base + i); }
+    let mean = wg_sum(s, li) / f32(p.d);
+    var v = 0.0;
+    for (var q = li; q < nq; q += WG) { let c = x4(b4 + q) - mean; v += dot(c, c); }
+    for (var i = nq * 4u + li; i < p.d; i += WG) { let c = x(base + i) - mean; v += c * c; }
+    let rstd = inverseSqrt(wg_sum(v, li) / f32(p.d) + p.eps);
+    for (var q = li; q < nq; q += WG) {
+        let o = (x4(b4 + q) - mean) * rstd * gamma4(q) + beta4(q);
+        for (var c = 0u; c < 4u; c++) { y[base + 4u * q + c] = o[c]; }
+    }
+    for (var i = nq * 4u + li; i < p.d; i += WG) {
+        y[base + i] = (x(base + i) - mean) * rstd * gamma(i) + beta(i);
+    }
+    if (li == 0u) {
+        mean_out[r] = mean;
+        rstd_out[r] = rstd;
+    }
+}
+
+@compute @workgroup_size(WG)
+fn layernorm_backward_input_wg(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) li: u32, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let r = wg.x + wg.y * nwg.x;
+    if (r >= p.rows) { return; }
+    let base = r * p.d;
+    let nq = quads();
+    let b4 = base / 4u;
+    let mean = mean_in[r];
+    let rstd = rstd_in[r];
+    var s1 = 0.0;
+    var s2 = 0.0;
+    for (var q = li; q < nq; q += WG) {
+        let g = dy4(b4 + q) * gamma_b4(q);
+        s1 += hsum(g);
+        s2 += dot(g, (x4(b4 + q) - mean) * rstd);
+    }
+    for (var i = nq * 4u + li; i < p.d; i += WG) {
+        let g = dy(base + i) * gamma_b(i);
+        s1 += g;
+        s2 += g * (x(base + i) - mean) * rstd;
+    }
+    s1 = wg_sum(s1, li) / f32(p.d);
+    s2 = wg_sum(s2, li) / f32(p.d);
+    for (var q = li; q < nq; q += WG) {
+        let xhat = (x4(b4 + q) - mean) * rstd;
+        let v = rstd * (dy4(b4 + q) * gamma_b4(q) - s1 - xhat * s2);
+        for (var c = 0u; c < 4u; c++) { put_dx(base + 4u * q + c, v[c]); }
+    }
+    for (var i = nq * 4u + li; i < p.d; i += WG) {
+        let xhat = (x(base + i) - mean) * rstd;
+        put_dx(base + i, rstd * (dy(base + i) * gamma_b(i) - s1 - xhat * s2));
+    }
+}

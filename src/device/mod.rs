@@ -53,6 +53,9 @@ pub struct Tuning {
     pub attn_score_bytes: usize,
     /// Tiles of the fused attention kernel (kernels::attention, the fused path).
     pub attn_tiles: AttentionTiles,
+    /// LayerNorm's forward and input gradient with one workgroup per row instead of one
+    /// invocation per row (`NTR_LN_WORKGROUP=0|1`).
+    pub ln_workgroup: bool,
     /// Bias gradients (`matmul::bias_backward`) of more than 256 rows through the two-pass
     /// column sum (`reduce::sum_cols`) instead of one serial sum per column: more workgroups,
     /// which a GPU needs and a 2-core CPU does not. `NTR_BIAS_TWO_PASS=0|1`.
@@ -88,7 +91,7 @@ fn parse_pair(v: &str) -> Option<(u32, u32)> {
 impl Tuning {
     /// The defaults for this adapter class, overridable with `NTR_MM_TILE=RxC`,
     /// `NTR_MM_WORKGROUP=XxY`, `NTR_TEXTURES`, `NTR_ATTN_SCORES`, `NTR_BIAS_TWO_PASS` and
-    /// `NTR_ATTN_SCORE_BYTES`, `NTR_MM_TILED`
+    /// `NTR_ATTN_SCORE_BYTES`, `NTR_MM_TILED`, `NTR_LN_WORKGROUP`
     /// for tuning on new hardware; a value that does not parse is an error naming the form.
     /// `NTR_TUNING=cpu|gpu` starts from that class's defaults on any adapter (so the GPU
     /// kernels' variants run in CI on lavapipe too).
@@ -118,6 +121,9 @@ impl Tuning {
         }
         if let Some(v) = var("NTR_MM_TILED") {
             t.mm_tiled = v != "0";
+        }
+        if let Some(v) = var("NTR_LN_WORKGROUP") {
+            t.ln_workgroup = v != "0";
         }
         if let Some(v) = var("NTR_BIAS_TWO_PASS") {
             t.bias_two_pass = v != "0";
@@ -192,6 +198,7 @@ impl Tuning {
                 tk: 8,
                 bq: 8,
             },
+            ln_workgroup: false,
             bias_two_pass: false,
             submit_every: SUBMIT_EVERY,
         }
@@ -213,6 +220,7 @@ impl Tuning {
                 tk: 2,
                 bq: 8,
             },
+            ln_workgroup: true,
             bias_two_pass: true,
             submit_every: SUBMIT_EVERY,
         }

@@ -1,6 +1,6 @@
 //! LayerNorm over the last axis, with saved row statistics for the backward.
 use super::launch;
-use crate::device::{gpu, split_groups, Params};
+use crate::device::{gpu, split_groups, Kernel, Params};
 use crate::kernel;
 use crate::tensor::Tensor;
 use crate::Result;
@@ -15,6 +15,19 @@ kernel!(
     LN_BWD_X,
     "layernorm",
     "layernorm_backward_input",
+    [Input, Input, Read, Read, Input, ReadWrite]
+);
+// One workgroup per row (Tuning::ln_workgroup): the same bindings.
+kernel!(
+    LN_FWD_WG,
+    "layernorm",
+    "layernorm_forward_wg",
+    [Input, Input, Input, ReadWrite, ReadWrite, ReadWrite]
+);
+kernel!(
+    LN_BWD_X_WG,
+    "layernorm",
+    "layernorm_backward_input_wg",
     [Input, Input, Read, Read, Input, ReadWrite]
 );
 kernel!(
@@ -40,8 +53,12 @@ pub struct LayerNormSaved {
     pub rstd: Tensor,
 }
 
-fn row_groups(rows: usize) -> [u32; 3] {
-    split_groups((rows as u32).div_ceil(WG))
+/// The row kernels of this tuning (plain, or one workgroup per row) and their groups.
+fn row_kernels(rows: usize) -> (&'static Kernel, &'static Kernel, [u32; 3]) {
+    match gpu().tuning.ln_workgroup {
+        true => (&LN_FWD_WG, &LN_BWD_X_WG, split_groups(rows as u32)),
+        false => (&LN_FWD, &LN_BWD_X, split_groups((rows as u32).div_ceil(WG))),
+    }
 }
 
 /// y = LayerNorm(x) * gamma + beta over the last axis of `x`.
@@ -60,12 +77,13 @@ pub fn layernorm(
         mean: Tensor::empty(&[rows])?,
         rstd: Tensor::empty(&[rows])?,
     };
+    let (fwd, _, groups) = row_kernels(rows);
     launch(
-        &LN_FWD,
+        fwd,
         &[],
         &Params::new().u(rows).u(d).f(eps),
         &[x, gamma, beta, &y, &saved.mean, &saved.rstd],
-        row_groups(rows),
+        groups,
     );
     Ok((y, saved))
 }
@@ -80,12 +98,13 @@ pub fn layernorm_backward_input(
     dy.expect("layernorm_backward", "dy", x.shape())?;
     let (rows, d) = (x.rows(), x.last_dim());
     let dx = Tensor::empty(x.shape())?;
+    let (_, bwd, groups) = row_kernels(rows);
     launch(
-        &LN_BWD_X,
+        bwd,
         &[],
         &Params::new().u(rows).u(d).f(0.0).u(0).u(0),
         &[x, gamma, &saved.mean, &saved.rstd, dy, &dx],
-        row_groups(rows),
+        groups,
     );
     Ok(dx)
 }

@@ -22,6 +22,8 @@ const PLAIN: &[&Kernel] = &[
     &elementwise::SIGMOID_BWD,
     &layernorm::LN_FWD,
     &layernorm::LN_BWD_X,
+    &layernorm::LN_FWD_WG,
+    &layernorm::LN_BWD_X_WG,
     &layernorm::LN_BWD_P1,
     &layernorm::LN_BWD_P2,
     &loss::L1_PARTIAL,
