@@ -496,3 +496,184 @@ fn attention_backward_dkv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_i
     }
 }
 
+
+// ---- FlashAttention-2 style (Tuning::attn_flash, GPUs) ----
+// One invocation per row (a query for the forward and dQ, a key for dK/dV), WG rows per
+// workgroup, the row's operands and accumulators in private arrays (registers on a GPU,
+// whose compiler unrolls these constant loops; written as loops, not //@for blocks, so that
+// llvmpipe compiles them in seconds for the tests). The
+// other side is walked in tiles of BT rows that the workgroup loads into workgroup memory
+// first (K and V for the forward and dQ, Q scaled and dO for dK/dV), so every invocation
+// reads them from there instead of from global memory; the forward takes each tile's
+// scores together (one running-max correction per tile). The same arithmetic as the
+// kernels above, up to the order of the sums; outputs are written once, at the end.
+// Host-defined: FA = 1 and BT, with 2 * BT * DH4 vec4s within the workgroup memory.
+//@if FA
+var<workgroup> tile_a: array<vec4<f32>, BT * DH4>;
+var<workgroup> tile_b: array<vec4<f32>, BT * DH4>;
+
+// Keys k0 .. k0 + BT into the tiles (k, v), clamped past Tk (the caller masks them). One
+// function per side: the forward may not name do_in, which shares o_out's binding.
+fn load_kv(b: u32, h: u32, k0: u32, li: u32) {
+    for (var e = li; e < BT * DH4; e += WG) {
+        let r = min(k0 + e / DH4, p.tk - 1u);
+        tile_a[e] = ld_k(row_base(b, p.tk, r, p.k_stride, p.k_off, h), e % DH4);
+        tile_b[e] = ld_v(row_base(b, p.tk, r, p.v_stride, p.v_off, h), e % DH4);
+    }
+}
+
+// Queries i0 .. i0 + BT into the tiles (q scaled, dO), clamped past Tq.
+fn load_qdo(b: u32, h: u32, i0: u32, li: u32) {
+    for (var e = li; e < BT * DH4; e += WG) {
+        let r = min(i0 + e / DH4, p.tq - 1u);
+        tile_a[e] = ld_q(row_base(b, p.tq, r, p.q_stride, p.q_off, h), e % DH4) * p.scale;
+        tile_b[e] = ld_do(row_base(b, p.tq, r, p.o_stride, 0u, h), e % DH4);
+    }
+}
+
+@compute @workgroup_size(WG)
+fn attention_forward_flash(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
+    let h = wg.y;
+    let b = wg.z;
+    let row = wg.x * WG + li;
+    let qb = row_base(b, p.tq, min(row, p.tq - 1u), p.q_stride, p.q_off, h);
+    var q: array<vec4<f32>, DH4>;
+    var acc: array<vec4<f32>, DH4>;
+    for (var d = 0u; d < DH4; d++) {
+        q[d] = ld_q(qb, d) * p.scale;
+        acc[d] = vec4<f32>(0.0);
+    }
+    var m = NEG;
+    var l = 0.0;
+    for (var k0 = 0u; k0 < p.tk; k0 += BT) {
+        load_kv(b, h, k0, li);
+        workgroupBarrier();
+        // the tile's scores (masked: NEG), then one correction of the running sums
+        var s: array<f32, BT>;
+        var mx = m;
+        for (var j = 0u; j < BT; j++) {
+            var sj = 0.0;
+            for (var d = 0u; d < DH4; d++) {
+                sj += dot(q[d], tile_a[j * DH4 + d]);
+            }
+            s[j] = select(NEG, sj, key_ok(b, k0 + j));
+            mx = max(mx, s[j]);
+        }
+        let corr = exp(m - mx);
+        l *= corr;
+        for (var d = 0u; d < DH4; d++) {
+            acc[d] *= corr;
+        }
+        for (var j = 0u; j < BT; j++) {
+            let e = select(0.0, exp(s[j] - mx), key_ok(b, k0 + j));
+            l += e;
+            for (var d = 0u; d < DH4; d++) {
+                acc[d] = fma(vec4<f32>(e), tile_b[j * DH4 + d], acc[d]);
+            }
+        }
+        m = mx;
+        workgroupBarrier();
+    }
+    if (row < p.tq) {
+        let has = l > 0.0;
+        let inv = select(0.0, 1.0 / l, has);
+        let ob = row_base(b, p.tq, row, p.o_stride, 0u, h);
+        for (var d = 0u; d < DH4; d++) {
+            st_o(ob, d, acc[d] * inv);
+        }
+        lse_out[(b * p.heads + h) * p.tq + row] = select(p.lse_empty, m + log(l), has);
+    }
+}
+
+@compute @workgroup_size(WG)
+fn attention_backward_dq_flash(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
+    let h = wg.y;
+    let b = wg.z;
+    let row = wg.x * WG + li;
+    let rc = min(row, p.tq - 1u);
+    let qb = row_base(b, p.tq, rc, p.q_stride, p.q_off, h);
+    let ob = row_base(b, p.tq, rc, p.o_stride, 0u, h);
+    let st = stats_in[(b * p.heads + h) * p.tq + rc];
+    var q: array<vec4<f32>, DH4>;
+    var dov: array<vec4<f32>, DH4>;
+    var acc: array<vec4<f32>, DH4>;
+    for (var d = 0u; d < DH4; d++) {
+        q[d] = ld_q(qb, d) * p.scale;
+        dov[d] = ld_do(ob, d);
+        acc[d] = vec4<f32>(0.0);
+    }
+    for (var k0 = 0u; k0 < p.tk; k0 += BT) {
+        load_kv(b, h, k0, li);
+        workgroupBarrier();
+        for (var j = 0u; j < BT; j++) {
+            var s = 0.0;
+            var dp = 0.0;
+            for (var d = 0u; d < DH4; d++) {
+                s += dot(q[d], tile_a[j * DH4 + d]);
+                dp += dot(dov[d], tile_b[j * DH4 + d]);
+            }
+            // select, not multiply: exp may be inf for a fully masked row (LSE = -inf)
+            let ds = p.scale * select(0.0, exp(s - st.x), key_ok(b, k0 + j)) * (dp - st.y);
+            for (var d = 0u; d < DH4; d++) {
+                acc[d] = fma(vec4<f32>(ds), tile_a[j * DH4 + d], acc[d]);
+            }
+        }
+        workgroupBarrier();
+    }
+    if (row < p.tq) {
+        let gb = row_base(b, p.tq, row, p.ga_stride, p.ga_off, h);
+        for (var d = 0u; d < DH4; d++) {
+            st_ga(gb, d, acc[d]);
+        }
+    }
+}
+
+@compute @workgroup_size(WG)
+fn attention_backward_dkv_flash(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
+    let h = wg.y;
+    let b = wg.z;
+    let j = wg.x * WG + li;
+    let jc = min(j, p.tk - 1u);
+    let ok = key_ok(b, j);
+    let kb = row_base(b, p.tk, jc, p.k_stride, p.k_off, h);
+    let vb = row_base(b, p.tk, jc, p.v_stride, p.v_off, h);
+    var kv: array<vec4<f32>, DH4>;
+    var vv: array<vec4<f32>, DH4>;
+    var dk: array<vec4<f32>, DH4>;
+    var dv: array<vec4<f32>, DH4>;
+    for (var d = 0u; d < DH4; d++) {
+        kv[d] = ld_k(kb, d);
+        vv[d] = ld_v(vb, d);
+        dk[d] = vec4<f32>(0.0);
+        dv[d] = vec4<f32>(0.0);
+    }
+    for (var i0 = 0u; i0 < p.tq; i0 += BT) {
+        load_qdo(b, h, i0, li);
+        workgroupBarrier();
+        for (var i = 0u; i < BT; i++) {
+            let st = stats_in[(b * p.heads + h) * p.tq + min(i0 + i, p.tq - 1u)];
+            var s = 0.0;
+            var dp = 0.0;
+            for (var d = 0u; d < DH4; d++) {
+                s += dot(kv[d], tile_a[i * DH4 + d]);
+                dp += dot(vv[d], tile_b[i * DH4 + d]);
+            }
+            let pr = select(0.0, exp(s - st.x), ok && i0 + i < p.tq);
+            let ds = pr * (dp - st.y);
+            for (var d = 0u; d < DH4; d++) {
+                dk[d] = fma(vec4<f32>(ds), tile_a[i * DH4 + d], dk[d]);
+                dv[d] = fma(vec4<f32>(pr), tile_b[i * DH4 + d], dv[d]);
+            }
+        }
+        workgroupBarrier();
+    }
+    if (j < p.tk) {
+        let gkb = row_base(b, p.tk, j, p.ga_stride, p.ga_off, h);
+        let gvb = row_base(b, p.tk, j, p.gb_stride, p.gb_off, h);
+        for (var d = 0u; d < DH4; d++) {
+            st_ga(gkb, d, dk[d]);
+            st_gb(gvb, d, dv[d]);
+        }
+    }
+}
+//@end

@@ -53,6 +53,10 @@ pub struct Tuning {
     pub attn_score_bytes: usize,
     /// Tiles of the fused attention kernel (kernels::attention, the fused path).
     pub attn_tiles: AttentionTiles,
+    /// The fused path as FlashAttention-2 style kernels: one row per invocation with its
+    /// accumulators in registers and the other side's rows in workgroup-memory tiles,
+    /// instead of register blocks read from global memory. `NTR_ATTN_FLASH=0|1`.
+    pub attn_flash: bool,
     /// LayerNorm's forward and input gradient with one workgroup per row instead of one
     /// invocation per row (`NTR_LN_WORKGROUP=0|1`).
     pub ln_workgroup: bool,
@@ -91,7 +95,7 @@ fn parse_pair(v: &str) -> Option<(u32, u32)> {
 impl Tuning {
     /// The defaults for this adapter class, overridable with `NTR_MM_TILE=RxC`,
     /// `NTR_MM_WORKGROUP=XxY`, `NTR_TEXTURES`, `NTR_ATTN_SCORES`, `NTR_BIAS_TWO_PASS` and
-    /// `NTR_ATTN_SCORE_BYTES`, `NTR_MM_TILED`, `NTR_LN_WORKGROUP`
+    /// `NTR_ATTN_SCORE_BYTES`, `NTR_MM_TILED`, `NTR_LN_WORKGROUP`, `NTR_ATTN_FLASH`
     /// for tuning on new hardware; a value that does not parse is an error naming the form.
     /// `NTR_TUNING=cpu|gpu` starts from that class's defaults on any adapter (so the GPU
     /// kernels' variants run in CI on lavapipe too).
@@ -121,6 +125,9 @@ impl Tuning {
         }
         if let Some(v) = var("NTR_MM_TILED") {
             t.mm_tiled = v != "0";
+        }
+        if let Some(v) = var("NTR_ATTN_FLASH") {
+            t.attn_flash = v != "0";
         }
         if let Some(v) = var("NTR_LN_WORKGROUP") {
             t.ln_workgroup = v != "0";
@@ -198,6 +205,7 @@ impl Tuning {
                 tk: 8,
                 bq: 8,
             },
+            attn_flash: false,
             ln_workgroup: false,
             bias_two_pass: false,
             submit_every: SUBMIT_EVERY,
@@ -220,6 +228,7 @@ impl Tuning {
                 tk: 2,
                 bq: 8,
             },
+            attn_flash: true,
             ln_workgroup: true,
             bias_two_pass: true,
             submit_every: SUBMIT_EVERY,

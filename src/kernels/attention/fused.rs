@@ -12,6 +12,25 @@ kernel!(
     "attention_forward",
     [Read, Read, Read, Read, ReadWrite, ReadWrite]
 );
+// FlashAttention-2 style (Tuning::attn_flash): the same bindings as their plain kernels.
+kernel!(
+    ATTN_FWD_FLASH,
+    "attention",
+    "attention_forward_flash",
+    [Read, Read, Read, Read, ReadWrite, ReadWrite]
+);
+kernel!(
+    ATTN_BWD_DQ_FLASH,
+    "attention",
+    "attention_backward_dq_flash",
+    [Read, Read, Read, Read, Read, Read, ReadWrite]
+);
+kernel!(
+    ATTN_BWD_DKV_FLASH,
+    "attention",
+    "attention_backward_dkv_flash",
+    [Read, Read, Read, Read, Read, Read, ReadWrite, ReadWrite]
+);
 kernel!(
     ATTN_BWD_STATS,
     "attention",
@@ -43,7 +62,13 @@ fn tiles(base: AttentionTiles, dh: usize) -> AttentionTiles {
     }
 }
 
-fn defines(base: AttentionTiles, dh: usize) -> [(&'static str, u32); 6] {
+/// Rows per workgroup-memory tile of the flash kernels: two tiles of BT x ceil(dh / 4) vec4s
+/// in the WebGPU default's 16 KiB (32 rows up to dh 64, 8 at 256).
+fn flash_rows(dh: usize) -> u32 {
+    (512 / dh.div_ceil(4) as u32).clamp(1, 32)
+}
+
+fn defines(base: AttentionTiles, dh: usize) -> [(&'static str, u32); 8] {
     let t = tiles(base, dh);
     [
         ("DH", dh as u32),
@@ -52,15 +77,34 @@ fn defines(base: AttentionTiles, dh: usize) -> [(&'static str, u32); 6] {
         ("BK", t.bk),
         ("TK", t.tk),
         ("BQ", t.bq),
+        ("FA", 0),
+        ("BT", flash_rows(dh)),
     ]
 }
 
+/// The flash kernels' defines (FA = 1).
+fn flash_defines(base: AttentionTiles, dh: usize) -> [(&'static str, u32); 8] {
+    let mut d = defines(base, dh);
+    d[6].1 = 1;
+    d
+}
+
 /// Every fused-attention shader tiles `base` give for head dim `dh`.
-pub(super) fn variants(base: AttentionTiles, dh: usize, out: &mut Vec<crate::device::Variant>) {
+pub(super) fn variants(
+    base: AttentionTiles,
+    flash: bool,
+    dh: usize,
+    out: &mut Vec<crate::device::Variant>,
+) {
     use crate::device::Variant;
     let defs = defines(base, dh);
     for k in [&ATTN_FWD, &ATTN_BWD_DQ, &ATTN_BWD_DKV] {
         out.push(Variant::new(k, defs.to_vec()));
+    }
+    if flash {
+        for k in [&ATTN_FWD_FLASH, &ATTN_BWD_DQ_FLASH, &ATTN_BWD_DKV_FLASH] {
+            out.push(Variant::new(k, flash_defines(base, dh).to_vec()));
+        }
     }
     for tex in [false, true] {
         out.push(Variant::new(
@@ -137,11 +181,14 @@ pub(super) fn forward(
     lse: &Tensor,
 ) {
     let base = gpu().tuning.attn_tiles;
-    let defs = defines(base, d.dh);
     let t = tiles(base, d.dh);
     note(d, 4.0);
+    let (kernel, defs, rows_per_wg) = match gpu().tuning.attn_flash {
+        true => (&ATTN_FWD_FLASH, flash_defines(base, d.dh), t.wg),
+        false => (&ATTN_FWD, defines(base, d.dh), t.wg * t.tq),
+    };
     gpu().dispatch(
-        &ATTN_FWD,
+        kernel,
         &defs,
         &params(d, scale, mask.is_some(), q, k, v, None, None),
         &[
@@ -152,7 +199,7 @@ pub(super) fn forward(
             o.slice(),
             lse.slice(),
         ],
-        groups(d.tq, t.wg * t.tq, d),
+        groups(d.tq, rows_per_wg, d),
     );
 }
 
@@ -196,8 +243,24 @@ pub(super) fn backward(
 ) -> Result<()> {
     let g = gpu();
     let base = g.tuning.attn_tiles;
-    let defs = defines(base, d.dh);
     let t = tiles(base, d.dh);
+    // (dQ kernel, dK/dV kernel, defines, query rows and key rows per workgroup)
+    let (kdq, kdkv, defs, q_rows, k_rows) = match g.tuning.attn_flash {
+        true => (
+            &ATTN_BWD_DQ_FLASH,
+            &ATTN_BWD_DKV_FLASH,
+            flash_defines(base, d.dh),
+            t.wg,
+            t.wg,
+        ),
+        false => (
+            &ATTN_BWD_DQ,
+            &ATTN_BWD_DKV,
+            defines(base, d.dh),
+            t.wg * t.tq,
+            t.wg * t.tk,
+        ),
+    };
     let m = mask.unwrap_or(q.t).slice();
     let ins = [
         q.t.slice(),
@@ -210,11 +273,11 @@ pub(super) fn backward(
     if let Some(dq) = dq {
         note(d, 6.0);
         g.dispatch(
-            &ATTN_BWD_DQ,
+            kdq,
             &defs,
             &params(d, scale, mask.is_some(), q, k, v, Some(dq), None),
             &[ins[0], ins[1], ins[2], ins[3], ins[4], ins[5], dq.t.slice()],
-            groups(d.tq, t.wg * t.tq, d),
+            groups(d.tq, q_rows, d),
         );
     }
     if dk.is_none() && dv.is_none() {
@@ -227,7 +290,7 @@ pub(super) fn backward(
     );
     note(d, 8.0);
     g.dispatch(
-        &ATTN_BWD_DKV,
+        kdkv,
         &defs,
         &params(d, scale, mask.is_some(), q, k, v, Some(dk), Some(dv)),
         &[
@@ -240,7 +303,7 @@ pub(super) fn backward(
             dk.t.slice(),
             dv.t.slice(),
         ],
-        groups(d.tk, t.wg * t.tk, d),
+        groups(d.tk, k_rows, d),
     );
     Ok(())
 }

@@ -24,7 +24,7 @@ pub(crate) fn variants(
     out: &mut Vec<crate::device::Variant>,
 ) {
     for &dh in head_dims {
-        fused::variants(t.attn_tiles, dh, out);
+        fused::variants(t.attn_tiles, t.attn_flash, dh, out);
     }
     scores::variants(out);
 }
