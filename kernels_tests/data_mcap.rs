@@ -75,6 +75,39 @@ fn png_round_trip_is_exact() {
     }
 }
 
+/// `images: false` gives the same samples without their cameras, and never decodes a pixel:
+/// a file whose every image is corrupt still reads.
+#[test]
+fn reading_without_images_skips_the_pixels() {
+    let d = tmp("noimg");
+    let (path, samples) = good_file(&d, 4);
+    let blind = ReadOptions {
+        images: false,
+        ..Default::default()
+    };
+    let back = read_all(&path, &blind).unwrap();
+    assert_eq!(back.len(), samples.len());
+    for (a, b) in samples.iter().zip(&back) {
+        assert!(b.cameras.is_empty());
+        assert_eq!(
+            (a.timestamp_ns, &a.ego, &a.expert),
+            (b.timestamp_ns, &b.ego, &b.expert)
+        );
+    }
+    // PNG payloads garbled: a full read fails, a blind one does not
+    let bad = d.join("garbled.mcap");
+    rewrite(&path, &bad, |topic, _, data| {
+        if !topic.ends_with("/image") {
+            return Some(data.to_vec());
+        }
+        let mut m = foxglove::messages::CompressedImage::decode(data).unwrap();
+        m.data = vec![0x42u8; 16].into();
+        Some(m.encode_to_vec())
+    });
+    assert!(read_all(&bad, &ReadOptions::default()).is_err());
+    assert_eq!(read_all(&bad, &blind).unwrap().len(), samples.len());
+}
+
 #[test]
 fn summary_and_indexes_are_written() {
     let d = tmp("summary");

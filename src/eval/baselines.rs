@@ -17,17 +17,10 @@ pub fn read_split(path: &Path) -> Result<Vec<Sample>> {
     let opts = ReadOptions {
         horizon: 0,
         quiet: true,
+        images: false,
         ..Default::default()
     };
-    let out: Result<Vec<Sample>> = open_samples(path, &opts)?
-        .map(|s| {
-            s.map(|mut s| {
-                s.cameras.clear();
-                s
-            })
-        })
-        .collect();
-    let out = out?;
+    let out = open_samples(path, &opts)?.collect::<Result<Vec<Sample>>>()?;
     if out.is_empty() {
         return Err(Error::Data(format!("{}: no samples", path.display())));
     }

@@ -119,8 +119,10 @@ impl FileReader {
             },
         };
         let mut cameras = Vec::with_capacity(cams.len());
-        for cam in cams {
-            cameras.push(self.camera(cam, &p, report)?);
+        if self.opts.images {
+            for cam in cams {
+                cameras.push(self.camera(cam, &p, report)?);
+            }
         }
         let scene = match &g.ego {
             Some((_, e)) => e.scene.clone(),

@@ -21,6 +21,10 @@ pub struct ReadOptions {
     /// Do not print skipped files and file-order fallbacks to stderr (they are in the report
     /// either way; `NTR_QUIET=1` does the same).
     pub quiet: bool,
+    /// Decode the camera images and masks (false: samples come with no cameras, for readers
+    /// that need only the ego state, trajectory and scene, such as the blind baselines; the
+    /// images' topics still group the samples, but their pixels are never decoded).
+    pub images: bool,
 }
 
 impl Default for ReadOptions {
@@ -33,6 +37,7 @@ impl Default for ReadOptions {
             cameras: Vec::new(),
             diff_dt: 0.1,
             quiet: false,
+            images: true,
         }
     }
 }
