@@ -468,29 +468,18 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
         }
     }
     let defines = tile_defines(&g.tuning, p.trans_a, p.trans_b, false, (tm, tn), ks);
-    if tiled {
-        let aux_buf = p.fused.epi.aux_in().map_or(dummy, |t| t.slice());
-        let defines = tiled_defines(&g.tuning, p.trans_a, p.trans_b, ks);
-        g.dispatch(
-            &MM_TILED,
-            &defines,
-            &params,
-            &[
-                p.a.slice(),
-                p.b.slice(),
-                bias_buf,
-                p.c.slice(),
-                aux_buf,
-                gamma_buf,
-                ks_buf,
-                pre_buf,
-            ],
-            groups,
-        );
-    } else if vec4 {
+    if vec4 {
+        // the tiled and the register kernel bind the same buffers
+        let (kernel, defines) = match tiled {
+            true => (
+                &MM_TILED,
+                tiled_defines(&g.tuning, p.trans_a, p.trans_b, ks),
+            ),
+            false => (&MM_VEC4, defines),
+        };
         let aux_buf = p.fused.epi.aux_in().map_or(dummy, |t| t.slice());
         g.dispatch(
-            &MM_VEC4,
+            kernel,
             &defines,
             &params,
             &[
