@@ -94,9 +94,9 @@ fn parse_pair(v: &str) -> Option<(u32, u32)> {
 
 impl Tuning {
     /// The defaults for this adapter class, overridable with `NTR_MM_TILE=RxC`,
-    /// `NTR_MM_WORKGROUP=XxY`, `NTR_TEXTURES`, `NTR_ATTN_SCORES`, `NTR_BIAS_TWO_PASS` and
-    /// `NTR_ATTN_SCORE_BYTES`, `NTR_MM_TILED`, `NTR_LN_WORKGROUP`, `NTR_ATTN_FLASH`
-    /// for tuning on new hardware; a value that does not parse is an error naming the form.
+    /// `NTR_MM_WORKGROUP=XxY`, `NTR_MM_TILED`, `NTR_TEXTURES`, `NTR_ATTN_SCORES`,
+    /// `NTR_ATTN_FLASH`, `NTR_LN_WORKGROUP`, `NTR_BIAS_TWO_PASS`, `NTR_SUBMIT_EVERY` and
+    /// `NTR_ATTN_SCORE_BYTES` for tuning on new hardware; a value that does not parse is an error naming the form.
     /// `NTR_TUNING=cpu|gpu` starts from that class's defaults on any adapter (so the GPU
     /// kernels' variants run in CI on lavapipe too).
     fn for_adapter(info: &wgpu::AdapterInfo) -> Result<Self> {
