@@ -10,12 +10,15 @@
 // offsets of the first used element, so LoRA can add into a slice without copies.
 //
 // Host-defined constants (prepended): TM x TN outputs per invocation (TN % 4 == 0,
-// TM % 4 == 0), WGX x WGY invocations per workgroup, TA, TB, TEX, TEXW, and KS (matmul_vec4:
-// op(B)'s row k scaled by kscale[k], i.e. C = op(A) diag(kscale) op(B); a LayerScale folded
-// into the backward of the product after it).
+// TM % 4 == 0), WGX x WGY invocations per workgroup, TA, TB, TEX, TEXW, and the vec4 kernels'
+// form (kernels::matmul's Form): KS (op(B)'s row k scaled by kscale[k], i.e.
+// C = op(A) diag(kscale) op(B); a LayerScale folded into the backward of the product after
+// it), EPI and PRE (the epilogue, below) and ACC (C += instead of C =; matmul_scalar reads
+// p.accumulate instead). They are constants, not uniforms, because llvmpipe runs both sides
+// of every branch under a lane mask: a uniform's epilogue cost every output all of them.
 //
-// matmul_vec4 also has fused epilogues (p.epi, on v = acc + bias): 1 GELU, c = gelu(v), v
-// kept in aux_out when p.has_pre (the backward's input); 2 LayerScale + residual,
+// matmul_vec4 also has fused epilogues (EPI, on v = acc + bias): 1 GELU, c = gelu(v), v
+// kept in aux_out when PRE (the backward's input); 2 LayerScale + residual,
 // c = aux + gamma * v (gamma [N], aux the residual, C's shape); 3 GELU gradient,
 // c = v * gelu'(aux) (aux the pre-activation, C's shape). Each is the same f32 arithmetic as
 // the separate kernels (elementwise.wgsl's GELU, tokens.wgsl's layer_scale, add).
@@ -50,9 +53,6 @@ struct Params {
     c_hstride: u32,
     // the product's tiles: column tiles, row tiles, blocks (batch * heads)
     col_tiles: u32,
-    // fused epilogue (see the top) and whether GELU keeps its pre-activation
-    epi: u32,
-    has_pre: u32,
     row_tiles: u32,
     blocks: u32,
 }
@@ -114,9 +114,9 @@ fn aux4(i4: u32) -> vec4<f32> {
 
 // The epilogue of one output vec4 (C vec4 index i4, column vec4 col4); v = acc + bias.
 fn epilogue(v: vec4<f32>, i4: u32, col4: u32) -> vec4<f32> {
-    switch p.epi {
+    switch EPI {
         case 1u: {
-            if (p.has_pre != 0u) {
+            if (PRE != 0u) {
                 aux_out4[i4] = v;
             }
             return 0.5 * v * (1.0 + erf4(v * INV_SQRT_2));
@@ -305,7 +305,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@for j in 0..TN/4
         if (n0 + {4*j}u < p.n) {
             var v{i}_{j} = acc{i}_{j} + badd{j};
-            if (p.accumulate != 0u) {
+            if (ACC != 0u) {
                 v{i}_{j} += c4[crow{i} + {j}u];
             }
             c4[crow{i} + {j}u] = epilogue(v{i}_{j}, crow{i} + {j}u, n0 / 4u + {j}u);
@@ -529,7 +529,7 @@ fn matmul_tiled(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
 //@for j in 0..TN/4
         if (n0 + {4*j}u < p.n) {
             var v{i}_{j} = acc{i}_{j} + badd{j};
-            if (p.accumulate != 0u) {
+            if (ACC != 0u) {
                 v{i}_{j} += c4[crow{i} + {j}u];
             }
             c4[crow{i} + {j}u] = epilogue(v{i}_{j}, crow{i} + {j}u, n0 / 4u + {j}u);

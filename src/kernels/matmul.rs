@@ -402,12 +402,7 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
     };
     let (col_tiles, row_tiles) = (n.div_ceil(bn as usize), m.div_ceil(bm as usize));
     let tiles = col_tiles * row_tiles * p.batch * p.heads;
-    let params = params
-        .u(col_tiles)
-        .u(p.fused.epi.code())
-        .u(pre.is_some() as usize)
-        .u(row_tiles)
-        .u(p.batch * p.heads);
+    let params = params.u(col_tiles).u(row_tiles).u(p.batch * p.heads);
     let groups = match tiled {
         true => split_groups(tiles as u32),
         false => split_groups(tiles.div_ceil((wgx * wgy) as usize) as u32),
@@ -420,7 +415,14 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
     };
     let ks_buf = p.fused.kscale.map_or(dummy, |t| t.slice());
     let pre_buf = pre.unwrap_or(dummy_rw()).slice();
-    let ks = p.fused.kscale.is_some();
+    let form = Form {
+        kscale: p.fused.kscale.is_some(),
+        epi: p.fused.epi.code() as u32,
+        pre: pre.is_some(),
+        acc: p.accumulate,
+    };
+    // the shader-variant test checks what `variants` lists
+    debug_assert!(!vec4 || Form::all().contains(&form), "{form:?} not listed");
     let z = p.batch * p.heads;
     g.note_work(|| Work {
         shape: match z {
@@ -462,18 +464,26 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
                 Resource::Buffer(ks_buf),
                 Resource::Buffer(pre_buf),
             ];
-            let defines = tile_defines(&g.tuning, p.trans_a, p.trans_b, true, (tm, tn), ks);
+            let defines = tile_defines(&g.tuning, p.trans_a, p.trans_b, true, (tm, tn), form);
             g.dispatch_resources(&MM_TEX, &defines, &params, &res, groups);
             return Ok(true);
         }
     }
-    let defines = tile_defines(&g.tuning, p.trans_a, p.trans_b, false, (tm, tn), ks);
+    let defines = tile_defines(
+        &g.tuning,
+        p.trans_a,
+        p.trans_b,
+        false,
+        (tm, tn),
+        // the scalar kernel reads its form from the uniforms
+        if vec4 { form } else { Form::default() },
+    );
     if vec4 {
         // the tiled and the register kernel bind the same buffers
         let (kernel, defines) = match tiled {
             true => (
                 &MM_TILED,
-                tiled_defines(&g.tuning, p.trans_a, p.trans_b, ks),
+                tiled_defines(&g.tuning, p.trans_a, p.trans_b, form),
             ),
             false => (&MM_VEC4, defines),
         };
@@ -513,19 +523,20 @@ pub(crate) fn variants(t: &Tuning, out: &mut Vec<crate::device::Variant>) {
     use crate::device::Variant;
     for ta in [false, true] {
         for tb in [false, true] {
-            for ks in [false, true] {
+            for form in Form::all() {
                 out.push(Variant::new(
                     &MM_VEC4,
-                    tile_defines(t, ta, tb, false, t.mm_tile, ks),
+                    tile_defines(t, ta, tb, false, t.mm_tile, form),
                 ));
                 out.push(Variant::new(
                     &MM_TEX,
-                    tile_defines(t, ta, tb, true, t.mm_tile, ks),
+                    tile_defines(t, ta, tb, true, t.mm_tile, form),
                 ));
             }
+            // the scalar kernel reads its form from the uniforms
             out.push(Variant::new(
                 &MM_SCALAR,
-                tile_defines(t, ta, tb, false, SCALAR_TILE, false),
+                tile_defines(t, ta, tb, false, SCALAR_TILE, Form::default()),
             ));
         }
     }
@@ -534,8 +545,8 @@ pub(crate) fn variants(t: &Tuning, out: &mut Vec<crate::device::Variant>) {
     if t.mm_tiled && !t.textures && tiled_fits(t, webgpu) {
         for ta in [false, true] {
             for tb in [false, true] {
-                for ks in [false, true] {
-                    out.push(Variant::new(&MM_TILED, tiled_defines(t, ta, tb, ks)));
+                for form in Form::all() {
+                    out.push(Variant::new(&MM_TILED, tiled_defines(t, ta, tb, form)));
                 }
             }
         }
@@ -560,13 +571,8 @@ pub(crate) fn tiled_fits(t: &Tuning, bytes: u32) -> bool {
 }
 
 /// matmul_tiled's constants: the vec4 kernel's, with TILED = 1.
-fn tiled_defines(
-    t: &Tuning,
-    trans_a: bool,
-    trans_b: bool,
-    kscale: bool,
-) -> Vec<(&'static str, u32)> {
-    let mut d = tile_defines(t, trans_a, trans_b, false, t.mm_tile, kscale);
+fn tiled_defines(t: &Tuning, trans_a: bool, trans_b: bool, form: Form) -> Vec<(&'static str, u32)> {
+    let mut d = tile_defines(t, trans_a, trans_b, false, t.mm_tile, form);
     d[7].1 = 1;
     d
 }
@@ -574,26 +580,66 @@ fn tiled_defines(
 /// Outputs per invocation of the scalar kernel.
 const SCALAR_TILE: (u32, u32) = (4, 4);
 
-/// The shader's compile-time constants: the tile, the operand layouts, the k-scale.
+/// What a product does besides the sum, fixed when its shader is compiled: the k-scale, the
+/// epilogue (`Epi::code`), whether GELU keeps its pre-activation, and whether C is added to.
+/// Compile-time, not uniforms, because llvmpipe runs both sides of every branch under a lane
+/// mask: with the epilogue chosen at run time every output paid for all of them.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub(crate) struct Form {
+    pub kscale: bool,
+    pub epi: u32,
+    pub pre: bool,
+    pub acc: bool,
+}
+
+impl Form {
+    /// Every form `launch_product` can record (fused epilogues never accumulate).
+    fn all() -> Vec<Form> {
+        let mut out = vec![];
+        for kscale in [false, true] {
+            for (epi, pre, acc) in [
+                (0, false, false),
+                (0, false, true),
+                (1, false, false),
+                (1, true, false),
+                (2, false, false),
+                (3, false, false),
+            ] {
+                out.push(Form {
+                    kscale,
+                    epi,
+                    pre,
+                    acc,
+                });
+            }
+        }
+        out
+    }
+}
+
+/// The shader's compile-time constants: the tile, the operand layouts and the form.
 fn tile_defines(
     t: &Tuning,
     trans_a: bool,
     trans_b: bool,
     tex: bool,
     tile: (u32, u32),
-    kscale: bool,
+    form: Form,
 ) -> Vec<(&'static str, u32)> {
     let mut d = layout_defines(t, trans_a, trans_b).to_vec();
     d[0].1 = tile.0;
     d[1].1 = tile.1;
-    d[6].1 = kscale as u32;
+    d[6].1 = form.kscale as u32;
+    d[8].1 = form.epi;
+    d[9].1 = form.pre as u32;
+    d[10].1 = form.acc as u32;
     d.extend([("TEX", tex as u32), ("TEXW", FLAT_TEXELS)]);
     d
 }
 
-/// Tiles, operand layouts and the kernel's form (KS, TILED), without the texture choice
-/// (which `launch` adds).
-fn layout_defines(t: &Tuning, trans_a: bool, trans_b: bool) -> [(&'static str, u32); 8] {
+/// Tiles, operand layouts and the kernel's form (KS, TILED, EPI, PRE, ACC), without the
+/// texture choice (which `launch` adds).
+fn layout_defines(t: &Tuning, trans_a: bool, trans_b: bool) -> [(&'static str, u32); 11] {
     [
         ("TM", t.mm_tile.0),
         ("TN", t.mm_tile.1),
@@ -603,6 +649,9 @@ fn layout_defines(t: &Tuning, trans_a: bool, trans_b: bool) -> [(&'static str, u
         ("TB", trans_b as u32),
         ("KS", 0),
         ("TILED", 0),
+        ("EPI", 0),
+        ("PRE", 0),
+        ("ACC", 0),
     ]
 }
 
