@@ -2,7 +2,8 @@
 // products are matmuls; S = Q K^T [rows = B*H*Tq, Tk] comes from the matmul and these turn it into
 // probabilities in place. TEX = 1 reads S (and dP) from flat texture copies: on llvmpipe a texel
 // fetch is ~8x cheaper than a storage-buffer load. Tk % 4 == 0 (the host pads other key
-// counts with zero keys and says how many are real: `valid`).
+// counts with zero keys and says how many are real: `valid`). MASK = 1: a key padding mask
+// (sc_mask) applies too.
 //
 // scores_softmax:  P = softmax_rows(scale S) over unmasked keys, LSE per row (-inf and P = 0
 //                  for a row with no unmasked key).
@@ -15,7 +16,6 @@ struct ScoreParams {
     tk: u32,
     // rows per batch entry (H * Tq): the mask's batch index is row / rows_per_batch
     rows_per_batch: u32,
-    has_mask: u32,
     scale: f32,
     // global index of this call's first row (calls may cover a chunk of the batch)
     row0: u32,
@@ -69,7 +69,8 @@ fn hsum(v: vec4<f32>) -> f32 {
 fn keys_ok4(b: u32, j4: u32) -> vec4<bool> {
     let j = vec4<u32>(j4 * 4u) + vec4<u32>(0u, 1u, 2u, 3u);
     let real = j < vec4<u32>(sp.valid);
-    if (sp.has_mask == 0u) {
+    // MASK is a constant: llvmpipe would run the mask's loads under a lane mask anyway
+    if (MASK == 0u) {
         return real;
     }
     // padding columns read the row's last mask entry (and are not attended anyway)

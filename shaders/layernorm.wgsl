@@ -9,6 +9,7 @@ struct Params {
     d: u32,
     eps: f32,
     chunks: u32,
+    // layernorm_backward_params_final only: add into dgamma and dbeta
     accumulate: u32,
 }
 
@@ -73,12 +74,9 @@ fn layernorm_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
 //@input dy 5
 @group(0) @binding(6) var<storage, read_write> dx: array<f32>;
 
+// (no accumulating form: llvmpipe would run its load and second store for every element)
 fn put_dx(i: u32, v: f32) {
-    if (p.accumulate != 0u) {
-        dx[i] += v;
-    } else {
-        dx[i] = v;
-    }
+    dx[i] = v;
 }
 
 @compute @workgroup_size(WG)

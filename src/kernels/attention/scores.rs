@@ -166,8 +166,12 @@ fn note_rows(rows: usize, d: Dims, passes: usize) {
     });
 }
 
-fn tex_defines(tex: bool) -> [(&'static str, u32); 2] {
-    [("TEX", tex as u32), ("TEXW", FLAT_TEXELS)]
+fn tex_defines(tex: bool, mask: bool) -> [(&'static str, u32); 3] {
+    [
+        ("TEX", tex as u32),
+        ("TEXW", FLAT_TEXELS),
+        ("MASK", mask as u32),
+    ]
 }
 
 /// Every score-kernel shader: the softmax and both backwards, from buffers and from textures.
@@ -178,19 +182,20 @@ pub(super) fn variants(out: &mut Vec<crate::device::Variant>) {
         (&BACKWARD, &BACKWARD_TEX),
         (&BACKWARD_SAVED, &BACKWARD_SAVED_TEX),
     ] {
-        out.push(Variant::new(buf, tex_defines(false).to_vec()));
-        out.push(Variant::new(tex, tex_defines(true).to_vec()));
+        for mask in [false, true] {
+            out.push(Variant::new(buf, tex_defines(false, mask).to_vec()));
+            out.push(Variant::new(tex, tex_defines(true, mask).to_vec()));
+        }
     }
 }
 
 /// The score kernels' parameters: rows of `row_len` floats, of which the first Tk are keys
 /// (the key mask has Tk entries per batch entry); the rest is padding, never attended.
-fn score_params(d: Dims, rows: usize, row0: usize, scale: f32, has_mask: bool) -> Params {
+fn score_params(d: Dims, rows: usize, row0: usize, scale: f32) -> Params {
     Params::new()
         .u(rows)
         .u(row_len(d))
         .u(d.heads * d.tq)
-        .u(has_mask as usize)
         .f(scale)
         .u(row0)
         .u(d.tk)
@@ -237,7 +242,7 @@ pub(crate) fn forward(
             n,
             d.heads,
         );
-        let params = score_params(d, rows, b0 * d.heads * d.tq, scale, mask.is_some());
+        let params = score_params(d, rows, b0 * d.heads * d.tq, scale);
         let groups = split_groups(rows.div_ceil(64) as u32);
         note_rows(rows, d, 2);
         let s_tex = texture_copy(&s);
@@ -255,14 +260,26 @@ pub(crate) fn forward(
                     .into_iter()
                     .chain(rest)
                     .collect();
-                g.dispatch_resources(&SOFTMAX_TEX, &tex_defines(true), &params, &res, groups);
+                g.dispatch_resources(
+                    &SOFTMAX_TEX,
+                    &tex_defines(true, mask.is_some()),
+                    &params,
+                    &res,
+                    groups,
+                );
             }
             None => {
                 let res: Vec<Resource> = [Resource::Buffer(BufSlice::whole(&g.dummy))]
                     .into_iter()
                     .chain(rest)
                     .collect();
-                g.dispatch_resources(&SOFTMAX, &tex_defines(false), &params, &res, groups);
+                g.dispatch_resources(
+                    &SOFTMAX,
+                    &tex_defines(false, mask.is_some()),
+                    &params,
+                    &res,
+                    groups,
+                );
             }
         }
         drop(s_tex);
@@ -337,7 +354,7 @@ pub(crate) fn backward(
             d.heads,
         );
         // P over S, dS over dP
-        let params = score_params(d, rows, b0 * d.heads * d.tq, scale, mask.is_some());
+        let params = score_params(d, rows, b0 * d.heads * d.tq, scale);
         let groups = split_groups(rows.div_ceil(64) as u32);
         note_rows(rows, d, 4);
         let rest = [
@@ -359,7 +376,13 @@ pub(crate) fn backward(
                         .into_iter()
                         .chain(rest)
                         .collect();
-                g.dispatch_resources(k_tex, &tex_defines(true), &params, &res, groups);
+                g.dispatch_resources(
+                    k_tex,
+                    &tex_defines(true, mask.is_some()),
+                    &params,
+                    &res,
+                    groups,
+                );
             }
             _ => {
                 let res: Vec<Resource> = [
@@ -369,7 +392,13 @@ pub(crate) fn backward(
                 .into_iter()
                 .chain(rest)
                 .collect();
-                g.dispatch_resources(k_buf, &tex_defines(false), &params, &res, groups);
+                g.dispatch_resources(
+                    k_buf,
+                    &tex_defines(false, mask.is_some()),
+                    &params,
+                    &res,
+                    groups,
+                );
             }
         }
         // dQ = dS K, dK = dS^T Q, dV = P^T dO (scale is folded into dS)
