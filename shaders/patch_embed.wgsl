@@ -132,22 +132,35 @@ fn channel_of_col(o: u32) -> u32 {
 fn normalize_im2col(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let q = index(wg, lid, nwg);
     if (4u * q >= cp.n) { return; }
-    var means = array<f32, 3>(cp.mean0, cp.mean1, cp.mean2);
-    var stds = array<f32, 3>(cp.std0, cp.std1, cp.std2);
-    if (cp.p % 4u == 0u && cp.w % 4u == 0u && 4u * q + 3u < cp.n) {
-        let ch = channel_of_col(4u * q);
-        let v = src4(image_of_col(4u * q) / 4u);
-        let out = (v - vec4<f32>(means[ch])) / vec4<f32>(stds[ch]);
-        for (var k = 0u; k < 4u; k++) {
-            dst[4u * q + k] = out[k];
-        }
-        return;
-    }
     for (var k = 0u; k < 4u; k++) {
         let o = 4u * q + k;
         if (o < cp.n) {
             let ch = channel_of_col(o);
-            dst[o] = (src(image_of_col(o)) - means[ch]) / stds[ch];
+            dst[o] = (src(image_of_col(o)) - mean_of(ch)) / std_of(ch);
         }
     }
+}
+
+// The same where a quad of cols is four neighbouring pixels of one channel (the host checks
+// P % 4 == 0, W % 4 == 0 and n % 4 == 0), read as one texel. An entry point of its own, not a
+// branch: llvmpipe would run the general path too, under a lane mask.
+@compute @workgroup_size(WG)
+fn normalize_im2col_quads(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let q = index(wg, lid, nwg);
+    if (4u * q >= cp.n) { return; }
+    let ch = channel_of_col(4u * q);
+    let v = src4(image_of_col(4u * q) / 4u);
+    let out = (v - vec4<f32>(mean_of(ch))) / vec4<f32>(std_of(ch));
+    for (var k = 0u; k < 4u; k++) {
+        dst[4u * q + k] = out[k];
+    }
+}
+
+// The channel's mean and std without a private array (which llvmpipe keeps in memory).
+fn mean_of(ch: u32) -> f32 {
+    return select(select(cp.mean2, cp.mean1, ch == 1u), cp.mean0, ch == 0u);
+}
+
+fn std_of(ch: u32) -> f32 {
+    return select(select(cp.std2, cp.std1, ch == 1u), cp.std0, ch == 0u);
 }

@@ -19,6 +19,12 @@ kernel!(
     "normalize_im2col",
     [Input, ReadWrite]
 );
+kernel!(
+    NORMALIZE_COLS_QUADS,
+    "patch_embed",
+    "normalize_im2col_quads",
+    [Input, ReadWrite]
+);
 
 /// Geometry of one patch embedding: images [b, c, h, w], patch p.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -251,7 +257,11 @@ pub fn normalize_im2col(images: &Tensor, p: usize, norm: &ImageNorm) -> Result<T
     for v in norm.mean.iter().chain(&norm.std) {
         params = params.f(*v);
     }
-    super::launch_quads(&NORMALIZE_COLS, images.numel(), params, &[images, &cols]);
+    let kernel = match p % 4 == 0 && g.w % 4 == 0 && images.numel() % 4 == 0 {
+        true => &NORMALIZE_COLS_QUADS,
+        false => &NORMALIZE_COLS,
+    };
+    super::launch_quads(kernel, images.numel(), params, &[images, &cols]);
     Ok(cols)
 }
 

@@ -42,6 +42,7 @@ const PLAIN: &[&Kernel] = &[
     &patch_embed::COL2IM,
     &patch_embed::NORMALIZE,
     &patch_embed::NORMALIZE_COLS,
+    &patch_embed::NORMALIZE_COLS_QUADS,
     &reduce::SUM_PARTIAL,
     &reduce::SUMSQ_PARTIAL,
     &reduce::NORM_FINALIZE,
