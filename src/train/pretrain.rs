@@ -38,7 +38,8 @@ pub struct PretrainSummary {
     /// Stopped early (Ctrl-C): `steps` were done, the backbone written, no validation run.
     pub interrupted: bool,
     /// Validation loss of the pretrained predictor and of the constant predictor that says
-    /// every category's mean training fraction everywhere (None without a val split or when
+    /// every category's mean training fraction everywhere, over the val split's first
+    /// `cfg.train.val_samples` samples (0: all; None without a val split or when
     /// interrupted).
     pub val_loss: Option<f32>,
     pub baseline_val_loss: Option<f32>,
@@ -172,10 +173,15 @@ impl MeanFractions {
 
 /// (pretrained, constant-baseline) mean BCE over a split, per patch and category of the
 /// cameras with masks.
-fn validate(pt: &Pretrainer, vl: &Loader, means: &[f64]) -> Result<(f32, f32)> {
+fn validate(pt: &Pretrainer, vl: &Loader, means: &[f64], max_samples: usize) -> Result<(f32, f32)> {
     let (mut ours, mut base, mut count) = (0f64, 0f64, 0f64);
+    let mut seen = 0;
     for hb in vl.epoch(0) {
+        if max_samples > 0 && seen >= max_samples {
+            break;
+        }
         let hb = hb?;
+        seen += hb.batch;
         let g = Graph::new();
         let loss = pt.loss(&g, &hb)?.value.item() as f64;
         let (n, k, np) = (hb.batch * hb.views, hb.categories, hb.hp * hb.wp);
@@ -311,7 +317,7 @@ pub fn pretrain(
     let ms_per_step = started.elapsed().as_secs_f64() * 1e3 / step.max(1) as f64;
     let (val_loss, baseline_val_loss) = match &val {
         Some(vl) if !interrupted => {
-            let (o, b) = validate(&pt, vl, &means.means())?;
+            let (o, b) = validate(&pt, vl, &means.means(), cfg.train.val_samples)?;
             writeln!(
                 log,
                 "{}",
