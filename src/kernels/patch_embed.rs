@@ -257,10 +257,11 @@ pub fn normalize_im2col(images: &Tensor, p: usize, norm: &ImageNorm) -> Result<T
     for v in norm.mean.iter().chain(&norm.std) {
         params = params.f(*v);
     }
-    let kernel = match p % 4 == 0 && g.w % 4 == 0 && images.numel() % 4 == 0 {
-        true => &NORMALIZE_COLS_QUADS,
-        false => &NORMALIZE_COLS,
-    };
+    let kernel =
+        match p.is_multiple_of(4) && g.w.is_multiple_of(4) && images.numel().is_multiple_of(4) {
+            true => &NORMALIZE_COLS_QUADS,
+            false => &NORMALIZE_COLS,
+        };
     super::launch_quads(kernel, images.numel(), params, &[images, &cols]);
     Ok(cols)
 }
