@@ -157,7 +157,7 @@ pub(crate) enum Epi<'a> {
 }
 
 impl Epi<'_> {
-    fn code(&self) -> usize {
+    fn code(&self) -> u32 {
         match self {
             Epi::None => 0,
             Epi::Gelu { .. } => 1,
@@ -417,7 +417,7 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
     let pre_buf = pre.unwrap_or(dummy_rw()).slice();
     let form = Form {
         kscale: p.fused.kscale.is_some(),
-        epi: p.fused.epi.code() as u32,
+        epi: p.fused.epi.code(),
         pre: pre.is_some(),
         acc: p.accumulate,
     };
@@ -469,15 +469,6 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
             return Ok(true);
         }
     }
-    let defines = tile_defines(
-        &g.tuning,
-        p.trans_a,
-        p.trans_b,
-        false,
-        (tm, tn),
-        // the scalar kernel reads its form from the uniforms
-        if vec4 { form } else { Form::default() },
-    );
     if vec4 {
         // the tiled and the register kernel bind the same buffers
         let (kernel, defines) = match tiled {
@@ -485,7 +476,10 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
                 &MM_TILED,
                 tiled_defines(&g.tuning, p.trans_a, p.trans_b, form),
             ),
-            false => (&MM_VEC4, defines),
+            false => (
+                &MM_VEC4,
+                tile_defines(&g.tuning, p.trans_a, p.trans_b, false, (tm, tn), form),
+            ),
         };
         let aux_buf = p.fused.epi.aux_in().map_or(dummy, |t| t.slice());
         g.dispatch(
@@ -505,6 +499,15 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
             groups,
         );
     } else {
+        // the scalar kernel reads its form from the uniforms
+        let defines = tile_defines(
+            &g.tuning,
+            p.trans_a,
+            p.trans_b,
+            false,
+            (tm, tn),
+            Form::default(),
+        );
         g.dispatch(
             &MM_SCALAR,
             &defines,
@@ -593,7 +596,7 @@ pub(crate) struct Form {
 }
 
 impl Form {
-    /// Every form `launch_product` can record (fused epilogues never accumulate).
+    /// Every form `product` can record (fused epilogues never accumulate).
     fn all() -> Vec<Form> {
         let mut out = vec![];
         for kscale in [false, true] {
