@@ -9,7 +9,7 @@
 //! - translates, for its entry point, to MSL 2.1, HLSL SM 5.1 and 6.0 and SPIR-V 1.3 (what
 //!   wgpu's Metal, DX12 and Vulkan back ends do before the driver's compiler runs);
 //! - fits the WebGPU default limits (`wgpu::Limits::default()`, what `NTR_LIMITS=webgpu`
-//!   requests): workgroup size, workgroup memory, storage buffers and textures per stage;
+//!   requests): workgroup size, workgroup memory, storage buffers and storage textures per stage;
 //! - holds no non-finite constant (a literal, or a bitcast of a constant inf/NaN bit
 //!   pattern): the WGSL spec makes that a shader-creation error, which tint (Chrome) enforces
 //!   though naga accepts it.
@@ -185,17 +185,23 @@ fn over_webgpu_limits(module: &Module, info: &ModuleInfo, k: &Kernel) -> Vec<Str
             limits.max_compute_workgroup_storage_size
         ));
     }
-    let textures = k
+    let fixed_textures = k
         .bindings
         .iter()
         .filter(|a| **a == ntr::device::Access::Texture)
         .count() as u32;
-    let storage = k.bindings.len() as u32 - textures;
+    let storage = k.bindings.len() as u32 - fixed_textures;
     if storage > limits.max_storage_buffers_per_shader_stage {
         over.push(format!("up to {storage} storage buffers"));
     }
-    if k.bindings.len() as u32 > limits.max_sampled_textures_per_shader_stage {
-        over.push(format!("up to {} textures", k.bindings.len()));
+    // every `Input` may be a read-only storage texture too (TEX = 1)
+    let textures = k
+        .bindings
+        .iter()
+        .filter(|a| matches!(a, ntr::device::Access::Texture | ntr::device::Access::Input))
+        .count() as u32;
+    if textures > limits.max_storage_textures_per_shader_stage {
+        over.push(format!("up to {textures} storage textures"));
     }
     over
 }

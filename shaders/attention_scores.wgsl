@@ -27,8 +27,8 @@ struct ScoreParams {
     lse_empty: f32,
 }
 @group(0) @binding(0) var<uniform> sp: ScoreParams;
-@group(0) @binding(1) var sc_tex: texture_2d<f32>;
-@group(0) @binding(2) var dp_tex: texture_2d<f32>;
+@group(0) @binding(1) var sc_tex: texture_storage_2d<rgba32float, read>;
+@group(0) @binding(2) var dp_tex: texture_storage_2d<rgba32float, read>;
 @group(0) @binding(3) var<storage, read_write> sc_rw: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read_write> dp_rw: array<vec4<f32>>;
 @group(0) @binding(5) var<storage, read> sc_stats: array<vec2<f32>>;
@@ -42,7 +42,7 @@ fn flat(t: u32) -> vec2<u32> {
 
 fn score4(r: u32, j4: u32) -> vec4<f32> {
 //@if TEX
-    return textureLoad(sc_tex, flat(r * (sp.tk / 4u) + j4), 0);
+    return textureLoad(sc_tex, flat(r * (sp.tk / 4u) + j4));
 //@end
 //@if 1 - TEX
     return sc_rw[r * (sp.tk / 4u) + j4];
@@ -51,7 +51,7 @@ fn score4(r: u32, j4: u32) -> vec4<f32> {
 
 fn dp4(r: u32, j4: u32) -> vec4<f32> {
 //@if TEX
-    return textureLoad(dp_tex, flat(r * (sp.tk / 4u) + j4), 0);
+    return textureLoad(dp_tex, flat(r * (sp.tk / 4u) + j4));
 //@end
 //@if 1 - TEX
     return dp_rw[r * (sp.tk / 4u) + j4];

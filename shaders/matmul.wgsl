@@ -80,13 +80,13 @@ fn block_start(z: u32, stride: u32, hstride: u32, off: u32) -> u32 {
 @group(0) @binding(2) var<storage, read> b4: array<vec4<f32>>;
 @group(0) @binding(1) var<storage, read> a1: array<f32>;
 @group(0) @binding(2) var<storage, read> b1: array<f32>;
-@group(0) @binding(1) var texa: texture_2d<f32>;
-@group(0) @binding(2) var texb: texture_2d<f32>;
+@group(0) @binding(1) var texa: texture_storage_2d<rgba32float, read>;
+@group(0) @binding(2) var texb: texture_storage_2d<rgba32float, read>;
 @group(0) @binding(3) var<storage, read> bias4: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read_write> c4: array<vec4<f32>>;
 // epilogue operands (matmul_vec4): aux in C's layout (a texture copy when TEX = 1), gamma
 // [N], kscale [K], and the pre-activation out
-@group(0) @binding(5) var aux_tex: texture_2d<f32>;
+@group(0) @binding(5) var aux_tex: texture_storage_2d<rgba32float, read>;
 @group(0) @binding(5) var<storage, read> aux_in4: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read> gamma4: array<vec4<f32>>;
 @group(0) @binding(7) var<storage, read> kscale: array<f32>;
@@ -105,7 +105,7 @@ fn erf4(x: vec4<f32>) -> vec4<f32> {
 
 fn aux4(i4: u32) -> vec4<f32> {
 //@if TEX
-    return textureLoad(aux_tex, flat(i4), 0);
+    return textureLoad(aux_tex, flat(i4));
 //@end
 //@if 1 - TEX
     return aux_in4[i4];
@@ -156,8 +156,9 @@ fn flat(t: u32) -> vec2<u32> {
 
 // Register tile written with //@for blocks that the host unrolls (device::unroll): llvmpipe
 // does not unroll loops, and a loop-indexed private array would live in memory.
-// TEX = 1 reads A and B from flat rgba32float texture copies of their buffers: on llvmpipe a texel fetch costs about an eighth of a
-// storage-buffer load. Stores are vec4 (the host checks N, ldc, c_off and the C batch stride
+// TEX = 1 reads A and B from flat rgba32float texture copies of their buffers, bound as read-only
+// storage textures: on llvmpipe an image load is inlined, where a storage-buffer load loops
+// over the lanes and a sampled texel fetch is a call with per-lane mip-level handling. Stores are vec4 (the host checks N, ldc, c_off and the C batch stride
 // are multiples of 4).
 @compute @workgroup_size(WGX, WGY, 1)
 fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -210,7 +211,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
         let okb{kk} = k + {kk}u < p.k;
 //@for j in 0..TN/4
 //@if TEX
-        let bv{kk}_{j} = select(vec4<f32>(0.0), textureLoad(texb, flat(cb{j} + kb{kk}), 0), okb{kk});
+        let bv{kk}_{j} = select(vec4<f32>(0.0), textureLoad(texb, flat(cb{j} + kb{kk})), okb{kk});
 //@end
 //@if 1 - TEX
         let bv{kk}_{j} = select(vec4<f32>(0.0), b4[cb{j} + kb{kk}], okb{kk});
@@ -221,7 +222,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@if TB
 //@for j in 0..TN
 //@if TEX
-        let tb{j} = textureLoad(texb, flat(rb{j} + k4), 0);
+        let tb{j} = textureLoad(texb, flat(rb{j} + k4));
 //@end
 //@if 1 - TEX
         let tb{j} = b4[rb{j} + k4];
@@ -262,7 +263,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@if 1 - TA
 //@for c in 0..4
 //@if TEX
-        let av{g*4+c} = textureLoad(texa, flat(ra{g*4+c} + k4), 0);
+        let av{g*4+c} = textureLoad(texa, flat(ra{g*4+c} + k4));
 //@end
 //@if 1 - TEX
         let av{g*4+c} = a4[ra{g*4+c} + k4];
@@ -272,7 +273,7 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@if TA
 //@for kk in 0..4
 //@if TEX
-        let ta{kk}_{g} = select(vec4<f32>(0.0), textureLoad(texa, flat(ca{g} + ka{kk}), 0), oka{kk});
+        let ta{kk}_{g} = select(vec4<f32>(0.0), textureLoad(texa, flat(ca{g} + ka{kk})), oka{kk});
 //@end
 //@if 1 - TEX
         let ta{kk}_{g} = select(vec4<f32>(0.0), a4[ca{g} + ka{kk}], oka{kk});

@@ -6,8 +6,8 @@
 pub enum Access {
     Read,
     ReadWrite,
-    /// A `texture_2d<f32>` read with `textureLoad` (rgba32float operands: on llvmpipe a
-    /// texel fetch costs ~1/8 of a storage-buffer load).
+    /// A read-only `texture_storage_2d<rgba32float, read>` read with `textureLoad` (on
+    /// llvmpipe an image load costs a fraction of a storage-buffer load).
     Texture,
     /// A read-only f32 tensor declared with `//@input` (device::unroll): a texture when the
     /// pipeline's define TEX is 1, else a read-only storage buffer.

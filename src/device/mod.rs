@@ -42,8 +42,9 @@ pub struct Tuning {
     /// only. `NTR_MM_TILED=0|1`.
     pub mm_tiled: bool,
     /// Read kernel inputs (matmul operands, `Access::Input` tensors) through flat rgba32float
-    /// texture copies: on llvmpipe a texel fetch costs ~1/6 of a storage-buffer load per
-    /// float. `NTR_TEXTURES=0|1`.
+    /// texture copies bound as read-only storage textures: on llvmpipe an image load costs a
+    /// fraction of a storage-buffer load per float. Off where the adapter cannot bind
+    /// rgba32float read-only storage textures. `NTR_TEXTURES=0|1`.
     pub textures: bool,
     /// Attention as matmuls through materialized scores (kernels::attention, the scores path) instead
     /// of the fused kernel: faster where the matmul reads textures. `NTR_ATTN_SCORES=0|1`.
@@ -365,7 +366,20 @@ impl Gpu {
             Error::Gpu(format!("request_device on {}{what}: {e}", info.name))
         })?;
         let api = ApiLock::for_backend(info.backend);
-        let tuning = Tuning::for_adapter(&info)?;
+        let mut tuning = Tuning::for_adapter(&info)?;
+        // operand textures are bound as read-only storage textures (an image load, which
+        // llvmpipe inlines, where a sampled texel fetch is a call with per-lane mip handling)
+        let rgba32 = adapter.get_texture_format_features(wgpu::TextureFormat::Rgba32Float);
+        if tuning.textures
+            && !(rgba32
+                .allowed_usages
+                .contains(wgpu::TextureUsages::STORAGE_BINDING)
+                && rgba32
+                    .flags
+                    .contains(wgpu::TextureFormatFeatureFlags::STORAGE_READ_ONLY))
+        {
+            tuning.textures = false;
+        }
         let rec = recorder::Recorder::new(&device, &limits, api.clone(), tuning.submit_every);
         let pipeline_cache = features
             .contains(wgpu::Features::PIPELINE_CACHE)

@@ -201,10 +201,10 @@ impl Gpu {
         for (i, a) in k.bindings.iter().enumerate() {
             let texture = *a == Access::Texture || (*a == Access::Input && tex_inputs);
             let ty = match texture {
-                true => wgpu::BindingType::Texture {
-                    sample_type: wgpu::TextureSampleType::Float { filterable: false },
+                true => wgpu::BindingType::StorageTexture {
+                    access: wgpu::StorageTextureAccess::ReadOnly,
+                    format: wgpu::TextureFormat::Rgba32Float,
                     view_dimension: wgpu::TextureViewDimension::D2,
-                    multisampled: false,
                 },
                 false => wgpu::BindingType::Buffer {
                     ty: wgpu::BufferBindingType::Storage {
@@ -221,8 +221,8 @@ impl Gpu {
                 count: None,
             });
         }
-        // the device's per-stage binding limits (NTR_LIMITS=webgpu: 8 storage buffers, 16
-        // textures), named here rather than as a wgpu validation error; no kernel exceeds
+        // the device's per-stage binding limits (NTR_LIMITS=webgpu: 8 storage buffers, 4
+        // storage textures), named here rather than as a wgpu validation error; no kernel exceeds
         // them (kernels_tests/shader_variants.rs checks the WebGPU defaults)
         let storage = entries
             .iter()
@@ -240,13 +240,13 @@ impl Gpu {
         let l = &self.limits;
         assert!(
             storage <= l.max_storage_buffers_per_shader_stage
-                && textures <= l.max_sampled_textures_per_shader_stage,
-            "{}.{}: binds {storage} storage buffers and {textures} textures; the device allows \
-             {} and {} per shader stage",
+                && textures <= l.max_storage_textures_per_shader_stage,
+            "{}.{}: binds {storage} storage buffers and {textures} storage textures; the device \
+             allows {} and {} per shader stage",
             k.family,
             k.entry,
             l.max_storage_buffers_per_shader_stage,
-            l.max_sampled_textures_per_shader_stage
+            l.max_storage_textures_per_shader_stage
         );
         let layout = self
             .device

@@ -16,9 +16,9 @@
 //! accessors `NAME(i) -> f32`, `NAME4(i4) -> vec4<f32>` (element i, vec4 index i4) and
 //! `NAME_quad(q, n) -> vec4<f32>` (elements 4q .. 4q + 3, zeros from element n on): with
 //! the define TEX = 1 the binding is a flat texture copy of the tensor (texel t at
-//! (t % TEXW, t / TEXW), see `Gpu::buffer_to_texture`), else a storage buffer. On llvmpipe a
-//! texel fetch was ~6x cheaper per float than a storage-buffer load (2-vCPU EPYC,
-//! docs/engine.md#kernels).
+//! (t % TEXW, t / TEXW), see `Gpu::buffer_to_texture`) bound as a read-only storage texture,
+//! else a storage buffer. On llvmpipe a texel read was ~6x cheaper per float than a
+//! storage-buffer load (2-vCPU EPYC, docs/engine.md#kernels).
 use std::collections::HashMap;
 
 pub fn expand(source: &str, defines: &[(&str, u32)]) -> Result<String, String> {
@@ -97,8 +97,8 @@ fn input_decl(decl: &str, vars: &HashMap<String, i64>) -> Result<String, String>
             .get("TEXW")
             .ok_or_else(|| format!("unroll: `{decl}` with TEX = 1 needs TEXW"))?;
         format!(
-            "@group(0) @binding({binding}) var {name}_tex: texture_2d<f32>;\n\
-             fn {name}4(i4: u32) -> vec4<f32> {{ return textureLoad({name}_tex, vec2<u32>(i4 % {w}u, i4 / {w}u), 0); }}\n\
+            "@group(0) @binding({binding}) var {name}_tex: texture_storage_2d<rgba32float, read>;\n\
+             fn {name}4(i4: u32) -> vec4<f32> {{ return textureLoad({name}_tex, vec2<u32>(i4 % {w}u, i4 / {w}u)); }}\n\
              fn {name}(i: u32) -> f32 {{ return {name}4(i / 4u)[i % 4u]; }}\n"
         )
     } else {
@@ -262,7 +262,7 @@ mod tests {
         assert!(buf.contains("fn x(i: u32) -> f32") && buf.contains("fn x4(i4: u32)"));
         assert!(buf.contains("fn x_quad(q: u32, n: u32) -> vec4<f32>"));
         let tex = expand("//@input x 2", &[("TEX", 1), ("TEXW", 1024)]).unwrap();
-        assert!(tex.contains("@binding(2) var x_tex: texture_2d<f32>;"));
+        assert!(tex.contains("@binding(2) var x_tex: texture_storage_2d<rgba32float, read>;"));
         assert!(tex.contains("i4 % 1024u"));
         assert!(expand("//@input x", &[]).is_err());
     }
