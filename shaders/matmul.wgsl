@@ -316,18 +316,38 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@end
 }
 
+// Element i of A or B: with TEX = 1 from its texel of the flat texture copy (the scalar
+// kernel's odd shapes have no vec4 axis; an image load still beats a storage-buffer load).
+fn a_el(i: u32) -> f32 {
+//@if TEX
+    return textureLoad(texa, flat(i / 4u))[i % 4u];
+//@end
+//@if 1 - TEX
+    return a1[i];
+//@end
+}
+
+fn b_el(i: u32) -> f32 {
+//@if TEX
+    return textureLoad(texb, flat(i / 4u))[i % 4u];
+//@end
+//@if 1 - TEX
+    return b1[i];
+//@end
+}
+
 fn a_at(base: u32, row: u32, k: u32) -> f32 {
     if (TA == 0u) {
-        return a1[base + row * p.lda + k];
+        return a_el(base + row * p.lda + k);
     }
-    return a1[base + k * p.lda + row];
+    return a_el(base + k * p.lda + row);
 }
 
 fn b_at(base: u32, k: u32, col: u32) -> f32 {
     if (TB == 0u) {
-        return b1[base + k * p.ldb + col];
+        return b_el(base + k * p.ldb + col);
     }
-    return b1[base + col * p.ldb + k];
+    return b_el(base + col * p.ldb + k);
 }
 
 @compute @workgroup_size(WGX, WGY, 1)

@@ -28,6 +28,12 @@ kernel!(
     "matmul_vec4",
     [Texture, Texture, Read, ReadWrite, Texture, Read, Read, ReadWrite]
 );
+kernel!(
+    MM_SCALAR_TEX,
+    "matmul",
+    "matmul_scalar",
+    [Texture, Texture, Read, ReadWrite]
+);
 // The GPU kernel (Tuning::mm_tiled): K tiles in workgroup memory, same bindings as MM_VEC4.
 kernel!(
     MM_TILED,
@@ -499,22 +505,38 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
             groups,
         );
     } else {
-        // the scalar kernel reads its form from the uniforms
+        // the scalar kernel reads its form from the uniforms, and its operands from texture
+        // copies where the tuning has them
+        let copies = match g.tuning.textures {
+            true => texture_copy(p.a).zip(texture_copy(p.b)),
+            false => None,
+        };
         let defines = tile_defines(
             &g.tuning,
             p.trans_a,
             p.trans_b,
-            false,
+            copies.is_some(),
             (tm, tn),
             Form::default(),
         );
-        g.dispatch(
-            &MM_SCALAR,
-            &defines,
-            &params,
-            &[p.a.slice(), p.b.slice(), bias_buf, p.c.slice()],
-            groups,
-        );
+        match &copies {
+            Some((ta, tb)) => {
+                let res = [
+                    Resource::Texture(ta.view()),
+                    Resource::Texture(tb.view()),
+                    Resource::Buffer(bias_buf),
+                    Resource::Buffer(p.c.slice()),
+                ];
+                g.dispatch_resources(&MM_SCALAR_TEX, &defines, &params, &res, groups);
+            }
+            None => g.dispatch(
+                &MM_SCALAR,
+                &defines,
+                &params,
+                &[p.a.slice(), p.b.slice(), bias_buf, p.c.slice()],
+                groups,
+            ),
+        }
     }
     Ok(true)
 }
@@ -540,6 +562,10 @@ pub(crate) fn variants(t: &Tuning, out: &mut Vec<crate::device::Variant>) {
             out.push(Variant::new(
                 &MM_SCALAR,
                 tile_defines(t, ta, tb, false, SCALAR_TILE, Form::default()),
+            ));
+            out.push(Variant::new(
+                &MM_SCALAR_TEX,
+                tile_defines(t, ta, tb, true, SCALAR_TILE, Form::default()),
             ));
         }
     }
