@@ -165,6 +165,34 @@ fn bench_matmul(b: &mut Bench) {
             },
         );
     }
+    // The small preset's qkv as the model runs it: x W^T + bias.
+    {
+        let (m, k, n) = (4352, 128, 384);
+        let a = rand_tensor(&[m, k], 11);
+        let w = rand_tensor(&[n, k], 12);
+        let bias = rand_tensor(&[n], 13);
+        for (name, with_bias) in [
+            ("matmul small qkv (x W^T)", false),
+            ("matmul small qkv + bias", true),
+        ] {
+            b.run(
+                Case {
+                    name: name.into(),
+                    shape: format!("{m}x{k}x{n}"),
+                    work: 2.0 * (m * n * k) as f64,
+                    bytes: false,
+                },
+                || {
+                    let spec = matmul::MatmulSpec {
+                        trans_b: true,
+                        bias: with_bias.then_some(&bias),
+                        ..Default::default()
+                    };
+                    matmul::matmul_spec(&a, &w, spec).unwrap();
+                },
+            );
+        }
+    }
     // Backward of x W^T: dW = dY^T X (A transposed), the layout of every weight gradient.
     let (m, k, n) = (1024, 384, 1536);
     let dy = rand_tensor(&[m, n], 3);

@@ -3,7 +3,9 @@
 // probabilities in place. TEX = 1 reads S (and dP) from flat texture copies: on llvmpipe a texel
 // fetch is ~8x cheaper than a storage-buffer load. Tk % 4 == 0 (the host pads other key
 // counts with zero keys and says how many are real: `valid`). MASK = 1: a key padding mask
-// (sc_mask) applies too.
+// (sc_mask) applies too; MASK = 2: the same mask read from a flat texture copy of its u32
+// bits (`valid` % 4 == 0, so a texel holds four keys of one batch entry), where the buffer's
+// four per-lane loads per texel cost the softmax most of its time on llvmpipe.
 //
 // scores_softmax:  P = softmax_rows(scale S) over unmasked keys, LSE per row (-inf and P = 0
 //                  for a row with no unmasked key).
@@ -32,7 +34,12 @@ struct ScoreParams {
 @group(0) @binding(3) var<storage, read_write> sc_rw: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read_write> dp_rw: array<vec4<f32>>;
 @group(0) @binding(5) var<storage, read> sc_stats: array<vec2<f32>>;
+//@if 1 - MASK / 2
 @group(0) @binding(6) var<storage, read> sc_mask: array<u32>;
+//@end
+//@if MASK / 2
+@group(0) @binding(6) var sc_mask_tex: texture_storage_2d<rgba32float, read>;
+//@end
 @group(0) @binding(7) var<storage, read_write> sc_lse: array<f32>;
 
 // Texel of vec4 index t in a flat texture copy (device::FLAT_TEXELS = TEXW per row).
@@ -73,9 +80,15 @@ fn keys_ok4(b: u32, j4: u32) -> vec4<bool> {
     if (MASK == 0u) {
         return real;
     }
-    // padding columns read the row's last mask entry (and are not attended anyway)
+    // padding columns read the row's last mask entries (and are not attended anyway)
+//@if MASK / 2
+    let t = b * (sp.valid / 4u) + min(j4, sp.valid / 4u - 1u);
+    let m = bitcast<vec4<u32>>(textureLoad(sc_mask_tex, flat(t))) != vec4<u32>(0u);
+//@end
+//@if 1 - MASK / 2
     let i = vec4<u32>(b * sp.valid) + min(j, vec4<u32>(sp.valid - 1u));
     let m = vec4<bool>(sc_mask[i.x] != 0u, sc_mask[i.y] != 0u, sc_mask[i.z] != 0u, sc_mask[i.w] != 0u);
+//@end
     return real & m;
 }
 

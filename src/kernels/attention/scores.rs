@@ -26,6 +26,13 @@ kernel!(
     "scores_softmax",
     [Texture, Read, ReadWrite, Read, Read, Read, ReadWrite]
 );
+// The softmax with the key mask read from a texture copy too (MASK = 2).
+kernel!(
+    SOFTMAX_TEX_MASK,
+    "attention_scores",
+    "scores_softmax",
+    [Texture, Read, ReadWrite, Read, Read, Texture, ReadWrite]
+);
 kernel!(
     BACKWARD,
     "attention_scores",
@@ -166,12 +173,9 @@ fn note_rows(rows: usize, d: Dims, passes: usize) {
     });
 }
 
-fn tex_defines(tex: bool, mask: bool) -> [(&'static str, u32); 3] {
-    [
-        ("TEX", tex as u32),
-        ("TEXW", FLAT_TEXELS),
-        ("MASK", mask as u32),
-    ]
+/// MASK: 0 none, 1 the key mask from its buffer, 2 from a texture copy.
+fn tex_defines(tex: bool, mask: u32) -> [(&'static str, u32); 3] {
+    [("TEX", tex as u32), ("TEXW", FLAT_TEXELS), ("MASK", mask)]
 }
 
 /// Every score-kernel shader: the softmax and both backwards, from buffers and from textures.
@@ -182,11 +186,15 @@ pub(super) fn variants(out: &mut Vec<crate::device::Variant>) {
         (&BACKWARD, &BACKWARD_TEX),
         (&BACKWARD_SAVED, &BACKWARD_SAVED_TEX),
     ] {
-        for mask in [false, true] {
+        for mask in [0, 1] {
             out.push(Variant::new(buf, tex_defines(false, mask).to_vec()));
             out.push(Variant::new(tex, tex_defines(true, mask).to_vec()));
         }
     }
+    out.push(Variant::new(
+        &SOFTMAX_TEX_MASK,
+        tex_defines(true, 2).to_vec(),
+    ));
 }
 
 /// The score kernels' parameters: rows of `row_len` floats, of which the first Tk are keys
@@ -254,35 +262,54 @@ pub(crate) fn forward(
             Resource::Buffer(mask_buf),
             Resource::Buffer(lse.slice()),
         ];
-        match &s_tex {
-            Some(t) => {
+        // the mask from a texture too where its rows are whole texels
+        let mask_tex = match s_tex {
+            Some(_) if d.tk % 4 == 0 => mask.and_then(texture_copy),
+            _ => None,
+        };
+        match (&s_tex, &mask_tex) {
+            (Some(t), Some(mt)) => {
+                let mut res: Vec<Resource> = [Resource::Texture(t.view())]
+                    .into_iter()
+                    .chain(rest)
+                    .collect();
+                res[5] = Resource::Texture(mt.view());
+                g.dispatch_resources(
+                    &SOFTMAX_TEX_MASK,
+                    &tex_defines(true, 2),
+                    &params,
+                    &res,
+                    groups,
+                );
+            }
+            (Some(t), None) => {
                 let res: Vec<Resource> = [Resource::Texture(t.view())]
                     .into_iter()
                     .chain(rest)
                     .collect();
                 g.dispatch_resources(
                     &SOFTMAX_TEX,
-                    &tex_defines(true, mask.is_some()),
+                    &tex_defines(true, mask.is_some() as u32),
                     &params,
                     &res,
                     groups,
                 );
             }
-            None => {
+            (None, _) => {
                 let res: Vec<Resource> = [Resource::Buffer(BufSlice::whole(&g.dummy))]
                     .into_iter()
                     .chain(rest)
                     .collect();
                 g.dispatch_resources(
                     &SOFTMAX,
-                    &tex_defines(false, mask.is_some()),
+                    &tex_defines(false, mask.is_some() as u32),
                     &params,
                     &res,
                     groups,
                 );
             }
         }
-        drop(s_tex);
+        drop((s_tex, mask_tex));
         per_head(
             (&s, sv, None),
             (v.t, head_view(v, d.tk, d.dh, b0), tex.of(v)),
@@ -378,7 +405,7 @@ pub(crate) fn backward(
                         .collect();
                 g.dispatch_resources(
                     k_tex,
-                    &tex_defines(true, mask.is_some()),
+                    &tex_defines(true, mask.is_some() as u32),
                     &params,
                     &res,
                     groups,
@@ -394,7 +421,7 @@ pub(crate) fn backward(
                 .collect();
                 g.dispatch_resources(
                     k_buf,
-                    &tex_defines(false, mask.is_some()),
+                    &tex_defines(false, mask.is_some() as u32),
                     &params,
                     &res,
                     groups,
