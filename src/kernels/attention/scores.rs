@@ -264,7 +264,7 @@ pub(crate) fn forward(
         ];
         // the mask from a texture too where its rows are whole texels
         let mask_tex = match s_tex {
-            Some(_) if d.tk % 4 == 0 => mask.and_then(texture_copy),
+            Some(_) if d.tk.is_multiple_of(4) => mask.and_then(texture_copy),
             _ => None,
         };
         match (&s_tex, &mask_tex) {
