@@ -207,6 +207,7 @@ fn main() {
             "bind_groups_created": step_counts.bind_groups, "pipelines_created": step_counts.pipelines,
             "record_ms": step_counts.record_s * 1e3, "bind_groups_cached": step_counts.cached_bind_groups,
             "first_step_bind_groups_created": first_counts.bind_groups,
+            "texture_copies": step_counts.texture_copies, "texture_copy_bytes": step_counts.texture_copy_bytes,
             "top_kernels": top, "families": families,
             "phases_ms": phases.iter().map(|(k, v)| (k.to_string(), *v)).collect::<std::collections::BTreeMap<_, _>>(),
         });
@@ -227,7 +228,7 @@ fn main() {
             g.pipeline_cache_file().map_or("off".to_string(), |(p, n)| format!("{}, {n} bytes read", p.display()))
         );
         println!(
-            "{:<18} per step: {} dispatches in {} passes, {} bind groups and {} pipelines created, {:.1} ms recording them (first step: {} bind groups; {} cached)",
+            "{:<18} per step: {} dispatches in {} passes, {} bind groups and {} pipelines created, {:.1} ms recording them (first step: {} bind groups; {} cached); {} operand texture copies, {:.0} MB",
             "",
             step_counts.dispatches,
             step_counts.passes,
@@ -235,7 +236,9 @@ fn main() {
             step_counts.pipelines,
             step_counts.record_s * 1e3,
             first_counts.bind_groups,
-            step_counts.cached_bind_groups
+            step_counts.cached_bind_groups,
+            step_counts.texture_copies,
+            step_counts.texture_copy_bytes as f64 / 1e6
         );
         writeln!(out, "{line}").expect("model.jsonl");
     }

@@ -361,6 +361,7 @@ impl super::Gpu {
             let v = t.create_view(&Default::default());
             (t, v)
         });
+        self.count_texture_copy(4 * floats as u64);
         // whole rows, then the partial last row (the buffer may end inside it)
         let (full, tail) = (texels / w, texels % w);
         self.record(|enc| {

@@ -265,6 +265,10 @@ pub struct DispatchStats {
     /// Host seconds inside `Gpu::dispatch` (pipeline lookup or compile, parameters, bind
     /// group, pass recording), the submits it triggers aside.
     pub record_s: f64,
+    /// Operand texture copies (CPU adapters' `Tuning::textures`) and their bytes: the copies
+    /// run between the kernels, in the step's gaps.
+    pub texture_copies: u64,
+    pub texture_copy_bytes: u64,
 }
 
 impl DispatchStats {
@@ -279,6 +283,8 @@ impl DispatchStats {
             pipelines: self.pipelines - earlier.pipelines,
             submits: self.submits - earlier.submits,
             record_s: self.record_s - earlier.record_s,
+            texture_copies: self.texture_copies - earlier.texture_copies,
+            texture_copy_bytes: self.texture_copy_bytes - earlier.texture_copy_bytes,
         }
     }
 }

@@ -27,6 +27,9 @@ pub(crate) struct Recorder {
     pub(crate) dispatches: u64,
     pub(crate) submits: u64,
     passes: u64,
+    /// Operand texture copies recorded (`Gpu::buffer_to_texture`) and their bytes.
+    pub(crate) texture_copies: u64,
+    pub(crate) texture_copy_bytes: u64,
     /// Host time inside `dispatch_resources`, submits it triggers aside.
     record_s: f64,
     /// Host time spent finishing and submitting encoders, and blocked on the GPU.
@@ -75,6 +78,8 @@ impl Recorder {
         Recorder {
             pass: None,
             passes: 0,
+            texture_copies: 0,
+            texture_copy_bytes: 0,
             record_s: 0.0,
             profile: None,
             spans: None,
@@ -425,6 +430,13 @@ impl Gpu {
         rec.pending += 1;
     }
 
+    /// Count an operand texture copy of `bytes` (`buffer_to_texture`).
+    pub(crate) fn count_texture_copy(&self, bytes: u64) {
+        let mut rec = self.rec.lock().unwrap();
+        rec.texture_copies += 1;
+        rec.texture_copy_bytes += bytes;
+    }
+
     /// Submit everything recorded so far.
     pub fn flush(&self) {
         self.rec.lock().unwrap().submit(&self.device, &self.queue);
@@ -525,9 +537,16 @@ impl Gpu {
 
     /// What recording cost since start, process-wide (take two and `since`).
     pub fn dispatch_stats(&self) -> DispatchStats {
-        let (dispatches, submits, passes, record_s) = {
+        let (dispatches, submits, passes, record_s, texture_copies, texture_copy_bytes) = {
             let r = self.rec.lock().unwrap();
-            (r.dispatches, r.submits, r.passes, r.record_s)
+            (
+                r.dispatches,
+                r.submits,
+                r.passes,
+                r.record_s,
+                r.texture_copies,
+                r.texture_copy_bytes,
+            )
         };
         let (bind_groups, bind_group_hits, cached_bind_groups) = {
             let c = self.bind_groups.lock().unwrap();
@@ -542,6 +561,8 @@ impl Gpu {
             pipelines: self.compile_stats().0,
             submits,
             record_s,
+            texture_copies,
+            texture_copy_bytes,
         }
     }
 
