@@ -14,7 +14,9 @@ fn index(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> u32 {
 // ---- concat_place: write up to 4 parts into output tokens t_begin .. end3 ----
 // Part k covers output tokens [end_{k-1}, end_k) (end_{-1} = t_begin) and has batch bp_k;
 // output sample b reads the part's sample b % bp_k (bp = 1 broadcasts a parameter). Unused
-// parts have end_k = end3, so their branch is never taken.
+// parts have end_k = end3, so their branch is never taken. concat_one (below) places one
+// part per dispatch on CPU adapters: llvmpipe runs every branch's read under a lane mask,
+// four reads per element here.
 struct ConcatParams {
     n: u32, // B * (end3 - t_begin) * D
     d: u32,
@@ -60,6 +62,19 @@ fn concat_place(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
         v = part3(part_index(b, t - cp.end2, cp.end3 - cp.end2, cp.bp3, d));
     }
     cat_out[(b * cp.t_out + t) * cp.d + d] = v;
+}
+
+// concat_one: concat_place of part 0 alone (end0 = end3), one dispatch per part.
+@compute @workgroup_size(WG)
+fn concat_one(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = index(wg, lid, nwg);
+    if (i >= cp.n) { return; }
+    let span = cp.end0 - cp.t_begin;
+    let d = i % cp.d;
+    let r = i / cp.d;
+    let t = cp.t_begin + r % span;
+    let b = r / span;
+    cat_out[(b * cp.t_out + t) * cp.d + d] = part0(part_index(b, t - cp.t_begin, span, cp.bp0, d));
 }
 
 // ---- slice_sum: out[bo, t, :] = sum_{j < nsum} src[j * b_out + bo, offset + t, :] ----

@@ -9,7 +9,7 @@
 //! Ops whose gradient is the identity (`add_pos_embed_backward`'s dx) return `dy` itself
 //! (shared storage, no copy): do not update it in place while `dy` is still needed.
 use super::launch_1d;
-use crate::device::{Kernel, Params};
+use crate::device::{gpu, Kernel, Params};
 use crate::error::shape_err;
 use crate::kernel;
 use crate::kernels::matmul::bias_backward;
@@ -20,6 +20,13 @@ kernel!(
     CONCAT_PLACE,
     "tokens",
     "concat_place",
+    [Input, Input, Input, Input, ReadWrite]
+);
+// concat_place's bindings (parts 1..3 unused: the host binds part 0 there again)
+kernel!(
+    CONCAT_ONE,
+    "tokens",
+    "concat_one",
     [Input, Input, Input, Input, ReadWrite]
 );
 kernel!(SLICE_SUM, "tokens", "slice_sum", [Input, ReadWrite]);
@@ -129,8 +136,10 @@ fn slice_sum(src: &Tensor, offset: usize, t_out: usize, b_out: usize) -> Result<
 /// Copy `parts` (each [Bp, Tk, D], Bp dividing B) into `out` [B, T, D] from token `t_begin` on.
 fn place(out: &Tensor, t_begin: usize, parts: &[&Tensor]) {
     let (b, t_out, d) = (out.shape()[0], out.shape()[1], out.shape()[2]);
+    let one = concat_one(&gpu().tuning);
+    let per_dispatch = if one { 1 } else { PARTS_PER_DISPATCH };
     let mut t0 = t_begin;
-    for group in parts.chunks(PARTS_PER_DISPATCH) {
+    for group in parts.chunks(per_dispatch) {
         let mut ends = [0usize; PARTS_PER_DISPATCH];
         let mut bps = [1usize; PARTS_PER_DISPATCH];
         let mut end = t0;
@@ -154,9 +163,18 @@ fn place(out: &Tensor, t_begin: usize, parts: &[&Tensor]) {
             .map(|k| *group.get(k).unwrap_or(&group[0]))
             .chain(std::iter::once(out))
             .collect();
-        launch_1d(&CONCAT_PLACE, n, params, &bufs);
+        match one {
+            true => launch_1d(&CONCAT_ONE, n, params, &bufs),
+            false => launch_1d(&CONCAT_PLACE, n, params, &bufs),
+        }
         t0 = end;
     }
+}
+
+/// One part per concat dispatch (`concat_one`) where branches cost all their sides: the CPU
+/// adapters, whose tuning reads inputs through textures.
+pub(crate) fn concat_one(t: &crate::device::Tuning) -> bool {
+    t.textures
 }
 
 /// Concatenate [Bk, Tk, D] inputs along the token axis into [B, sum Tk, D], B = max Bk; every

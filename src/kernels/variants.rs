@@ -52,6 +52,7 @@ const PLAIN: &[&Kernel] = &[
     &softmax::SOFTMAX_FWD,
     &softmax::SOFTMAX_BWD,
     &tokens::CONCAT_PLACE,
+    &tokens::CONCAT_ONE,
     &tokens::SLICE_SUM,
     &tokens::ADD_POS,
     &tokens::MASK_FWD,
