@@ -140,6 +140,7 @@ fn bench_matmul(b: &mut Bench) {
         ("matmul small fc1 (x W, NN)", 4352, 128, 512, false),
         ("matmul small fc2 (x W^T)", 4352, 512, 128, true),
         ("matmul small fc2 (x W, NN)", 4352, 512, 128, false),
+        ("matmul small qkv (x W^T)", 4352, 128, 384, true),
     ];
     // GPU-sized: NTR_BENCH_LARGE=1 (benches/gpu.sh); minutes per iteration on a CPU adapter
     let large = [("matmul 4096^3", 4096, 4096, 4096, false)];
@@ -164,34 +165,6 @@ fn bench_matmul(b: &mut Bench) {
                 matmul::matmul(&a, &w, false, tb).unwrap();
             },
         );
-    }
-    // The small preset's qkv as the model runs it: x W^T + bias.
-    {
-        let (m, k, n) = (4352, 128, 384);
-        let a = rand_tensor(&[m, k], 11);
-        let w = rand_tensor(&[n, k], 12);
-        let bias = rand_tensor(&[n], 13);
-        for (name, with_bias) in [
-            ("matmul small qkv (x W^T)", false),
-            ("matmul small qkv + bias", true),
-        ] {
-            b.run(
-                Case {
-                    name: name.into(),
-                    shape: format!("{m}x{k}x{n}"),
-                    work: 2.0 * (m * n * k) as f64,
-                    bytes: false,
-                },
-                || {
-                    let spec = matmul::MatmulSpec {
-                        trans_b: true,
-                        bias: with_bias.then_some(&bias),
-                        ..Default::default()
-                    };
-                    matmul::matmul_spec(&a, &w, spec).unwrap();
-                },
-            );
-        }
     }
     // Backward of x W^T: dW = dY^T X (A transposed), the layout of every weight gradient.
     let (m, k, n) = (1024, 384, 1536);

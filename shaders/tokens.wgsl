@@ -42,15 +42,20 @@ fn part_index(b: u32, t_local: u32, t_part: u32, bp: u32, d: u32) -> u32 {
     return ((b % bp) * t_part + t_local) * cp.d + d;
 }
 
+// (sample b, output token t, channel d) of element i of the `span` placed tokens.
+fn placed(i: u32, span: u32) -> vec3<u32> {
+    let r = i / cp.d;
+    return vec3<u32>(r / span, cp.t_begin + r % span, i % cp.d);
+}
+
 @compute @workgroup_size(WG)
 fn concat_place(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = index(wg, lid, nwg);
     if (i >= cp.n) { return; }
-    let span = cp.end3 - cp.t_begin;
-    let d = i % cp.d;
-    let r = i / cp.d;
-    let t = cp.t_begin + r % span;
-    let b = r / span;
+    let at = placed(i, cp.end3 - cp.t_begin);
+    let b = at.x;
+    let t = at.y;
+    let d = at.z;
     var v: f32;
     if (t < cp.end0) {
         v = part0(part_index(b, t - cp.t_begin, cp.end0 - cp.t_begin, cp.bp0, d));
@@ -70,11 +75,9 @@ fn concat_one(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id
     let i = index(wg, lid, nwg);
     if (i >= cp.n) { return; }
     let span = cp.end0 - cp.t_begin;
-    let d = i % cp.d;
-    let r = i / cp.d;
-    let t = cp.t_begin + r % span;
-    let b = r / span;
-    cat_out[(b * cp.t_out + t) * cp.d + d] = part0(part_index(b, t - cp.t_begin, span, cp.bp0, d));
+    let at = placed(i, span);
+    let v = part0(part_index(at.x, at.y - cp.t_begin, span, cp.bp0, at.z));
+    cat_out[(at.x * cp.t_out + at.y) * cp.d + at.z] = v;
 }
 
 // ---- slice_sum: out[bo, t, :] = sum_{j < nsum} src[j * b_out + bo, offset + t, :] ----
