@@ -316,6 +316,26 @@ pub fn matmul_spec(a: &Tensor, b: &Tensor, spec: MatmulSpec) -> Result<Tensor> {
 /// Record one `Product`: the texture kernel where both operands can be textures, else the
 /// vec4 kernel where every axis allows, else the scalar one. With fused work (`p.fused`) only
 /// the vec4 kernels apply: false, with nothing recorded, where they do not.
+/// A's and B's textures: the caller's (`a_tex`, `b_tex`) or copies made here and kept in
+/// `made`; A and B of one buffer (q and k of a packed qkv) share one copy. None where either
+/// cannot be a texture.
+fn operand_textures<'a>(
+    p: &'a Product,
+    made: &'a mut [Option<PooledTexture>; 2],
+) -> Option<(&'a PooledTexture, &'a PooledTexture)> {
+    let shared = p.a.same_storage(p.b);
+    if p.a_tex.is_none() {
+        made[0] = texture_copy(p.a);
+    }
+    if p.b_tex.is_none() && !shared {
+        made[1] = texture_copy(p.b);
+    }
+    let [made_a, made_b] = &*made;
+    let ta = p.a_tex.or(made_a.as_ref())?;
+    let tb = p.b_tex.or(made_b.as_ref()).or(shared.then_some(ta))?;
+    Some((ta, tb))
+}
+
 pub(crate) fn product(p: &Product) -> Result<bool> {
     const OP: &str = "matmul";
     let (m, k) = if p.trans_a {
@@ -439,23 +459,10 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
         bytes: 4.0 * (z * (m * k + k * n + m * n * (1 + p.accumulate as usize))) as f64,
     });
     if vec4 && g.tuning.textures {
-        // A and B of one buffer (q and k of a packed qkv) share one copy.
-        let shared = p.a.same_storage(p.b);
-        let made_a = match p.a_tex {
-            Some(_) => None,
-            None => texture_copy(p.a),
-        };
-        let ta = p.a_tex.or(made_a.as_ref());
-        let made_b = match (p.b_tex, shared) {
-            (Some(_), _) | (None, true) => None,
-            (None, false) => texture_copy(p.b),
-        };
-        let tb = p
-            .b_tex
-            .or(made_b.as_ref())
-            .or(if shared { ta } else { None });
+        let mut made = [None, None];
+        let ops = operand_textures(p, &mut made);
         let aux = p.fused.epi.aux_in().map(texture_copy);
-        if let (Some(ta), Some(tb), None | Some(Some(_))) = (ta, tb, &aux) {
+        if let (Some((ta, tb)), None | Some(Some(_))) = (ops, &aux) {
             let aux_view = match &aux {
                 Some(Some(t)) => t.view(),
                 _ => ta.view(),
@@ -507,8 +514,9 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
     } else {
         // the scalar kernel reads its form from the uniforms, and its operands from texture
         // copies where the tuning has them
+        let mut made = [None, None];
         let copies = match g.tuning.textures {
-            true => texture_copy(p.a).zip(texture_copy(p.b)),
+            true => operand_textures(p, &mut made),
             false => None,
         };
         let defines = tile_defines(
@@ -519,7 +527,7 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
             (tm, tn),
             Form::default(),
         );
-        match &copies {
+        match copies {
             Some((ta, tb)) => {
                 let res = [
                     Resource::Texture(ta.view()),

@@ -163,10 +163,8 @@ fn place(out: &Tensor, t_begin: usize, parts: &[&Tensor]) {
             .map(|k| *group.get(k).unwrap_or(&group[0]))
             .chain(std::iter::once(out))
             .collect();
-        match one {
-            true => launch_1d(&CONCAT_ONE, n, params, &bufs),
-            false => launch_1d(&CONCAT_PLACE, n, params, &bufs),
-        }
+        let kernel = if one { &CONCAT_ONE } else { &CONCAT_PLACE };
+        launch_1d(kernel, n, params, &bufs);
         t0 = end;
     }
 }

@@ -254,61 +254,32 @@ pub(crate) fn forward(
         let groups = split_groups(rows.div_ceil(64) as u32);
         note_rows(rows, d, 2);
         let s_tex = texture_copy(&s);
-        let rest = [
-            Resource::Buffer(BufSlice::whole(&g.dummy)),
-            Resource::Buffer(s.slice()),
-            Resource::Buffer(BufSlice::whole(&g.dummy)),
-            Resource::Buffer(BufSlice::whole(&g.dummy)),
-            Resource::Buffer(mask_buf),
-            Resource::Buffer(lse.slice()),
-        ];
         // the mask from a texture too where its rows are whole texels
         let mask_tex = match s_tex {
             Some(_) if d.tk.is_multiple_of(4) => mask.and_then(texture_copy),
             _ => None,
         };
-        match (&s_tex, &mask_tex) {
-            (Some(t), Some(mt)) => {
-                let mut res: Vec<Resource> = [Resource::Texture(t.view())]
-                    .into_iter()
-                    .chain(rest)
-                    .collect();
-                res[5] = Resource::Texture(mt.view());
-                g.dispatch_resources(
-                    &SOFTMAX_TEX_MASK,
-                    &tex_defines(true, 2),
-                    &params,
-                    &res,
-                    groups,
-                );
-            }
-            (Some(t), None) => {
-                let res: Vec<Resource> = [Resource::Texture(t.view())]
-                    .into_iter()
-                    .chain(rest)
-                    .collect();
-                g.dispatch_resources(
-                    &SOFTMAX_TEX,
-                    &tex_defines(true, mask.is_some() as u32),
-                    &params,
-                    &res,
-                    groups,
-                );
-            }
-            (None, _) => {
-                let res: Vec<Resource> = [Resource::Buffer(BufSlice::whole(&g.dummy))]
-                    .into_iter()
-                    .chain(rest)
-                    .collect();
-                g.dispatch_resources(
-                    &SOFTMAX,
-                    &tex_defines(false, mask.is_some() as u32),
-                    &params,
-                    &res,
-                    groups,
-                );
-            }
-        }
+        let (kernel, mask_mode) = match (&s_tex, &mask_tex) {
+            (Some(_), Some(_)) => (&SOFTMAX_TEX_MASK, 2),
+            (Some(_), None) => (&SOFTMAX_TEX, mask.is_some() as u32),
+            (None, _) => (&SOFTMAX, mask.is_some() as u32),
+        };
+        let dummy = || Resource::Buffer(BufSlice::whole(&g.dummy));
+        let res = [
+            s_tex
+                .as_ref()
+                .map_or_else(dummy, |t| Resource::Texture(t.view())),
+            dummy(),
+            Resource::Buffer(s.slice()),
+            dummy(),
+            dummy(),
+            mask_tex
+                .as_ref()
+                .map_or(Resource::Buffer(mask_buf), |t| Resource::Texture(t.view())),
+            Resource::Buffer(lse.slice()),
+        ];
+        let defines = tex_defines(s_tex.is_some(), mask_mode);
+        g.dispatch_resources(kernel, &defines, &params, &res, groups);
         drop((s_tex, mask_tex));
         per_head(
             (&s, sv, None),
