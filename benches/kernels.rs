@@ -6,7 +6,7 @@
 use ntr::autodiff::{Graph, Param};
 use ntr::device::{gpu, GpuTimer};
 use ntr::kernels::optim::{self, AdamW};
-use ntr::kernels::{attention, layernorm, loss, matmul, reduce};
+use ntr::kernels::{attention, layernorm, linear, loss, matmul, reduce};
 use ntr::nn::vit::{Block, VitConfig};
 use ntr::nn::Module;
 use ntr::tensor::Packed;
@@ -166,6 +166,38 @@ fn bench_matmul(b: &mut Bench) {
             },
         );
     }
+    // The small preset's fused forms: fc2 into the residual stream through its LayerScale,
+    // and the input gradient of fc2 with the LayerScale and fc1's GELU' folded in (the
+    // epilogue and k-scale operands read through textures like A and B)
+    let (rows, d, hidden) = (4352, 128, 512);
+    let h = rand_tensor(&[rows, hidden], 11);
+    let w2 = rand_tensor(&[d, hidden], 12);
+    let gamma = rand_tensor(&[d], 13);
+    let resid = rand_tensor(&[rows, d], 14);
+    let dy = rand_tensor(&[rows, d], 15);
+    let u = rand_tensor(&[rows, hidden], 16);
+    b.run(
+        Case {
+            name: "matmul small fc2 + LayerScale + residual".into(),
+            shape: format!("{rows}x{hidden}x{d}"),
+            work: 2.0 * (rows * hidden * d) as f64,
+            bytes: false,
+        },
+        || {
+            linear::linear_scale_residual(&h, &w2, None, &gamma, &resid).unwrap();
+        },
+    );
+    b.run(
+        Case {
+            name: "matmul small fc2 dX (LayerScale, GELU')".into(),
+            shape: format!("{rows}x{d}x{hidden}"),
+            work: 2.0 * (rows * hidden * d) as f64,
+            bytes: false,
+        },
+        || {
+            linear::linear_input_grad(&dy, &w2, Some(&gamma), Some(&u)).unwrap();
+        },
+    );
     // Backward of x W^T: dW = dY^T X (A transposed), the layout of every weight gradient.
     let (m, k, n) = (1024, 384, 1536);
     let dy = rand_tensor(&[m, n], 3);

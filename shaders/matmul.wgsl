@@ -84,10 +84,13 @@ fn block_start(z: u32, stride: u32, hstride: u32, off: u32) -> u32 {
 @group(0) @binding(2) var texb: texture_storage_2d<rgba32float, read>;
 @group(0) @binding(3) var<storage, read> bias4: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read_write> c4: array<vec4<f32>>;
-// epilogue operands (matmul_vec4): aux in C's layout (a texture copy when TEX = 1), gamma
-// [N], kscale [K], and the pre-activation out
+// epilogue operands (matmul_vec4): aux in C's layout, gamma [N], kscale [K], and the
+// pre-activation out. With TEX = 1, aux is a texture copy and binding 6 a texture copy of
+// gamma (EPI = 2) or of kscale (KS; no form has both): a storage-buffer load inside the k
+// loop costs llvmpipe a loop over the lanes (twice the product's time).
 @group(0) @binding(5) var aux_tex: texture_storage_2d<rgba32float, read>;
 @group(0) @binding(5) var<storage, read> aux_in4: array<vec4<f32>>;
+@group(0) @binding(6) var vec_tex: texture_storage_2d<rgba32float, read>;
 @group(0) @binding(6) var<storage, read> gamma4: array<vec4<f32>>;
 @group(0) @binding(7) var<storage, read> kscale: array<f32>;
 @group(0) @binding(8) var<storage, read_write> aux_out4: array<vec4<f32>>;
@@ -101,6 +104,15 @@ fn erf4(x: vec4<f32>) -> vec4<f32> {
     let t = 1.0 / (1.0 + 0.3275911 * z);
     let poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
     return sign(x) * (1.0 - poly * exp(-z * z));
+}
+
+fn gamma_at(col4: u32) -> vec4<f32> {
+//@if TEX
+    return textureLoad(vec_tex, flat(col4));
+//@end
+//@if 1 - TEX
+    return gamma4[col4];
+//@end
 }
 
 fn aux4(i4: u32) -> vec4<f32> {
@@ -122,7 +134,7 @@ fn epilogue(v: vec4<f32>, i4: u32, col4: u32) -> vec4<f32> {
             return 0.5 * v * (1.0 + erf4(v * INV_SQRT_2));
         }
         case 2u: {
-            return aux4(i4) + v * gamma4[col4];
+            return aux4(i4) + v * gamma_at(col4);
         }
         case 3u: {
             let x = aux4(i4);
@@ -236,8 +248,17 @@ fn matmul_vec4(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_i
 //@end
 //@if KS
         // op(B) row k + kk scaled by kscale[k + kk] (rows past K are zero anyway)
+//@if TEX
+        // the host binds this texture only where K % 4 == 0, so texel k4 holds kscale[k ..]
+        let ks = textureLoad(vec_tex, flat(k4));
+//@end
 //@for kk in 0..4
+//@if TEX
+        let ks{kk} = ks[{kk}];
+//@end
+//@if 1 - TEX
         let ks{kk} = kscale[min(k + {kk}u, p.k - 1u)];
+//@end
 //@for j in 0..TN/4
         let bs{kk}_{j} = bv{kk}_{j} * ks{kk};
 //@end

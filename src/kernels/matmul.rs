@@ -26,7 +26,7 @@ kernel!(
     MM_TEX,
     "matmul",
     "matmul_vec4",
-    [Texture, Texture, Read, ReadWrite, Texture, Read, Read, ReadWrite]
+    [Texture, Texture, Read, ReadWrite, Texture, Texture, Read, ReadWrite]
 );
 kernel!(
     MM_SCALAR_TEX,
@@ -364,7 +364,10 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
                 Epi::ScaleResidual { gamma, .. } => gamma.numel() == n,
                 _ => true,
             }
-            && p.fused.kscale.is_none_or(|s| s.numel() == k);
+            && p.fused.kscale.is_none_or(|s| s.numel() == k)
+            // the k-scale only with no epilogue or GELU' (Form::all)
+            && (p.fused.kscale.is_none()
+                || matches!(p.fused.epi, Epi::None | Epi::GeluGrad { .. }));
         if !ok {
             return shape_err(
                 OP,
@@ -462,19 +465,28 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
         let mut made = [None, None];
         let ops = operand_textures(p, &mut made);
         let aux = p.fused.epi.aux_in().map(texture_copy);
-        if let (Some((ta, tb)), None | Some(Some(_))) = (ops, &aux) {
-            let aux_view = match &aux {
-                Some(Some(t)) => t.view(),
-                _ => ta.view(),
-            };
+        // binding 6: gamma's or kscale's copy (no form has both)
+        let vector = match p.fused.epi {
+            Epi::ScaleResidual { gamma, .. } => Some(gamma),
+            _ => p.fused.kscale,
+        };
+        let vec_copy = vector.map(texture_copy);
+        if let (Some((ta, tb)), None | Some(Some(_)), None | Some(Some(_))) = (ops, &aux, &vec_copy)
+        {
+            fn view_or<'t>(
+                c: &'t Option<Option<PooledTexture>>,
+                or: &'t PooledTexture,
+            ) -> &'t wgpu::TextureView {
+                c.as_ref().and_then(Option::as_ref).unwrap_or(or).view()
+            }
             let res = [
                 Resource::Texture(ta.view()),
                 Resource::Texture(tb.view()),
                 Resource::Buffer(bias_buf),
                 Resource::Buffer(p.c.slice()),
-                Resource::Texture(aux_view),
-                Resource::Buffer(gamma_buf),
-                Resource::Buffer(ks_buf),
+                Resource::Texture(view_or(&aux, ta)),
+                Resource::Texture(view_or(&vec_copy, ta)),
+                Resource::Buffer(dummy),
                 Resource::Buffer(pre_buf),
             ];
             let defines = tile_defines(&g.tuning, p.trans_a, p.trans_b, true, (tm, tn), form);
@@ -631,24 +643,26 @@ pub(crate) struct Form {
 
 impl Form {
     /// Every form `product` can record (fused epilogues never accumulate).
+    /// The k-scale comes only with the input gradient's forms (`linear_input_grad`: no
+    /// epilogue, or GELU'), so that a texture kernel binds gamma or kscale, never both.
     fn all() -> Vec<Form> {
         let mut out = vec![];
-        for kscale in [false, true] {
-            for (epi, pre, acc) in [
-                (0, false, false),
-                (0, false, true),
-                (1, false, false),
-                (1, true, false),
-                (2, false, false),
-                (3, false, false),
-            ] {
-                out.push(Form {
-                    kscale,
-                    epi,
-                    pre,
-                    acc,
-                });
-            }
+        for (kscale, epi, pre, acc) in [
+            (false, 0, false, false),
+            (false, 0, false, true),
+            (false, 1, false, false),
+            (false, 1, true, false),
+            (false, 2, false, false),
+            (false, 3, false, false),
+            (true, 0, false, false),
+            (true, 3, false, false),
+        ] {
+            out.push(Form {
+                kscale,
+                epi,
+                pre,
+                acc,
+            });
         }
         out
     }
