@@ -36,7 +36,9 @@ fn stored(rows: usize, cols: usize, trans: bool) -> [usize; 2] {
 // (m, n, k): vec4-eligible and not, smaller and larger than one tile, edge sizes.
 // Shapes whose stored rows are multiples of 64 floats also take the texture-operand path on
 // CPU adapters ((64, 128, 64) in every layout; (130, 64, 128) and (40, 64, 256) in some).
-const SHAPES: [(usize, usize, usize); 11] = [
+// (520, 260, 12) (vec4) and (521, 258, 9) (scalar) have the tiles for the tuning's whole
+// workgroup; the others take one row of it (kernels::matmul's MIN_WORKGROUPS).
+const SHAPES: [(usize, usize, usize); 13] = [
     (1, 1, 1),
     (1, 4, 4),
     (4, 1, 8),
@@ -48,6 +50,8 @@ const SHAPES: [(usize, usize, usize); 11] = [
     (129, 36, 300),
     (64, 128, 64),
     (130, 64, 128),
+    (520, 260, 12),
+    (521, 258, 9),
 ];
 
 #[test]

@@ -405,8 +405,10 @@ impl Packed {
 
     /// Maximal element ranges of `whole` covering the parts where `live[i]` and the padding
     /// between them (zero, so an elementwise update leaves it zero): one dispatch per range
-    /// updates every live part and no other part. A range ends where its last part ends, not
-    /// after that part's padding, which a view of someone else's buffer may not own.
+    /// updates every live part and no other part. A range ends where its last part ends,
+    /// rounded up to a multiple of 4 elements inside `whole` (whole texels for a texture
+    /// copy; parts start `view_align` aligned, so this stays in that part's padding), not
+    /// after the rest of the padding, which a view of someone else's buffer may not own.
     pub fn live_ranges(&self, live: &[bool]) -> Vec<std::ops::Range<usize>> {
         let align = (gpu().view_align() / 4) as usize;
         let mut parts: Vec<(usize, usize, bool)> = self
@@ -428,6 +430,10 @@ impl Packed {
             }
         }
         ranges.retain(|r| !r.is_empty());
+        let total = self.whole.numel();
+        for r in ranges.iter_mut().filter(|_| align.is_multiple_of(4)) {
+            r.end = r.end.div_ceil(4).saturating_mul(4).min(total).max(r.end);
+        }
         ranges
     }
 

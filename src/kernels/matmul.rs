@@ -415,7 +415,6 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
     // loop-indexed array, which llvmpipe compiles slowly for big tiles (~1 s at 32x16) and
     // which these small products do not need
     let (tm, tn) = if vec4 { g.tuning.mm_tile } else { SCALAR_TILE };
-    let (wgx, wgy) = g.tuning.mm_workgroup;
     // the workgroup-tiled kernel where the tuning asks for it and its tiles fit; it reads
     // storage buffers, so not where the texture kernel applies
     let tiled = vec4
@@ -426,11 +425,15 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
     // tile_of): no lane idles on narrow or ragged products; a tile of the tiled kernel is a
     // workgroup's block
     let (bm, bn) = match tiled {
-        true => (tm * wgy, tn * wgx),
+        true => (tm * g.tuning.mm_workgroup.1, tn * g.tuning.mm_workgroup.0),
         false => (tm, tn),
     };
     let (col_tiles, row_tiles) = (n.div_ceil(bn as usize), m.div_ceil(bm as usize));
     let tiles = col_tiles * row_tiles * p.batch * p.heads;
+    let (wgx, wgy) = match tiled {
+        true => g.tuning.mm_workgroup,
+        false => register_workgroup(&g.tuning, tiles),
+    };
     let params = params.u(col_tiles).u(row_tiles).u(p.batch * p.heads);
     let groups = match tiled {
         true => split_groups(tiles as u32),
@@ -489,7 +492,15 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
                 Resource::Buffer(dummy),
                 Resource::Buffer(pre_buf),
             ];
-            let defines = tile_defines(&g.tuning, p.trans_a, p.trans_b, true, (tm, tn), form);
+            let defines = tile_defines(
+                &g.tuning,
+                p.trans_a,
+                p.trans_b,
+                true,
+                (tm, tn),
+                (wgx, wgy),
+                form,
+            );
             g.dispatch_resources(&MM_TEX, &defines, &params, &res, groups);
             return Ok(true);
         }
@@ -503,7 +514,15 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
             ),
             false => (
                 &MM_VEC4,
-                tile_defines(&g.tuning, p.trans_a, p.trans_b, false, (tm, tn), form),
+                tile_defines(
+                    &g.tuning,
+                    p.trans_a,
+                    p.trans_b,
+                    false,
+                    (tm, tn),
+                    (wgx, wgy),
+                    form,
+                ),
             ),
         };
         let aux_buf = p.fused.epi.aux_in().map_or(dummy, |t| t.slice());
@@ -537,6 +556,7 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
             p.trans_b,
             copies.is_some(),
             (tm, tn),
+            (wgx, wgy),
             Form::default(),
         );
         match copies {
@@ -566,27 +586,34 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
 /// kernel, the k-scale (a fused product, never scalar).
 pub(crate) fn variants(t: &Tuning, out: &mut Vec<crate::device::Variant>) {
     use crate::device::Variant;
+    // the tuning's workgroup, and one row of it for products of few tiles
+    let mut workgroups = vec![t.mm_workgroup];
+    if t.mm_workgroup.1 > 1 {
+        workgroups.push((t.mm_workgroup.0, 1));
+    }
     for ta in [false, true] {
         for tb in [false, true] {
-            for form in Form::all() {
+            for &wg in &workgroups {
+                for form in Form::all() {
+                    out.push(Variant::new(
+                        &MM_VEC4,
+                        tile_defines(t, ta, tb, false, t.mm_tile, wg, form),
+                    ));
+                    out.push(Variant::new(
+                        &MM_TEX,
+                        tile_defines(t, ta, tb, true, t.mm_tile, wg, form),
+                    ));
+                }
+                // the scalar kernel reads its form from the uniforms
                 out.push(Variant::new(
-                    &MM_VEC4,
-                    tile_defines(t, ta, tb, false, t.mm_tile, form),
+                    &MM_SCALAR,
+                    tile_defines(t, ta, tb, false, SCALAR_TILE, wg, Form::default()),
                 ));
                 out.push(Variant::new(
-                    &MM_TEX,
-                    tile_defines(t, ta, tb, true, t.mm_tile, form),
+                    &MM_SCALAR_TEX,
+                    tile_defines(t, ta, tb, true, SCALAR_TILE, wg, Form::default()),
                 ));
             }
-            // the scalar kernel reads its form from the uniforms
-            out.push(Variant::new(
-                &MM_SCALAR,
-                tile_defines(t, ta, tb, false, SCALAR_TILE, Form::default()),
-            ));
-            out.push(Variant::new(
-                &MM_SCALAR_TEX,
-                tile_defines(t, ta, tb, true, SCALAR_TILE, Form::default()),
-            ));
         }
     }
     // (the host picks it only where its tiles fit the adapter; the WebGPU default here)
@@ -619,9 +646,25 @@ pub(crate) fn tiled_fits(t: &Tuning, bytes: u32) -> bool {
     (bm + bn) * TILED_BK * 4 <= bytes
 }
 
+/// Workgroups a register-tiled product wants at least: a 2-core CPU adapter runs one
+/// workgroup per thread, so a product of one or two workgroups (a 128 x 128 weight
+/// gradient is 32 tiles of 32 x 16) leaves a core idle.
+const MIN_WORKGROUPS: usize = 8;
+
+/// The register-tiled kernel's workgroup for a product of `tiles` tiles: the tuning's, or
+/// one row of it where that would give fewer than `MIN_WORKGROUPS` workgroups (tile_of
+/// spreads the tiles over the dispatch either way).
+fn register_workgroup(t: &Tuning, tiles: usize) -> (u32, u32) {
+    let (x, y) = t.mm_workgroup;
+    match tiles.div_ceil((x * y) as usize) < MIN_WORKGROUPS {
+        true => (x, 1),
+        false => (x, y),
+    }
+}
+
 /// matmul_tiled's constants: the vec4 kernel's, with TILED = 1.
 fn tiled_defines(t: &Tuning, trans_a: bool, trans_b: bool, form: Form) -> Vec<(&'static str, u32)> {
-    let mut d = tile_defines(t, trans_a, trans_b, false, t.mm_tile, form);
+    let mut d = tile_defines(t, trans_a, trans_b, false, t.mm_tile, t.mm_workgroup, form);
     d[7].1 = 1;
     d
 }
@@ -675,11 +718,14 @@ fn tile_defines(
     trans_b: bool,
     tex: bool,
     tile: (u32, u32),
+    workgroup: (u32, u32),
     form: Form,
 ) -> Vec<(&'static str, u32)> {
     let mut d = layout_defines(t, trans_a, trans_b).to_vec();
     d[0].1 = tile.0;
     d[1].1 = tile.1;
+    d[2].1 = workgroup.0;
+    d[3].1 = workgroup.1;
     d[6].1 = form.kscale as u32;
     d[8].1 = form.epi;
     d[9].1 = form.pre as u32;
