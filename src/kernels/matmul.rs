@@ -617,7 +617,7 @@ fn split_k(p: &Product, m: usize, n: usize, k: usize) -> Option<usize> {
     }
     let lanes = row * MIN_WORKGROUPS;
     let want = lanes.div_ceil(tiles).min(SPLIT_K_MAX).min(k / SPLIT_K_ROWS);
-    (2..=want).rev().find(|s| k % (4 * s) == 0)
+    (2..=want).rev().find(|s| k.is_multiple_of(4 * s))
 }
 
 /// C (+)= op(A) op(B) as `parts` K-slices, one block each of a batched product into a
