@@ -360,6 +360,108 @@ fn selftest_passes_and_its_comparison_can_fail() {
     assert!(!compare("short", &[1.0, -2.0], &want, 1e-6, 0.0, 0.0).ok);
 }
 
+/// Every way of writing a live tensor makes its cached operand copy stale: an upload, a
+/// clear, a copy into it and an in-place kernel, each followed by a read through a texture
+/// copy (a matmul) that must see the new contents.
+#[test]
+fn copy_cache_sees_every_write() {
+    use ntr::kernels::{elementwise, matmul::matmul};
+    let g = gpu();
+    let (m, k, n) = (8, 8, 4);
+    let w = ntr::Tensor::from_slice(
+        &(0..k * n).map(|i| i as f32 * 0.25).collect::<Vec<_>>(),
+        &[k, n],
+    )
+    .unwrap();
+    let wv = w.to_vec();
+    let product = |x: &[f32]| -> Vec<f32> {
+        (0..m * n)
+            .map(|e| (0..k).map(|j| x[e / n * k + j] * wv[j * n + e % n]).sum())
+            .collect()
+    };
+    let x = ntr::Tensor::from_slice(&vec![1.0; m * k], &[m, k]).unwrap();
+    let check = |what: &str| {
+        let got = matmul(&x, &w, false, false).unwrap().to_vec();
+        assert_eq!(
+            got,
+            product(&x.to_vec()),
+            "after {what} (copy cache {:?})",
+            g.dispatch_stats()
+        );
+    };
+    check("the first read");
+    check("a second read (from the cache)");
+    x.write(&(0..m * k).map(|i| i as f32).collect::<Vec<_>>())
+        .unwrap();
+    check("an upload");
+    x.fill_zero();
+    check("a clear");
+    x.copy_from(&ntr::Tensor::from_slice(&vec![2.0; m * k], &[m, k]).unwrap())
+        .unwrap();
+    check("a copy into it");
+    let ones = ntr::Tensor::from_slice(&vec![1.0; m * k], &[m, k]).unwrap();
+    elementwise::axpy_inplace(&x, 3.0, &ones).unwrap();
+    check("an in-place kernel");
+}
+
+/// The operand copy cache (a texture copy served again until its buffer is written) changes
+/// no number: three NTR training steps (teacher, losses, backward, AdamW, EMA: tensors read
+/// again after in-place updates, uploads, clears and buffer reuse) give the same bits with
+/// it and with a copy at every read, and with it most reads come from the cache.
+#[test]
+fn copy_cache_changes_no_training_bit() {
+    use ntr::model::{Arm, Config, Model, TrainConfig};
+    let _guard = counters();
+    let g = gpu();
+    if !g.tuning.textures {
+        return;
+    }
+    let cfg = Config {
+        model: common::tiny_model(&["front", "back"], 3),
+        train: TrainConfig {
+            arm: Arm::EmaSemantic,
+            batch_size: 2,
+            ..TrainConfig::default()
+        },
+    };
+    let run = |bytes: u64| {
+        g.set_copy_cache_bytes(bytes);
+        let model = Model::new(&cfg.model, cfg.train.arm, 0).unwrap();
+        let mut opt =
+            ntr::train::optimizer::Optimizer::new(&cfg.train, &model.trainable()).unwrap();
+        let before = g.dispatch_stats();
+        let mut bits = Vec::new();
+        for step in 0..3 {
+            // a new batch each step: uploads into pooled buffers that held other tensors
+            let hb = ntr::model::data::synthetic_batch(&cfg.model, 2, step as u64 + 1);
+            let out = ntr::train::run::train_step(&cfg, &model, &mut opt, &hb, step, 1e-3).unwrap();
+            for (_, t) in &out.terms {
+                bits.extend(t.to_vec().iter().map(|v| v.to_bits()));
+            }
+            bits.push(out.grad_norm.item().to_bits());
+        }
+        for p in model.params() {
+            bits.extend(p.value.to_vec().iter().map(|v| v.to_bits()));
+        }
+        (g.dispatch_stats().since(&before), bits)
+    };
+    let (plain_stats, plain) = run(0);
+    let (stats, cached) = run(g.tuning.copy_cache_bytes);
+    assert_eq!(plain_stats.texture_copy_hits, 0, "{plain_stats:?}");
+    assert!(
+        stats.texture_copy_hits * 4 > stats.texture_copies,
+        "few reads from the cache: {stats:?}"
+    );
+    assert_eq!(cached.len(), plain.len());
+    let differ = cached.iter().zip(&plain).filter(|(a, b)| a != b).count();
+    assert_eq!(
+        differ,
+        0,
+        "{differ} of {} values differ with the copy cache",
+        plain.len()
+    );
+}
+
 /// A repeated training step (NTR arm: teacher, losses, backward, AdamW, EMA) creates no bind
 /// group and no pipeline: the pool hands it the same buffers, so the cached groups fit. The
 /// cache changes no number: the same steps with a group made per dispatch give the same bits.
@@ -387,7 +489,7 @@ fn repeated_training_step_reuses_bind_groups_bit_for_bit() {
             ntr::train::optimizer::Optimizer::new(&cfg.train, &model.trainable()).unwrap();
         let mut stats = Vec::new();
         let mut bits = Vec::new();
-        for step in 0..3 {
+        for step in 0..4 {
             let before = g.dispatch_stats();
             let out = ntr::train::run::train_step(&cfg, &model, &mut opt, &hb, step, 1e-3).unwrap();
             for (_, t) in &out.terms {
@@ -405,10 +507,12 @@ fn repeated_training_step_reuses_bind_groups_bit_for_bit() {
     let (stats, cached) = run(true);
     // without the cache every dispatch makes its group
     assert_eq!(plain_stats[2].bind_groups, plain_stats[2].dispatches);
-    // From the second step on every group is cached: the tensors the model keeps (its key
+    // From the third step on every group is cached: the tensors the model keeps (its key
     // masks, padding and zeros) take buffers of their own (`Tensor::kept_u32`), so the idle
-    // set each step draws from repeats, and the pool hands out lowest ids first.
-    for (i, s) in stats.iter().enumerate().skip(1) {
+    // set each step draws from repeats, and the pool hands out lowest ids first. (The second
+    // step differs from the first in the operand copies it finds in the copy cache: those of
+    // tensors no step writes, such as frozen weights, made in the first.)
+    for (i, s) in stats.iter().enumerate().skip(2) {
         assert!(s.dispatches > 100, "step {i}: {s:?}");
         assert_eq!(s.pipelines, 0, "step {i} compiled pipelines: {s:?}");
         assert_eq!(s.bind_groups, 0, "step {i} created bind groups: {s:?}");

@@ -105,6 +105,7 @@ impl Tensor {
         let bytes = (self.numel() * 4) as u64;
         if bytes > 0 {
             let (b, offset) = (self.buf.buffer().clone(), self.offset);
+            gpu().wrote(&b);
             gpu().record(move |enc| enc.clear_buffer(&b, offset, Some(bytes)));
         }
     }
@@ -126,6 +127,7 @@ impl Tensor {
             let (from, to) = (src.slice(), self.slice());
             let (fb, tb) = (from.buffer.clone(), to.buffer.clone());
             let (fo, to) = (from.offset, to.offset);
+            gpu().wrote(&tb);
             gpu().record(move |enc| enc.copy_buffer_to_buffer(&fb, fo, &tb, to, bytes));
         }
         Ok(())

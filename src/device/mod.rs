@@ -65,6 +65,9 @@ pub struct Tuning {
     /// column sum (`reduce::sum_cols`) instead of one serial sum per column: more workgroups,
     /// which a GPU needs and a 2-core CPU does not. `NTR_BIAS_TWO_PASS=0|1`.
     pub bias_two_pass: bool,
+    /// Texture bytes of operand copies kept for later reads of the same unchanged range
+    /// (`Gpu::buffer_to_texture`'s copy cache; 0: copy at every read). `NTR_COPY_CACHE_MB=N`.
+    pub copy_cache_bytes: u64,
     /// Submit after this many recorded commands, so the GPU starts on a step's first
     /// kernels while the host still records the rest (0: only when a readback, an upload
     /// or the parameter arena forces it). `NTR_SUBMIT_EVERY=N`.
@@ -143,6 +146,14 @@ impl Tuning {
                 ))
             })?;
         }
+        if let Some(v) = var("NTR_COPY_CACHE_MB") {
+            let mb: u64 = v.trim().parse().map_err(|_| {
+                Error::Config(format!(
+                    "NTR_COPY_CACHE_MB={v:?}: expected a number of MiB, e.g. 768 (0: no cache)"
+                ))
+            })?;
+            t.copy_cache_bytes = mb << 20;
+        }
         if let Some(v) = var("NTR_ATTN_SCORE_BYTES") {
             t.attn_score_bytes = v.trim().parse().map_err(|_| {
                 Error::Config(format!(
@@ -209,6 +220,7 @@ impl Tuning {
             attn_flash: false,
             ln_workgroup: false,
             bias_two_pass: false,
+            copy_cache_bytes: pool::DEFAULT_COPY_CACHE_BYTES,
             submit_every: SUBMIT_EVERY,
         }
     }
@@ -232,6 +244,7 @@ impl Tuning {
             attn_flash: true,
             ln_workgroup: true,
             bias_two_pass: true,
+            copy_cache_bytes: 0,
             submit_every: SUBMIT_EVERY,
         }
     }
@@ -256,6 +269,8 @@ pub struct Gpu {
     rec: Mutex<recorder::Recorder>,
     /// Bind groups by what they bind (taken after `rec` when both are held).
     bind_groups: Mutex<bindings::BindGroupCache>,
+    /// Operand texture copies still current (see `pool::CopyCache`; taken alone).
+    copies: Mutex<pool::CopyCache>,
     /// Mappable readback buffers by size (see `Gpu::read`).
     staging: Mutex<HashMap<u64, wgpu::Buffer>>,
     /// On GL, held around every wgpu call that takes the GL context (see `ApiLock`).
@@ -391,6 +406,7 @@ impl Gpu {
             usage: pool::STORAGE_USAGE,
             mapped_at_creation: false,
         });
+        let copies = Mutex::new(pool::CopyCache::new(tuning.copy_cache_bytes));
         Ok(Gpu {
             dummy,
             tuning,
@@ -405,6 +421,7 @@ impl Gpu {
             pool: Mutex::new(pool::Pool::default()),
             rec: Mutex::new(rec),
             bind_groups: Mutex::new(Default::default()),
+            copies,
             staging: Mutex::new(HashMap::new()),
             api,
         })

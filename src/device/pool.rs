@@ -122,6 +122,8 @@ impl Drop for PooledBuffer {
     fn drop(&mut self) {
         if let Some(b) = self.buffer.take() {
             let gpu = super::gpu();
+            // its next tensor starts with other contents
+            gpu.wrote(&b);
             let mut pool = gpu.pool.lock().unwrap();
             pool.in_use -= self.bytes;
             pool.idle += self.bytes;
@@ -293,19 +295,104 @@ impl super::Gpu {
 /// constant TEXW. 1024 texels = 16 KiB rows, within every adapter's texture limits.
 pub const FLAT_TEXELS: u32 = 1024;
 
-/// An rgba32float texture (width in texels = 4 floats) that goes back to the pool when dropped.
-pub struct PooledTexture {
+/// An rgba32float texture (width in texels = 4 floats) that goes back to the pool when its
+/// last clone is dropped (the copy cache holds one while the copy is current).
+#[derive(Clone)]
+pub struct PooledTexture(std::sync::Arc<TextureInner>);
+
+struct TextureInner {
     tex: Option<(wgpu::Texture, wgpu::TextureView)>,
     key: (u32, u32),
 }
 
 impl PooledTexture {
     pub fn view(&self) -> &wgpu::TextureView {
-        &self.tex.as_ref().expect("live until drop").1
+        &self.0.tex.as_ref().expect("live until drop").1
+    }
+
+    /// Bytes of the texture (its power-of-two height counted).
+    fn bytes(&self) -> u64 {
+        self.0.key.0 as u64 * self.0.key.1 as u64 * 16
     }
 }
 
-impl Drop for PooledTexture {
+/// Operand texture copies of live buffer ranges, served again to later reads of the same
+/// range until the buffer is written (a dispatch binding it read-write, an upload, a clear or
+/// a copy into it: `Gpu::wrote`) or goes back to the pool: a step reads most tensors more
+/// than once (qkv by the scores and by P V, a weight in the forward and the backward, an
+/// activation by its consumer and by a weight gradient), and on lavapipe every copy is a
+/// memcpy on the queue's one thread while the other core waits. Over `budget` texture bytes
+/// the cache starts over.
+pub(crate) struct CopyCache {
+    by_buffer: HashMap<wgpu::Buffer, Vec<(u64, usize, PooledTexture)>>,
+    bytes: u64,
+    pub(crate) budget: u64,
+}
+
+/// Texture bytes the copy cache holds at most by default (`NTR_COPY_CACHE_MB`; 0 is off).
+pub const DEFAULT_COPY_CACHE_BYTES: u64 = 768 << 20;
+
+impl CopyCache {
+    pub(crate) fn new(budget: u64) -> CopyCache {
+        CopyCache {
+            by_buffer: HashMap::new(),
+            bytes: 0,
+            budget,
+        }
+    }
+
+    fn get(&self, buffer: &wgpu::Buffer, offset: u64, floats: usize) -> Option<PooledTexture> {
+        let copies = self.by_buffer.get(buffer)?;
+        let hit = copies.iter().find(|c| c.0 == offset && c.1 == floats);
+        hit.map(|c| c.2.clone())
+    }
+
+    /// Keep `tex` as the copy of that range; what the cache let go of comes back, to be
+    /// dropped outside its lock (a texture's drop takes the pool's).
+    fn insert(
+        &mut self,
+        buffer: &wgpu::Buffer,
+        offset: u64,
+        floats: usize,
+        tex: &PooledTexture,
+    ) -> Vec<PooledTexture> {
+        let mut out = Vec::new();
+        if tex.bytes() > self.budget {
+            return out;
+        }
+        if self.bytes + tex.bytes() > self.budget {
+            out = self.clear();
+        }
+        self.bytes += tex.bytes();
+        let copies = self.by_buffer.entry(buffer.clone()).or_default();
+        copies.push((offset, floats, tex.clone()));
+        out
+    }
+
+    /// Forget every copy of `buffer` (it was written).
+    fn forget(&mut self, buffer: &wgpu::Buffer) -> Vec<PooledTexture> {
+        let gone: Vec<PooledTexture> = self
+            .by_buffer
+            .remove(buffer)
+            .into_iter()
+            .flatten()
+            .map(|c| c.2)
+            .collect();
+        self.bytes -= gone.iter().map(PooledTexture::bytes).sum::<u64>();
+        gone
+    }
+
+    pub(crate) fn clear(&mut self) -> Vec<PooledTexture> {
+        self.bytes = 0;
+        self.by_buffer
+            .drain()
+            .flat_map(|(_, c)| c)
+            .map(|c| c.2)
+            .collect()
+    }
+}
+
+impl Drop for TextureInner {
     fn drop(&mut self) {
         if let Some(t) = self.tex.take() {
             let gpu = super::gpu();
@@ -330,6 +417,48 @@ impl super::Gpu {
             floats.is_multiple_of(4) && floats > 0,
             "buffer_to_texture: {floats} floats"
         );
+        let cached = self
+            .copies
+            .lock()
+            .unwrap()
+            .get(src.buffer, src.offset, floats);
+        if let Some(tex) = cached {
+            self.count_texture_copy(4 * floats as u64, true);
+            return tex;
+        }
+        let tex = self.copy_to_texture(src, floats);
+        let evicted = {
+            let mut c = self.copies.lock().unwrap();
+            c.insert(src.buffer, src.offset, floats, &tex)
+        };
+        drop(evicted);
+        tex
+    }
+
+    /// `buffer` was (or is about to be, in recorded order) written: later reads copy it
+    /// anew. Every command that writes a storage buffer calls this.
+    pub(crate) fn wrote(&self, buffer: &wgpu::Buffer) {
+        let gone = self.copies.lock().unwrap().forget(buffer);
+        drop(gone);
+    }
+
+    /// Drop every cached operand copy (`NTR_COPY_CACHE_MB` changes, tests).
+    pub fn clear_copy_cache(&self) {
+        let gone = self.copies.lock().unwrap().clear();
+        drop(gone);
+    }
+
+    /// Cache operand texture copies in at most `bytes` of textures (0: copy every time).
+    pub fn set_copy_cache_bytes(&self, bytes: u64) {
+        let gone = {
+            let mut c = self.copies.lock().unwrap();
+            c.budget = bytes;
+            c.clear()
+        };
+        drop(gone);
+    }
+
+    fn copy_to_texture(&self, src: super::BufSlice, floats: usize) -> PooledTexture {
         let texels = (floats / 4) as u32;
         let w = FLAT_TEXELS;
         // Power-of-two heights: llvmpipe compiles a shader variant per bound texture's
@@ -361,7 +490,7 @@ impl super::Gpu {
             let v = t.create_view(&Default::default());
             (t, v)
         });
-        self.count_texture_copy(4 * floats as u64);
+        self.count_texture_copy(4 * floats as u64, false);
         // whole rows, then the partial last row (the buffer may end inside it)
         let (full, tail) = (texels / w, texels % w);
         self.record(|enc| {
@@ -395,9 +524,9 @@ impl super::Gpu {
                 copy(full, tail, 1);
             }
         });
-        PooledTexture {
+        PooledTexture(std::sync::Arc::new(TextureInner {
             tex: Some((tex, view)),
             key,
-        }
+        }))
     }
 }

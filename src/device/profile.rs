@@ -269,6 +269,9 @@ pub struct DispatchStats {
     /// run between the kernels, in the step's gaps.
     pub texture_copies: u64,
     pub texture_copy_bytes: u64,
+    /// Operand reads served by the copy cache instead (no copy), and their bytes.
+    pub texture_copy_hits: u64,
+    pub texture_copy_hit_bytes: u64,
 }
 
 impl DispatchStats {
@@ -285,6 +288,8 @@ impl DispatchStats {
             record_s: self.record_s - earlier.record_s,
             texture_copies: self.texture_copies - earlier.texture_copies,
             texture_copy_bytes: self.texture_copy_bytes - earlier.texture_copy_bytes,
+            texture_copy_hits: self.texture_copy_hits - earlier.texture_copy_hits,
+            texture_copy_hit_bytes: self.texture_copy_hit_bytes - earlier.texture_copy_hit_bytes,
         }
     }
 }

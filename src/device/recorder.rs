@@ -30,6 +30,9 @@ pub(crate) struct Recorder {
     /// Operand texture copies recorded (`Gpu::buffer_to_texture`) and their bytes.
     pub(crate) texture_copies: u64,
     pub(crate) texture_copy_bytes: u64,
+    /// Operand reads served by the copy cache (`pool::CopyCache`) and their bytes.
+    pub(crate) texture_copy_hits: u64,
+    pub(crate) texture_copy_hit_bytes: u64,
     /// Host time inside `dispatch_resources`, submits it triggers aside.
     record_s: f64,
     /// Host time spent finishing and submitting encoders, and blocked on the GPU.
@@ -80,6 +83,8 @@ impl Recorder {
             passes: 0,
             texture_copies: 0,
             texture_copy_bytes: 0,
+            texture_copy_hits: 0,
+            texture_copy_hit_bytes: 0,
             record_s: 0.0,
             profile: None,
             spans: None,
@@ -335,6 +340,13 @@ impl Gpu {
         if groups.contains(&0) {
             return;
         }
+        // the copies of what this dispatch writes go stale (its inputs' copies were made
+        // already, before this call)
+        for (r, a) in buffers.iter().zip(k.bindings) {
+            if let (Resource::Buffer(b), Access::ReadWrite) = (r, a) {
+                self.wrote(b.buffer);
+            }
+        }
         let started = std::time::Instant::now();
         let p = self.pipeline(k, defines);
         let mut rec = self.rec.lock().unwrap();
@@ -423,18 +435,28 @@ impl Gpu {
         }
     }
 
-    /// Record an arbitrary command (buffer copy, clear, timestamp pass) in order with dispatches.
+    /// Record an arbitrary command (buffer copy, clear, timestamp pass) in order with
+    /// dispatches; one that writes a storage buffer calls `Gpu::wrote` on it first.
     pub fn record(&self, f: impl FnOnce(&mut wgpu::CommandEncoder)) {
         let mut rec = self.rec.lock().unwrap();
         f(rec.encoder(&self.device));
         rec.pending += 1;
     }
 
-    /// Count an operand texture copy of `bytes` (`buffer_to_texture`).
-    pub(crate) fn count_texture_copy(&self, bytes: u64) {
+    /// Count an operand texture copy of `bytes` (`buffer_to_texture`), or a read served by
+    /// the copy cache (`hit`).
+    pub(crate) fn count_texture_copy(&self, bytes: u64, hit: bool) {
         let mut rec = self.rec.lock().unwrap();
-        rec.texture_copies += 1;
-        rec.texture_copy_bytes += bytes;
+        match hit {
+            true => {
+                rec.texture_copy_hits += 1;
+                rec.texture_copy_hit_bytes += bytes;
+            }
+            false => {
+                rec.texture_copies += 1;
+                rec.texture_copy_bytes += bytes;
+            }
+        }
     }
 
     /// Submit everything recorded so far.
@@ -476,6 +498,7 @@ impl Gpu {
         if rec.encoder.is_some() {
             rec.submit(&self.device, &self.queue);
         }
+        self.wrote(buffer);
         let _api = self.api.hold();
         self.queue.write_buffer(buffer, offset, data);
     }
@@ -537,17 +560,13 @@ impl Gpu {
 
     /// What recording cost since start, process-wide (take two and `since`).
     pub fn dispatch_stats(&self) -> DispatchStats {
-        let (dispatches, submits, passes, record_s, texture_copies, texture_copy_bytes) = {
-            let r = self.rec.lock().unwrap();
-            (
-                r.dispatches,
-                r.submits,
-                r.passes,
-                r.record_s,
-                r.texture_copies,
-                r.texture_copy_bytes,
-            )
-        };
+        let r = self.rec.lock().unwrap();
+        let (dispatches, submits, passes, record_s) =
+            (r.dispatches, r.submits, r.passes, r.record_s);
+        let (texture_copies, texture_copy_bytes) = (r.texture_copies, r.texture_copy_bytes);
+        let (texture_copy_hits, texture_copy_hit_bytes) =
+            (r.texture_copy_hits, r.texture_copy_hit_bytes);
+        drop(r);
         let (bind_groups, bind_group_hits, cached_bind_groups) = {
             let c = self.bind_groups.lock().unwrap();
             (c.created, c.hits, c.len() as u64)
@@ -563,6 +582,8 @@ impl Gpu {
             record_s,
             texture_copies,
             texture_copy_bytes,
+            texture_copy_hits,
+            texture_copy_hit_bytes,
         }
     }
 
