@@ -22,6 +22,18 @@ struct Case {
     bytes: bool,
 }
 
+impl Case {
+    /// A compute-bound case: `flops` per iteration, reported as GFLOP/s.
+    fn flops(name: &str, shape: String, flops: f64) -> Case {
+        Case {
+            name: name.into(),
+            shape,
+            work: flops,
+            bytes: false,
+        }
+    }
+}
+
 struct Bench {
     filter: Option<String>,
     timer: GpuTimer,
@@ -176,24 +188,23 @@ fn bench_matmul(b: &mut Bench) {
     let resid = rand_tensor(&[rows, d], 14);
     let dy = rand_tensor(&[rows, d], 15);
     let u = rand_tensor(&[rows, hidden], 16);
+    let flops = 2.0 * (rows * hidden * d) as f64;
     b.run(
-        Case {
-            name: "matmul small fc2 + LayerScale + residual".into(),
-            shape: format!("{rows}x{hidden}x{d}"),
-            work: 2.0 * (rows * hidden * d) as f64,
-            bytes: false,
-        },
+        Case::flops(
+            "matmul small fc2 + LayerScale + residual",
+            format!("{rows}x{hidden}x{d}"),
+            flops,
+        ),
         || {
             linear::linear_scale_residual(&h, &w2, None, &gamma, &resid).unwrap();
         },
     );
     b.run(
-        Case {
-            name: "matmul small fc2 dX (LayerScale, GELU')".into(),
-            shape: format!("{rows}x{d}x{hidden}"),
-            work: 2.0 * (rows * hidden * d) as f64,
-            bytes: false,
-        },
+        Case::flops(
+            "matmul small fc2 dX (LayerScale, GELU')",
+            format!("{rows}x{d}x{hidden}"),
+            flops,
+        ),
         || {
             linear::linear_input_grad(&dy, &w2, Some(&gamma), Some(&u)).unwrap();
         },

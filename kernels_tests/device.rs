@@ -410,20 +410,13 @@ fn copy_cache_sees_every_write() {
 /// it and with a copy at every read, and with it most reads come from the cache.
 #[test]
 fn copy_cache_changes_no_training_bit() {
-    use ntr::model::{Arm, Config, Model, TrainConfig};
+    use ntr::model::Model;
     let _guard = counters();
     let g = gpu();
     if !g.tuning.textures {
         return;
     }
-    let cfg = Config {
-        model: common::tiny_model(&["front", "back"], 3),
-        train: TrainConfig {
-            arm: Arm::EmaSemantic,
-            batch_size: 2,
-            ..TrainConfig::default()
-        },
-    };
+    let cfg = ntr_training_config();
     let run = |bytes: u64| {
         g.set_copy_cache_bytes(bytes);
         let model = Model::new(&cfg.model, cfg.train.arm, 0).unwrap();
@@ -452,13 +445,31 @@ fn copy_cache_changes_no_training_bit() {
         stats.texture_copy_hits * 4 > stats.texture_copies,
         "few reads from the cache: {stats:?}"
     );
-    assert_eq!(cached.len(), plain.len());
-    let differ = cached.iter().zip(&plain).filter(|(a, b)| a != b).count();
+    assert_same_bits("the copy cache", &cached, &plain);
+}
+
+/// A tiny two-view model on the NTR arm (teacher, semantic masks, EMA) at batch 2.
+fn ntr_training_config() -> ntr::model::Config {
+    use ntr::model::{Arm, Config, TrainConfig};
+    Config {
+        model: common::tiny_model(&["front", "back"], 3),
+        train: TrainConfig {
+            arm: Arm::EmaSemantic,
+            batch_size: 2,
+            ..TrainConfig::default()
+        },
+    }
+}
+
+/// `got` and `want` hold the same values bit for bit (`what` made the difference).
+fn assert_same_bits(what: &str, got: &[u32], want: &[u32]) {
+    assert_eq!(got.len(), want.len(), "{what}: value counts");
+    let differ = got.iter().zip(want).filter(|(a, b)| a != b).count();
     assert_eq!(
         differ,
         0,
-        "{differ} of {} values differ with the copy cache",
-        plain.len()
+        "{differ} of {} values differ with {what}",
+        want.len()
     );
 }
 
@@ -468,17 +479,10 @@ fn copy_cache_changes_no_training_bit() {
 /// Freeing idle buffers evicts the groups that bind them.
 #[test]
 fn repeated_training_step_reuses_bind_groups_bit_for_bit() {
-    use ntr::model::{Arm, Config, Model, TrainConfig};
+    use ntr::model::Model;
     let _guard = counters();
     let g = gpu();
-    let cfg = Config {
-        model: common::tiny_model(&["front", "back"], 3),
-        train: TrainConfig {
-            arm: Arm::EmaSemantic,
-            batch_size: 2,
-            ..TrainConfig::default()
-        },
-    };
+    let cfg = ntr_training_config();
     let hb = ntr::model::data::synthetic_batch(&cfg.model, 2, 1);
     // per step: what recording it cost; then every loss term, the gradient norm and the
     // parameters after the steps, as bits
@@ -520,14 +524,7 @@ fn repeated_training_step_reuses_bind_groups_bit_for_bit() {
         // dispatches share passes (on textures every kernel's operand copy still splits one)
         assert!(s.passes < s.dispatches, "step {i}: {s:?}");
     }
-    assert_eq!(cached.len(), plain.len());
-    let differ = cached.iter().zip(&plain).filter(|(a, b)| a != b).count();
-    assert_eq!(
-        differ,
-        0,
-        "{differ} of {} values differ with the cache",
-        plain.len()
-    );
+    assert_same_bits("the bind group cache", &cached, &plain);
     // freeing the idle buffers drops the groups that bind them (the cache keeps no
     // freed buffer alive)
     let held = g.dispatch_stats().cached_bind_groups;
