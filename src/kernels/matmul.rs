@@ -378,9 +378,6 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
     if m == 0 || n == 0 || p.batch * p.heads == 0 {
         return Ok(true);
     }
-    if let Some(parts) = split_k(p, m, n, k) {
-        return split_k_product(p, m, n, k, parts);
-    }
     // vec4 loads and stores need the contiguous axis of each operand and of C, and every
     // stride and offset, in multiples of four.
     // (a padded operand's contiguous axis counts as its rounded span, see `View::pad`)
@@ -581,90 +578,6 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
             ),
         }
     }
-    Ok(true)
-}
-
-/// Most K-slices of a split-K product, and the fewest K rows in one.
-const SPLIT_K_MAX: usize = 16;
-const SPLIT_K_ROWS: usize = 256;
-
-/// Into how many K-slices to split a product whose tiles fill at most one one-row
-/// workgroup (a LoRA weight gradient: 16 x 128 outputs over 4352 rows, 8 tiles), each slice a block of one batched product into a partial sum: a plain, whole,
-/// unbatched product of long K only, with a slice count that divides K into multiples of 4.
-fn split_k(p: &Product, m: usize, n: usize, k: usize) -> Option<usize> {
-    let g = gpu();
-    let plain = p.batch == 1
-        && p.heads == 1
-        && p.bias.is_none()
-        && p.a_tex.is_none()
-        && p.b_tex.is_none()
-        && p.fused.kscale.is_none()
-        && matches!(p.fused.epi, Epi::None)
-        && p.cv.offset == 0
-        && p.cv.ld == n
-        && m * n == p.c.numel()
-        && !g.tuning.mm_tiled;
-    if !plain || k < 2 * SPLIT_K_ROWS {
-        return None;
-    }
-    // only a product of one workgroup row (a 128 x 128 one, 32 tiles, ran faster on four
-    // one-row workgroups than split in two)
-    let (tm, tn) = g.tuning.mm_tile;
-    let tiles = m.div_ceil(tm as usize) * n.div_ceil(tn as usize);
-    let row = g.tuning.mm_workgroup.0 as usize;
-    if tiles > row {
-        return None;
-    }
-    let lanes = row * MIN_WORKGROUPS;
-    let want = lanes.div_ceil(tiles).min(SPLIT_K_MAX).min(k / SPLIT_K_ROWS);
-    (2..=want).rev().find(|s| k.is_multiple_of(4 * s))
-}
-
-/// C (+)= op(A) op(B) as `parts` K-slices, one block each of a batched product into a
-/// [parts, M, N] partial sum, then the column sum of that (`bias_backward`'s kernel) into
-/// C: the slices run in parallel where the whole product was one or two workgroups.
-fn split_k_product(p: &Product, m: usize, n: usize, k: usize, parts: usize) -> Result<bool> {
-    let kc = k / parts;
-    // a slice of op(A) / op(B): kc rows of a K-major operand, kc columns of the others
-    let slice = |v: View, k_major: bool| match k_major {
-        true => View {
-            rows: kc,
-            batch_stride: kc * v.ld,
-            ..v
-        },
-        false => View {
-            cols: kc,
-            batch_stride: kc,
-            ..v
-        },
-    };
-    let partial = Tensor::empty(&[parts, m, n])?;
-    let done = product(&Product {
-        av: slice(p.av, p.trans_a),
-        bv: slice(p.bv, !p.trans_b),
-        c: &partial,
-        cv: View {
-            rows: m,
-            cols: n,
-            ld: n,
-            batch_stride: m * n,
-            head_stride: 0,
-            offset: 0,
-            pad: false,
-        },
-        batch: parts,
-        accumulate: false,
-        ..*p
-    })?;
-    debug_assert!(done, "a plain product always records");
-    let c = p.c.view(0, &[m * n])?;
-    super::launch(
-        &BIAS_BWD,
-        &layout_defines(&gpu().tuning, false, false),
-        &Params::new().u(parts).u(m * n).u(p.accumulate as usize),
-        &[&partial.view(0, &[parts, m * n])?, &c],
-        [((m * n) as u32).div_ceil(64), 1, 1],
-    );
     Ok(true)
 }
 
