@@ -326,7 +326,7 @@ impl PooledTexture {
 pub(crate) struct CopyCache {
     by_buffer: HashMap<wgpu::Buffer, Vec<(u64, usize, PooledTexture)>>,
     bytes: u64,
-    pub(crate) budget: u64,
+    budget: u64,
 }
 
 /// Texture bytes the copy cache holds at most by default (`NTR_COPY_CACHE_MB`; 0 is off).
@@ -382,7 +382,7 @@ impl CopyCache {
         gone
     }
 
-    pub(crate) fn clear(&mut self) -> Vec<PooledTexture> {
+    fn clear(&mut self) -> Vec<PooledTexture> {
         self.bytes = 0;
         self.by_buffer
             .drain()
@@ -442,13 +442,8 @@ impl super::Gpu {
         drop(gone);
     }
 
-    /// Drop every cached operand copy (`NTR_COPY_CACHE_MB` changes, tests).
-    pub fn clear_copy_cache(&self) {
-        let gone = self.copies.lock().unwrap().clear();
-        drop(gone);
-    }
-
-    /// Cache operand texture copies in at most `bytes` of textures (0: copy every time).
+    /// Cache operand texture copies in at most `bytes` of textures (0: copy every time);
+    /// drops the copies held now.
     pub fn set_copy_cache_bytes(&self, bytes: u64) {
         let gone = {
             let mut c = self.copies.lock().unwrap();
