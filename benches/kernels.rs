@@ -341,6 +341,39 @@ fn bench_block(b: &mut Bench) {
     );
 }
 
+/// The `small` preset's block (D 128, 2 heads, MLP 512) on the main job's batch: 32 camera
+/// sequences of 136 tokens, frozen base weights with LoRA, input gradient needed. With
+/// NTR_PROFILE=1 its products can be set beside the standalone `matmul small` cases.
+fn bench_small_block(b: &mut Bench) {
+    let mc = ntr::model::Config::load("small")
+        .expect("small preset")
+        .model;
+    let cfg = ntr::model::encoder::vit_config(&mc);
+    let block = Block::new("blocks.0", &cfg, &ntr::rng::Rng::new(3));
+    let (n, t, d) = (32, 136, cfg.dim);
+    let x = Param::new("x", rand_tensor(&[n, t, d], 12), true);
+    let rows = n * t;
+    let fwd =
+        2.0 * (rows * d * (3 * d + d + 2 * cfg.mlp_hidden)) as f64 + 4.0 * (n * t * t * d) as f64;
+    let shape = format!("{n}x{t} tok, D {d}");
+    b.run(
+        Case::flops("small block forward", shape.clone(), fwd),
+        || {
+            let g = Graph::new();
+            block.forward(&g, &g.param(&x), None).unwrap();
+        },
+    );
+    let work = 2.0 * fwd + 1.5 * 4.0 * (n * t * t * d) as f64;
+    b.run(
+        Case::flops("small block forward+backward", shape, work),
+        || {
+            let g = Graph::new();
+            let y = block.forward(&g, &g.param(&x), None).unwrap();
+            g.backward(&mean_loss(&g, &y, d)).unwrap();
+        },
+    );
+}
+
 /// mean(y) for a [.., d] value, through products with constant matrices, 4 wide so that the
 /// big ones take the vec4 matmul: cheap next to a block.
 fn mean_loss(g: &Graph, y: &ntr::autodiff::Var, d: usize) -> ntr::autodiff::Var {
@@ -531,6 +564,7 @@ fn main() {
     // The block first, so its first iteration is the cold start (shader compilation; Mesa
     // caches compiled shaders on disk, set MESA_SHADER_CACHE_DISABLE=true for a true cold run).
     bench_block(&mut b);
+    bench_small_block(&mut b);
     bench_attention(&mut b);
     bench_matmul(&mut b);
     bench_layernorm(&mut b);

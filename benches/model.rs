@@ -209,6 +209,7 @@ fn main() {
             "first_step_bind_groups_created": first_counts.bind_groups,
             "texture_copies": step_counts.texture_copies, "texture_copy_bytes": step_counts.texture_copy_bytes,
             "texture_copy_hits": step_counts.texture_copy_hits, "texture_copy_hit_bytes": step_counts.texture_copy_hit_bytes,
+            "texture_aliases": step_counts.texture_aliases, "texture_alias_bytes": step_counts.texture_alias_bytes,
             "top_kernels": top, "families": families,
             "phases_ms": phases.iter().map(|(k, v)| (k.to_string(), *v)).collect::<std::collections::BTreeMap<_, _>>(),
         });
@@ -229,7 +230,7 @@ fn main() {
             g.pipeline_cache_file().map_or("off".to_string(), |(p, n)| format!("{}, {n} bytes read", p.display()))
         );
         println!(
-            "{:<18} per step: {} dispatches in {} passes, {} bind groups and {} pipelines created, {:.1} ms recording them (first step: {} bind groups; {} cached); {} operand texture copies, {:.0} MB ({} more reads, {:.0} MB, from the copy cache)",
+            "{:<18} per step: {} dispatches in {} passes, {} bind groups and {} pipelines created, {:.1} ms recording them (first step: {} bind groups; {} cached); {} operand texture copies, {:.0} MB ({} more reads, {:.0} MB, from the copy cache; {} reads, {:.0} MB, through aliases)",
             "",
             step_counts.dispatches,
             step_counts.passes,
@@ -241,7 +242,9 @@ fn main() {
             step_counts.texture_copies,
             step_counts.texture_copy_bytes as f64 / 1e6,
             step_counts.texture_copy_hits,
-            step_counts.texture_copy_hit_bytes as f64 / 1e6
+            step_counts.texture_copy_hit_bytes as f64 / 1e6,
+            step_counts.texture_aliases,
+            step_counts.texture_alias_bytes as f64 / 1e6
         );
         writeln!(out, "{line}").expect("model.jsonl");
     }

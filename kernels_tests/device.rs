@@ -448,6 +448,82 @@ fn copy_cache_changes_no_training_bit() {
     assert_same_bits("the copy cache", &cached, &plain);
 }
 
+/// Operand textures as aliases of their buffers' memory (no copies) change no number: three
+/// NTR training steps give the same bits as with a copy at every read (in-place kernels,
+/// the scores' softmax and AdamW among them, read a copy of what they overwrite), and most
+/// reads go through aliases.
+#[test]
+fn alias_textures_change_no_training_bit() {
+    use ntr::model::Model;
+    let _guard = counters();
+    let g = gpu();
+    if !g.set_alias_textures(true) {
+        return;
+    }
+    let cfg = ntr_training_config();
+    let run = |alias: bool| {
+        g.set_alias_textures(alias);
+        g.set_copy_cache_bytes(0);
+        let model = Model::new(&cfg.model, cfg.train.arm, 0).unwrap();
+        let mut opt =
+            ntr::train::optimizer::Optimizer::new(&cfg.train, &model.trainable()).unwrap();
+        let before = g.dispatch_stats();
+        let mut bits = Vec::new();
+        for step in 0..3 {
+            let hb = ntr::model::data::synthetic_batch(&cfg.model, 2, step as u64 + 1);
+            let out = ntr::train::run::train_step(&cfg, &model, &mut opt, &hb, step, 1e-3).unwrap();
+            for (_, t) in &out.terms {
+                bits.extend(t.to_vec().iter().map(|v| v.to_bits()));
+            }
+            bits.push(out.grad_norm.item().to_bits());
+        }
+        for p in model.params() {
+            bits.extend(p.value.to_vec().iter().map(|v| v.to_bits()));
+        }
+        (g.dispatch_stats().since(&before), bits)
+    };
+    let (copy_stats, copied) = run(false);
+    let (stats, aliased) = run(true);
+    g.set_copy_cache_bytes(g.tuning.copy_cache_bytes);
+    assert_eq!(copy_stats.texture_aliases, 0, "{copy_stats:?}");
+    assert!(
+        stats.texture_aliases > 4 * stats.texture_copies,
+        "few reads through aliases: {stats:?}"
+    );
+    assert_same_bits("aliased operand textures", &aliased, &copied);
+}
+
+/// A kernel that writes a range it also reads through an alias reads a copy taken before
+/// it: `acc += x` with acc the view 64 floats after x in one buffer gives the sequential
+/// result (x's old values), as with copies, not a cascade of updated values.
+#[test]
+fn alias_of_a_written_range_reads_the_old_values() {
+    let _guard = counters();
+    let g = gpu();
+    if !g.set_alias_textures(true) {
+        return;
+    }
+    let shift = (g.view_align() / 4).max(64) as usize;
+    let n = 4096;
+    let init: Vec<f32> = (0..n + shift).map(|i| (i % 7) as f32).collect();
+    let t = Tensor::from_slice(&init, &[n + shift]).unwrap();
+    let x = t.view(0, &[n]).unwrap();
+    let acc = t.view(shift, &[n]).unwrap();
+    let before = g.dispatch_stats();
+    ntr::kernels::elementwise::axpy_inplace(&acc, 1.0, &x).unwrap();
+    let got = t.to_vec();
+    let stats = g.dispatch_stats().since(&before);
+    let want: Vec<f32> = (0..n + shift)
+        .map(|i| match i < shift {
+            true => init[i],
+            false => init[i] + init[i - shift],
+        })
+        .collect();
+    assert_eq!(stats.texture_copies, 1, "x read through a copy: {stats:?}");
+    let differ = got.iter().zip(&want).filter(|(a, b)| a != b).count();
+    assert_eq!(differ, 0, "{differ} of {} values differ", want.len());
+}
+
 /// A tiny two-view model on the NTR arm (teacher, semantic masks, EMA) at batch 2.
 fn ntr_training_config() -> ntr::model::Config {
     use ntr::model::{Arm, Config, TrainConfig};

@@ -7,6 +7,7 @@
 //! Consecutive dispatches share one compute pass (split only by copies, clears, readbacks
 //! and profiles' per-kernel timestamps) and reuse cached bind groups (`bindings`).
 mod adapter;
+mod alias;
 mod bindings;
 mod cache;
 mod kernel;
@@ -68,6 +69,10 @@ pub struct Tuning {
     /// Texture bytes of operand copies kept for later reads of the same unchanged range
     /// (`Gpu::buffer_to_texture`'s copy cache; 0: copy at every read). `NTR_COPY_CACHE_MB=N`.
     pub copy_cache_bytes: u64,
+    /// Operand textures as aliases of their buffers' memory instead of copies (Vulkan
+    /// only, where the driver lays linear images out as the flat copies: `device::alias`).
+    /// `NTR_ALIAS_TEXTURES=0|1`.
+    pub alias_textures: bool,
     /// Submit after this many recorded commands, so the GPU starts on a step's first
     /// kernels while the host still records the rest (0: only when a readback, an upload
     /// or the parameter arena forces it). `NTR_SUBMIT_EVERY=N`.
@@ -146,6 +151,9 @@ impl Tuning {
                 ))
             })?;
         }
+        if let Some(v) = var("NTR_ALIAS_TEXTURES") {
+            t.alias_textures = v != "0";
+        }
         if let Some(v) = var("NTR_COPY_CACHE_MB") {
             let mb: u64 = v.trim().parse().map_err(|_| {
                 Error::Config(format!(
@@ -221,6 +229,7 @@ impl Tuning {
             ln_workgroup: false,
             bias_two_pass: false,
             copy_cache_bytes: pool::DEFAULT_COPY_CACHE_BYTES,
+            alias_textures: true,
             submit_every: SUBMIT_EVERY,
         }
     }
@@ -245,6 +254,7 @@ impl Tuning {
             ln_workgroup: true,
             bias_two_pass: true,
             copy_cache_bytes: 0,
+            alias_textures: false,
             submit_every: SUBMIT_EVERY,
         }
     }
@@ -269,6 +279,8 @@ pub struct Gpu {
     rec: Mutex<recorder::Recorder>,
     /// Bind groups by what they bind (taken after `rec` when both are held).
     bind_groups: Mutex<bindings::BindGroupCache>,
+    /// Aliases of pool buffers as textures, where the adapter allows (`alias::Aliaser`).
+    aliaser: Option<alias::Aliaser>,
     /// Operand texture copies still current (see `pool::CopyCache`; taken alone).
     copies: Mutex<pool::CopyCache>,
     /// Mappable readback buffers by size (see `Gpu::read`).
@@ -407,7 +419,12 @@ impl Gpu {
             mapped_at_creation: false,
         });
         let copies = Mutex::new(pool::CopyCache::new(tuning.copy_cache_bytes));
+        let aliaser = (tuning.textures && tuning.alias_textures)
+            .then(|| alias::Aliaser::probe(&device, &limits))
+            .flatten();
+        tuning.alias_textures = aliaser.is_some();
         Ok(Gpu {
+            aliaser,
             dummy,
             tuning,
             device,

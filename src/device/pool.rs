@@ -183,6 +183,13 @@ impl super::Gpu {
             }
         }
         let create = || {
+            let aliased = self
+                .aliaser
+                .as_ref()
+                .and_then(|a| a.create_buffer(&self.device, bytes, STORAGE_USAGE));
+            if let Some(b) = aliased {
+                return Ok(b);
+            }
             let _api = self.api.hold();
             let scope = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
             let b = self.device.create_buffer(&wgpu::BufferDescriptor {
@@ -257,9 +264,13 @@ impl super::Gpu {
             (p.trim_to(0), std::mem::take(&mut p.textures))
         };
         let bytes = buffers.iter().map(|b| b.size()).sum();
-        let views: Vec<&wgpu::TextureView> = textures.values().flat_map(|t| t.values()).collect();
+        let aliases = self.forget_aliases(&buffers);
+        let mut views: Vec<&wgpu::TextureView> =
+            textures.values().flat_map(|t| t.values()).collect();
+        views.extend(aliases.iter().map(PooledTexture::view));
         self.bind_groups.lock().unwrap().evict(&buffers, &views);
         let _api = self.api.hold();
+        drop(aliases);
         drop(textures);
         drop(buffers);
         bytes
@@ -269,10 +280,20 @@ impl super::Gpu {
     /// after the cached bind groups that would keep them alive.
     fn release(&self, buffers: Vec<wgpu::Buffer>) {
         if !buffers.is_empty() {
-            self.bind_groups.lock().unwrap().evict(&buffers, &[]);
+            let aliases = self.forget_aliases(&buffers);
+            let views: Vec<&wgpu::TextureView> = aliases.iter().map(PooledTexture::view).collect();
+            self.bind_groups.lock().unwrap().evict(&buffers, &views);
             let _api = self.api.hold();
+            drop(aliases);
             drop(buffers);
         }
+    }
+
+    /// The alias textures of `buffers` (about to be freed), taken out of the aliaser.
+    fn forget_aliases(&self, buffers: &[wgpu::Buffer]) -> Vec<PooledTexture> {
+        self.aliaser
+            .as_ref()
+            .map_or_else(Vec::new, |a| a.forget(buffers))
     }
 
     /// Most idle bytes the pool keeps; past it, dropping a tensor frees idle buffers (largest
@@ -303,11 +324,23 @@ pub struct PooledTexture(std::sync::Arc<TextureInner>);
 struct TextureInner {
     tex: Option<(wgpu::Texture, wgpu::TextureView)>,
     key: (u32, u32),
+    /// Back to the pool on drop (a copy's texture), or freed (an alias, `device::alias`).
+    pooled: bool,
 }
 
 impl PooledTexture {
     pub fn view(&self) -> &wgpu::TextureView {
         &self.0.tex.as_ref().expect("live until drop").1
+    }
+
+    /// A texture that is freed with its last clone instead of pooled.
+    pub(crate) fn unpooled(tex: wgpu::Texture, view: wgpu::TextureView) -> PooledTexture {
+        let key = (tex.width(), tex.height());
+        PooledTexture(std::sync::Arc::new(TextureInner {
+            tex: Some((tex, view)),
+            key,
+            pooled: false,
+        }))
     }
 
     /// Bytes of the texture (its power-of-two height counted).
@@ -394,7 +427,7 @@ impl CopyCache {
 
 impl Drop for TextureInner {
     fn drop(&mut self) {
-        if let Some(t) = self.tex.take() {
+        if let Some(t) = self.tex.take().filter(|_| self.pooled) {
             let gpu = super::gpu();
             gpu.pool
                 .lock()
@@ -417,6 +450,14 @@ impl super::Gpu {
             floats.is_multiple_of(4) && floats > 0,
             "buffer_to_texture: {floats} floats"
         );
+        let alias = self
+            .aliaser
+            .as_ref()
+            .and_then(|a| a.texture(&self.device, src.buffer, src.offset, floats));
+        if let Some(tex) = alias {
+            self.count_texture_alias(4 * floats as u64);
+            return tex;
+        }
         let cached = self
             .copies
             .lock()
@@ -442,6 +483,16 @@ impl super::Gpu {
         drop(gone);
     }
 
+    /// Read operands through aliases of their buffers (`device::alias`) or through copies;
+    /// false where the adapter has no aliases.
+    pub fn set_alias_textures(&self, on: bool) -> bool {
+        let Some(a) = &self.aliaser else {
+            return false;
+        };
+        a.enabled.store(on, std::sync::atomic::Ordering::Relaxed);
+        true
+    }
+
     /// Cache operand texture copies in at most `bytes` of textures (0: copy every time);
     /// drops the copies held now.
     pub fn set_copy_cache_bytes(&self, bytes: u64) {
@@ -453,7 +504,7 @@ impl super::Gpu {
         drop(gone);
     }
 
-    fn copy_to_texture(&self, src: super::BufSlice, floats: usize) -> PooledTexture {
+    pub(super) fn copy_to_texture(&self, src: super::BufSlice, floats: usize) -> PooledTexture {
         let texels = (floats / 4) as u32;
         let w = FLAT_TEXELS;
         // Power-of-two heights: llvmpipe compiles a shader variant per bound texture's
@@ -522,6 +573,7 @@ impl super::Gpu {
         PooledTexture(std::sync::Arc::new(TextureInner {
             tex: Some((tex, view)),
             key,
+            pooled: true,
         }))
     }
 }

@@ -272,6 +272,9 @@ pub struct DispatchStats {
     /// Operand reads served by the copy cache instead (no copy), and their bytes.
     pub texture_copy_hits: u64,
     pub texture_copy_hit_bytes: u64,
+    /// Operand reads through aliases of their buffers (`device::alias`: no copy), and bytes.
+    pub texture_aliases: u64,
+    pub texture_alias_bytes: u64,
 }
 
 impl DispatchStats {
@@ -290,6 +293,8 @@ impl DispatchStats {
             texture_copy_bytes: self.texture_copy_bytes - earlier.texture_copy_bytes,
             texture_copy_hits: self.texture_copy_hits - earlier.texture_copy_hits,
             texture_copy_hit_bytes: self.texture_copy_hit_bytes - earlier.texture_copy_hit_bytes,
+            texture_aliases: self.texture_aliases - earlier.texture_aliases,
+            texture_alias_bytes: self.texture_alias_bytes - earlier.texture_alias_bytes,
         }
     }
 }

@@ -33,6 +33,9 @@ pub(crate) struct Recorder {
     /// Operand reads served by the copy cache (`pool::CopyCache`) and their bytes.
     pub(crate) texture_copy_hits: u64,
     pub(crate) texture_copy_hit_bytes: u64,
+    /// Operand reads through an alias of the buffer (`device::alias`) and their bytes.
+    pub(crate) texture_aliases: u64,
+    pub(crate) texture_alias_bytes: u64,
     /// Host time inside `dispatch_resources`, submits it triggers aside.
     record_s: f64,
     /// Host time spent finishing and submitting encoders, and blocked on the GPU.
@@ -85,6 +88,8 @@ impl Recorder {
             texture_copy_bytes: 0,
             texture_copy_hits: 0,
             texture_copy_hit_bytes: 0,
+            texture_aliases: 0,
+            texture_alias_bytes: 0,
             record_s: 0.0,
             profile: None,
             spans: None,
@@ -340,6 +345,23 @@ impl Gpu {
         if groups.contains(&0) {
             return;
         }
+        // an input aliasing a range this dispatch writes is read from a copy instead
+        let copies = self.unalias(k, buffers);
+        let swapped: Vec<Resource>;
+        let buffers = match &copies {
+            Some(c) => {
+                swapped = buffers
+                    .iter()
+                    .enumerate()
+                    .map(|(i, r)| match c.iter().find(|(j, _)| *j == i) {
+                        Some((_, t)) => Resource::Texture(t.view()),
+                        None => *r,
+                    })
+                    .collect();
+                &swapped[..]
+            }
+            None => buffers,
+        };
         // the copies of what this dispatch writes go stale (its inputs' copies were made
         // already, before this call)
         for (r, a) in buffers.iter().zip(k.bindings) {
@@ -445,6 +467,44 @@ impl Gpu {
 
     /// Count an operand texture copy of `bytes` (`buffer_to_texture`), or a read served by
     /// the copy cache (`hit`).
+    /// Copies for the texture bindings of `k` that alias a range it also binds read-write
+    /// (binding index, copy): with a copy the kernel reads the values from before it ran.
+    fn unalias(
+        &self,
+        k: &'static Kernel,
+        res: &[Resource],
+    ) -> Option<Vec<(usize, super::pool::PooledTexture)>> {
+        let aliaser = self.aliaser.as_ref()?;
+        let mut out = Vec::new();
+        for (r, a) in res.iter().zip(k.bindings) {
+            let (Resource::Buffer(b), Access::ReadWrite) = (r, a) else {
+                continue;
+            };
+            for (off, len, tex) in aliaser.aliases_of(b.buffer) {
+                if off >= b.offset + b.size || b.offset >= off + len {
+                    continue;
+                }
+                for (i, r) in res.iter().enumerate() {
+                    if matches!(r, Resource::Texture(v) if *v == tex.view()) {
+                        let src = BufSlice {
+                            buffer: b.buffer,
+                            offset: off,
+                            size: len,
+                        };
+                        out.push((i, self.copy_to_texture(src, (len / 4) as usize)));
+                    }
+                }
+            }
+        }
+        (!out.is_empty()).then_some(out)
+    }
+
+    pub(crate) fn count_texture_alias(&self, bytes: u64) {
+        let mut rec = self.rec.lock().unwrap();
+        rec.texture_aliases += 1;
+        rec.texture_alias_bytes += bytes;
+    }
+
     pub(crate) fn count_texture_copy(&self, bytes: u64, hit: bool) {
         let mut rec = self.rec.lock().unwrap();
         match hit {
@@ -566,6 +626,7 @@ impl Gpu {
         let (texture_copies, texture_copy_bytes) = (r.texture_copies, r.texture_copy_bytes);
         let (texture_copy_hits, texture_copy_hit_bytes) =
             (r.texture_copy_hits, r.texture_copy_hit_bytes);
+        let (texture_aliases, texture_alias_bytes) = (r.texture_aliases, r.texture_alias_bytes);
         drop(r);
         let (bind_groups, bind_group_hits, cached_bind_groups) = {
             let c = self.bind_groups.lock().unwrap();
@@ -584,6 +645,8 @@ impl Gpu {
             texture_copy_bytes,
             texture_copy_hits,
             texture_copy_hit_bytes,
+            texture_aliases,
+            texture_alias_bytes,
         }
     }
 
