@@ -125,6 +125,64 @@ impl Bench {
     }
 }
 
+/// Cases timed against each other in one run: rounds that time each case in turn (k
+/// iterations, ~30 ms), so that a noisy machine's slow phases hit them all; prints each
+/// case's median and its median per-round ratio to the first case. Runs when the filter
+/// selects any of them.
+type Timed<'a> = (Case, Box<dyn FnMut() + 'a>);
+
+impl Bench {
+    fn compare(&mut self, mut cases: Vec<Timed>) {
+        if !cases.iter().any(|(c, _)| self.selected(&c.name)) {
+            return;
+        }
+        let g = gpu();
+        let mut ks = Vec::new();
+        for (_, f) in cases.iter_mut() {
+            f();
+            g.sync();
+            self.timer.mark(g);
+            f();
+            self.timer.mark(g);
+            let one = self.timer.intervals_ms(g)[0].max(1e-3);
+            ks.push(((30.0 / one).ceil() as usize).clamp(1, 50));
+        }
+        let rounds = 15;
+        let mut per: Vec<Vec<f64>> = vec![Vec::new(); cases.len()];
+        for _ in 0..rounds {
+            self.timer.mark(g);
+            for ((_, f), &k) in cases.iter_mut().zip(&ks) {
+                for _ in 0..k {
+                    f();
+                }
+                self.timer.mark(g);
+            }
+            for (i, t) in self.timer.intervals_ms(g).iter().enumerate() {
+                per[i].push(t / ks[i] as f64);
+            }
+        }
+        let med = |v: &[f64]| {
+            let mut v = v.to_vec();
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        println!("  side by side, {rounds} alternating rounds:");
+        for (i, (c, _)) in cases.iter().enumerate() {
+            let ratios: Vec<f64> = per[i].iter().zip(&per[0]).map(|(a, b)| a / b).collect();
+            let ms = med(&per[i]);
+            let unit = if c.bytes { "GB/s" } else { "GFLOP/s" };
+            println!(
+                "  {:<40} {:<18} {:>9.3} ms {:>8.2} {unit:<7} x{:.3} of the first",
+                c.name,
+                c.shape,
+                ms,
+                c.work / (ms * 1e-3) / 1e9,
+                med(&ratios)
+            );
+        }
+    }
+}
+
 fn rand_tensor(shape: &[usize], seed: u32) -> Tensor {
     let n: usize = shape.iter().product();
     let mut s = seed.wrapping_mul(2654435761).max(1);
@@ -209,6 +267,42 @@ fn bench_matmul(b: &mut Bench) {
             linear::linear_input_grad(&dy, &w2, Some(&gamma), Some(&u)).unwrap();
         },
     );
+    // the fc2 input gradient's parts against the forward product of its shape
+    let x = rand_tensor(&[rows, d], 17);
+    let w1 = rand_tensor(&[hidden, d], 18);
+    let shape = || format!("{rows}x{d}x{hidden}");
+    b.compare(vec![
+        (
+            Case::flops("fc1 forward (GELU, x W^T)", shape(), flops),
+            Box::new(|| {
+                linear::linear_gelu(&x, &w1, None, false).unwrap();
+            }),
+        ),
+        (
+            Case::flops("fc2 dX plain (dY W)", shape(), flops),
+            Box::new(|| {
+                linear::linear_input_grad(&dy, &w2, None, None).unwrap();
+            }),
+        ),
+        (
+            Case::flops("fc2 dX + LayerScale (k-scale)", shape(), flops),
+            Box::new(|| {
+                linear::linear_input_grad(&dy, &w2, Some(&gamma), None).unwrap();
+            }),
+        ),
+        (
+            Case::flops("fc2 dX + GELU'", shape(), flops),
+            Box::new(|| {
+                linear::linear_input_grad(&dy, &w2, None, Some(&u)).unwrap();
+            }),
+        ),
+        (
+            Case::flops("fc2 dX + LayerScale + GELU'", shape(), flops),
+            Box::new(|| {
+                linear::linear_input_grad(&dy, &w2, Some(&gamma), Some(&u)).unwrap();
+            }),
+        ),
+    ]);
     // Backward of x W^T: dW = dY^T X (A transposed), the layout of every weight gradient.
     let (m, k, n) = (1024, 384, 1536);
     let dy = rand_tensor(&[m, n], 3);

@@ -416,6 +416,8 @@ fn copy_cache_changes_no_training_bit() {
     if !g.tuning.textures {
         return;
     }
+    // the cache serves copies, which aliases (device::alias) make rare
+    let aliases = g.set_alias_textures(false);
     let cfg = ntr_training_config();
     let run = |bytes: u64| {
         g.set_copy_cache_bytes(bytes);
@@ -440,6 +442,7 @@ fn copy_cache_changes_no_training_bit() {
     };
     let (plain_stats, plain) = run(0);
     let (stats, cached) = run(g.tuning.copy_cache_bytes);
+    g.set_alias_textures(aliases);
     assert_eq!(plain_stats.texture_copy_hits, 0, "{plain_stats:?}");
     assert!(
         stats.texture_copy_hits * 4 > stats.texture_copies,

@@ -54,6 +54,10 @@ pub struct Kernel {
     pub source: &'static str,
     pub entry: &'static str,
     pub bindings: &'static [Access],
+    /// Every invocation reads the elements it writes before it writes them and reads no
+    /// element another writes: its texture inputs may alias its read-write bindings
+    /// (`device::alias`) with no copy. `kernel!(.., in_place)`.
+    pub in_place: bool,
 }
 
 /// Declare a kernel of a WGSL file under `shaders/`:
@@ -61,11 +65,18 @@ pub struct Kernel {
 #[macro_export]
 macro_rules! kernel {
     ($name:ident, $family:literal, $entry:literal, [$($acc:ident),*]) => {
+        $crate::kernel!(@make $name, $family, $entry, [$($acc),*], false);
+    };
+    ($name:ident, $family:literal, $entry:literal, [$($acc:ident),*], in_place) => {
+        $crate::kernel!(@make $name, $family, $entry, [$($acc),*], true);
+    };
+    (@make $name:ident, $family:literal, $entry:literal, [$($acc:ident),*], $in_place:expr) => {
         pub static $name: $crate::device::Kernel = $crate::device::Kernel {
             family: $family,
             source: include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/shaders/", $family, ".wgsl")),
             entry: $entry,
             bindings: &[$($crate::device::Access::$acc),*],
+            in_place: $in_place,
         };
     };
 }

@@ -474,7 +474,7 @@ impl Gpu {
         k: &'static Kernel,
         res: &[Resource],
     ) -> Option<Vec<(usize, super::pool::PooledTexture)>> {
-        let aliaser = self.aliaser.as_ref()?;
+        let aliaser = self.aliaser.as_ref().filter(|_| !k.in_place)?;
         let mut out = Vec::new();
         for (r, a) in res.iter().zip(k.bindings) {
             let (Resource::Buffer(b), Access::ReadWrite) = (r, a) else {

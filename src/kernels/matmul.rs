@@ -414,7 +414,10 @@ pub(crate) fn product(p: &Product) -> Result<bool> {
     // the scalar kernel (odd shapes: a planner head's 6 or 30 columns) keeps its tile in a
     // loop-indexed array, which llvmpipe compiles slowly for big tiles (~1 s at 32x16) and
     // which these small products do not need
-    let (tm, tn) = if vec4 { g.tuning.mm_tile } else { SCALAR_TILE };
+    let (tm, tn) = match vec4 {
+        true => register_tile(&g.tuning, m, n, p.batch * p.heads),
+        false => SCALAR_TILE,
+    };
     // the workgroup-tiled kernel where the tuning asks for it and its tiles fit; it reads
     // storage buffers, so not where the texture kernel applies
     let tiled = vec4
@@ -604,6 +607,18 @@ pub(crate) fn variants(t: &Tuning, out: &mut Vec<crate::device::Variant>) {
                         tile_defines(t, ta, tb, true, t.mm_tile, wg, form),
                     ));
                 }
+                // the small tile's products have few tiles: one-row workgroups
+                let small = small_tile(t);
+                if small != t.mm_tile && wg.1 == 1 {
+                    for form in Form::all() {
+                        for (k, tex) in [(&MM_VEC4, false), (&MM_TEX, true)] {
+                            out.push(Variant::new(
+                                k,
+                                tile_defines(t, ta, tb, tex, small, wg, form),
+                            ));
+                        }
+                    }
+                }
                 // the scalar kernel reads its form from the uniforms
                 out.push(Variant::new(
                     &MM_SCALAR,
@@ -660,6 +675,30 @@ fn register_workgroup(t: &Tuning, tiles: usize) -> (u32, u32) {
         true => (x, 1),
         false => (x, y),
     }
+}
+
+/// The register tile of products whose tuning tiles would leave lanes idle (LoRA's weight
+/// gradients, 128 x 16 outputs over K = 4352: four tiles of 32 x 16 for 16 lanes on two
+/// cores). Every tile sums each output over k in the same order, so the numbers are equal.
+const SMALL_TILE: (u32, u32) = (8, 8);
+
+/// Tiles a register-tiled product wants at least before it takes `SMALL_TILE`.
+const MIN_TILES: usize = 16;
+
+/// The tuning's register tile, or `SMALL_TILE` where that gives fewer than `MIN_TILES`
+/// tiles for an m x n product of `blocks` blocks and the small one gives more.
+fn register_tile(t: &Tuning, m: usize, n: usize, blocks: usize) -> (u32, u32) {
+    let count = |(tm, tn): (u32, u32)| m.div_ceil(tm as usize) * n.div_ceil(tn as usize) * blocks;
+    let small = small_tile(t);
+    match count(t.mm_tile) < MIN_TILES && count(small) > count(t.mm_tile) {
+        true => small,
+        false => t.mm_tile,
+    }
+}
+
+/// `SMALL_TILE`, no bigger than the tuning's tile.
+fn small_tile(t: &Tuning) -> (u32, u32) {
+    (SMALL_TILE.0.min(t.mm_tile.0), SMALL_TILE.1.min(t.mm_tile.1))
 }
 
 /// matmul_tiled's constants: the vec4 kernel's, with TILED = 1.

@@ -20,13 +20,15 @@ kernel!(
     ADAMW,
     "optim",
     "adamw_step",
-    [ReadWrite, Input, ReadWrite, ReadWrite, Read, Input, Input, Input]
+    [ReadWrite, Input, ReadWrite, ReadWrite, Read, Input, Input, Input],
+    in_place
 );
 kernel!(
     EMA,
     "optim",
     "ema_update",
-    [ReadWrite, Input, Read, Read, Read, Input]
+    [ReadWrite, Input, Read, Read, Read, Input],
+    in_place
 );
 kernel!(SCALE_BY, "optim", "scale_by_inplace", [ReadWrite, Read]);
 

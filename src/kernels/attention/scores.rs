@@ -24,14 +24,16 @@ kernel!(
     SOFTMAX_TEX,
     "attention_scores",
     "scores_softmax",
-    [Texture, Read, ReadWrite, Read, Read, Read, ReadWrite]
+    [Texture, Read, ReadWrite, Read, Read, Read, ReadWrite],
+    in_place
 );
 // The softmax with the key mask read from a texture copy too (MASK = 2).
 kernel!(
     SOFTMAX_TEX_MASK,
     "attention_scores",
     "scores_softmax",
-    [Texture, Read, ReadWrite, Read, Read, Texture, ReadWrite]
+    [Texture, Read, ReadWrite, Read, Read, Texture, ReadWrite],
+    in_place
 );
 kernel!(
     BACKWARD,
@@ -55,7 +57,8 @@ kernel!(
     BACKWARD_SAVED_TEX,
     "attention_scores",
     "scores_backward_saved",
-    [Texture, Texture, ReadWrite, ReadWrite, Read, Read, Read]
+    [Texture, Texture, ReadWrite, ReadWrite, Read, Read, Read],
+    in_place
 );
 
 /// Batch entries per chunk, or None when this path does not apply to `d` here: vec4 rows
