@@ -410,7 +410,6 @@ fn copy_cache_sees_every_write() {
 /// it and with a copy at every read, and with it most reads come from the cache.
 #[test]
 fn copy_cache_changes_no_training_bit() {
-    use ntr::model::Model;
     let _guard = counters();
     let g = gpu();
     if !g.tuning.textures {
@@ -418,27 +417,9 @@ fn copy_cache_changes_no_training_bit() {
     }
     // the cache serves copies, which aliases (device::alias) make rare
     let aliases = g.set_alias_textures(false);
-    let cfg = ntr_training_config();
     let run = |bytes: u64| {
         g.set_copy_cache_bytes(bytes);
-        let model = Model::new(&cfg.model, cfg.train.arm, 0).unwrap();
-        let mut opt =
-            ntr::train::optimizer::Optimizer::new(&cfg.train, &model.trainable()).unwrap();
-        let before = g.dispatch_stats();
-        let mut bits = Vec::new();
-        for step in 0..3 {
-            // a new batch each step: uploads into pooled buffers that held other tensors
-            let hb = ntr::model::data::synthetic_batch(&cfg.model, 2, step as u64 + 1);
-            let out = ntr::train::run::train_step(&cfg, &model, &mut opt, &hb, step, 1e-3).unwrap();
-            for (_, t) in &out.terms {
-                bits.extend(t.to_vec().iter().map(|v| v.to_bits()));
-            }
-            bits.push(out.grad_norm.item().to_bits());
-        }
-        for p in model.params() {
-            bits.extend(p.value.to_vec().iter().map(|v| v.to_bits()));
-        }
-        (g.dispatch_stats().since(&before), bits)
+        three_training_steps()
     };
     let (plain_stats, plain) = run(0);
     let (stats, cached) = run(g.tuning.copy_cache_bytes);
@@ -452,38 +433,20 @@ fn copy_cache_changes_no_training_bit() {
 }
 
 /// Operand textures as aliases of their buffers' memory (no copies) change no number: three
-/// NTR training steps give the same bits as with a copy at every read (in-place kernels,
-/// the scores' softmax and AdamW among them, read a copy of what they overwrite), and most
-/// reads go through aliases.
+/// NTR training steps give the same bits as with a copy at every read (the `in_place`
+/// kernels, the scores' softmax and AdamW among them, read what they overwrite through its
+/// alias), and most reads go through aliases.
 #[test]
 fn alias_textures_change_no_training_bit() {
-    use ntr::model::Model;
     let _guard = counters();
     let g = gpu();
     if !g.set_alias_textures(true) {
         return;
     }
-    let cfg = ntr_training_config();
     let run = |alias: bool| {
         g.set_alias_textures(alias);
         g.set_copy_cache_bytes(0);
-        let model = Model::new(&cfg.model, cfg.train.arm, 0).unwrap();
-        let mut opt =
-            ntr::train::optimizer::Optimizer::new(&cfg.train, &model.trainable()).unwrap();
-        let before = g.dispatch_stats();
-        let mut bits = Vec::new();
-        for step in 0..3 {
-            let hb = ntr::model::data::synthetic_batch(&cfg.model, 2, step as u64 + 1);
-            let out = ntr::train::run::train_step(&cfg, &model, &mut opt, &hb, step, 1e-3).unwrap();
-            for (_, t) in &out.terms {
-                bits.extend(t.to_vec().iter().map(|v| v.to_bits()));
-            }
-            bits.push(out.grad_norm.item().to_bits());
-        }
-        for p in model.params() {
-            bits.extend(p.value.to_vec().iter().map(|v| v.to_bits()));
-        }
-        (g.dispatch_stats().since(&before), bits)
+        three_training_steps()
     };
     let (copy_stats, copied) = run(false);
     let (stats, aliased) = run(true);
@@ -525,6 +488,31 @@ fn alias_of_a_written_range_reads_the_old_values() {
     assert_eq!(stats.texture_copies, 1, "x read through a copy: {stats:?}");
     let differ = got.iter().zip(&want).filter(|(a, b)| a != b).count();
     assert_eq!(differ, 0, "{differ} of {} values differ", want.len());
+}
+
+/// Three NTR training steps of a fresh `ntr_training_config` model, each on a new batch
+/// (uploads into pooled buffers that held other tensors): what recording them cost, and
+/// every loss term, gradient norm and parameter after them as bits.
+fn three_training_steps() -> (ntr::device::DispatchStats, Vec<u32>) {
+    use ntr::model::Model;
+    let g = gpu();
+    let cfg = ntr_training_config();
+    let model = Model::new(&cfg.model, cfg.train.arm, 0).unwrap();
+    let mut opt = ntr::train::optimizer::Optimizer::new(&cfg.train, &model.trainable()).unwrap();
+    let before = g.dispatch_stats();
+    let mut bits = Vec::new();
+    for step in 0..3 {
+        let hb = ntr::model::data::synthetic_batch(&cfg.model, 2, step as u64 + 1);
+        let out = ntr::train::run::train_step(&cfg, &model, &mut opt, &hb, step, 1e-3).unwrap();
+        for (_, t) in &out.terms {
+            bits.extend(t.to_vec().iter().map(|v| v.to_bits()));
+        }
+        bits.push(out.grad_norm.item().to_bits());
+    }
+    for p in model.params() {
+        bits.extend(p.value.to_vec().iter().map(|v| v.to_bits()));
+    }
+    (g.dispatch_stats().since(&before), bits)
 }
 
 /// A tiny two-view model on the NTR arm (teacher, semantic masks, EMA) at batch 2.

@@ -244,18 +244,28 @@ impl Aliaser {
             unsafe { dev.destroy_image(image, None) };
             drop(keep);
         });
+        let desc = wgpu::TextureDescriptor {
+            label: Some("ntr.alias"),
+            size,
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: wgpu::TextureFormat::Rgba32Float,
+            usage: wgpu::TextureUsages::STORAGE_BINDING,
+            view_formats: &[],
+        };
         // SAFETY: `image` was created by this device with this descriptor and is bound.
         let tex = unsafe {
             let hal_device = device.as_hal::<Vulkan>()?;
             let hal = hal_device.texture_from_raw(
                 image,
                 &wgpu::hal::TextureDescriptor {
-                    label: Some("ntr.alias"),
+                    label: desc.label,
                     size,
-                    mip_level_count: 1,
-                    sample_count: 1,
-                    dimension: wgpu::TextureDimension::D2,
-                    format: wgpu::TextureFormat::Rgba32Float,
+                    mip_level_count: desc.mip_level_count,
+                    sample_count: desc.sample_count,
+                    dimension: desc.dimension,
+                    format: desc.format,
                     usage: wgpu::TextureUses::STORAGE_READ_ONLY,
                     memory_flags: wgpu::hal::MemoryFlags::empty(),
                     view_formats: vec![],
@@ -264,20 +274,7 @@ impl Aliaser {
                 wgpu::hal::vulkan::TextureMemory::External,
             );
             drop(hal_device);
-            device.create_texture_from_hal::<Vulkan>(
-                hal,
-                &wgpu::TextureDescriptor {
-                    label: Some("ntr.alias"),
-                    size,
-                    mip_level_count: 1,
-                    sample_count: 1,
-                    dimension: wgpu::TextureDimension::D2,
-                    format: wgpu::TextureFormat::Rgba32Float,
-                    usage: wgpu::TextureUsages::STORAGE_BINDING,
-                    view_formats: &[],
-                },
-                wgpu::TextureUses::UNINITIALIZED,
-            )
+            device.create_texture_from_hal::<Vulkan>(hal, &desc, wgpu::TextureUses::UNINITIALIZED)
         };
         let view = tex.create_view(&Default::default());
         let t = PooledTexture::unpooled(tex, view);
