@@ -370,6 +370,66 @@ fn cross_attention_with_a_key_mask_matches_finite_differences() {
     }
 }
 
+/// The fused GELU MLP (`Graph::mlp_gelu`, what `nn::Mlp` runs: the planner's and the
+/// decoder's) against finite differences of every input, with the weights trainable and
+/// frozen, and bit for bit against the composed `linear`, `gelu`, `linear`. 37 rows (not a
+/// multiple of the 32-row tile), widths 12 -> 20 -> 8.
+#[test]
+fn mlp_gelu_matches_composed_bits_and_finite_differences() {
+    use ntr::autodiff::LinearVars;
+    let mut rng = Rng::new(45);
+    let (b, t, d, h, o) = (1, 37, 12, 20, 8);
+    for weights_train in [false, true] {
+        let x = param(&mut rng, "x", &[b, t, d], 1.0, true);
+        let w1 = param(&mut rng, "w1", &[h, d], 0.5, weights_train);
+        let b1 = param(&mut rng, "b1", &[h], 0.5, weights_train);
+        let w2 = param(&mut rng, "w2", &[o, h], 0.5, weights_train);
+        let b2 = param(&mut rng, "b2", &[o], 0.5, weights_train);
+        let target = upload(&rng.vec(b * t * o, 1.0), &[b, t, o]);
+        let run = |fused: bool| {
+            let g = Graph::new();
+            let xv = g.param(&x);
+            let (w1v, b1v, w2v, b2v) = (g.param(&w1), g.param(&b1), g.param(&w2), g.param(&b2));
+            let y = if fused {
+                let fc1 = LinearVars {
+                    w: &w1v,
+                    b: Some(&b1v),
+                };
+                let fc2 = LinearVars {
+                    w: &w2v,
+                    b: Some(&b2v),
+                };
+                g.mlp_gelu(&xv, fc1, fc2).unwrap()
+            } else {
+                let hh = g.gelu(&g.linear(&xv, &w1v, Some(&b1v)).unwrap()).unwrap();
+                g.linear(&hh, &w2v, Some(&b2v)).unwrap()
+            };
+            let l = loss_of(&g, &y, &target);
+            (g, l)
+        };
+        let params = [&x, &w1, &b1, &w2, &b2];
+        check_params(&params, &|| run(true));
+        let grads = |fused: bool| {
+            let (g, l) = run(fused);
+            let gr = g.backward(&l).unwrap();
+            let mut bits: Vec<u32> = l.value.to_vec().iter().map(|v| v.to_bits()).collect();
+            for p in &params {
+                if let Some(d) = gr.param(p) {
+                    bits.extend(d.to_vec().iter().map(|v| v.to_bits()));
+                }
+            }
+            bits
+        };
+        let (fused, composed) = (grads(true), grads(false));
+        assert_eq!(fused.len(), composed.len(), "weights_train={weights_train}");
+        let differ = fused.iter().zip(&composed).filter(|(a, b)| a != b).count();
+        assert_eq!(
+            differ, 0,
+            "{differ} values differ, weights_train={weights_train}"
+        );
+    }
+}
+
 /// The fused residual ops (`Graph::linear_scale_residual`, `Graph::mlp_scale_residual`, what
 /// the ViT block runs without drop-path) against finite differences of every trainable
 /// input, with the weights trainable and frozen (the LayerScale frozen: the fused path; and

@@ -228,6 +228,80 @@ impl Graph {
     }
 }
 
+impl Graph {
+    /// gelu(x W1^T + b1) W2^T + b2: a plain GELU MLP (the planner's and the reconstruction
+    /// decoder's), any of it trainable. The bits of the composed `linear`, `gelu`, `linear`:
+    /// GELU in fc1's epilogue forward, GELU's derivative in the epilogue of fc2's input
+    /// gradient backward (two elementwise kernels and their tensors fewer).
+    pub fn mlp_gelu(&self, x: &Var, fc1: LinearVars, fc2: LinearVars) -> Result<Var> {
+        let (x2, _) = rows_of(x, fc1.w)?;
+        let hidden = fc1.w.shape()[0];
+        let (a_in, shape) = (x2.rows(), {
+            let mut s = x.shape().to_vec();
+            *s.last_mut().expect("rank >= 1") = fc2.w.shape()[0];
+            s
+        });
+        if fc2.w.shape().get(1) != Some(&hidden) {
+            return crate::error::shape_err(
+                "mlp_gelu",
+                format!(
+                    "fc1 weight {:?} and fc2 weight {:?} do not chain",
+                    fc1.w.shape(),
+                    fc2.w.shape()
+                ),
+            );
+        }
+        let vars = [Some(x), Some(fc1.w), fc1.b, Some(fc2.w), fc2.b];
+        let grads = vars.iter().flatten().any(|v| v.requires_grad);
+        let (a, u) = linear_gelu(&x2, &fc1.w.value, fc1.b.map(|b| &b.value), grads)?;
+        let out = shape[shape.len() - 1];
+        let y = matmul::matmul_spec(
+            &a,
+            &fc2.w.value,
+            matmul::MatmulSpec {
+                trans_b: true,
+                bias: fc2.b.map(|b| &b.value),
+                ..Default::default()
+            },
+        )?
+        .reshape(&shape)?;
+        let (w1, w2) = (fc1.w.value.clone(), fc2.w.value.clone());
+        let x_shape = x.shape().to_vec();
+        let (b1, b2) = (fc1.b.is_some(), fc2.b.is_some());
+        let mut inputs = vec![x, fc1.w];
+        inputs.extend(fc1.b);
+        inputs.push(fc2.w);
+        inputs.extend(fc2.b);
+        Ok(self.record(
+            y,
+            &inputs,
+            Box::new(move |dy, need| {
+                let u = u.as_ref().expect("kept when a gradient flows");
+                let dy2 = dy.reshape(&[a_in, out])?;
+                let i_w2 = 2 + b1 as usize;
+                let (need_w2, need_b2) = (need[i_w2], b2 && need[i_w2 + 1]);
+                let (dw2, db2) = weight_grads(&dy2, &a, need_w2, need_b2)?;
+                let du = linear_input_grad(&dy2, &w2, None, Some(u))?;
+                let (dw1, db1) = weight_grads(&du, &x2, need[1], b1 && need[2])?;
+                let dx = need[0]
+                    .then(|| matmul::matmul(&du, &w1, false, false))
+                    .transpose()?
+                    .map(|d| d.reshape(&x_shape))
+                    .transpose()?;
+                let mut out = vec![dx, dw1];
+                if b1 {
+                    out.push(db1);
+                }
+                out.push(dw2);
+                if b2 {
+                    out.push(db2);
+                }
+                Ok(out)
+            }),
+        ))
+    }
+}
+
 /// [dx, dw, (db), dgamma = None, dresidual = dy] for `linear_scale_residual`.
 fn assemble(
     dx: Option<Tensor>,

@@ -1,6 +1,6 @@
 //! A two-layer MLP (the ViT's, and DrivoR's heads with ReLU).
 use super::{Linear, Module};
-use crate::autodiff::{Graph, Param, Var};
+use crate::autodiff::{Graph, LinearVars, Param, Var};
 use crate::rng::Rng;
 use crate::Result;
 
@@ -40,6 +40,20 @@ impl Mlp {
         }
     }
     pub fn forward(&self, g: &Graph, x: &Var) -> Result<Var> {
+        if self.act == Activation::Gelu && self.fc1.lora.is_empty() && self.fc2.lora.is_empty() {
+            // the fused op: the same numbers, two kernels fewer each way
+            let lin = |l: &Linear| (g.param(&l.weight), l.bias.as_ref().map(|b| g.param(b)));
+            let ((w1, b1), (w2, b2)) = (lin(&self.fc1), lin(&self.fc2));
+            let fc1 = LinearVars {
+                w: &w1,
+                b: b1.as_ref(),
+            };
+            let fc2 = LinearVars {
+                w: &w2,
+                b: b2.as_ref(),
+            };
+            return g.mlp_gelu(x, fc1, fc2);
+        }
         let h = self.fc1.forward(g, x)?;
         let h = match self.act {
             Activation::Gelu => g.gelu(&h)?,
