@@ -1,4 +1,4 @@
-//! Zero-copy operand textures on a Vulkan CPU adapter (lavapipe). There a kernel reads its
+//! Zero-copy operand textures on lavapipe (Vulkan). There a kernel reads its
 //! operands through flat rgba32float textures (`Gpu::buffer_to_texture`), and a copy into
 //! one is a memcpy on the queue's one thread while the other core waits: ~650 MB and ~85 ms
 //! of a small-preset training step. Here instead each pool buffer owns its `VkDeviceMemory`,

@@ -69,8 +69,8 @@ pub struct Tuning {
     /// Texture bytes of operand copies kept for later reads of the same unchanged range
     /// (`Gpu::buffer_to_texture`'s copy cache; 0: copy at every read). `NTR_COPY_CACHE_MB=N`.
     pub copy_cache_bytes: u64,
-    /// Operand textures as aliases of their buffers' memory instead of copies (Vulkan
-    /// only, where the driver lays linear images out as the flat copies: `device::alias`).
+    /// Operand textures as aliases of their buffers' memory instead of copies (lavapipe on
+    /// Vulkan, which lays linear images out as the flat copies: `device::alias`).
     /// `NTR_ALIAS_TEXTURES=0|1`.
     pub alias_textures: bool,
     /// Submit after this many recorded commands, so the GPU starts on a step's first
@@ -419,7 +419,11 @@ impl Gpu {
             mapped_at_creation: false,
         });
         let copies = Mutex::new(pool::CopyCache::new(tuning.copy_cache_bytes));
-        let aliaser = (tuning.textures && tuning.alias_textures)
+        // lavapipe only: it runs each dispatch to its end before the next, so reads through
+        // an alias need no barrier after the buffer's writes (a driver that overlaps
+        // dispatches, as SwiftShader may, would)
+        let lavapipe = info.driver.contains("llvmpipe") || info.name.contains("llvmpipe");
+        let aliaser = (tuning.textures && tuning.alias_textures && lavapipe)
             .then(|| alias::Aliaser::probe(&device, &limits))
             .flatten();
         tuning.alias_textures = aliaser.is_some();
