@@ -391,15 +391,8 @@ fn mlp_gelu_matches_composed_bits_and_finite_differences() {
             let xv = g.param(&x);
             let (w1v, b1v, w2v, b2v) = (g.param(&w1), g.param(&b1), g.param(&w2), g.param(&b2));
             let y = if fused {
-                let fc1 = LinearVars {
-                    w: &w1v,
-                    b: Some(&b1v),
-                };
-                let fc2 = LinearVars {
-                    w: &w2v,
-                    b: Some(&b2v),
-                };
-                g.mlp_gelu(&xv, fc1, fc2).unwrap()
+                let fc = |w, b| LinearVars { w, b: Some(b) };
+                g.mlp_gelu(&xv, fc(&w1v, &b1v), fc(&w2v, &b2v)).unwrap()
             } else {
                 let hh = g.gelu(&g.linear(&xv, &w1v, Some(&b1v)).unwrap()).unwrap();
                 g.linear(&hh, &w2v, Some(&b2v)).unwrap()

@@ -179,10 +179,7 @@ impl Graph {
         );
         let x_shape = x.shape().to_vec();
         let (b1, b2) = (fc1.b.is_some(), fc2.b.is_some());
-        let mut inputs = vec![x, fc1.w];
-        inputs.extend(fc1.b);
-        inputs.push(fc2.w);
-        inputs.extend(fc2.b);
+        let mut inputs = mlp_inputs(x, &fc1, &fc2);
         inputs.extend([gamma, residual]);
         Ok(self.record(
             y,
@@ -191,7 +188,6 @@ impl Graph {
                 let u = u.expect("kept when a gradient flows");
                 let dy2 = dy.reshape(&[rows, out])?;
                 let i_w2 = 2 + b1 as usize;
-                let (need_w1, need_b1) = (need[1], b1 && need[2]);
                 let (need_w2, need_b2) = (need[i_w2], b2 && need[i_w2 + 1]);
                 // dU = (dY diag(gamma) W2) * gelu'(U): one fused kernel unless fc2 trains
                 let (du, dw2, db2) = if need_w2 || need_b2 {
@@ -206,20 +202,13 @@ impl Graph {
                         None,
                     )
                 };
-                let (dw1, db1) = weight_grads(&du, &x2, need_w1, need_b1)?;
-                let dx = need[0]
-                    .then(|| matmul::matmul(&du, &w1, false, false))
-                    .transpose()?
-                    .map(|d| d.reshape(&x_shape))
-                    .transpose()?;
-                let mut out = vec![dx, dw1];
-                if b1 {
-                    out.push(db1);
-                }
-                out.push(dw2);
-                if b2 {
-                    out.push(db2);
-                }
+                let fc1 = Fc1 {
+                    x2: &x2,
+                    w1: &w1,
+                    x_shape: &x_shape,
+                    b1,
+                };
+                let mut out = fc1.grads(&du, need, (dw2, db2), b2)?;
                 out.push(None); // gamma: frozen here
                 out.push(Some(dy.clone())); // the residual
                 Ok(out)
@@ -268,10 +257,7 @@ impl Graph {
         let (w1, w2) = (fc1.w.value.clone(), fc2.w.value.clone());
         let x_shape = x.shape().to_vec();
         let (b1, b2) = (fc1.b.is_some(), fc2.b.is_some());
-        let mut inputs = vec![x, fc1.w];
-        inputs.extend(fc1.b);
-        inputs.push(fc2.w);
-        inputs.extend(fc2.b);
+        let inputs = mlp_inputs(x, &fc1, &fc2);
         Ok(self.record(
             y,
             &inputs,
@@ -282,23 +268,61 @@ impl Graph {
                 let (need_w2, need_b2) = (need[i_w2], b2 && need[i_w2 + 1]);
                 let (dw2, db2) = weight_grads(&dy2, &a, need_w2, need_b2)?;
                 let du = linear_input_grad(&dy2, &w2, None, Some(u))?;
-                let (dw1, db1) = weight_grads(&du, &x2, need[1], b1 && need[2])?;
-                let dx = need[0]
-                    .then(|| matmul::matmul(&du, &w1, false, false))
-                    .transpose()?
-                    .map(|d| d.reshape(&x_shape))
-                    .transpose()?;
-                let mut out = vec![dx, dw1];
-                if b1 {
-                    out.push(db1);
-                }
-                out.push(dw2);
-                if b2 {
-                    out.push(db2);
-                }
-                Ok(out)
+                let fc1 = Fc1 {
+                    x2: &x2,
+                    w1: &w1,
+                    x_shape: &x_shape,
+                    b1,
+                };
+                fc1.grads(&du, need, (dw2, db2), b2)
             }),
         ))
+    }
+}
+
+/// An MLP op's inputs in its tape order: x, fc1's weight and bias, fc2's weight and bias.
+fn mlp_inputs<'a>(x: &'a Var, fc1: &LinearVars<'a>, fc2: &LinearVars<'a>) -> Vec<&'a Var> {
+    let mut inputs = vec![x, fc1.w];
+    inputs.extend(fc1.b);
+    inputs.push(fc2.w);
+    inputs.extend(fc2.b);
+    inputs
+}
+
+/// What an MLP op's backward keeps of its first layer: its input rows, weight, the input's
+/// shape and whether it has a bias.
+struct Fc1<'a> {
+    x2: &'a Tensor,
+    w1: &'a Tensor,
+    x_shape: &'a [usize],
+    b1: bool,
+}
+
+impl Fc1<'_> {
+    /// From the pre-activation's gradient `du`: [dx, dw1, (db1), dw2, (db2)] as `need` asks,
+    /// with fc2's gradients as given.
+    fn grads(
+        &self,
+        du: &Tensor,
+        need: &[bool],
+        (dw2, db2): (Option<Tensor>, Option<Tensor>),
+        b2: bool,
+    ) -> Result<Vec<Option<Tensor>>> {
+        let (dw1, db1) = weight_grads(du, self.x2, need[1], self.b1 && need[2])?;
+        let dx = need[0]
+            .then(|| matmul::matmul(du, self.w1, false, false))
+            .transpose()?
+            .map(|d| d.reshape(self.x_shape))
+            .transpose()?;
+        let mut out = vec![dx, dw1];
+        if self.b1 {
+            out.push(db1);
+        }
+        out.push(dw2);
+        if b2 {
+            out.push(db2);
+        }
+        Ok(out)
     }
 }
 
