@@ -465,8 +465,6 @@ impl Gpu {
         rec.pending += 1;
     }
 
-    /// Count an operand texture copy of `bytes` (`buffer_to_texture`), or a read served by
-    /// the copy cache (`hit`).
     /// Copies for the texture bindings of `k` that alias a range it also binds read-write
     /// (binding index, copy): with a copy the kernel reads the values from before it ran.
     fn unalias(
@@ -499,12 +497,15 @@ impl Gpu {
         (!out.is_empty()).then_some(out)
     }
 
+    /// Count an operand read of `bytes` through an alias of its buffer (`device::alias`).
     pub(crate) fn count_texture_alias(&self, bytes: u64) {
         let mut rec = self.rec.lock().unwrap();
         rec.texture_aliases += 1;
         rec.texture_alias_bytes += bytes;
     }
 
+    /// Count an operand texture copy of `bytes` (`buffer_to_texture`), or a read served by
+    /// the copy cache (`hit`).
     pub(crate) fn count_texture_copy(&self, bytes: u64, hit: bool) {
         let mut rec = self.rec.lock().unwrap();
         match hit {
