@@ -7,6 +7,7 @@
 //! the kernels' sum, the GPU-side gaps between them, and the GPU time per part of the step
 //! (`Gpu::phase`); and the peak tensor memory. One JSON line per case goes to
 //! target/bench/model.jsonl; NTR_PROFILE=1 also prints the profiled step's kernels.
+#![recursion_limit = "256"] // the JSON line's serde_json::json! literal
 use ntr::autodiff::Graph;
 use ntr::device::gpu;
 use ntr::model::{Arm, Config, Model};
@@ -34,7 +35,10 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn main() {
     let filter = std::env::args().skip(1).find(|a| !a.starts_with('-'));
+    let started = Instant::now();
     let g = gpu();
+    // as `ntr train` does: the pipelines the last model bench used compile in the background
+    ntr::kernels::variants::warm_start(g, "bench-model");
     println!("adapter: {}", g.describe());
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/bench");
     std::fs::create_dir_all(&dir).expect("target/bench");
@@ -67,6 +71,9 @@ fn main() {
         "case", "batch", "eval ms", "teach ms", "step ms", "busy ms", "idle %", "host %", "kernels",
         "gaps %", "submit", "peak MiB", "first ms"
     );
+    // compile figures counted from the bench's start for the first case (the warm start
+    // compiles while the model is built), from the end of the one before for the others
+    let (mut compiled_before, mut ahead_before) = ((0, 0.0), 0);
     for (name, cfg, b) in cases {
         let name = name.as_str();
         // the filter matches "NAME bBATCH": `-- "small b8"` selects the preset's step alone
@@ -99,14 +106,17 @@ fn main() {
         // the first training step of the case, before anything else of it ran: in the first
         // case this is the cold start (every pipeline compiled; the driver's and ntr's
         // pipeline caches as this machine has them)
-        let (compiled0, compile_s0) = g.compile_stats();
+        let (compiled0, compile_s0) = compiled_before;
         let t = Instant::now();
         one_step();
         g.sync();
         let first_step_ms = t.elapsed().as_secs_f64() * 1e3;
+        let since_start_ms = started.elapsed().as_secs_f64() * 1e3;
         let (compiled, compile_s) = g.compile_stats();
         let (compiled, compile_ms) = (compiled - compiled0, (compile_s - compile_s0) * 1e3);
         let first_counts = counts.get();
+        let (ahead, warm_threads) = g.warm_start_stats();
+        let ahead = ahead - ahead_before;
         let time = |f: &mut dyn FnMut()| {
             f(); // warm-up (pipeline compilation)
             let v: Vec<f64> = (0..3)
@@ -203,6 +213,7 @@ fn main() {
             "peak_tensor_mib": peak_mib, "parameters": params, "trainable": trainable,
             "forward_ms": split.forward_ms, "targets_ms": split.targets_ms, "backward_ms": split.backward_ms, "optimizer_ms": split.optimizer_ms,
             "first_step_ms": first_step_ms, "first_step_pipelines": compiled, "first_step_compile_ms": compile_ms,
+            "first_step_end_since_start_ms": since_start_ms, "warm_start_ahead": ahead,
             "dispatches": step_counts.dispatches, "passes": step_counts.passes,
             "bind_groups_created": step_counts.bind_groups, "pipelines_created": step_counts.pipelines,
             "record_ms": step_counts.record_s * 1e3, "bind_groups_cached": step_counts.cached_bind_groups,
@@ -225,7 +236,7 @@ fn main() {
             split.targets_ms
         );
         println!(
-            "{:<18} parameters: {params} online, {trainable} trainable; first step {first_step_ms:.0} ms, of it {compile_ms:.0} ms compiling {compiled} pipelines (pipeline cache: {})",
+            "{:<18} parameters: {params} online, {trainable} trainable; first step {first_step_ms:.0} ms, ended {since_start_ms:.0} ms after the bench started; {compiled} pipelines compiled by then in {compile_ms:.0} ms of host time, {ahead} of them ahead of use on {warm_threads} warm-start threads (pipeline cache: {})",
             "",
             g.pipeline_cache_file().map_or("off".to_string(), |(p, n)| format!("{}, {n} bytes read", p.display()))
         );
@@ -247,5 +258,8 @@ fn main() {
             step_counts.texture_alias_bytes as f64 / 1e6
         );
         writeln!(out, "{line}").expect("model.jsonl");
+        compiled_before = g.compile_stats();
+        ahead_before = g.warm_start_stats().0;
     }
+    ntr::device::stop_warm_start();
 }

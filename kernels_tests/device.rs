@@ -496,7 +496,7 @@ fn alias_of_a_written_range_reads_the_old_values() {
 fn three_training_steps() -> (ntr::device::DispatchStats, Vec<u32>) {
     use ntr::model::Model;
     let g = gpu();
-    let cfg = ntr_training_config();
+    let cfg = common::ntr_training_config();
     let model = Model::new(&cfg.model, cfg.train.arm, 0).unwrap();
     let mut opt = ntr::train::optimizer::Optimizer::new(&cfg.train, &model.trainable()).unwrap();
     let before = g.dispatch_stats();
@@ -513,19 +513,6 @@ fn three_training_steps() -> (ntr::device::DispatchStats, Vec<u32>) {
         bits.extend(p.value.to_vec().iter().map(|v| v.to_bits()));
     }
     (g.dispatch_stats().since(&before), bits)
-}
-
-/// A tiny two-view model on the NTR arm (teacher, semantic masks, EMA) at batch 2.
-fn ntr_training_config() -> ntr::model::Config {
-    use ntr::model::{Arm, Config, TrainConfig};
-    Config {
-        model: common::tiny_model(&["front", "back"], 3),
-        train: TrainConfig {
-            arm: Arm::EmaSemantic,
-            batch_size: 2,
-            ..TrainConfig::default()
-        },
-    }
 }
 
 /// `got` and `want` hold the same values bit for bit (`what` made the difference).
@@ -549,7 +536,7 @@ fn repeated_training_step_reuses_bind_groups_bit_for_bit() {
     use ntr::model::Model;
     let _guard = counters();
     let g = gpu();
-    let cfg = ntr_training_config();
+    let cfg = common::ntr_training_config();
     let hb = ntr::model::data::synthetic_batch(&cfg.model, 2, 1);
     // per step: what recording it cost; then every loss term, the gradient norm and the
     // parameters after the steps, as bits

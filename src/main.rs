@@ -112,6 +112,12 @@ fn device_options(cli: &Cli) -> DeviceOptions {
     }
 }
 
+/// The device, with the warm start of the pipelines the last `ntr KIND` compiled.
+fn warm_init(opts: &DeviceOptions, kind: &str) -> ntr::Result<()> {
+    ntr::kernels::variants::warm_start(device::init(opts)?, kind);
+    Ok(())
+}
+
 fn run(cli: Cli) -> ntr::Result<i32> {
     let opts = device_options(&cli);
     match cli.command {
@@ -180,27 +186,27 @@ fn run(cli: Cli) -> ntr::Result<i32> {
             cli::grad_dump::run(&args)
         }
         Command::Train(args) => {
-            device::init(&opts)?;
+            warm_init(&opts, "train")?;
             cli::train::run(&args)
         }
         Command::Eval(args) => {
-            device::init(&opts)?;
+            warm_init(&opts, "eval")?;
             cli::eval::run(&args)
         }
         Command::Diagnose(args) => {
-            device::init(&opts)?;
+            warm_init(&opts, "diagnose")?;
             cli::diagnose::run(&args)
         }
         Command::Plan(args) => {
-            device::init(&opts)?;
+            warm_init(&opts, "plan")?;
             cli::plan::run(&args)
         }
         Command::Pretrain(args) => {
-            device::init(&opts)?;
+            warm_init(&opts, "pretrain")?;
             cli::pretrain::run(&args)
         }
         Command::Ablate(args) => {
-            device::init(&opts)?;
+            warm_init(&opts, "ablate")?;
             cli::ablate::run(&args)
         }
     }
@@ -208,7 +214,9 @@ fn run(cli: Cli) -> ntr::Result<i32> {
 
 fn main() {
     let cli = Cli::parse();
-    match run(cli) {
+    let result = run(cli);
+    device::stop_warm_start();
+    match result {
         Ok(code) => std::process::exit(code),
         Err(e) => {
             eprintln!("ntr: {e}");

@@ -271,3 +271,16 @@ pub fn ntr_binary(args: &[&str]) -> String {
     );
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
+
+/// A tiny two-view model on the NTR arm (teacher, semantic masks, EMA) at batch 2.
+pub fn ntr_training_config() -> ntr::model::Config {
+    use ntr::model::{Arm, Config, TrainConfig};
+    Config {
+        model: tiny_model(&["front", "back"], 3),
+        train: TrainConfig {
+            arm: Arm::EmaSemantic,
+            batch_size: 2,
+            ..TrainConfig::default()
+        },
+    }
+}

@@ -73,17 +73,8 @@ impl PipelineDiskCache {
         let Some(data) = self.cache.get_data() else {
             return;
         };
-        let tmp = self
-            .path
-            .with_extension(format!("tmp{}", std::process::id()));
-        let written = self
-            .path
-            .parent()
-            .map_or(Ok(()), std::fs::create_dir_all)
-            .and_then(|_| std::fs::write(&tmp, &data))
-            .and_then(|_| std::fs::rename(&tmp, &self.path));
+        let written = write_atomic(&self.path, &data);
         if let Err(e) = written {
-            let _ = std::fs::remove_file(&tmp);
             if !self.warned.swap(true, Ordering::Relaxed) {
                 eprintln!(
                     "ntr: could not write the pipeline cache {}: {e} (NTR_PIPELINE_CACHE_DIR \
@@ -93,4 +84,19 @@ impl PipelineDiskCache {
             }
         }
     }
+}
+
+/// Write `data` to `path` through a temporary file renamed over it, so that a reader sees
+/// the old file or the new one, never a part.
+pub(crate) fn write_atomic(path: &std::path::Path, data: &[u8]) -> std::io::Result<()> {
+    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
+    let written = path
+        .parent()
+        .map_or(Ok(()), std::fs::create_dir_all)
+        .and_then(|_| std::fs::write(&tmp, data))
+        .and_then(|_| std::fs::rename(&tmp, path));
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written
 }

@@ -11,6 +11,7 @@ mod alias;
 mod bindings;
 mod cache;
 mod kernel;
+mod pipelines;
 mod pool;
 mod profile;
 mod recorder;
@@ -270,7 +271,9 @@ pub struct Gpu {
     /// A 16-byte storage buffer bound where a kernel's optional input is absent.
     pub dummy: wgpu::Buffer,
     /// Compiled pipelines by (family, entry point, defines).
-    pipelines: Mutex<HashMap<PipelineKey, Arc<recorder::Pipeline>>>,
+    pipelines: Mutex<HashMap<PipelineKey, Arc<pipelines::Slot>>>,
+    /// The background compiles of the last run's pipelines (`Gpu::warm_start`).
+    warm: pipelines::WarmStart,
     /// Pipelines compiled in this process and the host seconds that took.
     compiles: Mutex<(u64, f64)>,
     /// The driver's pipeline cache, kept on disk across runs (`cache::PipelineDiskCache`).
@@ -325,6 +328,14 @@ pub fn init(opts: &DeviceOptions) -> Result<&'static Gpu> {
     }
     let _ = GPU.set(gpu);
     Ok(GPU.get().expect("set above"))
+}
+
+/// Stop the process-wide device's warm start, if there is a device (`Gpu::stop_warm_start`):
+/// call it before the process exits.
+pub fn stop_warm_start() {
+    if let Some(g) = GPU.get() {
+        g.stop_warm_start();
+    }
 }
 
 /// The process-wide device, created from the environment on first use. Without a usable
@@ -437,6 +448,7 @@ impl Gpu {
             limits,
             features,
             pipelines: Mutex::new(HashMap::new()),
+            warm: Default::default(),
             compiles: Mutex::new((0, 0.0)),
             pipeline_cache,
             pool: Mutex::new(pool::Pool::default()),
@@ -477,6 +489,7 @@ impl Gpu {
         if let Some(c) = &self.pipeline_cache {
             c.save_if_dirty();
         }
+        self.save_used_pipelines();
     }
 
     pub fn has_timestamps(&self) -> bool {

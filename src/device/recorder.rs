@@ -1,14 +1,8 @@
 //! The command recorder: compiled pipelines, the shared compute pass, the parameter arena,
 //! submits and readbacks (`Gpu::dispatch`, `Gpu::read`).
-use super::kernel::{shader_source, Access, BufSlice, Kernel, Params, Resource, PARAM_BYTES};
+use super::kernel::{Access, BufSlice, Kernel, Params, Resource, PARAM_BYTES};
 use super::profile::{HostClock, Profile, Spans, NOTE, PROFILE_PASSES, SPAN_STRIDE, SPAN_SUBMITS};
 use super::{DispatchStats, Gpu};
-use std::sync::Arc;
-
-pub(crate) struct Pipeline {
-    pipeline: wgpu::ComputePipeline,
-    layout: wgpu::BindGroupLayout,
-}
 
 pub(crate) struct Recorder {
     /// The compute pass that consecutive dispatches share; ended (dropped) before any other
@@ -168,148 +162,7 @@ thread_local! {
     static THREAD_DISPATCHES: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
 }
 
-/// wgpu's per-access shader bounds checks: on unless `NTR_SHADER_CHECKS=0`.
-fn checks_enabled() -> bool {
-    std::env::var("NTR_SHADER_CHECKS").map_or(true, |v| v != "0")
-}
-
 impl Gpu {
-    fn pipeline(&self, k: &'static Kernel, defines: &[(&str, u32)]) -> Arc<Pipeline> {
-        let key_defs: String = defines.iter().map(|(n, v)| format!("{n}={v};")).collect();
-        let key = (k.family, k.entry, key_defs);
-        if let Some(p) = self.pipelines.lock().unwrap().get(&key) {
-            return p.clone();
-        }
-        let started = std::time::Instant::now();
-        let source = shader_source(k, defines).unwrap_or_else(|e| panic!("{e}"));
-        let _api = self.api.hold();
-        let desc = wgpu::ShaderModuleDescriptor {
-            label: Some(k.family),
-            source: wgpu::ShaderSource::Wgsl(source.into()),
-        };
-        // Bounds checks are on by default: on lavapipe they cost nothing measurable, and on a
-        // real GPU a host-side size bug would otherwise corrupt memory.
-        // SAFETY (NTR_SHADER_CHECKS=0): every kernel clamps its indices or guards its stores
-        // (verified by kernels_tests/), so without the checks they only cost time.
-        let module = if checks_enabled() {
-            self.device.create_shader_module(desc)
-        } else {
-            unsafe {
-                self.device
-                    .create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked())
-            }
-        };
-        let module_s = started.elapsed().as_secs_f64();
-        let mut entries = vec![wgpu::BindGroupLayoutEntry {
-            binding: 0,
-            visibility: wgpu::ShaderStages::COMPUTE,
-            // each dispatch's parameters are a block of one arena: a dynamic offset, so that
-            // the bind group does not depend on it (device::bindings)
-            ty: wgpu::BindingType::Buffer {
-                ty: wgpu::BufferBindingType::Uniform,
-                has_dynamic_offset: true,
-                min_binding_size: None,
-            },
-            count: None,
-        }];
-        let tex_inputs = defines.iter().any(|&(n, v)| n == "TEX" && v != 0);
-        for (i, a) in k.bindings.iter().enumerate() {
-            let texture = *a == Access::Texture || (*a == Access::Input && tex_inputs);
-            let ty = match texture {
-                true => wgpu::BindingType::StorageTexture {
-                    access: wgpu::StorageTextureAccess::ReadOnly,
-                    format: wgpu::TextureFormat::Rgba32Float,
-                    view_dimension: wgpu::TextureViewDimension::D2,
-                },
-                false => wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Storage {
-                        read_only: *a != Access::ReadWrite,
-                    },
-                    has_dynamic_offset: false,
-                    min_binding_size: None,
-                },
-            };
-            entries.push(wgpu::BindGroupLayoutEntry {
-                binding: i as u32 + 1,
-                visibility: wgpu::ShaderStages::COMPUTE,
-                ty,
-                count: None,
-            });
-        }
-        // the device's per-stage binding limits (NTR_LIMITS=webgpu: 8 storage buffers, 4
-        // storage textures), named here rather than as a wgpu validation error; no kernel exceeds
-        // them (kernels_tests/shader_variants.rs checks the WebGPU defaults)
-        let storage = entries
-            .iter()
-            .filter(|e| {
-                matches!(
-                    e.ty,
-                    wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Storage { .. },
-                        ..
-                    }
-                )
-            })
-            .count() as u32;
-        let textures = entries.len() as u32 - 1 - storage;
-        let l = &self.limits;
-        assert!(
-            storage <= l.max_storage_buffers_per_shader_stage
-                && textures <= l.max_storage_textures_per_shader_stage,
-            "{}.{}: binds {storage} storage buffers and {textures} storage textures; the device \
-             allows {} and {} per shader stage",
-            k.family,
-            k.entry,
-            l.max_storage_buffers_per_shader_stage,
-            l.max_storage_textures_per_shader_stage
-        );
-        let layout = self
-            .device
-            .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                label: Some(k.entry),
-                entries: &entries,
-            });
-        let pl = self
-            .device
-            .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                label: Some(k.entry),
-                bind_group_layouts: &[Some(&layout)],
-                immediate_size: 0,
-            });
-        let pipeline = self
-            .device
-            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(k.entry),
-                layout: Some(&pl),
-                module: &module,
-                entry_point: Some(k.entry),
-                compilation_options: Default::default(),
-                cache: self.pipeline_cache.as_ref().map(|c| &c.cache),
-            });
-        if let Some(c) = &self.pipeline_cache {
-            c.mark_dirty();
-        }
-        {
-            let total = started.elapsed().as_secs_f64();
-            let mut c = self.compiles.lock().unwrap();
-            c.0 += 1;
-            c.1 += total;
-            if std::env::var("NTR_COMPILE_LOG").is_ok_and(|v| v != "0") {
-                eprintln!(
-                    "ntr: compiled {}.{} {} in {:.0} ms (shader module {:.0} ms)",
-                    k.family,
-                    k.entry,
-                    key.2,
-                    total * 1e3,
-                    module_s * 1e3
-                );
-            }
-        }
-        let p = Arc::new(Pipeline { pipeline, layout });
-        self.pipelines.lock().unwrap().insert(key, p.clone());
-        p
-    }
-
     /// Record one dispatch of `k` over `groups` workgroups. `buffers` match `k.bindings`.
     pub fn dispatch(
         &self,

@@ -6,15 +6,13 @@
 use super::{dropout, elementwise, layernorm, loss, optim, patch_embed, reduce, softmax, tokens};
 use crate::device::{Access, Kernel, Tuning, Variant};
 
-/// The kernels their wrappers record through `launch` without defines of their own (`FILL`
-/// and `LN_BWD_P2` through `dispatch` with none: the same shader, less two unused constants).
+/// The kernels their wrappers record through `launch` without defines of their own.
 const PLAIN: &[&Kernel] = &[
     &dropout::DROPOUT,
     &elementwise::GELU_FWD,
     &elementwise::RELU_FWD,
     &elementwise::SIGMOID_FWD,
     &elementwise::SCALE_FWD,
-    &elementwise::FILL,
     &elementwise::AXPY,
     &elementwise::ADD_FWD,
     &elementwise::GELU_BWD,
@@ -25,7 +23,6 @@ const PLAIN: &[&Kernel] = &[
     &layernorm::LN_FWD_WG,
     &layernorm::LN_BWD_X_WG,
     &layernorm::LN_BWD_P1,
-    &layernorm::LN_BWD_P2,
     &loss::L1_PARTIAL,
     &loss::L1_BWD,
     &loss::BCE_PARTIAL,
@@ -64,6 +61,9 @@ const PLAIN: &[&Kernel] = &[
     &tokens::GATHER_SCATTER,
 ];
 
+/// The kernels their wrappers record through `dispatch` with no defines at all.
+const NO_DEFINES: &[&Kernel] = &[&elementwise::FILL, &layernorm::LN_BWD_P2];
+
 /// Every variant under each of `tunings` (matmul tiles and workgroups, attention tiles),
 /// both input modes (textures and storage buffers, whatever a tuning's default: `NTR_TEXTURES`
 /// overrides it) and the attention head dims `head_dims`, without duplicates.
@@ -78,6 +78,9 @@ pub fn variants(tunings: &[Tuning], head_dims: &[usize]) -> Vec<Variant> {
             }
         }
     }
+    for &k in NO_DEFINES {
+        out.push(Variant::new(k, Vec::new()));
+    }
     for t in tunings {
         super::matmul::variants(t, &mut out);
         super::attention::variants(t, head_dims, &mut out);
@@ -85,4 +88,14 @@ pub fn variants(tunings: &[Tuning], head_dims: &[usize]) -> Vec<Variant> {
     let mut seen = std::collections::HashSet::new();
     out.retain(|v| seen.insert(v.name()));
     out
+}
+
+/// Start the device's warm start for processes of kind `kind` (`Gpu::warm_start`), with this
+/// list of variants under the device's tuning and every head dim as the names it may compile.
+pub fn warm_start(gpu: &'static crate::device::Gpu, kind: &str) {
+    let tuning = gpu.tuning;
+    gpu.warm_start(kind, move || {
+        let head_dims: Vec<usize> = (1..=super::attention::MAX_HEAD_DIM).collect();
+        variants(&[tuning], &head_dims)
+    });
 }
