@@ -285,3 +285,71 @@ fn p_zero_is_identity_and_bad_p_errors() {
     let e = dr::dropout(&u, 0.5, 1, 1).unwrap_err().to_string();
     assert!(e.contains("dropout") && e.contains("U32"), "{e}");
 }
+
+/// The residual branch in one kernel (x + drop_path(dropout(h)) and its gradient) has the bits
+/// of the composed kernels, with either probability 0, NaNs in h and dy kept, and through the
+/// autodiff op: the same output and gradients as add / drop_path / dropout recorded apart.
+#[test]
+fn residual_branch_has_the_composed_ops_bits() {
+    use ntr::autodiff::{DropSeed, Graph, Param};
+    let shape = [3, 5, 7]; // 105 elements: not a multiple of the 256-wide workgroup
+    let n: usize = shape.iter().product();
+    let mut rng = Rng::new(17);
+    let mut hv = rng.vec(n, 1.0);
+    hv[4] = f64::NAN;
+    let (x, h, dy) = (
+        upload(&rng.vec(n, 1.0), &shape),
+        upload(&hv, &shape),
+        upload(&rng.vec(n, 1.0), &shape),
+    );
+    let bits = |t: &Tensor| t.to_vec().iter().map(|v| v.to_bits()).collect::<Vec<u32>>();
+    let (s1, s2, step) = (0x1234_5678_9abc_def0_u64, 77_u64, 5);
+    for (p1, p2) in [(0.3, 0.4), (0.0, 0.4), (0.3, 0.0)] {
+        let masks = (
+            dr::Mask::dropout(p1, s1),
+            dr::Mask::drop_path(p2, s2, &shape),
+        );
+        let fused = dr::residual_branch(&x, &h, masks.0, masks.1, step).unwrap();
+        let composed = dr::drop_path(&dr::dropout(&h, p1, s1, step).unwrap(), p2, s2, step)
+            .and_then(|b| ntr::kernels::elementwise::add(&x, &b))
+            .unwrap();
+        assert_eq!(bits(&fused), bits(&composed), "forward, p = {p1}, {p2}");
+        assert!(fused.to_vec()[4].is_nan());
+        let fused = dr::residual_branch_backward(&dy, masks.0, masks.1, step).unwrap();
+        let composed = dr::drop_path_backward(&dy, p2, s2, step)
+            .and_then(|d| dr::dropout_backward(&d, p1, s1, step))
+            .unwrap();
+        assert_eq!(bits(&fused), bits(&composed), "backward, p = {p1}, {p2}");
+
+        // the autodiff op against the composed graph, both inputs trainable
+        let (xp, hp) = (
+            Param::new("x", x.clone(), true),
+            Param::new("h", h.clone(), true),
+        );
+        let run = |fused: bool| {
+            let g = Graph::new();
+            let (xv, hv) = (g.param(&xp), g.param(&hp));
+            let (d1, d2) = (DropSeed { seed: s1, step }, DropSeed { seed: s2, step });
+            let y = if fused {
+                g.residual_branch(&xv, &hv, (p1, d1), (p2, d2)).unwrap()
+            } else {
+                let b = g
+                    .drop_path(&g.dropout(&hv, p1, d1).unwrap(), p2, d2)
+                    .unwrap();
+                g.add(&xv, &b).unwrap()
+            };
+            let out = bits(&y.value);
+            let grads = g.backward_from(&y, dy.clone()).unwrap();
+            (
+                out,
+                bits(grads.param(&xp).unwrap()),
+                bits(grads.param(&hp).unwrap()),
+            )
+        };
+        assert_eq!(run(true), run(false), "autodiff, p = {p1}, {p2}");
+    }
+    let short = upload(&hv[..n - 1], &[n - 1]);
+    let (m1, m2) = (dr::Mask::dropout(0.1, 1), dr::Mask::dropout(0.1, 2));
+    let bad = dr::residual_branch(&x, &short, m1, m2, 1);
+    assert!(bad.unwrap_err().to_string().contains("residual_branch"));
+}

@@ -48,3 +48,50 @@ fn dropout_apply(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
     let nan = (bitcast<u32>(v) & 0x7fffffffu) > 0x7f800000u;
     y[i] = select(0.0, v * p.scale, h >= p.threshold || nan);
 }
+
+// Two masks in a row, y = mask2(mask1(h)) (+ res with dropout_residual): a residual
+// branch's dropout then drop-path and the residual add in one pass (forward), or the
+// branch's gradient, drop-path's mask then dropout's (backward). Each stage is the same f32
+// arithmetic as dropout_apply (a stage with threshold 0 and scale 1 keeps v exactly), and
+// res + v as elementwise add, so the result has the composed kernels' bits.
+struct Params2 {
+    n: u32,
+    step: u32,
+    per1: u32,
+    threshold1: u32,
+    scale1: f32,
+    key0_1: u32,
+    key1_1: u32,
+    per2: u32,
+    threshold2: u32,
+    scale2: f32,
+    key0_2: u32,
+    key1_2: u32,
+}
+
+@group(0) @binding(0) var<uniform> q: Params2;
+
+fn keep_or_nan(v: f32, unit: u32, threshold: u32, key0: u32, key1: u32) -> bool {
+    let h = pcg4d(vec4<u32>(unit, q.step, key0, key1)).x;
+    return h >= threshold || (bitcast<u32>(v) & 0x7fffffffu) > 0x7f800000u;
+}
+
+fn two_masks(i: u32, v0: f32) -> f32 {
+    let v1 = select(0.0, v0 * q.scale1, keep_or_nan(v0, i / q.per1, q.threshold1, q.key0_1, q.key1_1));
+    return select(0.0, v1 * q.scale2, keep_or_nan(v1, i / q.per2, q.threshold2, q.key0_2, q.key1_2));
+}
+
+@compute @workgroup_size(WG)
+fn dropout_twice(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = (wg.x + wg.y * nwg.x) * WG + lid.x;
+    if (i >= q.n) { return; }
+    y[i] = two_masks(i, x(i));
+}
+
+//@input res 3
+@compute @workgroup_size(WG)
+fn dropout_residual(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = (wg.x + wg.y * nwg.x) * WG + lid.x;
+    if (i >= q.n) { return; }
+    y[i] = res(i) + two_masks(i, x(i));
+}

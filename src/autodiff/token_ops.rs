@@ -133,6 +133,43 @@ impl Graph {
         ))
     }
 
+    /// A residual branch's regularisation and add in one op: x + drop_path(dropout(h)), each
+    /// mask from its own seed (the composed `add`, `drop_path` and `dropout` bit for bit, in
+    /// one kernel each way instead of three and two).
+    pub fn residual_branch(
+        &self,
+        x: &Var,
+        h: &Var,
+        dropout: (f32, DropSeed),
+        drop_path: (f32, DropSeed),
+    ) -> Result<Var> {
+        if dropout.0 == 0.0 && drop_path.0 == 0.0 {
+            return self.add(x, h);
+        }
+        if dropout.1.step != drop_path.1.step {
+            return Err(crate::Error::Misuse(format!(
+                "residual_branch: dropout at step {} and drop-path at step {}",
+                dropout.1.step, drop_path.1.step
+            )));
+        }
+        let step = dropout.1.step;
+        let masks = [
+            dr::Mask::dropout(dropout.0, dropout.1.seed),
+            dr::Mask::drop_path(drop_path.0, drop_path.1.seed, h.value.shape()),
+        ];
+        Ok(self.record(
+            dr::residual_branch(&x.value, &h.value, masks[0], masks[1], step)?,
+            &[x, h],
+            Box::new(move |dy, need| {
+                let dh = match need[1] {
+                    true => Some(dr::residual_branch_backward(dy, masks[0], masks[1], step)?),
+                    false => None,
+                };
+                Ok(vec![Some(dy.clone()), dh])
+            }),
+        ))
+    }
+
     /// Drop-path (stochastic depth): whole samples of a residual branch dropped with probability p.
     pub fn drop_path(&self, x: &Var, p: f32, s: DropSeed) -> Result<Var> {
         if p == 0.0 {

@@ -13,6 +13,18 @@ use crate::tensor::{DType, Tensor};
 use crate::Result;
 
 kernel!(DROPOUT, "dropout", "dropout_apply", [Input, ReadWrite]);
+kernel!(
+    DROPOUT_TWICE,
+    "dropout",
+    "dropout_twice",
+    [Input, ReadWrite]
+);
+kernel!(
+    DROPOUT_RESIDUAL,
+    "dropout",
+    "dropout_residual",
+    [Input, ReadWrite, Input]
+);
 
 /// Mixed into the high seed word for drop-path, so a layer using one seed for both dropout
 /// and drop-path gets independent masks.
@@ -80,4 +92,104 @@ pub fn drop_path(x: &Tensor, p: f32, seed: u64, step: u32) -> Result<Tensor> {
 pub fn drop_path_backward(dy: &Tensor, p: f32, seed: u64, step: u32) -> Result<Tensor> {
     let per = dy.numel() / dy.shape().first().copied().unwrap_or(1).max(1);
     apply("drop_path_backward", dy, p, seed, step, per, DROP_PATH_SALT)
+}
+
+/// One mask of a residual branch: dropout (`per` = 1) or drop-path (`per` = a sample's
+/// elements), probability `p`, from `seed` at `step` as `dropout` / `drop_path` take them.
+#[derive(Clone, Copy, Debug)]
+pub struct Mask {
+    pub p: f32,
+    pub seed: u64,
+    pub per: usize,
+    salt: u32,
+}
+
+impl Mask {
+    /// `dropout(.., p, seed, ..)`'s mask.
+    pub fn dropout(p: f32, seed: u64) -> Mask {
+        Mask {
+            p,
+            seed,
+            per: 1,
+            salt: 0,
+        }
+    }
+
+    /// `drop_path(.., p, seed, ..)`'s mask on tensors of `shape`.
+    pub fn drop_path(p: f32, seed: u64, shape: &[usize]) -> Mask {
+        let n: usize = shape.iter().product();
+        Mask {
+            p,
+            seed,
+            per: n / shape.first().copied().unwrap_or(1).max(1),
+            salt: DROP_PATH_SALT,
+        }
+    }
+
+    /// per, threshold, scale, key0, key1 (a mask with p = 0 keeps everything, times 1).
+    fn words(&self, params: Params) -> Params {
+        let (threshold, scale) = if self.p == 0.0 {
+            (0, 1.0)
+        } else {
+            (keep_threshold(self.p), 1.0 / (1.0 - self.p))
+        };
+        params
+            .u(self.per.max(1))
+            .u(threshold as usize)
+            .f(scale)
+            .u(self.seed as u32 as usize)
+            .u(((self.seed >> 32) as u32 ^ self.salt) as usize)
+    }
+}
+
+fn twice(
+    op: &'static str,
+    h: &Tensor,
+    res: Option<&Tensor>,
+    masks: [Mask; 2],
+    step: u32,
+) -> Result<Tensor> {
+    h.expect_dtype(op, "input", DType::F32)?;
+    for m in &masks {
+        check_p(op, m.p)?;
+    }
+    if let Some(r) = res {
+        super::same_shape(op, r, h)?;
+    }
+    let y = Tensor::empty(h.shape())?;
+    let n = h.numel();
+    let params = masks[1].words(masks[0].words(Params::new().u(n).u(step as usize)));
+    match res {
+        Some(r) => launch_1d(&DROPOUT_RESIDUAL, n, params, &[h, &y, r]),
+        None => launch_1d(&DROPOUT_TWICE, n, params, &[h, &y]),
+    }
+    Ok(y)
+}
+
+/// A residual branch in one pass: y = x + drop_path(dropout(h)) with `dropout`'s and
+/// `drop_path`'s masks (either p may be 0), the composed ops' bits.
+pub fn residual_branch(
+    x: &Tensor,
+    h: &Tensor,
+    dropout: Mask,
+    drop_path: Mask,
+    step: u32,
+) -> Result<Tensor> {
+    twice("residual_branch", h, Some(x), [dropout, drop_path], step)
+}
+
+/// The branch's gradient dh = dropout_backward(drop_path_backward(dy)); x's is dy itself.
+pub fn residual_branch_backward(
+    dy: &Tensor,
+    dropout: Mask,
+    drop_path: Mask,
+    step: u32,
+) -> Result<Tensor> {
+    twice(
+        "residual_branch_backward",
+        dy,
+        None,
+        [drop_path, dropout],
+        step,
+    )
 }

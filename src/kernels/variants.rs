@@ -9,6 +9,8 @@ use crate::device::{Access, Kernel, Tuning, Variant};
 /// The kernels their wrappers record through `launch` without defines of their own.
 const PLAIN: &[&Kernel] = &[
     &dropout::DROPOUT,
+    &dropout::DROPOUT_TWICE,
+    &dropout::DROPOUT_RESIDUAL,
     &elementwise::GELU_FWD,
     &elementwise::RELU_FWD,
     &elementwise::SIGMOID_FWD,

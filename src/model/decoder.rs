@@ -127,22 +127,22 @@ impl DecoderBlock {
         mem: &Var,
         reg: Option<Regularisation>,
     ) -> Result<Var> {
-        // one residual branch: dropout then drop-path, each from its own derived seed
-        let branch = |h: Var, k: u64| -> Result<Var> {
-            let Some(r) = reg else { return Ok(h) };
-            let h = g.dropout(&h, r.dropout, r.seed.derive(2 * k))?;
-            g.drop_path(&h, r.drop_path, r.seed.derive(2 * k + 1))
+        // x + one residual branch: dropout then drop-path, each from its own derived seed
+        let residual = |x: &Var, h: Var, k: u64| -> Result<Var> {
+            let Some(r) = reg else { return g.add(x, &h) };
+            let (dropout, drop_path) = (r.seed.derive(2 * k), r.seed.derive(2 * k + 1));
+            g.residual_branch(x, &h, (r.dropout, dropout), (r.drop_path, drop_path))
         };
         let h = self.self_attn_norm.forward(g, x)?;
         let h = self.self_attn.self_attention(g, &h)?;
-        let x = g.add(x, &branch(h, 0)?)?;
+        let x = residual(x, h, 0)?;
         let q = self.cross_attn_norm_q.forward(g, &x)?;
         let kv = self.cross_attn_norm_kv.forward(g, mem)?;
         let h = self.cross_attn.cross_attention(g, &q, &kv)?;
-        let x = g.add(&x, &branch(h, 1)?)?;
+        let x = residual(&x, h, 1)?;
         let h = self.mlp_norm.forward(g, &x)?;
         let h = self.mlp.forward(g, &h)?;
-        g.add(&x, &branch(h, 2)?)
+        residual(&x, h, 2)
     }
 }
 
