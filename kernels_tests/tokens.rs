@@ -162,6 +162,26 @@ fn slice_ref(x: &[f64], b: usize, t: usize, d: usize, s: usize, e: usize) -> Vec
     y
 }
 
+/// One sample's token range with an aligned start is a view: no dispatch, the same values
+/// (checked with the rest in `slice_forward_backward`); a batch of two is a copy.
+#[test]
+fn slice_of_one_sample_is_a_view() {
+    let g = ntr::device::gpu();
+    let x = upload(&Rng::new(5).vec(2 * 12 * 64, 1.0), &[2, 12, 64]);
+    let one = x.view(12 * 64, &[1, 12, 64]).unwrap();
+    let before = g.thread_dispatches();
+    let y = tk::slice_tokens(&one, 3, 9).unwrap();
+    assert_eq!(
+        g.thread_dispatches(),
+        before,
+        "a batch-1 slice dispatched a copy"
+    );
+    assert_eq!(y.to_vec(), one.to_vec()[3 * 64..9 * 64]);
+    let before = g.thread_dispatches();
+    let _ = tk::slice_tokens(&x, 3, 9).unwrap();
+    assert_eq!(g.thread_dispatches(), before + 1);
+}
+
 #[test]
 fn slice_forward_backward() {
     let mut rng = Rng::new(11);
@@ -171,6 +191,8 @@ fn slice_forward_backward() {
         (2, 5, 3, 0, 5),
         (3, 300, 2, 17, 299),
         (2, 4, 3, 4, 4),
+        (1, 6, 8, 2, 5),
+        (1, 12, 64, 3, 9),
     ] {
         let what = format!("slice B={b} T={t} D={d} {s}..{e}");
         let x = rng.vec(b * t * d, 1.0);

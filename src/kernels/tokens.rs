@@ -251,12 +251,18 @@ pub fn concat_tokens_backward_needed(
 /// x[:, start..end, :] as a new [B, end - start, D] tensor.
 pub fn slice_tokens(x: &Tensor, start: usize, end: usize) -> Result<Tensor> {
     const OP: &str = "slice_tokens";
-    let (b, t, _) = btd(OP, "x", x)?;
+    let (b, t, d) = btd(OP, "x", x)?;
     if start > end || end > t {
         return shape_err(
             OP,
             format!("range {start}..{end} out of bounds for x {:?}", x.shape()),
         );
+    }
+    // one sample's tokens are contiguous: a view of them, no copy, where its start is aligned
+    // (the decoder's cross-attention takes its q, k and v weights from the packed projection)
+    let align = (gpu().view_align() / 4) as usize;
+    if b == 1 && end > start && (start * d).is_multiple_of(align) {
+        return x.view(start * d, &[1, end - start, d]);
     }
     slice_sum(x, start, end - start, b)
 }
