@@ -111,6 +111,32 @@ fn slice_sum(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id)
     slice_out[i] = s;
 }
 
+// ---- slice_backward: out [B, T, D] = dy [B, S, D] at tokens start .. start + S, 0 elsewhere
+// (every element written once: no zero fill before it) ----
+struct PadParams {
+    n: u32, // B * T * D
+    d: u32,
+    t: u32,
+    s: u32,
+    start: u32,
+}
+@group(0) @binding(0) var<uniform> padp: PadParams;
+//@input pad_dy 1
+@group(0) @binding(2) var<storage, read_write> pad_out: array<f32>;
+
+@compute @workgroup_size(WG)
+fn slice_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = index(wg, lid, nwg);
+    if (i >= padp.n) { return; }
+    let r = i / padp.d;
+    let t = r % padp.t;
+    var v = 0.0;
+    if (t >= padp.start && t < padp.start + padp.s) {
+        v = pad_dy(((r / padp.t) * padp.s + t - padp.start) * padp.d + i % padp.d);
+    }
+    pad_out[i] = v;
+}
+
 // ---- add_pos: y = x, plus pos[t - offset, :] on tokens offset .. offset + p_len ----
 struct PosParams {
     n: u32,

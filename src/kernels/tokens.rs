@@ -30,6 +30,7 @@ kernel!(
     [Input, Input, Input, Input, ReadWrite]
 );
 kernel!(SLICE_SUM, "tokens", "slice_sum", [Input, ReadWrite]);
+kernel!(SLICE_BWD, "tokens", "slice_backward", [Input, ReadWrite]);
 kernel!(ADD_POS, "tokens", "add_pos", [Input, Input, ReadWrite]);
 kernel!(
     MASK_FWD,
@@ -281,10 +282,13 @@ pub fn slice_tokens_backward(dy: &Tensor, tokens: usize, start: usize) -> Result
             ),
         );
     }
-    let dx = Tensor::zeros(&[b, tokens, d])?;
-    if dy.numel() > 0 {
-        place(&dx, start, &[dy]);
+    if dy.numel() == 0 {
+        return Tensor::zeros(&[b, tokens, d]);
     }
+    let dx = Tensor::empty(&[b, tokens, d])?;
+    let n = dx.numel();
+    let params = Params::new().u(n).u(d).u(tokens).u(s).u(start);
+    launch_1d(&SLICE_BWD, n, params, &[dy, &dx]);
     Ok(dx)
 }
 

@@ -53,6 +53,7 @@ const PLAIN: &[&Kernel] = &[
     &tokens::CONCAT_PLACE,
     &tokens::CONCAT_ONE,
     &tokens::SLICE_SUM,
+    &tokens::SLICE_BWD,
     &tokens::ADD_POS,
     &tokens::MASK_FWD,
     &tokens::MASK_BWD,
