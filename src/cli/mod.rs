@@ -20,6 +20,8 @@ pub fn stop_on_ctrl_c(msg: &'static str) -> Arc<AtomicBool> {
     let flag = stop.clone();
     let _ = ctrlc::set_handler(move || {
         if flag.swap(true, Ordering::SeqCst) {
+            // (the warm start's compiles end first: at most one pipeline each)
+            crate::device::stop_warm_start();
             std::process::exit(130);
         }
         eprintln!("\nntr: Ctrl-C: {msg}");

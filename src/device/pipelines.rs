@@ -216,10 +216,10 @@ impl Gpu {
     /// pipelines the last such process used on background threads (one per core, at most
     /// four) in the order it first used them, and record this process's for the next. A
     /// dispatch whose pipeline no thread has started compiles it itself; one that a thread
-    /// is compiling waits for it. (On 2 cores, two threads from the front gave the small
-    /// preset's first step 3.3-3.6 s; one thread from the back, 3.6-3.9 s; none, 6.3-7.0.) `variants` lists every variant the host can
-    /// request (`kernels::variants`); a listed name outside it (a list from another version)
-    /// is skipped. Off with the pipeline cache (`NTR_PIPELINE_CACHE=0`, or no cache) and with
+    /// is compiling waits for it (on 2 cores, two threads from the front of the list did
+    /// better than one from the back: docs/engine.md#execution-model). `variants` lists
+    /// every variant the host can request (`kernels::variants`); a listed name outside it (a
+    /// list from another version) is skipped. Off with the pipeline cache (`NTR_PIPELINE_CACHE=0`, or no cache) and with
     /// `NTR_WARM_START=0`; a second call does nothing.
     pub fn warm_start(
         &'static self,
