@@ -137,6 +137,24 @@ fn slice_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocatio
     pad_out[i] = v;
 }
 
+// The same four elements at a time where D % 4 == 0 (a quad never straddles a row): one vec4
+// read and store per invocation.
+@group(0) @binding(2) var<storage, read_write> pad_out4: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn slice_backward_quads(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let q4 = index(wg, lid, nwg);
+    let i = 4u * q4;
+    if (i >= padp.n) { return; }
+    let r = i / padp.d;
+    let t = r % padp.t;
+    var v = vec4<f32>(0.0);
+    if (t >= padp.start && t < padp.start + padp.s) {
+        v = pad_dy4((((r / padp.t) * padp.s + t - padp.start) * padp.d + i % padp.d) / 4u);
+    }
+    pad_out4[q4] = v;
+}
+
 // ---- add_pos: y = x, plus pos[t - offset, :] on tokens offset .. offset + p_len ----
 struct PosParams {
     n: u32,

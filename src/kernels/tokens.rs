@@ -31,6 +31,12 @@ kernel!(
 );
 kernel!(SLICE_SUM, "tokens", "slice_sum", [Input, ReadWrite]);
 kernel!(SLICE_BWD, "tokens", "slice_backward", [Input, ReadWrite]);
+kernel!(
+    SLICE_BWD4,
+    "tokens",
+    "slice_backward_quads",
+    [Input, ReadWrite]
+);
 kernel!(ADD_POS, "tokens", "add_pos", [Input, Input, ReadWrite]);
 kernel!(
     MASK_FWD,
@@ -288,7 +294,10 @@ pub fn slice_tokens_backward(dy: &Tensor, tokens: usize, start: usize) -> Result
     let dx = Tensor::empty(&[b, tokens, d])?;
     let n = dx.numel();
     let params = Params::new().u(n).u(d).u(tokens).u(s).u(start);
-    launch_1d(&SLICE_BWD, n, params, &[dy, &dx]);
+    match d % 4 {
+        0 => super::launch_quads(&SLICE_BWD4, n, params, &[dy, &dx]),
+        _ => launch_1d(&SLICE_BWD, n, params, &[dy, &dx]),
+    }
     Ok(dx)
 }
 

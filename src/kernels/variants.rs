@@ -54,6 +54,7 @@ const PLAIN: &[&Kernel] = &[
     &tokens::CONCAT_ONE,
     &tokens::SLICE_SUM,
     &tokens::SLICE_BWD,
+    &tokens::SLICE_BWD4,
     &tokens::ADD_POS,
     &tokens::MASK_FWD,
     &tokens::MASK_BWD,
