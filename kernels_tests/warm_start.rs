@@ -3,16 +3,12 @@
 //! so that the pipeline cache's directory (and with it the list) can be a fresh one.
 mod common;
 use ntr::device::gpu;
-use ntr::kernels::variants::{variants, warm_start};
+use ntr::kernels::variants::warm_start;
 use std::time::{Duration, Instant};
 
 fn every_variant() -> Vec<String> {
-    let g = gpu();
-    let dims: Vec<usize> = (1..=ntr::kernels::attention::MAX_HEAD_DIM).collect();
-    variants(&[g.tuning], &dims)
-        .iter()
-        .map(|v| v.name())
-        .collect()
+    let all = ntr::kernels::variants::every_variant(gpu().tuning);
+    all.iter().map(|v| v.name()).collect()
 }
 
 /// A list of the elementwise forwards (and two lines no version of ntr compiles) is compiled

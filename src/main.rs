@@ -112,30 +112,6 @@ fn device_options(cli: &Cli) -> DeviceOptions {
     }
 }
 
-/// The warm start's lists beside the pipeline cache file `cache`: (kind, pipelines listed).
-fn warm_start_lists(cache: &std::path::Path) -> Vec<(String, usize)> {
-    let (Some(dir), Some(stem)) = (cache.parent(), cache.file_name()) else {
-        return Vec::new();
-    };
-    let prefix = format!("{}.", stem.to_string_lossy());
-    let mut lists: Vec<(String, usize)> = std::fs::read_dir(dir)
-        .into_iter()
-        .flatten()
-        .flatten()
-        .filter_map(|e| {
-            let name = e.file_name().to_string_lossy().into_owned();
-            let kind = name
-                .strip_prefix(&prefix)?
-                .strip_suffix(".pipelines")?
-                .to_string();
-            let n = std::fs::read_to_string(e.path()).ok()?.lines().count();
-            Some((kind, n))
-        })
-        .collect();
-    lists.sort();
-    lists
-}
-
 /// The device, with the warm start of the pipelines the last `ntr KIND` compiled.
 fn warm_init(opts: &DeviceOptions, kind: &str) -> ntr::Result<()> {
     ntr::kernels::variants::warm_start(device::init(opts)?, kind);
@@ -185,7 +161,7 @@ fn run(cli: Cli) -> ntr::Result<i32> {
                 Some((path, bytes)) => {
                     println!("pipeline cache: {} ({bytes} bytes read)", path.display());
                     // the warm start's lists beside it, one per kind of command
-                    for (kind, n) in warm_start_lists(&path) {
+                    for (kind, n) in gpu.warm_start_lists() {
                         println!("  warm start for `{kind}`: {n} pipelines listed");
                     }
                 }

@@ -312,7 +312,7 @@ impl ApiLock {
     }
 }
 
-type PipelineKey = (&'static str, &'static str, String);
+pub(crate) type PipelineKey = (&'static str, &'static str, String);
 
 static GPU: OnceLock<Gpu> = OnceLock::new();
 

@@ -11,7 +11,8 @@
 //! step, and the dispatches that need one first wait for it instead of compiling it again.
 use super::kernel::{shader_source, Access, Kernel, Variant};
 use super::Gpu;
-use std::path::PathBuf;
+use super::PipelineKey;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 
@@ -48,32 +49,38 @@ fn checks_enabled() -> bool {
     std::env::var("NTR_SHADER_CHECKS").map_or(true, |v| v != "0")
 }
 
+/// The warm start's list for processes of kind `kind`, beside the pipeline cache file.
+fn list_path(cache: &Path, kind: &str) -> PathBuf {
+    PathBuf::from(format!("{}.{kind}{LIST_SUFFIX}", cache.display()))
+}
+
+const LIST_SUFFIX: &str = ".pipelines";
+
 fn defines_key(defines: &[(&str, u32)]) -> String {
     defines.iter().map(|(n, v)| format!("{n}={v};")).collect()
 }
 
 impl Gpu {
-    fn slot(&self, k: &'static Kernel, key_defs: String) -> Arc<Slot> {
-        let key = (k.family, k.entry, key_defs);
-        self.pipelines
-            .lock()
-            .unwrap()
-            .entry(key)
-            .or_default()
-            .clone()
+    /// The slot of (family, entry, defines key), made on first ask.
+    fn slot(&self, key: &PipelineKey) -> Arc<Slot> {
+        let mut map = self.pipelines.lock().unwrap();
+        if let Some(s) = map.get(key) {
+            return s.clone();
+        }
+        map.entry(key.clone()).or_default().clone()
     }
 
     /// The pipeline of `k` with `defines` for a dispatch: compiled now, or by the warm start
     /// (waiting for it if it is compiling it now).
     pub(crate) fn pipeline(&self, k: &'static Kernel, defines: &[(&str, u32)]) -> Arc<Pipeline> {
-        let key_defs = defines_key(defines);
-        let slot = self.slot(k, key_defs.clone());
+        let key = (k.family, k.entry, defines_key(defines));
+        let slot = self.slot(&key);
         if !slot.used.swap(true, Ordering::Relaxed) {
-            let name = format!("{}.{} {key_defs}", k.family, k.entry);
+            let name = format!("{}.{} {}", k.family, k.entry, key.2);
             self.warm.used.lock().unwrap().push(name);
         }
         slot.pipeline
-            .get_or_init(|| self.compile(k, defines, &key_defs, false))
+            .get_or_init(|| self.compile(k, defines, &key.2, false))
             .clone()
     }
 
@@ -232,7 +239,7 @@ impl Gpu {
         let Some(cache) = &self.pipeline_cache else {
             return;
         };
-        let path = PathBuf::from(format!("{}.{kind}.pipelines", cache.path.display()));
+        let path = list_path(&cache.path, kind);
         let listed: Vec<String> = std::fs::read_to_string(&path)
             .map(|t| t.lines().map(str::to_string).collect())
             .unwrap_or_default();
@@ -256,10 +263,9 @@ impl Gpu {
                         let Some(v) = todo.get(i) else {
                             break;
                         };
-                        let key_defs = defines_key(&v.defines);
-                        let slot = self.slot(v.kernel, key_defs.clone());
-                        slot.pipeline.get_or_init(|| {
-                            let p = self.compile(v.kernel, &v.defines, &key_defs, true);
+                        let key = (v.kernel.family, v.kernel.entry, defines_key(&v.defines));
+                        self.slot(&key).pipeline.get_or_init(|| {
+                            let p = self.compile(v.kernel, &v.defines, &key.2, true);
                             self.warm.ahead.fetch_add(1, Ordering::Relaxed);
                             p
                         });
@@ -291,6 +297,31 @@ impl Gpu {
     /// (`Variant::name`): what the warm start's list records.
     pub fn used_pipelines(&self) -> Vec<String> {
         self.warm.used.lock().unwrap().clone()
+    }
+
+    /// The warm start's lists beside the pipeline cache: (kind, pipelines listed), by kind;
+    /// empty without the cache.
+    pub fn warm_start_lists(&self) -> Vec<(String, usize)> {
+        let Some(cache) = &self.pipeline_cache else {
+            return Vec::new();
+        };
+        let (Some(dir), Some(file)) = (cache.path.parent(), cache.path.file_name()) else {
+            return Vec::new();
+        };
+        let prefix = format!("{}.", file.to_string_lossy());
+        let mut lists: Vec<(String, usize)> = std::fs::read_dir(dir)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter_map(|e| {
+                let name = e.file_name().to_string_lossy().into_owned();
+                let kind = name.strip_prefix(&prefix)?.strip_suffix(LIST_SUFFIX)?;
+                let n = std::fs::read_to_string(e.path()).ok()?.lines().count();
+                Some((kind.to_string(), n))
+            })
+            .collect();
+        lists.sort();
+        lists
     }
 
     /// (pipelines the warm start compiled ahead of use, its threads).

@@ -42,56 +42,40 @@ fn check_p(op: &'static str, p: f32) -> Result<()> {
     Ok(())
 }
 
-/// y = x * keep(i / per) / (1 - p).
-fn apply(
-    op: &'static str,
-    x: &Tensor,
-    p: f32,
-    seed: u64,
-    step: u32,
-    per: usize,
-    salt: u32,
-) -> Result<Tensor> {
-    check_p(op, p)?;
+/// y = x * keep(i / mask.per) / (1 - p).
+fn apply(op: &'static str, x: &Tensor, mask: Mask, step: u32) -> Result<Tensor> {
+    check_p(op, mask.p)?;
     x.expect_dtype(op, "input", DType::F32)?;
-    if p == 0.0 {
+    if mask.p == 0.0 {
         return Ok(x.clone());
     }
     let y = Tensor::empty(x.shape())?;
     let n = x.numel();
-    let params = Params::new()
-        .u(n)
-        .u(per.max(1))
-        .u(keep_threshold(p) as usize)
-        .f(1.0 / (1.0 - p))
-        .u(seed as u32 as usize)
-        .u(((seed >> 32) as u32 ^ salt) as usize)
-        .u(step as usize);
+    let params = mask.words(Params::new().u(n)).u(step as usize);
     launch_1d(&DROPOUT, n, params, &[x, &y]);
     Ok(y)
 }
 
 /// Element dropout: y[i] = x[i] / (1 - p) with probability 1 - p, else 0.
 pub fn dropout(x: &Tensor, p: f32, seed: u64, step: u32) -> Result<Tensor> {
-    apply("dropout", x, p, seed, step, 1, 0)
+    apply("dropout", x, Mask::dropout(p, seed), step)
 }
 
 /// dx = dy * mask / (1 - p) with the mask of `dropout(.., p, seed, step)`.
 pub fn dropout_backward(dy: &Tensor, p: f32, seed: u64, step: u32) -> Result<Tensor> {
-    apply("dropout_backward", dy, p, seed, step, 1, 0)
+    apply("dropout_backward", dy, Mask::dropout(p, seed), step)
 }
 
 /// Drop-path (stochastic depth) on x [B, ...]: sample b's whole block is kept and scaled by
 /// 1/(1-p) with probability 1 - p, else zeroed. Apply to a residual branch before the add.
 pub fn drop_path(x: &Tensor, p: f32, seed: u64, step: u32) -> Result<Tensor> {
-    let per = x.numel() / x.shape().first().copied().unwrap_or(1).max(1);
-    apply("drop_path", x, p, seed, step, per, DROP_PATH_SALT)
+    apply("drop_path", x, Mask::drop_path(p, seed, x.shape()), step)
 }
 
 /// dx = dy * keep(b) / (1 - p) with the per-sample mask of `drop_path(.., p, seed, step)`.
 pub fn drop_path_backward(dy: &Tensor, p: f32, seed: u64, step: u32) -> Result<Tensor> {
-    let per = dy.numel() / dy.shape().first().copied().unwrap_or(1).max(1);
-    apply("drop_path_backward", dy, p, seed, step, per, DROP_PATH_SALT)
+    let mask = Mask::drop_path(p, seed, dy.shape());
+    apply("drop_path_backward", dy, mask, step)
 }
 
 /// One mask of a residual branch: dropout (`per` = 1) or drop-path (`per` = a sample's

@@ -94,12 +94,16 @@ pub fn variants(tunings: &[Tuning], head_dims: &[usize]) -> Vec<Variant> {
     out
 }
 
-/// Start the device's warm start for processes of kind `kind` (`Gpu::warm_start`), with this
-/// list of variants under the device's tuning and every head dim as the names it may compile.
+/// Every variant under `tuning`, for every head dim up to the largest: what the host can
+/// request on a device with that tuning.
+pub fn every_variant(tuning: Tuning) -> Vec<Variant> {
+    let head_dims: Vec<usize> = (1..=super::attention::MAX_HEAD_DIM).collect();
+    variants(&[tuning], &head_dims)
+}
+
+/// Start the device's warm start for processes of kind `kind` (`Gpu::warm_start`), with
+/// `every_variant` of the device's tuning as the names it may compile.
 pub fn warm_start(gpu: &'static crate::device::Gpu, kind: &str) {
     let tuning = gpu.tuning;
-    gpu.warm_start(kind, move || {
-        let head_dims: Vec<usize> = (1..=super::attention::MAX_HEAD_DIM).collect();
-        variants(&[tuning], &head_dims)
-    });
+    gpu.warm_start(kind, move || every_variant(tuning));
 }
