@@ -80,7 +80,16 @@ fn backward_matches_fd_and_analytic() {
     let mut rng = Rng::new(11);
     // rows > 256 exercises more than one chunk of the parameter-gradient reduction
     // (and d past 64 quads or elements, for the GPU tuning's workgroup per row)
-    for &(rows, d) in &[(1, 5), (4, 16), (3, 40), (300, 3), (2, 520), (2, 131)] {
+    // (300, 68): the quads kernel over two chunks and two workgroups of quads
+    for &(rows, d) in &[
+        (1, 5),
+        (4, 16),
+        (3, 40),
+        (300, 3),
+        (300, 68),
+        (2, 520),
+        (2, 131),
+    ] {
         let x = rng.vec(rows * d, 2.0);
         let g = rng.vec(d, 1.0);
         let b = rng.vec(d, 1.0);

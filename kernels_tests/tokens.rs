@@ -331,6 +331,8 @@ fn gather_distinct_indices() {
     check_gather(3, 3, 20, 6, 7, false, 21);
     check_gather(1, 1, 1, 1, 1, false, 22);
     check_gather(2, 2, 300, 90, 3, false, 23);
+    // D % 4 == 0: the quads kernels, over more than one workgroup of quads
+    check_gather(2, 2, 300, 90, 12, false, 26);
 }
 
 #[test]
@@ -338,12 +340,14 @@ fn gather_duplicate_indices_sum() {
     // M > T forces many duplicates per row.
     check_gather(3, 3, 5, 17, 7, true, 24);
     check_gather(2, 2, 1, 4, 1, true, 25); // every index is 0
+    check_gather(3, 3, 5, 17, 8, true, 27);
 }
 
 #[test]
 fn gather_from_a_broadcast_table() {
     // E_pos[Omega]: one [T, D] table gathered by per-sample indices; grads summed over B.
     check_gather(1, 3, 12, 5, 7, true, 26);
+    check_gather(1, 3, 12, 5, 8, true, 28);
 }
 
 #[test]
@@ -395,7 +399,16 @@ fn mask_ref(x: &[f64], mask: &[u32], token: &[f64], d: usize) -> Vec<f64> {
 fn mask_tokens_forward_backward() {
     let mut rng = Rng::new(31);
     // 3 * 50 = 150 rows: more than one 64-row chunk of the fused backward.
-    for (b, t, d) in [(3, 10, 7), (1, 1, 1), (3, 50, 7), (2, 1, 5), (1, 130, 1)] {
+    // D % 4 == 0: the quads kernel, (3, 50, 8) over two workgroups of quads
+    for (b, t, d) in [
+        (3, 10, 7),
+        (1, 1, 1),
+        (3, 50, 7),
+        (2, 1, 5),
+        (1, 130, 1),
+        (3, 50, 8),
+        (2, 3, 4),
+    ] {
         let what = format!("mask B={b} T={t} D={d}");
         let x = rng.vec(b * t * d, 1.0);
         let token = rng.vec(d, 1.0);
@@ -468,6 +481,9 @@ fn pos_embed_forward_backward() {
         (2, 9, 3, 0, 9),
         (1, 1, 1, 0, 1),
         (3, 140, 2, 21, 119),
+        // D % 4 == 0: the quads kernel, over several workgroups of quads
+        (3, 140, 8, 21, 119),
+        (2, 9, 4, 0, 9),
     ] {
         let what = format!("pos B={b} T={t} D={d} off={off} P={p}");
         let x = rng.vec(b * t * d, 1.0);

@@ -137,6 +137,32 @@ fn layernorm_backward_params_partial(@builtin(global_invocation_id) gid: vec3<u3
     partial[(chunk * 2u + 1u) * p.d + col] = db;
 }
 
+// Stage 1 with four columns an invocation where D % 4 == 0: per row one texel of x and of
+// dy, and the row's mean and 1/std once for the four (a row's statistics are the same for
+// every lane, and llvmpipe loads each per lane); the same sums, column by column.
+//@input mean_q 2
+//@input rstd_q 3
+@group(0) @binding(5) var<storage, read_write> partial4: array<vec4<f32>>;
+
+@compute @workgroup_size(16)
+fn layernorm_backward_params_partial_quads(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let q = gid.x;
+    let chunk = gid.y;
+    let d4 = p.d / 4u;
+    if (q >= d4) { return; }
+    let r0 = chunk * CHUNK;
+    let r1 = min(r0 + CHUNK, p.rows);
+    var dg = vec4<f32>(0.0);
+    var db = vec4<f32>(0.0);
+    for (var r = r0; r < r1; r++) {
+        let g = dy_p4(r * d4 + q);
+        dg += g * (x4(r * d4 + q) - mean_q(r)) * rstd_q(r);
+        db += g;
+    }
+    partial4[(chunk * 2u) * d4 + q] = dg;
+    partial4[(chunk * 2u + 1u) * d4 + q] = db;
+}
+
 // ---- stage 2: sum partials over chunks into dgamma, dbeta ----
 @group(0) @binding(1) var<storage, read> partial_in: array<f32>;
 @group(0) @binding(2) var<storage, read_write> dgamma: array<f32>;

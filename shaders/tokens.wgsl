@@ -181,6 +181,24 @@ fn add_pos(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) l
     pos_out[i] = v;
 }
 
+// add_pos with four elements an invocation where D % 4 == 0 (a quad never straddles a
+// token): one texel of x and of the table, one vec4 store (llvmpipe loops over the lanes
+// once per store, not once per element).
+@group(0) @binding(3) var<storage, read_write> pos_out4: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn add_pos_quads(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let q = index(wg, lid, nwg);
+    let i = 4u * q;
+    if (i >= pp.n) { return; }
+    let t = (i / pp.d) % pp.t;
+    var v = pos_x4(q);
+    if (t >= pp.offset && t < pp.offset + pp.p_len) {
+        v += pos_table4(((t - pp.offset) * pp.d + i % pp.d) / 4u);
+    }
+    pos_out4[q] = v;
+}
+
 // ---- row-wise ops with a per-channel vector: mask token and LayerScale forward ----
 struct RowParams {
     n: u32,
@@ -203,6 +221,17 @@ fn mask_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
     let i = index(wg, lid, nwg);
     if (i >= rp.n) { return; }
     row_out[i] = select(row_x(i), row_token(i % rp.d), row_mask[i / rp.d] != 0u);
+}
+
+// mask_forward with four elements an invocation where D % 4 == 0.
+@group(0) @binding(4) var<storage, read_write> row_out4: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn mask_forward_quads(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let q = index(wg, lid, nwg);
+    let i = 4u * q;
+    if (i >= rp.n) { return; }
+    row_out4[q] = select(row_x4(q), row_token4((i % rp.d) / 4u), row_mask[i / rp.d] != 0u);
 }
 
 // One invocation per 4 elements: a texel of x and one of gamma when D % 4 == 0.
@@ -311,6 +340,25 @@ fn gather_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocatio
     g_out[i] = v;
 }
 
+// gather_forward with four elements an invocation where D % 4 == 0: one index load and one
+// texel for the four.
+@group(0) @binding(3) var<storage, read_write> g_out4: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn gather_forward_quads(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let q = index(wg, lid, nwg);
+    let i = 4u * q;
+    if (i >= gp.n) { return; }
+    let r = i / gp.d;
+    let b = r / gp.m;
+    let t = g_idx[r] + gp.offset;
+    var v = vec4<f32>(0.0);
+    if (t < gp.t && t >= gp.offset) {
+        v = g_src4((((b % gp.bx) * gp.t + t) * gp.d + i % gp.d) / 4u);
+    }
+    g_out4[q] = v;
+}
+
 // link[b, m] = the next m' > m with idx[b, m'] == idx[b, m] (M if none), with bit 31 set when
 // some m' < m has the same index. This chains duplicates so the scatter below sums them in
 // increasing m from one invocation per destination row.
@@ -368,4 +416,30 @@ fn gather_scatter(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocatio
         if (j >= gp.m) { break; }
     }
     s_dx[((base / gp.m) * gp.t + t) * gp.d + d] = s;
+}
+
+// gather_scatter with four elements an invocation where D % 4 == 0 (the same chain, the same
+// sums element by element).
+@group(0) @binding(4) var<storage, read_write> s_dx4: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn gather_scatter_quads(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let q = index(wg, lid, nwg);
+    let i = 4u * q;
+    if (i >= gp.n) { return; }
+    let r = i / gp.d;
+    let t = s_idx[r];
+    if ((s_link[r] & HAS_PRED) != 0u || t >= gp.t) { return; }
+    let mi = r % gp.m;
+    let base = r - mi;
+    let d4 = gp.d / 4u;
+    let c = (i % gp.d) / 4u;
+    var s = vec4<f32>(0.0);
+    var j = mi;
+    loop {
+        s += s_dy4((base + j) * d4 + c);
+        j = s_link[base + j] & ~HAS_PRED;
+        if (j >= gp.m) { break; }
+    }
+    s_dx4[((base / gp.m) * gp.t + t) * d4 + c] = s;
 }

@@ -36,6 +36,13 @@ kernel!(
     "layernorm_backward_params_partial",
     [Input, Read, Read, Input, ReadWrite]
 );
+// Four columns an invocation (D % 4 == 0); the row statistics are inputs too.
+kernel!(
+    LN_BWD_P1Q,
+    "layernorm",
+    "layernorm_backward_params_partial_quads",
+    [Input, Input, Input, Input, ReadWrite]
+);
 kernel!(
     LN_BWD_P2,
     "layernorm",
@@ -121,12 +128,17 @@ pub fn layernorm_backward_params(
     let chunks = rows.div_ceil(CHUNK).max(1);
     let partial = Tensor::empty(&[chunks, 2, d])?;
     let g = gpu();
+    let (stage1, groups) = match d % 4 {
+        // 16 invocations a workgroup (the quads kernel's): a small D still spans cores
+        0 => (&LN_BWD_P1Q, [(d as u32 / 4).div_ceil(16), chunks as u32, 1]),
+        _ => (&LN_BWD_P1, [(d as u32).div_ceil(WG), chunks as u32, 1]),
+    };
     launch(
-        &LN_BWD_P1,
+        stage1,
         &[],
         &Params::new().u(rows).u(d).f(0.0).u(chunks),
         &[x, &saved.mean, &saved.rstd, dy, &partial],
-        [(d as u32).div_ceil(WG), chunks as u32, 1],
+        groups,
     );
     let (dgamma, dbeta) = match acc {
         Some((a, b)) => {

@@ -8,7 +8,7 @@
 //!
 //! Ops whose gradient is the identity (`add_pos_embed_backward`'s dx) return `dy` itself
 //! (shared storage, no copy): do not update it in place while `dy` is still needed.
-use super::launch_1d;
+use super::{launch_1d, launch_quads};
 use crate::device::{gpu, Kernel, Params};
 use crate::error::shape_err;
 use crate::kernel;
@@ -38,6 +38,19 @@ kernel!(
     [Input, ReadWrite]
 );
 kernel!(ADD_POS, "tokens", "add_pos", [Input, Input, ReadWrite]);
+// four elements an invocation where D % 4 == 0
+kernel!(
+    ADD_POS4,
+    "tokens",
+    "add_pos_quads",
+    [Input, Input, ReadWrite]
+);
+kernel!(
+    MASK_FWD4,
+    "tokens",
+    "mask_forward_quads",
+    [Input, Read, Input, ReadWrite]
+);
 kernel!(
     MASK_FWD,
     "tokens",
@@ -73,6 +86,19 @@ kernel!(
     GATHER_SCATTER,
     "tokens",
     "gather_scatter",
+    [Input, Read, Read, ReadWrite]
+);
+// gather_forward and gather_scatter with four elements an invocation (D % 4 == 0)
+kernel!(
+    GATHER_FWD4,
+    "tokens",
+    "gather_forward_quads",
+    [Input, Read, ReadWrite]
+);
+kernel!(
+    GATHER_SCATTER4,
+    "tokens",
+    "gather_scatter_quads",
     [Input, Read, Read, ReadWrite]
 );
 
@@ -295,7 +321,7 @@ pub fn slice_tokens_backward(dy: &Tensor, tokens: usize, start: usize) -> Result
     let n = dx.numel();
     let params = Params::new().u(n).u(d).u(tokens).u(s).u(start);
     match d % 4 {
-        0 => super::launch_quads(&SLICE_BWD4, n, params, &[dy, &dx]),
+        0 => launch_quads(&SLICE_BWD4, n, params, &[dy, &dx]),
         _ => launch_1d(&SLICE_BWD, n, params, &[dy, &dx]),
     }
     Ok(dx)
@@ -316,7 +342,10 @@ pub fn gather_tokens_at(x: &Tensor, idx: &Tensor, offset: usize) -> Result<Tenso
     let out = Tensor::empty(&[b, m, d])?;
     let n = out.numel();
     let params = Params::new().u(n).u(d).u(m).u(t).u(bx).u(offset);
-    launch_1d(&GATHER_FWD, n, params, &[x, idx, &out]);
+    match d % 4 {
+        0 => launch_quads(&GATHER_FWD4, n, params, &[x, idx, &out]),
+        _ => launch_1d(&GATHER_FWD, n, params, &[x, idx, &out]),
+    }
     Ok(out)
 }
 
@@ -361,12 +390,11 @@ pub fn gather_tokens_backward(
     let params = |n: usize| Params::new().u(n).u(d).u(m).u(tokens).u(x_batch);
     launch_1d(&GATHER_LINK, b * m, params(b * m), &[idx, &link]);
     let dx = Tensor::zeros(&[b, tokens, d])?;
-    launch_1d(
-        &GATHER_SCATTER,
-        dy.numel(),
-        params(dy.numel()),
-        &[dy, idx, &link, &dx],
-    );
+    let (n, tensors) = (dy.numel(), [dy, idx, &link, &dx]);
+    match d % 4 {
+        0 => launch_quads(&GATHER_SCATTER4, n, params(n), &tensors),
+        _ => launch_1d(&GATHER_SCATTER, n, params(n), &tensors),
+    }
     if x_batch == b {
         Ok(dx)
     } else {
@@ -382,12 +410,11 @@ pub fn mask_tokens(x: &Tensor, mask: &Tensor, token: &Tensor) -> Result<Tensor> 
     expect_u32(OP, "mask", mask, &[b, t])?;
     expect_channels(OP, "token", token, d)?;
     let y = Tensor::empty(x.shape())?;
-    launch_1d(
-        &MASK_FWD,
-        y.numel(),
-        Params::new().u(y.numel()).u(d),
-        &[x, mask, token, &y],
-    );
+    let (n, params) = (y.numel(), Params::new().u(y.numel()).u(d));
+    match d % 4 {
+        0 => launch_quads(&MASK_FWD4, n, params, &[x, mask, token, &y]),
+        _ => launch_1d(&MASK_FWD, n, params, &[x, mask, token, &y]),
+    }
     Ok(y)
 }
 
@@ -441,7 +468,10 @@ pub fn add_pos_embed(x: &Tensor, pos: &Tensor, offset: usize) -> Result<Tensor> 
     let y = Tensor::empty(x.shape())?;
     let n = y.numel();
     let params = Params::new().u(n).u(d).u(t).u(offset).u(p);
-    launch_1d(&ADD_POS, n, params, &[x, pos, &y]);
+    match d % 4 {
+        0 => launch_quads(&ADD_POS4, n, params, &[x, pos, &y]),
+        _ => launch_1d(&ADD_POS, n, params, &[x, pos, &y]),
+    }
     Ok(y)
 }
 

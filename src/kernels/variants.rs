@@ -25,6 +25,7 @@ const PLAIN: &[&Kernel] = &[
     &layernorm::LN_FWD_WG,
     &layernorm::LN_BWD_X_WG,
     &layernorm::LN_BWD_P1,
+    &layernorm::LN_BWD_P1Q,
     &loss::L1_PARTIAL,
     &loss::L1_BWD,
     &loss::BCE_PARTIAL,
@@ -56,13 +57,17 @@ const PLAIN: &[&Kernel] = &[
     &tokens::SLICE_BWD,
     &tokens::SLICE_BWD4,
     &tokens::ADD_POS,
+    &tokens::ADD_POS4,
     &tokens::MASK_FWD,
+    &tokens::MASK_FWD4,
     &tokens::MASK_BWD,
     &tokens::LS_FWD,
     &tokens::LS_BWD,
     &tokens::GATHER_FWD,
+    &tokens::GATHER_FWD4,
     &tokens::GATHER_LINK,
     &tokens::GATHER_SCATTER,
+    &tokens::GATHER_SCATTER4,
 ];
 
 /// The kernels their wrappers record through `dispatch` with no defines at all.
