@@ -128,14 +128,22 @@ fn check_against_mirror(shape: &[usize], per: usize, salt: u32, fwd: Op, bwd: Op
 
 #[test]
 fn dropout_matches_host_mirror() {
-    for shape in [vec![1], vec![7], vec![3, 5, 7], vec![1000]] {
+    // [3000]: the quads kernel over three workgroups
+    for shape in [vec![1], vec![7], vec![3, 5, 7], vec![1000], vec![3000]] {
         check_against_mirror(&shape, 1, 0, dr::dropout, dr::dropout_backward, 1);
     }
 }
 
 #[test]
 fn drop_path_matches_host_mirror() {
-    for shape in [vec![3, 5, 7], vec![1, 1, 1], vec![40, 1, 7], vec![16, 3, 1]] {
+    // [40, 8, 7]: the quads kernel over three workgroups
+    for shape in [
+        vec![3, 5, 7],
+        vec![1, 1, 1],
+        vec![40, 1, 7],
+        vec![16, 3, 1],
+        vec![40, 8, 7],
+    ] {
         let per = shape[1] * shape[2];
         check_against_mirror(
             &shape,
@@ -291,8 +299,15 @@ fn p_zero_is_identity_and_bad_p_errors() {
 /// autodiff op: the same output and gradients as add / drop_path / dropout recorded apart.
 #[test]
 fn residual_branch_has_the_composed_ops_bits() {
+    // 105 elements: not a multiple of the 256-wide workgroup (nor of 4: the per-element
+    // kernels); 1152: the quads kernels over two workgroups
+    for shape in [[3, 5, 7], [3, 16, 24]] {
+        residual_branch_bits(shape);
+    }
+}
+
+fn residual_branch_bits(shape: [usize; 3]) {
     use ntr::autodiff::{DropSeed, Graph, Param};
-    let shape = [3, 5, 7]; // 105 elements: not a multiple of the 256-wide workgroup
     let n: usize = shape.iter().product();
     let mut rng = Rng::new(17);
     let mut hv = rng.vec(n, 1.0);
@@ -313,13 +328,21 @@ fn residual_branch_has_the_composed_ops_bits() {
         let composed = dr::drop_path(&dr::dropout(&h, p1, s1, step).unwrap(), p2, s2, step)
             .and_then(|b| ntr::kernels::elementwise::add(&x, &b))
             .unwrap();
-        assert_eq!(bits(&fused), bits(&composed), "forward, p = {p1}, {p2}");
+        assert_eq!(
+            bits(&fused),
+            bits(&composed),
+            "forward {shape:?}, p = {p1}, {p2}"
+        );
         assert!(fused.to_vec()[4].is_nan());
         let fused = dr::residual_branch_backward(&dy, masks.0, masks.1, step).unwrap();
         let composed = dr::drop_path_backward(&dy, p2, s2, step)
             .and_then(|d| dr::dropout_backward(&d, p1, s1, step))
             .unwrap();
-        assert_eq!(bits(&fused), bits(&composed), "backward, p = {p1}, {p2}");
+        assert_eq!(
+            bits(&fused),
+            bits(&composed),
+            "backward {shape:?}, p = {p1}, {p2}"
+        );
 
         // the autodiff op against the composed graph, both inputs trainable
         let (xp, hp) = (

@@ -134,6 +134,9 @@ fn concat_vit_layout_with_broadcast_parameters() {
     check_concat(6, 7, &[(3, 2), (1, 1), (1, 4), (6, 9)], 1);
     // scene tokens shared by all samples, odd sizes
     check_concat(3, 5, &[(1, 3), (3, 1), (3, 11)], 2);
+    // D % 4 == 0: the quads kernels (concat_one_quads; slice_sum_quads for the broadcast
+    // parts' gradients), the patches over two workgroups of quads
+    check_concat(6, 8, &[(3, 2), (1, 1), (1, 4), (6, 40)], 7);
 }
 
 #[test]
@@ -190,6 +193,7 @@ fn slice_forward_backward() {
         (1, 1, 1, 0, 1),
         (2, 5, 3, 0, 5),
         (3, 300, 2, 17, 299),
+        (3, 300, 8, 17, 299),
         (2, 4, 3, 4, 4),
         (1, 6, 8, 2, 5),
         (1, 12, 64, 3, 9),

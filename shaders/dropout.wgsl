@@ -38,15 +38,19 @@ fn pcg4d(seed: vec4<u32>) -> vec4<u32> {
     return v;
 }
 
+// dropout_apply's keep-and-scale of one element (a dropped NaN stays NaN, x * 0 in PyTorch,
+// so it still reaches the loss).
+fn apply_one(i: u32, v: f32) -> f32 {
+    let h = pcg4d(vec4<u32>(i / p.per, p.step, p.key0, p.key1)).x;
+    let nan = (bitcast<u32>(v) & 0x7fffffffu) > 0x7f800000u;
+    return select(0.0, v * p.scale, h >= p.threshold || nan);
+}
+
 @compute @workgroup_size(WG)
 fn dropout_apply(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = (wg.x + wg.y * nwg.x) * WG + lid.x;
     if (i >= p.n) { return; }
-    let h = pcg4d(vec4<u32>(i / p.per, p.step, p.key0, p.key1)).x;
-    let v = x(i);
-    // a dropped NaN stays NaN (x * 0 in PyTorch), so it still reaches the loss
-    let nan = (bitcast<u32>(v) & 0x7fffffffu) > 0x7f800000u;
-    y[i] = select(0.0, v * p.scale, h >= p.threshold || nan);
+    y[i] = apply_one(i, x(i));
 }
 
 // Two masks in a row, y = mask2(mask1(h)) (+ res with dropout_residual): a residual
@@ -94,4 +98,40 @@ fn dropout_residual(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocat
     let i = (wg.x + wg.y * nwg.x) * WG + lid.x;
     if (i >= q.n) { return; }
     y[i] = res(i) + two_masks(i, x(i));
+}
+
+// The three kernels with four elements an invocation where n % 4 == 0: one texel of each
+// input and one vec4 store per quad (llvmpipe gathers a whole texel for a scalar read and
+// loops over the lanes once per store), the same per-element arithmetic.
+@group(0) @binding(2) var<storage, read_write> y4: array<vec4<f32>>;
+
+fn quad_index(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return (wg.x + wg.y * nwg.x) * WG + lid.x;
+}
+
+@compute @workgroup_size(WG)
+fn dropout_apply_quads(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let t = quad_index(wg, lid, nwg);
+    let i = 4u * t;
+    if (i >= p.n) { return; }
+    let v = x4(t);
+    y4[t] = vec4<f32>(apply_one(i, v.x), apply_one(i + 1u, v.y), apply_one(i + 2u, v.z), apply_one(i + 3u, v.w));
+}
+
+fn two_masks4(i: u32, v: vec4<f32>) -> vec4<f32> {
+    return vec4<f32>(two_masks(i, v.x), two_masks(i + 1u, v.y), two_masks(i + 2u, v.z), two_masks(i + 3u, v.w));
+}
+
+@compute @workgroup_size(WG)
+fn dropout_twice_quads(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let t = quad_index(wg, lid, nwg);
+    if (4u * t >= q.n) { return; }
+    y4[t] = two_masks4(4u * t, x4(t));
+}
+
+@compute @workgroup_size(WG)
+fn dropout_residual_quads(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let t = quad_index(wg, lid, nwg);
+    if (4u * t >= q.n) { return; }
+    y4[t] = res4(t) + two_masks4(4u * t, x4(t));
 }

@@ -80,6 +80,21 @@ fn concat_one(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id
     cat_out[(at.x * cp.t_out + at.y) * cp.d + at.z] = v;
 }
 
+// concat_one with four elements an invocation where D % 4 == 0: a texel a quad and one vec4
+// store (llvmpipe loops over the lanes once per store).
+@group(0) @binding(5) var<storage, read_write> cat_out4: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn concat_one_quads(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let q = index(wg, lid, nwg);
+    let i = 4u * q;
+    if (i >= cp.n) { return; }
+    let span = cp.end0 - cp.t_begin;
+    let at = placed(i, span);
+    let v = part04(part_index(at.x, at.y - cp.t_begin, span, cp.bp0, at.z) / 4u);
+    cat_out4[((at.x * cp.t_out + at.y) * cp.d + at.z) / 4u] = v;
+}
+
 // ---- slice_sum: out[bo, t, :] = sum_{j < nsum} src[j * b_out + bo, offset + t, :] ----
 // nsum = 1: a plain token slice. b_out < B: the gradient of a parameter broadcast with
 // b % b_out, summed over the batch in increasing j (also dpos of the positional embedding).
@@ -109,6 +124,25 @@ fn slice_sum(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id)
         s += slice_src(((j * sp.b_out + bo) * sp.t_in + sp.offset + t) * sp.d + d);
     }
     slice_out[i] = s;
+}
+
+// slice_sum with four elements an invocation where D % 4 == 0 (the same sums, element by
+// element).
+@group(0) @binding(2) var<storage, read_write> slice_out4: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn slice_sum_quads(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let q = index(wg, lid, nwg);
+    let i = 4u * q;
+    if (i >= sp.n) { return; }
+    let r = i / sp.d;
+    let t = r % sp.t_out;
+    let bo = r / sp.t_out;
+    var s = vec4<f32>(0.0);
+    for (var j = 0u; j < sp.nsum; j++) {
+        s += slice_src4((((j * sp.b_out + bo) * sp.t_in + sp.offset + t) * sp.d + i % sp.d) / 4u);
+    }
+    slice_out4[q] = s;
 }
 
 // ---- slice_backward: out [B, T, D] = dy [B, S, D] at tokens start .. start + S, 0 elsewhere

@@ -5,7 +5,7 @@
 //! of the layer index) and the optimizer step as `step`.
 //!
 //! p = 0 is the identity and returns the input itself (shared storage, no dispatch).
-use super::launch_1d;
+use super::{launch_1d, launch_quads};
 use crate::device::Params;
 use crate::error::Error;
 use crate::kernel;
@@ -23,6 +23,25 @@ kernel!(
     DROPOUT_RESIDUAL,
     "dropout",
     "dropout_residual",
+    [Input, ReadWrite, Input]
+);
+// the three with four elements an invocation (n % 4 == 0)
+kernel!(
+    DROPOUT4,
+    "dropout",
+    "dropout_apply_quads",
+    [Input, ReadWrite]
+);
+kernel!(
+    DROPOUT_TWICE4,
+    "dropout",
+    "dropout_twice_quads",
+    [Input, ReadWrite]
+);
+kernel!(
+    DROPOUT_RESIDUAL4,
+    "dropout",
+    "dropout_residual_quads",
     [Input, ReadWrite, Input]
 );
 
@@ -52,7 +71,10 @@ fn apply(op: &'static str, x: &Tensor, mask: Mask, step: u32) -> Result<Tensor> 
     let y = Tensor::empty(x.shape())?;
     let n = x.numel();
     let params = mask.words(Params::new().u(n)).u(step as usize);
-    launch_1d(&DROPOUT, n, params, &[x, &y]);
+    match n % 4 {
+        0 => launch_quads(&DROPOUT4, n, params, &[x, &y]),
+        _ => launch_1d(&DROPOUT, n, params, &[x, &y]),
+    }
     Ok(y)
 }
 
@@ -143,9 +165,11 @@ fn twice(
     let y = Tensor::empty(h.shape())?;
     let n = h.numel();
     let params = masks[1].words(masks[0].words(Params::new().u(n).u(step as usize)));
-    match res {
-        Some(r) => launch_1d(&DROPOUT_RESIDUAL, n, params, &[h, &y, r]),
-        None => launch_1d(&DROPOUT_TWICE, n, params, &[h, &y]),
+    match (res, n % 4) {
+        (Some(r), 0) => launch_quads(&DROPOUT_RESIDUAL4, n, params, &[h, &y, r]),
+        (Some(r), _) => launch_1d(&DROPOUT_RESIDUAL, n, params, &[h, &y, r]),
+        (None, 0) => launch_quads(&DROPOUT_TWICE4, n, params, &[h, &y]),
+        (None, _) => launch_1d(&DROPOUT_TWICE, n, params, &[h, &y]),
     }
     Ok(y)
 }

@@ -29,7 +29,15 @@ kernel!(
     "concat_one",
     [Input, Input, Input, Input, ReadWrite]
 );
+// concat_one and slice_sum with four elements an invocation (D % 4 == 0)
+kernel!(
+    CONCAT_ONE4,
+    "tokens",
+    "concat_one_quads",
+    [Input, Input, Input, Input, ReadWrite]
+);
 kernel!(SLICE_SUM, "tokens", "slice_sum", [Input, ReadWrite]);
+kernel!(SLICE_SUM4, "tokens", "slice_sum_quads", [Input, ReadWrite]);
 kernel!(SLICE_BWD, "tokens", "slice_backward", [Input, ReadWrite]);
 kernel!(
     SLICE_BWD4,
@@ -162,7 +170,10 @@ fn slice_sum(src: &Tensor, offset: usize, t_out: usize, b_out: usize) -> Result<
         .u(offset)
         .u(b_out)
         .u(b / b_out.max(1));
-    launch_1d(&SLICE_SUM, n, params, &[src, &out]);
+    match d % 4 {
+        0 => launch_quads(&SLICE_SUM4, n, params, &[src, &out]),
+        _ => launch_1d(&SLICE_SUM, n, params, &[src, &out]),
+    }
     Ok(out)
 }
 
@@ -196,8 +207,11 @@ fn place(out: &Tensor, t_begin: usize, parts: &[&Tensor]) {
             .map(|k| *group.get(k).unwrap_or(&group[0]))
             .chain(std::iter::once(out))
             .collect();
-        let kernel = if one { &CONCAT_ONE } else { &CONCAT_PLACE };
-        launch_1d(kernel, n, params, &bufs);
+        match (one, d % 4) {
+            (true, 0) => launch_quads(&CONCAT_ONE4, n, params, &bufs),
+            (true, _) => launch_1d(&CONCAT_ONE, n, params, &bufs),
+            (false, _) => launch_1d(&CONCAT_PLACE, n, params, &bufs),
+        }
         t0 = end;
     }
 }
