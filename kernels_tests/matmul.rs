@@ -175,7 +175,8 @@ fn bias_gradient_is_column_sum() {
     let mut rng = Rng::new(4);
     // past 256 rows the GPU tuning (NTR_TUNING=gpu, as CI reruns this file) takes the
     // two-pass column sum
-    for &(rows, cols) in &[(1, 1), (7, 3), (130, 65), (1000, 37)] {
+    // cols % 4 == 0: the quads kernel, (130, 72) over two workgroups of quads
+    for &(rows, cols) in &[(1, 1), (7, 3), (130, 65), (1000, 37), (130, 72), (5, 4)] {
         let g = rng.vec(rows * cols, 1.0);
         let db = bias_backward(&upload(&g, &[rows, cols]), None).unwrap();
         let want: Vec<f64> = (0..cols)

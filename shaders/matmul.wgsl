@@ -437,6 +437,28 @@ fn bias_backward(@builtin(global_invocation_id) gid: vec3<u32>) {
     db[col] = s;
 }
 
+// bias_backward with four columns an invocation where cols % 4 == 0: one texel of dC per
+// row for the four (the same serial sums, column by column); 16 invocations a workgroup so
+// that a few hundred columns still span cores.
+@group(0) @binding(2) var<storage, read_write> db4: array<vec4<f32>>;
+
+@compute @workgroup_size(16)
+fn bias_backward_quads(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let c4 = gid.x;
+    let cols4 = sp.cols / 4u;
+    if (c4 >= cols4) {
+        return;
+    }
+    var s = vec4<f32>(0.0);
+    for (var r = 0u; r < sp.rows; r++) {
+        s += dc4(r * cols4 + c4);
+    }
+    if (sp.accumulate != 0u) {
+        s += db4[c4];
+    }
+    db4[c4] = s;
+}
+
 // ---- matmul_tiled: the GPU kernel (Tuning::mm_tiled) ----
 // One workgroup computes a BM x BN block of C (BM = WGY * TM, BN = WGX * TN); invocation
 // (x, y) holds TM rows (y * TM ..) by TN columns (x * TN ..) of it in registers. K is walked

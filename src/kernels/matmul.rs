@@ -42,6 +42,13 @@ kernel!(
     [Read, Read, Read, ReadWrite, Read, Read, Read, ReadWrite]
 );
 kernel!(BIAS_BWD, "matmul", "bias_backward", [Input, ReadWrite]);
+// four columns an invocation (cols % 4 == 0)
+kernel!(
+    BIAS_BWD4,
+    "matmul",
+    "bias_backward_quads",
+    [Input, ReadWrite]
+);
 
 /// How to read the operands and where the result goes.
 #[derive(Clone, Copy, Default)]
@@ -644,7 +651,8 @@ pub(crate) fn variants(t: &Tuning, out: &mut Vec<crate::device::Variant>) {
     }
     for tex in [false, true] {
         let defs = super::launch_defines(&layout_defines(t, false, false), tex);
-        out.push(Variant::new(&BIAS_BWD, defs));
+        out.push(Variant::new(&BIAS_BWD, defs.clone()));
+        out.push(Variant::new(&BIAS_BWD4, defs));
     }
 }
 
@@ -881,12 +889,16 @@ pub fn bias_backward(dc: &Tensor, acc: Option<&Tensor>) -> Result<Tensor> {
         Some(t) => t.clone(),
         None => Tensor::empty(&[n])?,
     };
+    let (kernel, groups) = match n % 4 {
+        0 => (&BIAS_BWD4, (n as u32 / 4).div_ceil(16)),
+        _ => (&BIAS_BWD, (n as u32).div_ceil(64)),
+    };
     super::launch(
-        &BIAS_BWD,
+        kernel,
         &layout_defines(&gpu().tuning, false, false),
         &Params::new().u(dc.rows()).u(n).u(acc.is_some() as usize),
         &[dc, &out],
-        [(n as u32).div_ceil(64), 1, 1],
+        [groups, 1, 1],
     );
     Ok(out)
 }
