@@ -344,6 +344,31 @@ fn mask_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
     mb_partial[i] = s;
 }
 
+// mask_backward with four channels an invocation where D % 4 == 0 (the same sums, channel by
+// channel); partial and dx as vec4s.
+@group(0) @binding(3) var<storage, read_write> mb_dx4: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> mb_partial4: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn mask_backward_quads(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let t = index(wg, lid, nwg);
+    let i = 4u * t;
+    if (i >= redp.n) { return; }
+    let d4 = redp.d / 4u;
+    let dq = (i % redp.d) / 4u;
+    let c = i / redp.d;
+    let r1 = min((c + 1u) * redp.chunk, redp.rows);
+    var s = vec4<f32>(0.0);
+    for (var r = c * redp.chunk; r < r1; r++) {
+        let e4 = r * d4 + dq;
+        let dy = mb_dy4(e4);
+        let masked = mb_mask[r] != 0u;
+        if (redp.want_dx != 0u) { mb_dx4[e4] = select(dy, vec4<f32>(0.0), masked); }
+        s += select(vec4<f32>(0.0), dy, masked);
+    }
+    mb_partial4[t] = s;
+}
+
 // ---- gather rows by index and its deterministic scatter-add backward ----
 struct GatherParams {
     n: u32, // B * M * D

@@ -72,6 +72,12 @@ kernel!(
     [Read, Input, ReadWrite, ReadWrite]
 );
 kernel!(
+    MASK_BWD4,
+    "tokens",
+    "mask_backward_quads",
+    [Read, Input, ReadWrite, ReadWrite]
+);
+kernel!(
     LS_FWD,
     "tokens",
     "layer_scale_forward",
@@ -451,12 +457,12 @@ pub fn mask_tokens_backward_needed(
     expect_u32(OP, "mask", mask, &[b, t])?;
     match need {
         [true, true] => {
-            let (dx, dt) = fused_column_backward(&MASK_BWD, &[mask, dy], dy, d, true)?;
+            let (dx, dt) = fused_column_backward(mask_bwd(d), &[mask, dy], dy, d, true)?;
             Ok((dx, Some(dt)))
         }
         [true, false] => Ok((Some(mask_tokens(dy, mask, &Tensor::zeros(&[d])?)?), None)),
         [false, true] => {
-            let (_, dt) = fused_column_backward(&MASK_BWD, &[mask, dy], dy, d, false)?;
+            let (_, dt) = fused_column_backward(mask_bwd(d), &[mask, dy], dy, d, false)?;
             Ok((None, Some(dt)))
         }
         [false, false] => Ok((None, None)),
@@ -558,12 +564,12 @@ pub fn layer_scale_backward_needed(
     expect_channels(OP, "gamma", gamma, d)?;
     match need {
         [true, true] => {
-            let (dx, dg) = fused_column_backward(&LS_BWD, &[x, gamma, dy], dy, d, true)?;
+            let (dx, dg) = fused_column_backward((&LS_BWD, false), &[x, gamma, dy], dy, d, true)?;
             Ok((dx, Some(dg)))
         }
         [true, false] => Ok((Some(layer_scale(dy, gamma)?), None)),
         [false, true] => {
-            let (_, dg) = fused_column_backward(&LS_BWD, &[x, gamma, dy], dy, d, false)?;
+            let (_, dg) = fused_column_backward((&LS_BWD, false), &[x, gamma, dy], dy, d, false)?;
             Ok((None, Some(dg)))
         }
         [false, false] => Ok((None, None)),
@@ -572,8 +578,16 @@ pub fn layer_scale_backward_needed(
 
 /// Run a fused "dx plus per-channel partial sums" kernel (bindings: `inputs`, dx, partial)
 /// over dy's rows in chunks, then sum the [chunks, D] partials into [D].
+/// mask_backward and whether it takes four channels an invocation (D % 4 == 0).
+fn mask_bwd(d: usize) -> (&'static Kernel, bool) {
+    match d % 4 {
+        0 => (&MASK_BWD4, true),
+        _ => (&MASK_BWD, false),
+    }
+}
+
 fn fused_column_backward(
-    k: &'static Kernel,
+    (k, quads): (&'static Kernel, bool),
     inputs: &[&Tensor],
     dy: &Tensor,
     d: usize,
@@ -594,6 +608,9 @@ fn fused_column_backward(
     let mut bufs = inputs.to_vec();
     bufs.push(&dx);
     bufs.push(&partial);
-    launch_1d(k, n, params, &bufs);
+    match quads {
+        true => launch_quads(k, n, params, &bufs),
+        false => launch_1d(k, n, params, &bufs),
+    }
     Ok((want_dx.then_some(dx), sum_partials(partial, d)?))
 }

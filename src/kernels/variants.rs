@@ -66,6 +66,7 @@ const PLAIN: &[&Kernel] = &[
     &tokens::MASK_FWD,
     &tokens::MASK_FWD4,
     &tokens::MASK_BWD,
+    &tokens::MASK_BWD4,
     &tokens::LS_FWD,
     &tokens::LS_BWD,
     &tokens::GATHER_FWD,
