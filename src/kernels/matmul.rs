@@ -614,9 +614,10 @@ pub(crate) fn variants(t: &Tuning, out: &mut Vec<crate::device::Variant>) {
                         tile_defines(t, ta, tb, true, t.mm_tile, wg, form),
                     ));
                 }
-                // the small tile's products have few tiles: one-row workgroups
+                // the small tile (products of few tiles, with one-row workgroups, and
+                // ragged ones)
                 let small = small_tile(t);
-                if small != t.mm_tile && wg.1 == 1 {
+                if small != t.mm_tile {
                     for form in Form::all() {
                         for (k, tex) in [(&MM_VEC4, false), (&MM_TEX, true)] {
                             out.push(Variant::new(
@@ -693,12 +694,22 @@ const SMALL_TILE: (u32, u32) = (8, 8);
 /// Tiles a register-tiled product wants at least before it takes `SMALL_TILE`.
 const MIN_TILES: usize = 16;
 
+/// How many times the outputs of `SMALL_TILE`'s padded blocks the tuning's tile may compute
+/// before the small tile is cheaper: its many operand loads per multiply-add cost it ~1.2x
+/// per output on llvmpipe, so the 33-row products of the scene rows and the decoder (tiles
+/// of 32 x 16 compute 64 x 48 of a 33 x 33 score block, 8 x 8 tiles 40 x 40) take it, the
+/// 136-token ones (160 x 144 against 136 x 136) do not.
+const SMALL_TILE_WASTE: f64 = 1.5;
+
 /// The tuning's register tile, or `SMALL_TILE` where that gives fewer than `MIN_TILES`
-/// tiles for an m x n product of `blocks` blocks and the small one gives more.
+/// tiles for an m x n product of `blocks` blocks and the small one gives more, or where the
+/// tuning's tile pads m x n to over `SMALL_TILE_WASTE` times the small one's padding.
 fn register_tile(t: &Tuning, m: usize, n: usize, blocks: usize) -> (u32, u32) {
     let count = |(tm, tn): (u32, u32)| m.div_ceil(tm as usize) * n.div_ceil(tn as usize) * blocks;
+    let padded = |tile: (u32, u32)| (count(tile) * (tile.0 * tile.1) as usize) as f64;
     let small = small_tile(t);
-    match count(t.mm_tile) < MIN_TILES && count(small) > count(t.mm_tile) {
+    let few = count(t.mm_tile) < MIN_TILES && count(small) > count(t.mm_tile);
+    match few || padded(t.mm_tile) > SMALL_TILE_WASTE * padded(small) {
         true => small,
         false => t.mm_tile,
     }
