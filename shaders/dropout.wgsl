@@ -24,6 +24,11 @@ struct Params {
 
 const WG: u32 = 256u;
 
+// The invocation's index over the dispatch (an element, or a quad in the `_quads` kernels).
+fn index(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return (wg.x + wg.y * nwg.x) * WG + lid.x;
+}
+
 fn pcg4d(seed: vec4<u32>) -> vec4<u32> {
     var v = seed * 1664525u + 1013904223u;
     v.x += v.y * v.w;
@@ -48,7 +53,7 @@ fn apply_one(i: u32, v: f32) -> f32 {
 
 @compute @workgroup_size(WG)
 fn dropout_apply(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = (wg.x + wg.y * nwg.x) * WG + lid.x;
+    let i = index(wg, lid, nwg);
     if (i >= p.n) { return; }
     y[i] = apply_one(i, x(i));
 }
@@ -87,7 +92,7 @@ fn two_masks(i: u32, v0: f32) -> f32 {
 
 @compute @workgroup_size(WG)
 fn dropout_twice(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = (wg.x + wg.y * nwg.x) * WG + lid.x;
+    let i = index(wg, lid, nwg);
     if (i >= q.n) { return; }
     y[i] = two_masks(i, x(i));
 }
@@ -95,7 +100,7 @@ fn dropout_twice(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
 //@input res 3
 @compute @workgroup_size(WG)
 fn dropout_residual(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = (wg.x + wg.y * nwg.x) * WG + lid.x;
+    let i = index(wg, lid, nwg);
     if (i >= q.n) { return; }
     y[i] = res(i) + two_masks(i, x(i));
 }
@@ -105,13 +110,9 @@ fn dropout_residual(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocat
 // loops over the lanes once per store), the same per-element arithmetic.
 @group(0) @binding(2) var<storage, read_write> y4: array<vec4<f32>>;
 
-fn quad_index(wg: vec3<u32>, lid: vec3<u32>, nwg: vec3<u32>) -> u32 {
-    return (wg.x + wg.y * nwg.x) * WG + lid.x;
-}
-
 @compute @workgroup_size(WG)
 fn dropout_apply_quads(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let t = quad_index(wg, lid, nwg);
+    let t = index(wg, lid, nwg);
     let i = 4u * t;
     if (i >= p.n) { return; }
     let v = x4(t);
@@ -124,14 +125,14 @@ fn two_masks4(i: u32, v: vec4<f32>) -> vec4<f32> {
 
 @compute @workgroup_size(WG)
 fn dropout_twice_quads(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let t = quad_index(wg, lid, nwg);
+    let t = index(wg, lid, nwg);
     if (4u * t >= q.n) { return; }
     y4[t] = two_masks4(4u * t, x4(t));
 }
 
 @compute @workgroup_size(WG)
 fn dropout_residual_quads(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let t = quad_index(wg, lid, nwg);
+    let t = index(wg, lid, nwg);
     if (4u * t >= q.n) { return; }
     y4[t] = res4(t) + two_masks4(4u * t, x4(t));
 }

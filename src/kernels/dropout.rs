@@ -5,7 +5,7 @@
 //! of the layer index) and the optimizer step as `step`.
 //!
 //! p = 0 is the identity and returns the input itself (shared storage, no dispatch).
-use super::{launch_1d, launch_quads};
+use super::launch_1d_or_quads;
 use crate::device::Params;
 use crate::error::Error;
 use crate::kernel;
@@ -71,10 +71,13 @@ fn apply(op: &'static str, x: &Tensor, mask: Mask, step: u32) -> Result<Tensor> 
     let y = Tensor::empty(x.shape())?;
     let n = x.numel();
     let params = mask.words(Params::new().u(n)).u(step as usize);
-    match n % 4 {
-        0 => launch_quads(&DROPOUT4, n, params, &[x, &y]),
-        _ => launch_1d(&DROPOUT, n, params, &[x, &y]),
-    }
+    launch_1d_or_quads(
+        &DROPOUT,
+        n.is_multiple_of(4).then_some(&DROPOUT4),
+        n,
+        params,
+        &[x, &y],
+    );
     Ok(y)
 }
 
@@ -165,11 +168,16 @@ fn twice(
     let y = Tensor::empty(h.shape())?;
     let n = h.numel();
     let params = masks[1].words(masks[0].words(Params::new().u(n).u(step as usize)));
-    match (res, n % 4) {
-        (Some(r), 0) => launch_quads(&DROPOUT_RESIDUAL4, n, params, &[h, &y, r]),
-        (Some(r), _) => launch_1d(&DROPOUT_RESIDUAL, n, params, &[h, &y, r]),
-        (None, 0) => launch_quads(&DROPOUT_TWICE4, n, params, &[h, &y]),
-        (None, _) => launch_1d(&DROPOUT_TWICE, n, params, &[h, &y]),
+    let quads = n.is_multiple_of(4);
+    match res {
+        Some(r) => {
+            let k4 = quads.then_some(&DROPOUT_RESIDUAL4);
+            launch_1d_or_quads(&DROPOUT_RESIDUAL, k4, n, params, &[h, &y, r])
+        }
+        None => {
+            let k4 = quads.then_some(&DROPOUT_TWICE4);
+            launch_1d_or_quads(&DROPOUT_TWICE, k4, n, params, &[h, &y])
+        }
     }
     Ok(y)
 }

@@ -114,6 +114,22 @@ pub(crate) fn launch_quads(k: &'static Kernel, n: usize, params: Params, tensors
     );
 }
 
+/// Record `k` one element an invocation (`launch_1d`), or its `_quads` twin four elements an
+/// invocation (`launch_quads`) where the caller's shape allows one (`quads`: D or n a multiple
+/// of 4): on CPU adapters a scalar input read costs a whole texel.
+pub(crate) fn launch_1d_or_quads(
+    k: &'static Kernel,
+    quads: Option<&'static Kernel>,
+    n: usize,
+    params: Params,
+    tensors: &[&Tensor],
+) {
+    match quads {
+        Some(k4) => launch_quads(k4, n, params, tensors),
+        None => launch_1d(k, n, params, tensors),
+    }
+}
+
 /// Error unless `a` and `b` have the same shape.
 pub(crate) fn same_shape(op: &'static str, a: &Tensor, b: &Tensor) -> crate::Result<()> {
     b.expect(op, "second operand", a.shape())

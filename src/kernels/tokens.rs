@@ -8,7 +8,7 @@
 //!
 //! Ops whose gradient is the identity (`add_pos_embed_backward`'s dx) return `dy` itself
 //! (shared storage, no copy): do not update it in place while `dy` is still needed.
-use super::{launch_1d, launch_quads};
+use super::{launch_1d, launch_1d_or_quads};
 use crate::device::{gpu, Kernel, Params};
 use crate::error::shape_err;
 use crate::kernel;
@@ -176,10 +176,8 @@ fn slice_sum(src: &Tensor, offset: usize, t_out: usize, b_out: usize) -> Result<
         .u(offset)
         .u(b_out)
         .u(b / b_out.max(1));
-    match d % 4 {
-        0 => launch_quads(&SLICE_SUM4, n, params, &[src, &out]),
-        _ => launch_1d(&SLICE_SUM, n, params, &[src, &out]),
-    }
+    let quads = d.is_multiple_of(4).then_some(&SLICE_SUM4);
+    launch_1d_or_quads(&SLICE_SUM, quads, n, params, &[src, &out]);
     Ok(out)
 }
 
@@ -213,10 +211,12 @@ fn place(out: &Tensor, t_begin: usize, parts: &[&Tensor]) {
             .map(|k| *group.get(k).unwrap_or(&group[0]))
             .chain(std::iter::once(out))
             .collect();
-        match (one, d % 4) {
-            (true, 0) => launch_quads(&CONCAT_ONE4, n, params, &bufs),
-            (true, _) => launch_1d(&CONCAT_ONE, n, params, &bufs),
-            (false, _) => launch_1d(&CONCAT_PLACE, n, params, &bufs),
+        match one {
+            true => {
+                let quads = d.is_multiple_of(4).then_some(&CONCAT_ONE4);
+                launch_1d_or_quads(&CONCAT_ONE, quads, n, params, &bufs)
+            }
+            false => launch_1d(&CONCAT_PLACE, n, params, &bufs),
         }
         t0 = end;
     }
@@ -340,10 +340,8 @@ pub fn slice_tokens_backward(dy: &Tensor, tokens: usize, start: usize) -> Result
     let dx = Tensor::empty(&[b, tokens, d])?;
     let n = dx.numel();
     let params = Params::new().u(n).u(d).u(tokens).u(s).u(start);
-    match d % 4 {
-        0 => launch_quads(&SLICE_BWD4, n, params, &[dy, &dx]),
-        _ => launch_1d(&SLICE_BWD, n, params, &[dy, &dx]),
-    }
+    let quads = d.is_multiple_of(4).then_some(&SLICE_BWD4);
+    launch_1d_or_quads(&SLICE_BWD, quads, n, params, &[dy, &dx]);
     Ok(dx)
 }
 
@@ -362,10 +360,8 @@ pub fn gather_tokens_at(x: &Tensor, idx: &Tensor, offset: usize) -> Result<Tenso
     let out = Tensor::empty(&[b, m, d])?;
     let n = out.numel();
     let params = Params::new().u(n).u(d).u(m).u(t).u(bx).u(offset);
-    match d % 4 {
-        0 => launch_quads(&GATHER_FWD4, n, params, &[x, idx, &out]),
-        _ => launch_1d(&GATHER_FWD, n, params, &[x, idx, &out]),
-    }
+    let quads = d.is_multiple_of(4).then_some(&GATHER_FWD4);
+    launch_1d_or_quads(&GATHER_FWD, quads, n, params, &[x, idx, &out]);
     Ok(out)
 }
 
@@ -410,11 +406,8 @@ pub fn gather_tokens_backward(
     let params = |n: usize| Params::new().u(n).u(d).u(m).u(tokens).u(x_batch);
     launch_1d(&GATHER_LINK, b * m, params(b * m), &[idx, &link]);
     let dx = Tensor::zeros(&[b, tokens, d])?;
-    let (n, tensors) = (dy.numel(), [dy, idx, &link, &dx]);
-    match d % 4 {
-        0 => launch_quads(&GATHER_SCATTER4, n, params(n), &tensors),
-        _ => launch_1d(&GATHER_SCATTER, n, params(n), &tensors),
-    }
+    let (n, quads) = (dy.numel(), d.is_multiple_of(4).then_some(&GATHER_SCATTER4));
+    launch_1d_or_quads(&GATHER_SCATTER, quads, n, params(n), &[dy, idx, &link, &dx]);
     if x_batch == b {
         Ok(dx)
     } else {
@@ -431,10 +424,8 @@ pub fn mask_tokens(x: &Tensor, mask: &Tensor, token: &Tensor) -> Result<Tensor> 
     expect_channels(OP, "token", token, d)?;
     let y = Tensor::empty(x.shape())?;
     let (n, params) = (y.numel(), Params::new().u(y.numel()).u(d));
-    match d % 4 {
-        0 => launch_quads(&MASK_FWD4, n, params, &[x, mask, token, &y]),
-        _ => launch_1d(&MASK_FWD, n, params, &[x, mask, token, &y]),
-    }
+    let quads = d.is_multiple_of(4).then_some(&MASK_FWD4);
+    launch_1d_or_quads(&MASK_FWD, quads, n, params, &[x, mask, token, &y]);
     Ok(y)
 }
 
@@ -457,12 +448,12 @@ pub fn mask_tokens_backward_needed(
     expect_u32(OP, "mask", mask, &[b, t])?;
     match need {
         [true, true] => {
-            let (dx, dt) = fused_column_backward(mask_bwd(d), &[mask, dy], dy, d, true)?;
+            let (dx, dt) = fused_column_backward(MASK_BWD_KERNELS, &[mask, dy], dy, d, true)?;
             Ok((dx, Some(dt)))
         }
         [true, false] => Ok((Some(mask_tokens(dy, mask, &Tensor::zeros(&[d])?)?), None)),
         [false, true] => {
-            let (_, dt) = fused_column_backward(mask_bwd(d), &[mask, dy], dy, d, false)?;
+            let (_, dt) = fused_column_backward(MASK_BWD_KERNELS, &[mask, dy], dy, d, false)?;
             Ok((None, Some(dt)))
         }
         [false, false] => Ok((None, None)),
@@ -488,10 +479,8 @@ pub fn add_pos_embed(x: &Tensor, pos: &Tensor, offset: usize) -> Result<Tensor> 
     let y = Tensor::empty(x.shape())?;
     let n = y.numel();
     let params = Params::new().u(n).u(d).u(t).u(offset).u(p);
-    match d % 4 {
-        0 => launch_quads(&ADD_POS4, n, params, &[x, pos, &y]),
-        _ => launch_1d(&ADD_POS, n, params, &[x, pos, &y]),
-    }
+    let quads = d.is_multiple_of(4).then_some(&ADD_POS4);
+    launch_1d_or_quads(&ADD_POS, quads, n, params, &[x, pos, &y]);
     Ok(y)
 }
 
@@ -564,30 +553,26 @@ pub fn layer_scale_backward_needed(
     expect_channels(OP, "gamma", gamma, d)?;
     match need {
         [true, true] => {
-            let (dx, dg) = fused_column_backward((&LS_BWD, false), &[x, gamma, dy], dy, d, true)?;
+            let (dx, dg) = fused_column_backward((&LS_BWD, None), &[x, gamma, dy], dy, d, true)?;
             Ok((dx, Some(dg)))
         }
         [true, false] => Ok((Some(layer_scale(dy, gamma)?), None)),
         [false, true] => {
-            let (_, dg) = fused_column_backward((&LS_BWD, false), &[x, gamma, dy], dy, d, false)?;
+            let (_, dg) = fused_column_backward((&LS_BWD, None), &[x, gamma, dy], dy, d, false)?;
             Ok((None, Some(dg)))
         }
         [false, false] => Ok((None, None)),
     }
 }
 
-/// Run a fused "dx plus per-channel partial sums" kernel (bindings: `inputs`, dx, partial)
-/// over dy's rows in chunks, then sum the [chunks, D] partials into [D].
-/// mask_backward and whether it takes four channels an invocation (D % 4 == 0).
-fn mask_bwd(d: usize) -> (&'static Kernel, bool) {
-    match d % 4 {
-        0 => (&MASK_BWD4, true),
-        _ => (&MASK_BWD, false),
-    }
-}
+/// mask_backward and its twin of four channels an invocation.
+const MASK_BWD_KERNELS: (&Kernel, Option<&Kernel>) = (&MASK_BWD, Some(&MASK_BWD4));
 
+/// Run a fused "dx plus per-channel partial sums" kernel (bindings: `inputs`, dx, partial)
+/// over dy's rows in chunks, then sum the [chunks, D] partials into [D]; its `_quads` twin,
+/// where it has one, for D % 4 == 0.
 fn fused_column_backward(
-    (k, quads): (&'static Kernel, bool),
+    (k, k4): (&'static Kernel, Option<&'static Kernel>),
     inputs: &[&Tensor],
     dy: &Tensor,
     d: usize,
@@ -608,9 +593,6 @@ fn fused_column_backward(
     let mut bufs = inputs.to_vec();
     bufs.push(&dx);
     bufs.push(&partial);
-    match quads {
-        true => launch_quads(k, n, params, &bufs),
-        false => launch_1d(k, n, params, &bufs),
-    }
+    launch_1d_or_quads(k, k4.filter(|_| d.is_multiple_of(4)), n, params, &bufs);
     Ok((want_dx.then_some(dx), sum_partials(partial, d)?))
 }
